@@ -1,0 +1,160 @@
+"""Command line of glucorl (``python launch.py COMMAND --help``).
+
+Every command fails with a one-line ``error: ...`` and a non-zero exit on bad input, and
+writes its result files atomically.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import torch
+
+from glucorl import patients as patient_table
+from glucorl.io import atomic_write_csv
+from glucorl.simulation.sensor import sensor_names
+from glucorl.simulation.simulator import MEAL_SOURCES, SimConfig, Simulator
+
+
+class CliError(Exception):
+    """Bad input on the command line; printed as one line."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one-line reason, exit 2
+        self.exit(2, f"error: {message}\n")
+
+
+def _events(text: str, what: str, unit: str) -> list[tuple[int, float]]:
+    """Parse ``MIN:AMOUNT,MIN:AMOUNT`` (minute >= 0 integer, amount >= 0 finite)."""
+    out = []
+    for item in filter(None, (s.strip() for s in text.split(","))):
+        try:
+            minute_s, amount_s = item.split(":")
+            minute, amount = int(minute_s), float(amount_s)
+        except ValueError:
+            raise CliError(f"bad {what} {item!r}: expected MINUTE:{unit}, e.g. 420:45") from None
+        if minute < 0:
+            raise CliError(f"bad {what} {item!r}: the minute must be >= 0")
+        if not math.isfinite(amount) or amount < 0:
+            raise CliError(f"bad {what} {item!r}: the amount must be a finite number >= 0 {unit}")
+        out.append((minute, amount))
+    return out
+
+
+def _positive(kind):
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not (value > 0 and math.isfinite(value)):
+            raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
+        return value
+    return parse
+
+
+def _patient(text: str) -> str:
+    try:
+        return patient_table.get(text).name
+    except patient_table.UnknownPatientError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _add_sim_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--sensor", default="dexcom", choices=sensor_names(),
+                   help="CGM sensor (default: the paper's Dexcom clipped to [40, 400])")
+    p.add_argument("--dbar-units", default="mg", choices=["mg", "paper"],
+                   help="Dbar of the gut model: simglucose 0.2.11 (mg) or the paper's code")
+    p.add_argument("--substeps", type=_positive(int), default=SimConfig.substeps,
+                   help="RK4 steps per simulator minute")
+    p.add_argument("--dtype", default="float64", choices=["float64", "float32"])
+    p.add_argument("--device", default="cpu")
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    warm = 1440 if args.warmup else 0
+    res = args.resolution
+    minutes = int(round(args.days * 1440))
+    if minutes % res:
+        raise CliError(f"--days {args.days} is not a whole number of {res}-minute steps")
+    explicit = None
+    if args.meals is not None:
+        explicit = [[(m + warm, g) for m, g in _events(args.meals, "meal", "grams")]]
+    boluses = _events(args.bolus or "", "bolus", "units")
+    cfg = SimConfig(sensor=args.sensor, dbar_units=args.dbar_units, substeps=args.substeps,
+                    meals=args.schedule, dtype=args.dtype, device=args.device,
+                    control_minutes=res)
+    sim = Simulator([args.patient], [args.seed], cfg, days=(warm + minutes) / 1440 + 1,
+                    meals=explicit)
+    base = sim.basal if args.insulin == "basal" else torch.full_like(sim.basal, float(args.insulin))
+    total = warm + minutes
+    ins = base[:, None].repeat(1, total)
+    for m, units in boluses:
+        if m + warm < total:
+            ins[0, m + warm] += units  # a bolus of U units delivered over that one minute
+    rows = []
+    for start in range(0, total, res):
+        r = sim.step(ins[:, start:start + res], minutes=res)
+        if start >= warm:
+            rows.append((start + res - warm, float(r.bg[0]), float(r.cgm[0]), float(r.cho[0]),
+                         float(r.insulin[0])))
+    atomic_write_csv(args.out, ["minute", "bg", "cgm", "cho", "insulin"],
+                     [(m, f"{b:.6f}", f"{c:.6f}", f"{h:.6f}", f"{i:.8f}") for m, b, c, h, i in rows])
+    bgs = [r[1] for r in rows]
+    print(f"wrote {args.out}: {len(rows)} rows, {args.patient}, BG {min(bgs):.1f}-{max(bgs):.1f} mg/dL")
+    return 0
+
+
+def _insulin(text: str) -> str:
+    if text == "basal":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected 'basal' or a rate in U/min") from None
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: the insulin rate must be finite and >= 0 U/min")
+    return text
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="launch.py", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("simulate", help="simulate one patient and write a CSV trace")
+    p.add_argument("--patient", type=_patient, required=True, help="e.g. adult#001")
+    p.add_argument("--days", type=_positive(float), default=1.0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the CGM noise and meal schedule")
+    meals = p.add_mutually_exclusive_group()
+    meals.add_argument("--meals", help="MIN:GRAMS,... grams put on the plate at that minute")
+    meals.add_argument("--schedule", default="none", choices=MEAL_SOURCES,
+                       help="a random meal schedule drawn from the seed (default: no meals)")
+    p.add_argument("--bolus", help="MIN:UNITS,... a bolus delivered over that minute")
+    p.add_argument("--insulin", type=_insulin, default="basal",
+                   help="'basal' (the patient's u2ss*BW/6000) or a rate in U/min")
+    p.add_argument("--resolution", type=int, choices=[1, 5], default=5, help="minutes per row")
+    p.add_argument("--warmup", action="store_true",
+                   help="simulate one day first (not written); minutes count from its end")
+    p.add_argument("--out", required=True, help="output CSV: minute,bg,cgm,cho,insulin")
+    _add_sim_options(p)
+    p.set_defaults(func=cmd_simulate)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if hasattr(args, "out") and args.out and Path(args.out).suffix == ".csv":
+            parent = Path(args.out).resolve().parent
+            if not parent.is_dir():
+                raise CliError(f"folder of --out does not exist: {parent}")
+        return args.func(args)
+    except (CliError, ValueError, OSError, RuntimeError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130

@@ -1,0 +1,126 @@
+"""The 30 virtual patients of the UVA/Padova simulator (simglucose 0.2.11's table) and the
+paper's per-patient clinical parameters.
+
+Data (package data in ``glucorl/data``):
+    vpatient_params.csv   simglucose's patient table (MIT licence, LICENSE-simglucose.txt)
+    bb_params.csv         Fox et al. 2020 appendix: carb ratio CR (g/U), correction factor
+                          CF (mg/dL/U), age (years), total daily insulin TDI (U)
+    pid_gains.csv, pid_ma_gains.csv   the paper's PID gains (used by glucorl.controllers)
+"""
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from functools import lru_cache
+from importlib import resources
+
+import numpy as np
+import torch
+
+from glucorl.simulation.model import N_STATES, PARAM_NAMES
+
+GROUPS = ("child", "adolescent", "adult")
+
+
+class UnknownPatientError(ValueError):
+    """A patient name or group that is not in the table."""
+
+
+def _read_csv(name: str) -> list[dict[str, str]]:
+    with resources.files("glucorl.data").joinpath(name).open(newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+@dataclass(frozen=True)
+class Patient:
+    """One virtual patient.
+
+    ``params`` holds every column of simglucose's table (floats); ``init_state`` the 13
+    initial states (units as in :mod:`glucorl.simulation.model`).
+    """
+
+    name: str
+    params: dict[str, float]
+    init_state: tuple[float, ...]
+    cr: float    #: carbohydrate ratio (g/U)
+    cf: float    #: correction factor (mg/dL per U)
+    age: float   #: real age (years), from the paper's table
+    tdi: float   #: total daily insulin (U/day)
+
+    @property
+    def group(self) -> str:
+        return self.name.split("#")[0]
+
+    @property
+    def bw(self) -> float:
+        """Body weight (kg)."""
+        return self.params["BW"]
+
+    @property
+    def basal(self) -> float:
+        """Steady-state basal rate u2ss·BW/6000 (U/min)."""
+        return self.params["u2ss"] * self.params["BW"] / 6000.0
+
+
+@lru_cache(maxsize=1)
+def _table() -> dict[str, Patient]:
+    clinical = {r["patient"]: r for r in _read_csv("bb_params.csv")}
+    out: dict[str, Patient] = {}
+    for row in _read_csv("vpatient_params.csv"):
+        name = row["Name"]
+        keys = [k for k in row if k not in ("Name", "patient_history")]
+        params = {k.strip(): float(row[k]) for k in keys}
+        init = tuple(float(row[f"x0_{i:2d}"]) for i in range(1, N_STATES + 1))
+        c = clinical[name]
+        out[name] = Patient(name, params, init, float(c["CR"]), float(c["CF"]),
+                            float(c["age"]), float(c["TDI"]))
+    return out
+
+
+def all_names() -> list[str]:
+    """All 30 names, grouped child, adolescent, adult, each #001..#010."""
+    t = _table()
+    return [n for g in GROUPS for n in sorted(t) if n.startswith(g + "#")]
+
+
+def get(name: str) -> Patient:
+    """The patient called ``name`` (e.g. ``adult#001``)."""
+    try:
+        return _table()[name]
+    except KeyError:
+        raise UnknownPatientError(
+            f"unknown patient {name!r}; valid: {', '.join(all_names())}, "
+            f"or a group: all, {', '.join(GROUPS)}") from None
+
+
+def resolve(spec: str | list[str]) -> list[str]:
+    """Names from ``all``, a group (``child``), a name, or a comma-separated mix of those."""
+    items = spec.split(",") if isinstance(spec, str) else list(spec)
+    names: list[str] = []
+    for item in (s.strip() for s in items):
+        if item == "all":
+            found = all_names()
+        elif item in GROUPS:
+            found = [n for n in all_names() if n.startswith(item + "#")]
+        else:
+            found = [get(item).name]
+        names.extend(n for n in found if n not in names)
+    if not names:
+        raise UnknownPatientError("no patient given")
+    return names
+
+
+def param_matrix(names: list[str], dtype: torch.dtype = torch.float64,
+                 device: str | torch.device = "cpu") -> torch.Tensor:
+    """Model parameters of the rows, [len(PARAM_NAMES), batch], for the simulator kernels."""
+    t = _table()
+    rows = np.array([[t[n].params[k] for k in PARAM_NAMES] for n in names], dtype=np.float64)
+    return torch.as_tensor(rows.T.copy(), dtype=dtype, device=device)
+
+
+def init_states(names: list[str], dtype: torch.dtype = torch.float64,
+                device: str | torch.device = "cpu") -> torch.Tensor:
+    """Initial states of the rows, [13, batch]."""
+    t = _table()
+    rows = np.array([t[n].init_state for n in names], dtype=np.float64)
+    return torch.as_tensor(rows.T.copy(), dtype=dtype, device=device)

@@ -1,0 +1,169 @@
+"""Meal schedules (SPEC §4), one per rollout, drawn from the rollout's seed.
+
+A schedule is a list of meals (start minute since the rollout's midnight, grams). The
+simulator turns meals into *plate additions*: grams put on the patient's plate at a minute
+(the patient then eats at most 5 g/min). The paper's environment spreads a meal over 5
+minutes (amount/5 g per minute; where two meals overlap, the earlier one keeps the minute);
+simglucose's scenarios and user-given meals put the whole meal on the plate at its start.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.stats import truncnorm
+
+from glucorl.patients import Patient
+
+MEAL_STREAM = 1  # seed-sequence key of the meal stream (the CGM noise uses RandomState(seed))
+
+# Slots: breakfast, snack, lunch, snack, dinner, snack (SPEC §4); times in hours.
+_PROB = (0.95, 0.3, 0.95, 0.3, 0.95, 0.3)
+_T_MEAN = (7.0, 9.5, 12.0, 15.0, 18.0, 21.5)
+_T_SD = (1.0, 0.5, 1.0, 0.5, 1.0, 0.5)
+_T_LB = (5.0, 9.0, 10.0, 14.0, 16.0, 20.0)
+_T_UB = (9.0, 10.0, 14.0, 16.0, 20.0, 23.0)
+_FRACTION = (1.1, 0.15, 1.3, 0.15, 1.55, 0.15)  # of daily carbs / 4.4
+
+_CHILD = ((25.6, 7, 121.9), (28.6, 8, 128.0), (32.0, 9, 133.3), (35.6, 10, 138.4),
+          (39.9, 11, 143.5), (float("inf"), 12, 149.1))
+_ADOLESCENT = ((50.8, 13, 156.2), (56.0, 14, 163.8), (60.8, 15, 170.1), (64.4, 16, 173.4),
+               (66.9, 17, 175.2), (68.9, 18, 175.7), (70.3, 19, 176.5), (float("inf"), 20, 177.0))
+
+
+@dataclass(frozen=True)
+class Slot:
+    """One meal slot of a day: probability, time (minutes of day: mean, SD, bounds), grams."""
+
+    prob: float
+    t_mean: float
+    t_sd: float
+    t_lb: float
+    t_ub: float
+    g_mean: float
+    g_sd: float
+
+
+def age_height(patient: Patient, real_age: bool = False) -> tuple[float, float]:
+    """(age in years, height in cm) as the authors' code looked them up from body weight, or
+    with the patient's real age from the paper's table (``real_age=True``; height stays the
+    weight-based estimate)."""
+    w = patient.bw
+    if patient.group == "adult":
+        age, height = 45.0, 177.0
+    else:
+        table = _CHILD if patient.group == "child" else _ADOLESCENT
+        age, height = next((a, h) for bound, a, h in table if w <= bound)
+    return (patient.age if real_age else age), height
+
+
+def daily_carbs(patient: Patient, real_age: bool = False) -> float:
+    """Expected daily carbohydrate (g): 1.2·BMR·0.45/4, BMR by Harris-Benedict."""
+    age, height = age_height(patient, real_age)
+    bmr = 66.5 + 13.75 * patient.bw + 5.003 * height - 6.755 * age
+    return 1.2 * bmr * 0.45 / 4.0
+
+
+def paper_slots(patient: Patient, real_age: bool = False) -> list[Slot]:
+    """The six slots of the paper's Harris-Benedict schedule for ``patient``."""
+    carbs = daily_carbs(patient, real_age)
+    return [Slot(p, 60 * m, 60 * s, 60 * lb, 60 * ub, carbs * f / 4.4, 0.15 * carbs * f / 4.4)
+            for p, m, s, lb, ub, f in zip(_PROB, _T_MEAN, _T_SD, _T_LB, _T_UB, _FRACTION)]
+
+
+def predictable_slots(patient: Patient, time_sd_hours: float,
+                      real_age: bool = False) -> list[Slot]:
+    """Paper §5.1.2: breakfast, lunch and dinner only, always eaten, constant amounts, meal
+    times with SD ``time_sd_hours`` (0.1, 1 or 10), truncated to the day."""
+    carbs = daily_carbs(patient, real_age)
+    return [Slot(1.0, 60 * m, 60 * time_sd_hours, 0.0, 1439.0, carbs * f / 4.4, 0.0)
+            for m, f in ((7.0, 1.1), (12.0, 1.3), (18.0, 1.55))]
+
+
+def simglucose_slots() -> list[Slot]:
+    """simglucose 0.2.11's ``RandomScenario`` (fixed grams 45/10/70/10/80/10, SD 10/5)."""
+    g_mean, g_sd = (45, 10, 70, 10, 80, 10), (10, 5, 10, 5, 10, 5)
+    return [Slot(p, 60 * m, 60 * s, 60 * lb, 60 * ub, g, gs)
+            for p, m, s, lb, ub, g, gs in zip(_PROB, _T_MEAN, _T_SD, _T_LB, _T_UB, g_mean, g_sd)]
+
+
+def draw_days(rng: np.random.RandomState, slots: list[Slot], days: int) -> list[tuple[int, float]]:
+    """Meals for ``days`` days, in simglucose's order of draws (per day, per slot: a uniform
+    for occurrence, then a truncated normal time rounded to the minute, then a normal amount
+    rounded and floored at 0). Meals of 0 g are dropped."""
+    meals: list[tuple[int, float]] = []
+    for day in range(days):
+        for s in slots:
+            if rng.rand() < s.prob:
+                if s.t_sd > 0:
+                    t = truncnorm.rvs(a=(s.t_lb - s.t_mean) / s.t_sd, b=(s.t_ub - s.t_mean) / s.t_sd,
+                                      loc=s.t_mean, scale=s.t_sd, random_state=rng)
+                else:
+                    t = s.t_mean
+                grams = max(round(rng.normal(s.g_mean, s.g_sd)), 0) if s.g_sd > 0 else round(s.g_mean)
+                if grams > 0:
+                    meals.append((day * 1440 + int(np.round(t)), float(grams)))
+    return sorted(meals, key=lambda m: m[0])
+
+
+def meal_rng(seed: int) -> np.random.RandomState:
+    """The meal stream of a rollout seed (independent of its CGM noise stream)."""
+    state = np.random.SeedSequence([int(seed), MEAL_STREAM]).generate_state(1)[0]
+    return np.random.RandomState(int(state))
+
+
+def simglucose_random_scenario(seed: int, days: int) -> list[tuple[int, float]]:
+    """simglucose's ``RandomScenario(start_time=midnight, seed)``: its reset draws one day that
+    is then replaced at minute 0, so the first day's meals come from the second draw."""
+    rng = np.random.RandomState(seed)
+    draw_days(rng, simglucose_slots(), 1)  # the day drawn at reset and discarded at 00:00
+    out = []
+    for day in range(days):
+        out += [(m + 1440 * day, g) for m, g in draw_days(rng, simglucose_slots(), 1)]
+    return out
+
+
+@dataclass
+class MealPlan:
+    """Meals and plate additions of a batch of rollouts, padded to a common length.
+
+    meal_minute, meal_grams     [B, K]  meal starts (min since midnight of day 0) and grams;
+                                        padding has minute = PAD and 0 g
+    add_minute, add_grams       [B, E]  plate additions, sorted by minute, padded alike
+    """
+
+    meal_minute: torch.Tensor
+    meal_grams: torch.Tensor
+    add_minute: torch.Tensor
+    add_grams: torch.Tensor
+
+    PAD = 2**40
+
+    @staticmethod
+    def from_lists(meals: list[list[tuple[int, float]]], spread: int,
+                   dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu") -> "MealPlan":
+        """``meals[b]`` is row b's list of (start minute, grams); ``spread`` 1 or 5 minutes."""
+        adds = [plate_additions(m, spread) for m in meals]
+        return MealPlan(*_pad(meals, dtype, device), *_pad(adds, dtype, device))
+
+
+def plate_additions(meals: list[tuple[int, float]], spread: int) -> list[tuple[int, float]]:
+    """Per-minute plate additions of a meal list: each meal as ``spread`` additions of
+    grams/spread; a minute already taken by an earlier meal stays with it."""
+    taken: dict[int, float] = {}
+    for start, grams in sorted(meals, key=lambda m: m[0]):
+        for k in range(spread):
+            taken.setdefault(start + k, grams / spread)
+    return sorted(taken.items())
+
+
+def _pad(rows: list[list[tuple[int, float]]], dtype: torch.dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
+    n = max(1, max((len(r) for r in rows), default=0))
+    minute = torch.full((len(rows), n + 1), MealPlan.PAD, dtype=torch.int64)
+    grams = torch.zeros((len(rows), n + 1), dtype=dtype)
+    for b, r in enumerate(rows):
+        if r:
+            minute[b, : len(r)] = torch.tensor([m for m, _ in r], dtype=torch.int64)
+            grams[b, : len(r)] = torch.tensor([g for _, g in r], dtype=dtype)
+    return minute.to(device), grams.to(device)

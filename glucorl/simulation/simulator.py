@@ -1,0 +1,365 @@
+"""A batch of simulated rollouts: patients, seeds and rollouts are rows of one tensor.
+
+``Simulator`` steps every row together in control steps of ``control_minutes`` simulator
+minutes (5 in the paper). Within a step, insulin (U/min) is given per row, held over the
+step or given per minute; meals come from each row's schedule; the CGM reads every
+``sample_time`` minutes and holds in between. A step returns the per-step means of BG (true
+subcutaneous glucose Gsub, mg/dL), CGM (mg/dL), CHO (g/min) and insulin (U/min), and the
+per-minute values. The last ``history`` steps of those means are kept per row (the RL
+observation window). Rows keep their own clocks: any row can be reset with a new seed while
+the others go on.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+from typing import Callable, NamedTuple, Protocol, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from glucorl import patients as patient_table
+from glucorl.simulation import kernel, model
+from glucorl.simulation.meals import (MealPlan, draw_days, meal_rng, paper_slots,
+                                      predictable_slots, simglucose_random_scenario)
+from glucorl.simulation.sensor import NoiseStream, get_pump, get_sensor
+
+MEAL_SOURCES = ("paper", "paper-real-age", "predictable-0.1", "predictable-1",
+                "predictable-10", "simglucose", "none")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Settings of the simulator (units: minutes, mg/dL, U/min, g)."""
+
+    sensor: str = "dexcom"        #: see glucorl.simulation.sensor.get_sensor
+    dbar_units: str = "mg"        #: "mg" (simglucose 0.2.11) or "paper" (authors' code)
+    substeps: int = 3             #: RK4 steps per simulator minute (3 meets 0.01 mg/dL)
+    control_minutes: int = 5      #: simulator minutes per control step
+    meals: str = "paper"          #: meal schedule, one of MEAL_SOURCES
+    dtype: str = "float64"        #: "float64" or "float32"
+    device: str = "cpu"           #: "cpu" or "cuda[:k]"
+    backend: str = "auto"         #: "auto" (C kernel on CPU, torch elsewhere), "kernel", "torch"
+    pump: str = "insulet"         #: pump limits (simglucose's table)
+    history: int = 48             #: control steps of history kept per row
+
+    def __post_init__(self) -> None:
+        checks = {
+            "dbar_units": (self.dbar_units in ("mg", "paper"), "mg, paper"),
+            "meals": (self.meals in MEAL_SOURCES, ", ".join(MEAL_SOURCES)),
+            "dtype": (self.dtype in ("float64", "float32"), "float64, float32"),
+            "backend": (self.backend in ("auto", "kernel", "torch"), "auto, kernel, torch"),
+            "substeps": (isinstance(self.substeps, int) and self.substeps >= 1, "an integer >= 1"),
+            "control_minutes": (isinstance(self.control_minutes, int) and self.control_minutes >= 1,
+                                "an integer >= 1"),
+            "history": (isinstance(self.history, int) and self.history >= 1, "an integer >= 1"),
+        }
+        for key, (ok, valid) in checks.items():
+            if not ok:
+                raise ValueError(f"invalid {key}={getattr(self, key)!r}; valid: {valid}")
+        get_sensor(self.sensor)
+        get_pump(self.pump)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "SimConfig":
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise ValueError(f"unknown simulator setting(s) {unknown}; valid: {sorted(names)}")
+        return cls(**values)
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        return torch.float64 if self.dtype == "float64" else torch.float32
+
+
+class StepResult(NamedTuple):
+    """What one control step returns; [B] are per-step means, [B, M] per-minute values."""
+
+    bg: Tensor            #: [B] mean Gsub (mg/dL)
+    cgm: Tensor           #: [B] mean CGM (mg/dL)
+    cho: Tensor           #: [B] mean carbohydrate eaten (g/min), the model's input
+    insulin: Tensor       #: [B] mean insulin delivered (U/min)
+    meal: Tensor          #: [B] mean carbohydrate put on the plate (g/min): the scenario's CHO
+    bg_minutes: Tensor    #: [B, M]
+    cgm_minutes: Tensor   #: [B, M]
+    cho_minutes: Tensor   #: [B, M]
+    insulin_minutes: Tensor  #: [B, M]
+
+
+class Controller(Protocol):
+    """What the simulator's loop needs of a controller (glucorl.controllers implements it)."""
+
+    def act(self, sim: "Simulator") -> Tensor:
+        """Insulin (U/min) for every row, [B], held over the next control step."""
+        ...
+
+
+def meal_lists(source: str, names: Sequence[str], seeds: Sequence[int],
+               days: int) -> tuple[list[list[tuple[int, float]]], int]:
+    """Meals of every row for ``days`` days from a named source, and the plate spread (min)."""
+    if source == "none":
+        return [[] for _ in names], 1
+    if source == "simglucose":
+        return [simglucose_random_scenario(int(s), days) for s in seeds], 1
+    out = []
+    for name, seed in zip(names, seeds):
+        p = patient_table.get(name)
+        if source.startswith("predictable-"):
+            slots = predictable_slots(p, float(source.split("-", 1)[1]))
+        else:
+            slots = paper_slots(p, real_age=source == "paper-real-age")
+        out.append(draw_days(meal_rng(int(seed)), slots, days))
+    return out, 5
+
+
+class Simulator:
+    """A batch of rollouts of the UVA/Padova model.
+
+    patients: one name per row (``adult#001``); seeds: one int per row (CGM noise and meals);
+    days: the horizon (days) for which meal schedules are drawn, counted from minute 0 =
+    midnight of day 0; meals: explicit per-row (minute, grams) lists instead of ``config.meals``
+    (grams put on the plate at that minute).
+    """
+
+    def __init__(self, patients: Sequence[str], seeds: Sequence[int], config: SimConfig | None = None,
+                 days: float = 11, meals: list[list[tuple[int, float]]] | None = None):
+        self.config = config or SimConfig()
+        cfg = self.config
+        self.names = list(patients)
+        for n in self.names:
+            patient_table.get(n)  # raises a clear error listing the valid names
+        if len(seeds) != len(self.names):
+            raise ValueError(f"{len(self.names)} patients but {len(seeds)} seeds")
+        if meals is not None:
+            if len(meals) != len(self.names):
+                raise ValueError(f"{len(self.names)} patients but {len(meals)} meal lists")
+            for row in meals:
+                for minute, grams in row:
+                    if not (math.isfinite(grams) and grams >= 0) or minute < 0:
+                        raise ValueError(f"bad meal ({minute}, {grams}): minute and grams "
+                                         "must be >= 0 and finite")
+        self.days = days
+        self.dtype = cfg.torch_dtype
+        self.device = torch.device(cfg.device)
+        self.sensor = get_sensor(cfg.sensor)
+        self.pump = get_pump(cfg.pump)
+        if cfg.backend == "kernel" and (self.device.type != "cpu" or not kernel.available()):
+            raise RuntimeError("backend='kernel' needs the CPU and a C compiler: "
+                               f"{'' if self.device.type != 'cpu' else kernel.load.__doc__}")
+        self.use_kernel = cfg.backend != "torch" and self.device.type == "cpu" and kernel.available()
+        B = len(self.names)
+        self.params = patient_table.param_matrix(self.names, self.dtype, self.device)
+        self.basal = torch.tensor([patient_table.get(n).basal for n in self.names],
+                                  dtype=self.dtype, device=self.device)  #: U/min per row
+        self.x = torch.empty((model.N_STATES, B), dtype=self.dtype, device=self.device)
+        self.eat = torch.zeros((4, B), dtype=self.dtype, device=self.device)
+        self.t = torch.zeros(B, dtype=torch.int64, device=self.device)   #: minutes since start
+        self.reading = torch.zeros(B, dtype=self.dtype, device=self.device)  #: latest CGM reading
+        self.seeds = np.asarray(seeds, dtype=np.int64)
+        self.noise = NoiseStream(self.sensor, self.seeds)
+        H = cfg.history
+        self.hist = {k: torch.zeros((B, H), dtype=self.dtype, device=self.device)
+                     for k in ("bg", "cgm", "cho", "insulin", "meal")}
+        self._explicit_meals = meals is not None
+        self._meal_lists = (list(meals) if meals is not None
+                            else meal_lists(cfg.meals, self.names, self.seeds, math.ceil(days))[0])
+        self._spread = 1 if meals is not None else meal_lists(cfg.meals, [], [], 0)[1]
+        self._ptr = torch.zeros(B, dtype=torch.int64, device=self.device)
+        self._build_plan()
+        self._init_rows(torch.arange(B, device=self.device))
+
+    # ----------------------------------------------------------------- rows
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def _build_plan(self) -> None:
+        self.plan = MealPlan.from_lists(self._meal_lists, self._spread, self.dtype, self.device)
+
+    def _init_rows(self, rows: Tensor) -> None:
+        names = [self.names[i] for i in rows.tolist()]
+        self.x[:, rows] = patient_table.init_states(names, self.dtype, self.device)
+        self.eat[:, rows] = 0.0
+        self.eat[2, rows] = self.x[0, rows] + self.x[1, rows]
+        self.t[rows] = 0
+        self._ptr[rows] = 0
+        bg0 = model.glucose(tuple(self.x[:, rows]), tuple(self.params[:, rows]))
+        noise0 = torch.as_tensor(self.noise.window()[rows.cpu().numpy(), 0],
+                                 dtype=self.dtype, device=self.device)
+        self.reading[rows] = self._clip(bg0 + noise0)
+        for k in self.hist:
+            self.hist[k][rows] = 0.0
+        self.hist["bg"][rows, -1] = bg0
+        self.hist["cgm"][rows, -1] = self.reading[rows]
+
+    def reset_rows(self, rows: Sequence[int] | Tensor, seeds: Sequence[int]) -> None:
+        """Start rows afresh at minute 0 with new seeds (new meals and CGM noise)."""
+        rows_t = torch.as_tensor(rows, dtype=torch.int64, device=self.device).reshape(-1)
+        rows_np = rows_t.cpu().numpy()
+        seeds = np.asarray(seeds, dtype=np.int64).reshape(-1)
+        if len(seeds) != len(rows_np):
+            raise ValueError("one seed per reset row")
+        if self._explicit_meals:
+            raise ValueError("rows with user-given meals cannot be re-seeded")
+        self.seeds[rows_np] = seeds
+        self.noise.reset_rows(rows_np, seeds)
+        new, _ = meal_lists(self.config.meals, [self.names[i] for i in rows_np], seeds,
+                            math.ceil(self.days))
+        for i, m in zip(rows_np, new):
+            self._meal_lists[i] = m
+        self._build_plan()
+        self._init_rows(rows_t)
+
+    def load_rows(self, rows: Sequence[int] | Tensor, other: "Simulator") -> None:
+        """Copy every row of ``other`` (same patients, same config) into ``rows`` of this batch:
+        how a row gets a warm-up day simulated apart while the others go on."""
+        rows_t = torch.as_tensor(rows, dtype=torch.int64, device=self.device).reshape(-1)
+        rows_np = rows_t.cpu().numpy()
+        if [self.names[i] for i in rows_np] != other.names or other.config != self.config:
+            raise ValueError("load_rows needs a simulator of the same patients and config")
+        self.x[:, rows_t] = other.x
+        self.eat[:, rows_t] = other.eat
+        self.t[rows_t] = other.t
+        self.reading[rows_t] = other.reading
+        for k in self.hist:
+            self.hist[k][rows_t] = other.hist[k]
+        self.seeds[rows_np] = other.seeds
+        for src, dst in enumerate(rows_np):
+            self._meal_lists[dst] = other._meal_lists[src]
+        self.noise.load_rows(rows_np, other.noise)
+        self._build_plan()
+        self._ptr[rows_t] = other._ptr
+
+    # ----------------------------------------------------------------- views
+    @property
+    def state(self) -> Tensor:
+        """True model state, [B, 13] (a view)."""
+        return self.x.T
+
+    @property
+    def glucose(self) -> Tensor:
+        """Current Gsub (mg/dL), [B]."""
+        return model.glucose(tuple(self.x), tuple(self.params))
+
+    def upcoming_meals(self, minutes: int | None = None) -> Tensor:
+        """Grams of the meals that start in (t, t + minutes] per row (meal announcements);
+        ``minutes`` defaults to one control step."""
+        m = self.config.control_minutes if minutes is None else minutes
+        t = self.t[:, None]
+        inside = (self.plan.meal_minute > t) & (self.plan.meal_minute <= t + m)
+        return (self.plan.meal_grams * inside).sum(1)
+
+    def _clip(self, cgm: Tensor) -> Tensor:
+        return torch.clamp(cgm, self.sensor.min, self.sensor.max)
+
+    # ----------------------------------------------------------------- step
+    def _check_insulin(self, insulin: Tensor | float, M: int) -> Tensor:
+        ins = torch.as_tensor(insulin, dtype=self.dtype, device=self.device)
+        B = len(self)
+        if ins.dim() == 0:
+            ins = ins.expand(B)
+        if ins.shape not in ((B,), (B, M)):
+            raise ValueError(f"insulin must have shape [{B}] or [{B}, {M}], got {list(ins.shape)}")
+        if not torch.isfinite(ins).all():
+            raise ValueError("insulin must be finite (got NaN or infinity)")
+        if (ins < 0).any():
+            raise ValueError(f"insulin must be >= 0 U/min (got {ins.min().item():.4g})")
+        ins = torch.clamp(ins, self.pump.min_rate, self.pump.max_rate)
+        return (ins[:, None].expand(B, M) if ins.dim() == 1 else ins).T.contiguous()
+
+    def _meal_additions(self, M: int) -> Tensor:
+        adds = torch.zeros((M, len(self)), dtype=self.dtype, device=self.device)
+        end = self.t + M
+        while True:
+            nxt = self.plan.add_minute.gather(1, self._ptr[:, None])[:, 0]
+            due = nxt < end
+            if not bool(due.any()):
+                return adds
+            rows = due.nonzero()[:, 0]
+            grams = self.plan.add_grams[rows, self._ptr[rows]]
+            offset = torch.clamp(nxt[rows] - self.t[rows], min=0)
+            adds.index_put_((offset, rows), grams, accumulate=True)
+            self._ptr[rows] += 1
+
+    def step(self, insulin: Tensor | float, minutes: int | None = None) -> StepResult:
+        """Advance every row by one control step (``minutes`` overrides its length).
+
+        insulin: U/min, [B] held over the step or [B, minutes] per minute; NaN, infinite or
+        negative values are refused; rates are capped at the pump's maximum.
+        """
+        M = self.config.control_minutes if minutes is None else int(minutes)
+        ins = self._check_insulin(insulin, M)          # [M, B]
+        meal = self._meal_additions(M)                  # [M, B]
+        scale = 1000.0 if self.config.dbar_units == "mg" else 1.0
+        if self.use_kernel:
+            bg, cho = kernel.advance(self.x, self.eat, self.params, meal, ins,
+                                     self.config.substeps, scale)
+        else:
+            bg, cho = self._advance_torch(meal, ins, scale)
+        t0 = self.t
+        self.t = self.t + M
+        cgm = self._read_cgm(t0, bg)
+        res = StepResult(bg.mean(0), cgm.mean(0), cho.mean(0), ins.mean(0), meal.mean(0),
+                         bg.T, cgm.T, cho.T, ins.T)
+        for k in self.hist:
+            self.hist[k] = torch.cat([self.hist[k][:, 1:], getattr(res, k)[:, None]], dim=1)
+        return res
+
+    def _advance_torch(self, meal: Tensor, ins: Tensor, scale: float) -> tuple[Tensor, Tensor]:
+        x = tuple(self.x)
+        p = tuple(self.params)
+        e = model.EatState(*self.eat)
+        bgs, chos = [], []
+        for m in range(meal.shape[0]):
+            cho, e = model.eat(e, x, meal[m])
+            dbar = e.last_qsto + scale * e.last_food
+            x = model.rk4_minute(x, cho, ins[m], dbar, p, self.config.substeps)
+            bgs.append(model.glucose(x, p))
+            chos.append(cho)
+        self.x = torch.stack(x)
+        self.eat = torch.stack(tuple(e))
+        return torch.stack(bgs), torch.stack(chos)
+
+    def _read_cgm(self, t0: Tensor, bg: Tensor) -> Tensor:
+        """Per-minute CGM [M, B]: a new reading where the minute is a multiple of the sensor's
+        sample time, the previous reading held otherwise."""
+        st = self.sensor.sample_time
+        M = bg.shape[0]
+        steps = torch.arange(1, M + 1, device=self.device)[:, None]
+        minute = t0[None, :] + steps                                  # [M, B]
+        due = minute % st == 0
+        k = (minute // st).T.cpu().numpy()                            # [B, M]
+        nz = torch.as_tensor(self.noise.readings(k).T, dtype=self.dtype, device=self.device)
+        vals = torch.cat([self.reading[None], self._clip(bg + nz)])   # [M + 1, B]
+        pos = torch.cummax(torch.where(due, steps, torch.zeros_like(steps)), dim=0).values
+        out = vals.gather(0, pos)
+        self.reading = out[-1]
+        return out
+
+    def last(self, key: str) -> Tensor:
+        """The latest per-step mean of ``key`` (bg, cgm, cho, insulin, meal), [B]."""
+        return self.hist[key][:, -1]
+
+    # ----------------------------------------------------------------- loops
+    def warm_up(self, controller: Controller, minutes: int = 1440) -> None:
+        """Simulate the history before a rollout (SPEC §3: one day) with ``controller``; the
+        rows must be at minute 0. Metrics start after it."""
+        if bool((self.t != 0).any()):
+            raise ValueError("warm_up needs every row at minute 0")
+        self.run(controller, minutes // self.config.control_minutes)
+
+    def run(self, controller: Controller, steps: int,
+            on_step: Callable[["Simulator", StepResult], None] | None = None) -> dict[str, Tensor]:
+        """Run ``steps`` control steps with ``controller``; returns per-step means [B, steps]
+        under keys bg, cgm, cho, insulin, meal (and calls ``on_step`` after each step)."""
+        out: dict[str, list[Tensor]] = {k: [] for k in self.hist}
+        for _ in range(steps):
+            res = self.step(controller.act(self))
+            for k in out:
+                out[k].append(getattr(res, k))
+            if on_step is not None:
+                on_step(self, res)
+        return {k: (torch.stack(v, 1) if v else torch.zeros((len(self), 0), dtype=self.dtype,
+                                                            device=self.device))
+                for k, v in out.items()}
