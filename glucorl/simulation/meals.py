@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy.stats import truncnorm
+from scipy.special import ndtr, ndtri
 
 from glucorl.patients import Patient
 
@@ -88,6 +88,14 @@ def simglucose_slots() -> list[Slot]:
             for p, m, s, lb, ub, g, gs in zip(_PROB, _T_MEAN, _T_SD, _T_LB, _T_UB, g_mean, g_sd)]
 
 
+def truncated_normal(rng: np.random.RandomState, a: float, b: float) -> float:
+    """A standard normal truncated to [a, b] by inverse CDF of one ``rng.uniform()``: the
+    draw of ``scipy.stats.truncnorm.rvs(a, b, random_state=rng)`` (equal within 1e-13,
+    same stream position) at a fraction of its per-call cost."""
+    pa, pb = ndtr(a), ndtr(b)
+    return float(ndtri(pa + rng.uniform() * (pb - pa)))
+
+
 def draw_days(rng: np.random.RandomState, slots: list[Slot], days: int) -> list[tuple[int, float]]:
     """Meals for ``days`` days, in simglucose's order of draws (per day, per slot: a uniform
     for occurrence, then a truncated normal time rounded to the minute, then a normal amount
@@ -97,8 +105,9 @@ def draw_days(rng: np.random.RandomState, slots: list[Slot], days: int) -> list[
         for s in slots:
             if rng.rand() < s.prob:
                 if s.t_sd > 0:
-                    t = truncnorm.rvs(a=(s.t_lb - s.t_mean) / s.t_sd, b=(s.t_ub - s.t_mean) / s.t_sd,
-                                      loc=s.t_mean, scale=s.t_sd, random_state=rng)
+                    z = truncated_normal(rng, (s.t_lb - s.t_mean) / s.t_sd,
+                                         (s.t_ub - s.t_mean) / s.t_sd)
+                    t = s.t_mean + s.t_sd * z
                 else:
                     t = s.t_mean
                 grams = max(round(rng.normal(s.g_mean, s.g_sd)), 0) if s.g_sd > 0 else round(s.g_mean)

@@ -25,6 +25,7 @@ from glucorl.simulation.meals import (MealPlan, draw_days, meal_rng, paper_slots
                                       predictable_slots, simglucose_random_scenario)
 from glucorl.simulation.sensor import NoiseStream, get_pump, get_sensor
 
+HISTORY_KEYS = ("bg", "cgm", "cho", "insulin", "meal")
 MEAL_SOURCES = ("paper", "paper-real-age", "predictable-0.1", "predictable-1",
                 "predictable-10", "simglucose", "none")
 
@@ -160,8 +161,10 @@ class Simulator:
         self.seeds = np.asarray(seeds, dtype=np.int64)
         self.noise = NoiseStream(self.sensor, self.seeds)
         H = cfg.history
-        self.hist = {k: torch.zeros((B, H), dtype=self.dtype, device=self.device)
-                     for k in ("bg", "cgm", "cho", "insulin", "meal")}
+        # ring buffers written twice (at c and c + H), so the window is always one slice
+        self._hist = {k: torch.zeros((2 * H, B), dtype=self.dtype, device=self.device)
+                      for k in HISTORY_KEYS}
+        self._hpos = 0
         self._explicit_meals = meals is not None
         self._meal_lists = (list(meals) if meals is not None
                             else meal_lists(cfg.meals, self.names, self.seeds, math.ceil(days))[0])
@@ -188,10 +191,10 @@ class Simulator:
         noise0 = torch.as_tensor(self.noise.window()[rows.cpu().numpy(), 0],
                                  dtype=self.dtype, device=self.device)
         self.reading[rows] = self._clip(bg0 + noise0)
-        for k in self.hist:
-            self.hist[k][rows] = 0.0
-        self.hist["bg"][rows, -1] = bg0
-        self.hist["cgm"][rows, -1] = self.reading[rows]
+        for k in self._hist:
+            self._hist[k][:, rows] = 0.0
+        self._set_window(rows, "bg", bg0[:, None])
+        self._set_window(rows, "cgm", self.reading[rows][:, None])
 
     def reset_rows(self, rows: Sequence[int] | Tensor, seeds: Sequence[int]) -> None:
         """Start rows afresh at minute 0 with new seeds (new meals and CGM noise)."""
@@ -222,8 +225,8 @@ class Simulator:
         self.eat[:, rows_t] = other.eat
         self.t[rows_t] = other.t
         self.reading[rows_t] = other.reading
-        for k in self.hist:
-            self.hist[k][rows_t] = other.hist[k]
+        for k in self._hist:
+            self._set_window(rows_t, k, other.history(k))
         self.seeds[rows_np] = other.seeds
         for src, dst in enumerate(rows_np):
             self._meal_lists[dst] = other._meal_lists[src]
@@ -302,8 +305,12 @@ class Simulator:
         cgm = self._read_cgm(t0, bg)
         res = StepResult(bg.mean(0), cgm.mean(0), cho.mean(0), ins.mean(0), meal.mean(0),
                          bg.T, cgm.T, cho.T, ins.T)
-        for k in self.hist:
-            self.hist[k] = torch.cat([self.hist[k][:, 1:], getattr(res, k)[:, None]], dim=1)
+        H = self.config.history
+        for k, buf in self._hist.items():
+            v = getattr(res, k)
+            buf[self._hpos] = v
+            buf[self._hpos + H] = v
+        self._hpos = (self._hpos + 1) % H
         return res
 
     def _advance_torch(self, meal: Tensor, ins: Tensor, scale: float) -> tuple[Tensor, Tensor]:
@@ -339,7 +346,23 @@ class Simulator:
 
     def last(self, key: str) -> Tensor:
         """The latest per-step mean of ``key`` (bg, cgm, cho, insulin, meal), [B]."""
-        return self.hist[key][:, -1]
+        H = self.config.history
+        return self._hist[key][self._hpos + H - 1]
+
+    def history(self, key: str) -> Tensor:
+        """The last ``config.history`` per-step means of ``key``, oldest first, [B, H] (a view;
+        zeros before the rollout's first step, the initial BG and CGM as the newest)."""
+        H = self.config.history
+        return self._hist[key][self._hpos:self._hpos + H].T
+
+    def _set_window(self, rows: Tensor, key: str, values: Tensor) -> None:
+        """Write ``values`` [R, n] as the newest n entries of rows' history of ``key``."""
+        H = self.config.history
+        n = values.shape[1]
+        cols = (self._hpos + torch.arange(H - n, H, device=self.device)) % H
+        buf = self._hist[key]
+        buf[cols[:, None], rows[None, :]] = values.T
+        buf[cols[:, None] + H, rows[None, :]] = values.T
 
     # ----------------------------------------------------------------- loops
     def warm_up(self, controller: Controller, minutes: int = 1440) -> None:
@@ -353,7 +376,7 @@ class Simulator:
             on_step: Callable[["Simulator", StepResult], None] | None = None) -> dict[str, Tensor]:
         """Run ``steps`` control steps with ``controller``; returns per-step means [B, steps]
         under keys bg, cgm, cho, insulin, meal (and calls ``on_step`` after each step)."""
-        out: dict[str, list[Tensor]] = {k: [] for k in self.hist}
+        out: dict[str, list[Tensor]] = {k: [] for k in HISTORY_KEYS}
         for _ in range(steps):
             res = self.step(controller.act(self))
             for k in out:
