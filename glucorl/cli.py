@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -95,9 +96,18 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     for m, units in boluses:
         if m + warm < total:
             ins[0, m + warm] += units  # a bolus of U units delivered over that one minute
+    controller = None
+    if args.controller:
+        if res != 5 and args.controller != "basal":
+            raise CliError("--controller needs --resolution 5 (the controllers' step)")
+        from glucorl.controllers import make_controller
+        controller = make_controller(args.controller, sim)
     rows = []
     for start in range(0, total, res):
-        r = sim.step(ins[:, start:start + res], minutes=res)
+        step_ins = ins[:, start:start + res]
+        if controller is not None:
+            step_ins = step_ins - base[:, None] + controller.act(sim)[:, None]
+        r = sim.step(step_ins, minutes=res)
         if start >= warm:
             rows.append((start + res - warm, float(r.bg[0]), float(r.cgm[0]), float(r.cho[0]),
                          float(r.insulin[0])))
@@ -105,6 +115,77 @@ def cmd_simulate(args: argparse.Namespace) -> int:
                      [(m, f"{b:.6f}", f"{c:.6f}", f"{h:.6f}", f"{i:.8f}") for m, b, c, h, i in rows])
     bgs = [r[1] for r in rows]
     print(f"wrote {args.out}: {len(rows)} rows, {args.patient}, BG {min(bgs):.1f}-{max(bgs):.1f} mg/dL")
+    return 0
+
+
+BASELINES = ("bb", "pid", "pidma")
+
+
+def _methods(text: str) -> list[str]:
+    from glucorl.controllers import CONTROLLERS
+    items = [m.strip() for m in text.split(",") if m.strip()]
+    out = []
+    for m in items:
+        if m == "all":
+            out += [b for b in BASELINES if b not in out]
+        elif m in CONTROLLERS:
+            out += [m] if m not in out else []
+        else:
+            raise argparse.ArgumentTypeError(
+                f"unknown method {m!r}; valid: all, {', '.join(CONTROLLERS)}")
+    if not out:
+        raise argparse.ArgumentTypeError("no method given")
+    return out
+
+
+def _patients(text: str) -> list[str]:
+    try:
+        return patient_table.resolve(text)
+    except patient_table.UnknownPatientError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _output_dir(path: str) -> Path:
+    """Check before a long job that ``path`` can be created/written (nothing is created yet)."""
+    out = Path(path)
+    probe = out if out.exists() else next((p for p in out.absolute().parents if p.exists()), Path("/"))
+    if out.exists() and not out.is_dir():
+        raise CliError(f"--out {path!r} exists and is not a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise CliError(f"output folder {path!r} is not writable")
+    return out
+
+
+def cmd_baseline(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from glucorl.evaluation import baseline_factory, get_protocol, run_rollouts, test_seeds, write_results
+
+    out = _output_dir(args.out)
+    protocol = get_protocol(args.preset, **({"substeps": args.substeps} if args.substeps else {}))
+    seeds = test_seeds(args.seed_base, args.rollouts)
+    rows_p = [p for p in args.patients for _ in seeds]
+    rows_s = [s for _ in args.patients for s in seeds]
+    steps = int(round(args.days * 1440 / protocol.sim.control_minutes))
+    results = {}
+    with tqdm(total=steps * len(args.method) * -(-len(rows_p) // args.batch), unit="step",
+              desc="baselines", disable=args.quiet) as bar:
+        for method in args.method:
+            bar.set_postfix_str(method)
+            r = run_rollouts(baseline_factory(method, protocol), rows_p, rows_s, protocol,
+                             args.days, max_batch=args.batch, progress=bar.update)
+            results[method] = (r, r.metrics())
+    meta = {"preset": args.preset, "protocol": protocol.to_dict(), "rollouts": args.rollouts,
+            "days": args.days, "seed_base": args.seed_base, "patients": args.patients,
+            "seeds": {"pool": "test", "first": seeds[0], "last": seeds[-1]}}
+    out.mkdir(parents=True, exist_ok=True)
+    summary = write_results(out, results, meta, title=f"Baselines, {args.preset} preset")
+    for method, v in summary["methods"].items():
+        r = v["risk"]
+        print(f"{method:>6}: risk {r['median']:.2f} ({r['q25']:.2f}-{r['q75']:.2f}), "
+              f"eu {v['eu']['median']:.1f}%, hypo {v['hypo']['median']:.1f}%, "
+              f"failure {v['fail_rate']:.2f}%")
+    print(f"wrote {out}/rollouts.csv, summary.json, table.md, risk_by_patient.png")
     return 0
 
 
@@ -138,9 +219,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resolution", type=int, choices=[1, 5], default=5, help="minutes per row")
     p.add_argument("--warmup", action="store_true",
                    help="simulate one day first (not written); minutes count from its end")
+    p.add_argument("--controller", choices=["bb", "bb-ideal", "pid", "pidma", "basal"],
+                   help="a baseline controller decides the insulin (instead of --insulin)")
     p.add_argument("--out", required=True, help="output CSV: minute,bg,cgm,cho,insulin")
     _add_sim_options(p)
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("baseline", help="evaluate the clinical baselines with the test protocol")
+    p.add_argument("--method", type=_methods, default=list(BASELINES),
+                   help="bb, pid, pidma, basal, bb-ideal, a comma list, or all (bb,pid,pidma)")
+    p.add_argument("--patients", type=_patients, default=patient_table.all_names(),
+                   help="all, a group (child/adolescent/adult), or NAME,NAME")
+    p.add_argument("--rollouts", type=_positive(int), default=100, help="test rollouts per patient")
+    p.add_argument("--days", type=_positive(float), default=10.0, help="days per rollout")
+    p.add_argument("--preset", default="paper", choices=["paper", "simglucose"])
+    p.add_argument("--seed-base", type=int, default=0, choices=[0, 1, 2])
+    p.add_argument("--batch", type=_positive(int), default=3000, help="rollouts per batch")
+    p.add_argument("--substeps", type=_positive(int), default=None, help="RK4 steps per minute")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--out", required=True, help="output folder")
+    p.set_defaults(func=cmd_baseline)
     return parser
 
 

@@ -71,7 +71,7 @@ void FN(glucorl_advance)(long B, int minutes, int substeps, REAL dbar_scale, REA
                          const REAL *params, const REAL *meal, const REAL *insulin,
                          REAL *bg_out, REAL *cho_out) {
     long ntiles = (B + TILE - 1) / TILE;
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (ntiles >= 8) /* small batches: no thread wake-ups */
     for (long t = 0; t < ntiles; t++) {
         long i0 = t * TILE;
         int n = (int)((B - i0) < TILE ? (B - i0) : TILE);

@@ -336,11 +336,15 @@ class Simulator:
         steps = torch.arange(1, M + 1, device=self.device)[:, None]
         minute = t0[None, :] + steps                                  # [M, B]
         due = minute % st == 0
-        k = (minute // st).T.cpu().numpy()                            # [B, M]
+        # only the minutes at which some row reads (with rows in step, 1-2 of 5)
+        cols = due.any(1).nonzero()[:, 0]
+        k = (minute[cols] // st).T.cpu().numpy()                      # [B, n]
         nz = torch.as_tensor(self.noise.readings(k).T, dtype=self.dtype, device=self.device)
-        vals = torch.cat([self.reading[None], self._clip(bg + nz)])   # [M + 1, B]
-        pos = torch.cummax(torch.where(due, steps, torch.zeros_like(steps)), dim=0).values
-        out = vals.gather(0, pos)
+        vals = torch.cat([self.reading[None], self._clip(bg[cols] + nz)])   # [n + 1, B]
+        # index into vals of the reading shown at each minute: last due minute so far
+        slot = torch.zeros((M, len(self)), dtype=torch.int64, device=self.device)
+        slot[cols] = torch.where(due[cols], torch.arange(1, len(cols) + 1, device=self.device)[:, None], 0)
+        out = vals.gather(0, torch.cummax(slot, dim=0).values)
         self.reading = out[-1]
         return out
 

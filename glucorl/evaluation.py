@@ -1,0 +1,241 @@
+"""The evaluation protocol (SPEC §7): many independent rollouts per patient, batched.
+
+One harness serves the baseline table, validation during training and the evaluator pool:
+given a controller factory (``make(sim) -> controller``), patients and seeds, it simulates
+every (patient, seed) rollout as a row of one batch: a warm-up day under the ideal
+basal-bolus controller (the same start for every method, as the paper loaded one stored
+state at t = 1440 min), then ``days`` days under the controller, with metrics on true BG
+after the warm-up. Rollouts run their full length; a rollout whose BG left [10, 1000] mg/dL
+is flagged ``terminated`` (the training environment would have ended it there).
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+
+from glucorl import metrics, patients as patient_table, seeds as seed_pools
+from glucorl.controllers import make_controller
+from glucorl.io import atomic_write_csv, atomic_write_json, atomic_write_text
+from glucorl.simulation.simulator import SimConfig, Simulator
+
+TERMINATION_LOW, TERMINATION_HIGH = 10.0, 1000.0  # mg/dL (SPEC §3)
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """Everything that shapes an evaluation besides the controller (recorded in outputs)."""
+
+    name: str
+    sim: SimConfig
+    bb_carb_error_sd: float = 0.2     #: relative carb-count error of the authors' BB run
+    bb_miss_prob: float = 0.05        #: chance of a missed bolus in the authors' BB run
+    warmup_days: int = 1
+    warmup_controller: str = "bb-ideal"
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+PROTOCOLS: dict[str, Protocol] = {
+    # SPEC §3-§5 as the authors ran it
+    "paper": Protocol("paper", SimConfig(sensor="dexcom", dbar_units="paper", meals="paper")),
+    # simglucose 0.2.11's current gut equation and sensor limits; the rest as the paper
+    "simglucose": Protocol("simglucose", SimConfig(sensor="dexcom-simglucose", dbar_units="mg",
+                                                   meals="paper")),
+}
+
+
+def get_protocol(name: str, **sim_overrides: Any) -> Protocol:
+    if name not in PROTOCOLS:
+        raise ValueError(f"unknown preset {name!r}; valid: {', '.join(PROTOCOLS)}")
+    p = PROTOCOLS[name]
+    return dataclasses.replace(p, sim=dataclasses.replace(p.sim, **sim_overrides)) if sim_overrides else p
+
+
+def test_seeds(base: int, rollouts: int) -> list[int]:
+    """The test pool of SPEC §3: base + 2,000,000 + k, k < rollouts."""
+    return [seed_pools.test_seed(base, k) for k in range(rollouts)]
+
+
+test_seeds.__test__ = False
+
+
+@dataclass
+class Rollouts:
+    """Per-step traces [R, T] after the warm-up (float32) and who each row is."""
+
+    patients: list[str]
+    seeds: list[int]
+    bg: np.ndarray
+    cgm: np.ndarray
+    insulin: np.ndarray
+    cho: np.ndarray
+
+    def metrics(self) -> dict[str, np.ndarray]:
+        m = metrics.rollout_metrics(self.bg, cgm=self.cgm, insulin=self.insulin)
+        m["terminated"] = ((self.bg < TERMINATION_LOW) | (self.bg > TERMINATION_HIGH)).any(1)
+        return m
+
+
+ControllerFactory = Callable[[Simulator], Any]
+
+
+def baseline_factory(method: str, protocol: Protocol) -> ControllerFactory:
+    return lambda sim: make_controller(method, sim, carb_error_sd=protocol.bb_carb_error_sd,
+                                       miss_prob=protocol.bb_miss_prob)
+
+
+def run_rollouts(make: ControllerFactory, patients: Sequence[str], seeds: Sequence[int],
+                 protocol: Protocol, days: float, max_batch: int = 3000,
+                 progress: Callable[[int], None] | None = None) -> Rollouts:
+    """Simulate one rollout per (patients[i], seeds[i]) row, in batches of ``max_batch``.
+    ``progress(n)`` is called with the number of control steps done in each batch."""
+    if len(patients) != len(seeds):
+        raise ValueError("one seed per rollout")
+    if days <= 0:
+        raise ValueError(f"days must be > 0 (got {days})")
+    cfg = protocol.sim
+    steps = int(round(days * 1440 / cfg.control_minutes))
+    warm = protocol.warmup_days * 1440
+    parts = []
+    for start in range(0, len(patients), max_batch):
+        names = list(patients[start:start + max_batch])
+        sim = Simulator(names, list(seeds[start:start + max_batch]), cfg,
+                        days=protocol.warmup_days + days + 1)
+        if warm:
+            sim.warm_up(make_controller(protocol.warmup_controller, sim), warm)
+        controller = make(sim)
+        controller.reset(sim)
+        rec = {k: torch.empty((steps, len(names)), dtype=torch.float32)
+               for k in ("bg", "cgm", "insulin", "cho")}
+        for i in range(steps):
+            r = sim.step(controller.act(sim))
+            for k, v in rec.items():
+                v[i] = getattr(r, k)
+            if progress is not None and (i + 1) % 32 == 0:
+                progress(32)
+        if progress is not None:
+            progress(steps % 32)
+        parts.append(rec)
+    cat = {k: torch.cat([p[k] for p in parts], dim=1).T.contiguous().numpy() for k in parts[0]}
+    return Rollouts(list(patients), [int(s) for s in seeds], **cat)
+
+
+# ------------------------------------------------------------------------- outputs
+ROLLOUT_COLUMNS = ("risk", "eu", "hypo", "hyper", "failure", "terminated", "min_bg", "max_bg",
+                   "mean_bg", *metrics.CONSENSUS, "insulin_per_day",
+                   *(f"cgm_{k}" for k in metrics.CONSENSUS))
+
+
+def rollout_rows(method: str, r: Rollouts, m: dict[str, np.ndarray]) -> list[list[Any]]:
+    rows = []
+    for i, (p, s) in enumerate(zip(r.patients, r.seeds)):
+        rows.append([method, p, s, *(_fmt(m[k][i]) for k in ROLLOUT_COLUMNS)])
+    return rows
+
+
+def _fmt(v: Any) -> Any:
+    if isinstance(v, (bool, np.bool_)):
+        return int(v)
+    return f"{float(v):.6g}"
+
+
+def summarize_methods(results: dict[str, tuple[Rollouts, dict[str, np.ndarray]]]) -> dict[str, Any]:
+    """Per method over all rollouts, per method and age group, and pairwise tests."""
+    out: dict[str, Any] = {"methods": {}, "by_group": {}, "comparisons": {}}
+    for method, (r, m) in results.items():
+        out["methods"][method] = metrics.summarize(m) | {
+            "terminated_rate": 100.0 * float(np.mean(m["terminated"]))}
+        groups = np.array([p.split("#")[0] for p in r.patients])
+        out["by_group"][method] = {
+            g: metrics.summarize({k: v[groups == g] for k, v in m.items()})
+            for g in patient_table.GROUPS if (groups == g).any()}
+    names = list(results)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            ma, mb = results[a][1], results[b][1]
+            out["comparisons"][f"{a}_vs_{b}"] = {
+                "risk_mood_p": metrics.mood_median_test(ma["risk"], mb["risk"]),
+                "failure_p": metrics.binomial_failure_test(ma["failure"], mb["failure"]),
+            }
+    return out
+
+
+GROUP_TITLES = {"child": "Children", "adolescent": "Adolescents", "adult": "Adults"}
+LABELS = {"bb": "BB", "bb-ideal": "BB (ideal)", "pid": "PID", "pidma": "PID-MA",
+          "basal": "Basal", "rl-scratch": "RL-Scratch", "rl-trans": "RL-Trans",
+          "rl-ma": "RL-MA", "oracle": "Oracle"}
+
+
+def markdown_table(summary: dict[str, Any], title: str) -> str:
+    """The paper's table layout: median (IQR) of risk and % time eu/hypo/hyper, % failure."""
+    def cell(d):
+        return f"{d['median']:.2f} ({d['q25']:.2f}–{d['q75']:.2f})"
+
+    head = ("| Method | Risk | % Time Euglycemia | % Time Hypoglycemia | % Time Hyperglycemia "
+            "| % Catastrophic Failure |\n|---|---|---|---|---|---|\n")
+    def rows(block):
+        return "".join(f"| {LABELS.get(k, k)} | {cell(v['risk'])} | {cell(v['eu'])} | "
+                       f"{cell(v['hypo'])} | {cell(v['hyper'])} | {v['fail_rate']:.2f} |\n"
+                       for k, v in block.items())
+    text = f"# {title}\n\nMedian (inter-quartile range) over rollouts.\n\n## All patients\n\n"
+    text += head + rows(summary["methods"])
+    for g in patient_table.GROUPS:
+        block = {k: v[g] for k, v in summary["by_group"].items() if g in v}
+        if block:
+            text += f"\n## {GROUP_TITLES[g]}\n\n" + head + rows(block)
+    return text
+
+
+def risk_figure(results: dict[str, tuple[Rollouts, dict[str, np.ndarray]]], path: Path) -> None:
+    """One point per rollout per patient, the median as a line, methods side by side."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    patients = list(dict.fromkeys(p for r, _ in results.values() for p in r.patients))
+    methods = list(results)
+    width = 0.8 / len(methods)
+    fig, ax = plt.subplots(figsize=(max(8, 0.55 * len(patients) * max(1, len(methods) / 2)), 4.5))
+    rng = np.random.default_rng(0)
+    for j, method in enumerate(methods):
+        r, m = results[method]
+        names = np.array(r.patients)
+        color = f"C{j}"
+        for i, p in enumerate(patients):
+            v = m["risk"][names == p]
+            if not len(v):
+                continue
+            x = i + (j - (len(methods) - 1) / 2) * width
+            ax.scatter(x + rng.uniform(-width / 3, width / 3, len(v)), v, s=4, alpha=0.35,
+                       color=color, linewidths=0, label=LABELS.get(method, method) if i == 0 else None)
+            ax.hlines(np.median(v), x - width / 2, x + width / 2, color=color, lw=2)
+    ax.set_xticks(range(len(patients)))
+    ax.set_xticklabels(patients, rotation=70, fontsize=7)
+    ax.set_yscale("log")
+    ax.set_ylabel("mean Magni risk per rollout (log)")
+    ax.legend(markerscale=3, fontsize=8)
+    ax.set_title("Risk per patient: one point per test rollout, median as a line")
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=130)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def write_results(out: Path, results: dict[str, tuple[Rollouts, dict[str, np.ndarray]]],
+                  meta: dict[str, Any], title: str = "Test evaluation") -> dict[str, Any]:
+    """rollouts.csv, summary.json, table.md and risk_by_patient.png, each written atomically."""
+    rows = [row for method, (r, m) in results.items() for row in rollout_rows(method, r, m)]
+    atomic_write_csv(out / "rollouts.csv", ["method", "patient", "seed", *ROLLOUT_COLUMNS], rows)
+    summary = summarize_methods(results) | {"settings": meta}
+    atomic_write_json(out / "summary.json", summary)
+    atomic_write_text(out / "table.md", markdown_table(summary, title))
+    risk_figure(results, out / "risk_by_patient.png")
+    return summary
