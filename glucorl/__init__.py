@@ -1,3 +1,14 @@
 """glucorl: distributed deep RL for closed-loop blood glucose control (Fox et al., MLHC 2020)."""
 
 __version__ = "0.1.0"
+
+# Gymnasium id (SPEC §3 env, glucorl/gym_env.py): imports gymnasium only, never torch; skipped
+# when already registered (re-import) or when gymnasium is absent.
+try:
+    import gymnasium as _gym
+except ImportError:  # pragma: no cover - gymnasium is a dependency
+    _gym = None
+if _gym is not None and "glucorl/T1D-v0" not in _gym.registry:
+    _gym.register(id="glucorl/T1D-v0", entry_point="glucorl.gym_env:GlucoseGymEnv",
+                  max_episode_steps=None)
+del _gym

@@ -189,6 +189,28 @@ def cmd_baseline(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    from glucorl.agents.config import make_config
+    from glucorl.agents.train import run_training
+
+    out = _output_dir(args.out)
+    overrides = {"device": args.device}
+    if args.minutes is not None:
+        overrides["minutes"] = args.minutes
+    if args.epochs is not None:
+        overrides["epochs"] = args.epochs
+    cfg = make_config(args.preset, args.method, **overrides)
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        raise CliError("--device cuda: no CUDA device is available")
+    summary = run_training(cfg, args.patient, out, restarts=args.restarts,
+                           source_checkpoint=args.source_checkpoint, progress=not args.quiet)
+    for method, v in summary["methods"].items():
+        print(f"{method:>10}: median risk {v['risk']['median']:.2f} "
+              f"({v['risk']['q25']:.2f}-{v['risk']['q75']:.2f}), failure {v['fail_rate']:.2f}%")
+    print(f"wrote {out}")
+    return 0
+
+
 def _insulin(text: str) -> str:
     if text == "basal":
         return text
@@ -239,6 +261,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=cmd_baseline)
+
+    p = sub.add_parser("train", help="train an RL agent (SAC) on one patient, then test it")
+    p.add_argument("--method", required=True, choices=["rl-scratch", "rl-trans", "rl-ma", "oracle"])
+    p.add_argument("--patient", type=_patient, required=True)
+    p.add_argument("--preset", default="laptop", choices=["paper", "laptop", "smoke"])
+    p.add_argument("--source-checkpoint", help="RL-Trans: checkpoint of a trained source patient")
+    p.add_argument("--minutes", type=_positive(float), help="wall-time budget of the training")
+    p.add_argument("--epochs", type=_positive(int), help="override the preset's epoch count")
+    p.add_argument("--restarts", type=_positive(int), default=1)
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--out", required=True, help="output folder")
+    p.set_defaults(func=cmd_train)
     return parser
 
 

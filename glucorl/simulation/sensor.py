@@ -199,7 +199,7 @@ class NoiseStream:
     def readings(self, k: np.ndarray) -> np.ndarray:
         """Noise (mg/dL) of reading indices ``k`` ([B] or [B, n], int) for every row."""
         k = np.asarray(k, dtype=np.int64)
-        if not self.spec.noise:
+        if not self.spec.noise or k.size == 0:  # no reading due (a step shorter than sample_time)
             return np.zeros(k.shape)
         k2 = k.reshape(len(self._start), -1)
         L = self._buf.shape[1]

@@ -1,0 +1,91 @@
+"""Hyper-parameters of a training job in one typed config, with three presets.
+
+``paper``   SPEC §6 exactly: GRU 2×128 for π, Q and V, batch 256, replay 1e6, one update per
+            transition, one 20-day episode per epoch, validation on one 10-day rollout,
+            300 epochs (50 for RL-Trans), paper reward, no reward scaling.
+``laptop``  what learns something useful on 2 CPU cores in an hour. The paper's GRU 2×128
+            does about 1 update/s on this machine (bench/learner_throughput.py), so the
+            laptop preset uses an MLP 2×64 over the flattened 4-hour window (~130 updates/s),
+            8 rollouts in parallel with 2-day episodes (more starts, more meals per minute
+            of wall time), rewards × 0.01 (order-1 targets for the critics), and insulin =
+            max(0, basal + a·ω_b) with ω_b = 5·basal (a = 0 is the basal rate; the
+            paper's 43.2·basal puts "basal" at a = 0.023 and half the action space at "no
+            insulin", the trap NOTES.md measured). Validation on 4 two-day rollouts.
+``smoke``   seconds, for tests: tiny MLP, short episodes, few updates.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+from glucorl.agents.networks import NetConfig
+from glucorl.agents.sac import SACConfig
+from glucorl.envs import EnvConfig
+from glucorl.simulation.simulator import SimConfig
+
+METHODS = ("rl-scratch", "rl-trans", "rl-ma", "oracle")
+PRESETS = ("paper", "laptop", "smoke")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    preset: str
+    method: str
+    env: EnvConfig
+    net: NetConfig
+    sac: SACConfig = field(default_factory=SACConfig)
+    n_envs: int = 1                  #: rollouts collected in parallel
+    epochs: int = 300
+    batch_size: int = 256
+    buffer_size: int = 1_000_000
+    utd: float = 1.0                 #: gradient updates per collected transition
+    random_frames: int = 1000        #: uniform random actions before learning starts
+    frames_per_batch: int = 16       #: env steps per collector batch (per rollout)
+    val_rollouts: int = 1
+    val_days: float = 10.0
+    test_rollouts: int = 100
+    test_days: float = 10.0
+    device: str = "cpu"
+    seed_base: int = 0
+    minutes: float | None = None     #: wall-time budget of the training loop
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _with(obj, values: dict[str, Any]):
+    names = {f.name for f in fields(obj)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ValueError(f"unknown setting(s) {unknown} of {type(obj).__name__}; valid: {sorted(names)}")
+    return dataclasses.replace(obj, **values)
+
+
+def make_config(preset: str, method: str, **overrides: Any) -> TrainConfig:
+    """The config of ``method`` under ``preset``; ``overrides`` replace top-level fields."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
+    sim = SimConfig(dbar_units="paper", sensor="dexcom", meals="paper")
+    variant = {"rl-ma": "ma", "oracle": "oracle"}.get(method, "scratch")
+    reward = "transfer" if method == "rl-trans" else "paper"
+    if preset == "paper":
+        env = EnvConfig(sim=sim, variant=variant, reward=reward, episode_days=20.0)
+        net = NetConfig("mlp", 256, 2, batch_norm=True) if method == "oracle" else NetConfig("gru", 128, 2)
+        cfg = TrainConfig(preset, method, env, net, epochs=50 if method == "rl-trans" else 300)
+    elif preset == "laptop":
+        env = EnvConfig(sim=sim, variant=variant, reward=reward, episode_days=2.0,
+                        reward_scale=0.01, residual_basal=True, action_scale=5.0)
+        net = NetConfig("mlp", 64, 2, batch_norm=method == "oracle")
+        cfg = TrainConfig(preset, method, env, net, n_envs=8, epochs=1000, buffer_size=300_000,
+                          utd=0.5, random_frames=2000, val_rollouts=4, val_days=2.0, minutes=45.0)
+    else:
+        env = EnvConfig(sim=sim, variant=variant, reward=reward, episode_days=0.1,
+                        reward_scale=0.01, residual_basal=True, action_scale=10.0)
+        net = NetConfig("mlp", 16, 1, batch_norm=method == "oracle")
+        cfg = TrainConfig(preset, method, env, net, n_envs=2, epochs=2, batch_size=32,
+                          buffer_size=5000, utd=0.25, random_frames=32, frames_per_batch=8,
+                          val_rollouts=1, val_days=0.1, test_rollouts=2, test_days=0.2)
+    return _with(cfg, overrides)

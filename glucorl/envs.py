@@ -1,0 +1,251 @@
+"""RL environments over the batched simulator (SPEC §3): TorchRL ``GlucoseEnv`` with
+``batch_size=[N]`` (N rollouts stepped together), and the pieces it shares with the policy
+adapter used in evaluation (observation, action → insulin, reward), so training and
+evaluation see exactly the same thing.
+
+Observation (paper): the last 48 per-step means of CGM and of insulin (4 hours), [2, 48],
+scaled to order 1 as ln(CGM / 140 mg/dL) (−1.25 … 1.05 over the sensor's range) and
+ln(1 + insulin / basal) (0 at no insulin, 0.69 at the basal rate, 3.79 at ω_b). Oracle: the
+13 true states as ln(1 + max(x, 0) / x_ref), x_ref the patient's initial state (1,000 mg
+for the empty gut).
+
+Action a ∈ (−1, 1) (a tanh output): insulin = max(0, a)·ω_b U/min, ω_b = 43.2·basal; with
+``residual_basal`` (a documented departure, not in the paper preset) insulin =
+max(0, basal + a·ω_b) instead, so a = 0 is the basal rate and a < 0 lowers it;
+RL-MA adds the announced BB bolus of SPEC §5.
+
+Reward: −Magni risk of the step's mean BG; BG < 10 or > 1000 mg/dL terminates the episode
+and that step's reward gets −1e5 (``termination_penalty``). The transfer variant adds +100 to
+every reward and has no penalty. ``reward_scale`` multiplies the result (1 in the paper).
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import Tensor
+from torchrl.data import Binary, Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from glucorl import metrics, patients as patient_table, seeds as seed_pools
+from glucorl.controllers import BolusCalculator, make_controller
+from glucorl.simulation.simulator import SimConfig, Simulator
+
+VARIANTS = ("scratch", "ma", "oracle")
+REWARDS = ("paper", "transfer")
+WINDOW = 48
+BG_LOW, BG_HIGH = 10.0, 1000.0
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Settings of the RL environment (units: days, mg/dL, U/min)."""
+
+    sim: SimConfig = field(default_factory=lambda: SimConfig(dbar_units="paper"))
+    variant: str = "scratch"            #: scratch (CGM+insulin), ma (+ announced bolus), oracle
+    reward: str = "paper"               #: paper, or transfer (+100, no termination penalty)
+    reward_scale: float = 1.0
+    termination_penalty: float = 1e5
+    episode_days: float = 20.0          #: training episode (truncated after it)
+    warmup_days: int = 1
+    warmup_controller: str = "bb-ideal"
+    action_scale: float = 43.2          #: ω_b / basal
+    residual_basal: bool = False
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"unknown variant {self.variant!r}; valid: {', '.join(VARIANTS)}")
+        if self.reward not in REWARDS:
+            raise ValueError(f"unknown reward {self.reward!r}; valid: {', '.join(REWARDS)}")
+
+    @property
+    def obs_shape(self) -> tuple[int, ...]:
+        return (13,) if self.variant == "oracle" else (2, WINDOW)
+
+    @property
+    def episode_steps(self) -> int:
+        return int(round(self.episode_days * 1440 / self.sim.control_minutes))
+
+
+def observation(sim: Simulator, cfg: EnvConfig, ref: Tensor | None = None) -> Tensor:
+    """The agent's observation of every row, float32, [B, 2, 48] (or [B, 13] for Oracle)."""
+    if cfg.variant == "oracle":
+        if ref is None:
+            ref = oracle_reference(sim)
+        return torch.log1p(torch.clamp(sim.state, min=0.0) / ref).float()
+    cgm = sim.history("cgm")[:, -WINDOW:]
+    ins = sim.history("insulin")[:, -WINDOW:]
+    # zeros before the first reading (only before any warm-up) read as 140 mg/dL
+    cgm = torch.where(cgm > 0, cgm, torch.full_like(cgm, 140.0))
+    obs = torch.stack([torch.log(cgm / 140.0), torch.log1p(ins / sim.basal[:, None])], dim=1)
+    if not torch.isfinite(obs).all():
+        raise ValueError("non-finite observation (NaN or infinite CGM/insulin)")
+    return obs.float()
+
+
+def oracle_reference(sim: Simulator) -> Tensor:
+    init = patient_table.init_states(sim.names, sim.dtype, sim.device).T
+    return torch.where(init > 0, init, torch.full_like(init, 1000.0))
+
+
+class ActionMap:
+    """a ∈ (−1, 1) → insulin (U/min) for the rows of a simulator (with RL-MA's bolus)."""
+
+    def __init__(self, sim: Simulator, cfg: EnvConfig):
+        self.cfg = cfg
+        self.omega = cfg.action_scale * sim.basal
+        self.bolus = BolusCalculator(sim) if cfg.variant == "ma" else None
+
+    def reset(self, rows: Tensor | None = None) -> None:
+        if self.bolus is not None:
+            self.bolus.reset(rows)
+
+    def __call__(self, sim: Simulator, action: Tensor) -> Tensor:
+        a = action.reshape(len(sim)).to(sim.dtype)
+        if not torch.isfinite(a).all():
+            raise ValueError("non-finite action")
+        if self.cfg.residual_basal:  # a < 0 lowers the basal rate, down to 0
+            ins = torch.clamp(sim.basal + a * self.omega, min=0.0)
+        else:
+            ins = torch.clamp(a, min=0.0) * self.omega
+        if self.bolus is not None:
+            carbs = sim.upcoming_meals()
+            ins = ins + self.bolus(carbs, sim.last("cgm"), sim.t, carbs > 0) / sim.config.control_minutes
+        return ins
+
+
+def reward_and_termination(bg: Tensor, cfg: EnvConfig) -> tuple[Tensor, Tensor]:
+    """(reward [B], terminated [B] bool) of a step whose mean BG is ``bg`` (mg/dL)."""
+    terminated = (bg < BG_LOW) | (bg > BG_HIGH)
+    r = -metrics.magni_risk(bg)
+    if cfg.reward == "transfer":
+        r = r + 100.0
+    else:
+        r = r - cfg.termination_penalty * terminated.to(r.dtype)
+    return r * cfg.reward_scale, terminated
+
+
+def warmed_up(names: list[str], seeds: list[int], cfg: EnvConfig, days: float) -> Simulator:
+    """A fresh simulator for these rows after the warm-up day under the warm-up controller."""
+    sim = Simulator(names, seeds, cfg.sim, days=days + cfg.warmup_days + 1)
+    if cfg.warmup_days:
+        sim.warm_up(make_controller(cfg.warmup_controller, sim), cfg.warmup_days * 1440)
+    return sim
+
+
+class GlucoseEnv(EnvBase):
+    """N rollouts of the paper's environment stepped together (TorchRL ``EnvBase``).
+
+    patients: one name per row. Seeds come from ``pool`` (train by default) with base
+    ``seed_base``: each reset of a row takes the next seed of the pool (SPEC §3), checked
+    with :func:`glucorl.seeds.check_pool`, so a training env can never see a test seed.
+    Keys: ``observation`` (float32), ``action`` [N, 1], ``reward`` [N, 1], ``done``,
+    ``terminated``, ``truncated`` (after ``episode_days``), and ``bg``/``cgm``/``insulin``
+    (the step's means, float32) for logging.
+    """
+
+    def __init__(self, patients: list[str], config: EnvConfig | None = None, *, seed_base: int = 0,
+                 pool: str = "train", device: str | torch.device = "cpu"):
+        super().__init__(batch_size=torch.Size([len(patients)]), device=device)
+        self.cfg = config or EnvConfig()
+        self.names = list(patients)
+        for n in self.names:
+            patient_table.get(n)
+        self.pool = pool
+        self.seed_base = seed_base
+        self._next = 0
+        self.sim: Simulator | None = None
+        self.actions: ActionMap | None = None
+        N = len(patients)
+        self.observation_spec = Composite(
+            observation=Unbounded(shape=(N, *self.cfg.obs_shape), dtype=torch.float32, device=device),
+            bg=Unbounded(shape=(N, 1), dtype=torch.float32, device=device),
+            cgm=Unbounded(shape=(N, 1), dtype=torch.float32, device=device),
+            insulin=Unbounded(shape=(N, 1), dtype=torch.float32, device=device),
+            shape=(N,), device=device)
+        self.action_spec = Bounded(low=-1.0, high=1.0, shape=(N, 1), dtype=torch.float32, device=device)
+        self.reward_spec = Unbounded(shape=(N, 1), dtype=torch.float32, device=device)
+        self.done_spec = Composite(
+            {k: Binary(n=1, shape=(N, 1), dtype=torch.bool, device=device)
+             for k in ("done", "terminated", "truncated")}, shape=(N,), device=device)
+
+    # -- seeds
+    def _take_seeds(self, n: int) -> list[int]:
+        make = {"train": seed_pools.train_seed, "validation": seed_pools.validation_seed,
+                "test": seed_pools.test_seed}[self.pool]
+        seeds = [make(self.seed_base, self._next + i) for i in range(n)]
+        self._next += n
+        seed_pools.check_pool(seeds, self.pool)
+        return seeds
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is not None:
+            self.seed_base = int(seed)
+            self._next = 0
+
+    # -- TorchRL API
+    def _obs_td(self, extra: dict[str, Tensor] | None = None) -> TensorDict:
+        sim = self.sim
+        td = {"observation": observation(sim, self.cfg, self._ref).to(self.device),
+              "bg": sim.last("bg").float()[:, None].to(self.device),
+              "cgm": sim.last("cgm").float()[:, None].to(self.device),
+              "insulin": sim.last("insulin").float()[:, None].to(self.device)}
+        if extra:
+            td.update(extra)
+        return TensorDict(td, batch_size=self.batch_size, device=self.device)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        N = len(self.names)
+        mask = None
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(N).cpu()
+        if self.sim is None or mask is None or bool(mask.all()):
+            self.sim = warmed_up(self.names, self._take_seeds(N), self.cfg, self.cfg.episode_days)
+            self.actions = ActionMap(self.sim, self.cfg)
+            self._ref = oracle_reference(self.sim) if self.cfg.variant == "oracle" else None
+            self._start = self.sim.t.clone()
+        else:
+            rows = mask.nonzero()[:, 0]
+            if len(rows):
+                names = [self.names[i] for i in rows.tolist()]
+                side = warmed_up(names, self._take_seeds(len(rows)), self.cfg, self.cfg.episode_days)
+                self.sim.load_rows(rows, side)
+                self.actions.reset(rows)
+                self._start[rows] = side.t
+        return self._obs_td()
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        sim = self.sim
+        action = tensordict.get("action")
+        ins = self.actions(sim, action.cpu())
+        res = sim.step(ins)
+        reward, terminated = reward_and_termination(res.bg, self.cfg)
+        truncated = (sim.t - self._start) >= self.cfg.episode_steps * sim.config.control_minutes
+        terminated = terminated[:, None].to(self.device)
+        truncated = truncated[:, None].to(self.device) & ~terminated
+        return self._obs_td({"reward": reward.float()[:, None].to(self.device),
+                             "terminated": terminated, "truncated": truncated,
+                             "done": terminated | truncated})
+
+
+class PolicyController:
+    """An RL policy as a controller for the evaluation harness (deterministic action)."""
+
+    def __init__(self, sim: Simulator, cfg: EnvConfig, act_fn):
+        self.sim_cfg, self.cfg, self.act_fn = sim.config, cfg, act_fn
+        self.actions = ActionMap(sim, cfg)
+        self._ref = oracle_reference(sim) if cfg.variant == "oracle" else None
+        self.name = "rl"
+
+    def reset(self, sim: Simulator, rows: Tensor | None = None) -> None:
+        self.actions.reset(rows)
+
+    def act(self, sim: Simulator) -> Tensor:
+        obs = observation(sim, self.cfg, self._ref)
+        with torch.no_grad():
+            a = self.act_fn(obs)
+        return self.actions(sim, a)

@@ -1,0 +1,149 @@
+"""Gymnasium face of the paper's environment (SPEC §3), for people who use simglucose today.
+
+``GlucoseGymEnv`` is one rollout (a :class:`~glucorl.simulation.simulator.Simulator` with one
+row) built only from the pieces that the TorchRL ``GlucoseEnv`` and the evaluation harness
+share (:mod:`glucorl.envs`): :func:`~glucorl.envs.warmed_up`, :func:`~glucorl.envs.observation`,
+:class:`~glucorl.envs.ActionMap` and :func:`~glucorl.envs.reward_and_termination`. It is
+registered as ``glucorl/T1D-v0``::
+
+    import gymnasium, glucorl
+    env = gymnasium.make("glucorl/T1D-v0", patient="adolescent#001")
+
+Observation: float32 (2, 48) — ln(CGM / 140 mg/dL) and ln(1 + insulin / basal) over the last
+48 five-minute steps (4 hours), oldest first; (13,) true states for ``variant="oracle"``.
+Action: shape (1,), a ∈ [−1, 1]; insulin = max(0, a)·43.2·basal U/min held for 5 minutes.
+Out-of-range actions are clipped to [−1, 1] (as Gymnasium users expect of a Box action
+space); NaN or infinite actions raise ``ValueError``.
+Reward: −Magni risk of the step's mean BG (true subcutaneous glucose); BG < 10 or > 1000 mg/dL
+terminates with −1e5 added (``EnvConfig(reward="transfer")``: +100 per step, no penalty).
+Truncation after ``EnvConfig.episode_days`` (20 days = 5,760 steps by default).
+
+Seeds: ``reset(seed=k)`` starts the rollout of index ``k`` of the seed pool (``seed_pool``
+"train", "validation" or "test", base ``seed_base``; train: seed = base + k); a reset without
+a seed takes the next index (k + 1 after ``reset(seed=k)``; 0, 1, 2, ... from construction).
+Every rollout seed goes through :func:`glucorl.seeds.check_pool`, so a training env never
+sees a test seed (``SeedPoolError``). Each reset simulates the warm-up day first.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from glucorl import patients as patient_table
+from glucorl import seeds as seed_pools
+from glucorl.envs import (ActionMap, EnvConfig, observation, oracle_reference,
+                          reward_and_termination, warmed_up)
+from glucorl.simulation.simulator import Simulator
+
+_POOL_SEED = {"train": seed_pools.train_seed, "validation": seed_pools.validation_seed,
+              "test": seed_pools.test_seed}
+
+
+class GlucoseGymEnv(gym.Env):
+    """One rollout of the paper's environment as a ``gymnasium.Env``.
+
+    patient: a simglucose patient name (``adult#001``, ``child#006``, ...); config: the
+    environment settings (:class:`glucorl.envs.EnvConfig`, the paper preset by default);
+    seed_pool / seed_base: where rollout seeds come from (see the module docstring);
+    render_mode: only ``None`` (no rendering).
+
+    ``info`` of ``step``: ``bg``, ``cgm`` (mg/dL), ``insulin`` (U/min delivered), ``cho``
+    (g/min eaten): the step's means; ``seed`` (the rollout seed), ``patient``, ``minute``
+    (simulator minutes since the end of the warm-up day). ``reset`` gives the same keys for
+    the last warm-up step.
+    """
+
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def __init__(self, patient: str = "adult#001", config: EnvConfig | None = None,
+                 seed_pool: str = "train", seed_base: int = 0, render_mode: str | None = None):
+        super().__init__()
+        if render_mode is not None:
+            raise ValueError(f"render_mode={render_mode!r} is not supported; valid: None")
+        if seed_pool not in _POOL_SEED:
+            raise ValueError(f"unknown seed_pool {seed_pool!r}; valid: {', '.join(_POOL_SEED)}")
+        if config is not None and not isinstance(config, EnvConfig):
+            raise TypeError(f"config must be a glucorl.envs.EnvConfig, got {type(config).__name__}")
+        patient_table.get(patient)  # raises a clear error listing the valid names
+        self.render_mode = render_mode
+        self.patient = patient
+        self.cfg = config or EnvConfig()
+        self.seed_pool = seed_pool
+        self.seed_base = int(seed_base)
+        self._next = 0
+        self.sim: Simulator | None = None
+        self.actions: ActionMap | None = None
+        self._ref: torch.Tensor | None = None
+        self._start = 0
+        self._done = False
+        self.rollout_seed: int | None = None
+        # unbounded, as the TorchRL env's observation spec (CGM-window values lie in about
+        # [-1.25, 1.05] and [0, ln(1 + pump max / basal)]; oracle states have no upper bound)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=self.cfg.obs_shape,
+                                            dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+
+    # ----------------------------------------------------------------- helpers
+    def _obs(self) -> np.ndarray:
+        return observation(self.sim, self.cfg, self._ref)[0].numpy().copy()
+
+    def _info(self, bg: float, cgm: float, insulin: float, cho: float) -> dict[str, Any]:
+        return {"bg": bg, "cgm": cgm, "insulin": insulin, "cho": cho,
+                "seed": self.rollout_seed, "patient": self.patient,
+                "minute": int(self.sim.t[0]) - self._start}
+
+    # ----------------------------------------------------------------- Gymnasium API
+    def reset(self, *, seed: int | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start a rollout: with ``seed`` the pool's rollout of index ``seed``, else the next
+        index; simulates the warm-up day. ``options`` is accepted and ignored."""
+        if seed is not None:
+            if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+                raise ValueError(f"seed must be a non-negative int (a pool index), got {seed!r}")
+            self._next = int(seed)
+        super().reset(seed=seed)
+        rollout_seed = _POOL_SEED[self.seed_pool](self.seed_base, self._next)
+        seed_pools.check_pool([rollout_seed], self.seed_pool)
+        self._next += 1
+        self.rollout_seed = rollout_seed
+        self.sim = warmed_up([self.patient], [rollout_seed], self.cfg, self.cfg.episode_days)
+        self.actions = ActionMap(self.sim, self.cfg)
+        self._ref = oracle_reference(self.sim) if self.cfg.variant == "oracle" else None
+        self._start = int(self.sim.t[0])
+        self._done = False
+        sim = self.sim
+        info = self._info(float(sim.last("bg")[0]), float(sim.last("cgm")[0]),
+                          float(sim.last("insulin")[0]), float(sim.last("cho")[0]))
+        return self._obs(), info
+
+    def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """One 5-minute control step; ``action`` of shape (1,) (a scalar is accepted)."""
+        if self.sim is None:
+            raise RuntimeError("call reset() before step()")
+        if self._done:
+            raise RuntimeError("the episode has ended (terminated or truncated); call reset()")
+        a = np.asarray(action, dtype=np.float64)
+        if a.size != 1:
+            raise ValueError(f"action must have shape (1,), got shape {a.shape}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"action must be finite, got {a.reshape(-1)[0]!r} "
+                             "(NaN or infinity; check the policy's output)")
+        a = np.clip(a.reshape(1), -1.0, 1.0)
+        sim = self.sim
+        res = sim.step(self.actions(sim, torch.as_tensor(a)))
+        reward, terminated = reward_and_termination(res.bg, self.cfg)
+        terminated = bool(terminated[0])
+        elapsed = int(sim.t[0]) - self._start
+        truncated = (not terminated
+                     and elapsed >= self.cfg.episode_steps * sim.config.control_minutes)
+        self._done = terminated or truncated
+        info = self._info(float(res.bg[0]), float(res.cgm[0]), float(res.insulin[0]),
+                          float(res.cho[0]))
+        return self._obs(), float(reward[0]), terminated, truncated, info
+
+    def render(self) -> None:
+        return None

@@ -1,0 +1,243 @@
+"""The command line (``python launch.py ...``): an end-to-end baseline run, ``simulate``, and
+bad input (one-line ``error: ...``, non-zero exit, no half-written output)."""
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from glucorl import patients as patient_table
+from glucorl.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def launch(*args, timeout=120):
+    """Run launch.py with this interpreter (the venv's) from the repository root."""
+    return subprocess.run([sys.executable, "launch.py", *map(str, args)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def run_main(argv, capsys):
+    """main() in-process: (exit code, stdout, stderr)."""
+    try:
+        rc = main([str(a) for a in argv])
+    except SystemExit as exc:  # argparse
+        rc = exc.code
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+def read_csv(path):
+    with open(path, newline="") as fh:
+        r = csv.DictReader(fh)
+        return r.fieldnames, list(r)
+
+
+def assert_one_line_error(rc, err, *needles):
+    assert rc not in (0, None), err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    for n in needles:
+        assert n in lines[0], lines[0]
+    assert "Traceback" not in err
+
+
+# ---------------------------------------------------------------------------- baseline
+
+def test_baseline_end_to_end(tmp_path):
+    out = tmp_path / "deep" / "out"          # created by the command
+    p = launch("baseline", "--method", "all", "--patients", "adult#001,child#001",
+               "--rollouts", 3, "--days", 1, "--out", out, "--quiet")
+    assert p.returncode == 0, p.stderr
+    assert "error" not in p.stderr.lower()
+    assert sorted(f.name for f in out.iterdir()) == ["risk_by_patient.png", "rollouts.csv",
+                                                      "summary.json", "table.md"]
+    header, rows = read_csv(out / "rollouts.csv")
+    assert header[:4] == ["method", "patient", "seed", "risk"]
+    assert len(rows) == 3 * 2 * 3
+    assert sorted({r["method"] for r in rows}) == ["bb", "pid", "pidma"]
+    assert {(r["patient"], r["seed"]) for r in rows} == {
+        (p_, str(2_000_000 + k)) for p_ in ("adult#001", "child#001") for k in range(3)}
+    for r in rows:
+        assert 0 <= float(r["eu"]) <= 100 and float(r["risk"]) >= 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert list(summary["methods"]) == ["bb", "pid", "pidma"]
+    s = summary["settings"]
+    assert s["rollouts"] == 3 and s["days"] == 1 and s["patients"] == ["adult#001", "child#001"]
+    assert s["seeds"] == {"pool": "test", "first": 2_000_000, "last": 2_000_002}
+    assert s["protocol"]["bb_carb_error_sd"] == 0.2 and s["protocol"]["bb_miss_prob"] == 0.05
+    table = (out / "table.md").read_text()
+    for label in ("| BB |", "| PID |", "| PID-MA |"):
+        assert label in table
+    assert (out / "risk_by_patient.png").read_bytes()[:4] == b"\x89PNG"
+    assert "bb:" in p.stdout and "wrote" in p.stdout
+
+
+def test_bad_input_through_the_real_entry_point(tmp_path):
+    csv_out = tmp_path / "trace.csv"
+    p = launch("simulate", "--patient", "adult#001", "--meals", "60:-5", "--out", csv_out)
+    assert_one_line_error(p.returncode, p.stderr, "60:-5")
+    assert not csv_out.exists()
+
+
+# ---------------------------------------------------------------------------- simulate
+
+@pytest.mark.parametrize("res", [1, 5])
+def test_simulate_writes_the_trace(tmp_path, capsys, res):
+    out = tmp_path / "trace.csv"
+    rc, stdout, err = run_main(["simulate", "--patient", "adult#001", "--days", 1,
+                                "--meals", "60:50", "--resolution", res, "--out", out], capsys)
+    assert rc == 0, err
+    header, rows = read_csv(out)
+    assert header == ["minute", "bg", "cgm", "cho", "insulin"]
+    assert len(rows) == 1440 // res
+    assert [int(r["minute"]) for r in rows] == list(range(res, 1441, res))
+    cho = np.array([float(r["cho"]) for r in rows])
+    assert cho.sum() * res == pytest.approx(50.0, abs=1e-3)   # the whole meal, g/min × min
+    assert cho[: 60 // res].sum() == 0                        # nothing before minute 60
+    ins = np.array([float(r["insulin"]) for r in rows])
+    np.testing.assert_allclose(ins, patient_table.get("adult#001").basal, rtol=1e-6)
+    bg = np.array([float(r["bg"]) for r in rows])
+    cgm = np.array([float(r["cgm"]) for r in rows])
+    assert bg.max() > bg[0] + 30                              # the meal raises BG
+    assert cgm.min() >= 40 and cgm.max() <= 400               # the paper's Dexcom
+    assert sorted(os.listdir(tmp_path)) == ["trace.csv"]      # no temporary files left
+    assert "288" in stdout or "1440" in stdout
+
+
+def test_simulate_with_pid_controller(tmp_path, capsys):
+    out = tmp_path / "pid.csv"
+    rc, _, err = run_main(["simulate", "--patient", "child#001", "--meals", "420:60",
+                           "--controller", "pid", "--out", out], capsys)
+    assert rc == 0, err
+    _, rows = read_csv(out)
+    assert len(rows) == 288
+    ins = np.array([float(r["insulin"]) for r in rows])
+    assert (ins >= 0).all() and np.isfinite(ins).all()
+    bg = np.array([float(r["bg"]) for r in rows])
+    cgm = np.array([float(r["cgm"]) for r in rows])
+    # the PID law on the step's CGM: more insulin while CGM rises after the meal at 420
+    assert ins[84:120].mean() > 1.5 * ins[:84].mean()
+    # each row's insulin is the PID law on the CGM of the rows before it (gains of
+    # pid_gains.csv for child#001; the first step sees the initial reading, no derivative)
+    kp, ki, kd = -3.49e-05, -1.00e-07, -1.00e-03
+    assert ins[0] > 0
+    e = np.concatenate([[ins[0] / (kp + ki)], 120.0 - cgm[:-1]])
+    expect = np.maximum(0.0, kp * e + ki * np.cumsum(e) + kd * np.diff(e, prepend=e[0]))
+    np.testing.assert_allclose(ins, expect, atol=2e-7)
+    assert bg.max() > 250
+
+
+def test_simulate_insulin_rate(tmp_path, capsys):
+    out = tmp_path / "zero.csv"
+    rc, _, err = run_main(["simulate", "--patient", "adult#001", "--insulin", "0",
+                           "--out", out], capsys)
+    assert rc == 0, err
+    _, rows = read_csv(out)
+    assert all(float(r["insulin"]) == 0 for r in rows)
+    assert float(rows[-1]["bg"]) > float(rows[0]["bg"]) + 20  # no insulin: BG climbs
+
+
+# ---------------------------------------------------------------------------- bad input
+
+BASELINE = ["baseline", "--patients", "adult#001", "--rollouts", 1, "--days", 0.1]
+
+
+def _replace(argv, flag, value):
+    argv = list(argv)
+    argv[argv.index(flag) + 1] = value
+    return argv
+
+
+BAD_BASELINE = {
+    "unknown method": (["baseline", "--method", "bb,mpc", "--patients", "adult#001"],
+                       ["unknown method 'mpc'", "pidma"]),
+    "unknown patient": (_replace(BASELINE, "--patients", "adult#011"),
+                        ["adult#011", "adult#001", "child#010", "adolescent#005"]),
+    "zero rollouts": (_replace(BASELINE, "--rollouts", 0), ["--rollouts"]),
+    "negative rollouts": (_replace(BASELINE, "--rollouts", -3), ["--rollouts"]),
+    "fractional rollouts": (_replace(BASELINE, "--rollouts", 1.5), ["--rollouts"]),
+    "zero days": (_replace(BASELINE, "--days", 0), ["--days"]),
+    "negative days": (_replace(BASELINE, "--days", -1), ["--days"]),
+    "nan days": (_replace(BASELINE, "--days", "nan"), ["--days"]),
+    "unknown seed base": (BASELINE + ["--seed-base", 3], ["--seed-base"]),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_BASELINE))
+def test_baseline_bad_input(case, tmp_path, capsys):
+    argv, needles = BAD_BASELINE[case]
+    out = tmp_path / "out"
+    rc, _, err = run_main(argv + ["--out", out], capsys)
+    assert_one_line_error(rc, err, *needles)
+    assert not out.exists()
+
+
+def test_baseline_unwritable_output(tmp_path, capsys):
+    blocker = tmp_path / "afile"
+    blocker.write_text("x")
+    for out in (blocker / "out", blocker):   # below a file; an existing file
+        rc, _, err = run_main(BASELINE + ["--out", out], capsys)
+        assert_one_line_error(rc, err, str(out))
+        assert blocker.read_text() == "x"
+    assert sorted(os.listdir(tmp_path)) == ["afile"]
+
+
+@pytest.mark.skipif(hasattr(os, "geteuid") and os.geteuid() == 0,
+                    reason="root writes into read-only folders")
+def test_baseline_read_only_folder(tmp_path, capsys):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        rc, _, err = run_main(BASELINE + ["--out", ro / "out"], capsys)
+        assert_one_line_error(rc, err, "not writable")
+        assert os.listdir(ro) == []
+    finally:
+        ro.chmod(0o700)
+
+
+SIMULATE = ["simulate", "--patient", "adult#001", "--days", 0.125]
+BAD_SIMULATE = {
+    "unknown patient": (_replace(SIMULATE, "--patient", "adult#0"),
+                        ["adult#0", "adult#001", "child#010"]),
+    "nan insulin": (SIMULATE + ["--insulin", "nan"], ["--insulin"]),
+    "inf insulin": (SIMULATE + ["--insulin", "inf"], ["--insulin"]),
+    "negative insulin": (SIMULATE + ["--insulin", "-0.01"], ["--insulin"]),
+    "word insulin": (SIMULATE + ["--insulin", "lots"], ["--insulin"]),
+    "negative meal": (SIMULATE + ["--meals", "60:-5"], ["60:-5"]),
+    "nan meal": (SIMULATE + ["--meals", "60:nan"], ["60:nan"]),
+    "negative meal minute": (SIMULATE + ["--meals=-5:20"], ["-5:20"]),
+    "malformed meal": (SIMULATE + ["--meals", "60-20"], ["60-20"]),
+    "negative bolus": (SIMULATE + ["--bolus", "60:-1"], ["60:-1"]),
+    "zero days": (_replace(SIMULATE, "--days", 0), ["--days"]),
+    "negative days": (_replace(SIMULATE, "--days", -2), ["--days"]),
+    "controller at 1-minute resolution": (SIMULATE + ["--controller", "pid", "--resolution", 1],
+                                          ["--resolution 5"]),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_SIMULATE))
+def test_simulate_bad_input(case, tmp_path, capsys):
+    argv, needles = BAD_SIMULATE[case]
+    out = tmp_path / "trace.csv"
+    rc, _, err = run_main(argv + ["--out", out], capsys)
+    assert_one_line_error(rc, err, *needles)
+    assert os.listdir(tmp_path) == []
+
+
+def test_simulate_unwritable_output(tmp_path, capsys):
+    blocker = tmp_path / "afile"
+    blocker.write_text("x")
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    for out in (blocker / "trace.csv", tmp_path / "missing" / "trace.csv", folder):
+        rc, _, err = run_main(SIMULATE + ["--out", out], capsys)
+        assert_one_line_error(rc, err)
+    assert blocker.read_text() == "x" and os.listdir(folder) == []
+    assert sorted(os.listdir(tmp_path)) == ["afile", "folder"]

@@ -1,0 +1,342 @@
+"""The clinical baselines of SPEC §5 on hand-made inputs.
+
+Every test drives a real Simulator (noise-free sensor, explicit meals put on the plate in one
+minute) and, where a known CGM is needed, writes it as the newest entry of the CGM history
+(what ``sim.last("cgm")`` returns and the controllers read). Expected doses are computed
+from the package's CSV tables read independently here.
+"""
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import glucorl
+from glucorl.controllers import (BasalController, BBController, PIDController, PIDMAController,
+                                 make_controller)
+from glucorl.simulation.simulator import SimConfig, Simulator
+
+DATA = Path(glucorl.__file__).parent / "data"
+M = 5  # control step (min)
+
+
+def _csv(name):
+    with open(DATA / name, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+BB = {r["patient"]: (float(r["CR"]), float(r["CF"])) for r in _csv("bb_params.csv")}
+PID_GAINS = {r["patient"]: tuple(float(r[k]) for k in ("kp", "ki", "kd")) for r in _csv("pid_gains.csv")}
+PIDMA_GAINS = {r["patient"]: tuple(float(r[k]) for k in ("kp", "ki", "kd"))
+               for r in _csv("pid_ma_gains.csv")}
+BASAL = {r["Name"]: float(r["u2ss"]) * float(r["BW"]) / 6000.0 for r in _csv("vpatient_params.csv")}
+
+
+def make_sim(names, meals, seeds=None):
+    seeds = list(range(len(names))) if seeds is None else seeds
+    return Simulator(names, seeds, SimConfig(sensor="none", meals="none"), days=1, meals=meals)
+
+
+def set_cgm(sim, values):
+    """Make sim.last("cgm") equal ``values`` (one per row, or one for all)."""
+    v = torch.as_tensor(values, dtype=sim.dtype).expand(len(sim)).reshape(-1, 1).clone()
+    sim._set_window(torch.arange(len(sim)), "cgm", v)
+    assert torch.equal(sim.last("cgm"), v[:, 0])
+
+
+def basal(names):
+    return np.array([BASAL[n] for n in names])
+
+
+def close(a, b, tol=1e-12):
+    np.testing.assert_allclose(np.asarray(a, dtype=float), np.asarray(b, dtype=float),
+                               rtol=tol, atol=tol)
+
+
+# ---------------------------------------------------------------------------- basal
+
+def test_basal_controller_returns_u2ss_bw_over_6000():
+    names = ["adult#001", "child#001", "adolescent#002"]
+    sim = make_sim(names, [[(2, 50.0)], [], [(7, 10.0)]])
+    c = BasalController(sim)
+    eaten = 0.0
+    for _ in range(4):  # constant whatever happens
+        u = c.act(sim)
+        close(u, basal(names))
+        eaten += float(sim.step(u).meal.sum())
+    assert eaten > 0
+    close(BasalController(sim, rate=0.05).act(sim), [0.05] * 3)
+    assert 0.005 < BASAL["child#001"] < BASAL["adult#001"] < 0.05  # sane U/min
+
+
+# ---------------------------------------------------------------------------- BB
+
+def test_bb_doses_basal_plus_bolus_over_5_for_the_meal_of_the_previous_step():
+    names = ["adult#001", "child#001"]
+    sim = make_sim(names, [[(2, 50.0)], [(4, 30.0)]])
+    c = BBController(sim)
+    assert c.name == "bb-ideal"
+    u0 = c.act(sim)                        # nothing eaten yet: basal only
+    close(u0, basal(names))
+    sim.step(u0)
+    close(sim.last("meal") * M, [50.0, 30.0])   # the meal was reported in this step
+    cgm = sim.last("cgm").numpy().copy()   # the real (noise-free) CGM of the step
+    assert cgm[0] < 140 < cgm[1]           # a negative and a positive correction
+    u1 = c.act(sim)
+    cr, cf = np.array([BB[n] for n in names]).T
+    bolus = np.array([50.0, 30.0]) / cr + (cgm - 140) / cf
+    assert np.all(bolus > 0)
+    close(u1, basal(names) + bolus / M)
+    # CR and CF of the table are 500/TDI and 1800/TDI
+    tdi = {r["patient"]: float(r["TDI"]) for r in _csv("bb_params.csv")}
+    for n in names:
+        assert BB[n][0] == pytest.approx(500 / tdi[n], rel=2e-3)
+        assert BB[n][1] == pytest.approx(1800 / tdi[n], rel=2e-3)
+    sim.step(u1)
+    set_cgm(sim, 250.0)                    # high, but no meal in this step: basal only
+    close(c.act(sim), basal(names))
+
+
+def test_bb_positive_correction_once_per_180_minutes():
+    names = ["adult#001", "child#001"]
+    # meals at minute m are reported to the act at the next multiple of 5
+    meal_minutes = [2, 7, 12, 172, 187, 197]
+    acts = {5: "pos", 10: "neg", 15: "none", 175: "none", 190: "pos", 200: "none"}
+    sim = make_sim(names, [[(m, 20.0) for m in meal_minutes]] * 2)
+    c = BBController(sim)
+    cr, cf = np.array([BB[n] for n in names]).T
+    while int(sim.t[0]) <= 205:
+        t = int(sim.t[0])
+        cgm = 120.0 if t == 10 else 200.0
+        set_cgm(sim, cgm)
+        u = c.act(sim)
+        kind = acts.get(t)
+        if kind is None:
+            close(u, basal(names))
+        else:
+            corr = {"pos": (cgm - 140) / cf, "neg": -(140 - cgm) / cf, "none": 0.0}[kind]
+            close(u, basal(names) + (20.0 / cr + corr) / M)
+        sim.step(u)
+
+
+def test_bb_correction_cooldown_only_counts_given_boluses():
+    """High CGM without a meal gives nothing and does not start the cooldown."""
+    names = ["adult#001"]
+    sim = make_sim(names, [[(12, 20.0), (22, 20.0)]])
+    c = BBController(sim)
+    cr, cf = BB["adult#001"]
+    for t, expect in [(0, 0.0), (5, 0.0), (10, 0.0),
+                      (15, 20.0 / cr + 60.0 / cf),  # first correction (no meal before)
+                      (20, 0.0),
+                      (25, 20.0 / cr)]:             # in the cooldown
+        assert int(sim.t[0]) == t
+        set_cgm(sim, 200.0)
+        u = c.act(sim)
+        close(u, BASAL["adult#001"] + expect / M)
+        sim.step(u)
+
+
+def test_bb_hypo_with_small_meal_gives_no_bolus():
+    names = ["adult#001", "child#001"]
+    sim = make_sim(names, [[(1, 10.0)]] * 2)
+    c = BBController(sim)
+    sim.step(c.act(sim))
+    set_cgm(sim, 60.0)
+    cr, cf = np.array([BB[n] for n in names]).T
+    assert np.all(10.0 / cr - 80.0 / cf < 0)     # the rule gives a negative bolus
+    close(c.act(sim), basal(names))              # clamped at 0: basal only
+    # exactly at target: no correction either way
+    sim2 = make_sim(names, [[(1, 10.0)]] * 2)
+    c2 = BBController(sim2)
+    sim2.step(c2.act(sim2))
+    set_cgm(sim2, 140.0)
+    close(c2.act(sim2), basal(names) + 10.0 / cr / M)
+
+
+def _paper_bb_errors(n_rows, meal_steps, seeds=None):
+    """Relative carb errors and missed boluses of the paper BB: [steps, rows]."""
+    names = ["adult#001"] * n_rows
+    meals = [[(5 * k + 2, 50.0) for k in meal_steps]] * n_rows
+    sim = make_sim(names, meals, seeds)
+    c = make_controller("bb", sim)
+    assert c.name == "bb"
+    cr = BB["adult#001"][0]
+    errs = []
+    while int(sim.t[0]) <= 5 * max(meal_steps) + 5:
+        set_cgm(sim, 140.0)                      # no correction: bolus = carbs·(1+err)/CR
+        u = c.act(sim)
+        if int(sim.t[0]) // 5 - 1 in meal_steps:
+            bolus = ((u - sim.basal) * M).numpy()
+            errs.append(np.where(bolus == 0, np.nan, bolus * cr / 50.0 - 1.0))
+        else:
+            close(u, sim.basal)
+        sim.step(u)
+    return np.stack(errs)
+
+
+def test_paper_bb_carb_errors_and_missed_boluses_have_the_paper_rates():
+    err = _paper_bb_errors(5000, [0, 2, 3, 7])   # 20,000 meal boluses
+    missed = np.isnan(err)
+    assert missed.mean() == pytest.approx(0.05, abs=0.01)
+    e = err[~missed]
+    assert e.std() == pytest.approx(0.2, abs=0.01)
+    assert abs(e.mean()) < 0.01
+    assert np.mean(np.abs(e) < 0.2) == pytest.approx(0.683, abs=0.02)   # Gaussian
+    # fresh draws per step: errors of one row at two minutes are uncorrelated
+    a, b = err[0], err[1]
+    ok = ~np.isnan(a) & ~np.isnan(b)
+    assert abs(np.corrcoef(a[ok], b[ok])[0, 1]) < 0.05
+    # misses are drawn afresh at every step: two in a row are rare (~0.05²)
+    assert np.mean(missed[0] & missed[1]) < 0.01
+
+
+def test_paper_bb_draws_depend_only_on_seed_and_minute():
+    seeds = [100, 101, 102, 103, 104, 105]
+    alone = _paper_bb_errors(6, [0, 3], seeds)
+    again = _paper_bb_errors(6, [0, 3], seeds)
+    np.testing.assert_array_equal(alone, again)          # reproducible
+    assert len(np.unique(np.round(alone[~np.isnan(alone)], 12))) == (~np.isnan(alone)).sum()
+    # inside a bigger, shuffled batch with other patients and meals
+    big_names = ["child#001", "adult#001", "adult#001", "adolescent#003", "adult#001",
+                 "adult#001", "child#001", "adult#001", "adult#001"]
+    big_seeds = [105, 103, 100, 7, 105, 101, 100, 104, 102]
+    big_meals = [[(2, 40.0)], [(2, 50.0), (17, 50.0)], [(2, 50.0), (17, 50.0)], [(9, 30.0)],
+                 [(2, 50.0), (17, 50.0)], [(2, 50.0), (17, 50.0)], [(17, 20.0)],
+                 [(2, 50.0), (17, 50.0)], [(2, 50.0), (17, 50.0)]]
+    sim = make_sim(big_names, big_meals, big_seeds)
+    c = make_controller("bb", sim)
+    cr = BB["adult#001"][0]
+    got = []
+    while int(sim.t[0]) <= 20:
+        set_cgm(sim, 140.0)
+        u = c.act(sim)
+        if int(sim.t[0]) in (5, 20):
+            b = ((u - sim.basal) * M).numpy()
+            got.append(np.where(b == 0, np.nan, b * cr / 50.0 - 1.0))
+        sim.step(u)
+    got = np.stack(got)
+    for col, s in zip([1, 2, 4, 5, 7, 8], [103, 100, 105, 101, 104, 102]):
+        np.testing.assert_allclose(got[:, col], alone[:, seeds.index(s)], rtol=0, atol=1e-12)
+
+
+def test_ideal_bb_has_no_randomness():
+    sim = make_sim(["adult#001"] * 50, [[(2, 50.0)]] * 50, list(range(50)))
+    c = make_controller("bb-ideal", sim)
+    sim.step(c.act(sim))
+    set_cgm(sim, 140.0)
+    close(c.act(sim), sim.basal + 50.0 / BB["adult#001"][0] / M)
+
+
+# ---------------------------------------------------------------------------- PID
+
+def _pid_expected(gains, cgms):
+    kp, ki, kd = gains
+    out, total, prev = [], 0.0, None
+    for g in cgms:
+        e = 120.0 - g
+        total += e
+        de = 0.0 if prev is None else e - prev
+        prev = e
+        out.append(max(0.0, kp * e + ki * total + kd * de))
+    return out
+
+
+def test_pid_law_gains_clamp_and_no_derivative_kick():
+    names = ["adult#001", "child#001"]
+    sim = make_sim(names, [[], []])
+    c = PIDController(sim)
+    assert c.name == "pid"
+    cgms = [200.0, 250.0, 180.0, 100.0, 90.0, 300.0, 300.0]
+    expect = np.array([_pid_expected(PID_GAINS[n], cgms) for n in names]).T
+    for k, g in enumerate(cgms):
+        set_cgm(sim, g)
+        u = c.act(sim)
+        close(u, expect[k])
+        sim.step(u)
+    assert np.any(expect == 0) and np.all(expect[:2] > 0)   # the clamp was exercised
+    # the first step has no derivative term: with it the dose would be far larger
+    kp, ki, kd = PID_GAINS["adult#001"]
+    assert expect[0, 0] == pytest.approx(kp * -80 + ki * -80)
+    assert abs(kd * -80) > 10 * expect[0, 0]
+
+
+def test_pid_reads_the_real_cgm():
+    sim = make_sim(["adult#001"], [[]])
+    sim.step(sim.basal)
+    sim.step(sim.basal)
+    cgm = float(sim.last("cgm")[0])
+    u = PIDController(sim).act(sim)
+    close(u, _pid_expected(PID_GAINS["adult#001"], [cgm]))
+
+
+def test_pid_reset_clears_integral_and_derivative():
+    names = ["adult#001", "child#001"]
+    sim = make_sim(names, [[], []])
+    c = PIDController(sim)
+    for g in (250.0, 300.0, 280.0):
+        set_cgm(sim, g)
+        sim.step(c.act(sim))
+    set_cgm(sim, 200.0)
+    first = np.array([_pid_expected(PID_GAINS[n], [200.0]) for n in names])[:, 0]
+    cont = np.array([_pid_expected(PID_GAINS[n], [250.0, 300.0, 280.0, 200.0])[-1] for n in names])
+    c.reset(sim, torch.tensor([1]))          # row 1 starts afresh, row 0 goes on
+    close(c.act(sim), [cont[0], first[1]])
+    c.reset(sim)
+    close(c.act(sim), first)
+    assert not np.allclose(first, cont)
+
+
+# ---------------------------------------------------------------------------- PID-MA
+
+def test_pidma_announces_the_bolus_in_the_step_that_ends_at_the_meal():
+    names = ["adult#001", "child#001", "adult#001", "child#001"]
+    meals = [[(23, 40.0), (53, 20.0)],    # steps (20,25] and (50,55]: second one in cooldown
+             [(20, 30.0)],                 # starts at 20: announced in (15,20], i.e. at t=15
+             [(25, 40.0)],                 # at t=20
+             [(26, 30.0)]]                 # at t=25
+    bolus_at = {0: {20: 40.0 / BB["adult#001"][0] + 10.0 / BB["adult#001"][1],
+                    50: 20.0 / BB["adult#001"][0]},
+                1: {15: 30.0 / BB["child#001"][0] + 10.0 / BB["child#001"][1]},
+                2: {20: 40.0 / BB["adult#001"][0] + 10.0 / BB["adult#001"][1]},
+                3: {25: 30.0 / BB["child#001"][0] + 10.0 / BB["child#001"][1]}}
+    sim = make_sim(names, meals)
+    c = PIDMAController(sim)
+    assert c.name == "pidma" and make_controller("pidma", sim).name == "pidma"
+    steps = 14
+    cgms = [150.0] * steps
+    pid = np.array([_pid_expected(PIDMA_GAINS[n], cgms) for n in names])   # [rows, steps]
+    for k in range(steps):
+        t = int(sim.t[0])
+        assert t == 5 * k
+        set_cgm(sim, 150.0)
+        u = c.act(sim)
+        expect = [pid[r, k] + bolus_at[r].get(t, 0.0) / M for r in range(len(names))]
+        close(u, expect)
+        sim.step(u)
+    # the PID part uses pid_ma_gains.csv, not pid_gains.csv
+    assert PIDMA_GAINS["child#001"] != PID_GAINS["child#001"]
+    assert not math.isclose(pid[1, 0], _pid_expected(PID_GAINS["child#001"], cgms)[0])
+
+
+def test_pidma_bolus_for_a_low_cgm_is_reduced_but_not_negative():
+    names = ["adult#001", "adult#001"]
+    sim = make_sim(names, [[(4, 60.0)], [(4, 5.0)]])
+    c = PIDMAController(sim)
+    set_cgm(sim, 100.0)
+    u = c.act(sim)
+    cr, cf = BB["adult#001"]
+    pid = _pid_expected(PIDMA_GAINS["adult#001"], [100.0])[0]
+    assert 5.0 / cr - 40.0 / cf < 0 < 60.0 / cr - 40.0 / cf
+    close(u, [pid + (60.0 / cr - 40.0 / cf) / M, pid])
+
+
+def test_make_controller_names():
+    sim = make_sim(["adult#001"], [[]])
+    for name, cls in [("basal", BasalController), ("bb", BBController), ("bb-ideal", BBController),
+                      ("pid", PIDController), ("pidma", PIDMAController)]:
+        c = make_controller(name, sim)
+        assert isinstance(c, cls) and c.name == name
+    with pytest.raises(ValueError, match="valid: .*pidma"):
+        make_controller("mpc", sim)
