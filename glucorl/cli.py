@@ -151,7 +151,7 @@ def _output_dir(path: str) -> Path:
     probe = out if out.exists() else next((p for p in out.absolute().parents if p.exists()), Path("/"))
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {path!r} exists and is not a folder")
-    if not os.access(probe, os.W_OK | os.X_OK):
+    if not probe.is_dir() or not os.access(probe, os.W_OK | os.X_OK):
         raise CliError(f"output folder {path!r} is not writable")
     return out
 
@@ -211,6 +211,19 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    """The main job on a laptop: the baseline table, then a short RL-Scratch training."""
+    out = _output_dir(args.out)
+    common = ["--out"]
+    rc = main(["baseline", "--method", "all", "--patients", "all", "--rollouts", str(args.rollouts),
+               "--days", "10", *common, str(out / "baselines")] + (["--quiet"] if args.quiet else []))
+    if rc or args.minutes == 0:
+        return rc
+    return main(["train", "--method", "rl-scratch", "--patient", args.patient, "--preset", "laptop",
+                 "--minutes", str(args.minutes), *common, str(out / f"rl-scratch-{args.patient.replace('#', '')}")]
+                + (["--quiet"] if args.quiet else []))
+
+
 def _insulin(text: str) -> str:
     if text == "basal":
         return text
@@ -261,6 +274,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=cmd_baseline)
+
+    p = sub.add_parser("run", help="the main job: baseline table, then a short RL training")
+    p.add_argument("--out", default="runs/main")
+    p.add_argument("--rollouts", type=_positive(int), default=100)
+    p.add_argument("--patient", type=_patient, default="adult#001")
+    p.add_argument("--minutes", type=float, default=10.0, help="training budget (0: baselines only)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("train", help="train an RL agent (SAC) on one patient, then test it")
     p.add_argument("--method", required=True, choices=["rl-scratch", "rl-trans", "rl-ma", "oracle"])

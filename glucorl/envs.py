@@ -79,12 +79,11 @@ def observation(sim: Simulator, cfg: EnvConfig, ref: Tensor | None = None) -> Te
         return torch.log1p(torch.clamp(sim.state, min=0.0) / ref).float()
     cgm = sim.history("cgm")[:, -WINDOW:]
     ins = sim.history("insulin")[:, -WINDOW:]
+    if not (torch.isfinite(cgm).all() and torch.isfinite(ins).all()):
+        raise ValueError("non-finite observation (NaN or infinite CGM/insulin)")
     # zeros before the first reading (only before any warm-up) read as 140 mg/dL
     cgm = torch.where(cgm > 0, cgm, torch.full_like(cgm, 140.0))
-    obs = torch.stack([torch.log(cgm / 140.0), torch.log1p(ins / sim.basal[:, None])], dim=1)
-    if not torch.isfinite(obs).all():
-        raise ValueError("non-finite observation (NaN or infinite CGM/insulin)")
-    return obs.float()
+    return torch.stack([torch.log(cgm / 140.0), torch.log1p(ins / sim.basal[:, None])], dim=1).float()
 
 
 def oracle_reference(sim: Simulator) -> Tensor:

@@ -178,14 +178,24 @@ def test_baseline_bad_input(case, tmp_path, capsys):
     assert not out.exists()
 
 
-def test_baseline_unwritable_output(tmp_path, capsys):
+def test_baseline_unwritable_output(tmp_path, capsys, monkeypatch):
+    """Refused before any simulation (a 10-day run must not fail at its end)."""
+    import glucorl.evaluation
+
+    def never(*a, **k):
+        raise AssertionError("the rollouts ran before the output folder was checked")
+
+    monkeypatch.setattr(glucorl.evaluation, "run_rollouts", never)
     blocker = tmp_path / "afile"
     blocker.write_text("x")
-    for out in (blocker / "out", blocker):   # below a file; an existing file
+    script = tmp_path / "script"        # an executable file passes os.access(W_OK | X_OK)
+    script.write_text("x")
+    script.chmod(0o755)
+    for out in (blocker / "out", script / "out", blocker / "a" / "b", blocker):
         rc, _, err = run_main(BASELINE + ["--out", out], capsys)
         assert_one_line_error(rc, err, str(out))
-        assert blocker.read_text() == "x"
-    assert sorted(os.listdir(tmp_path)) == ["afile"]
+    assert blocker.read_text() == "x" and script.read_text() == "x"
+    assert sorted(os.listdir(tmp_path)) == ["afile", "script"]
 
 
 @pytest.mark.skipif(hasattr(os, "geteuid") and os.geteuid() == 0,
