@@ -189,3 +189,14 @@ def test_training_never_sees_a_test_seed(tmp_path):
     assert (tmp_path / "checkpoints" / "epoch_0001.pt").exists()
     rec = res.records[-1]
     assert math.isfinite(rec["val_risk"]) and rec["updates"] > 0
+
+
+@pytest.mark.parametrize("method", ["oracle", "rl-ma"])
+def test_oracle_and_ma_variants_train(method, tmp_path):
+    """Oracle (13 true states, MLP with BatchNorm) and RL-MA (announced bolus on top of the
+    action) go through the same loop and produce validated checkpoints."""
+    cfg = make_config("smoke", method)
+    res = train_one(cfg, "child#001", tmp_path, progress=False)
+    assert len(res.records) == cfg.epochs
+    state = load_checkpoint(tmp_path / "checkpoints" / "epoch_0000.pt")
+    assert state["method"] == method and tuple(state["obs_shape"]) == cfg.env.obs_shape

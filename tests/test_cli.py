@@ -251,3 +251,20 @@ def test_simulate_unwritable_output(tmp_path, capsys):
         assert_one_line_error(rc, err)
     assert blocker.read_text() == "x" and os.listdir(folder) == []
     assert sorted(os.listdir(tmp_path)) == ["afile", "folder"]
+
+
+def test_run_command_writes_the_baseline_table_and_a_trained_agent(tmp_path, capsys, monkeypatch):
+    """`make run`'s job, shrunk: the baseline table of all patients, then a training whose
+    test evaluation has PID and BB beside it (smoke-sized through the preset override)."""
+    import glucorl.agents.config as config
+
+    real = config.make_config
+    monkeypatch.setattr(config, "make_config", lambda preset, method, **kw: real("smoke", method))
+    rc = main(["run", "--out", str(tmp_path), "--rollouts", "1", "--minutes", "0.05", "--quiet"])
+    assert rc == 0
+    summary = json.loads((tmp_path / "baselines" / "summary.json").read_text())
+    assert set(summary["methods"]) == {"bb", "pid", "pidma"}
+    assert summary["methods"]["pid"]["n_rollouts"] == 30
+    trained = json.loads((tmp_path / "rl-scratch-adult001" / "summary.json").read_text())
+    assert set(trained["methods"]) == {"rl-scratch", "pid", "bb"}
+    assert (tmp_path / "rl-scratch-adult001" / "learning_curve.png").exists()

@@ -40,6 +40,7 @@ class Encoder(nn.Module):
     def __init__(self, cfg: NetConfig, obs_shape: tuple[int, ...], extra: int = 0):
         super().__init__()
         self.cfg = cfg
+        self.obs_dims = len(obs_shape)
         if cfg.kind == "gru":
             if len(obs_shape) != 2:
                 raise ValueError("the GRU networks need a [channels, window] observation")
@@ -62,13 +63,11 @@ class Encoder(nn.Module):
             lead = x.shape[:-2]
             out, _ = self.rnn(x.reshape(-1, *x.shape[-2:]))
             return out[:, -1].reshape(*lead, -1)
-        x = obs.reshape(*obs.shape[: obs.dim() - self._obs_dims], -1)
+        x = obs.reshape(*obs.shape[: obs.dim() - self.obs_dims], -1)
         if action is not None:
             x = torch.cat([x, action], -1)
         lead = x.shape[:-1]
         return self.mlp(x.reshape(-1, x.shape[-1])).reshape(*lead, -1)
-
-    _obs_dims = 1
 
 
 class ActorNet(nn.Module):
@@ -77,7 +76,6 @@ class ActorNet(nn.Module):
     def __init__(self, cfg: NetConfig, obs_shape: tuple[int, ...]):
         super().__init__()
         self.enc = Encoder(cfg, obs_shape)
-        self.enc._obs_dims = len(obs_shape)
         self.head = nn.Linear(cfg.hidden, 2)
 
     def forward(self, obs: Tensor) -> tuple[Tensor, Tensor]:
@@ -90,7 +88,6 @@ class QNet(nn.Module):
     def __init__(self, cfg: NetConfig, obs_shape: tuple[int, ...]):
         super().__init__()
         self.enc = Encoder(cfg, obs_shape, extra=1)
-        self.enc._obs_dims = len(obs_shape)
         self.head = nn.Linear(cfg.hidden, 1)
 
     def forward(self, obs: Tensor, action: Tensor) -> Tensor:
@@ -101,7 +98,6 @@ class VNet(nn.Module):
     def __init__(self, cfg: NetConfig, obs_shape: tuple[int, ...]):
         super().__init__()
         self.enc = Encoder(cfg, obs_shape)
-        self.enc._obs_dims = len(obs_shape)
         self.head = nn.Linear(cfg.hidden, 1)
 
     def forward(self, obs: Tensor) -> Tensor:

@@ -97,13 +97,19 @@ class Controller(Protocol):
         ...
 
 
+def meal_spread(source: str) -> int:
+    """Minutes over which a meal of ``source`` goes on the plate: 5 in the paper's
+    environment, 1 for simglucose's scenario."""
+    return 1 if source in ("none", "simglucose") else 5
+
+
 def meal_lists(source: str, names: Sequence[str], seeds: Sequence[int],
-               days: int) -> tuple[list[list[tuple[int, float]]], int]:
-    """Meals of every row for ``days`` days from a named source, and the plate spread (min)."""
+               days: int) -> list[list[tuple[int, float]]]:
+    """Meals (start minute, grams) of every row for ``days`` days from a named source."""
     if source == "none":
-        return [[] for _ in names], 1
+        return [[] for _ in names]
     if source == "simglucose":
-        return [simglucose_random_scenario(int(s), days) for s in seeds], 1
+        return [simglucose_random_scenario(int(s), days) for s in seeds]
     out = []
     for name, seed in zip(names, seeds):
         p = patient_table.get(name)
@@ -112,7 +118,7 @@ def meal_lists(source: str, names: Sequence[str], seeds: Sequence[int],
         else:
             slots = paper_slots(p, real_age=source == "paper-real-age")
         out.append(draw_days(meal_rng(int(seed)), slots, days))
-    return out, 5
+    return out
 
 
 class Simulator:
@@ -146,9 +152,10 @@ class Simulator:
         self.device = torch.device(cfg.device)
         self.sensor = get_sensor(cfg.sensor)
         self.pump = get_pump(cfg.pump)
-        if cfg.backend == "kernel" and (self.device.type != "cpu" or not kernel.available()):
-            raise RuntimeError("backend='kernel' needs the CPU and a C compiler: "
-                               f"{'' if self.device.type != 'cpu' else kernel.load.__doc__}")
+        if cfg.backend == "kernel":
+            if self.device.type != "cpu":
+                raise RuntimeError("backend='kernel' runs on the CPU only; use 'auto' or 'torch'")
+            kernel.load()  # raises with the compiler's message
         self.use_kernel = cfg.backend != "torch" and self.device.type == "cpu" and kernel.available()
         B = len(self.names)
         self.params = patient_table.param_matrix(self.names, self.dtype, self.device)
@@ -167,8 +174,8 @@ class Simulator:
         self._hpos = 0
         self._explicit_meals = meals is not None
         self._meal_lists = (list(meals) if meals is not None
-                            else meal_lists(cfg.meals, self.names, self.seeds, math.ceil(days))[0])
-        self._spread = 1 if meals is not None else meal_lists(cfg.meals, [], [], 0)[1]
+                            else meal_lists(cfg.meals, self.names, self.seeds, math.ceil(days)))
+        self._spread = 1 if meals is not None else meal_spread(cfg.meals)
         self._ptr = torch.zeros(B, dtype=torch.int64, device=self.device)
         self._build_plan()
         self._init_rows(torch.arange(B, device=self.device))
@@ -207,7 +214,7 @@ class Simulator:
             raise ValueError("rows with user-given meals cannot be re-seeded")
         self.seeds[rows_np] = seeds
         self.noise.reset_rows(rows_np, seeds)
-        new, _ = meal_lists(self.config.meals, [self.names[i] for i in rows_np], seeds,
+        new = meal_lists(self.config.meals, [self.names[i] for i in rows_np], seeds,
                             math.ceil(self.days))
         for i, m in zip(rows_np, new):
             self._meal_lists[i] = m
