@@ -174,9 +174,7 @@ class GlucoseEnv(EnvBase):
 
     # -- seeds
     def _take_seeds(self, n: int) -> list[int]:
-        make = {"train": seed_pools.train_seed, "validation": seed_pools.validation_seed,
-                "test": seed_pools.test_seed}[self.pool]
-        seeds = [make(self.seed_base, self._next + i) for i in range(n)]
+        seeds = [seed_pools.pool_seed(self.pool, self.seed_base, self._next + i) for i in range(n)]
         self._next += n
         seed_pools.check_pool(seeds, self.pool)
         return seeds

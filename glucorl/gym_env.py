@@ -39,8 +39,6 @@ from glucorl.envs import (ActionMap, EnvConfig, observation, oracle_reference,
                           reward_and_termination, warmed_up)
 from glucorl.simulation.simulator import Simulator
 
-_POOL_SEED = {"train": seed_pools.train_seed, "validation": seed_pools.validation_seed,
-              "test": seed_pools.test_seed}
 
 
 class GlucoseGymEnv(gym.Env):
@@ -64,8 +62,8 @@ class GlucoseGymEnv(gym.Env):
         super().__init__()
         if render_mode is not None:
             raise ValueError(f"render_mode={render_mode!r} is not supported; valid: None")
-        if seed_pool not in _POOL_SEED:
-            raise ValueError(f"unknown seed_pool {seed_pool!r}; valid: {', '.join(_POOL_SEED)}")
+        if seed_pool not in seed_pools.POOLS:
+            raise ValueError(f"unknown seed_pool {seed_pool!r}; valid: {', '.join(seed_pools.POOLS)}")
         if config is not None and not isinstance(config, EnvConfig):
             raise TypeError(f"config must be a glucorl.envs.EnvConfig, got {type(config).__name__}")
         patient_table.get(patient)  # raises a clear error listing the valid names
@@ -106,7 +104,7 @@ class GlucoseGymEnv(gym.Env):
                 raise ValueError(f"seed must be a non-negative int (a pool index), got {seed!r}")
             self._next = int(seed)
         super().reset(seed=seed)
-        rollout_seed = _POOL_SEED[self.seed_pool](self.seed_base, self._next)
+        rollout_seed = seed_pools.pool_seed(self.seed_pool, self.seed_base, self._next)
         seed_pools.check_pool([rollout_seed], self.seed_pool)
         self._next += 1
         self.rollout_seed = rollout_seed

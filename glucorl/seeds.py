@@ -32,6 +32,13 @@ def test_seed(base: int, k: int) -> int:
 test_seed.__test__ = False  # not a pytest test
 
 
+def pool_seed(pool: str, base: int, i: int) -> int:
+    """Seed number ``i`` of ``pool`` ("train", "validation" or "test") with base ``base``."""
+    if pool not in POOLS:
+        raise SeedPoolError(f"unknown seed pool {pool!r}; valid: {', '.join(POOLS)}")
+    return _seed(base, i, POOLS.index(pool))
+
+
 def _seed(base: int, i: int, pool: int) -> int:
     seed = pool * POOL_SIZE + base + i
     if not 0 <= base + i < POOL_SIZE:
