@@ -214,14 +214,14 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     """The main job on a laptop: the baseline table, then a short RL-Scratch training."""
     out = _output_dir(args.out)
-    common = ["--out"]
+    quiet = ["--quiet"] if args.quiet else []
     rc = main(["baseline", "--method", "all", "--patients", "all", "--rollouts", str(args.rollouts),
-               "--days", "10", *common, str(out / "baselines")] + (["--quiet"] if args.quiet else []))
+               "--days", "10", "--out", str(out / "baselines"), *quiet])
     if rc or args.minutes == 0:
         return rc
+    run_dir = out / f"rl-scratch-{args.patient.replace('#', '')}"
     return main(["train", "--method", "rl-scratch", "--patient", args.patient, "--preset", "laptop",
-                 "--minutes", str(args.minutes), *common, str(out / f"rl-scratch-{args.patient.replace('#', '')}")]
-                + (["--quiet"] if args.quiet else []))
+                 "--minutes", str(args.minutes), "--out", str(run_dir), *quiet])
 
 
 def _insulin(text: str) -> str:

@@ -15,7 +15,6 @@ its batch.
 from __future__ import annotations
 
 import csv
-from dataclasses import dataclass
 from importlib import resources
 
 import numpy as np

@@ -20,19 +20,17 @@ every reward and has no penalty. ``reward_scale`` multiplies the result (1 in th
 """
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from glucorl import metrics, patients as patient_table, seeds as seed_pools
-from glucorl.controllers import BolusCalculator, make_controller
+from glucorl import evaluation, metrics, patients as patient_table, seeds as seed_pools
+from glucorl.controllers import BolusCalculator
 from glucorl.simulation.simulator import SimConfig, Simulator
 
 VARIANTS = ("scratch", "ma", "oracle")
@@ -129,11 +127,9 @@ def reward_and_termination(bg: Tensor, cfg: EnvConfig) -> tuple[Tensor, Tensor]:
 
 
 def warmed_up(names: list[str], seeds: list[int], cfg: EnvConfig, days: float) -> Simulator:
-    """A fresh simulator for these rows after the warm-up day under the warm-up controller."""
-    sim = Simulator(names, seeds, cfg.sim, days=days + cfg.warmup_days + 1)
-    if cfg.warmup_days:
-        sim.warm_up(make_controller(cfg.warmup_controller, sim), cfg.warmup_days * 1440)
-    return sim
+    """A fresh simulator for these rows after the warm-up day under the warm-up controller
+    (the evaluation harness's start, with this env's settings)."""
+    return evaluation.warmed_up(names, seeds, cfg.sim, days, cfg.warmup_days, cfg.warmup_controller)
 
 
 class GlucoseEnv(EnvBase):

@@ -11,8 +11,7 @@ is flagged ``terminated`` (the training environment would have ended it there).
 from __future__ import annotations
 
 import dataclasses
-import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -21,7 +20,7 @@ import torch
 
 from glucorl import metrics, patients as patient_table, seeds as seed_pools
 from glucorl.controllers import make_controller
-from glucorl.io import atomic_write_csv, atomic_write_json, atomic_write_text
+from glucorl.io import atomic_save_figure, atomic_write_csv, atomic_write_json, atomic_write_text
 from glucorl.simulation.simulator import SimConfig, Simulator
 
 TERMINATION_LOW, TERMINATION_HIGH = 10.0, 1000.0  # mg/dL (SPEC §3)
@@ -91,6 +90,16 @@ def baseline_factory(method: str, protocol: Protocol) -> ControllerFactory:
                                        miss_prob=protocol.bb_miss_prob)
 
 
+def warmed_up(names: Sequence[str], seeds: Sequence[int], sim_config: SimConfig, days: float,
+              warmup_days: int = 1, warmup_controller: str = "bb-ideal") -> Simulator:
+    """A simulator of these rows, with meals drawn for ``days`` after the warm-up, after
+    ``warmup_days`` under ``warmup_controller`` (SPEC §3): where every rollout starts."""
+    sim = Simulator(list(names), list(seeds), sim_config, days=warmup_days + days + 1)
+    if warmup_days:
+        sim.warm_up(make_controller(warmup_controller, sim), warmup_days * 1440)
+    return sim
+
+
 def run_rollouts(make: ControllerFactory, patients: Sequence[str], seeds: Sequence[int],
                  protocol: Protocol, days: float, max_batch: int = 3000,
                  progress: Callable[[int], None] | None = None) -> Rollouts:
@@ -102,14 +111,11 @@ def run_rollouts(make: ControllerFactory, patients: Sequence[str], seeds: Sequen
         raise ValueError(f"days must be > 0 (got {days})")
     cfg = protocol.sim
     steps = int(round(days * 1440 / cfg.control_minutes))
-    warm = protocol.warmup_days * 1440
     parts = []
     for start in range(0, len(patients), max_batch):
         names = list(patients[start:start + max_batch])
-        sim = Simulator(names, list(seeds[start:start + max_batch]), cfg,
-                        days=protocol.warmup_days + days + 1)
-        if warm:
-            sim.warm_up(make_controller(protocol.warmup_controller, sim), warm)
+        sim = warmed_up(names, seeds[start:start + max_batch], cfg, days,
+                        protocol.warmup_days, protocol.warmup_controller)
         controller = make(sim)
         controller.reset(sim)
         rec = {k: torch.empty((steps, len(names)), dtype=torch.float32)
@@ -223,10 +229,7 @@ def risk_figure(results: dict[str, tuple[Rollouts, dict[str, np.ndarray]]], path
     ax.legend(markerscale=3, fontsize=8)
     ax.set_title("Risk per patient: one point per test rollout, median as a line")
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=130)
-    plt.close(fig)
-    os.replace(tmp, path)
+    atomic_save_figure(fig, path, dpi=130)
 
 
 def write_results(out: Path, results: dict[str, tuple[Rollouts, dict[str, np.ndarray]]],

@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import io
-import json
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,11 +20,10 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
-from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers.samplers import RandomSampler
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.envs.utils import ExplorationType
 
 from glucorl import seeds as seed_pools
 from glucorl.agents.config import TrainConfig
@@ -35,7 +32,7 @@ from glucorl.agents.sac import SAC
 from glucorl.envs import GlucoseEnv, PolicyController
 from glucorl.evaluation import (Protocol, baseline_factory, get_protocol, run_rollouts,
                                 write_results)
-from glucorl.io import atomic_write_bytes, atomic_write_json
+from glucorl.io import atomic_save_figure, atomic_write_bytes, atomic_write_json
 
 CHECKPOINT_FORMAT = "glucorl-policy-1"
 MIN_BG_SELECT = 30.0  # mg/dL
@@ -191,8 +188,6 @@ def train_one(cfg: TrainConfig, patient: str, out: Path, *, restart: int = 0,
 
 def learning_curve(records: list[dict[str, Any]], path: Path, title: str) -> None:
     """Training return, validation risk and min validation BG per epoch."""
-    import os
-
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -210,10 +205,7 @@ def learning_curve(records: list[dict[str, Any]], path: Path, title: str) -> Non
     axes[2].set_xlabel("epoch")
     fig.suptitle(title)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    os.replace(tmp, path)
+    atomic_save_figure(fig, path, dpi=110)
 
 
 def test_evaluation(cfg: TrainConfig, patient: str, checkpoint: Path, out: Path,

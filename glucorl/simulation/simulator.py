@@ -12,7 +12,7 @@ the others go on.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, fields
 from typing import Callable, NamedTuple, Protocol, Sequence
 
 import numpy as np
