@@ -189,25 +189,161 @@ def cmd_baseline(args: argparse.Namespace) -> int:
     return 0
 
 
+def _setting(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` of ``--set``; VALUE is read as JSON (numbers, true/false, null) or a string."""
+    import json
+
+    key, eq, value = text.partition("=")
+    if not eq or not key.strip():
+        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=VALUE, e.g. utd=0.5 or env.reward_scale=0.1")
+    try:
+        parsed = json.loads(value)
+    except json.JSONDecodeError:
+        parsed = value
+    return key.strip(), parsed
+
+
+#: train options that define the job (a resume may repeat them, never change them)
+JOB_OPTIONS = ("method", "patients", "preset", "restarts", "epochs", "minutes", "settings",
+               "source_checkpoint", "collectors", "device")
+
+
+def _train_request(args: argparse.Namespace, saved: dict | None) -> dict:
+    given = {k: getattr(args, k) for k in JOB_OPTIONS if getattr(args, k) not in (None, [])}
+    if "settings" in given:
+        given["settings"] = dict(given["settings"])
+    if saved is not None:
+        req = saved["request"]
+        changed = [f"--{k.replace('_', '-')} {v!r} (saved: {req.get(k)!r})" for k, v in given.items()
+                   if req.get(k) != v and not (k == "settings" and v == req.get(k, {}))]
+        if changed:
+            raise CliError("the resume folder was made by another job: " + ", ".join(changed))
+        return req
+    if "method" not in given or "patients" not in given:
+        raise CliError("train needs --method and --patients (or --resume DIR)")
+    return {"method": given["method"], "patients": given["patients"],
+            "preset": given.get("preset", "laptop"), "restarts": given.get("restarts", 1),
+            "epochs": given.get("epochs"), "minutes": given.get("minutes"),
+            "settings": given.get("settings", {}), "source_checkpoint": given.get("source_checkpoint"),
+            "collectors": given.get("collectors"), "device": given.get("device", "cpu")}
+
+
 def cmd_train(args: argparse.Namespace) -> int:
+    """Train on Ray: collectors, replay buffer, learner per run; a shared evaluator pool."""
+    import ray
+
     from glucorl.agents.config import make_config
-    from glucorl.agents.train import run_training
+    from glucorl.agents.train import load_checkpoint, load_into
+    from glucorl.agents.networks import make_modules
+    from workers import job as jobs
+
+    if args.resume:
+        out = Path(args.resume)
+        try:
+            saved = jobs.saved_job(out)
+        except jobs.JobError as exc:
+            raise CliError(str(exc)) from None
+    else:
+        if not args.out:
+            raise CliError("train needs --out DIR (or --resume DIR)")
+        out = _output_dir(args.out)
+        if (out / "job.json").exists():
+            raise CliError(f"{out} already holds a training job: resume it with --resume {out}, "
+                           f"or choose another --out")
+        saved = None
+    req = _train_request(args, saved)
+    overrides = dict(req["settings"])
+    overrides["device"] = req["device"]
+    for k in ("epochs", "minutes"):
+        if req[k] is not None:
+            overrides[k] = req[k]
+    cfg = make_config(req["preset"], req["method"], **overrides)
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available() and args.address is None:
+        raise CliError("--device cuda: no CUDA device is available")
+    if cfg.method == "rl-trans" and not req["source_checkpoint"]:
+        raise CliError("rl-trans fine-tunes a trained model: give --source-checkpoint")
+    if req["source_checkpoint"]:  # refuse a bad source before anything starts
+        load_into(make_modules(cfg.net, cfg.env.obs_shape), load_checkpoint(req["source_checkpoint"]), cfg)
+    spec = jobs.JobSpec(cfg, req["patients"], req["restarts"], req["collectors"], req["source_checkpoint"])
+    started_ray = not ray.is_initialized()
+    try:
+        info = jobs.connect(args.address, dashboard=not args.no_dashboard)
+    except jobs.JobError as exc:
+        raise CliError(str(exc)) from None
+    try:
+        plan = jobs.plan(info["cpus"], collectors=req["collectors"], evaluators=args.evaluators,
+                         runs=len(spec.patients) * spec.restarts, parallel_runs=args.parallel_runs,
+                         learner_gpus=1.0 if cfg.device.startswith("cuda") else 0.0)
+        record = {"format": jobs.JOB_FORMAT, "request": req, "config": cfg.to_dict()}
+        if saved is not None:
+            try:
+                jobs.check_resume({k: saved.get(k) for k in record}, record)
+            except jobs.JobError as exc:
+                raise CliError(str(exc)) from None
+        else:
+            out.mkdir(parents=True, exist_ok=True)
+            from glucorl.io import atomic_write_json
+            atomic_write_json(out / "job.json", record)
+        print(jobs.describe(info, plan), flush=True)
+        try:
+            result = jobs.Job(spec, out, plan, progress=not args.quiet).run()
+        except KeyboardInterrupt:
+            print(f"interrupted: the run state is saved at every epoch; go on with "
+                  f"`python launch.py train --resume {out}`", file=sys.stderr)
+            return 130
+        except jobs.JobError as exc:
+            raise CliError(str(exc)) from None
+    finally:
+        if started_ray and ray.is_initialized():
+            ray.shutdown()
+    for patient, methods in result.summary.get("patients", {}).items():
+        cells = ", ".join(f"{m} {v['risk_median']:.2f} ({v['fail_rate']:.1f}% fail)" for m, v in methods.items())
+        print(f"{patient}: median test risk {cells}")
+    if result.collector_restarts or result.evaluator_restarts:
+        print(f"actor restarts: {result.collector_restarts} collector, {result.evaluator_restarts} evaluator")
+    print(f"wrote {out} (report.md, summary.json; per patient and run below it)")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """A checkpoint on the test seeds, with PID and BB on the same seeds."""
+    import dataclasses as dc
+
+    from glucorl.agents.config import make_config
+    from glucorl.agents.train import CheckpointError, load_checkpoint, test_evaluation
 
     out = _output_dir(args.out)
-    overrides = {"device": args.device}
-    if args.minutes is not None:
-        overrides["minutes"] = args.minutes
-    if args.epochs is not None:
-        overrides["epochs"] = args.epochs
-    cfg = make_config(args.preset, args.method, **overrides)
-    if args.device.startswith("cuda") and not torch.cuda.is_available():
-        raise CliError("--device cuda: no CUDA device is available")
-    summary = run_training(cfg, args.patient, out, restarts=args.restarts,
-                           source_checkpoint=args.source_checkpoint, progress=not args.quiet)
+    try:
+        state = load_checkpoint(args.checkpoint)
+    except CheckpointError as exc:
+        raise CliError(str(exc)) from None
+    from glucorl.agents.networks import NetConfig
+    from glucorl.envs import EnvConfig
+
+    env = EnvConfig(**{**state["env"], "sim": SimConfig(**state["env"]["sim"])})
+    cfg = dc.replace(make_config("laptop", state["method"]), env=env, net=NetConfig(**state["net"]),
+                     test_rollouts=args.rollouts, test_days=args.days, preset="checkpoint")
+    patient = args.patient or state["patient"]
+    out.mkdir(parents=True, exist_ok=True)
+    summary = test_evaluation(cfg, patient, Path(args.checkpoint), out,
+                              baselines=tuple(b for b in args.baselines.split(",") if b))
     for method, v in summary["methods"].items():
         print(f"{method:>10}: median risk {v['risk']['median']:.2f} "
               f"({v['risk']['q25']:.2f}-{v['risk']['q75']:.2f}), failure {v['fail_rate']:.2f}%")
     print(f"wrote {out}")
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from workers.job import write_report
+
+    folder = Path(args.folder)
+    if not folder.is_dir():
+        raise CliError(f"{args.folder!r} is not a folder")
+    summary = write_report(folder)
+    if not summary:
+        raise CliError(f"no patient results (PATIENT/summary.json) under {args.folder!r}")
+    print((folder / "report.md").read_text(), end="")
     return 0
 
 
@@ -219,8 +355,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                "--days", "10", "--out", str(out / "baselines"), *quiet])
     if rc or args.minutes == 0:
         return rc
-    run_dir = out / f"rl-scratch-{args.patient.replace('#', '')}"
-    return main(["train", "--method", "rl-scratch", "--patient", args.patient, "--preset", "laptop",
+    run_dir = out / "rl-scratch"
+    return main(["train", "--method", "rl-scratch", "--patients", args.patient, "--preset", "laptop",
                  "--minutes", str(args.minutes), "--out", str(run_dir), *quiet])
 
 
@@ -234,6 +370,11 @@ def _insulin(text: str) -> str:
     if not math.isfinite(value) or value < 0:
         raise argparse.ArgumentTypeError(f"{text!r}: the insulin rate must be finite and >= 0 U/min")
     return text
+
+
+def _defaults() -> tuple[int, int]:
+    from workers.job import default_counts
+    return default_counts()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -283,18 +424,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("train", help="train an RL agent (SAC) on one patient, then test it")
-    p.add_argument("--method", required=True, choices=["rl-scratch", "rl-trans", "rl-ma", "oracle"])
-    p.add_argument("--patient", type=_patient, required=True)
-    p.add_argument("--preset", default="laptop", choices=["paper", "laptop", "smoke"])
-    p.add_argument("--source-checkpoint", help="RL-Trans: checkpoint of a trained source patient")
-    p.add_argument("--minutes", type=_positive(float), help="wall-time budget of the training")
+    p = sub.add_parser("train", help="train RL agents on Ray (collectors, learner, evaluator pool)")
+    p.add_argument("--method", choices=["rl-scratch", "rl-trans", "rl-ma", "oracle"])
+    p.add_argument("--patients", "--patient", dest="patients", type=_patients,
+                   help="all, a group (child/adolescent/adult), or NAME,NAME: one run per patient")
+    p.add_argument("--preset", choices=["paper", "laptop", "smoke"], help="default: laptop")
+    p.add_argument("--restarts", type=_positive(int), help="random restarts per patient (default 1)")
     p.add_argument("--epochs", type=_positive(int), help="override the preset's epoch count")
-    p.add_argument("--restarts", type=_positive(int), default=1)
-    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--minutes", type=_positive(float), help="wall-time budget of each run's training")
+    p.add_argument("--set", dest="settings", action="append", type=_setting, default=[],
+                   metavar="KEY=VALUE", help="any config field, e.g. utd=0.5, env.reward_scale=0.1")
+    p.add_argument("--source-checkpoint", help="RL-Trans: checkpoint of a trained source patient")
+    p.add_argument("--collectors", type=_positive(int),
+                   help="collector actors per run (default from the CPUs: %d here)" % _defaults()[0])
+    p.add_argument("--evaluators", type=_positive(int),
+                   help="evaluator actors (default from the CPUs: %d here)" % _defaults()[1])
+    p.add_argument("--parallel-runs", type=_positive(int), help="runs at once (default: what fits)")
+    p.add_argument("--address", help="join a Ray cluster: auto or HOST:PORT (default: embedded local Ray)")
+    p.add_argument("--resume", metavar="DIR", help="go on with the job in DIR from its last epoch")
+    p.add_argument("--device", help="learner device: cpu (default) or cuda")
+    p.add_argument("--no-dashboard", action="store_true", help="embedded Ray without its dashboard")
     p.add_argument("--quiet", action="store_true")
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--out", help="output folder of the job")
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("evaluate", help="test a checkpoint (with PID and BB on the same seeds)")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--patient", type=_patient, help="default: the checkpoint's patient")
+    p.add_argument("--rollouts", type=_positive(int), default=100)
+    p.add_argument("--days", type=_positive(float), default=10.0)
+    p.add_argument("--baselines", default="pid,bb", help="comma list of baselines beside it")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("report", help="report.md and summary.json of a training job folder")
+    p.add_argument("folder")
+    p.set_defaults(func=cmd_report)
     return parser
 
 

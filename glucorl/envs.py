@@ -138,13 +138,15 @@ class GlucoseEnv(EnvBase):
     patients: one name per row. Seeds come from ``pool`` (train by default) with base
     ``seed_base``: each reset of a row takes the next seed of the pool (SPEC §3), checked
     with :func:`glucorl.seeds.check_pool`, so a training env can never see a test seed.
+    ``first_seed`` is the index in the pool of the first seed taken (collectors of one run
+    get disjoint ranges); ``seed_cursor`` is the index of the next one.
     Keys: ``observation`` (float32), ``action`` [N, 1], ``reward`` [N, 1], ``done``,
     ``terminated``, ``truncated`` (after ``episode_days``), and ``bg``/``cgm``/``insulin``
     (the step's means, float32) for logging.
     """
 
     def __init__(self, patients: list[str], config: EnvConfig | None = None, *, seed_base: int = 0,
-                 pool: str = "train", device: str | torch.device = "cpu"):
+                 pool: str = "train", first_seed: int = 0, device: str | torch.device = "cpu"):
         super().__init__(batch_size=torch.Size([len(patients)]), device=device)
         self.cfg = config or EnvConfig()
         self.names = list(patients)
@@ -152,7 +154,7 @@ class GlucoseEnv(EnvBase):
             patient_table.get(n)
         self.pool = pool
         self.seed_base = seed_base
-        self._next = 0
+        self._next = int(first_seed)
         self.sim: Simulator | None = None
         self.actions: ActionMap | None = None
         N = len(patients)
@@ -169,6 +171,15 @@ class GlucoseEnv(EnvBase):
              for k in ("done", "terminated", "truncated")}, shape=(N,), device=device)
 
     # -- seeds
+    @property
+    def seed_cursor(self) -> int:
+        """Index in the pool of the seed the next reset of a row will take."""
+        return self._next
+
+    @seed_cursor.setter
+    def seed_cursor(self, index: int) -> None:
+        self._next = int(index)
+
     def _take_seeds(self, n: int) -> list[int]:
         seeds = [seed_pools.pool_seed(self.pool, self.seed_base, self._next + i) for i in range(n)]
         self._next += n

@@ -46,6 +46,8 @@ class TrainConfig:
     val_days: float = 10.0
     test_rollouts: int = 100
     test_days: float = 10.0
+    test_every: int = 1              #: test rollouts for every n-th checkpoint (0: selected only)
+    learn_chunk: int = 32            #: updates per learner call in the distributed loop
     device: str = "cpu"
     seed_base: int = 0
     minutes: float | None = None     #: wall-time budget of the training loop
@@ -55,15 +57,30 @@ class TrainConfig:
 
 
 def _with(obj, values: dict[str, Any]):
+    """``obj`` with ``values`` replaced; dotted keys (``env.reward_scale``, ``env.sim.sensor``)
+    reach into the nested configs. Unknown keys raise ValueError naming the valid ones."""
     names = {f.name for f in fields(obj)}
-    unknown = sorted(set(values) - names)
+    top = {k: v for k, v in values.items() if "." not in k}
+    nested: dict[str, dict[str, Any]] = {}
+    for k, v in values.items():
+        if "." in k:
+            head, rest = k.split(".", 1)
+            nested.setdefault(head, {})[rest] = v
+    unknown = sorted(set(top) - names) + sorted(
+        f"{h}.*" for h in nested if h not in names or not dataclasses.is_dataclass(getattr(obj, h)))
     if unknown:
         raise ValueError(f"unknown setting(s) {unknown} of {type(obj).__name__}; valid: {sorted(names)}")
-    return dataclasses.replace(obj, **values)
+    for head, vals in nested.items():
+        try:
+            top[head] = _with(getattr(obj, head), vals)
+        except ValueError as exc:
+            raise ValueError(f"{head}: {exc}") from None
+    return dataclasses.replace(obj, **top)
 
 
 def make_config(preset: str, method: str, **overrides: Any) -> TrainConfig:
-    """The config of ``method`` under ``preset``; ``overrides`` replace top-level fields."""
+    """The config of ``method`` under ``preset``; ``overrides`` replace fields (dotted keys
+    such as ``env.reward_scale`` reach nested settings)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
     if method not in METHODS:

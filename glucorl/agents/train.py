@@ -30,7 +30,7 @@ from glucorl.agents.config import TrainConfig
 from glucorl.agents.networks import deterministic_action, make_modules
 from glucorl.agents.sac import SAC
 from glucorl.envs import GlucoseEnv, PolicyController
-from glucorl.evaluation import (Protocol, baseline_factory, get_protocol, run_rollouts,
+from glucorl.evaluation import (Protocol, Rollouts, baseline_factory, get_protocol, run_rollouts,
                                 write_results)
 from glucorl.io import atomic_save_figure, atomic_write_bytes, atomic_write_json
 
@@ -59,12 +59,23 @@ def select_restart(best: list[dict[str, Any] | None]) -> int | None:
 # ------------------------------------------------------------------ checkpoints
 def save_policy(path: Path, cfg: TrainConfig, patient: str, modules, record: dict[str, Any]) -> None:
     actor, qvalue, value = modules
+    save_policy_states(path, cfg, patient, {"actor": actor.state_dict(), "qvalue": qvalue.state_dict(),
+                                            "value": value.state_dict()}, record)
+
+
+def save_policy_states(path: Path, cfg: TrainConfig, patient: str, states: dict[str, Any],
+                       record: dict[str, Any]) -> None:
+    """Write a checkpoint (format glucorl-policy-1) from the three networks' state dicts."""
     state = {"format": CHECKPOINT_FORMAT, "method": cfg.method, "patient": patient,
              "net": dataclasses.asdict(cfg.net), "obs_shape": list(cfg.env.obs_shape),
              "env": dataclasses.asdict(cfg.env), "record": record,
-             "actor": actor.state_dict(), "qvalue": qvalue.state_dict(), "value": value.state_dict()}
+             **{k: states[k] for k in ("actor", "qvalue", "value")}}
+    atomic_torch_save(path, state)
+
+
+def atomic_torch_save(path: Path, obj: Any) -> None:
     buf = io.BytesIO()
-    torch.save(state, buf)
+    torch.save(obj, buf)
     atomic_write_bytes(path, buf.getvalue())
 
 
@@ -208,25 +219,47 @@ def learning_curve(records: list[dict[str, Any]], path: Path, title: str) -> Non
     atomic_save_figure(fig, path, dpi=110)
 
 
+def test_metrics(m: dict[str, np.ndarray]) -> dict[str, float]:
+    """The test figures kept per checkpoint: median (IQR) risk, time in 70-180, failures."""
+    q25, med, q75 = np.percentile(m["risk"], [25, 50, 75])
+    return {"test_risk": float(med), "test_risk_q25": float(q25), "test_risk_q75": float(q75),
+            "test_eu": float(np.median(m["eu"])), "test_fail_rate": float(100 * np.mean(m["failure"])),
+            "test_terminated": float(100 * np.mean(m["terminated"]))}
+
+
+def test_results(actor, cfg: TrainConfig, patient: str, baselines: tuple[str, ...] = ()
+                 ) -> dict[str, tuple[Rollouts, dict[str, np.ndarray]]]:
+    """The policy (and ``baselines``) on the test seeds of ``cfg``: {method: (rollouts, metrics)}."""
+    seeds = [seed_pools.test_seed(cfg.seed_base, k) for k in range(cfg.test_rollouts)]
+    protocol = protocol_of(cfg)
+    names = [patient] * len(seeds)
+    r = run_rollouts(policy_factory(actor, cfg), names, seeds, protocol, cfg.test_days)
+    results = {cfg.method: (r, r.metrics())}
+    paper = get_protocol("paper")
+    for b in baselines:
+        rb = run_rollouts(baseline_factory(b, paper), names, seeds, protocol, cfg.test_days)
+        results[b] = (rb, rb.metrics())
+    return results
+
+
+test_results.__test__ = False
+
+
+def write_test_results(cfg: TrainConfig, patient: str, results, out: Path, checkpoint: Path,
+                       record: dict[str, Any]) -> dict[str, Any]:
+    meta = {"train_config": cfg.to_dict(), "patient": patient, "checkpoint": str(checkpoint),
+            "selected": record, "protocol": protocol_of(cfg).to_dict()}
+    return write_results(out, results, meta, title=f"{cfg.method} on {patient} ({cfg.preset} preset)")
+
+
 def test_evaluation(cfg: TrainConfig, patient: str, checkpoint: Path, out: Path,
                     baselines: tuple[str, ...] = ("pid", "bb")) -> dict[str, Any]:
     """The selected policy on the test seeds, with the baselines on the same seeds."""
     state = load_checkpoint(checkpoint)
     modules = make_modules(cfg.net, cfg.env.obs_shape)
     load_into(modules, state, cfg)
-    seeds = [seed_pools.test_seed(cfg.seed_base, k) for k in range(cfg.test_rollouts)]
-    protocol = protocol_of(cfg)
-    names = [patient] * len(seeds)
-    results = {}
-    r = run_rollouts(policy_factory(modules[0], cfg), names, seeds, protocol, cfg.test_days)
-    results[cfg.method] = (r, r.metrics())
-    paper = get_protocol("paper")
-    for b in baselines:
-        rb = run_rollouts(baseline_factory(b, paper), names, seeds, protocol, cfg.test_days)
-        results[b] = (rb, rb.metrics())
-    meta = {"train_config": cfg.to_dict(), "patient": patient, "checkpoint": str(checkpoint),
-            "selected": state["record"], "protocol": protocol.to_dict()}
-    return write_results(out, results, meta, title=f"{cfg.method} on {patient} ({cfg.preset} preset)")
+    results = test_results(modules[0], cfg, patient, baselines)
+    return write_test_results(cfg, patient, results, out, checkpoint, state["record"])
 
 
 test_evaluation.__test__ = False

@@ -1,0 +1,105 @@
+"""Evaluator actors and the pool that feeds them, so the learner never waits for evaluation.
+
+An evaluator takes a checkpoint's policy weights and returns the harness's figures:
+``checkpoint`` = validation (model selection) and, where the config asks, the test
+rollouts of that checkpoint; ``final`` = the test rollouts of the selected policy with the
+baselines on the same seeds (the traces come back; the driver writes the files, so nothing
+here needs the launcher's disk).
+
+The pool keeps a queue and gives each idle evaluator the next job. An evaluator that dies is
+restarted by Ray (``max_restarts``) and the pool submits its job again (jobs are pure
+functions of their inputs); ``restarts`` counts these.
+"""
+from __future__ import annotations
+
+import os
+from collections import deque
+from typing import Any, Callable
+
+import torch
+
+from glucorl.agents.config import TrainConfig
+from glucorl.agents.networks import make_modules
+from glucorl.agents.train import test_metrics, test_results, validate
+
+
+class EvaluatorWorker:
+    def __init__(self, threads: int = 1):
+        torch.set_num_threads(threads)
+
+    @staticmethod
+    def _actor(cfg: TrainConfig, weights: dict):
+        actor = make_modules(cfg.net, cfg.env.obs_shape)[0]
+        actor.load_state_dict(weights)
+        return actor.eval()
+
+    def checkpoint(self, cfg: TrainConfig, patient: str, weights: dict, test: bool) -> dict[str, Any]:
+        """``weights``: the policy's state dict."""
+        actor = self._actor(cfg, weights)
+        out = validate(actor, cfg, patient)
+        if test:
+            res = test_results(actor, cfg, patient)
+            out |= test_metrics(res[cfg.method][1])
+        return out | {"eval_pid": os.getpid()}
+
+    def final(self, cfg: TrainConfig, patient: str, weights: dict,
+              baselines: tuple[str, ...]) -> dict:
+        return test_results(self._actor(cfg, weights), cfg, patient, baselines)
+
+
+class EvaluatorPool:
+    """``n`` evaluator actors (``num_cpus`` each) behind one queue.
+
+    ``submit(method, args, done)`` queues a job; ``done(result)`` is called from the job
+    loop when it finishes. ``watch(ref, callback)`` is the job loop's registration hook.
+    """
+
+    def __init__(self, n: int, num_cpus: float, watch: Callable, max_restarts: int = 10):
+        import ray
+
+        remote = ray.remote(EvaluatorWorker).options(num_cpus=num_cpus, max_restarts=max_restarts,
+                                                     max_task_retries=0)
+        self.actors = [remote.remote(max(1, int(num_cpus))) for _ in range(n)]
+        self.idle = list(range(n))
+        self.queue: deque = deque()
+        self.watch = watch
+        self.restarts = 0
+        self.pids: dict[int, int] = {}
+
+    def submit(self, method: str, args: tuple, done: Callable[[Any], None]) -> None:
+        self.queue.append((method, args, done))
+        self._pump()
+
+    @property
+    def busy(self) -> int:
+        return len(self.actors) - len(self.idle) + len(self.queue)
+
+    def _pump(self) -> None:
+        while self.idle and self.queue:
+            i = self.idle.pop(0)
+            job = self.queue.popleft()
+            ref = getattr(self.actors[i], job[0]).remote(*job[1])
+            self.watch(ref, lambda r, i=i, job=job: self._finished(i, job, r))
+
+    def _finished(self, i: int, job, ref) -> None:
+        import ray
+        from ray.exceptions import RayActorError
+
+        self.idle.append(i)
+        try:
+            result = ray.get(ref)
+        except RayActorError:  # the actor died: Ray restarts it; run the job again
+            self.restarts += 1
+            self.queue.appendleft(job)
+            self._pump()
+            return
+        if isinstance(result, dict) and "eval_pid" in result:
+            self.pids[i] = result["eval_pid"]
+        self._pump()
+        job[2](result)
+
+    def shutdown(self) -> None:
+        import ray
+
+        for a in self.actors:
+            ray.kill(a, no_restart=True)

@@ -1,0 +1,379 @@
+"""One training run (a patient × a restart) driven as an event loop over its Ray actors.
+
+    collectors ──extend──▶ replay buffer (TorchRL RayReplayBuffer) ◀──sample── learner
+         ▲                                                                  │
+         └───────────── policy weights (ObjectRef from learn()) ◀───────────┘
+
+The driver keeps the learner at ``cfg.utd`` updates per collected transition (after the
+``random_frames``): a collector is given its next batch only while the learner is less than
+one batch per collector behind, and the learner is kept two ``learn(chunk)`` calls ahead.
+An epoch ends when one training episode per rollout has been collected (``episode_steps ×
+n_envs`` frames) and the learner has caught up. Then, at one consistent point:
+
+    checkpoints/epoch_XXXX.pt   the policy (format glucorl-policy-1), atomically
+    state/buffer_XXXX.pt        the transitions written to the buffer since the last epoch
+    state/state.pt              learner (networks, optimisers, α, RNG), counters, seed
+                                cursors, pending records: written last, atomically
+
+and the checkpoint goes to the evaluator pool; its record joins ``epochs.json`` when the
+validation (and test) figures come back, so the learner never waits for evaluation.
+Resuming reads state.pt, refills the buffer from the shards (the newest ``buffer_size``
+transitions), re-submits the evaluations that had not come back, and goes on with the next
+epoch. A collector that dies is restarted by Ray (``max_restarts``) and given its batch
+again with the current weights and its seed cursor.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from functools import partial
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+
+from glucorl.agents.config import TrainConfig
+from glucorl.agents.train import (atomic_torch_save, learning_curve, save_policy_states,
+                                  select_epoch)
+from glucorl.io import atomic_write_json
+from glucorl.seeds import POOL_SIZE
+
+from workers.collector import CollectorWorker
+from workers.learner import LearnerWorker
+
+STATE_FORMAT = "glucorl-run-state-1"
+COLLECT_FRAMES = 256      #: frames per collector call (a few TorchRL batches)
+
+
+class RunStateError(ValueError):
+    """A run folder whose saved state cannot be used (corrupt, another config)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Resources:
+    """Logical Ray resources of each actor of a run (fractions share a small machine)."""
+
+    learner_cpus: float = 1.0
+    learner_gpus: float = 0.0
+    collector_cpus: float = 1.0
+    max_restarts: int = 10        #: Ray restarts of a collector before the run fails
+
+
+def _replay_buffer_cls():
+    from torchrl.data import ReplayBuffer
+
+    class GlucoseReplayBuffer(ReplayBuffer):
+        """TorchRL's ReplayBuffer; a one-line repr, which Ray uses as the actor's log prefix."""
+
+        def __repr__(self) -> str:
+            return "ReplayBuffer"
+
+    return GlucoseReplayBuffer
+
+
+def split(n: int, parts: int) -> list[int]:
+    """``n`` rollouts over ``parts`` collectors, as evenly as possible."""
+    return [n // parts + (k < n % parts) for k in range(parts)]
+
+
+def load_state(path: Path) -> dict[str, Any]:
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # noqa: BLE001 - torch raises many kinds on corrupt files
+        raise RunStateError(f"run state {str(path)!r} is corrupt ({type(exc).__name__}); "
+                            f"start the run again or delete that folder") from None
+    if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
+        raise RunStateError(f"{str(path)!r} is not a {STATE_FORMAT} file")
+    return state
+
+
+class RunDriver:
+    """Drives one run; ``watch(ref, callback)`` registers with the job's loop, ``pool`` is
+    the evaluator pool, ``done(driver)`` is called once every epoch is trained and evaluated."""
+
+    def __init__(self, cfg: TrainConfig, patient: str, restart: int, out: Path, *,
+                 collectors: int, resources: Resources, pool, watch: Callable,
+                 done: Callable[["RunDriver"], None], source: dict | None = None,
+                 on_epoch: Callable[["RunDriver", dict], None] | None = None):
+        self.cfg, self.patient, self.restart, self.out = cfg, patient, restart, out
+        self.n_collectors = min(collectors, cfg.n_envs)
+        self.resources, self.pool, self.watch, self.done_cb = resources, pool, watch, done
+        self.source, self.on_epoch = source, on_epoch
+        self.name = f"{patient} r{restart}"
+        self.records: list[dict[str, Any]] = []
+        self.pending: dict[int, dict[str, Any]] = {}   # epoch -> training record awaiting eval
+        self.finished = False
+        self.collector_restarts = 0
+
+    # ------------------------------------------------------------------ start / resume
+    def start(self) -> None:
+        import ray
+        from torchrl.data import LazyTensorStorage, RayReplayBuffer
+        from torchrl.data.replay_buffers.samplers import RandomSampler
+
+        cfg, res = self.cfg, self.resources
+        (self.out / "checkpoints").mkdir(parents=True, exist_ok=True)
+        (self.out / "state").mkdir(parents=True, exist_ok=True)
+        state_path = self.out / "state" / "state.pt"
+        state = load_state(state_path) if state_path.exists() else None
+        if (self.out / "epochs.json").exists():
+            import json
+            self.records = json.loads((self.out / "epochs.json").read_text())
+        self.epoch = state["epoch"] if state else 0            # next epoch to train
+        self.frames = state["frames"] if state else 0
+        self.elapsed0 = state["elapsed_s"] if state else 0.0   # training seconds before now
+        self.learn_from = state["learn_from"] if state else None
+        self.training_done = state["training_done"] if state else False
+        self.n_shards = state["shards"] if state else 0
+        self.collector_restarts = state.get("collector_restarts", 0) if state else 0
+        done_epochs = {r["epoch"] for r in self.records}
+        self.pending = {e: r for e, r in (state["pending"] if state else {}).items() if e not in done_epochs}
+        cursors = state["seed_cursors"] if state else None
+        self.updates = state["learner"]["updates"] if state else 0
+        self.updates0 = self.updates
+        self.t0 = time.monotonic()
+        self.collectors, self.learner, self.buffer = [], None, None
+        if self.training_done:  # only evaluations were left
+            for epoch, rec in sorted(self.pending.items()):
+                self._evaluate(epoch, rec, self._checkpoint_weights(epoch))
+            self._maybe_finish()
+            return
+
+        self.buffer = RayReplayBuffer(storage=partial(LazyTensorStorage, cfg.buffer_size),
+                                      sampler=RandomSampler, replay_buffer_cls=_replay_buffer_cls(),
+                                      remote_config={"num_cpus": 0, "max_restarts": 0})
+        self._refill()
+        threads = max(1, int(res.learner_cpus))
+        self.learner = ray.remote(LearnerWorker).options(
+            num_cpus=res.learner_cpus, num_gpus=res.learner_gpus, max_restarts=0).remote(
+            cfg, self.buffer.client(), seed=1000 * cfg.seed_base + self.restart,
+            source=self.source, resume=state["learner"] if state else None, threads=threads)
+        self.weights = self.learner.weights.remote()
+        self.in_flight_updates = 0
+        self.learn_calls = 0
+        self.snapshot_due = False
+
+        # collectors: disjoint ranges of the training seed pool, continued on resume
+        sizes = split(cfg.n_envs, self.n_collectors)
+        stride = POOL_SIZE // self.n_collectors
+        self.cursors = list(cursors) if cursors else [k * stride for k in range(self.n_collectors)]
+        random_each = 0 if self.frames >= cfg.random_frames else cfg.random_frames // self.n_collectors
+        remote = ray.remote(CollectorWorker).options(
+            num_cpus=res.collector_cpus, max_restarts=res.max_restarts, max_task_retries=0)
+        self.collectors = [remote.remote(cfg, self.patient, self.buffer.client(), n_envs=n,
+                                         first_seed=self.cursors[k], random_frames=random_each)
+                           for k, n in enumerate(sizes)]
+        self.batches = [max(1, COLLECT_FRAMES // (n * cfg.frames_per_batch)) for n in sizes]
+        self.frames_per_call = [b * n * cfg.frames_per_batch for b, n in zip(self.batches, sizes)]
+        self.pids: dict[int, int] = {}
+        self.parked: set[int] = set()
+        self.epoch_frames = self.epoch_reward = 0.0
+        self.epoch_episodes = self.epoch_terminated = 0
+        self.t_epoch = time.monotonic()
+        self.losses: dict[str, float] = {}
+
+        for epoch, rec in sorted(self.pending.items()):  # evaluations that had not come back
+            self._evaluate(epoch, rec, self._checkpoint_weights(epoch))
+        for k in range(self.n_collectors):
+            self._collect(k)
+
+    def _refill(self) -> None:
+        """Put back the newest ``buffer_size`` transitions of the saved shards."""
+        shards = []
+        kept = 0
+        for i in reversed(range(self.n_shards)):
+            if kept >= self.cfg.buffer_size:
+                break
+            td = torch.load(self.out / "state" / f"buffer_{i:04d}.pt", weights_only=False)
+            shards.append(td)
+            kept += td.shape[0]
+        if shards:
+            data = torch.cat(shards[::-1])[-self.cfg.buffer_size:]
+            for start in range(0, data.shape[0], 50_000):
+                self.buffer.extend(data[start:start + 50_000])
+        self.written = self.buffer.write_count    # buffer rows already in shards
+
+    # ------------------------------------------------------------------ event handlers
+    def _collect(self, k: int) -> None:
+        ref = self.collectors[k].collect.remote(self.weights, self.batches[k], self.cursors[k])
+        self.watch(ref, lambda r, k=k: self._collected(k, r))
+
+    def _collected(self, k: int, ref) -> None:
+        import ray
+        from ray.exceptions import RayActorError
+
+        if not self.collectors:  # training is over; a late answer
+            return
+        try:
+            out = ray.get(ref)
+        except RayActorError:  # died: Ray restarts it; give it the batch again
+            self.collector_restarts += 1
+            self._collect(k)
+            return
+        self.pids[k] = out["pid"]
+        self.cursors[k] = out["seed_cursor"]
+        self.frames += out["frames"]
+        self.epoch_frames += out["frames"]
+        self.epoch_reward += out["reward"]
+        self.epoch_episodes += out["episodes"]
+        self.epoch_terminated += out["terminated"]
+        if self.learn_from is None and self.frames >= max(self.cfg.random_frames, self.cfg.batch_size):
+            self.learn_from = self.frames
+        self._learn()
+        if self.training_done:
+            return
+        if self._lag() <= self._lag_limit():
+            self._collect(k)
+        else:
+            self.parked.add(k)
+        self._maybe_end_epoch()
+
+    def _owed(self) -> float:
+        return 0.0 if self.learn_from is None else self.cfg.utd * (self.frames - self.learn_from)
+
+    def _lag(self) -> float:
+        """Updates owed for the frames collected so far, minus those done or under way
+        (every update of a run happens after its learning started)."""
+        return self._owed() - self.updates - self.in_flight_updates
+
+    def _lag_limit(self) -> float:
+        return self.cfg.utd * sum(self.frames_per_call)
+
+    def _learn(self) -> None:
+        if self.learn_from is None or self.snapshot_due:
+            return
+        while self.learn_calls < 2:
+            n = int(min(self.cfg.learn_chunk, self._lag()))
+            if n < 1:
+                return
+            losses_ref, weights_ref = self.learner.learn.options(num_returns=2).remote(n)
+            self.in_flight_updates += n
+            self.learn_calls += 1
+            self.watch(losses_ref, lambda r, n=n, w=weights_ref: self._learned(n, r, w))
+
+    def _learned(self, n: int, ref, weights_ref) -> None:
+        import ray
+
+        if self.learner is None:
+            return
+        self.losses = ray.get(ref)
+        self.updates = self.losses.pop("updates")
+        self.in_flight_updates -= n
+        self.learn_calls -= 1
+        self.weights = weights_ref
+        self._learn()
+        for k in sorted(self.parked):
+            if self._lag() <= self._lag_limit():
+                self.parked.discard(k)
+                self._collect(k)
+        self._maybe_end_epoch()
+
+    # ------------------------------------------------------------------ epochs
+    def _maybe_end_epoch(self) -> None:
+        cfg = self.cfg
+        if self.snapshot_due or self.training_done:
+            return
+        if self.epoch_frames < cfg.env.episode_steps * cfg.n_envs:
+            return
+        if self.learn_from is not None and (self.learn_calls or self._lag() >= 1):
+            return
+        self.snapshot_due = True
+        ref = self.learner.snapshot.remote()
+        self.watch(ref, self._snapshot)
+
+    def _snapshot(self, ref) -> None:
+        import ray
+
+        cfg = self.cfg
+        snap = ray.get(ref)
+        epoch = self.epoch
+        now = time.monotonic()
+        elapsed = self.elapsed0 + now - self.t0
+        session_updates = snap["updates"] - self.updates0
+        record = {"epoch": epoch, "train_return": self.epoch_reward / cfg.n_envs / cfg.env.reward_scale,
+                  "frames": self.frames, "updates": snap["updates"],
+                  "updates_per_s": session_updates / max(1e-9, now - self.t0),
+                  "epoch_seconds": now - self.t_epoch, "episodes": self.epoch_episodes,
+                  "terminated_episodes": self.epoch_terminated,
+                  "collector_restarts": self.collector_restarts, "wall_minutes": elapsed / 60,
+                  **self.losses}
+        # the transitions written since the last epoch, then the checkpoint, then the state
+        wc = self.buffer.write_count
+        new = min(wc - self.written, cfg.buffer_size)
+        if new > 0:
+            idx = torch.arange(wc - new, wc) % cfg.buffer_size
+            atomic_torch_save(self.out / "state" / f"buffer_{self.n_shards:04d}.pt", self.buffer[idx])
+            self.n_shards += 1
+        self.written = wc
+        save_policy_states(self.out / "checkpoints" / f"epoch_{epoch:04d}.pt", cfg, self.patient,
+                           snap["modules"], record)
+        self.epoch += 1
+        stop_minutes = cfg.minutes is not None and elapsed / 60 >= cfg.minutes
+        self.training_done = self.epoch >= cfg.epochs or stop_minutes
+        self.pending[epoch] = record
+        atomic_torch_save(self.out / "state" / "state.pt", {
+            "format": STATE_FORMAT, "epoch": self.epoch, "frames": self.frames,
+            "elapsed_s": elapsed, "learn_from": self.learn_from, "training_done": self.training_done,
+            "shards": self.n_shards, "seed_cursors": self.cursors, "pending": self.pending,
+            "collector_restarts": self.collector_restarts,
+            "learner": {k: snap[k] for k in ("updates", "rng", "sac")}})
+        self._evaluate(epoch, record, snap["modules"]["actor"])
+        self.epoch_frames = self.epoch_reward = 0.0
+        self.epoch_episodes = self.epoch_terminated = 0
+        self.t_epoch = time.monotonic()
+        self.snapshot_due = False
+        if self.training_done:
+            self._stop_actors()
+        else:
+            self._learn()
+            self._maybe_end_epoch()
+
+    def _checkpoint_weights(self, epoch: int) -> dict:
+        from glucorl.agents.train import load_checkpoint
+
+        return load_checkpoint(self.out / "checkpoints" / f"epoch_{epoch:04d}.pt")["actor"]
+
+    def _evaluate(self, epoch: int, record: dict, weights: dict) -> None:
+        test = self.cfg.test_every > 0 and (epoch + 1) % self.cfg.test_every == 0
+        self.pool.submit("checkpoint", (self.cfg, self.patient, weights, test),
+                         lambda result, e=epoch: self._evaluated(e, result))
+
+    def _evaluated(self, epoch: int, result: dict) -> None:
+        result = {k: v for k, v in result.items() if k != "eval_pid"}
+        record = self.pending.pop(epoch) | result
+        self.records = sorted([r for r in self.records if r["epoch"] != epoch] + [record],
+                              key=lambda r: r["epoch"])
+        atomic_write_json(self.out / "epochs.json", self.records)
+        if self.on_epoch is not None:
+            self.on_epoch(self, record)
+        self._maybe_finish()
+
+    def _maybe_finish(self) -> None:
+        if self.finished or not self.training_done or self.pending:
+            return
+        self.finished = True
+        if self.records:
+            learning_curve(self.records, self.out / "learning_curve.png",
+                           f"{self.cfg.method} {self.patient}, restart {self.restart}")
+        self.done_cb(self)
+
+    @property
+    def best(self) -> dict[str, Any] | None:
+        return select_epoch(self.records)
+
+    # ------------------------------------------------------------------ shutdown
+    def _stop_actors(self) -> None:
+        import ray
+
+        for a in getattr(self, "collectors", []):
+            ray.kill(a, no_restart=True)
+        self.collectors = []
+        if getattr(self, "learner", None) is not None:
+            ray.kill(self.learner, no_restart=True)
+            self.learner = None
+        if getattr(self, "buffer", None) is not None:
+            self.buffer.close()
+            self.buffer = None
+
+    def shutdown(self) -> None:
+        self._stop_actors()
