@@ -16,6 +16,8 @@ import os
 from collections import deque
 from typing import Any, Callable
 
+from workers.loop import RETRY_S
+
 import torch
 
 from glucorl.agents.config import TrainConfig
@@ -50,11 +52,11 @@ class EvaluatorWorker:
 class EvaluatorPool:
     """``n`` evaluator actors (``num_cpus`` each) behind one queue.
 
-    ``submit(method, args, done)`` queues a job; ``done(result)`` is called from the job
-    loop when it finishes. ``watch(ref, callback)`` is the job loop's registration hook.
+    ``submit(method, args, done)`` queues a job; ``done(result)`` is called from the job's
+    ``loop`` (workers.loop.Loop) when it finishes.
     """
 
-    def __init__(self, n: int, num_cpus: float, watch: Callable, max_restarts: int = 10):
+    def __init__(self, n: int, num_cpus: float, loop, max_restarts: int = 10):
         import ray
 
         remote = ray.remote(EvaluatorWorker).options(num_cpus=num_cpus, max_restarts=max_restarts,
@@ -62,7 +64,7 @@ class EvaluatorPool:
         self.actors = [remote.remote(max(1, int(num_cpus))) for _ in range(n)]
         self.idle = list(range(n))
         self.queue: deque = deque()
-        self.watch = watch
+        self.loop = loop
         self.restarts = 0
         self.pids: dict[int, int] = {}
 
@@ -79,21 +81,29 @@ class EvaluatorPool:
             i = self.idle.pop(0)
             job = self.queue.popleft()
             ref = getattr(self.actors[i], job[0]).remote(*job[1])
-            self.watch(ref, lambda r, i=i, job=job: self._finished(i, job, r))
+            self.loop.watch(ref, lambda r, i=i, job=job: self._finished(i, job, r))
 
     def _finished(self, i: int, job, ref) -> None:
         import ray
-        from ray.exceptions import RayActorError
+        from ray.exceptions import ActorDiedError, RayActorError
 
-        self.idle.append(i)
         try:
             result = ray.get(ref)
-        except RayActorError:  # the actor died: Ray restarts it; run the job again
-            self.restarts += 1
+        except ActorDiedError:  # out of restarts: the others take its jobs
             self.queue.appendleft(job)
+            if not any(a is not None for k, a in enumerate(self.actors) if k != i):
+                raise RuntimeError("every evaluator died for good") from None
+            self.actors[i] = None
             self._pump()
             return
+        except RayActorError:  # died or restarting: Ray restarts it; run the job again
+            self.queue.appendleft(job)
+            self.loop.later(RETRY_S, lambda: (self.idle.append(i), self._pump()))
+            return
+        self.idle.append(i)
         if isinstance(result, dict) and "eval_pid" in result:
+            if i in self.pids and self.pids[i] != result["eval_pid"]:
+                self.restarts += 1
             self.pids[i] = result["eval_pid"]
         self._pump()
         job[2](result)
@@ -102,4 +112,5 @@ class EvaluatorPool:
         import ray
 
         for a in self.actors:
-            ray.kill(a, no_restart=True)
+            if a is not None:
+                ray.kill(a, no_restart=True)

@@ -30,6 +30,7 @@ from glucorl.agents.train import load_checkpoint, select_restart, write_test_res
 from glucorl.io import atomic_write_json, atomic_write_text
 
 from workers.evaluator import EvaluatorPool
+from workers.loop import Loop
 from workers.run import Resources, RunDriver
 
 JOB_FORMAT = "glucorl-job-1"
@@ -47,8 +48,6 @@ def connect(address: str | None, *, num_cpus: int | None = None, dashboard: bool
     (``auto`` or ``HOST:PORT``). Fails within seconds with a clear message if unreachable."""
     import ray
 
-    if ray.is_initialized():  # a caller (a test, a notebook) already set Ray up
-        return _cluster_info()
     if address not in (None, "auto"):
         host, _, port = address.rpartition(":")
         if address.startswith("ray://"):
@@ -60,6 +59,8 @@ def connect(address: str | None, *, num_cpus: int | None = None, dashboard: bool
         except OSError as exc:
             raise JobError(f"cannot reach a Ray cluster at {address} ({exc.strerror or exc}); "
                            f"is `ray start --head` running there?") from None
+    if ray.is_initialized():  # a caller (a test, a notebook) already set Ray up
+        return _cluster_info()
     import logging
 
     warnings.filterwarnings("ignore", category=DeprecationWarning)
@@ -184,22 +185,18 @@ class Job:
                  tensorboard: bool = True, on_epoch: Callable[[RunDriver, dict], None] | None = None):
         self.spec, self.out, self.plan = spec, out, plan
         self.progress, self.tensorboard, self.on_epoch = progress, tensorboard, on_epoch
-        self.owners: dict[Any, Callable] = {}
+        self.loop = Loop()
         self.runs: dict[tuple[str, int], RunDriver] = {}
         self.finals_pending: set[str] = set()
         self.writers: dict[tuple[str, int], Any] = {}
 
-    def watch(self, ref, callback: Callable) -> None:
-        self.owners[ref] = callback
-
     # -- main loop
     def run(self) -> JobResult:
-        import ray
         from tqdm import tqdm
 
         spec, cfg = self.spec, self.spec.config
         self.source = load_checkpoint(spec.source_checkpoint) if spec.source_checkpoint else None
-        self.pool = EvaluatorPool(self.plan.evaluators, self.plan.evaluator_cpus, self.watch)
+        self.pool = EvaluatorPool(self.plan.evaluators, self.plan.evaluator_cpus, self.loop)
         todo = [(p, r) for p in spec.patients for r in range(spec.restarts)]
         self.queue = [(p, r) for p, r in todo if not self._run_complete(p, r)]
         self.patients_left = [p for p in spec.patients if not (self.out / _slug(p) / "summary.json").exists()]
@@ -212,10 +209,8 @@ class Job:
             for p in list(self.patients_left):
                 self._maybe_final(p)
             self._start_runs()
-            while self.owners:
-                ready, _ = ray.wait(list(self.owners), num_returns=1, timeout=1.0)
-                for ref in ready:
-                    self.owners.pop(ref)(ref)
+            while not self.loop.idle:
+                self.loop.step(timeout=1.0)
                 self._refresh()
         finally:
             self.bar.close()
@@ -233,7 +228,7 @@ class Job:
         while self.queue and active < self.plan.parallel_runs:
             p, r = self.queue.pop(0)
             d = RunDriver(self.spec.config, p, r, self._run_dir(p, r), collectors=self.plan.collectors,
-                          resources=self.plan.resources, pool=self.pool, watch=self.watch,
+                          resources=self.plan.resources, pool=self.pool, loop=self.loop,
                           done=self._run_done, source=self.source, on_epoch=self._epoch)
             self.runs[(p, r)] = d
             d.start()

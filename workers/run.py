@@ -12,6 +12,9 @@ n_envs`` frames) and the learner has caught up. Then, at one consistent point:
 
     checkpoints/epoch_XXXX.pt   the policy (format glucorl-policy-1), atomically
     state/buffer_XXXX.pt        the transitions written to the buffer since the last epoch
+                                (collectors write directly, so this includes the batches
+                                under way: ``buffer_rows`` ≥ ``frames``, by at most one
+                                collector call each)
     state/state.pt              learner (networks, optimisers, α, RNG), counters, seed
                                 cursors, pending records: written last, atomically
 
@@ -40,6 +43,7 @@ from glucorl.seeds import POOL_SIZE
 
 from workers.collector import CollectorWorker
 from workers.learner import LearnerWorker
+from workers.loop import RETRY_S
 
 STATE_FORMAT = "glucorl-run-state-1"
 COLLECT_FRAMES = 256      #: frames per collector call (a few TorchRL batches)
@@ -88,16 +92,17 @@ def load_state(path: Path) -> dict[str, Any]:
 
 
 class RunDriver:
-    """Drives one run; ``watch(ref, callback)`` registers with the job's loop, ``pool`` is
-    the evaluator pool, ``done(driver)`` is called once every epoch is trained and evaluated."""
+    """Drives one run in the job's ``loop`` (workers.loop.Loop); ``pool`` is the evaluator
+    pool; ``done(driver)`` is called once every epoch is trained and evaluated."""
 
     def __init__(self, cfg: TrainConfig, patient: str, restart: int, out: Path, *,
-                 collectors: int, resources: Resources, pool, watch: Callable,
+                 collectors: int, resources: Resources, pool, loop,
                  done: Callable[["RunDriver"], None], source: dict | None = None,
                  on_epoch: Callable[["RunDriver", dict], None] | None = None):
         self.cfg, self.patient, self.restart, self.out = cfg, patient, restart, out
         self.n_collectors = min(collectors, cfg.n_envs)
-        self.resources, self.pool, self.watch, self.done_cb = resources, pool, watch, done
+        self.resources, self.pool, self.loop, self.done_cb = resources, pool, loop, done
+        self.watch = loop.watch
         self.source, self.on_epoch = source, on_epoch
         self.name = f"{patient} r{restart}"
         self.records: list[dict[str, Any]] = []
@@ -126,6 +131,7 @@ class RunDriver:
         self.training_done = state["training_done"] if state else False
         self.n_shards = state["shards"] if state else 0
         self.collector_restarts = state.get("collector_restarts", 0) if state else 0
+        self.rows0 = state["buffer_rows"] if state else 0   # transitions in the shards
         done_epochs = {r["epoch"] for r in self.records}
         self.pending = {e: r for e, r in (state["pending"] if state else {}).items() if e not in done_epochs}
         cursors = state["seed_cursors"] if state else None
@@ -166,6 +172,7 @@ class RunDriver:
         self.batches = [max(1, COLLECT_FRAMES // (n * cfg.frames_per_batch)) for n in sizes]
         self.frames_per_call = [b * n * cfg.frames_per_batch for b, n in zip(self.batches, sizes)]
         self.pids: dict[int, int] = {}
+        self.alive = set(range(self.n_collectors))
         self.parked: set[int] = set()
         self.epoch_frames = self.epoch_reward = 0.0
         self.epoch_episodes = self.epoch_terminated = 0
@@ -192,6 +199,7 @@ class RunDriver:
             for start in range(0, data.shape[0], 50_000):
                 self.buffer.extend(data[start:start + 50_000])
         self.written = self.buffer.write_count    # buffer rows already in shards
+        self.wc0 = self.written
 
     # ------------------------------------------------------------------ event handlers
     def _collect(self, k: int) -> None:
@@ -200,16 +208,22 @@ class RunDriver:
 
     def _collected(self, k: int, ref) -> None:
         import ray
-        from ray.exceptions import RayActorError
+        from ray.exceptions import ActorDiedError, RayActorError
 
         if not self.collectors:  # training is over; a late answer
             return
         try:
             out = ray.get(ref)
-        except RayActorError:  # died: Ray restarts it; give it the batch again
-            self.collector_restarts += 1
-            self._collect(k)
+        except ActorDiedError:  # out of restarts: go on without it, unless none is left
+            self.alive.discard(k)
+            if not self.alive:
+                raise RuntimeError(f"{self.name}: every collector died for good") from None
             return
+        except RayActorError:  # died or restarting: Ray restarts it; give it the batch again
+            self.loop.later(RETRY_S, lambda: self.collectors and self._collect(k))
+            return
+        if k in self.pids and out["pid"] != self.pids[k]:
+            self.collector_restarts += 1
         self.pids[k] = out["pid"]
         self.cursors[k] = out["seed_cursor"]
         self.frames += out["frames"]
@@ -314,7 +328,7 @@ class RunDriver:
         atomic_torch_save(self.out / "state" / "state.pt", {
             "format": STATE_FORMAT, "epoch": self.epoch, "frames": self.frames,
             "elapsed_s": elapsed, "learn_from": self.learn_from, "training_done": self.training_done,
-            "shards": self.n_shards, "seed_cursors": self.cursors, "pending": self.pending,
+            "shards": self.n_shards, "buffer_rows": self.rows0 + wc - self.wc0, "seed_cursors": self.cursors, "pending": self.pending,
             "collector_restarts": self.collector_restarts,
             "learner": {k: snap[k] for k in ("updates", "rng", "sac")}})
         self._evaluate(epoch, record, snap["modules"]["actor"])

@@ -1,0 +1,159 @@
+"""The Ray layer on a real local Ray (2 CPUs): collectors, the Ray-hosted TorchRL buffer, the
+learner and the evaluator pool, end to end; actor deaths; a killed launcher resuming."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from glucorl import seeds
+from glucorl.agents.config import make_config
+from glucorl.agents.train import load_checkpoint
+from workers import job as jobs
+from workers.run import load_state, split
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def smoke_job(tmp_path: Path, epochs: int, on_epoch=None, **plan_kw) -> jobs.JobResult:
+    import ray
+
+    cfg = make_config("smoke", "rl-scratch", epochs=epochs)
+    spec = jobs.JobSpec(cfg, ["adult#001"], restarts=1)
+    plan = jobs.plan(ray.cluster_resources()["CPU"], collectors=2, evaluators=1, runs=1, **plan_kw)
+    return jobs.Job(spec, tmp_path, plan, progress=False, tensorboard=True, on_epoch=on_epoch).run()
+
+
+def test_rollouts_split_over_collectors():
+    assert split(8, 2) == [4, 4] and split(5, 2) == [3, 2] and split(3, 3) == [1, 1, 1]
+
+
+def test_plan_fits_a_two_core_machine_and_scales():
+    p = jobs.plan(2, collectors=None, evaluators=None, runs=1)
+    used = p.parallel_runs * (p.resources.learner_cpus + p.collectors * p.resources.collector_cpus) \
+        + p.evaluators * p.evaluator_cpus
+    assert (p.collectors, p.evaluators, p.parallel_runs) == (2, 1, 1) and used <= 2 + 1e-9
+    big = jobs.plan(64, collectors=None, evaluators=None, runs=90)
+    assert big.parallel_runs > 1 and big.resources.collector_cpus == 1.0
+    assert big.parallel_runs * (1 + big.collectors) + big.evaluators <= 64
+
+
+def test_smoke_training_end_to_end(ray_local, tmp_path):
+    """2 collector actors, the buffer, the learner and 1 evaluator: checkpoints, records,
+    the per-patient test summary with the baselines, TensorBoard logs."""
+    res = smoke_job(tmp_path, epochs=3)
+    run = tmp_path / "adult001" / "restart_0"
+    records = json.loads((run / "epochs.json").read_text())
+    assert [r["epoch"] for r in records] == [0, 1, 2]
+    cfg = make_config("smoke", "rl-scratch")
+    for r in records:  # validation and per-checkpoint test figures came back from the pool
+        assert {"val_risk", "val_min_bg", "test_risk", "test_fail_rate", "train_return"} <= set(r)
+    # the learner kept to utd updates per transition after the random frames (± one chunk)
+    last = records[-1]
+    owed = cfg.utd * (last["frames"] - load_state(run / "state" / "state.pt")["learn_from"])
+    assert abs(last["updates"] - owed) <= cfg.learn_chunk
+    assert last["updates"] > 0
+    ck = load_checkpoint(run / "checkpoints" / "epoch_0002.pt")
+    assert ck["patient"] == "adult#001" and ck["record"]["epoch"] == 2
+    summary = json.loads((tmp_path / "adult001" / "summary.json").read_text())
+    assert set(summary["methods"]) == {"rl-scratch", "pid", "bb"}
+    assert summary["methods"]["pid"]["n_rollouts"] == cfg.test_rollouts
+    assert json.loads((tmp_path / "summary.json").read_text())["patients"]["adult#001"]
+    assert list((run / "tensorboard").glob("events.out.tfevents.*"))
+    sel = json.loads((tmp_path / "adult001" / "selection.json").read_text())
+    assert set(sel["compared"]) == {"last_epoch", "lowest_risk", "lowest_risk_min_bg_30"}
+    # every transition in the buffer shards came from the train seed pool via the collectors
+    shards = sorted((run / "state").glob("buffer_*.pt"))
+    data = torch.cat([torch.load(s, weights_only=False) for s in shards])
+    st = load_state(run / "state" / "state.pt")
+    assert data.shape[0] == st["buffer_rows"]
+    assert st["frames"] <= st["buffer_rows"] <= st["frames"] + 2 * 256  # + calls under way
+    assert data["observation"].shape[1:] == cfg.env.obs_shape and torch.isfinite(data["next", "reward"]).all()
+    assert all(seeds.pool_of(seeds.pool_seed("train", cfg.seed_base, c)) == "train" for c in st["seed_cursors"])
+    assert st["seed_cursors"][1] >= seeds.POOL_SIZE // 2  # the two collectors' ranges are disjoint
+    assert res.collector_restarts == 0
+
+
+def test_killed_collector_and_evaluator_are_restarted_and_training_goes_on(ray_local, tmp_path):
+    killed = {}
+
+    def on_epoch(driver, record):
+        if record["epoch"] == 0:   # SIGKILL a collector process mid-run
+            killed["collector"] = driver.pids[0]
+            os.kill(driver.pids[0], signal.SIGKILL)
+        elif record["epoch"] == 1:  # and then the evaluator
+            killed["evaluator"] = driver.pool.pids[0]
+            os.kill(driver.pool.pids[0], signal.SIGKILL)
+        if driver.pids.get(0) == killed["collector"]:
+            time.sleep(1.0)  # smoke epochs take ~1 s; a restart (import torch...) takes longer
+
+    res = smoke_job(tmp_path, epochs=8, on_epoch=on_epoch)
+    d = res.runs[("adult#001", 0)]
+    assert [r["epoch"] for r in d.records] == list(range(8))
+    assert d.collector_restarts == 1 and d.pids[0] != killed["collector"]
+    assert d.records[-1]["collector_restarts"] == 1
+    assert d.records[-1]["updates"] > d.records[1]["updates"]  # learning went on after it
+    assert d.pool.pids[0] != killed["evaluator"]
+    assert (tmp_path / "adult001" / "summary.json").exists()
+
+
+def _launcher(out: Path, *args: str) -> subprocess.Popen:
+    """``launch.py train ARGS`` in its own process group (with its own embedded Ray)."""
+    env = dict(os.environ, RAY_AUTH_MODE="disabled", PYTHONWARNINGS="ignore")
+    return subprocess.Popen([sys.executable, str(ROOT / "launch.py"), "train", *args,
+                             "--no-dashboard", "--quiet"], cwd=ROOT, env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+
+
+def _wait_for_epoch(out: Path, epoch: int, proc: subprocess.Popen, timeout: float = 240) -> None:
+    state = out / "adult001" / "restart_0" / "state" / "state.pt"
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        assert proc.poll() is None, proc.communicate()
+        if state.exists() and load_state(state)["epoch"] >= epoch:
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"no epoch {epoch} within {timeout} s")
+
+
+def test_killed_launcher_resumes_with_the_same_epochs_and_no_lost_records(tmp_path):
+    """SIGKILL the launcher and its embedded Ray, resume; Ctrl-C (SIGINT to the process
+    group) that run, resume again: the run ends with every epoch's record and checkpoint."""
+    out = tmp_path / "job"
+    epochs = 6
+    p = _launcher(out, "--method", "rl-scratch", "--patients", "adult#001", "--preset", "smoke",
+                  "--epochs", str(epochs), "--set", "test_every=0", "--out", str(out))
+    _wait_for_epoch(out, 2, p)
+    os.killpg(p.pid, signal.SIGKILL)
+    p.wait(30)
+    records_before = json.loads((out / "adult001" / "restart_0" / "epochs.json").read_text())
+
+    p = _launcher(out, "--resume", str(out))
+    _wait_for_epoch(out, 4, p)
+    os.killpg(p.pid, signal.SIGINT)
+    stdout, stderr = p.communicate(timeout=60)
+    assert p.returncode == 130, stderr[-2000:]
+    assert "--resume" in stderr
+
+    p = _launcher(out, "--resume", str(out))
+    stdout, stderr = p.communicate(timeout=300)
+    assert p.returncode == 0, stderr[-3000:]
+    run = out / "adult001" / "restart_0"
+    records = json.loads((run / "epochs.json").read_text())
+    assert [r["epoch"] for r in records] == list(range(epochs))
+    assert records[:len(records_before)] == records_before  # nothing written was lost or changed
+    assert sorted(c.name for c in (run / "checkpoints").glob("*.pt")) == \
+        [f"epoch_{e:04d}.pt" for e in range(epochs)]
+    frames = [r["frames"] for r in records]
+    assert frames == sorted(frames) and len(set(frames)) == epochs  # counters went on, not over
+    updates = [r["updates"] for r in records]
+    assert updates == sorted(updates)
+    assert (out / "adult001" / "summary.json").exists()
+    assert "adult#001: median test risk" in stdout
