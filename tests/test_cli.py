@@ -253,7 +253,8 @@ def test_simulate_unwritable_output(tmp_path, capsys):
     assert sorted(os.listdir(tmp_path)) == ["afile", "folder"]
 
 
-def test_run_command_writes_the_baseline_table_and_a_trained_agent(tmp_path, capsys, monkeypatch):
+def test_run_command_writes_the_baseline_table_and_a_trained_agent(ray_local, tmp_path, capsys,
+                                                                    monkeypatch):
     """`make run`'s job, shrunk: the baseline table of all patients, then a training whose
     test evaluation has PID and BB beside it (smoke-sized through the preset override)."""
     import glucorl.agents.config as config
@@ -265,6 +266,7 @@ def test_run_command_writes_the_baseline_table_and_a_trained_agent(tmp_path, cap
     summary = json.loads((tmp_path / "baselines" / "summary.json").read_text())
     assert set(summary["methods"]) == {"bb", "pid", "pidma"}
     assert summary["methods"]["pid"]["n_rollouts"] == 30
-    trained = json.loads((tmp_path / "rl-scratch-adult001" / "summary.json").read_text())
+    trained = json.loads((tmp_path / "rl-scratch" / "adult001" / "summary.json").read_text())
     assert set(trained["methods"]) == {"rl-scratch", "pid", "bb"}
-    assert (tmp_path / "rl-scratch-adult001" / "learning_curve.png").exists()
+    assert (tmp_path / "rl-scratch" / "adult001" / "learning_curve.png").exists()
+    assert "adult#001" in (tmp_path / "rl-scratch" / "report.md").read_text()

@@ -45,10 +45,31 @@ def test_plan_fits_a_two_core_machine_and_scales():
     assert big.parallel_runs * (1 + big.collectors) + big.evaluators <= 64
 
 
-def test_smoke_training_end_to_end(ray_local, tmp_path):
+SMOKE = ["train", "--method", "rl-scratch", "--patients", "adult#001", "--preset", "smoke",
+         "--epochs", "3", "--collectors", "2", "--evaluators", "1", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def smoke_cli_job(ray_local, tmp_path_factory):
+    """``launch.py train`` of a smoke job on the local Ray (2 CPUs), in-process."""
+    import contextlib
+    import io
+
+    from glucorl.cli import main
+
+    out = tmp_path_factory.mktemp("job")
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = main(SMOKE + ["--out", str(out)])
+    return out, rc, buf.getvalue()
+
+
+def test_smoke_training_end_to_end(smoke_cli_job):
     """2 collector actors, the buffer, the learner and 1 evaluator: checkpoints, records,
     the per-patient test summary with the baselines, TensorBoard logs."""
-    res = smoke_job(tmp_path, epochs=3)
+    tmp_path, rc, stdout = smoke_cli_job
+    assert rc == 0 and "adult#001: median test risk rl-scratch" in stdout
+    assert "2 collectors per run, 1 evaluators" in stdout
     run = tmp_path / "adult001" / "restart_0"
     records = json.loads((run / "epochs.json").read_text())
     assert [r["epoch"] for r in records] == [0, 1, 2]
@@ -78,7 +99,77 @@ def test_smoke_training_end_to_end(ray_local, tmp_path):
     assert data["observation"].shape[1:] == cfg.env.obs_shape and torch.isfinite(data["next", "reward"]).all()
     assert all(seeds.pool_of(seeds.pool_seed("train", cfg.seed_base, c)) == "train" for c in st["seed_cursors"])
     assert st["seed_cursors"][1] >= seeds.POOL_SIZE // 2  # the two collectors' ranges are disjoint
-    assert res.collector_restarts == 0
+    assert st["collector_restarts"] == 0
+    assert json.loads((tmp_path / "job.json").read_text())["request"]["patients"] == ["adult#001"]
+
+
+def _cli(args, capsys):
+    from glucorl.cli import main
+
+    t0 = time.monotonic()
+    try:
+        rc = main(args)
+    except SystemExit as exc:  # argparse's own refusals
+        rc = exc.code
+    out, err = capsys.readouterr()
+    return rc, err, time.monotonic() - t0
+
+
+@pytest.mark.parametrize("address, message", [
+    ("127.0.0.1:9", "cannot reach a Ray cluster at 127.0.0.1:9"),
+    ("no-such-host.invalid:6379", "cannot reach a Ray cluster at no-such-host.invalid:6379"),
+    ("nonsense", "expected auto or HOST:PORT"),
+])
+def test_unreachable_address_fails_within_seconds(tmp_path, capsys, address, message):
+    rc, err, seconds = _cli(SMOKE + ["--address", address, "--out", str(tmp_path / "j")], capsys)
+    assert rc == 2 and message in err and err.startswith("error: ")
+    assert seconds < 10 and not (tmp_path / "j").exists()
+
+
+def test_resume_refuses_another_job(smoke_cli_job, tmp_path, capsys):
+    out = smoke_cli_job[0]
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    rc, err, _ = _cli(["train", "--resume", str(out), "--epochs", "5"], capsys)
+    assert rc == 2 and "--epochs 5 (saved: 3)" in err
+    rc, err, _ = _cli(["train", "--resume", str(out), "--method", "rl-ma"], capsys)
+    assert rc == 2 and "another job" in err
+    # a job.json whose config differs from what its request builds today (edited, or made by
+    # another version of the presets)
+    tampered = tmp_path / "tampered"
+    tampered.mkdir()
+    job = json.loads((out / "job.json").read_text())
+    job["config"]["utd"] = 7.0
+    (tampered / "job.json").write_text(json.dumps(job))
+    rc, err, _ = _cli(["train", "--resume", str(tampered)], capsys)
+    assert rc == 2 and "config.utd: 7.0 (saved) vs 0.25" in err
+    rc, err, _ = _cli(["train", "--resume", str(tmp_path / "empty")], capsys)
+    assert rc == 2 and "no job.json" in err
+    rc, err, _ = _cli(SMOKE + ["--out", str(out)], capsys)  # a fresh job over a job folder
+    assert rc == 2 and "already holds a training job" in err
+    after = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert after == before  # refusing wrote nothing
+
+
+def test_corrupt_run_state_is_refused_and_kept(smoke_cli_job, tmp_path, capsys):
+    import shutil
+
+    out = tmp_path / "copy"
+    shutil.copytree(smoke_cli_job[0], out)
+    (out / "adult001" / "summary.json").unlink()
+    state = out / "adult001" / "restart_0" / "state" / "state.pt"
+    state.write_bytes(b"not a torch file")
+    rc, err, _ = _cli(["train", "--resume", str(out)], capsys)
+    assert rc == 2 and "is corrupt" in err and state.read_bytes() == b"not a torch file"
+
+
+@pytest.mark.parametrize("setting, message", [
+    ("bogus=1", "unknown setting(s) ['bogus']"),
+    ("env.nope=1", "env: unknown setting(s) ['nope']"),
+    ("utd", "expected KEY=VALUE"),
+])
+def test_wrong_config_key_is_refused(tmp_path, capsys, setting, message):
+    rc, err, _ = _cli(SMOKE + ["--set", setting, "--out", str(tmp_path / "j")], capsys)
+    assert rc == 2 and message in err and not (tmp_path / "j").exists()
 
 
 def test_killed_collector_and_evaluator_are_restarted_and_training_goes_on(ray_local, tmp_path):
