@@ -17,6 +17,7 @@ Last line: steps_per_s_1=... steps_per_s_2=... updates_per_s=... eval_latency_s=
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import threading
 import time
@@ -83,6 +84,7 @@ def main() -> None:
     ap.add_argument("--rollouts", type=int, default=8, help="rollouts per collector")
     args = ap.parse_args()
     os.environ["RL_LOGGING_LEVEL"] = "WARNING"
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
     ray.init(address="local", num_cpus=2, include_dashboard=False, logging_level="WARNING",
              runtime_env={"env_vars": {"RL_LOGGING_LEVEL": "WARNING",
                                        "PYTHONWARNINGS": "ignore::DeprecationWarning,ignore::UserWarning"}})

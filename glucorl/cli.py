@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -228,6 +229,10 @@ def _train_request(args: argparse.Namespace, saved: dict | None) -> dict:
             "collectors": given.get("collectors"), "device": given.get("device", "cpu")}
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     """Train on Ray: collectors, replay buffer, learner per run; a shared evaluator pool."""
     import ray
@@ -285,6 +290,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             from glucorl.io import atomic_write_json
             atomic_write_json(out / "job.json", record)
         print(jobs.describe(info, plan), flush=True)
+        previous = signal.signal(signal.SIGTERM, _interrupt)  # `docker stop`: as on Ctrl-C
         try:
             result = jobs.Job(spec, out, plan, progress=not args.quiet).run()
         except KeyboardInterrupt:
@@ -293,6 +299,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             return 130
         except jobs.JobError as exc:
             raise CliError(str(exc)) from None
+        finally:
+            signal.signal(signal.SIGTERM, previous)
     finally:
         if started_ray and ray.is_initialized():
             ray.shutdown()

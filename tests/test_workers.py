@@ -76,10 +76,11 @@ def test_smoke_training_end_to_end(smoke_cli_job):
     cfg = make_config("smoke", "rl-scratch")
     for r in records:  # validation and per-checkpoint test figures came back from the pool
         assert {"val_risk", "val_min_bg", "test_risk", "test_fail_rate", "train_return"} <= set(r)
-    # the learner kept to utd updates per transition after the random frames (± one chunk)
+    # the learner kept to utd updates per transition after the random frames: behind by at
+    # most one collector call per collector (and the learn calls under way)
     last = records[-1]
     owed = cfg.utd * (last["frames"] - load_state(run / "state" / "state.pt")["learn_from"])
-    assert abs(last["updates"] - owed) <= cfg.learn_chunk
+    assert 0 <= owed - last["updates"] <= cfg.utd * 2 * 256 + 2 * cfg.learn_chunk
     assert last["updates"] > 0
     ck = load_checkpoint(run / "checkpoints" / "epoch_0002.pt")
     assert ck["patient"] == "adult#001" and ck["record"]["epoch"] == 2
@@ -172,18 +173,35 @@ def test_wrong_config_key_is_refused(tmp_path, capsys, setting, message):
     assert rc == 2 and message in err and not (tmp_path / "j").exists()
 
 
+def wait_until_alive(actor, timeout: float = 120) -> None:
+    import ray
+    from ray.exceptions import GetTimeoutError, RayActorError
+
+    t0 = time.monotonic()
+    while True:
+        try:
+            ray.get(actor.__ray_ready__.remote(), timeout=10)
+            return
+        except (RayActorError, GetTimeoutError):
+            assert time.monotonic() - t0 < timeout, "the actor did not come back"
+            time.sleep(0.5)
+
+
 def test_killed_collector_and_evaluator_are_restarted_and_training_goes_on(ray_local, tmp_path):
     killed = {}
 
     def on_epoch(driver, record):
+        # smoke epochs take ~1 s and a restart (a new process importing torch) longer: once
+        # a process is killed, wait here until Ray has it back, so the run lasts long enough
+        # for the restarted actor to take part
         if record["epoch"] == 0:   # SIGKILL a collector process mid-run
             killed["collector"] = driver.pids[0]
             os.kill(driver.pids[0], signal.SIGKILL)
+            wait_until_alive(driver.collectors[0])
         elif record["epoch"] == 1:  # and then the evaluator
             killed["evaluator"] = driver.pool.pids[0]
             os.kill(driver.pool.pids[0], signal.SIGKILL)
-        if driver.pids.get(0) == killed["collector"]:
-            time.sleep(1.0)  # smoke epochs take ~1 s; a restart (import torch...) takes longer
+            wait_until_alive(driver.pool.actors[0])
 
     res = smoke_job(tmp_path, epochs=8, on_epoch=on_epoch)
     d = res.runs[("adult#001", 0)]
@@ -248,3 +266,32 @@ def test_killed_launcher_resumes_with_the_same_epochs_and_no_lost_records(tmp_pa
     assert updates == sorted(updates)
     assert (out / "adult001" / "summary.json").exists()
     assert "adult#001: median test risk" in stdout
+
+
+def test_two_patients_with_two_restarts_in_one_job(ray_local, tmp_path):
+    """Runs side by side (parallel_runs=2) sharing the evaluator pool; per patient the best
+    restart is selected and tested; the job's report lists both patients."""
+    import ray
+
+    cfg = make_config("smoke", "rl-scratch", epochs=2, test_every=0)
+    spec = jobs.JobSpec(cfg, ["adult#001", "child#001"], restarts=2)
+    plan = jobs.plan(ray.cluster_resources()["CPU"], collectors=1, evaluators=1, runs=4, parallel_runs=2)
+    assert plan.parallel_runs == 2 and plan.resources.collector_cpus < 0.5
+    res = jobs.Job(spec, tmp_path, plan, progress=False, tensorboard=False).run()
+    assert len(res.runs) == 4
+    for slug, patient in (("adult001", "adult#001"), ("child001", "child#001")):
+        sel = json.loads((tmp_path / slug / "selection.json").read_text())
+        recs = [json.loads((tmp_path / slug / f"restart_{r}" / "epochs.json").read_text()) for r in (0, 1)]
+        assert all(len(r) == 2 for r in recs)
+        assert "test_risk" not in recs[0][0]  # test_every=0: only the selected policy is tested
+        best = min((r for rs in recs for r in rs if not r["val_terminated"] and r["val_min_bg"] >= 30),
+                   key=lambda r: r["val_risk"])
+        assert sel["record"]["val_risk"] == best["val_risk"]
+        summary = json.loads((tmp_path / slug / "summary.json").read_text())
+        assert summary["settings"]["patient"] == patient
+    report = (tmp_path / "report.md").read_text()
+    assert "adult#001" in report and "child#001" in report
+    # restarts differ (their networks start from different seeds)
+    w0 = load_checkpoint(tmp_path / "adult001" / "restart_0" / "checkpoints" / "epoch_0000.pt")["actor"]
+    w1 = load_checkpoint(tmp_path / "adult001" / "restart_1" / "checkpoints" / "epoch_0000.pt")["actor"]
+    assert any(not torch.equal(w0[k], w1[k]) for k in w0)

@@ -8,7 +8,9 @@ The driver keeps the learner at ``cfg.utd`` updates per collected transition (af
 ``random_frames``): a collector is given its next batch only while the learner is less than
 one batch per collector behind, and the learner is kept two ``learn(chunk)`` calls ahead.
 An epoch ends when one training episode per rollout has been collected (``episode_steps ×
-n_envs`` frames) and the learner has caught up. Then, at one consistent point:
+n_envs`` frames); neither collection nor learning stops for it. The learner's snapshot is
+queued behind its ``learn`` calls, so it is one consistent point (the few updates still owed
+then, at most one batch per collector, are owed in the saved state too). Then:
 
     checkpoints/epoch_XXXX.pt   the policy (format glucorl-policy-1), atomically
     state/buffer_XXXX.pt        the transitions written to the buffer since the last epoch
@@ -36,8 +38,8 @@ from typing import Any, Callable
 import torch
 
 from glucorl.agents.config import TrainConfig
-from glucorl.agents.train import (atomic_torch_save, learning_curve, save_policy_states,
-                                  select_epoch)
+from glucorl.agents.train import (atomic_torch_save, learning_curve, load_torch_file,
+                                  save_policy_states, select_epoch)
 from glucorl.io import atomic_write_json
 from glucorl.seeds import POOL_SIZE
 
@@ -81,14 +83,7 @@ def split(n: int, parts: int) -> list[int]:
 
 
 def load_state(path: Path) -> dict[str, Any]:
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # noqa: BLE001 - torch raises many kinds on corrupt files
-        raise RunStateError(f"run state {str(path)!r} is corrupt ({type(exc).__name__}); "
-                            f"start the run again or delete that folder") from None
-    if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
-        raise RunStateError(f"{str(path)!r} is not a {STATE_FORMAT} file")
-    return state
+    return load_torch_file(path, STATE_FORMAT, RunStateError, "run state")
 
 
 class RunDriver:
@@ -159,10 +154,15 @@ class RunDriver:
         self.learn_calls = 0
         self.snapshot_due = False
 
-        # collectors: disjoint ranges of the training seed pool, continued on resume
+        # collectors: disjoint ranges of the training seed pool, continued on resume; with
+        # another number of collectors, new ranges above every seed used so far
         sizes = split(cfg.n_envs, self.n_collectors)
-        stride = POOL_SIZE // self.n_collectors
-        self.cursors = list(cursors) if cursors else [k * stride for k in range(self.n_collectors)]
+        if cursors and len(cursors) == self.n_collectors:
+            self.cursors = list(cursors)
+        else:
+            base = max(cursors) if cursors else 0
+            stride = (POOL_SIZE - base) // self.n_collectors
+            self.cursors = [base + k * stride for k in range(self.n_collectors)]
         random_each = 0 if self.frames >= cfg.random_frames else cfg.random_frames // self.n_collectors
         remote = ray.remote(CollectorWorker).options(
             num_cpus=res.collector_cpus, max_restarts=res.max_restarts, max_task_retries=0)
@@ -191,7 +191,8 @@ class RunDriver:
         for i in reversed(range(self.n_shards)):
             if kept >= self.cfg.buffer_size:
                 break
-            td = torch.load(self.out / "state" / f"buffer_{i:04d}.pt", weights_only=False)
+            td = load_torch_file(self.out / "state" / f"buffer_{i:04d}.pt", None, RunStateError,
+                                 "replay-buffer shard")
             shards.append(td)
             kept += td.shape[0]
         if shards:
@@ -254,7 +255,7 @@ class RunDriver:
         return self.cfg.utd * sum(self.frames_per_call)
 
     def _learn(self) -> None:
-        if self.learn_from is None or self.snapshot_due:
+        if self.learn_from is None:
             return
         while self.learn_calls < 2:
             n = int(min(self.cfg.learn_chunk, self._lag()))
@@ -288,8 +289,6 @@ class RunDriver:
         if self.snapshot_due or self.training_done:
             return
         if self.epoch_frames < cfg.env.episode_steps * cfg.n_envs:
-            return
-        if self.learn_from is not None and (self.learn_calls or self._lag() >= 1):
             return
         self.snapshot_due = True
         ref = self.learner.snapshot.remote()
@@ -338,9 +337,6 @@ class RunDriver:
         self.snapshot_due = False
         if self.training_done:
             self._stop_actors()
-        else:
-            self._learn()
-            self._maybe_end_epoch()
 
     def _checkpoint_weights(self, epoch: int) -> dict:
         from glucorl.agents.train import load_checkpoint

@@ -80,15 +80,21 @@ def atomic_torch_save(path: Path, obj: Any) -> None:
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    return load_torch_file(path, CHECKPOINT_FORMAT, CheckpointError, "checkpoint")
+
+
+def load_torch_file(path: str | Path, fmt: str | None, error: type[Exception], what: str) -> Any:
+    """torch.load of a glucorl file; ``error`` with a one-line reason if it is missing,
+    corrupt, or (``fmt`` given) not a dict of that format."""
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
     except FileNotFoundError:
-        raise CheckpointError(f"checkpoint {str(path)!r} does not exist") from None
+        raise error(f"{what} {str(path)!r} does not exist") from None
     except Exception as exc:  # noqa: BLE001 - torch raises many kinds on corrupt files
-        raise CheckpointError(f"checkpoint {str(path)!r} is corrupt or not a glucorl "
-                              f"checkpoint ({type(exc).__name__})") from None
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{str(path)!r} is not a {CHECKPOINT_FORMAT} checkpoint")
+        raise error(f"{what} {str(path)!r} is corrupt or not a glucorl {what} "
+                    f"({type(exc).__name__})") from None
+    if fmt is not None and (not isinstance(state, dict) or state.get("format") != fmt):
+        raise error(f"{str(path)!r} is not a {fmt} file")
     return state
 
 
