@@ -428,7 +428,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/main")
     p.add_argument("--rollouts", type=_positive(int), default=100)
     p.add_argument("--patient", type=_patient, default="adult#001")
-    p.add_argument("--minutes", type=float, default=10.0, help="training budget (0: baselines only)")
+    p.add_argument("--minutes", type=float, default=12.0, help="training budget (0: baselines only)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_run)
 

@@ -5,7 +5,7 @@ Layout of a job folder (``--out``):
 
     job.json                       what was asked (config, patients, restarts, collectors);
                                    a resume must ask the same
-    PATIENT/restart_R/             one folder per run: checkpoints/, epochs.json, state/,
+    PATIENT/restart_R/             one folder per run: config.json, checkpoints/, epochs.json, state/,
                                    tensorboard/, learning_curve.png
     PATIENT/                       selection.json, summary.json, rollouts.csv, table.md,
                                    risk_by_patient.png, learning_curve.png (the selected run)

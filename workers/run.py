@@ -114,6 +114,9 @@ class RunDriver:
         cfg, res = self.cfg, self.resources
         (self.out / "checkpoints").mkdir(parents=True, exist_ok=True)
         (self.out / "state").mkdir(parents=True, exist_ok=True)
+        if not (self.out / "config.json").exists():
+            atomic_write_json(self.out / "config.json", {"config": cfg.to_dict(), "patient": self.patient,
+                                                         "restart": self.restart})
         state_path = self.out / "state" / "state.pt"
         state = load_state(state_path) if state_path.exists() else None
         if (self.out / "epochs.json").exists():
