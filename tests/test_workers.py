@@ -76,11 +76,11 @@ def test_smoke_training_end_to_end(smoke_cli_job):
     cfg = make_config("smoke", "rl-scratch")
     for r in records:  # validation and per-checkpoint test figures came back from the pool
         assert {"val_risk", "val_min_bg", "test_risk", "test_fail_rate", "train_return"} <= set(r)
-    # the learner kept to utd updates per transition after the random frames: behind by at
-    # most one collector call per collector (and the learn calls under way)
+    # the learner kept to utd updates per transition after the random frames, within one
+    # collector call per collector and the learn calls under way
     last = records[-1]
     owed = cfg.utd * (last["frames"] - load_state(run / "state" / "state.pt")["learn_from"])
-    assert 0 <= owed - last["updates"] <= cfg.utd * 2 * 256 + 2 * cfg.learn_chunk
+    assert abs(owed - last["updates"]) <= cfg.utd * 2 * 256 + 2 * cfg.learn_chunk
     assert last["updates"] > 0
     ck = load_checkpoint(run / "checkpoints" / "epoch_0002.pt")
     assert ck["patient"] == "adult#001" and ck["record"]["epoch"] == 2
@@ -238,7 +238,8 @@ def test_killed_launcher_resumes_with_the_same_epochs_and_no_lost_records(tmp_pa
     out = tmp_path / "job"
     epochs = 6
     p = _launcher(out, "--method", "rl-scratch", "--patients", "adult#001", "--preset", "smoke",
-                  "--epochs", str(epochs), "--set", "test_every=0", "--out", str(out))
+                  "--epochs", str(epochs), "--set", "test_every=0", "--set", "buffer_size=700",
+                  "--out", str(out))
     _wait_for_epoch(out, 2, p)
     os.killpg(p.pid, signal.SIGKILL)
     p.wait(30)
@@ -266,6 +267,14 @@ def test_killed_launcher_resumes_with_the_same_epochs_and_no_lost_records(tmp_pa
     assert updates == sorted(updates)
     assert (out / "adult001" / "summary.json").exists()
     assert "adult#001: median test risk" in stdout
+    # the buffer's shards: those older than the newest 700 transitions were deleted; the
+    # kept ones (what a resume refills the buffer from) are exactly those the state lists
+    st = load_state(run / "state" / "state.pt")
+    kept = sorted(run.glob("state/buffer_*.pt"))
+    assert [int(f.stem.split("_")[1]) for f in kept] == sorted(st["shard_rows"])
+    sizes = [torch.load(f, weights_only=False).shape[0] for f in kept]
+    assert sizes == [st["shard_rows"][i] for i in sorted(st["shard_rows"])]
+    assert sum(sizes) >= 700 and sum(sizes) - sizes[0] < 700 and st["shards"] > len(kept)
 
 
 def test_two_patients_with_two_restarts_in_one_job(ray_local, tmp_path):
@@ -295,3 +304,25 @@ def test_two_patients_with_two_restarts_in_one_job(ray_local, tmp_path):
     w0 = load_checkpoint(tmp_path / "adult001" / "restart_0" / "checkpoints" / "epoch_0000.pt")["actor"]
     w1 = load_checkpoint(tmp_path / "adult001" / "restart_1" / "checkpoints" / "epoch_0000.pt")["actor"]
     assert any(not torch.equal(w0[k], w1[k]) for k in w0)
+
+
+def test_evaluate_and_report_commands(smoke_cli_job, tmp_path, capsys):
+    out = smoke_cli_job[0]
+    ckpt = out / "adult001" / "restart_0" / "checkpoints" / "epoch_0001.pt"
+    rc, err, _ = _cli(["evaluate", "--checkpoint", str(ckpt), "--rollouts", "3", "--days", "0.2",
+                       "--out", str(tmp_path / "ev")], capsys)
+    assert rc == 0, err
+    summary = json.loads((tmp_path / "ev" / "summary.json").read_text())
+    assert set(summary["methods"]) == {"rl-scratch", "pid", "bb"}
+    assert summary["methods"]["rl-scratch"]["n_rollouts"] == 3
+    assert summary["settings"]["patient"] == "adult#001"  # from the checkpoint
+    (tmp_path / "junk.pt").write_bytes(b"junk")
+    rc, err, _ = _cli(["evaluate", "--checkpoint", str(tmp_path / "junk.pt"), "--out", str(tmp_path / "e2")],
+                      capsys)
+    assert rc == 2 and "corrupt" in err and not (tmp_path / "e2").exists()
+    (out / "report.md").unlink()
+    rc, err, _ = _cli(["report", str(out)], capsys)
+    assert rc == 0 and "| adult#001 |" in (out / "report.md").read_text()
+    (tmp_path / "empty").mkdir()
+    rc, err, _ = _cli(["report", str(tmp_path / "empty")], capsys)
+    assert rc == 2 and "no patient results" in err

@@ -14,6 +14,7 @@ then, at most one batch per collector, are owed in the saved state too). Then:
 
     checkpoints/epoch_XXXX.pt   the policy (format glucorl-policy-1), atomically
     state/buffer_XXXX.pt        the transitions written to the buffer since the last epoch
+                                (shards older than the newest ``buffer_size`` are deleted)
                                 (collectors write directly, so this includes the batches
                                 under way: ``buffer_rows`` ≥ ``frames``, by at most one
                                 collector call each)
@@ -128,6 +129,7 @@ class RunDriver:
         self.learn_from = state["learn_from"] if state else None
         self.training_done = state["training_done"] if state else False
         self.n_shards = state["shards"] if state else 0
+        self.shard_rows: dict[int, int] = dict(state["shard_rows"]) if state else {}  # kept shards
         self.collector_restarts = state.get("collector_restarts", 0) if state else 0
         self.rows0 = state["buffer_rows"] if state else 0   # transitions in the shards
         done_epochs = {r["epoch"] for r in self.records}
@@ -191,7 +193,7 @@ class RunDriver:
         """Put back the newest ``buffer_size`` transitions of the saved shards."""
         shards = []
         kept = 0
-        for i in reversed(range(self.n_shards)):
+        for i in sorted(self.shard_rows, reverse=True):
             if kept >= self.cfg.buffer_size:
                 break
             td = load_torch_file(self.out / "state" / f"buffer_{i:04d}.pt", None, RunStateError,
@@ -294,6 +296,12 @@ class RunDriver:
         if self.epoch_frames < cfg.env.episode_steps * cfg.n_envs:
             return
         self.snapshot_due = True
+        # this epoch's figures stop here; frames collected from now count towards the next
+        self.cut = {"frames": self.frames, "reward": self.epoch_reward, "episodes": self.epoch_episodes,
+                    "terminated": self.epoch_terminated, "seconds": time.monotonic() - self.t_epoch}
+        self.epoch_frames = self.epoch_reward = 0.0
+        self.epoch_episodes = self.epoch_terminated = 0
+        self.t_epoch = time.monotonic()
         ref = self.learner.snapshot.remote()
         self.watch(ref, self._snapshot)
 
@@ -306,11 +314,12 @@ class RunDriver:
         now = time.monotonic()
         elapsed = self.elapsed0 + now - self.t0
         session_updates = snap["updates"] - self.updates0
-        record = {"epoch": epoch, "train_return": self.epoch_reward / cfg.n_envs / cfg.env.reward_scale,
-                  "frames": self.frames, "updates": snap["updates"],
+        cut = self.cut
+        record = {"epoch": epoch, "train_return": cut["reward"] / cfg.n_envs / cfg.env.reward_scale,
+                  "frames": cut["frames"], "updates": snap["updates"],
                   "updates_per_s": session_updates / max(1e-9, now - self.t0),
-                  "epoch_seconds": now - self.t_epoch, "episodes": self.epoch_episodes,
-                  "terminated_episodes": self.epoch_terminated,
+                  "epoch_seconds": cut["seconds"], "episodes": cut["episodes"],
+                  "terminated_episodes": cut["terminated"],
                   "collector_restarts": self.collector_restarts, "wall_minutes": elapsed / 60,
                   **self.losses}
         # the transitions written since the last epoch, then the checkpoint, then the state
@@ -319,7 +328,14 @@ class RunDriver:
         if new > 0:
             idx = torch.arange(wc - new, wc) % cfg.buffer_size
             atomic_torch_save(self.out / "state" / f"buffer_{self.n_shards:04d}.pt", self.buffer[idx])
+            self.shard_rows[self.n_shards] = new
             self.n_shards += 1
+        # shards wholly older than the newest buffer_size transitions are no longer needed
+        stale, newer = [], 0
+        for i in sorted(self.shard_rows, reverse=True):
+            if newer >= cfg.buffer_size:
+                stale.append(i)
+            newer += self.shard_rows[i]
         self.written = wc
         save_policy_states(self.out / "checkpoints" / f"epoch_{epoch:04d}.pt", cfg, self.patient,
                            snap["modules"], record)
@@ -330,13 +346,15 @@ class RunDriver:
         atomic_torch_save(self.out / "state" / "state.pt", {
             "format": STATE_FORMAT, "epoch": self.epoch, "frames": self.frames,
             "elapsed_s": elapsed, "learn_from": self.learn_from, "training_done": self.training_done,
-            "shards": self.n_shards, "buffer_rows": self.rows0 + wc - self.wc0, "seed_cursors": self.cursors, "pending": self.pending,
+            "shards": self.n_shards, "buffer_rows": self.rows0 + wc - self.wc0,
+            "shard_rows": {i: r for i, r in self.shard_rows.items() if i not in stale},
+            "seed_cursors": self.cursors, "pending": self.pending,
             "collector_restarts": self.collector_restarts,
             "learner": {k: snap[k] for k in ("updates", "rng", "sac")}})
+        for i in stale:  # only once the state that no longer lists them is written
+            (self.out / "state" / f"buffer_{i:04d}.pt").unlink(missing_ok=True)
+            del self.shard_rows[i]
         self._evaluate(epoch, record, snap["modules"]["actor"])
-        self.epoch_frames = self.epoch_reward = 0.0
-        self.epoch_episodes = self.epoch_terminated = 0
-        self.t_epoch = time.monotonic()
         self.snapshot_due = False
         if self.training_done:
             self._stop_actors()
