@@ -209,8 +209,9 @@ class Job:
             for p in list(self.patients_left):
                 self._maybe_final(p)
             self._start_runs()
-            while not self.loop.idle:
+            while not self.loop.idle or self.queue:
                 self.loop.step(timeout=1.0)
+                self._start_runs()
                 self._refresh()
         finally:
             self.bar.close()
@@ -224,7 +225,9 @@ class Job:
                          sum(d.collector_restarts for d in self.runs.values()), self.pool.restarts)
 
     def _start_runs(self) -> None:
-        active = sum(1 for d in self.runs.values() if not d.finished)
+        """Start queued runs while fewer than ``parallel_runs`` are training (a run whose
+        training is over holds no actors while its last evaluations finish)."""
+        active = sum(1 for d in self.runs.values() if not getattr(d, "training_done", False))
         while self.queue and active < self.plan.parallel_runs:
             p, r = self.queue.pop(0)
             d = RunDriver(self.spec.config, p, r, self._run_dir(p, r), collectors=self.plan.collectors,
