@@ -216,7 +216,7 @@ def _train_request(args: argparse.Namespace, saved: dict | None) -> dict:
     if saved is not None:
         req = saved["request"]
         changed = [f"--{k.replace('_', '-')} {v!r} (saved: {req.get(k)!r})" for k, v in given.items()
-                   if req.get(k) != v and not (k == "settings" and v == req.get(k, {}))]
+                   if req.get(k) != v]
         if changed:
             raise CliError("the resume folder was made by another job: " + ", ".join(changed))
         return req

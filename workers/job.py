@@ -220,7 +220,7 @@ class Job:
             for d in self.runs.values():
                 d.shutdown()
             self.pool.shutdown()
-        summary = self._job_summary()
+        summary = write_report(self.out)
         return JobResult(self.out, summary, self.runs,
                          sum(d.collector_restarts for d in self.runs.values()), self.pool.restarts)
 
@@ -323,9 +323,6 @@ class Job:
         write_test_results(cfg, patient, results, pdir, ckpt, rec)  # summary.json last
         self.finals_pending.discard(patient)
         self.patients_left.remove(patient)
-
-    def _job_summary(self) -> dict[str, Any]:
-        return write_report(self.out)
 
 
 def selection_comparison(records: list[dict]) -> dict[str, Any]:
