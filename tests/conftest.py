@@ -16,6 +16,18 @@ def fixtures() -> Path:
     return FIXTURES
 
 
+def run_main(argv, capsys):
+    """launch.py's main() in-process: (exit code, stdout, stderr)."""
+    from glucorl.cli import main
+
+    try:
+        rc = main([str(a) for a in argv])
+    except SystemExit as exc:  # argparse
+        rc = exc.code
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
 def load_json(name: str):
     return json.loads((FIXTURES / name).read_text())
 

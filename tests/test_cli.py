@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from glucorl import patients as patient_table
+from conftest import run_main
 from glucorl.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -20,16 +21,6 @@ def launch(*args, timeout=120):
     """Run launch.py with this interpreter (the venv's) from the repository root."""
     return subprocess.run([sys.executable, "launch.py", *map(str, args)], cwd=ROOT,
                           capture_output=True, text=True, timeout=timeout)
-
-
-def run_main(argv, capsys):
-    """main() in-process: (exit code, stdout, stderr)."""
-    try:
-        rc = main([str(a) for a in argv])
-    except SystemExit as exc:  # argparse
-        rc = exc.code
-    cap = capsys.readouterr()
-    return rc, cap.out, cap.err
 
 
 def read_csv(path):

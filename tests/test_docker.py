@@ -47,7 +47,7 @@ def test_launcher_command_is_a_valid_train_job_against_the_head():
     cmd = words(c["services"]["launcher"]["command"])
     assert cmd[:2] == ["python", "launch.py"]
     args = build_parser().parse_args(cmd[2:])
-    assert args.command == "train" and args.address == f"ray-head:6379"
+    assert args.command == "train" and args.address == "ray-head:6379"
     assert args.out.startswith("/runs/")
     mounts = [v.split(":")[1] for v in c["services"]["launcher"]["volumes"]]
     assert "/runs" in mounts  # its results land on the host

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import run_main
 
 from glucorl import seeds
 from glucorl.agents.config import make_config
@@ -105,14 +106,9 @@ def test_smoke_training_end_to_end(smoke_cli_job):
 
 
 def _cli(args, capsys):
-    from glucorl.cli import main
-
+    """(exit code, stderr, seconds) of launch.py's main() in-process."""
     t0 = time.monotonic()
-    try:
-        rc = main(args)
-    except SystemExit as exc:  # argparse's own refusals
-        rc = exc.code
-    out, err = capsys.readouterr()
+    rc, _, err = run_main(args, capsys)
     return rc, err, time.monotonic() - t0
 
 
