@@ -1,5 +1,6 @@
 """Wall time of the whole baseline protocol: BB, PID and PID-MA on 30 patients x 100 test
-rollouts x 10 days (9,000 rollouts, each after its warm-up day), paper preset, on this machine.
+rollouts x 10 days (9,000 rollouts per method, each from the authors' stored start at
+t = 1440 min), paper preset, on this machine.
 simglucose's time for the same work is estimated from its speed measured here.
 
     .venv/bin/python bench/baseline_table.py [--rollouts 100] [--days 10] [--out DIR]
@@ -39,13 +40,15 @@ def main() -> None:
     seconds = time.perf_counter() - t0
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp())
     out.mkdir(parents=True, exist_ok=True)
-    summary = write_results(out, results, {"preset": "paper", "bench": True})
+    summary = write_results(out, results, {"preset": "paper", "bench": True,
+                                           "protocol": protocol.to_dict(), "rollouts": args.rollouts,
+                                           "days": args.days, "seed_base": 0})
     for method, v in summary["methods"].items():
         r = v["risk"]
         print(f"{method:>6}: median risk {r['median']:.2f} ({r['q25']:.2f}-{r['q75']:.2f}) "
               f"failure {v['fail_rate']:.2f}%")
     n = 3 * len(rows_p)
-    simulated_days = n * (args.days + protocol.warmup_days)
+    simulated_days = n * (args.days + (protocol.warmup_days if protocol.warmup == "simulated" else 0))
     ref = _common.simglucose_patient_minutes_per_s()
     if ref:
         est = simulated_days * 1440 / ref

@@ -15,9 +15,10 @@ from pathlib import Path
 import torch
 
 from glucorl import patients as patient_table
+from glucorl.controllers import CONTROLLERS
 from glucorl.io import atomic_write_csv
 from glucorl.simulation.sensor import sensor_names
-from glucorl.simulation.simulator import MEAL_SOURCES, SimConfig, Simulator
+from glucorl.simulation.simulator import MEAL_SOURCES, SimConfig, Simulator, parse_meals
 
 
 class CliError(Exception):
@@ -58,6 +59,14 @@ def _positive(kind):
     return parse
 
 
+def _meal_source(text: str) -> str:
+    try:
+        parse_meals(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
 def _patient(text: str) -> str:
     try:
         return patient_table.get(text).name
@@ -74,6 +83,16 @@ def _add_sim_options(p: argparse.ArgumentParser) -> None:
                    help="RK4 steps per simulator minute")
     p.add_argument("--dtype", default="float64", choices=["float64", "float32"])
     p.add_argument("--device", default="cpu")
+
+
+def _add_protocol_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--meals", type=_meal_source, metavar="SOURCE",
+                   help=f"meal schedule: {', '.join(MEAL_SOURCES)}; predictable:H is the paper's "
+                        "predictable-meal experiment with a meal-time SD of H hours "
+                        "(default: the preset's, paper)")
+    p.add_argument("--warmup", choices=["stored", "simulated"],
+                   help="start of every rollout: the authors' stored state at t = 1440 min "
+                        "(stored, the paper preset) or a warm-up day simulated per seed")
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -123,7 +142,6 @@ BASELINES = ("bb", "pid", "pidma")
 
 
 def _methods(text: str) -> list[str]:
-    from glucorl.controllers import CONTROLLERS
     items = [m.strip() for m in text.split(",") if m.strip()]
     out = []
     for m in items:
@@ -163,7 +181,8 @@ def cmd_baseline(args: argparse.Namespace) -> int:
     from glucorl.evaluation import baseline_factory, get_protocol, run_rollouts, test_seeds, write_results
 
     out = _output_dir(args.out)
-    protocol = get_protocol(args.preset, **({"substeps": args.substeps} if args.substeps else {}))
+    sim_overrides = {k: v for k, v in (("substeps", args.substeps), ("meals", args.meals)) if v}
+    protocol = get_protocol(args.preset, args.warmup, **sim_overrides)
     seeds = test_seeds(args.seed_base, args.rollouts)
     rows_p = [p for p in args.patients for _ in seeds]
     rows_s = [s for _ in args.patients for s in seeds]
@@ -256,6 +275,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             raise CliError(f"{out} already holds a training job: resume it with --resume {out}, "
                            f"or choose another --out")
         saved = None
+    # --meals and --warmup are shorthands of --set env.sim.meals=… and --set env.warmup=…
+    args.settings += [(k, v) for k, v in (("env.sim.meals", args.meals), ("env.warmup", args.warmup)) if v]
     req = _train_request(args, saved)
     overrides = dict(req["settings"])
     overrides["device"] = req["device"]
@@ -395,15 +416,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the CGM noise and meal schedule")
     meals = p.add_mutually_exclusive_group()
     meals.add_argument("--meals", help="MIN:GRAMS,... grams put on the plate at that minute")
-    meals.add_argument("--schedule", default="none", choices=MEAL_SOURCES,
-                       help="a random meal schedule drawn from the seed (default: no meals)")
+    meals.add_argument("--schedule", default="none", type=_meal_source, metavar="SOURCE",
+                       help=f"a meal schedule drawn from the seed: {', '.join(MEAL_SOURCES)} "
+                            "(default: none)")
     p.add_argument("--bolus", help="MIN:UNITS,... a bolus delivered over that minute")
     p.add_argument("--insulin", type=_insulin, default="basal",
                    help="'basal' (the patient's u2ss*BW/6000) or a rate in U/min")
     p.add_argument("--resolution", type=int, choices=[1, 5], default=5, help="minutes per row")
     p.add_argument("--warmup", action="store_true",
                    help="simulate one day first (not written); minutes count from its end")
-    p.add_argument("--controller", choices=["bb", "bb-ideal", "pid", "pidma", "basal"],
+    p.add_argument("--controller", choices=list(CONTROLLERS),
                    help="a baseline controller decides the insulin (instead of --insulin)")
     p.add_argument("--out", required=True, help="output CSV: minute,bg,cgm,cho,insulin")
     _add_sim_options(p)
@@ -411,12 +433,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("baseline", help="evaluate the clinical baselines with the test protocol")
     p.add_argument("--method", type=_methods, default=list(BASELINES),
-                   help="bb, pid, pidma, basal, bb-ideal, a comma list, or all (bb,pid,pidma)")
+                   help=f"{', '.join(CONTROLLERS)}, a comma list, or all (bb,pid,pidma)")
     p.add_argument("--patients", type=_patients, default=patient_table.all_names(),
                    help="all, a group (child/adolescent/adult), or NAME,NAME")
     p.add_argument("--rollouts", type=_positive(int), default=100, help="test rollouts per patient")
     p.add_argument("--days", type=_positive(float), default=10.0, help="days per rollout")
     p.add_argument("--preset", default="paper", choices=["paper", "simglucose"])
+    _add_protocol_options(p)
     p.add_argument("--seed-base", type=int, default=0, choices=[0, 1, 2])
     p.add_argument("--batch", type=_positive(int), default=3000, help="rollouts per batch")
     p.add_argument("--substeps", type=_positive(int), default=None, help="RK4 steps per minute")
@@ -442,6 +465,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--minutes", type=_positive(float), help="wall-time budget of each run's training")
     p.add_argument("--set", dest="settings", action="append", type=_setting, default=[],
                    metavar="KEY=VALUE", help="any config field, e.g. utd=0.5, env.reward_scale=0.1")
+    _add_protocol_options(p)
     p.add_argument("--source-checkpoint", help="RL-Trans: checkpoint of a trained source patient")
     p.add_argument("--collectors", type=_positive(int),
                    help="collector actors per run (default from the CPUs: %d here)" % _defaults()[0])

@@ -15,6 +15,7 @@ its batch.
 from __future__ import annotations
 
 import csv
+from dataclasses import dataclass
 from importlib import resources
 
 import numpy as np
@@ -24,11 +25,40 @@ from torch import Tensor
 from glucorl import patients as patient_table
 from glucorl.simulation.simulator import Simulator
 
-TARGET = 140.0          # mg/dL, correction target of the BB rule
-COOLDOWN = 180          # minutes without a second positive correction
-SETPOINT = 120.0        # mg/dL, PID
+TARGET = 140.0          # mg/dL, correction target of the bolus rules
+COOLDOWN = 180          # minutes between corrections
 BB_STREAM = 0x5EED_BB   # keys of the counter-based streams
-CONTROLLERS = ("basal", "bb", "bb-ideal", "pid", "pidma")
+CONTROLLERS = ("basal", "bb", "bb-noisy", "pid", "pid-tuning", "pidma", "pidma-tuning")
+#: one line per baseline: what it does (written into every result's settings and caption)
+DESCRIPTIONS = {
+    "basal": "constant basal rate u2ss·BW/6000",
+    "bb": "ideal basal-bolus: basal + (carbs/CR + correction)/5 for the previous step's carbs; "
+          "positive correction at most once per 180 min, bolus floored at 0",
+    "bb-noisy": "basal-bolus as the authors' released script: relative carb error N(0, 0.2), "
+                "5% missed boluses",
+    "pid": "PID on CGM, setpoint 140 mg/dL, basal added, appendix gains, floored at 0",
+    "pid-tuning": "PID on CGM, setpoint 120 mg/dL, no basal term (the gains' tuning form)",
+    "pidma": "PID (setpoint 140, basal added, PID-MA gains) + bolus announced 5 min ahead: "
+             "carbs/CR + (CGM-140)/CF, correction only >180 min after the last meal bolus, "
+             "total floored at 0",
+    "pidma-tuning": "PID (setpoint 120, no basal, PID-MA gains) + the BB bolus rule for the "
+                    "announced meal (PID-MA before the protocol fix)",
+}
+
+
+@dataclass(frozen=True)
+class PIDForm:
+    """The shape of the PID law: its setpoint (mg/dL), whether the basal rate is added, and
+    whether the previous error starts at 0 after a reset (the authors' ``pid.py``: the first
+    step's derivative term is kd·e) or the first step has no derivative term."""
+
+    setpoint: float
+    add_basal: bool
+    prev_error_zero: bool
+
+
+PAPER_PID = PIDForm(140.0, True, True)      #: what ran for the paper's test table (SPEC §5)
+TUNING_PID = PIDForm(120.0, False, False)   #: the tuning form, as glucorl ran it before the fix
 
 
 def _gains(file: str) -> dict[str, tuple[float, float, float]]:
@@ -55,7 +85,9 @@ def counter_uniform(seeds: np.ndarray, minute: np.ndarray, stream: int) -> np.nd
 class BolusCalculator:
     """The BB bolus rule of SPEC §5 for a batch: carbs/CR plus a correction, +(CGM−140)/CF
     above 140 mg/dL when no positive correction was given in the past 180 minutes, and
-    −(140−CGM)/CF below it. A bolus is never negative (a pump cannot take insulin back)."""
+    −(140−CGM)/CF below it. A bolus is never negative (a pump cannot take insulin back).
+    (PID-MA and RL-MA use :class:`AnnouncedBolus` instead; so did PID-MA before the protocol
+    fix, which the ``pidma-tuning`` variant keeps.)"""
 
     def __init__(self, sim: Simulator):
         info = [patient_table.get(n) for n in sim.names]
@@ -80,6 +112,35 @@ class BolusCalculator:
         return torch.where(give, bolus, torch.zeros_like(bolus))
 
 
+class AnnouncedBolus:
+    """The authors' announced-meal bolus of PID-MA and RL-MA (SPEC §5), for a batch:
+    carbs/CR + (CGM − 140)/CF, the correction (either sign) only when more than 180 minutes
+    have passed since the last meal bolus; every meal bolus restarts that timer and the
+    first meal may correct. The bolus is not floored: a negative one lowers the total rate,
+    which the controller floors at 0 (as the pump did)."""
+
+    def __init__(self, sim: Simulator):
+        info = [patient_table.get(n) for n in sim.names]
+        self.cr = torch.tensor([p.cr for p in info], dtype=sim.dtype, device=sim.device)
+        self.cf = torch.tensor([p.cf for p in info], dtype=sim.dtype, device=sim.device)
+        self.last_bolus = torch.full((len(sim),), -10**9, dtype=torch.int64, device=sim.device)
+
+    def reset(self, rows: Tensor | None = None) -> None:
+        if rows is None:
+            self.last_bolus.fill_(-10**9)
+        else:
+            self.last_bolus[rows] = -10**9
+
+    def __call__(self, carbs: Tensor, cgm: Tensor, t: Tensor) -> Tensor:
+        """Bolus (U, any sign) for the announced ``carbs`` (g) at CGM (mg/dL) and time ``t``
+        (min, the start of the step); zero where no meal is announced."""
+        give = carbs > 0
+        correct = give & (t - self.last_bolus > COOLDOWN)
+        bolus = carbs / self.cr + torch.where(correct, (cgm - TARGET) / self.cf, torch.zeros_like(cgm))
+        self.last_bolus = torch.where(give, t, self.last_bolus)
+        return torch.where(give, bolus, torch.zeros_like(bolus))
+
+
 class BasalController:
     """Constant insulin: the patient's basal rate u2ss·BW/6000, or ``rate`` (U/min)."""
 
@@ -98,10 +159,11 @@ class BasalController:
 class BBController:
     """Basal-bolus (SPEC §5): basal plus, for the carbs reported in the previous step, the BB
     bolus spread over the next step. ``carb_error_sd`` (relative, N(0, sd)) and
-    ``miss_prob`` reproduce the authors' run (0.2 and 0.05); 0 and 0 is the ideal BB."""
+    ``miss_prob`` reproduce the authors' released script (0.2 and 0.05, method ``bb-noisy``);
+    0 and 0 is the ideal BB of the paper's table (``bb``)."""
 
     def __init__(self, sim: Simulator, carb_error_sd: float = 0.0, miss_prob: float = 0.0):
-        self.name = "bb" if (carb_error_sd or miss_prob) else "bb-ideal"
+        self.name = "bb-noisy" if (carb_error_sd or miss_prob) else "bb"
         self.carb_error_sd, self.miss_prob = carb_error_sd, miss_prob
         self.calc = BolusCalculator(sim)
 
@@ -126,47 +188,61 @@ class BBController:
 
 
 class PIDController:
-    """PID on CGM (SPEC §5): u = kp·e + ki·Σe + kd·(e_t − e_{t−1}), e = 120 − CGM (mg/dL),
-    per-patient (negative) gains of the paper, insulin = max(0, u) U/min. Σe is a sum over
-    control steps; the first step of a rollout has no derivative term."""
+    """PID on CGM (SPEC §5): u = basal + kp·e + ki·Σe + kd·(e_t − e_{t−1}), e = 140 − CGM
+    (mg/dL), the paper's per-patient (negative) gains, insulin = max(0, u) U/min. Σe is a
+    sum over control steps; the previous error starts at 0 (the authors' reset), so the first
+    step's derivative term is kd·e. ``form=TUNING_PID`` is the form the gains were tuned with
+    (setpoint 120 mg/dL, no basal term; no derivative at the first step, as glucorl ran it
+    before the protocol fix), method ``pid-tuning``."""
 
-    name = "pid"
     gains_file = "pid_gains.csv"
 
-    def __init__(self, sim: Simulator):
+    def __init__(self, sim: Simulator, form: PIDForm = PAPER_PID):
         table = _gains(self.gains_file)
         g = torch.tensor([table[n] for n in sim.names], dtype=sim.dtype, device=sim.device)
         self.kp, self.ki, self.kd = g.T
+        self.form = form
+        self.offset = sim.basal.clone() if form.add_basal else torch.zeros_like(sim.basal)
         self.integral = torch.zeros(len(sim), dtype=sim.dtype, device=sim.device)
-        self.prev = torch.full((len(sim),), float("nan"), dtype=sim.dtype, device=sim.device)
+        self.prev = torch.full((len(sim),), 0.0 if form.prev_error_zero else float("nan"),
+                               dtype=sim.dtype, device=sim.device)
+        self.name = "pid" if form == PAPER_PID else "pid-tuning" if form == TUNING_PID else "pid-custom"
 
     def reset(self, sim: Simulator, rows: Tensor | None = None) -> None:
         rows = slice(None) if rows is None else rows
         self.integral[rows] = 0.0
-        self.prev[rows] = float("nan")
+        self.prev[rows] = 0.0 if self.form.prev_error_zero else float("nan")
 
     def pid(self, sim: Simulator) -> Tensor:
-        e = SETPOINT - sim.last("cgm")
+        """u (U/min, not floored) for the latest CGM; advances the integral and the error."""
+        e = self.form.setpoint - sim.last("cgm")
         self.integral = self.integral + e
         de = torch.where(torch.isnan(self.prev), torch.zeros_like(e), e - self.prev)
         self.prev = e
-        return torch.clamp(self.kp * e + self.ki * self.integral + self.kd * de, min=0.0)
+        return self.offset + self.kp * e + self.ki * self.integral + self.kd * de
 
     def act(self, sim: Simulator) -> Tensor:
-        return self.pid(sim)
+        return torch.clamp(self.pid(sim), min=0.0)
 
 
 class PIDMAController(PIDController):
-    """PID-MA (SPEC §5): the PID (gains of pid_ma_gains.csv) sets the basal; a meal is
-    announced 5 minutes ahead, and in the step that ends at its start (start rounded up to
-    the step), the BB bolus for the whole meal is added at bolus/step-length U/min."""
+    """PID-MA (SPEC §5): the PID law (gains of pid_ma_gains.csv) plus a meal announced 5
+    minutes ahead: in the step that ends at the meal's start (start rounded up to the step),
+    :class:`AnnouncedBolus` for the whole meal is added at bolus/step-length U/min, and the
+    total rate is floored at 0. ``pidma-tuning`` is the form before the protocol fix: the
+    tuning PID form (floored at 0) plus the BB rule of :class:`BolusCalculator`."""
 
-    name = "pidma"
     gains_file = "pid_ma_gains.csv"
 
-    def __init__(self, sim: Simulator):
-        super().__init__(sim)
-        self.calc = BolusCalculator(sim)
+    def __init__(self, sim: Simulator, form: PIDForm = PAPER_PID, bolus_rule: str = "announced"):
+        super().__init__(sim, form)
+        if bolus_rule not in ("announced", "bb"):
+            raise ValueError(f"unknown bolus rule {bolus_rule!r}; valid: announced, bb")
+        self.bolus_rule = bolus_rule
+        self.calc = AnnouncedBolus(sim) if bolus_rule == "announced" else BolusCalculator(sim)
+        paper = form == PAPER_PID and bolus_rule == "announced"
+        tuning = form == TUNING_PID and bolus_rule == "bb"
+        self.name = "pidma" if paper else "pidma-tuning" if tuning else "pidma-custom"
 
     def reset(self, sim: Simulator, rows: Tensor | None = None) -> None:
         super().reset(sim, rows)
@@ -174,22 +250,33 @@ class PIDMAController(PIDController):
 
     def act(self, sim: Simulator) -> Tensor:
         carbs = sim.upcoming_meals()
+        M = sim.config.control_minutes
+        if self.bolus_rule == "announced":
+            bolus = self.calc(carbs, sim.last("cgm"), sim.t)
+            return torch.clamp(self.pid(sim) + bolus / M, min=0.0)
         bolus = self.calc(carbs, sim.last("cgm"), sim.t, carbs > 0)
-        return self.pid(sim) + bolus / sim.config.control_minutes
+        return torch.clamp(self.pid(sim), min=0.0) + bolus / M
 
 
 def make_controller(name: str, sim: Simulator, *, carb_error_sd: float = 0.2,
                     miss_prob: float = 0.05):
-    """A baseline by name: basal, bb (the authors' run, with carb errors and missed boluses),
-    bb-ideal, pid, pidma."""
+    """A baseline by name (SPEC §5): basal; bb (ideal, the paper's table); bb-noisy (the
+    authors' released BB script: relative carb error N(0, ``carb_error_sd``) and a
+    ``miss_prob`` chance of a missed bolus); pid and pidma (as run for the test table);
+    pid-tuning and pidma-tuning (setpoint 120, no basal term: the form the gains were tuned
+    with; pidma-tuning with the BB bolus rule, i.e. PID-MA before the protocol fix)."""
     if name == "basal":
         return BasalController(sim)
     if name == "bb":
-        return BBController(sim, carb_error_sd, miss_prob)
-    if name == "bb-ideal":
         return BBController(sim)
+    if name == "bb-noisy":
+        return BBController(sim, carb_error_sd, miss_prob)
     if name == "pid":
         return PIDController(sim)
+    if name == "pid-tuning":
+        return PIDController(sim, TUNING_PID)
     if name == "pidma":
         return PIDMAController(sim)
+    if name == "pidma-tuning":
+        return PIDMAController(sim, TUNING_PID, bolus_rule="bb")
     raise ValueError(f"unknown controller {name!r}; valid: {', '.join(CONTROLLERS)}")

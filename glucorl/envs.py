@@ -12,7 +12,11 @@ for the empty gut).
 Action a ∈ (−1, 1) (a tanh output): insulin = max(0, a)·ω_b U/min, ω_b = 43.2·basal; with
 ``residual_basal`` (a documented departure, not in the paper preset) insulin =
 max(0, basal + a·ω_b) instead, so a = 0 is the basal rate and a < 0 lowers it;
-RL-MA adds the announced BB bolus of SPEC §5.
+RL-MA adds PID-MA's announced bolus (SPEC §5, :class:`~glucorl.controllers.AnnouncedBolus`)
+and floors the total rate at 0.
+
+Start: every episode starts from the authors' stored state at t = 1440 min
+(``warmup="stored"``, SPEC §3), or after a warm-up day simulated per seed (``"simulated"``).
 
 Reward: −Magni risk of the step's mean BG; BG < 10 or > 1000 mg/dL terminates the episode
 and that step's reward gets −1e5 (``termination_penalty``). The transfer variant adds +100 to
@@ -30,7 +34,7 @@ from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from glucorl import evaluation, metrics, patients as patient_table, seeds as seed_pools
-from glucorl.controllers import BolusCalculator
+from glucorl.controllers import AnnouncedBolus
 from glucorl.simulation.simulator import SimConfig, Simulator
 
 VARIANTS = ("scratch", "ma", "oracle")
@@ -49,8 +53,9 @@ class EnvConfig:
     reward_scale: float = 1.0
     termination_penalty: float = 1e5
     episode_days: float = 20.0          #: training episode (truncated after it)
+    warmup: str = "stored"              #: stored (the authors' state at t = 1440) or simulated
     warmup_days: int = 1
-    warmup_controller: str = "bb-ideal"
+    warmup_controller: str = "bb"       #: controller of a simulated warm-up
     action_scale: float = 43.2          #: ω_b / basal
     residual_basal: bool = False
 
@@ -59,6 +64,7 @@ class EnvConfig:
             raise ValueError(f"unknown variant {self.variant!r}; valid: {', '.join(VARIANTS)}")
         if self.reward not in REWARDS:
             raise ValueError(f"unknown reward {self.reward!r}; valid: {', '.join(REWARDS)}")
+        evaluation.check_warmup(self.warmup, self.warmup_days, self.warmup_controller)
 
     @property
     def obs_shape(self) -> tuple[int, ...]:
@@ -95,7 +101,7 @@ class ActionMap:
     def __init__(self, sim: Simulator, cfg: EnvConfig):
         self.cfg = cfg
         self.omega = cfg.action_scale * sim.basal
-        self.bolus = BolusCalculator(sim) if cfg.variant == "ma" else None
+        self.bolus = AnnouncedBolus(sim) if cfg.variant == "ma" else None
 
     def reset(self, rows: Tensor | None = None) -> None:
         if self.bolus is not None:
@@ -110,8 +116,8 @@ class ActionMap:
         else:
             ins = torch.clamp(a, min=0.0) * self.omega
         if self.bolus is not None:
-            carbs = sim.upcoming_meals()
-            ins = ins + self.bolus(carbs, sim.last("cgm"), sim.t, carbs > 0) / sim.config.control_minutes
+            bolus = self.bolus(sim.upcoming_meals(), sim.last("cgm"), sim.t)
+            ins = torch.clamp(ins + bolus / sim.config.control_minutes, min=0.0)
         return ins
 
 
@@ -127,9 +133,10 @@ def reward_and_termination(bg: Tensor, cfg: EnvConfig) -> tuple[Tensor, Tensor]:
 
 
 def warmed_up(names: list[str], seeds: list[int], cfg: EnvConfig, days: float) -> Simulator:
-    """A fresh simulator for these rows after the warm-up day under the warm-up controller
-    (the evaluation harness's start, with this env's settings)."""
-    return evaluation.warmed_up(names, seeds, cfg.sim, days, cfg.warmup_days, cfg.warmup_controller)
+    """A fresh simulator for these rows at the start of an episode (the evaluation harness's
+    start, with this env's settings)."""
+    return evaluation.warmed_up(names, seeds, cfg.sim, days, cfg.warmup, cfg.warmup_days,
+                                cfg.warmup_controller)
 
 
 class GlucoseEnv(EnvBase):

@@ -2,10 +2,10 @@
 
 One harness serves the baseline table, validation during training and the evaluator pool:
 given a controller factory (``make(sim) -> controller``), patients and seeds, it simulates
-every (patient, seed) rollout as a row of one batch: a warm-up day under the ideal
-basal-bolus controller (the same start for every method, as the paper loaded one stored
-state at t = 1440 min), then ``days`` days under the controller, with metrics on true BG
-after the warm-up. Rollouts run their full length; a rollout whose BG left [10, 1000] mg/dL
+every (patient, seed) rollout as a row of one batch from the same start for every method:
+the authors' stored state at t = 1440 min (``warmup="stored"``, the paper preset, SPEC §3)
+or a warm-up day simulated per seed under a baseline (``warmup="simulated"``), then ``days``
+days under the controller, with metrics on true BG after the start. Rollouts run their full length; a rollout whose BG left [10, 1000] mg/dL
 is flagged ``terminated`` (the training environment would have ended it there).
 """
 from __future__ import annotations
@@ -24,6 +24,22 @@ from glucorl.io import atomic_save_figure, atomic_write_csv, atomic_write_json, 
 from glucorl.simulation.simulator import SimConfig, Simulator
 
 TERMINATION_LOW, TERMINATION_HIGH = 10.0, 1000.0  # mg/dL (SPEC §3)
+WARMUPS = ("stored", "simulated")
+
+
+def check_warmup(warmup: str, warmup_days: int, warmup_controller: str) -> None:
+    """ValueError unless (warmup, warmup_days, warmup_controller) is a valid start."""
+    from glucorl.controllers import CONTROLLERS
+
+    if warmup not in WARMUPS:
+        raise ValueError(f"invalid warmup={warmup!r}; valid: {', '.join(WARMUPS)}")
+    if warmup == "stored" and warmup_days != 1:
+        raise ValueError("warmup=stored is the authors' one stored day: warmup_days must be 1")
+    if not (isinstance(warmup_days, int) and warmup_days >= 0):
+        raise ValueError(f"invalid warmup_days={warmup_days!r}; valid: an integer >= 0")
+    if warmup_controller not in CONTROLLERS:
+        raise ValueError(f"invalid warmup_controller={warmup_controller!r}; "
+                         f"valid: {', '.join(CONTROLLERS)}")
 
 
 @dataclass(frozen=True)
@@ -32,10 +48,14 @@ class Protocol:
 
     name: str
     sim: SimConfig
-    bb_carb_error_sd: float = 0.2     #: relative carb-count error of the authors' BB run
-    bb_miss_prob: float = 0.05        #: chance of a missed bolus in the authors' BB run
-    warmup_days: int = 1
-    warmup_controller: str = "bb-ideal"
+    bb_carb_error_sd: float = 0.2     #: relative carb-count error of ``bb-noisy``
+    bb_miss_prob: float = 0.05        #: chance of a missed bolus of ``bb-noisy``
+    warmup: str = "stored"            #: "stored" (the authors' state at t = 1440) or "simulated"
+    warmup_days: int = 1              #: days before the rollout (1 for the stored start)
+    warmup_controller: str = "bb"     #: controller of a simulated warm-up
+
+    def __post_init__(self) -> None:
+        check_warmup(self.warmup, self.warmup_days, self.warmup_controller)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -50,11 +70,14 @@ PROTOCOLS: dict[str, Protocol] = {
 }
 
 
-def get_protocol(name: str, **sim_overrides: Any) -> Protocol:
+def get_protocol(name: str, warmup: str | None = None, **sim_overrides: Any) -> Protocol:
+    """A named protocol, with its start (``warmup``) and simulator settings replaced."""
     if name not in PROTOCOLS:
         raise ValueError(f"unknown preset {name!r}; valid: {', '.join(PROTOCOLS)}")
     p = PROTOCOLS[name]
-    return dataclasses.replace(p, sim=dataclasses.replace(p.sim, **sim_overrides)) if sim_overrides else p
+    if sim_overrides:
+        p = dataclasses.replace(p, sim=dataclasses.replace(p.sim, **sim_overrides))
+    return dataclasses.replace(p, warmup=warmup) if warmup else p
 
 
 def test_seeds(base: int, rollouts: int) -> list[int]:
@@ -91,11 +114,18 @@ def baseline_factory(method: str, protocol: Protocol) -> ControllerFactory:
 
 
 def warmed_up(names: Sequence[str], seeds: Sequence[int], sim_config: SimConfig, days: float,
-              warmup_days: int = 1, warmup_controller: str = "bb-ideal") -> Simulator:
-    """A simulator of these rows, with meals drawn for ``days`` after the warm-up, after
-    ``warmup_days`` under ``warmup_controller`` (SPEC §3): where every rollout starts."""
+              warmup: str = "stored", warmup_days: int = 1,
+              warmup_controller: str = "bb") -> Simulator:
+    """A simulator of these rows where every rollout starts (SPEC §3), with meals drawn for
+    ``days`` after it: the authors' stored state at t = 1440 min (``warmup="stored"``), or
+    ``warmup_days`` simulated under ``warmup_controller``. Either way the row's meals and
+    CGM noise are those of its seed at the same minutes, so the two starts differ only in
+    the state and history at t = 1440."""
+    check_warmup(warmup, warmup_days, warmup_controller)
     sim = Simulator(list(names), list(seeds), sim_config, days=warmup_days + days + 1)
-    if warmup_days:
+    if warmup == "stored":
+        sim.start_stored()
+    elif warmup_days:
         sim.warm_up(make_controller(warmup_controller, sim), warmup_days * 1440)
     return sim
 
@@ -115,7 +145,7 @@ def run_rollouts(make: ControllerFactory, patients: Sequence[str], seeds: Sequen
     for start in range(0, len(patients), max_batch):
         names = list(patients[start:start + max_batch])
         sim = warmed_up(names, seeds[start:start + max_batch], cfg, days,
-                        protocol.warmup_days, protocol.warmup_controller)
+                        protocol.warmup, protocol.warmup_days, protocol.warmup_controller)
         controller = make(sim)
         controller.reset(sim)
         rec = {k: torch.empty((steps, len(names)), dtype=torch.float32)
@@ -174,13 +204,40 @@ def summarize_methods(results: dict[str, tuple[Rollouts, dict[str, np.ndarray]]]
 
 
 GROUP_TITLES = {"child": "Children", "adolescent": "Adolescents", "adult": "Adults"}
-LABELS = {"bb": "BB", "bb-ideal": "BB (ideal)", "pid": "PID", "pidma": "PID-MA",
-          "basal": "Basal", "rl-scratch": "RL-Scratch", "rl-trans": "RL-Trans",
+LABELS = {"bb": "BB", "bb-noisy": "BB (carb errors, missed boluses)", "pid": "PID",
+          "pid-tuning": "PID (tuning form)", "pidma": "PID-MA",
+          "pidma-tuning": "PID-MA (tuning form)", "basal": "Basal", "rl-scratch": "RL-Scratch", "rl-trans": "RL-Trans",
           "rl-ma": "RL-MA", "oracle": "Oracle"}
 
 
+def protocol_caption(settings: dict[str, Any]) -> str:
+    """One paragraph naming every protocol choice of a result (from its ``settings``)."""
+    from glucorl.controllers import DESCRIPTIONS
+
+    proto = settings.get("protocol") or {}
+    sim = proto.get("sim") or {}
+    parts = []
+    if proto:
+        start = ("the authors' stored state at t = 1440 min (observation window from their "
+                 "warm-up day)" if proto.get("warmup") == "stored" else
+                 f"{proto.get('warmup_days')} simulated warm-up day(s) under "
+                 f"{proto.get('warmup_controller')}, per seed")
+        parts.append(f"Protocol `{proto.get('name')}`: start from {start}; meals `{sim.get('meals')}`; "
+                     f"sensor `{sim.get('sensor')}`; gut Dbar `{sim.get('dbar_units')}`; "
+                     f"RK4 {sim.get('substeps')} steps/min, {sim.get('control_minutes')}-min control.")
+    methods = settings.get("methods") or {}
+    if methods:
+        parts.append("Methods: " + "; ".join(f"{LABELS.get(k, k)} = {DESCRIPTIONS.get(k, v)}"
+                                             for k, v in methods.items()) + ".")
+    if "rollouts" in settings:
+        parts.append(f"{settings['rollouts']} test rollouts × {settings.get('days')} days per patient "
+                     f"(test seeds base {settings.get('seed_base')}).")
+    return " ".join(parts)
+
+
 def markdown_table(summary: dict[str, Any], title: str) -> str:
-    """The paper's table layout: median (IQR) of risk and % time eu/hypo/hyper, % failure."""
+    """The paper's table layout: median (IQR) of risk and % time eu/hypo/hyper, % failure,
+    captioned with the protocol that produced it."""
     def cell(d):
         return f"{d['median']:.2f} ({d['q25']:.2f}–{d['q75']:.2f})"
 
@@ -190,7 +247,9 @@ def markdown_table(summary: dict[str, Any], title: str) -> str:
         return "".join(f"| {LABELS.get(k, k)} | {cell(v['risk'])} | {cell(v['eu'])} | "
                        f"{cell(v['hypo'])} | {cell(v['hyper'])} | {v['fail_rate']:.2f} |\n"
                        for k, v in block.items())
-    text = f"# {title}\n\nMedian (inter-quartile range) over rollouts.\n\n## All patients\n\n"
+    caption = protocol_caption(summary.get("settings") or {})
+    text = (f"# {title}\n\nMedian (inter-quartile range) over rollouts."
+            + (f" {caption}" if caption else "") + "\n\n## All patients\n\n")
     text += head + rows(summary["methods"])
     for g in patient_table.GROUPS:
         block = {k: v[g] for k, v in summary["by_group"].items() if g in v}
@@ -235,9 +294,12 @@ def risk_figure(results: dict[str, tuple[Rollouts, dict[str, np.ndarray]]], path
 def write_results(out: Path, results: dict[str, tuple[Rollouts, dict[str, np.ndarray]]],
                   meta: dict[str, Any], title: str = "Test evaluation") -> dict[str, Any]:
     """rollouts.csv, summary.json, table.md and risk_by_patient.png, each written atomically."""
+    from glucorl.controllers import DESCRIPTIONS
+
     rows = [row for method, (r, m) in results.items() for row in rollout_rows(method, r, m)]
     atomic_write_csv(out / "rollouts.csv", ["method", "patient", "seed", *ROLLOUT_COLUMNS], rows)
-    summary = summarize_methods(results) | {"settings": meta}
+    methods = {m: DESCRIPTIONS.get(m, "RL policy (see train_config)") for m in results}
+    summary = summarize_methods(results) | {"settings": {"methods": methods, **meta}}
     atomic_write_json(out / "summary.json", summary)
     atomic_write_text(out / "table.md", markdown_table(summary, title))
     risk_figure(results, out / "risk_by_patient.png")

@@ -22,7 +22,9 @@ Seeds: ``reset(seed=k)`` starts the rollout of index ``k`` of the seed pool (``s
 "train", "validation" or "test", base ``seed_base``; train: seed = base + k); a reset without
 a seed takes the next index (k + 1 after ``reset(seed=k)``; 0, 1, 2, ... from construction).
 Every rollout seed goes through :func:`glucorl.seeds.check_pool`, so a training env never
-sees a test seed (``SeedPoolError``). Each reset simulates the warm-up day first.
+sees a test seed (``SeedPoolError``). Each reset starts from the authors' stored state at
+t = 1440 min (``EnvConfig.warmup="stored"``, the default) or simulates a warm-up day first
+(``"simulated"``).
 """
 from __future__ import annotations
 
@@ -51,8 +53,8 @@ class GlucoseGymEnv(gym.Env):
 
     ``info`` of ``step``: ``bg``, ``cgm`` (mg/dL), ``insulin`` (U/min delivered), ``cho``
     (g/min eaten): the step's means; ``seed`` (the rollout seed), ``patient``, ``minute``
-    (simulator minutes since the end of the warm-up day). ``reset`` gives the same keys for
-    the last warm-up step.
+    (simulator minutes since the start at t = 1440). ``reset`` gives the same keys for the
+    last step of the warm-up day.
     """
 
     metadata: dict[str, Any] = {"render_modes": []}
@@ -98,7 +100,7 @@ class GlucoseGymEnv(gym.Env):
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         """Start a rollout: with ``seed`` the pool's rollout of index ``seed``, else the next
-        index; simulates the warm-up day. ``options`` is accepted and ignored."""
+        index, from the configured start (SPEC §3). ``options`` is accepted and ignored."""
         if seed is not None:
             if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
                 raise ValueError(f"seed must be a non-negative int (a pool index), got {seed!r}")

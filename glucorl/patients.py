@@ -6,6 +6,13 @@ Data (package data in ``glucorl/data``):
     bb_params.csv         Fox et al. 2020 appendix: carb ratio CR (g/U), correction factor
                           CF (mg/dL/U), age (years), total daily insulin TDI (U)
     pid_gains.csv, pid_ma_gains.csv   the paper's PID gains (used by glucorl.controllers)
+    authors_warmup_state.csv    the 13 model states (simglucose's order) of the authors' stored
+                                start at t = 1440 min, one row per patient
+    authors_warmup_history.csv  that warm-up day's 289 five-minute steps per patient (BG, CGM
+                                in mg/dL, CHO in g/min, insulin in U/min; minute 0 … 1440)
+                                Both are the numbers of the stored warm-up day that the
+                                authors' code (GitHub MLD3/RL4BG, ``bgp/simglucose/params/
+                                PATIENT_data.pkl``) loaded for every rollout (SPEC §3).
 """
 from __future__ import annotations
 
@@ -108,6 +115,44 @@ def resolve(spec: str | list[str]) -> list[str]:
     if not names:
         raise UnknownPatientError("no patient given")
     return names
+
+
+STORED_START_MINUTE = 1440  #: the stored start's time (min): the end of the warm-up day
+
+
+@dataclass(frozen=True)
+class StoredStart:
+    """The authors' stored start of one patient (SPEC §3): the model state at t = 1440 min
+    and the warm-up day's per-step history (oldest first, 289 steps of 5 min, minute 0 … 1440)."""
+
+    state: tuple[float, ...]   #: 13 model states, units as in glucorl.simulation.model
+    bg: np.ndarray             #: mg/dL
+    cgm: np.ndarray            #: mg/dL
+    cho: np.ndarray            #: g/min
+    insulin: np.ndarray        #: U/min
+
+
+@lru_cache(maxsize=1)
+def _stored_starts() -> dict[str, StoredStart]:
+    states = {r["patient"]: tuple(float(r[f"x{i}"]) for i in range(N_STATES))
+              for r in _read_csv("authors_warmup_state.csv")}
+    hist: dict[str, list[dict[str, str]]] = {}
+    for r in _read_csv("authors_warmup_history.csv"):
+        hist.setdefault(r["patient"], []).append(r)
+    out = {}
+    for name, state in states.items():
+        rows = sorted(hist[name], key=lambda r: int(r["step"]))
+        if [int(r["minute"]) for r in rows] != list(range(0, STORED_START_MINUTE + 1, 5)):
+            raise ValueError(f"authors_warmup_history.csv: {name} does not cover minutes 0..1440")
+        cols = {k: np.array([float(r[k]) for r in rows]) for k in ("bg", "cgm", "cho", "insulin")}
+        out[name] = StoredStart(state, **cols)
+    return out
+
+
+def stored_start(name: str) -> StoredStart:
+    """The authors' stored start of patient ``name`` (SPEC §3)."""
+    get(name)
+    return _stored_starts()[name]
 
 
 def param_matrix(names: list[str], dtype: torch.dtype = torch.float64,

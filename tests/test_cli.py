@@ -61,8 +61,10 @@ def test_baseline_end_to_end(tmp_path):
     s = summary["settings"]
     assert s["rollouts"] == 3 and s["days"] == 1 and s["patients"] == ["adult#001", "child#001"]
     assert s["seeds"] == {"pool": "test", "first": 2_000_000, "last": 2_000_002}
-    assert s["protocol"]["bb_carb_error_sd"] == 0.2 and s["protocol"]["bb_miss_prob"] == 0.05
+    assert s["protocol"]["warmup"] == "stored" and s["protocol"]["sim"]["meals"] == "paper"
+    assert set(s["methods"]) == {"bb", "pid", "pidma"}
     table = (out / "table.md").read_text()
+    assert "stored state at t = 1440" in table and "setpoint 140" in table
     for label in ("| BB |", "| PID |", "| PID-MA |"):
         assert label in table
     assert (out / "risk_by_patient.png").read_bytes()[:4] == b"\x89PNG"
@@ -115,11 +117,13 @@ def test_simulate_with_pid_controller(tmp_path, capsys):
     # the PID law on the step's CGM: more insulin while CGM rises after the meal at 420
     assert ins[84:120].mean() > 1.5 * ins[:84].mean()
     # each row's insulin is the PID law on the CGM of the rows before it (gains of
-    # pid_gains.csv for child#001; the first step sees the initial reading, no derivative)
+    # pid_gains.csv for child#001, setpoint 140, basal added; the first step sees the
+    # initial reading, and its derivative term is kd·e as the previous error starts at 0)
     kp, ki, kd = -3.49e-05, -1.00e-07, -1.00e-03
+    basal = patient_table.get("child#001").basal
     assert ins[0] > 0
-    e = np.concatenate([[ins[0] / (kp + ki)], 120.0 - cgm[:-1]])
-    expect = np.maximum(0.0, kp * e + ki * np.cumsum(e) + kd * np.diff(e, prepend=e[0]))
+    e = np.concatenate([[(ins[0] - basal) / (kp + ki + kd)], 140.0 - cgm[:-1]])
+    expect = np.maximum(0.0, basal + kp * e + ki * np.cumsum(e) + kd * np.diff(e, prepend=0.0))
     np.testing.assert_allclose(ins, expect, atol=2e-7)
     assert bg.max() > 250
 

@@ -77,7 +77,7 @@ def test_bb_doses_basal_plus_bolus_over_5_for_the_meal_of_the_previous_step():
     names = ["adult#001", "child#001"]
     sim = make_sim(names, [[(2, 50.0)], [(4, 30.0)]])
     c = BBController(sim)
-    assert c.name == "bb-ideal"
+    assert c.name == "bb"
     u0 = c.act(sim)                        # nothing eaten yet: basal only
     close(u0, basal(names))
     sim.step(u0)
@@ -156,12 +156,12 @@ def test_bb_hypo_with_small_meal_gives_no_bolus():
 
 
 def _paper_bb_errors(n_rows, meal_steps, seeds=None):
-    """Relative carb errors and missed boluses of the paper BB: [steps, rows]."""
+    """Relative carb errors and missed boluses of bb-noisy: [steps, rows]."""
     names = ["adult#001"] * n_rows
     meals = [[(5 * k + 2, 50.0) for k in meal_steps]] * n_rows
     sim = make_sim(names, meals, seeds)
-    c = make_controller("bb", sim)
-    assert c.name == "bb"
+    c = make_controller("bb-noisy", sim)
+    assert c.name == "bb-noisy"
     cr = BB["adult#001"][0]
     errs = []
     while int(sim.t[0]) <= 5 * max(meal_steps) + 5:
@@ -176,7 +176,7 @@ def _paper_bb_errors(n_rows, meal_steps, seeds=None):
     return np.stack(errs)
 
 
-def test_paper_bb_carb_errors_and_missed_boluses_have_the_paper_rates():
+def test_noisy_bb_carb_errors_and_missed_boluses_have_the_scripts_rates():
     err = _paper_bb_errors(5000, [0, 2, 3, 7])   # 20,000 meal boluses
     missed = np.isnan(err)
     assert missed.mean() == pytest.approx(0.05, abs=0.01)
@@ -192,7 +192,7 @@ def test_paper_bb_carb_errors_and_missed_boluses_have_the_paper_rates():
     assert np.mean(missed[0] & missed[1]) < 0.01
 
 
-def test_paper_bb_draws_depend_only_on_seed_and_minute():
+def test_noisy_bb_draws_depend_only_on_seed_and_minute():
     seeds = [100, 101, 102, 103, 104, 105]
     alone = _paper_bb_errors(6, [0, 3], seeds)
     again = _paper_bb_errors(6, [0, 3], seeds)
@@ -206,7 +206,7 @@ def test_paper_bb_draws_depend_only_on_seed_and_minute():
                  [(2, 50.0), (17, 50.0)], [(2, 50.0), (17, 50.0)], [(17, 20.0)],
                  [(2, 50.0), (17, 50.0)], [(2, 50.0), (17, 50.0)]]
     sim = make_sim(big_names, big_meals, big_seeds)
-    c = make_controller("bb", sim)
+    c = make_controller("bb-noisy", sim)
     cr = BB["adult#001"][0]
     got = []
     while int(sim.t[0]) <= 20:
@@ -221,9 +221,9 @@ def test_paper_bb_draws_depend_only_on_seed_and_minute():
         np.testing.assert_allclose(got[:, col], alone[:, seeds.index(s)], rtol=0, atol=1e-12)
 
 
-def test_ideal_bb_has_no_randomness():
+def test_paper_bb_is_the_ideal_bb_without_randomness():
     sim = make_sim(["adult#001"] * 50, [[(2, 50.0)]] * 50, list(range(50)))
-    c = make_controller("bb-ideal", sim)
+    c = make_controller("bb", sim)
     sim.step(c.act(sim))
     set_cgm(sim, 140.0)
     close(c.act(sim), sim.basal + 50.0 / BB["adult#001"][0] / M)
@@ -231,35 +231,59 @@ def test_ideal_bb_has_no_randomness():
 
 # ---------------------------------------------------------------------------- PID
 
-def _pid_expected(gains, cgms):
+def _pid_expected(gains, cgms, setpoint=140.0, basal=0.0, floor=True, prev0=0.0):
+    """The PID law as the authors' pid.py: previous error 0 at reset, basal added (prev0=None:
+    no derivative term at the first step)."""
     kp, ki, kd = gains
-    out, total, prev = [], 0.0, None
+    out, total, prev = [], 0.0, prev0
     for g in cgms:
-        e = 120.0 - g
+        e = setpoint - g
         total += e
         de = 0.0 if prev is None else e - prev
         prev = e
-        out.append(max(0.0, kp * e + ki * total + kd * de))
+        u = basal + kp * e + ki * total + kd * de
+        out.append(max(0.0, u) if floor else u)
     return out
 
 
-def test_pid_law_gains_clamp_and_no_derivative_kick():
+def test_pid_law_setpoint_140_basal_added_gains_and_clamp():
     names = ["adult#001", "child#001"]
     sim = make_sim(names, [[], []])
     c = PIDController(sim)
     assert c.name == "pid"
-    cgms = [200.0, 250.0, 180.0, 100.0, 90.0, 300.0, 300.0]
-    expect = np.array([_pid_expected(PID_GAINS[n], cgms) for n in names]).T
+    cgms = [200.0, 250.0, 180.0, 100.0, 90.0, 60.0, 300.0, 300.0]
+    expect = np.array([_pid_expected(PID_GAINS[n], cgms, basal=BASAL[n]) for n in names]).T
     for k, g in enumerate(cgms):
         set_cgm(sim, g)
         u = c.act(sim)
         close(u, expect[k])
         sim.step(u)
     assert np.any(expect == 0) and np.all(expect[:2] > 0)   # the clamp was exercised
-    # the first step has no derivative term: with it the dose would be far larger
+    # at the setpoint on a fresh controller: exactly the basal rate
+    sim2 = make_sim(names, [[], []])
+    set_cgm(sim2, 140.0)
+    close(PIDController(sim2).act(sim2), basal(names))
+    # the first step's derivative is kd·e (previous error 0, as the authors' reset)
     kp, ki, kd = PID_GAINS["adult#001"]
-    assert expect[0, 0] == pytest.approx(kp * -80 + ki * -80)
-    assert abs(kd * -80) > 10 * expect[0, 0]
+    e = 140.0 - 200.0
+    assert expect[0, 0] == pytest.approx(BASAL["adult#001"] + kp * e + ki * e + kd * e)
+
+
+def test_pid_tuning_form_has_setpoint_120_no_basal_and_no_first_derivative():
+    names = ["adult#001", "child#001"]
+    sim = make_sim(names, [[], []])
+    c = make_controller("pid-tuning", sim)
+    assert c.name == "pid-tuning"
+    cgms = [200.0, 250.0, 100.0, 130.0]
+    expect = np.array([_pid_expected(PID_GAINS[n], cgms, setpoint=120.0, prev0=None)
+                       for n in names]).T
+    paper = np.array([_pid_expected(PID_GAINS[n], cgms, basal=BASAL[n]) for n in names]).T
+    for k, g in enumerate(cgms):
+        set_cgm(sim, g)
+        u = c.act(sim)
+        close(u, expect[k])
+        sim.step(u)
+    assert not np.allclose(expect, paper)
 
 
 def test_pid_reads_the_real_cgm():
@@ -268,7 +292,7 @@ def test_pid_reads_the_real_cgm():
     sim.step(sim.basal)
     cgm = float(sim.last("cgm")[0])
     u = PIDController(sim).act(sim)
-    close(u, _pid_expected(PID_GAINS["adult#001"], [cgm]))
+    close(u, _pid_expected(PID_GAINS["adult#001"], [cgm], basal=BASAL["adult#001"]))
 
 
 def test_pid_reset_clears_integral_and_derivative():
@@ -279,8 +303,9 @@ def test_pid_reset_clears_integral_and_derivative():
         set_cgm(sim, g)
         sim.step(c.act(sim))
     set_cgm(sim, 200.0)
-    first = np.array([_pid_expected(PID_GAINS[n], [200.0]) for n in names])[:, 0]
-    cont = np.array([_pid_expected(PID_GAINS[n], [250.0, 300.0, 280.0, 200.0])[-1] for n in names])
+    first = np.array([_pid_expected(PID_GAINS[n], [200.0], basal=BASAL[n]) for n in names])[:, 0]
+    cont = np.array([_pid_expected(PID_GAINS[n], [250.0, 300.0, 280.0, 200.0], basal=BASAL[n])[-1]
+                     for n in names])
     c.reset(sim, torch.tensor([1]))          # row 1 starts afresh, row 0 goes on
     close(c.act(sim), [cont[0], first[1]])
     c.reset(sim)
@@ -290,52 +315,112 @@ def test_pid_reset_clears_integral_and_derivative():
 
 # ---------------------------------------------------------------------------- PID-MA
 
+def _pidma_run(names, meals, cgm_of_t, steps):
+    """Run PIDMAController over ``steps`` steps with CGM set per step; returns (t, u) per step
+    and the unfloored PID part the authors' law gives for the same CGMs."""
+    sim = make_sim(names, meals)
+    c = PIDMAController(sim)
+    us, ts, cgms = [], [], []
+    for _ in range(steps):
+        t = int(sim.t[0])
+        cgm = cgm_of_t(t)
+        set_cgm(sim, cgm)
+        u = c.act(sim)
+        ts.append(t)
+        cgms.append(cgm)
+        us.append(u.numpy().copy())
+        sim.step(u)
+    pid = np.array([_pid_expected(PIDMA_GAINS[n], cgms, basal=BASAL[n], floor=False)
+                    for n in names]).T
+    return ts, np.array(us), pid
+
+
 def test_pidma_announces_the_bolus_in_the_step_that_ends_at_the_meal():
     names = ["adult#001", "child#001", "adult#001", "child#001"]
-    meals = [[(23, 40.0), (53, 20.0)],    # steps (20,25] and (50,55]: second one in cooldown
+    meals = [[(23, 40.0)],                 # step (20,25]: announced at t=20
              [(20, 30.0)],                 # starts at 20: announced in (15,20], i.e. at t=15
              [(25, 40.0)],                 # at t=20
              [(26, 30.0)]]                 # at t=25
-    bolus_at = {0: {20: 40.0 / BB["adult#001"][0] + 10.0 / BB["adult#001"][1],
-                    50: 20.0 / BB["adult#001"][0]},
-                1: {15: 30.0 / BB["child#001"][0] + 10.0 / BB["child#001"][1]},
-                2: {20: 40.0 / BB["adult#001"][0] + 10.0 / BB["adult#001"][1]},
-                3: {25: 30.0 / BB["child#001"][0] + 10.0 / BB["child#001"][1]}}
+    at = {0: 20, 1: 15, 2: 20, 3: 25}
+    grams = {0: 40.0, 1: 30.0, 2: 40.0, 3: 30.0}
     sim = make_sim(names, meals)
-    c = PIDMAController(sim)
-    assert c.name == "pidma" and make_controller("pidma", sim).name == "pidma"
-    steps = 14
-    cgms = [150.0] * steps
-    pid = np.array([_pid_expected(PIDMA_GAINS[n], cgms) for n in names])   # [rows, steps]
-    for k in range(steps):
-        t = int(sim.t[0])
-        assert t == 5 * k
-        set_cgm(sim, 150.0)
-        u = c.act(sim)
-        expect = [pid[r, k] + bolus_at[r].get(t, 0.0) / M for r in range(len(names))]
-        close(u, expect)
-        sim.step(u)
+    assert PIDMAController(sim).name == "pidma" and make_controller("pidma", sim).name == "pidma"
+    ts, us, pid = _pidma_run(names, meals, lambda t: 150.0, 8)
+    for r, n in enumerate(names):
+        cr, cf = BB[n]
+        for k, t in enumerate(ts):
+            bolus = grams[r] / cr + 10.0 / cf if t == at[r] else 0.0   # first meal corrects
+            close(us[k, r], max(0.0, pid[k, r] + bolus / M))
     # the PID part uses pid_ma_gains.csv, not pid_gains.csv
     assert PIDMA_GAINS["child#001"] != PID_GAINS["child#001"]
-    assert not math.isclose(pid[1, 0], _pid_expected(PID_GAINS["child#001"], cgms)[0])
+    assert not math.isclose(pid[0, 1], _pid_expected(PID_GAINS["child#001"], [150.0],
+                                                      basal=BASAL["child#001"])[0])
 
 
-def test_pidma_bolus_for_a_low_cgm_is_reduced_but_not_negative():
-    names = ["adult#001", "adult#001"]
-    sim = make_sim(names, [[(4, 60.0)], [(4, 5.0)]])
-    c = PIDMAController(sim)
-    set_cgm(sim, 100.0)
-    u = c.act(sim)
+@pytest.mark.parametrize("gap, corrects", [(180, False), (185, True)])
+def test_pidma_correction_needs_more_than_180_minutes_since_the_last_meal_bolus(gap, corrects):
+    """Meal boluses at t = 20 and 20 + gap: the second corrects only after > 180 minutes."""
+    name = "adult#001"
+    meals = [[(25, 40.0), (25 + gap, 30.0)]]
+    ts, us, pid = _pidma_run([name], meals, lambda t: 200.0, (25 + gap) // 5 + 2)
+    cr, cf = BB[name]
+    k1, k2 = ts.index(20), ts.index(20 + gap)
+    close(us[k1, 0], pid[k1, 0] + (40.0 / cr + 60.0 / cf) / M)
+    close(us[k2, 0], pid[k2, 0] + (30.0 / cr + (60.0 / cf if corrects else 0.0)) / M)
+    for k in set(range(len(ts))) - {k1, k2}:
+        close(us[k, 0], max(0.0, pid[k, 0]))
+
+
+def test_pidma_every_meal_bolus_restarts_the_timer():
+    """Three meals 120 minutes apart: the second and third are within 180 minutes of the
+    previous bolus, so only the first corrects, though the third is 240 min after the first."""
+    name = "adult#001"
+    meals = [[(10, 30.0), (130, 30.0), (250, 30.0), (435, 30.0)]]
+    ts, us, pid = _pidma_run([name], meals, lambda t: 220.0, 90)
+    cr, cf = BB[name]
+    corr = 80.0 / cf
+    for t, with_corr in ((5, True), (125, False), (245, False), (430, True)):
+        k = ts.index(t)
+        close(us[k, 0], pid[k, 0] + (30.0 / cr + (corr if with_corr else 0.0)) / M)
+
+
+def test_pidma_negative_correction_lowers_the_total_but_never_below_zero():
+    """CGM 130 (correction −10/CF) and meals announced at t = 15, once the PID part has
+    settled near the basal rate: a big meal raises the rate, a 2.5 g meal gives a small
+    negative bolus that lowers it, a 1 g meal a negative bolus larger than the PID part,
+    which the pump floors at 0."""
+    names = ["adult#001"] * 3
     cr, cf = BB["adult#001"]
-    pid = _pid_expected(PIDMA_GAINS["adult#001"], [100.0])[0]
-    assert 5.0 / cr - 40.0 / cf < 0 < 60.0 / cr - 40.0 / cf
-    close(u, [pid + (60.0 / cr - 40.0 / cf) / M, pid])
+    meals = [[(17, 60.0)], [(17, 2.5)], [(17, 1.0)]]
+    ts, us, pid = _pidma_run(names, meals, lambda t: 130.0, 5)
+    k = ts.index(15)
+    bolus = np.array([60.0, 2.5, 1.0]) / cr - 10.0 / cf
+    total = pid[k] + bolus / M
+    close(us[k], np.maximum(total, 0.0))
+    assert bolus[0] > 0 > bolus[1] > bolus[2]
+    assert 0.0 < us[k, 1] < pid[k, 1]          # the negative bolus lowered the rate...
+    assert total[2] < 0 and us[k, 2] == 0.0    # ...and the total is floored at 0
+    close(us[k + 1], np.maximum(pid[k + 1], 0.0))   # the next step: the PID alone
+
+
+def test_pidma_tuning_is_pidma_before_the_fix():
+    """pidma-tuning: setpoint 120, no basal, the BB rule (bolus floored, positive correction
+    cooldown, negative correction always)."""
+    name = "adult#001"
+    sim = make_sim([name], [[(4, 60.0)]])
+    c = make_controller("pidma-tuning", sim)
+    assert c.name == "pidma-tuning"
+    set_cgm(sim, 100.0)
+    cr, cf = BB[name]
+    pid = _pid_expected(PIDMA_GAINS[name], [100.0], setpoint=120.0, prev0=None)[0]
+    close(c.act(sim), pid + max(0.0, 60.0 / cr - 40.0 / cf) / M)
 
 
 def test_make_controller_names():
     sim = make_sim(["adult#001"], [[]])
-    for name, cls in [("basal", BasalController), ("bb", BBController), ("bb-ideal", BBController),
-                      ("pid", PIDController), ("pidma", PIDMAController)]:
+    for name, cls in [("basal", BasalController), ("bb", BBController), ("bb-noisy", BBController),
+                      ("pid", PIDController), ("pid-tuning", PIDController),
+                      ("pidma", PIDMAController), ("pidma-tuning", PIDMAController)]:
         c = make_controller(name, sim)
         assert isinstance(c, cls) and c.name == name
     with pytest.raises(ValueError, match="valid: .*pidma"):

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from glucorl import patients as patient_table, seeds as pools
-from glucorl.controllers import make_controller
+from glucorl.controllers import DESCRIPTIONS, make_controller
 from glucorl.evaluation import (ROLLOUT_COLUMNS, Rollouts, baseline_factory, get_protocol,
                                 run_rollouts, test_seeds, write_results)
 from glucorl.simulation.simulator import Simulator
@@ -120,7 +120,9 @@ class _Recorder:
         return sim.basal
 
 
-def test_warm_up_day_is_excluded(protocol):
+@pytest.mark.parametrize("warmup", ["stored", "simulated"])
+def test_warm_up_day_is_excluded(warmup):
+    protocol = get_protocol("paper", warmup=warmup)
     made = []
 
     def make(sim):
@@ -139,10 +141,15 @@ def test_warm_up_day_is_excluded(protocol):
     np.testing.assert_allclose(r.bg[:, :-1], got, rtol=1e-6)
     basal = np.array([[patient_table.get(n).basal] for n in names])
     np.testing.assert_allclose(r.insulin, np.broadcast_to(basal, r.insulin.shape), rtol=1e-6)
-    # the warm-up ran under the ideal BB: a fresh simulator warmed up the same way
-    # reaches the state the first trace step started from
+    # a fresh simulator started the same way (the stored state, or a warm-up day under the
+    # ideal BB) reaches the state the first trace step started from
     sim = Simulator(names, seeds, protocol.sim, days=protocol.warmup_days + 0.5 + 1)
-    sim.warm_up(make_controller("bb-ideal", sim), 1440)
+    if warmup == "stored":
+        sim.start_stored()
+        table = [patient_table.stored_start(n).bg[-1] for n in names]
+        np.testing.assert_allclose(c.last_bg[0].numpy(), table, rtol=1e-12)
+    else:
+        sim.warm_up(make_controller("bb", sim), 1440)
     np.testing.assert_allclose(c.last_bg[0].numpy(), sim.last("bg").numpy(), rtol=1e-9)
     first = sim.step(sim.basal)
     np.testing.assert_allclose(r.bg[:, 0], first.bg.numpy(), rtol=1e-6)
@@ -181,7 +188,8 @@ def test_terminated_flags_rollouts_leaving_10_1000(protocol):
 # ---------------------------------------------------------------------------- outputs
 
 def test_write_results_files(small, tmp_path):
-    meta = {"preset": "paper", "rollouts": 3, "days": 1, "patients": PATIENTS,
+    meta = {"preset": "paper", "rollouts": 3, "days": 1, "patients": PATIENTS, "seed_base": 0,
+            "protocol": get_protocol("paper").to_dict(),
             "seeds": {"pool": "test", "first": 2_000_000, "last": 2_000_002}}
     out = tmp_path / "res"
     out.mkdir()
@@ -190,7 +198,8 @@ def test_write_results_files(small, tmp_path):
                                                       "summary.json", "table.md"]  # no temp files
     data = json.loads((out / "summary.json").read_text())
     assert data == json.loads(json.dumps(summary))
-    assert data["settings"] == meta
+    assert data["settings"] == json.loads(json.dumps(meta)) | {"methods": {
+        "bb": DESCRIPTIONS["bb"], "pid": DESCRIPTIONS["pid"]}}
     assert set(data["methods"]) == {"bb", "pid"}
     for method, (r, m) in small.items():
         s = data["methods"][method]
@@ -203,6 +212,11 @@ def test_write_results_files(small, tmp_path):
     assert "bb_vs_pid" in data["comparisons"]
 
     table = (out / "table.md").read_text()
+    # the caption names the protocol that produced the table
+    caption = table.split("## All patients")[0]
+    for words in ("stored state at t = 1440", "meals `paper`", "sensor `dexcom`", "Dbar `paper`",
+                  "setpoint 140", "3 test rollouts × 1 days"):
+        assert words in caption, words
     rows = [line for line in table.splitlines() if line.startswith("| BB |")]
     assert len(rows) == 3                     # all patients, children, adults
     bb_risk = data["methods"]["bb"]["risk"]

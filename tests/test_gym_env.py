@@ -62,9 +62,15 @@ def test_same_seed_same_observations_and_seed_pools():
         sa, sb = a.step(np.array([act], np.float32)), b.step(np.array([act], np.float32))
         np.testing.assert_array_equal(sa[0], sb[0])
         assert sa[1:] == sb[1:]
-    # next reset takes the next index; another seed gives another rollout
+    # next reset takes the next index; another seed gives another rollout (the stored start's
+    # first observation is the same for every seed; the seed's noise and meals follow)
     o8, i8 = a.reset()
-    assert i8["seed"] == 8 and not np.array_equal(o8, oa)
+    assert i8["seed"] == 8 and np.array_equal(o8, oa)
+    a.reset(seed=7)
+    s7 = [a.step(np.array([0.3], np.float32))[0] for _ in range(3)]
+    a.reset(seed=8)
+    s8 = [a.step(np.array([0.3], np.float32))[0] for _ in range(3)]
+    assert not np.array_equal(s7[-1], s8[-1])
     assert GlucoseGymEnv(seed_base=1).reset(seed=5)[1]["seed"] == 6
     assert GlucoseGymEnv(seed_pool="validation").reset(seed=5)[1]["seed"] == 1_000_005
     assert GlucoseGymEnv(seed_pool="test").reset()[1]["seed"] == 2_000_000

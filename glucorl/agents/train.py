@@ -111,7 +111,7 @@ def load_into(modules, state: dict[str, Any], cfg: TrainConfig) -> None:
 def protocol_of(cfg: TrainConfig) -> Protocol:
     base = get_protocol("paper")
     return dataclasses.replace(base, name=f"train-{cfg.preset}", sim=cfg.env.sim,
-                               warmup_days=cfg.env.warmup_days,
+                               warmup=cfg.env.warmup, warmup_days=cfg.env.warmup_days,
                                warmup_controller=cfg.env.warmup_controller)
 
 

@@ -72,13 +72,33 @@ def paper_slots(patient: Patient, real_age: bool = False) -> list[Slot]:
             for p, m, s, lb, ub, f in zip(_PROB, _T_MEAN, _T_SD, _T_LB, _T_UB, _FRACTION)]
 
 
-def predictable_slots(patient: Patient, time_sd_hours: float,
+# Predictable meals (paper §5.1.2, the authors' code): breakfast, lunch, dinner; hours.
+_PRED_T_MEAN = (7.5, 13.0, 19.0)
+_PRED_T_LB = (5.0, 10.0, 16.0)
+_PRED_T_UB = (10.0, 16.0, 22.0)
+_PRED_HB_FRACTION = (1.1, 1.3, 1.55)   # of daily carbs / 4.4: the paper schedule's main meals
+_PRED_PER_KG = (0.7, 1.1, 1.25)        # g per kg of body weight (the variant)
+PREDICTABLE_AMOUNTS = ("harris-benedict", "per-kg")
+
+
+def predictable_slots(patient: Patient, time_sd_hours: float, amounts: str = "harris-benedict",
                       real_age: bool = False) -> list[Slot]:
-    """Paper §5.1.2: breakfast, lunch and dinner only, always eaten, constant amounts, meal
-    times with SD ``time_sd_hours`` (0.1, 1 or 10), truncated to the day."""
-    carbs = daily_carbs(patient, real_age)
-    return [Slot(1.0, 60 * m, 60 * time_sd_hours, 0.0, 1439.0, carbs * f / 4.4, 0.0)
-            for m, f in ((7.0, 1.1), (12.0, 1.3), (18.0, 1.55))]
+    """Paper §5.1.2 (SPEC §4): three meals a day, always eaten, at truncated-normal times
+    (means 7.5, 13 and 19 h, bounds [5, 10], [10, 16], [16, 22] h, SD ``time_sd_hours``:
+    0.1, 1 or 10 in the paper), constant amounts rounded to the gram: the Harris-Benedict
+    means of breakfast, lunch and dinner, or (``amounts="per-kg"``) 0.7, 1.1 and 1.25 g per
+    kg of body weight."""
+    if not (time_sd_hours >= 0 and np.isfinite(time_sd_hours)):
+        raise ValueError(f"meal-time SD must be a finite number of hours >= 0 (got {time_sd_hours})")
+    if amounts == "harris-benedict":
+        carbs = daily_carbs(patient, real_age)
+        grams = [carbs * f / 4.4 for f in _PRED_HB_FRACTION]
+    elif amounts == "per-kg":
+        grams = [g * patient.bw for g in _PRED_PER_KG]
+    else:
+        raise ValueError(f"unknown meal amounts {amounts!r}; valid: {', '.join(PREDICTABLE_AMOUNTS)}")
+    return [Slot(1.0, 60 * m, 60 * time_sd_hours, 60 * lb, 60 * ub, float(round(g)), 0.0)
+            for m, lb, ub, g in zip(_PRED_T_MEAN, _PRED_T_LB, _PRED_T_UB, grams)]
 
 
 def simglucose_slots() -> list[Slot]:

@@ -26,8 +26,28 @@ from glucorl.simulation.meals import (MealPlan, draw_days, meal_rng, paper_slots
 from glucorl.simulation.sensor import NoiseStream, get_pump, get_sensor
 
 HISTORY_KEYS = ("bg", "cgm", "cho", "insulin", "meal")
-MEAL_SOURCES = ("paper", "paper-real-age", "predictable-0.1", "predictable-1",
-                "predictable-10", "simglucose", "none")
+#: meal sources; ``predictable:H`` and ``predictable-kg:H`` take a meal-time SD of H hours
+MEAL_SOURCES = ("paper", "paper-real-age", "predictable:H", "predictable-kg:H", "simglucose", "none")
+
+
+def parse_meals(source: str) -> tuple[str, float | None]:
+    """(kind, meal-time SD in hours or None) of a meal source name; ValueError if unknown.
+    ``predictable:0.1`` is the paper's predictable schedule with an SD of 0.1 h (6 min),
+    ``predictable-kg:1`` the same with per-kg amounts."""
+    kind, colon, sd = str(source).partition(":")
+    if kind in ("predictable", "predictable-kg") and colon:
+        try:
+            value = float(sd)
+        except ValueError:
+            value = float("nan")
+        if not (value >= 0 and math.isfinite(value)):
+            raise ValueError(f"invalid meals={source!r}: the meal-time SD after ':' must be a "
+                             f"number of hours >= 0, e.g. {kind}:0.1")
+        return kind, value
+    if kind in ("paper", "paper-real-age", "simglucose", "none") and not colon:
+        return kind, None
+    raise ValueError(f"invalid meals={source!r}; valid: {', '.join(MEAL_SOURCES)} "
+                     f"(e.g. predictable:0.1, predictable:1, predictable:10)")
 
 
 @dataclass(frozen=True)
@@ -48,7 +68,6 @@ class SimConfig:
     def __post_init__(self) -> None:
         checks = {
             "dbar_units": (self.dbar_units in ("mg", "paper"), "mg, paper"),
-            "meals": (self.meals in MEAL_SOURCES, ", ".join(MEAL_SOURCES)),
             "dtype": (self.dtype in ("float64", "float32"), "float64, float32"),
             "backend": (self.backend in ("auto", "kernel", "torch"), "auto, kernel, torch"),
             "substeps": (isinstance(self.substeps, int) and self.substeps >= 1, "an integer >= 1"),
@@ -59,6 +78,7 @@ class SimConfig:
         for key, (ok, valid) in checks.items():
             if not ok:
                 raise ValueError(f"invalid {key}={getattr(self, key)!r}; valid: {valid}")
+        parse_meals(self.meals)
         get_sensor(self.sensor)
         get_pump(self.pump)
 
@@ -110,13 +130,14 @@ def meal_lists(source: str, names: Sequence[str], seeds: Sequence[int],
         return [[] for _ in names]
     if source == "simglucose":
         return [simglucose_random_scenario(int(s), days) for s in seeds]
+    kind, sd = parse_meals(source)
     out = []
     for name, seed in zip(names, seeds):
         p = patient_table.get(name)
-        if source.startswith("predictable-"):
-            slots = predictable_slots(p, float(source.split("-", 1)[1]))
+        if sd is not None:
+            slots = predictable_slots(p, sd, "per-kg" if kind == "predictable-kg" else "harris-benedict")
         else:
-            slots = paper_slots(p, real_age=source == "paper-real-age")
+            slots = paper_slots(p, real_age=kind == "paper-real-age")
         out.append(draw_days(meal_rng(int(seed)), slots, days))
     return out
 
@@ -220,6 +241,38 @@ class Simulator:
             self._meal_lists[i] = m
         self._build_plan()
         self._init_rows(rows_t)
+
+    def start_stored(self) -> None:
+        """Start every row from the authors' stored start (SPEC §3): the patient's model state
+        at t = 1440 min, the last ``config.history`` steps of the stored warm-up day as the
+        history (so the first observation window is the table's last 48 steps), the eating
+        model at its reset values (empty plate, last_Qsto of the patient's initial state,
+        nothing eaten). The row's own meals and CGM noise go on from t = 1440: meals of the
+        schedule's day 0 are skipped, and the reading shown at t = 1440 is the stored Gsub plus
+        the row's noise of that minute. The table's CHO (what the scenario served) fills both
+        the ``meal`` and the ``cho`` history. Every row must be at minute 0."""
+        if bool((self.t != 0).any()):
+            raise ValueError("start_stored needs every row at minute 0")
+        t0 = patient_table.STORED_START_MINUTE
+        if t0 % self.config.control_minutes:
+            raise ValueError(f"the stored start (minute {t0}) is not on a "
+                             f"{self.config.control_minutes}-minute control step")
+        starts = [patient_table.stored_start(n) for n in self.names]
+        rows = torch.arange(len(self), device=self.device)
+        self.x[:] = torch.tensor([s.state for s in starts], dtype=self.dtype, device=self.device).T
+        init = patient_table.init_states(self.names, self.dtype, self.device)
+        self.eat.zero_()
+        self.eat[2] = init[0] + init[1]
+        self.t.fill_(t0)
+        self._ptr = (self.plan.add_minute < t0).sum(1)
+        noise = self.noise.readings(np.full(len(self), t0 // self.sensor.sample_time))
+        self.reading = self._clip(self.glucose + torch.as_tensor(noise, dtype=self.dtype,
+                                                                 device=self.device))
+        H = self.config.history
+        for key, column in (("bg", "bg"), ("cgm", "cgm"), ("cho", "cho"), ("insulin", "insulin"),
+                            ("meal", "cho")):
+            values = np.stack([getattr(s, column)[-H:] for s in starts])
+            self._set_window(rows, key, torch.as_tensor(values, dtype=self.dtype, device=self.device))
 
     def load_rows(self, rows: Sequence[int] | Tensor, other: "Simulator") -> None:
         """Copy every row of ``other`` (same patients, same config) into ``rows`` of this batch:
