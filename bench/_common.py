@@ -1,12 +1,22 @@
 """Shared helpers of the benchmarks: the simglucose reference, run side by side."""
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+
+def worker_environment() -> None:
+    """Re-run this benchmark with the environment of glucorl's Ray workers (glibc malloc
+    settings, ``workers.job.MALLOC_ENV``), so its figures are those an actor gets."""
+    from workers.job import MALLOC_ENV
+
+    if any(os.environ.get(k) != v for k, v in MALLOC_ENV.items()):
+        os.execve(sys.executable, [sys.executable, *sys.argv], {**os.environ, **MALLOC_ENV})
 
 
 def simglucose_patient_minutes_per_s(minutes: int = 2000) -> float | None:

@@ -225,7 +225,7 @@ def _setting(text: str) -> tuple[str, object]:
 
 #: train options that define the job (a resume may repeat them, never change them)
 JOB_OPTIONS = ("method", "patients", "preset", "restarts", "epochs", "minutes", "settings",
-               "source_checkpoint", "collectors", "device")
+               "source_checkpoint", "collectors", "device", "group_size")
 
 
 def _train_request(args: argparse.Namespace, saved: dict | None) -> dict:
@@ -245,7 +245,8 @@ def _train_request(args: argparse.Namespace, saved: dict | None) -> dict:
             "preset": given.get("preset", "laptop"), "restarts": given.get("restarts", 1),
             "epochs": given.get("epochs"), "minutes": given.get("minutes"),
             "settings": given.get("settings", {}), "source_checkpoint": given.get("source_checkpoint"),
-            "collectors": given.get("collectors"), "device": given.get("device", "cpu")}
+            "collectors": given.get("collectors"), "device": given.get("device", "cpu"),
+            "group_size": given.get("group_size")}
 
 
 def _interrupt(signum, frame):
@@ -256,9 +257,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     """Train on Ray: collectors, replay buffer, learner per run; a shared evaluator pool."""
     import ray
 
+    from glucorl.agents import checkpoints
     from glucorl.agents.config import make_config
-    from glucorl.agents.train import load_checkpoint, load_into
-    from glucorl.agents.networks import make_modules
     from workers import job as jobs
 
     if args.resume:
@@ -289,8 +289,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     if cfg.method == "rl-trans" and not req["source_checkpoint"]:
         raise CliError("rl-trans fine-tunes a trained model: give --source-checkpoint")
     if req["source_checkpoint"]:  # refuse a bad source before anything starts
-        load_into(make_modules(cfg.net, cfg.env.obs_shape), load_checkpoint(req["source_checkpoint"]), cfg)
-    spec = jobs.JobSpec(cfg, req["patients"], req["restarts"], req["collectors"], req["source_checkpoint"])
+        checkpoints.stacked_networks([checkpoints.load(req["source_checkpoint"])], cfg)
+    spec = jobs.JobSpec(cfg, req["patients"], req["restarts"], req["collectors"], req["source_checkpoint"],
+                        req.get("group_size"))
     started_ray = not ray.is_initialized()
     try:
         info = jobs.connect(args.address, dashboard=not args.no_dashboard)
@@ -298,8 +299,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     try:
         plan = jobs.plan(info["cpus"], collectors=req["collectors"], evaluators=args.evaluators,
-                         runs=len(spec.patients) * spec.restarts, parallel_runs=args.parallel_runs,
-                         learner_gpus=1.0 if cfg.device.startswith("cuda") else 0.0)
+                         groups=len(spec.groups()), parallel_groups=args.parallel_groups,
+                         learner_gpus=args.gpus_per_group if cfg.device.startswith("cuda") else 0.0)
         record = {"format": jobs.JOB_FORMAT, "request": req, "config": cfg.to_dict()}
         if saved is not None:
             try:
@@ -338,12 +339,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     """A checkpoint on the test seeds, with PID and BB on the same seeds."""
     import dataclasses as dc
 
+    from glucorl.agents.checkpoints import CheckpointError, load
     from glucorl.agents.config import make_config
-    from glucorl.agents.train import CheckpointError, load_checkpoint, test_evaluation
+    from glucorl.agents.evaluate import test_evaluation
 
     out = _output_dir(args.out)
     try:
-        state = load_checkpoint(args.checkpoint)
+        state = load(args.checkpoint)
     except CheckpointError as exc:
         raise CliError(str(exc)) from None
     from glucorl.agents.networks import NetConfig
@@ -468,10 +470,15 @@ def build_parser() -> argparse.ArgumentParser:
     _add_protocol_options(p)
     p.add_argument("--source-checkpoint", help="RL-Trans: checkpoint of a trained source patient")
     p.add_argument("--collectors", type=_positive(int),
-                   help="collector actors per run (default from the CPUs: %d here)" % _defaults()[0])
+                   help="collector actors per group (default from the CPUs: %d here)" % _defaults()[0])
+    p.add_argument("--group-size", type=_positive(int),
+                   help="runs trained together by one stacked learner (default: all runs of the job)")
     p.add_argument("--evaluators", type=_positive(int),
                    help="evaluator actors (default from the CPUs: %d here)" % _defaults()[1])
-    p.add_argument("--parallel-runs", type=_positive(int), help="runs at once (default: what fits)")
+    p.add_argument("--parallel-groups", type=_positive(int), help="groups at once (default: what fits)")
+    p.add_argument("--gpus-per-group", type=_positive(float), default=1.0,
+                   help="with --device cuda: the GPU share of each group's learner (e.g. 0.25: "
+                        "four groups share one GPU)")
     p.add_argument("--address", help="join a Ray cluster: auto or HOST:PORT (default: embedded local Ray)")
     p.add_argument("--resume", metavar="DIR", help="go on with the job in DIR from its last epoch")
     p.add_argument("--device", help="learner device: cpu (default) or cuda")

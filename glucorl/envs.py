@@ -25,7 +25,9 @@ every reward and has no penalty. ``reward_scale`` multiplies the result (1 in th
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Sequence
+
+import numpy as np
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -139,29 +141,44 @@ def warmed_up(names: list[str], seeds: list[int], cfg: EnvConfig, days: float) -
                                 cfg.warmup_controller)
 
 
+def _per_stream(value: int | Sequence[int], n: int, what: str) -> list[int]:
+    values = [int(value)] * n if isinstance(value, (int, np.integer)) else [int(v) for v in value]
+    if len(values) != n:
+        raise ValueError(f"{what}: {len(values)} values for {n} seed streams")
+    return values
+
+
 class GlucoseEnv(EnvBase):
     """N rollouts of the paper's environment stepped together (TorchRL ``EnvBase``).
 
-    patients: one name per row. Seeds come from ``pool`` (train by default) with base
-    ``seed_base``: each reset of a row takes the next seed of the pool (SPEC §3), checked
-    with :func:`glucorl.seeds.check_pool`, so a training env can never see a test seed.
-    ``first_seed`` is the index in the pool of the first seed taken (collectors of one run
-    get disjoint ranges); ``seed_cursor`` is the index of the next one.
+    patients: one name per row. Seeds come from ``pool`` (train by default): each reset of a
+    row takes the next seed of its stream (SPEC §3: base + 0, 1, 2, ...), checked with
+    :func:`glucorl.seeds.check_pool`, so a training env can never see a test seed. A stream is
+    one run's share of the rows: ``streams`` gives each row's stream (default: one stream),
+    and ``seed_base`` and ``first_seed`` (the index in the pool of the stream's first seed;
+    collectors of one run get disjoint ranges) are an int or one per stream.
+    ``seed_cursors`` are the indices of each stream's next seed.
     Keys: ``observation`` (float32), ``action`` [N, 1], ``reward`` [N, 1], ``done``,
     ``terminated``, ``truncated`` (after ``episode_days``), and ``bg``/``cgm``/``insulin``
     (the step's means, float32) for logging.
     """
 
-    def __init__(self, patients: list[str], config: EnvConfig | None = None, *, seed_base: int = 0,
-                 pool: str = "train", first_seed: int = 0, device: str | torch.device = "cpu"):
+    def __init__(self, patients: list[str], config: EnvConfig | None = None, *,
+                 seed_base: int | Sequence[int] = 0, pool: str = "train",
+                 first_seed: int | Sequence[int] = 0, streams: Sequence[int] | None = None,
+                 device: str | torch.device = "cpu"):
         super().__init__(batch_size=torch.Size([len(patients)]), device=device)
         self.cfg = config or EnvConfig()
         self.names = list(patients)
         for n in self.names:
             patient_table.get(n)
         self.pool = pool
-        self.seed_base = seed_base
-        self._next = int(first_seed)
+        self.streams = [0] * len(self.names) if streams is None else [int(k) for k in streams]
+        if len(self.streams) != len(self.names):
+            raise ValueError(f"{len(self.names)} patients but {len(self.streams)} streams")
+        n_streams = max(self.streams, default=0) + 1
+        self.seed_bases = _per_stream(seed_base, n_streams, "seed_base")
+        self._next = _per_stream(first_seed, n_streams, "first_seed")
         self.sim: Simulator | None = None
         self.actions: ActionMap | None = None
         N = len(patients)
@@ -179,24 +196,27 @@ class GlucoseEnv(EnvBase):
 
     # -- seeds
     @property
-    def seed_cursor(self) -> int:
-        """Index in the pool of the seed the next reset of a row will take."""
-        return self._next
+    def seed_cursors(self) -> list[int]:
+        """Per stream, the index in the pool of the seed its next reset will take."""
+        return list(self._next)
 
-    @seed_cursor.setter
-    def seed_cursor(self, index: int) -> None:
-        self._next = int(index)
+    @seed_cursors.setter
+    def seed_cursors(self, cursors: Sequence[int]) -> None:
+        self._next = _per_stream(list(cursors), len(self._next), "seed_cursors")
 
-    def _take_seeds(self, n: int) -> list[int]:
-        seeds = [seed_pools.pool_seed(self.pool, self.seed_base, self._next + i) for i in range(n)]
-        self._next += n
+    def _take_seeds(self, rows: Sequence[int]) -> list[int]:
+        seeds = []
+        for i in rows:
+            k = self.streams[i]
+            seeds.append(seed_pools.pool_seed(self.pool, self.seed_bases[k], self._next[k]))
+            self._next[k] += 1
         seed_pools.check_pool(seeds, self.pool)
         return seeds
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:
-            self.seed_base = int(seed)
-            self._next = 0
+            self.seed_bases = [int(seed)] * len(self.seed_bases)
+            self._next = [0] * len(self._next)
 
     # -- TorchRL API
     def _obs_td(self, extra: dict[str, Tensor] | None = None) -> TensorDict:
@@ -215,7 +235,7 @@ class GlucoseEnv(EnvBase):
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict.get("_reset").reshape(N).cpu()
         if self.sim is None or mask is None or bool(mask.all()):
-            self.sim = warmed_up(self.names, self._take_seeds(N), self.cfg, self.cfg.episode_days)
+            self.sim = warmed_up(self.names, self._take_seeds(range(N)), self.cfg, self.cfg.episode_days)
             self.actions = ActionMap(self.sim, self.cfg)
             self._ref = oracle_reference(self.sim) if self.cfg.variant == "oracle" else None
             self._start = self.sim.t.clone()
@@ -223,7 +243,7 @@ class GlucoseEnv(EnvBase):
             rows = mask.nonzero()[:, 0]
             if len(rows):
                 names = [self.names[i] for i in rows.tolist()]
-                side = warmed_up(names, self._take_seeds(len(rows)), self.cfg, self.cfg.episode_days)
+                side = warmed_up(names, self._take_seeds(rows.tolist()), self.cfg, self.cfg.episode_days)
                 self.sim.load_rows(rows, side)
                 self.actions.reset(rows)
                 self._start[rows] = side.t

@@ -1,102 +1,158 @@
-"""SAC agents: the loss, learning on a small task, model selection, checkpoints, seeds, specs."""
-import math
-
+"""SAC agents: the stacked networks and loss, learning on a small task, model selection,
+checkpoints, seeds, specs."""
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.collectors import Collector
-from torchrl.data import Bounded, Composite, LazyTensorStorage, ReplayBuffer, Unbounded
-from torchrl.envs import EnvBase
-from torchrl.envs.utils import ExplorationType, check_env_specs
+from torchrl.envs.utils import check_env_specs
 
 from glucorl import seeds
+from glucorl.agents import checkpoints, replay, stacked
+from glucorl.agents.checkpoints import CheckpointError
 from glucorl.agents.config import make_config
 from glucorl.agents.networks import NetConfig, deterministic_action, make_modules
-from glucorl.agents.sac import SAC, SACConfig
-from glucorl.agents.train import (CheckpointError, load_checkpoint, load_into, run_training,
-                                  save_policy, select_epoch, select_restart, train_one)
+from glucorl.agents.sac import SACConfig, StackedSAC, stacked_policy
+from glucorl.agents.selection import FALLBACK, RULE, select, select_epoch, select_restart
 from glucorl.envs import EnvConfig, GlucoseEnv, observation
 from glucorl.simulation.simulator import SimConfig, Simulator
 
+NETS = [(NetConfig("mlp", 32, 2), (2, 48)), (NetConfig("gru", 8, 2), (2, 12)),
+        (NetConfig("mlp", 32, 2, batch_norm=True), (13,))]
+IDS = ["mlp", "gru", "batchnorm"]
 
-def _batch(B=64, shape=(2, 48), seed=0):
+
+def _batch(K, B, shape, seed=0, dtype=torch.float32):
     g = torch.Generator().manual_seed(seed)
-    return TensorDict({"observation": torch.randn(B, *shape, generator=g),
-                       "action": torch.rand(B, 1, generator=g) * 2 - 1,
-                       ("next", "observation"): torch.randn(B, *shape, generator=g),
-                       ("next", "reward"): -torch.rand(B, 1, generator=g),
-                       ("next", "done"): torch.zeros(B, 1, dtype=torch.bool),
-                       ("next", "terminated"): torch.zeros(B, 1, dtype=torch.bool)}, [B])
+    r = lambda *s: torch.randn(*s, generator=g, dtype=dtype)  # noqa: E731
+    return TensorDict({"observation": r(K, B, *shape), "action": torch.rand(K, B, 1, generator=g, dtype=dtype) * 2 - 1,
+                       "reward": -torch.rand(K, B, 1, generator=g, dtype=dtype),
+                       "terminated": torch.rand(K, B, 1, generator=g) < 0.1,
+                       "next_observation": r(K, B, *shape)}, [K, B]), r(K, B, 1)
 
 
-@pytest.mark.parametrize("net", [NetConfig("mlp", 32, 2), NetConfig("gru", 8, 1),
-                                 NetConfig("mlp", 32, 2, batch_norm=True)])
-def test_sac_update_lowers_the_critic_losses_on_a_fixed_batch(net):
-    torch.manual_seed(0)
-    sac = SAC(*make_modules(net, (2, 48)), SACConfig(lr=1e-3))
-    batch = _batch()
-    first = sac.update(batch.clone())
+@pytest.mark.parametrize("net, shape", NETS, ids=IDS)
+def test_stacked_networks_equal_the_torchrl_modules(net, shape):
+    """Row k of the stacked forward is run k's TorchRL module (nn.GRU, nn.Linear,
+    nn.BatchNorm1d in train and eval mode), and the conversion round-trips."""
+    runs = []
+    for k in range(3):
+        torch.manual_seed(k)
+        runs.append(make_modules(net, shape))
+    p, s = stacked.from_modules(runs, net)
+    obs, a = torch.randn(3, 10, *shape), torch.rand(3, 10, 1) * 2 - 1
+    stats = s.clone() if net.batch_norm else None   # updated by the training pass, as the modules'
+    for training in (True, False):
+        mu, log_std = stacked.actor(p["actor"], obs, net, None if stats is None else stats["actor"], training)
+        q = stacked.qvalue(p["qvalue"], obs, a, net, None if stats is None else stats["qvalue"], training)
+        v = stacked.value(p["value"], obs, net, None if stats is None else stats["value"], training)
+        for k, (actor, qnet, vnet) in enumerate(runs):
+            for m in (actor, qnet, vnet):
+                m.train(training)
+            loc, scale = actor.module[0].module(obs[k])
+            torch.testing.assert_close(mu[k], loc, rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(log_std[k].exp(), scale, rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(q[k], qnet.module(obs[k], a[k]), rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(v[k], vnet.module(obs[k]), rtol=1e-5, atol=1e-6)
+    back = stacked.to_states(p, s if stats is None else stats, net, shape)
+    for k, modules in enumerate(runs):
+        for name, m in zip(stacked.NETS, modules):
+            for key, t in m.state_dict().items():
+                if "num_batches_tracked" not in key:
+                    torch.testing.assert_close(back[k][name][key], t)
+
+
+@pytest.mark.parametrize("net, shape", NETS, ids=IDS)
+def test_three_runs_stacked_train_exactly_as_alone(net, shape):
+    """K = 3 runs updated as one give the weights of the same 3 runs updated alone on the same
+    batches and noise (float64: BatchNorm makes some gradients exact zeros that float32
+    leaves as rounding noise, which Adam would amplify)."""
+    torch.set_default_dtype(torch.float64)
+    try:
+        p, s = stacked.init_params(net, shape, [11, 12, 13])
+        group = StackedSAC(p, s, net, SACConfig())
+        alone = [StackedSAC(p[k:k + 1], s[k:k + 1], net, SACConfig()) for k in range(3)]
+        for i in range(4):
+            batch, noise = _batch(3, 16, shape, seed=i, dtype=torch.float64)
+            group.update(batch, noise)
+            for k in range(3):
+                alone[k].update(batch[k:k + 1], noise[k:k + 1])
+        for k in range(3):
+            for a, b in zip(group.params[k].values(True, True), alone[k].params[0].values(True, True)):
+                torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
+            torch.testing.assert_close(group.log_alpha[k], alone[k].log_alpha[0])
+            for a, b in zip(group.target_v[k].values(True, True), alone[k].target_v[0].values(True, True)):
+                torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
+        assert not torch.allclose(group.params["actor", "head", "w"][0], p["actor", "head", "w"][0].double())
+    finally:
+        torch.set_default_dtype(torch.float32)
+
+
+def test_changing_one_runs_data_changes_no_other_run():
+    net, shape = NETS[0]
+    p, s = stacked.init_params(net, shape, [1, 2, 3])
+    a, b = StackedSAC(p, s, net, SACConfig()), StackedSAC(p, s, net, SACConfig())
+    for i in range(3):
+        batch, noise = _batch(3, 32, shape, seed=i)
+        other = batch.clone()
+        other["reward"][1] = 100.0                 # run 1's data only
+        other["observation"][1] *= -1
+        a.update(batch, noise)
+        b.update(other, noise)
+    for k, same in ((0, True), (1, False), (2, True)):
+        pairs = list(zip(a.params[k].values(True, True), b.params[k].values(True, True)))
+        if same:   # bit for bit: nothing of run 1 reached runs 0 and 2
+            assert all(torch.equal(x, y) for x, y in pairs)
+        else:
+            assert not all(torch.equal(x, y) for x, y in pairs)
+
+
+@pytest.mark.parametrize("net, shape", NETS, ids=IDS)
+def test_update_lowers_the_critic_losses_on_a_fixed_batch(net, shape):
+    p, s = stacked.init_params(net, shape, [0, 1])
+    sac = StackedSAC(p, s, net, SACConfig(lr=1e-3))
+    batch, noise = _batch(2, 64, shape)
+    first = sac.update(batch, noise)
     for _ in range(100):
-        last = sac.update(batch.clone())
-    assert last["loss_qvalue"] < 0.5 * first["loss_qvalue"]
-    assert last["loss_value"] < 0.5 * first["loss_value"]
-    assert last["alpha"] < first["alpha"]  # entropy above the target -1: alpha decreases
-
-
-def test_value_form_matches_spec_choices():
-    sac = SAC(*make_modules(NetConfig("mlp", 8, 1), (2, 48)), SACConfig())
-    loss = sac.loss
-    assert loss._version == 1 and loss.num_qvalue_nets == 1
-    assert not loss.delay_qvalue and not loss.delay_actor and loss.delay_value
-    assert float(loss.target_entropy) == -1.0 and loss.loss_function == "smooth_l1"
-
-
-class _TargetEnv(EnvBase):
-    """A small control task on the same pieces: observe c ∈ (-1, 1) (in the first channel of
-    a [2, 4] window), the best action is 0.8·c, reward −(a − 0.8c)²."""
-
-    def __init__(self, n=8):
-        super().__init__(batch_size=torch.Size([n]))
-        self.observation_spec = Composite(observation=Unbounded(shape=(n, 2, 4)), shape=(n,))
-        self.action_spec = Bounded(-1.0, 1.0, shape=(n, 1))
-        self.reward_spec = Unbounded(shape=(n, 1))
-        self.g = torch.Generator().manual_seed(0)
-
-    def _obs(self):
-        c = torch.rand(self.batch_size[0], generator=self.g) * 2 - 1
-        self.c = c
-        return c[:, None, None].expand(-1, 2, 4).clone()
-
-    def _reset(self, td=None, **kw):
-        return TensorDict({"observation": self._obs()}, self.batch_size)
-
-    def _step(self, td):
-        r = -(td["action"][:, 0] - 0.8 * self.c) ** 2
-        done = torch.zeros(self.batch_size[0], 1, dtype=torch.bool)
-        return TensorDict({"observation": self._obs(), "reward": r[:, None], "done": done,
-                           "terminated": done}, self.batch_size)
-
-    def _set_seed(self, seed):
-        pass
+        last = sac.update(batch, noise)
+    q, v, alpha = 1, 2, 4   # rows of LOSS_KEYS
+    assert (last[q] < 0.5 * first[q]).all() and (last[v] < 0.5 * first[v]).all()
+    assert (last[alpha] < first[alpha]).all()   # entropy above the target -1: α decreases
 
 
 def test_agent_solves_a_small_control_task_in_seconds():
+    """Observe c ∈ (−1, 1) (a [2, 4] window), the best action is 0.8·c, reward −(a − 0.8c)²;
+    two agents learn it at once from their own replay data."""
     torch.manual_seed(0)
-    env = _TargetEnv()
-    actor, q, v = make_modules(NetConfig("mlp", 32, 2), (2, 4))
-    sac = SAC(actor, q, v, SACConfig(lr=3e-3, gamma=0.5))
-    buffer = ReplayBuffer(storage=LazyTensorStorage(5000), batch_size=64)
-    collector = Collector(env, actor, frames_per_batch=32, total_frames=32 * 60,
-                          exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False)
-    for data in collector:
-        buffer.extend(data.reshape(-1))
+    net, shape, K = NetConfig("mlp", 32, 2), (2, 4), 2
+    sac = StackedSAC(*stacked.init_params(net, shape, [0, 1]), net, SACConfig(lr=3e-3, gamma=0.5))
+    buf = replay.make_buffer(5000)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(60):
+        c = torch.rand(32, K, generator=g) * 2 - 1
+        obs = c[..., None, None].expand(32, K, *shape).clone()
+        a = stacked_policy(sac.policy_weights(), net, obs.transpose(0, 1), torch.randn(K, 32, 1)).transpose(0, 1)
+        r = -(a[..., 0] - 0.8 * c) ** 2
+        buf.extend(replay.compact(obs, a, r[..., None], torch.zeros(32, K, 1, dtype=torch.bool),
+                                  obs.clone(), window=False))
         for _ in range(16):
-            sac.update(buffer.sample())
-    collector.shutdown()
+            batch = replay.expand(buf.sample(64))          # [64, K]: each run's own data
+            sac.update(batch.permute(1, 0), torch.randn(K, 64, 1))
     c = torch.linspace(-1, 1, 41)
-    a = deterministic_action(actor, c[:, None, None].expand(-1, 2, 4))[:, 0]
-    err = ((a - 0.8 * c) ** 2).mean()
-    assert err < 0.1 * (0.8 * c).pow(2).mean(), err   # far better than doing nothing
+    obs = c[None, :, None, None].expand(K, 41, *shape)
+    act = stacked_policy(sac.policy_weights(), net, obs)[..., 0]
+    err = ((act - 0.8 * c) ** 2).mean(1)
+    assert (err < 0.1 * (0.8 * c).pow(2).mean()).all(), err
+
+
+def test_compact_replay_rebuilds_the_next_window():
+    obs = torch.arange(2 * 2 * 5, dtype=torch.float32).reshape(2, 1, 2, 5)
+    nxt = torch.cat([obs[..., 1:], torch.full((2, 1, 2, 1), -1.0)], -1)
+    td = replay.compact(obs, torch.zeros(2, 1, 1), torch.zeros(2, 1, 1),
+                        torch.zeros(2, 1, 1, dtype=torch.bool), nxt, window=True)
+    assert "next_observation" not in td.keys() and td["next_step"].shape == (2, 1, 2)
+    assert torch.equal(replay.expand(td)["next_observation"], nxt)
+    with pytest.raises(ValueError, match="shifted"):
+        replay.compact(obs, torch.zeros(2, 1, 1), torch.zeros(2, 1, 1),
+                       torch.zeros(2, 1, 1, dtype=torch.bool), obs, window=True)
 
 
 def test_model_selection_rule():
@@ -111,38 +167,45 @@ def test_model_selection_rule():
     assert select_epoch(recs[:2]) is None
     assert select_restart([None, recs[3], recs[2]]) == 1
     assert select_restart([None, None]) is None
+    assert select([recs[:2], recs]) == (1, recs[3], RULE)
+    assert select([recs[:2], recs[:1]]) == (0, recs[1], FALLBACK)   # lowest risk, said so
 
 
-def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
-    cfg = make_config("smoke", "rl-scratch")
+def test_checkpoint_split_round_trip_gives_identical_actions(tmp_path):
+    cfg = make_config("smoke", "oracle")
+    p, s = stacked.init_params(cfg.net, cfg.env.obs_shape, [4, 5])
+    s = s.apply(lambda t: t + torch.rand_like(t))   # running statistics of a trained BatchNorm
+    for k, ckpt in enumerate(checkpoints.split(p, s, cfg, ["adult#001", "child#002"], [{"epoch": 0}] * 2)):
+        checkpoints.atomic_torch_save(tmp_path / f"{k}.pt", ckpt)
+    states = [checkpoints.load(tmp_path / f"{k}.pt") for k in range(2)]
+    assert states[1]["patient"] == "child#002" and states[1]["format"] == checkpoints.CHECKPOINT_FORMAT
+    obs = torch.randn(2, 16, *cfg.env.obs_shape)
+    w = checkpoints.stacked_weights(states, cfg)
+    torch.testing.assert_close(stacked_policy(w, cfg.net, obs),
+                               stacked_policy(checkpoints.policy_weights(p, s), cfg.net, obs))
+    # and each split checkpoint loads into plain TorchRL modules that act the same
     modules = make_modules(cfg.net, cfg.env.obs_shape)
-    save_policy(tmp_path / "p.pt", cfg, "adult#001", modules, {"epoch": 0})
-    other = make_modules(cfg.net, cfg.env.obs_shape)
-    load_into(other, load_checkpoint(tmp_path / "p.pt"), cfg)
-    obs = torch.randn(16, *cfg.env.obs_shape)
-    assert torch.equal(deterministic_action(modules[0], obs), deterministic_action(other[0], obs))
+    for m, name in zip(modules, stacked.NETS):
+        m.load_state_dict(states[1][name])
+    torch.testing.assert_close(deterministic_action(modules[0], obs[1]),
+                               stacked_policy(w, cfg.net, obs)[1], rtol=1e-5, atol=1e-6)
 
 
 def test_bad_checkpoints_are_refused(tmp_path):
     cfg = make_config("smoke", "rl-scratch")
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="corrupt"):
-        load_checkpoint(tmp_path / "junk.pt")
+        checkpoints.load(tmp_path / "junk.pt")
     with pytest.raises(CheckpointError, match="does not exist"):
-        load_checkpoint(tmp_path / "none.pt")
+        checkpoints.load(tmp_path / "none.pt")
     torch.save({"hello": 1}, tmp_path / "other.pt")
     with pytest.raises(CheckpointError, match="not a glucorl"):
-        load_checkpoint(tmp_path / "other.pt")
-    save_policy(tmp_path / "p.pt", cfg, "adult#001", make_modules(cfg.net, cfg.env.obs_shape), {})
+        checkpoints.load(tmp_path / "other.pt")
+    p, s = stacked.init_params(cfg.net, cfg.env.obs_shape, [0])
+    checkpoints.atomic_torch_save(tmp_path / "p.pt", checkpoints.split(p, s, cfg, ["adult#001"], [{}])[0])
     bigger = make_config("smoke", "rl-scratch", net=NetConfig("mlp", 32, 1))
     with pytest.raises(CheckpointError, match="does not match"):
-        load_into(make_modules(bigger.net, bigger.env.obs_shape), load_checkpoint(tmp_path / "p.pt"), bigger)
-    # a bad source is refused before anything is written
-    out = tmp_path / "run"
-    trans = make_config("smoke", "rl-trans")
-    with pytest.raises(CheckpointError):
-        run_training(trans, "adult#001", out, source_checkpoint=str(tmp_path / "junk.pt"), progress=False)
-    assert not out.exists()
+        checkpoints.stacked_weights([checkpoints.load(tmp_path / "p.pt")], bigger)
 
 
 def test_bad_config_is_refused():
@@ -152,6 +215,11 @@ def test_bad_config_is_refused():
         make_config("smoke", "rl-magic")
     with pytest.raises(ValueError, match="unknown setting"):
         make_config("smoke", "rl-scratch", epoch=3)
+    with pytest.raises(ValueError, match="compile"):
+        make_config("smoke", "rl-scratch", **{"sac.compile": "fast"})
+    with pytest.raises(ValueError, match="cudagraphs needs a CUDA"):
+        StackedSAC(*stacked.init_params(NETS[0][0], NETS[0][1], [0]), NETS[0][0],
+                   SACConfig(compile="cudagraphs"), "cpu")
 
 
 def test_nan_in_observation_is_refused():
@@ -167,36 +235,17 @@ def test_env_specs(variant):
     check_env_specs(env)
 
 
-def test_training_never_sees_a_test_seed(tmp_path):
+def test_seed_streams_are_per_run_and_never_test_seeds():
     with pytest.raises(seeds.SeedPoolError):
         GlucoseEnv(["adult#001"], EnvConfig(episode_days=0.05), seed_base=2_000_000).reset()
-    cfg = make_config("smoke", "rl-scratch")
-    seen = []
-    orig = GlucoseEnv._take_seeds
-
-    def spy(self, n):
-        out = orig(self, n)
-        seen.extend(out)
-        return out
-
-    GlucoseEnv._take_seeds = spy
-    try:
-        res = train_one(cfg, "adult#001", tmp_path, progress=False)
-    finally:
-        GlucoseEnv._take_seeds = orig
-    assert len(res.records) == cfg.epochs and len(seen) >= 2 * cfg.n_envs  # resets happened
-    assert all(seeds.pool_of(s) == "train" for s in seen)
-    assert (tmp_path / "checkpoints" / "epoch_0001.pt").exists()
-    rec = res.records[-1]
-    assert math.isfinite(rec["val_risk"]) and rec["updates"] > 0
-
-
-@pytest.mark.parametrize("method", ["oracle", "rl-ma"])
-def test_oracle_and_ma_variants_train(method, tmp_path):
-    """Oracle (13 true states, MLP with BatchNorm) and RL-MA (announced bolus on top of the
-    action) go through the same loop and produce validated checkpoints."""
-    cfg = make_config("smoke", method)
-    res = train_one(cfg, "child#001", tmp_path, progress=False)
-    assert len(res.records) == cfg.epochs
-    state = load_checkpoint(tmp_path / "checkpoints" / "epoch_0000.pt")
-    assert state["method"] == method and tuple(state["obs_shape"]) == cfg.env.obs_shape
+    cfg = EnvConfig(episode_days=10 / 1440)          # 2 steps
+    env = GlucoseEnv(["adult#001", "adult#001", "child#001"], cfg, seed_base=[0, 2],
+                     first_seed=[10, 500], streams=[0, 0, 1])
+    env.reset()
+    assert env.sim.seeds.tolist() == [10, 11, 502]
+    assert env.seed_cursors == [12, 501]
+    td = env.reset()
+    td.set("_reset", torch.tensor([[False], [True], [True]]))
+    env.reset(td)
+    assert env.sim.seeds.tolist() == [12, 14, 504] and env.seed_cursors == [15, 503]   # seed = base 2 + index
+    assert all(seeds.pool_of(int(x)) == "train" for x in env.sim.seeds)

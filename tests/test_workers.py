@@ -1,5 +1,6 @@
-"""The Ray layer on a real local Ray (2 CPUs): collectors, the Ray-hosted TorchRL buffer, the
-learner and the evaluator pool, end to end; actor deaths; a killed launcher resuming."""
+"""The Ray layer on a real local Ray (2 CPUs): run groups of collectors, the stacked learner
+with its TorchRL replay buffer, and the evaluator pool, end to end; actor deaths; a killed
+launcher resuming."""
 from __future__ import annotations
 
 import json
@@ -15,8 +16,8 @@ import torch
 from conftest import run_main
 
 from glucorl import seeds
+from glucorl.agents.checkpoints import load as load_checkpoint
 from glucorl.agents.config import make_config
-from glucorl.agents.train import load_checkpoint
 from workers import job as jobs
 from workers.run import load_state, split
 
@@ -28,7 +29,7 @@ def smoke_job(tmp_path: Path, epochs: int, on_epoch=None, **plan_kw) -> jobs.Job
 
     cfg = make_config("smoke", "rl-scratch", epochs=epochs)
     spec = jobs.JobSpec(cfg, ["adult#001"], restarts=1)
-    plan = jobs.plan(ray.cluster_resources()["CPU"], collectors=2, evaluators=1, runs=1, **plan_kw)
+    plan = jobs.plan(ray.cluster_resources()["CPU"], collectors=2, evaluators=1, groups=1, **plan_kw)
     return jobs.Job(spec, tmp_path, plan, progress=False, tensorboard=True, on_epoch=on_epoch).run()
 
 
@@ -37,13 +38,21 @@ def test_rollouts_split_over_collectors():
 
 
 def test_plan_fits_a_two_core_machine_and_scales():
-    p = jobs.plan(2, collectors=None, evaluators=None, runs=1)
-    used = p.parallel_runs * (p.resources.learner_cpus + p.collectors * p.resources.collector_cpus) \
+    p = jobs.plan(2, collectors=None, evaluators=None, groups=1)
+    used = p.parallel_groups * (p.resources.learner_cpus + p.collectors * p.resources.collector_cpus) \
         + p.evaluators * p.evaluator_cpus
-    assert (p.collectors, p.evaluators, p.parallel_runs) == (2, 1, 1) and used <= 2 + 1e-9
-    big = jobs.plan(64, collectors=None, evaluators=None, runs=90)
-    assert big.parallel_runs > 1 and big.resources.collector_cpus == 1.0
-    assert big.parallel_runs * (1 + big.collectors) + big.evaluators <= 64
+    assert (p.collectors, p.evaluators, p.parallel_groups) == (2, 1, 1) and used <= 2 + 1e-9
+    big = jobs.plan(64, collectors=None, evaluators=None, groups=12)
+    assert big.parallel_groups > 1 and big.resources.collector_cpus == 1.0
+    assert big.parallel_groups * (1 + big.collectors) + big.evaluators <= 64
+
+
+def test_groups_of_a_job():
+    cfg = make_config("smoke", "rl-scratch")
+    spec = jobs.JobSpec(cfg, ["adult#001", "child#001", "adult#002"], restarts=2)
+    assert spec.groups() == [spec.runs()] and len(spec.runs()) == 6
+    spec.group_size = 4
+    assert spec.groups() == [spec.runs()[:4], spec.runs()[4:]]
 
 
 SMOKE = ["train", "--method", "rl-scratch", "--patients", "adult#001", "--preset", "smoke",
@@ -66,12 +75,13 @@ def smoke_cli_job(ray_local, tmp_path_factory):
 
 
 def test_smoke_training_end_to_end(smoke_cli_job):
-    """2 collector actors, the buffer, the learner and 1 evaluator: checkpoints, records,
-    the per-patient test summary with the baselines, TensorBoard logs."""
+    """2 collector actors, the stacked learner with its buffer and 1 evaluator: checkpoints,
+    records, the per-patient test summary with the baselines, TensorBoard logs."""
     tmp_path, rc, stdout = smoke_cli_job
     assert rc == 0 and "adult#001: median test risk rl-scratch" in stdout
-    assert "2 collectors per run, 1 evaluators" in stdout
+    assert "2 collectors per group, 1 evaluators" in stdout
     run = tmp_path / "adult001" / "restart_0"
+    group = tmp_path / "groups" / "g000"
     records = json.loads((run / "epochs.json").read_text())
     assert [r["epoch"] for r in records] == [0, 1, 2]
     cfg = make_config("smoke", "rl-scratch")
@@ -80,9 +90,10 @@ def test_smoke_training_end_to_end(smoke_cli_job):
     # the learner kept to utd updates per transition after the random frames, within one
     # collector call per collector and the learn calls under way
     last = records[-1]
-    owed = cfg.utd * (last["frames"] - load_state(run / "state" / "state.pt")["learn_from"])
-    assert abs(owed - last["updates"]) <= cfg.utd * 2 * 256 + 2 * cfg.learn_chunk
-    assert last["updates"] > 0
+    st = load_state(group / "state" / "state.pt")
+    owed = cfg.utd * (last["frames"] - st["learn_from"])
+    assert abs(owed - last["updates"]) <= cfg.utd * 2 * cfg.collect_frames + 2 * cfg.learn_chunk
+    assert last["updates"] > 0 and last["group_size"] == 1
     ck = load_checkpoint(run / "checkpoints" / "epoch_0002.pt")
     assert ck["patient"] == "adult#001" and ck["record"]["epoch"] == 2
     summary = json.loads((tmp_path / "adult001" / "summary.json").read_text())
@@ -93,14 +104,15 @@ def test_smoke_training_end_to_end(smoke_cli_job):
     sel = json.loads((tmp_path / "adult001" / "selection.json").read_text())
     assert set(sel["compared"]) == {"last_epoch", "lowest_risk", "lowest_risk_min_bg_30"}
     # every transition in the buffer shards came from the train seed pool via the collectors
-    shards = sorted((run / "state").glob("buffer_*.pt"))
+    shards = sorted((group / "state").glob("buffer_*.pt"))
     data = torch.cat([torch.load(s, weights_only=False) for s in shards])
-    st = load_state(run / "state" / "state.pt")
-    assert data.shape[0] == st["buffer_rows"]
-    assert st["frames"] <= st["buffer_rows"] <= st["frames"] + 2 * 256  # + calls under way
-    assert data["observation"].shape[1:] == cfg.env.obs_shape and torch.isfinite(data["next", "reward"]).all()
-    assert all(seeds.pool_of(seeds.pool_seed("train", cfg.seed_base, c)) == "train" for c in st["seed_cursors"])
-    assert st["seed_cursors"][1] >= seeds.POOL_SIZE // 2  # the two collectors' ranges are disjoint
+    assert data.shape[0] == sum(st["shard_rows"].values()) == st["learner"]["write_count"]
+    assert data.shape[0] == st["frames"]    # the snapshot's transitions, no more, no fewer
+    assert data.shape[1] == 1 and data["observation"].shape[2:] == cfg.env.obs_shape
+    assert torch.isfinite(data["reward"]).all() and "next_step" in data.keys()
+    cursors = [c[0] for c in st["seed_cursors"]]
+    assert all(seeds.pool_of(seeds.pool_seed("train", cfg.seed_base, c)) == "train" for c in cursors)
+    assert cursors[1] >= seeds.POOL_SIZE // 2  # the two collectors' ranges are disjoint
     assert st["collector_restarts"] == 0
     assert json.loads((tmp_path / "job.json").read_text())["request"]["patients"] == ["adult#001"]
 
@@ -153,7 +165,7 @@ def test_corrupt_run_state_is_refused_and_kept(smoke_cli_job, tmp_path, capsys):
     out = tmp_path / "copy"
     shutil.copytree(smoke_cli_job[0], out)
     (out / "adult001" / "summary.json").unlink()
-    state = out / "adult001" / "restart_0" / "state" / "state.pt"
+    state = out / "groups" / "g000" / "state" / "state.pt"
     state.write_bytes(b"not a torch file")
     rc, err, _ = _cli(["train", "--resume", str(out)], capsys)
     assert rc == 2 and "is corrupt" in err and state.read_bytes() == b"not a torch file"
@@ -186,7 +198,7 @@ def wait_until_alive(actor, timeout: float = 120) -> None:
 def test_killed_collector_and_evaluator_are_restarted_and_training_goes_on(ray_local, tmp_path):
     killed = {}
 
-    def on_epoch(driver, record):
+    def on_epoch(driver, k, record):
         # smoke epochs take ~1 s and a restart (a new process importing torch) longer: once
         # a process is killed, wait here until Ray has it back, so the run lasts long enough
         # for the restarted actor to take part
@@ -200,11 +212,12 @@ def test_killed_collector_and_evaluator_are_restarted_and_training_goes_on(ray_l
             wait_until_alive(driver.pool.actors[0])
 
     res = smoke_job(tmp_path, epochs=8, on_epoch=on_epoch)
-    d = res.runs[("adult#001", 0)]
-    assert [r["epoch"] for r in d.records] == list(range(8))
+    d, = res.groups
+    records = d.records[0]
+    assert [r["epoch"] for r in records] == list(range(8))
     assert d.collector_restarts == 1 and d.pids[0] != killed["collector"]
-    assert d.records[-1]["collector_restarts"] == 1
-    assert d.records[-1]["updates"] > d.records[1]["updates"]  # learning went on after it
+    assert records[-1]["collector_restarts"] == 1
+    assert records[-1]["updates"] > records[1]["updates"]  # learning went on after it
     assert d.pool.pids[0] != killed["evaluator"]
     assert (tmp_path / "adult001" / "summary.json").exists()
 
@@ -218,7 +231,7 @@ def _launcher(out: Path, *args: str) -> subprocess.Popen:
 
 
 def _wait_for_epoch(out: Path, epoch: int, proc: subprocess.Popen, timeout: float = 240) -> None:
-    state = out / "adult001" / "restart_0" / "state" / "state.pt"
+    state = out / "groups" / "g000" / "state" / "state.pt"
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         assert proc.poll() is None, proc.communicate()
@@ -234,7 +247,7 @@ def test_killed_launcher_resumes_with_the_same_epochs_and_no_lost_records(tmp_pa
     out = tmp_path / "job"
     epochs = 6
     p = _launcher(out, "--method", "rl-scratch", "--patients", "adult#001", "--preset", "smoke",
-                  "--epochs", str(epochs), "--set", "test_every=0", "--set", "buffer_size=700",
+                  "--epochs", str(epochs), "--set", "test_every=0", "--set", "buffer_size=200",
                   "--out", str(out))
     _wait_for_epoch(out, 2, p)
     os.killpg(p.pid, signal.SIGKILL)
@@ -263,27 +276,34 @@ def test_killed_launcher_resumes_with_the_same_epochs_and_no_lost_records(tmp_pa
     assert updates == sorted(updates)
     assert (out / "adult001" / "summary.json").exists()
     assert "adult#001: median test risk" in stdout
-    # the buffer's shards: those older than the newest 700 transitions were deleted; the
+    # the buffer's shards: those older than the newest 200 transitions were deleted; the
     # kept ones (what a resume refills the buffer from) are exactly those the state lists
-    st = load_state(run / "state" / "state.pt")
-    kept = sorted(run.glob("state/buffer_*.pt"))
+    group = out / "groups" / "g000"
+    st = load_state(group / "state" / "state.pt")
+    kept = sorted(group.glob("state/buffer_*.pt"))
     assert [int(f.stem.split("_")[1]) for f in kept] == sorted(st["shard_rows"])
     sizes = [torch.load(f, weights_only=False).shape[0] for f in kept]
     assert sizes == [st["shard_rows"][i] for i in sorted(st["shard_rows"])]
-    assert sum(sizes) >= 700 and sum(sizes) - sizes[0] < 700 and st["shards"] > len(kept)
+    assert sum(sizes) >= 200 and sum(sizes) - sizes[0] < 200 and st["shards"] > len(kept)
 
 
-def test_two_patients_with_two_restarts_in_one_job(ray_local, tmp_path):
-    """Runs side by side (parallel_runs=2) sharing the evaluator pool; per patient the best
-    restart is selected and tested; the job's report lists both patients."""
+def test_two_patients_with_two_restarts_in_groups(ray_local, tmp_path):
+    """Four runs in two groups of two, side by side (parallel_groups=2) sharing the evaluator
+    pool; restart r trains and is evaluated on seed base r; per patient the best restart is
+    selected and tested; the job's report lists both patients."""
     import ray
 
     cfg = make_config("smoke", "rl-scratch", epochs=2, test_every=0)
-    spec = jobs.JobSpec(cfg, ["adult#001", "child#001"], restarts=2)
-    plan = jobs.plan(ray.cluster_resources()["CPU"], collectors=1, evaluators=1, runs=4, parallel_runs=2)
-    assert plan.parallel_runs == 2 and plan.resources.collector_cpus < 0.5
+    spec = jobs.JobSpec(cfg, ["adult#001", "child#001"], restarts=2, group_size=2)
+    plan = jobs.plan(ray.cluster_resources()["CPU"], collectors=1, evaluators=1, groups=2, parallel_groups=2)
+    assert plan.parallel_groups == 2 and plan.resources.collector_cpus < 0.5
     res = jobs.Job(spec, tmp_path, plan, progress=False, tensorboard=False).run()
-    assert len(res.runs) == 4
+    assert [[(r.patient, r.restart) for r in d.runs] for d in res.groups] == [
+        [("adult#001", 0), ("adult#001", 1)], [("child#001", 0), ("child#001", 1)]]
+    for d in res.groups:   # each run's collectors took seeds of its own base
+        st = load_state(d.out / "state" / "state.pt")
+        assert [json.loads((r.out / "config.json").read_text())["seed_base"] for r in d.runs] == [0, 1]
+        assert len(st["seed_cursors"][0]) == 2
     for slug, patient in (("adult001", "adult#001"), ("child001", "child#001")):
         sel = json.loads((tmp_path / slug / "selection.json").read_text())
         recs = [json.loads((tmp_path / slug / f"restart_{r}" / "epochs.json").read_text()) for r in (0, 1)]
@@ -294,12 +314,51 @@ def test_two_patients_with_two_restarts_in_one_job(ray_local, tmp_path):
         assert sel["record"]["val_risk"] == best["val_risk"]
         summary = json.loads((tmp_path / slug / "summary.json").read_text())
         assert summary["settings"]["patient"] == patient
+        assert summary["settings"]["seed_base"] == sel["restart"]
+        first = 2_000_000 + sel["restart"]   # the selected restart's test seeds, PID and BB on them too
+        rows = (tmp_path / slug / "rollouts.csv").read_text().splitlines()[1:]
+        assert {int(r.split(",")[2]) for r in rows} == set(range(first, first + cfg.test_rollouts))
     report = (tmp_path / "report.md").read_text()
     assert "adult#001" in report and "child#001" in report
     # restarts differ (their networks start from different seeds)
     w0 = load_checkpoint(tmp_path / "adult001" / "restart_0" / "checkpoints" / "epoch_0000.pt")["actor"]
     w1 = load_checkpoint(tmp_path / "adult001" / "restart_1" / "checkpoints" / "epoch_0000.pt")["actor"]
     assert any(not torch.equal(w0[k], w1[k]) for k in w0)
+
+
+def test_rl_trans_starts_from_the_source_without_random_frames(smoke_cli_job, tmp_path, capsys):
+    """RL-Trans: every run starts from the source's networks (no updates: epoch 0 is the
+    source), and learning starts at once although random_frames is huge."""
+    source = smoke_cli_job[0] / "adult001" / "restart_0" / "checkpoints" / "epoch_0002.pt"
+    common = ["train", "--method", "rl-trans", "--patients", "adult#002,child#001", "--preset", "smoke",
+              "--source-checkpoint", str(source), "--collectors", "1", "--evaluators", "1", "--quiet",
+              "--set", "test_every=0"]
+    rc, err, _ = _cli(common + ["--epochs", "1", "--set", "utd=0", "--out", str(tmp_path / "frozen")], capsys)
+    assert rc == 0, err
+    src = load_checkpoint(source)
+    for slug in ("adult002", "child001"):
+        ck = load_checkpoint(tmp_path / "frozen" / slug / "restart_0" / "checkpoints" / "epoch_0000.pt")
+        assert all(torch.equal(ck[n][k], src[n][k]) for n in ("actor", "qvalue", "value") for k in src[n])
+    rc, err, _ = _cli(common + ["--epochs", "2", "--set", "random_frames=1000000", "--out",
+                                str(tmp_path / "learns")], capsys)
+    assert rc == 0, err
+    recs = json.loads((tmp_path / "learns" / "adult002" / "restart_0" / "epochs.json").read_text())
+    assert recs[-1]["updates"] > 0
+
+
+def test_oracle_with_batchnorm_collects_with_one_rollout_per_collector(ray_local, tmp_path):
+    """The paper's Oracle shape (MLP with BatchNorm) acts in eval mode when collecting, so one
+    rollout per collector works once the random frames end."""
+    import ray
+
+    cfg = make_config("smoke", "oracle", epochs=2, n_envs=1, test_every=0)
+    assert cfg.net.batch_norm
+    spec = jobs.JobSpec(cfg, ["adult#001"], restarts=1)
+    plan = jobs.plan(ray.cluster_resources()["CPU"], collectors=1, evaluators=1, groups=1)
+    res = jobs.Job(spec, tmp_path, plan, progress=False, tensorboard=False).run()
+    records = res.groups[0].records[0]
+    assert len(records) == 2 and records[-1]["updates"] > 0
+    assert records[-1]["frames"] > cfg.random_frames
 
 
 def test_evaluate_and_report_commands(smoke_cli_job, tmp_path, capsys):

@@ -1,13 +1,14 @@
 """The Ray layer of glucorl: it only orchestrates; every equation lives in ``glucorl/``.
 
-    collector.py  CollectorWorker: a batched GlucoseEnv run by TorchRL's ``Collector``,
-                  writing into the run's Ray-hosted TorchRL replay buffer.
-    learner.py    LearnerWorker: the SAC of ``glucorl.agents.sac`` fed from that buffer;
-                  publishes its policy weights through Ray's object store.
+    collector.py  CollectorWorker: the rollouts of every run of a group in one batched
+                  GlucoseEnv, acting with the group's stacked policy.
+    learner.py    LearnerWorker: the stacked SAC of ``glucorl.agents.sac`` for a group of K
+                  runs, with the group's replay data (TorchRL ReplayBuffer, [K] per element);
+                  publishes the policy weights through Ray's object store.
     evaluator.py  EvaluatorWorker and EvaluatorPool: validation and test rollouts of a
-                  checkpoint with the evaluation harness, off the learner's path.
-    run.py        RunDriver: one training run (patient × restart) as an event loop over
-                  those actors; checkpoints, resume state, epoch records.
-    job.py        Job: Ray start/connect, resources, many runs over the cluster, progress,
+                  group's checkpoint (all runs in one batch), off the learner's path.
+    run.py        GroupDriver: one run group (K runs: patients × restarts) as an event loop
+                  over those actors; per-run checkpoints and records, the group's resume state.
+    job.py        Job: Ray start/connect, resources, groups over the cluster, progress,
                   TensorBoard, the final test evaluation and summaries.
 """

@@ -1,10 +1,10 @@
 """Evaluator actors and the pool that feeds them, so the learner never waits for evaluation.
 
-An evaluator takes a checkpoint's policy weights and returns the harness's figures:
+An evaluator takes stacked policy weights and returns the harness's figures:
 ``checkpoint`` = validation (model selection) and, where the config asks, the test
-rollouts of that checkpoint; ``final`` = the test rollouts of the selected policy with the
-baselines on the same seeds (the traces come back; the driver writes the files, so nothing
-here needs the launcher's disk).
+rollouts of one epoch's policies of a whole group (all K runs in one simulator batch);
+``final`` = the test rollouts of one selected policy with the baselines on the same seeds
+(the traces come back; the driver writes the files, so nothing here needs the launcher's disk).
 
 The pool keeps a queue and gives each idle evaluator the next job. An evaluator that dies is
 restarted by Ray (``max_restarts``) and the pool submits its job again (jobs are pure
@@ -16,37 +16,30 @@ import os
 from collections import deque
 from typing import Any, Callable
 
-from workers.loop import RETRY_S
-
 import torch
+from tensordict import TensorDict
 
 from glucorl.agents.config import TrainConfig
-from glucorl.agents.networks import make_modules
-from glucorl.agents.train import test_metrics, test_results, validate
+from glucorl.agents.evaluate import Run, test_figures, test_results, validate
+
+from workers.loop import RETRY_S
 
 
 class EvaluatorWorker:
     def __init__(self, threads: int = 1):
         torch.set_num_threads(threads)
 
-    @staticmethod
-    def _actor(cfg: TrainConfig, weights: dict):
-        actor = make_modules(cfg.net, cfg.env.obs_shape)[0]
-        actor.load_state_dict(weights)
-        return actor.eval()
-
-    def checkpoint(self, cfg: TrainConfig, patient: str, weights: dict, test: bool) -> dict[str, Any]:
-        """``weights``: the policy's state dict."""
-        actor = self._actor(cfg, weights)
-        out = validate(actor, cfg, patient)
+    def checkpoint(self, cfg: TrainConfig, runs: list[Run], weights: TensorDict,
+                   test: bool) -> list[dict[str, Any]]:
+        """Per run: its validation figures (and test figures when ``test``)."""
+        out = validate(weights, cfg, runs)
         if test:
-            res = test_results(actor, cfg, patient)
-            out |= test_metrics(res[cfg.method][1])
-        return out | {"eval_pid": os.getpid()}
+            out = [v | t for v, t in zip(out, test_figures(weights, cfg, runs))]
+        return [o | {"eval_pid": os.getpid()} for o in out]
 
-    def final(self, cfg: TrainConfig, patient: str, weights: dict,
+    def final(self, cfg: TrainConfig, run: Run, weights: TensorDict,
               baselines: tuple[str, ...]) -> dict:
-        return test_results(self._actor(cfg, weights), cfg, patient, baselines)
+        return test_results(weights, cfg, run, baselines)
 
 
 class EvaluatorPool:
@@ -101,10 +94,10 @@ class EvaluatorPool:
             self.loop.later(RETRY_S, lambda: (self.idle.append(i), self._pump()))
             return
         self.idle.append(i)
-        if isinstance(result, dict) and "eval_pid" in result:
-            if i in self.pids and self.pids[i] != result["eval_pid"]:
+        if isinstance(result, list) and result and "eval_pid" in result[0]:
+            if i in self.pids and self.pids[i] != result[0]["eval_pid"]:
                 self.restarts += 1
-            self.pids[i] = result["eval_pid"]
+            self.pids[i] = result[0]["eval_pid"]
         self._pump()
         job[2](result)
 

@@ -1,17 +1,21 @@
-"""A training job: Ray start or connect, resources, many runs over the cluster, progress,
+"""A training job: Ray start or connect, resources, run groups over the cluster, progress,
 TensorBoard, and the per-patient selection and test evaluation.
 
-Layout of a job folder (``--out``):
+The job's runs (patients × restarts of one method) train in groups of ``group_size`` (all of
+them by default): each group is one stacked learner and its collectors
+(``workers.run.GroupDriver``). Layout of a job folder (``--out``):
 
-    job.json                       what was asked (config, patients, restarts, collectors);
-                                   a resume must ask the same
-    PATIENT/restart_R/             one folder per run: config.json, checkpoints/, epochs.json, state/,
+    job.json                       what was asked (config, patients, restarts, collectors,
+                                   group size); a resume must ask the same
+    groups/gNNN/                   group.json (its runs), state/ (state.pt, buffer shards)
+    PATIENT/restart_R/             one folder per run: config.json, checkpoints/, epochs.json,
                                    tensorboard/, learning_curve.png
     PATIENT/                       selection.json, summary.json, rollouts.csv, table.md,
                                    risk_by_patient.png, learning_curve.png (the selected run)
     summary.json, report.md        every patient, the method beside PID and BB
 
-Runs are started as the cluster's CPUs allow (``parallel_runs``); the evaluator pool is shared.
+Groups are started as the cluster's CPUs allow (``parallel_groups``); the evaluator pool is
+shared by all of them.
 """
 from __future__ import annotations
 
@@ -25,15 +29,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from glucorl.agents import checkpoints, selection
 from glucorl.agents.config import TrainConfig
-from glucorl.agents.train import load_checkpoint, select_restart, write_test_results
+from glucorl.agents.evaluate import learning_curve, write_test_results
 from glucorl.io import atomic_write_json, atomic_write_text
 
 from workers.evaluator import EvaluatorPool
 from workers.loop import Loop
-from workers.run import Resources, RunDriver
+from workers.run import GroupDriver, Resources, Run, load_state, seed_base
 
-JOB_FORMAT = "glucorl-job-1"
+JOB_FORMAT = "glucorl-job-2"
+#: glibc malloc settings of every worker: the learner's per-update tensors (MBs each) would
+#: otherwise be mmap-ed and page-faulted afresh at every allocation; keeping them in the heap
+#: made the stacked update 1.2-1.4x faster (bench/learner_throughput.py, 2-core machine)
+MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": "268435456", "MALLOC_TRIM_THRESHOLD_": "1073741824"}
 BASELINES = ("pid", "bb")
 
 
@@ -66,7 +75,7 @@ def connect(address: str | None, *, num_cpus: int | None = None, dashboard: bool
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     env = {"PYTHONWARNINGS": "ignore::DeprecationWarning,ignore::UserWarning",
-           "RL_LOGGING_LEVEL": "WARNING"}
+           "RL_LOGGING_LEVEL": "WARNING", **MALLOC_ENV}
     try:
         if address is None:
             ctx = ray.init(address="local", num_cpus=num_cpus or os.cpu_count(),
@@ -98,28 +107,28 @@ class Plan:
 
     collectors: int
     evaluators: int
-    parallel_runs: int
+    parallel_groups: int
     resources: Resources
     evaluator_cpus: float
 
 
-def plan(cpus: float, *, collectors: int | None, evaluators: int | None, runs: int,
-         parallel_runs: int | None = None, learner_gpus: float = 0.0) -> Plan:
-    """Defaults from the cluster's CPUs: 2 collectors per run (more on big machines), one
-    evaluator per 4 CPUs; as many runs at once as fit; each actor's CPU share is what the
+def plan(cpus: float, *, collectors: int | None, evaluators: int | None, groups: int,
+         parallel_groups: int | None = None, learner_gpus: float = 0.0) -> Plan:
+    """Defaults from the cluster's CPUs: 2 collectors per group (more on big machines), one
+    evaluator per 4 CPUs; as many groups at once as fit; each actor's CPU share is what the
     cluster allows (fractions on a laptop, so that a 2-core machine runs the whole shape)."""
     c = collectors or max(2, min(8, int(cpus) // 8))
     e = evaluators or max(1, int(cpus) // 4)
-    per_run = 1 + c
-    p = parallel_runs or max(1, min(runs, int((cpus - e) // per_run)))
-    share = min(1.0, cpus / (p * per_run + e))
+    per_group = 1 + c
+    p = parallel_groups or max(1, min(groups, int((cpus - e) // per_group)))
+    share = min(1.0, cpus / (p * per_group + e))
     return Plan(c, e, p, Resources(learner_cpus=share, learner_gpus=learner_gpus,
                                    collector_cpus=share), share)
 
 
 def default_counts(cpus: int | None = None) -> tuple[int, int]:
     """(collectors, evaluators) that ``plan`` picks on a machine of ``cpus`` CPUs."""
-    p = plan(float(cpus or os.cpu_count() or 1), collectors=None, evaluators=None, runs=1)
+    p = plan(float(cpus or os.cpu_count() or 1), collectors=None, evaluators=None, groups=1)
     return p.collectors, p.evaluators
 
 
@@ -131,11 +140,16 @@ class JobSpec:
     restarts: int = 1
     collectors: int | None = None
     source_checkpoint: str | None = None
+    group_size: int | None = None      #: runs per group (None: every run in one group)
 
-    def to_dict(self, collectors: int) -> dict[str, Any]:
-        return {"format": JOB_FORMAT, "config": self.config.to_dict(), "patients": self.patients,
-                "restarts": self.restarts, "collectors": collectors,
-                "source_checkpoint": self.source_checkpoint}
+    def runs(self) -> list[tuple[str, int]]:
+        return [(p, r) for p in self.patients for r in range(self.restarts)]
+
+    def groups(self) -> list[list[tuple[str, int]]]:
+        """The job's runs, in groups of ``group_size``."""
+        runs = self.runs()
+        size = self.group_size or len(runs)
+        return [runs[i:i + size] for i in range(0, len(runs), size)]
 
 
 def check_resume(saved: dict[str, Any], asked: dict[str, Any]) -> None:
@@ -173,20 +187,21 @@ def saved_job(out: Path) -> dict[str, Any]:
 class JobResult:
     out: Path
     summary: dict[str, Any]
-    runs: dict[tuple[str, int], RunDriver] = field(default_factory=dict)
+    groups: list[GroupDriver] = field(default_factory=list)
     collector_restarts: int = 0
     evaluator_restarts: int = 0
 
 
 class Job:
-    """Every (patient, restart) run of ``spec``, then the per-patient test evaluation."""
+    """Every run group of ``spec``, then the per-patient test evaluation."""
 
     def __init__(self, spec: JobSpec, out: Path, plan: Plan, *, progress: bool = True,
-                 tensorboard: bool = True, on_epoch: Callable[[RunDriver, dict], None] | None = None):
+                 tensorboard: bool = True,
+                 on_epoch: Callable[[GroupDriver, int, dict], None] | None = None):
         self.spec, self.out, self.plan = spec, out, plan
         self.progress, self.tensorboard, self.on_epoch = progress, tensorboard, on_epoch
         self.loop = Loop()
-        self.runs: dict[tuple[str, int], RunDriver] = {}
+        self.drivers: list[GroupDriver] = []
         self.finals_pending: set[str] = set()
         self.writers: dict[tuple[str, int], Any] = {}
 
@@ -195,11 +210,14 @@ class Job:
         from tqdm import tqdm
 
         spec, cfg = self.spec, self.spec.config
-        self.source = load_checkpoint(spec.source_checkpoint) if spec.source_checkpoint else None
+        self.source = checkpoints.load(spec.source_checkpoint) if spec.source_checkpoint else None
         self.pool = EvaluatorPool(self.plan.evaluators, self.plan.evaluator_cpus, self.loop)
-        todo = [(p, r) for p in spec.patients for r in range(spec.restarts)]
-        self.queue = [(p, r) for p, r in todo if not self._run_complete(p, r)]
+        groups = spec.groups()
+        self.group_of = {run: g for g, runs in enumerate(groups) for run in runs}
+        self.queue = [g for g in range(len(groups)) if not self._group_complete(g)]
+        self.groups = groups
         self.patients_left = [p for p in spec.patients if not (self.out / _slug(p) / "summary.json").exists()]
+        todo = spec.runs()
         total = len(todo) * cfg.epochs if cfg.minutes is None else None
         self.bar = tqdm(total=total, unit="epoch", desc=f"{cfg.method} ×{len(todo)} runs",
                         disable=not self.progress, dynamic_ncols=True)
@@ -208,64 +226,69 @@ class Job:
         try:
             for p in list(self.patients_left):
                 self._maybe_final(p)
-            self._start_runs()
+            self._start_groups()
             while not self.loop.idle or self.queue:
                 self.loop.step(timeout=1.0)
-                self._start_runs()
+                self._start_groups()
                 self._refresh()
         finally:
             self.bar.close()
             for w in self.writers.values():
                 w.close()
-            for d in self.runs.values():
+            for d in self.drivers:
                 d.shutdown()
             self.pool.shutdown()
         summary = write_report(self.out)
-        return JobResult(self.out, summary, self.runs,
-                         sum(d.collector_restarts for d in self.runs.values()), self.pool.restarts)
+        return JobResult(self.out, summary, self.drivers,
+                         sum(d.collector_restarts for d in self.drivers), self.pool.restarts)
 
-    def _start_runs(self) -> None:
-        """Start queued runs while fewer than ``parallel_runs`` are training (a run whose
+    def _start_groups(self) -> None:
+        """Start queued groups while fewer than ``parallel_groups`` are training (a group whose
         training is over holds no actors while its last evaluations finish)."""
-        active = sum(1 for d in self.runs.values() if not getattr(d, "training_done", False))
-        while self.queue and active < self.plan.parallel_runs:
-            p, r = self.queue.pop(0)
-            d = RunDriver(self.spec.config, p, r, self._run_dir(p, r), collectors=self.plan.collectors,
-                          resources=self.plan.resources, pool=self.pool, loop=self.loop,
-                          done=self._run_done, source=self.source, on_epoch=self._epoch)
-            self.runs[(p, r)] = d
+        active = sum(1 for d in self.drivers if not d.training_done)
+        while self.queue and active < self.plan.parallel_groups:
+            g = self.queue.pop(0)
+            runs = [Run(p, r, self._run_dir(p, r)) for p, r in self.groups[g]]
+            d = GroupDriver(self.spec.config, runs, self._group_dir(g), collectors=self.plan.collectors,
+                            resources=self.plan.resources, pool=self.pool, loop=self.loop,
+                            done=self._group_done, source=self.source, on_epoch=self._epoch)
+            self.drivers.append(d)
             d.start()
             active += 1
 
     # -- per epoch
-    def _epoch(self, d: RunDriver, record: dict) -> None:
+    def _epoch(self, d: GroupDriver, k: int, record: dict) -> None:
+        run = d.runs[k]
         self.bar.update(1)
         if self.tensorboard:
-            w = self.writers.get((d.patient, d.restart))
+            w = self.writers.get((run.patient, run.restart))
             if w is None:
                 from torch.utils.tensorboard import SummaryWriter
-                w = self.writers[(d.patient, d.restart)] = SummaryWriter(str(d.out / "tensorboard"))
-            for k, v in record.items():
-                if isinstance(v, (int, float)) and k != "epoch" and math.isfinite(float(v)):
-                    w.add_scalar(k, float(v), record["epoch"])
+                w = self.writers[(run.patient, run.restart)] = SummaryWriter(str(run.out / "tensorboard"))
+            for key, v in record.items():
+                if isinstance(v, (int, float)) and key != "epoch" and math.isfinite(float(v)):
+                    w.add_scalar(key, float(v), record["epoch"])
             w.flush()
-        self.last = (d.name, record)
+        self.last = (run.name, record)
         if self.on_epoch is not None:
-            self.on_epoch(d, record)
+            self.on_epoch(d, k, record)
 
     def _refresh(self) -> None:
-        active = [d for d in self.runs.values() if not d.finished and hasattr(d, "frames")]
+        active = [d for d in self.drivers if not d.finished and hasattr(d, "frames")]
         if not active:
             return
-        steps = sum(d.frames for d in active)
-        ups = sum(d.updates - d.updates0 for d in active) / max(1e-9, time.monotonic() - self.t0)
-        post = {"steps": steps, "upd/s": f"{ups:.0f}"}
+        steps = sum(d.frames * d.K for d in active)
+        ups = sum((d.updates - d.updates0) * d.K for d in active) / max(1e-9, time.monotonic() - self.t0)
+        post = {"steps": steps, "agent-upd/s": f"{ups:.0f}"}
         if getattr(self, "last", None):
             name, rec = self.last
             post["val_risk"] = f"{rec['val_risk']:.2f} ({name} ep {rec['epoch']})"
         self.bar.set_postfix(post, refresh=True)
 
-    # -- per run and per patient
+    # -- per group, run and patient
+    def _group_dir(self, g: int) -> Path:
+        return self.out / "groups" / f"g{g:03d}"
+
     def _run_dir(self, p: str, r: int) -> Path:
         return self.out / _slug(p) / f"restart_{r}"
 
@@ -273,68 +296,47 @@ class Job:
         f = self._run_dir(p, r) / "epochs.json"
         return json.loads(f.read_text()) if f.exists() else []
 
-    def _run_complete(self, p: str, r: int) -> bool:
-        from workers.run import load_state
-
-        s = self._run_dir(p, r) / "state" / "state.pt"
+    def _group_complete(self, g: int) -> bool:
+        s = self._group_dir(g) / "state" / "state.pt"
         if not s.exists():
             return False
         st = load_state(s)
-        return st["training_done"] and {rec["epoch"] for rec in self._records(p, r)} >= set(range(st["epoch"]))
+        return st["training_done"] and all(
+            {rec["epoch"] for rec in self._records(p, r)} >= set(range(st["epoch"])) for p, r in self.groups[g])
 
-    def _run_done(self, d: RunDriver) -> None:
-        self._start_runs()
-        self._maybe_final(d.patient)
+    def _group_done(self, d: GroupDriver) -> None:
+        self._start_groups()
+        for p in dict.fromkeys(r.patient for r in d.runs):
+            self._maybe_final(p)
 
     def _maybe_final(self, patient: str) -> None:
         """Once every restart of ``patient`` is done: pick the run and epoch, test it."""
         if patient not in self.patients_left or patient in self.finals_pending:
             return
-        if not all(self._run_complete(patient, r) for r in range(self.spec.restarts)):
+        restarts = range(self.spec.restarts)
+        if not all(self._group_complete(self.group_of[(patient, r)]) for r in restarts):
             return
-        records = [self._records(patient, r) for r in range(self.spec.restarts)]
-        from glucorl.agents.train import select_epoch
-
-        best = [select_epoch(rs) for rs in records]
-        i = select_restart(best)
-        if i is None:  # nothing passed the safety filter: say so, fall back to lowest risk
-            i, rec = min(((k, rec) for k, rs in enumerate(records) for rec in rs),
-                         key=lambda kr: kr[1]["val_risk"])
-            rule = "no epoch passed the filter (terminated or min BG < 30); lowest risk used"
-        else:
-            rec = best[i]
-            rule = "lowest validation risk among epochs without termination and min BG >= 30"
+        records = [self._records(patient, r) for r in restarts]
+        i, rec, rule = selection.select(records)
         ckpt = self._run_dir(patient, i) / "checkpoints" / f"epoch_{rec['epoch']:04d}.pt"
-        weights = load_checkpoint(ckpt)["actor"]
+        cfg = self.spec.config
+        weights = checkpoints.stacked_weights([checkpoints.load(ckpt)], cfg)
+        base = seed_base(cfg, i)
         self.finals_pending.add(patient)
-        self.pool.submit("final", (self.spec.config, patient, weights, BASELINES),
-                         lambda results, p=patient, i=i, rec=rec, ckpt=ckpt, rule=rule, rs=records:
-                         self._final(p, i, rec, ckpt, rule, rs, results))
+        self.pool.submit("final", (cfg, (patient, base), weights, BASELINES),
+                         lambda results, p=patient, i=i, rec=rec, ckpt=ckpt, rule=rule, rs=records, b=base:
+                         self._final(p, i, rec, ckpt, rule, rs, results, b))
 
-    def _final(self, patient, i, rec, ckpt, rule, records, results) -> None:
-        from glucorl.agents.train import learning_curve
-
+    def _final(self, patient, i, rec, ckpt, rule, records, results, base) -> None:
         cfg = self.spec.config
         pdir = self.out / _slug(patient)
         learning_curve(records[i], pdir / "learning_curve.png", f"{cfg.method} {patient} (restart {i})")
         atomic_write_json(pdir / "selection.json", {
             "restart": i, "epoch": rec["epoch"], "rule": rule, "checkpoint": str(ckpt), "record": rec,
-            "compared": selection_comparison(records[i])})
-        write_test_results(cfg, patient, results, pdir, ckpt, rec)  # summary.json last
+            "compared": selection.comparison(records[i])})
+        write_test_results(cfg, patient, results, pdir, ckpt, rec, base)  # summary.json last
         self.finals_pending.discard(patient)
         self.patients_left.remove(patient)
-
-
-def selection_comparison(records: list[dict]) -> dict[str, Any]:
-    """SPEC §7: the epoch three selection rules pick, with its test figures where measured."""
-    from glucorl.agents.train import select_epoch
-
-    if not records:
-        return {}
-    keys = ("epoch", "val_risk", "val_min_bg", "test_risk", "test_fail_rate")
-    pick = {"last_epoch": records[-1], "lowest_risk": min(records, key=lambda r: r["val_risk"]),
-            "lowest_risk_min_bg_30": select_epoch(records)}
-    return {k: ({f: r.get(f) for f in keys} if r else None) for k, r in pick.items()}
 
 
 def _slug(patient: str) -> str:
@@ -372,8 +374,8 @@ def describe(info: dict[str, Any], p: Plan) -> str:
     dash = info.get("dashboard")
     if dash and not dash.startswith("http"):
         dash = "http://" + dash
-    text = [f"Ray: {info['cpus']:g} CPUs, {info['gpus']:g} GPUs; {p.collectors} collectors per run, "
-            f"{p.evaluators} evaluators, {p.parallel_runs} run(s) at once, "
+    text = [f"Ray: {info['cpus']:g} CPUs, {info['gpus']:g} GPUs; {p.collectors} collectors per group, "
+            f"{p.evaluators} evaluators, {p.parallel_groups} group(s) at once, "
             f"{p.resources.collector_cpus:.2g} CPU per actor"]
     if dash:
         text.append(f"Ray dashboard: {dash}" + (" (token auth: `ray get-auth-token` prints the token)"

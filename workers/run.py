@@ -1,46 +1,56 @@
-"""One training run (a patient × a restart) driven as an event loop over its Ray actors.
+"""A run group: K training runs (patients × restarts of one method) driven as one event loop
+over one learner and a few collectors. A group of 1 is a run alone.
 
-    collectors ──extend──▶ replay buffer (TorchRL RayReplayBuffer) ◀──sample── learner
-         ▲                                                                  │
-         └───────────── policy weights (ObjectRef from learn()) ◀───────────┘
+    collectors ──(counters, transitions)──▶ driver ──add(ref)──▶ learner (stacked SAC + replay)
+         ▲                                                              │
+         └──────────── policy weights [K] (ObjectRef from learn()) ◀────┘
 
-The driver keeps the learner at ``cfg.utd`` updates per collected transition (after the
-``random_frames``): a collector is given its next batch only while the learner is less than
-one batch per collector behind, and the learner is kept two ``learn(chunk)`` calls ahead.
-An epoch ends when one training episode per rollout has been collected (``episode_steps ×
-n_envs`` frames); neither collection nor learning stops for it. The learner's snapshot is
-queued behind its ``learn`` calls, so it is one consistent point (the few updates still owed
-then, at most one batch per collector, are owed in the saved state too). Then:
+Each run stays an independent agent: its own networks, target V, temperature, optimiser
+state, replay data, seed stream and checkpoints (``glucorl.agents.sac`` says why nothing
+couples them). Run k with restart r trains on the seeds of base ``seed_base + r`` (SPEC §3)
+and starts from networks drawn with its own torch seed (:func:`run_seed`), so a run gets
+the same start in any group.
 
-    checkpoints/epoch_XXXX.pt   the policy (format glucorl-policy-1), atomically
-    state/buffer_XXXX.pt        the transitions written to the buffer since the last epoch
-                                (shards older than the newest ``buffer_size`` are deleted)
-                                (collectors write directly, so this includes the batches
-                                under way: ``buffer_rows`` ≥ ``frames``, by at most one
-                                collector call each)
-    state/state.pt              learner (networks, optimisers, α, RNG), counters, seed
-                                cursors, pending records: written last, atomically
+The driver keeps the learner at ``cfg.utd`` updates per collected transition of each run
+(after the ``random_frames``): a collector is given its next call only while the learner is
+less than one call per collector behind, and the learner is kept two ``learn(chunk)`` calls
+ahead. An epoch ends when one training episode per rollout has been collected
+(``episode_steps × n_envs`` frames per run); neither collection nor learning stops for it.
+The learner's snapshot is queued behind its ``learn`` calls, so it is one consistent point.
+Then, each file atomically:
 
-and the checkpoint goes to the evaluator pool; its record joins ``epochs.json`` when the
-validation (and test) figures come back, so the learner never waits for evaluation.
-Resuming reads state.pt, refills the buffer from the shards (the newest ``buffer_size``
-transitions), re-submits the evaluations that had not come back, and goes on with the next
-epoch. A collector that dies is restarted by Ray (``max_restarts``) and given its batch
-again with the current weights and its seed cursor.
+    PATIENT/restart_R/checkpoints/epoch_XXXX.pt   run k's policy (glucorl-policy-1), split from
+                                                  the stacked networks
+    groups/gNNN/state/buffer_XXXX.pt              the transitions [n, K] written since the last
+                                                  epoch (older than the newest buffer_size: deleted)
+    groups/gNNN/state/state.pt                    the stacked learner (networks, target V,
+                                                  optimiser, α, RNG), counters, seed cursors,
+                                                  pending records: written last
+
+and the stacked policy goes to the evaluator pool as one job (validation, and test where
+``test_every`` says, of all K runs in one simulator batch); each run's record joins its
+``epochs.json`` when the figures come back. Resuming reads state.pt, refills the learner's
+buffer from the shards, re-submits the evaluations that had not come back, and goes on.
+A collector that dies is restarted by Ray (``max_restarts``) and given its call again with
+the current weights and its seed cursors.
 """
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
-from functools import partial
+import zlib
 from pathlib import Path
 from typing import Any, Callable
 
 import torch
 
+from glucorl import patients as patient_table
+from glucorl.agents import checkpoints, stacked
+from glucorl.agents.checkpoints import atomic_torch_save, load_torch_file
 from glucorl.agents.config import TrainConfig
-from glucorl.agents.train import (atomic_torch_save, learning_curve, load_torch_file,
-                                  save_policy_states, select_epoch)
+from glucorl.agents.evaluate import learning_curve
+from glucorl.agents.selection import select_epoch
 from glucorl.io import atomic_write_json
 from glucorl.seeds import POOL_SIZE
 
@@ -48,34 +58,35 @@ from workers.collector import CollectorWorker
 from workers.learner import LearnerWorker
 from workers.loop import RETRY_S
 
-STATE_FORMAT = "glucorl-run-state-1"
-COLLECT_FRAMES = 256      #: frames per collector call (a few TorchRL batches)
+STATE_FORMAT = "glucorl-group-state-1"
+COLLECT_FRAMES = 256      #: frames per run per collector call
 
 
 class RunStateError(ValueError):
-    """A run folder whose saved state cannot be used (corrupt, another config)."""
+    """A group folder whose saved state cannot be used (corrupt, another config)."""
 
 
 @dataclasses.dataclass(frozen=True)
 class Resources:
-    """Logical Ray resources of each actor of a run (fractions share a small machine)."""
+    """Logical Ray resources of each actor of a group (fractions share a small machine)."""
 
     learner_cpus: float = 1.0
     learner_gpus: float = 0.0
     collector_cpus: float = 1.0
-    max_restarts: int = 10        #: Ray restarts of a collector before the run fails
+    max_restarts: int = 10        #: Ray restarts of a collector before it is dropped
 
 
-def _replay_buffer_cls():
-    from torchrl.data import ReplayBuffer
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """One training run of a group: a patient, a restart, its folder."""
 
-    class GlucoseReplayBuffer(ReplayBuffer):
-        """TorchRL's ReplayBuffer; a one-line repr, which Ray uses as the actor's log prefix."""
+    patient: str
+    restart: int
+    out: Path
 
-        def __repr__(self) -> str:
-            return "ReplayBuffer"
-
-    return GlucoseReplayBuffer
+    @property
+    def name(self) -> str:
+        return f"{self.patient} r{self.restart}"
 
 
 def split(n: int, parts: int) -> list[int]:
@@ -83,136 +94,167 @@ def split(n: int, parts: int) -> list[int]:
     return [n // parts + (k < n % parts) for k in range(parts)]
 
 
+def seed_base(cfg: TrainConfig, restart: int) -> int:
+    """The seed base of restart r (SPEC §3: bases 0, 1, 2, ...)."""
+    return cfg.seed_base + restart
+
+
+def run_seed(cfg: TrainConfig, patient: str, restart: int) -> int:
+    """The torch seed of a run's initial networks: its seed base and patient, nothing else."""
+    return 1000 * seed_base(cfg, restart) + patient_table.all_names().index(patient)
+
+
 def load_state(path: Path) -> dict[str, Any]:
-    return load_torch_file(path, STATE_FORMAT, RunStateError, "run state")
+    return load_torch_file(path, STATE_FORMAT, RunStateError, "group state")
 
 
-class RunDriver:
-    """Drives one run in the job's ``loop`` (workers.loop.Loop); ``pool`` is the evaluator
-    pool; ``done(driver)`` is called once every epoch is trained and evaluated."""
+class GroupDriver:
+    """Drives one group in the job's ``loop`` (workers.loop.Loop); ``pool`` is the evaluator
+    pool; ``done(driver)`` is called once every epoch is trained and evaluated;
+    ``on_epoch(driver, k, record)`` once per run and epoch."""
 
-    def __init__(self, cfg: TrainConfig, patient: str, restart: int, out: Path, *,
-                 collectors: int, resources: Resources, pool, loop,
-                 done: Callable[["RunDriver"], None], source: dict | None = None,
-                 on_epoch: Callable[["RunDriver", dict], None] | None = None):
-        self.cfg, self.patient, self.restart, self.out = cfg, patient, restart, out
+    def __init__(self, cfg: TrainConfig, runs: list[Run], out: Path, *, collectors: int,
+                 resources: Resources, pool, loop, done: Callable[["GroupDriver"], None],
+                 source: dict | None = None,
+                 on_epoch: Callable[["GroupDriver", int, dict], None] | None = None):
+        self.cfg, self.runs, self.out = cfg, runs, out
+        self.K = len(runs)
         self.n_collectors = min(collectors, cfg.n_envs)
         self.resources, self.pool, self.loop, self.done_cb = resources, pool, loop, done
         self.watch = loop.watch
         self.source, self.on_epoch = source, on_epoch
-        self.name = f"{patient} r{restart}"
-        self.records: list[dict[str, Any]] = []
-        self.pending: dict[int, dict[str, Any]] = {}   # epoch -> training record awaiting eval
+        self.name = out.name if self.K > 1 else runs[0].name
+        self.records: list[list[dict[str, Any]]] = [[] for _ in runs]
+        self.pending: dict[int, list[dict[str, Any]]] = {}  # epoch -> training records awaiting eval
         self.finished = False
+        self.training_done = False
         self.collector_restarts = 0
+        self.eval_runs = [(r.patient, seed_base(cfg, r.restart)) for r in runs]
+        # RL-Trans starts from the transferred policy: no uniform-random frames
+        self.random_frames = 0 if source is not None else cfg.random_frames
 
     # ------------------------------------------------------------------ start / resume
     def start(self) -> None:
         import ray
-        from torchrl.data import LazyTensorStorage, RayReplayBuffer
-        from torchrl.data.replay_buffers.samplers import RandomSampler
 
         cfg, res = self.cfg, self.resources
-        (self.out / "checkpoints").mkdir(parents=True, exist_ok=True)
         (self.out / "state").mkdir(parents=True, exist_ok=True)
-        if not (self.out / "config.json").exists():
-            atomic_write_json(self.out / "config.json", {"config": cfg.to_dict(), "patient": self.patient,
-                                                         "restart": self.restart})
+        atomic_write_json(self.out / "group.json", {"runs": [[r.patient, r.restart] for r in self.runs],
+                                                    "config": cfg.to_dict()})
+        for run in self.runs:
+            (run.out / "checkpoints").mkdir(parents=True, exist_ok=True)
+            if not (run.out / "config.json").exists():
+                atomic_write_json(run.out / "config.json", {
+                    "config": cfg.to_dict(), "patient": run.patient, "restart": run.restart,
+                    "seed_base": seed_base(cfg, run.restart), "group": str(self.out)})
         state_path = self.out / "state" / "state.pt"
         state = load_state(state_path) if state_path.exists() else None
-        if (self.out / "epochs.json").exists():
-            import json
-            self.records = json.loads((self.out / "epochs.json").read_text())
+        if state is not None and [tuple(x) for x in state["runs"]] != [(r.patient, r.restart) for r in self.runs]:
+            raise RunStateError(f"{state_path} holds other runs than this group's")
+        for k, run in enumerate(self.runs):
+            if (run.out / "epochs.json").exists():
+                self.records[k] = json.loads((run.out / "epochs.json").read_text())
         self.epoch = state["epoch"] if state else 0            # next epoch to train
-        self.frames = state["frames"] if state else 0
-        self.elapsed0 = state["elapsed_s"] if state else 0.0   # training seconds before now
+        self.frames = state["frames"] if state else 0           # per run
+        self.elapsed0 = state["elapsed_s"] if state else 0.0    # training seconds before now
         self.learn_from = state["learn_from"] if state else None
         self.training_done = state["training_done"] if state else False
         self.n_shards = state["shards"] if state else 0
         self.shard_rows: dict[int, int] = dict(state["shard_rows"]) if state else {}  # kept shards
         self.collector_restarts = state.get("collector_restarts", 0) if state else 0
-        self.rows0 = state["buffer_rows"] if state else 0   # transitions in the shards
-        done_epochs = {r["epoch"] for r in self.records}
+        done_epochs = set.intersection(*({r["epoch"] for r in rs} for rs in self.records))
         self.pending = {e: r for e, r in (state["pending"] if state else {}).items() if e not in done_epochs}
         cursors = state["seed_cursors"] if state else None
         self.updates = state["learner"]["updates"] if state else 0
         self.updates0 = self.updates
         self.t0 = time.monotonic()
-        self.collectors, self.learner, self.buffer = [], None, None
+        self.collectors, self.learner = [], None
         if self.training_done:  # only evaluations were left
-            for epoch, rec in sorted(self.pending.items()):
-                self._evaluate(epoch, rec, self._checkpoint_weights(epoch))
+            for epoch, recs in sorted(self.pending.items()):
+                self._evaluate(epoch, self._checkpoint_weights(epoch))
             self._maybe_finish()
             return
 
-        self.buffer = RayReplayBuffer(storage=partial(LazyTensorStorage, cfg.buffer_size),
-                                      sampler=RandomSampler, replay_buffer_cls=_replay_buffer_cls(),
-                                      remote_config={"num_cpus": 0, "max_restarts": 0})
-        self._refill()
+        if state is not None:
+            init = (state["learner"]["sac"]["params"], state["learner"]["sac"]["stats"])
+        elif self.source is not None:   # RL-Trans: every run starts from the source's networks
+            init = checkpoints.stacked_networks([self.source] * self.K, cfg)
+        else:
+            init = stacked.init_params(cfg.net, cfg.env.obs_shape,
+                                       [run_seed(cfg, r.patient, r.restart) for r in self.runs])
         threads = max(1, int(res.learner_cpus))
+        group_seed = zlib.crc32(json.dumps([[r.patient, r.restart] for r in self.runs]).encode())
         self.learner = ray.remote(LearnerWorker).options(
             num_cpus=res.learner_cpus, num_gpus=res.learner_gpus, max_restarts=0).remote(
-            cfg, self.buffer.client(), seed=1000 * cfg.seed_base + self.restart,
-            source=self.source, resume=state["learner"] if state else None, threads=threads)
+            cfg, init, seed=group_seed + 1000 * cfg.seed_base,
+            resume=state["learner"] if state else None, threads=threads)
+        self._refill()
         self.weights = self.learner.weights.remote()
         self.in_flight_updates = 0
         self.learn_calls = 0
         self.snapshot_due = False
 
-        # collectors: disjoint ranges of the training seed pool, continued on resume; with
-        # another number of collectors, new ranges above every seed used so far
+        # collectors: disjoint ranges of each run's training seed pool, continued on resume;
+        # with another number of collectors, new ranges above every seed used so far
         sizes = split(cfg.n_envs, self.n_collectors)
         if cursors and len(cursors) == self.n_collectors:
-            self.cursors = list(cursors)
+            self.cursors = [list(c) for c in cursors]
         else:
-            base = max(cursors) if cursors else 0
-            stride = (POOL_SIZE - base) // self.n_collectors
-            self.cursors = [base + k * stride for k in range(self.n_collectors)]
-        random_each = 0 if self.frames >= cfg.random_frames else cfg.random_frames // self.n_collectors
+            base = max(max(c) for c in cursors) if cursors else 0
+            stride = (POOL_SIZE - base - cfg.seed_base - len(self.runs)) // self.n_collectors
+            self.cursors = [[base + c * stride] * self.K for c in range(self.n_collectors)]
+        random_each = 0 if self.frames >= self.random_frames else self.random_frames // self.n_collectors
         remote = ray.remote(CollectorWorker).options(
             num_cpus=res.collector_cpus, max_restarts=res.max_restarts, max_task_retries=0)
-        self.collectors = [remote.remote(cfg, self.patient, self.buffer.client(), n_envs=n,
-                                         first_seed=self.cursors[k], random_frames=random_each)
-                           for k, n in enumerate(sizes)]
-        self.batches = [max(1, COLLECT_FRAMES // (n * cfg.frames_per_batch)) for n in sizes]
-        self.frames_per_call = [b * n * cfg.frames_per_batch for b, n in zip(self.batches, sizes)]
+        runs = [(r.patient, seed_base(cfg, r.restart)) for r in self.runs]
+        self.collectors = [remote.remote(cfg, runs, rows=n, first_seeds=self.cursors[c],
+                                         random_frames=random_each, seed=group_seed + 7919 * c + self.epoch)
+                           for c, n in enumerate(sizes)]
+        self.steps = [max(1, cfg.collect_frames // n) for n in sizes]
+        self.frames_per_call = [s * n for s, n in zip(self.steps, sizes)]
         self.pids: dict[int, int] = {}
         self.alive = set(range(self.n_collectors))
         self.parked: set[int] = set()
-        self.epoch_frames = self.epoch_reward = 0.0
-        self.epoch_episodes = self.epoch_terminated = 0
-        self.t_epoch = time.monotonic()
-        self.losses: dict[str, float] = {}
+        self._new_epoch()
+        self.losses: list[dict[str, float]] = [{} for _ in self.runs]
+        self.compile_seconds = None
 
-        for epoch, rec in sorted(self.pending.items()):  # evaluations that had not come back
-            self._evaluate(epoch, rec, self._checkpoint_weights(epoch))
-        for k in range(self.n_collectors):
-            self._collect(k)
+        for epoch in sorted(self.pending):  # evaluations that had not come back
+            self._evaluate(epoch, self._checkpoint_weights(epoch))
+        for c in range(self.n_collectors):
+            self._collect(c)
+
+    def _new_epoch(self) -> None:
+        self.epoch_frames = 0
+        self.epoch_reward = [0.0] * self.K
+        self.epoch_episodes = [0] * self.K
+        self.epoch_terminated = [0] * self.K
+        self.t_epoch = time.monotonic()
 
     def _refill(self) -> None:
         """Put back the newest ``buffer_size`` transitions of the saved shards."""
-        shards = []
-        kept = 0
+        import ray
+
+        kept, shards = 0, []
         for i in sorted(self.shard_rows, reverse=True):
             if kept >= self.cfg.buffer_size:
                 break
+            shards.append(i)
+            kept += self.shard_rows[i]
+        wc = 0
+        for i in reversed(shards):
             td = load_torch_file(self.out / "state" / f"buffer_{i:04d}.pt", None, RunStateError,
                                  "replay-buffer shard")
-            shards.append(td)
-            kept += td.shape[0]
-        if shards:
-            data = torch.cat(shards[::-1])[-self.cfg.buffer_size:]
-            for start in range(0, data.shape[0], 50_000):
-                self.buffer.extend(data[start:start + 50_000])
-        self.written = self.buffer.write_count    # buffer rows already in shards
-        self.wc0 = self.written
+            wc = ray.get(self.learner.add.remote(td))
+        self.written = wc    # learner rows already in shards
 
     # ------------------------------------------------------------------ event handlers
-    def _collect(self, k: int) -> None:
-        ref = self.collectors[k].collect.remote(self.weights, self.batches[k], self.cursors[k])
-        self.watch(ref, lambda r, k=k: self._collected(k, r))
+    def _collect(self, c: int) -> None:
+        counters, data = self.collectors[c].collect.options(num_returns=2).remote(
+            self.weights, self.steps[c], self.cursors[c])
+        self.watch(counters, lambda r, c=c, d=data: self._collected(c, r, d))
 
-    def _collected(self, k: int, ref) -> None:
+    def _collected(self, c: int, ref, data) -> None:
         import ray
         from ray.exceptions import ActorDiedError, RayActorError
 
@@ -221,31 +263,33 @@ class RunDriver:
         try:
             out = ray.get(ref)
         except ActorDiedError:  # out of restarts: go on without it, unless none is left
-            self.alive.discard(k)
+            self.alive.discard(c)
             if not self.alive:
                 raise RuntimeError(f"{self.name}: every collector died for good") from None
             return
-        except RayActorError:  # died or restarting: Ray restarts it; give it the batch again
-            self.loop.later(RETRY_S, lambda: self.collectors and self._collect(k))
+        except RayActorError:  # died or restarting: Ray restarts it; give it the call again
+            self.loop.later(RETRY_S, lambda: self.collectors and self._collect(c))
             return
-        if k in self.pids and out["pid"] != self.pids[k]:
+        self.learner.add.remote(data)   # the transitions go from the collector to the learner
+        if c in self.pids and out["pid"] != self.pids[c]:
             self.collector_restarts += 1
-        self.pids[k] = out["pid"]
-        self.cursors[k] = out["seed_cursor"]
+        self.pids[c] = out["pid"]
+        self.cursors[c] = out["seed_cursors"]
         self.frames += out["frames"]
         self.epoch_frames += out["frames"]
-        self.epoch_reward += out["reward"]
-        self.epoch_episodes += out["episodes"]
-        self.epoch_terminated += out["terminated"]
-        if self.learn_from is None and self.frames >= max(self.cfg.random_frames, self.cfg.batch_size):
+        for k in range(self.K):
+            self.epoch_reward[k] += out["reward"][k]
+            self.epoch_episodes[k] += out["episodes"][k]
+            self.epoch_terminated[k] += out["terminated"][k]
+        if self.learn_from is None and self.frames >= max(self.random_frames, self.cfg.batch_size):
             self.learn_from = self.frames
         self._learn()
         if self.training_done:
             return
         if self._lag() <= self._lag_limit():
-            self._collect(k)
+            self._collect(c)
         else:
-            self.parked.add(k)
+            self.parked.add(c)
         self._maybe_end_epoch()
 
     def _owed(self) -> float:
@@ -253,7 +297,7 @@ class RunDriver:
 
     def _lag(self) -> float:
         """Updates owed for the frames collected so far, minus those done or under way
-        (every update of a run happens after its learning started)."""
+        (every update of a group happens after its learning started)."""
         return self._owed() - self.updates - self.in_flight_updates
 
     def _lag_limit(self) -> float:
@@ -276,16 +320,18 @@ class RunDriver:
 
         if self.learner is None:
             return
-        self.losses = ray.get(ref)
-        self.updates = self.losses.pop("updates")
+        out = ray.get(ref)
+        self.updates = out["updates"]
+        self.compile_seconds = out["compile_seconds"]
+        self.losses = [{key: v[k] for key, v in out["losses"].items()} for k in range(self.K)]
         self.in_flight_updates -= n
         self.learn_calls -= 1
         self.weights = weights_ref
         self._learn()
-        for k in sorted(self.parked):
+        for c in sorted(self.parked):
             if self._lag() <= self._lag_limit():
-                self.parked.discard(k)
-                self._collect(k)
+                self.parked.discard(c)
+                self._collect(c)
         self._maybe_end_epoch()
 
     # ------------------------------------------------------------------ epochs
@@ -299,11 +345,8 @@ class RunDriver:
         # this epoch's figures stop here; frames collected from now count towards the next
         self.cut = {"frames": self.frames, "reward": self.epoch_reward, "episodes": self.epoch_episodes,
                     "terminated": self.epoch_terminated, "seconds": time.monotonic() - self.t_epoch}
-        self.epoch_frames = self.epoch_reward = 0.0
-        self.epoch_episodes = self.epoch_terminated = 0
-        self.t_epoch = time.monotonic()
-        ref = self.learner.snapshot.remote()
-        self.watch(ref, self._snapshot)
+        self._new_epoch()
+        self.watch(self.learner.snapshot.remote(), self._snapshot)
 
     def _snapshot(self, ref) -> None:
         import ray
@@ -313,21 +356,20 @@ class RunDriver:
         epoch = self.epoch
         now = time.monotonic()
         elapsed = self.elapsed0 + now - self.t0
-        session_updates = snap["updates"] - self.updates0
         cut = self.cut
-        record = {"epoch": epoch, "train_return": cut["reward"] / cfg.n_envs / cfg.env.reward_scale,
-                  "frames": cut["frames"], "updates": snap["updates"],
-                  "updates_per_s": session_updates / max(1e-9, now - self.t0),
-                  "epoch_seconds": cut["seconds"], "episodes": cut["episodes"],
-                  "terminated_episodes": cut["terminated"],
-                  "collector_restarts": self.collector_restarts, "wall_minutes": elapsed / 60,
-                  **self.losses}
-        # the transitions written since the last epoch, then the checkpoint, then the state
-        wc = self.buffer.write_count
+        records = [{"epoch": epoch, "train_return": cut["reward"][k] / cfg.n_envs / cfg.env.reward_scale,
+                    "frames": cut["frames"], "updates": snap["updates"],
+                    "updates_per_s": (snap["updates"] - self.updates0) / max(1e-9, now - self.t0),
+                    "group_size": self.K, "epoch_seconds": cut["seconds"],
+                    "episodes": cut["episodes"][k], "terminated_episodes": cut["terminated"][k],
+                    "collector_restarts": self.collector_restarts, "wall_minutes": elapsed / 60,
+                    **self.losses[k]} for k in range(self.K)]
+        # the transitions written since the last epoch, then the checkpoints, then the state
+        wc = snap["write_count"]
         new = min(wc - self.written, cfg.buffer_size)
         if new > 0:
-            idx = torch.arange(wc - new, wc) % cfg.buffer_size
-            atomic_torch_save(self.out / "state" / f"buffer_{self.n_shards:04d}.pt", self.buffer[idx])
+            rows = ray.get(self.learner.rows.remote(wc - new, wc))
+            atomic_torch_save(self.out / "state" / f"buffer_{self.n_shards:04d}.pt", rows)
             self.shard_rows[self.n_shards] = new
             self.n_shards += 1
         # shards wholly older than the newest buffer_size transitions are no longer needed
@@ -337,60 +379,63 @@ class RunDriver:
                 stale.append(i)
             newer += self.shard_rows[i]
         self.written = wc
-        save_policy_states(self.out / "checkpoints" / f"epoch_{epoch:04d}.pt", cfg, self.patient,
-                           snap["modules"], record)
+        sac = snap["sac"]
+        for run, ckpt in zip(self.runs, checkpoints.split(sac["params"], sac["stats"], cfg,
+                                                          [r.patient for r in self.runs], records)):
+            atomic_torch_save(run.out / "checkpoints" / f"epoch_{epoch:04d}.pt", ckpt)
         self.epoch += 1
         stop_minutes = cfg.minutes is not None and elapsed / 60 >= cfg.minutes
         self.training_done = self.epoch >= cfg.epochs or stop_minutes
-        self.pending[epoch] = record
+        self.pending[epoch] = records
         atomic_torch_save(self.out / "state" / "state.pt", {
-            "format": STATE_FORMAT, "epoch": self.epoch, "frames": self.frames,
-            "elapsed_s": elapsed, "learn_from": self.learn_from, "training_done": self.training_done,
-            "shards": self.n_shards, "buffer_rows": self.rows0 + wc - self.wc0,
-            "shard_rows": {i: r for i, r in self.shard_rows.items() if i not in stale},
+            "format": STATE_FORMAT, "runs": [[r.patient, r.restart] for r in self.runs],
+            # the frames of the snapshot: exactly the transitions its shards hold
+            "epoch": self.epoch, "frames": cut["frames"], "elapsed_s": elapsed,
+            "learn_from": self.learn_from, "training_done": self.training_done,
+            "shards": self.n_shards, "shard_rows": {i: r for i, r in self.shard_rows.items() if i not in stale},
             "seed_cursors": self.cursors, "pending": self.pending,
             "collector_restarts": self.collector_restarts,
-            "learner": {k: snap[k] for k in ("updates", "rng", "sac")}})
+            "learner": {k: snap[k] for k in ("updates", "rng", "cuda_rng", "sac", "write_count")}})
         for i in stale:  # only once the state that no longer lists them is written
             (self.out / "state" / f"buffer_{i:04d}.pt").unlink(missing_ok=True)
             del self.shard_rows[i]
-        self._evaluate(epoch, record, snap["modules"]["actor"])
+        self._evaluate(epoch, checkpoints.policy_weights(sac["params"], sac["stats"]))
         self.snapshot_due = False
         if self.training_done:
             self._stop_actors()
 
-    def _checkpoint_weights(self, epoch: int) -> dict:
-        from glucorl.agents.train import load_checkpoint
+    def _checkpoint_weights(self, epoch: int):
+        states = [checkpoints.load(r.out / "checkpoints" / f"epoch_{epoch:04d}.pt") for r in self.runs]
+        return checkpoints.stacked_weights(states, self.cfg)
 
-        return load_checkpoint(self.out / "checkpoints" / f"epoch_{epoch:04d}.pt")["actor"]
-
-    def _evaluate(self, epoch: int, record: dict, weights: dict) -> None:
+    def _evaluate(self, epoch: int, weights) -> None:
         test = self.cfg.test_every > 0 and (epoch + 1) % self.cfg.test_every == 0
-        self.pool.submit("checkpoint", (self.cfg, self.patient, weights, test),
+        self.pool.submit("checkpoint", (self.cfg, self.eval_runs, weights, test),
                          lambda result, e=epoch: self._evaluated(e, result))
 
-    def _evaluated(self, epoch: int, result: dict) -> None:
-        result = {k: v for k, v in result.items() if k != "eval_pid"}
-        record = self.pending.pop(epoch) | result
-        self.records = sorted([r for r in self.records if r["epoch"] != epoch] + [record],
-                              key=lambda r: r["epoch"])
-        atomic_write_json(self.out / "epochs.json", self.records)
-        if self.on_epoch is not None:
-            self.on_epoch(self, record)
+    def _evaluated(self, epoch: int, results: list[dict]) -> None:
+        trained = self.pending.pop(epoch)
+        for k, run in enumerate(self.runs):
+            record = trained[k] | {key: v for key, v in results[k].items() if key != "eval_pid"}
+            self.records[k] = sorted([r for r in self.records[k] if r["epoch"] != epoch] + [record],
+                                     key=lambda r: r["epoch"])
+            atomic_write_json(run.out / "epochs.json", self.records[k])
+            if self.on_epoch is not None:
+                self.on_epoch(self, k, record)
         self._maybe_finish()
 
     def _maybe_finish(self) -> None:
         if self.finished or not self.training_done or self.pending:
             return
         self.finished = True
-        if self.records:
-            learning_curve(self.records, self.out / "learning_curve.png",
-                           f"{self.cfg.method} {self.patient}, restart {self.restart}")
+        for run, records in zip(self.runs, self.records):
+            if records:
+                learning_curve(records, run.out / "learning_curve.png",
+                               f"{self.cfg.method} {run.patient}, restart {run.restart}")
         self.done_cb(self)
 
-    @property
-    def best(self) -> dict[str, Any] | None:
-        return select_epoch(self.records)
+    def best(self, k: int) -> dict[str, Any] | None:
+        return select_epoch(self.records[k])
 
     # ------------------------------------------------------------------ shutdown
     def _stop_actors(self) -> None:
@@ -402,9 +447,6 @@ class RunDriver:
         if getattr(self, "learner", None) is not None:
             ray.kill(self.learner, no_restart=True)
             self.learner = None
-        if getattr(self, "buffer", None) is not None:
-            self.buffer.close()
-            self.buffer = None
 
     def shutdown(self) -> None:
         self._stop_actors()

@@ -40,8 +40,8 @@ class TrainConfig:
     batch_size: int = 256
     buffer_size: int = 1_000_000
     utd: float = 1.0                 #: gradient updates per collected transition
-    random_frames: int = 1000        #: uniform random actions before learning starts
-    frames_per_batch: int = 16       #: env steps per collector batch (per rollout)
+    random_frames: int = 1000        #: uniform random actions (frames per run) before learning starts
+    collect_frames: int = 256        #: frames per run per collector call
     val_rollouts: int = 1
     val_days: float = 10.0
     test_rollouts: int = 100
@@ -49,7 +49,7 @@ class TrainConfig:
     test_every: int = 1              #: test rollouts for every n-th checkpoint (0: selected only)
     learn_chunk: int = 32            #: updates per learner call in the distributed loop
     device: str = "cpu"
-    seed_base: int = 0
+    seed_base: int = 0               #: restart r trains and is evaluated on seed base seed_base + r
     minutes: float | None = None     #: wall-time budget of the training loop
 
     def to_dict(self) -> dict[str, Any]:
@@ -103,6 +103,6 @@ def make_config(preset: str, method: str, **overrides: Any) -> TrainConfig:
                         reward_scale=0.01, residual_basal=True, action_scale=10.0)
         net = NetConfig("mlp", 16, 1, batch_norm=method == "oracle")
         cfg = TrainConfig(preset, method, env, net, n_envs=2, epochs=2, batch_size=32,
-                          buffer_size=5000, utd=0.25, random_frames=32, frames_per_batch=8,
+                          buffer_size=5000, utd=0.25, random_frames=32, collect_frames=16,
                           val_rollouts=1, val_days=0.1, test_rollouts=2, test_days=0.2)
     return _with(cfg, overrides)

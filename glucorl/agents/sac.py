@@ -1,32 +1,60 @@
-"""Soft actor-critic in its first form (Haarnoja et al. 2018; SPEC §6) on TorchRL's SACLoss.
+"""Soft actor-critic in its first form (Haarnoja et al. 2018; SPEC §6) for K independent
+agents at once, with stacked parameters (:mod:`glucorl.agents.stacked`).
 
-TorchRL's ``SACLoss`` becomes the value-network form when given ``value_network``. Where its
-defaults differ from SPEC §6, and what is chosen here:
+Per agent k, on its own batch (s, a, r, s', terminated) of B transitions, with one sample
+ã = tanh(μ + σ·ε) of its policy per state (ε given, so the caller owns the randomness):
 
-* ``num_qvalue_nets`` defaults to 2 (clipped double Q, each Q net trained on half of the
-  batch); SPEC §6 has one soft Q: ``num_qvalue_nets=1``.
-* ``delay_qvalue`` defaults to True, which makes the V target use a slowly updated Q; SPEC
-  uses the current Q in V's target: ``delay_qvalue=False``. ``delay_actor=False`` (the default)
-  samples ã from the current policy. ``delay_value=True``: the target V of the Q target,
-  soft-updated with τ = 0.005 (``SoftUpdate``).
-* ``loss_function="smooth_l1"`` (Huber) is used for both Q and V (SPEC says Huber for Q;
-  TorchRL applies the same distance to V).
-* ``target_entropy`` defaults to "auto" (−action dims, counting batch dims unless given the
-  per-env spec); SPEC: −1, given explicitly. α is learned (``fixed_alpha=False``), α₀ = 1.
-* TorchRL has no policy regulariser: ``GlucoseSACLoss`` adds 1e-3·(mean(μ²) + mean(log σ²))
-  to the actor loss (SPEC §6), from the same forward pass of the actor.
-* The GRU critics do not run under ``vmap``: ``deactivate_vmap=True``.
-* Rewards are not scaled unless the preset says so (the ``laptop`` preset does, documented
-  there).
+    loss_q     = Huber(Q(s, a), r + γ·(1 − terminated)·V_target(s'))
+    loss_v     = Huber(V(s), Q(s, ã) − α·log π(ã|s))           (target detached)
+    loss_actor = α·log π(ã|s) − Q(s, ã)  +  1e-3·(mean μ² + mean log σ²)
+                 (Q's parameters detached: the policy's gradient flows through ã only)
+    loss_alpha = −log α · (log π(ã|s) + target_entropy)         (target entropy −1)
+
+each a mean over the agent's B transitions; then V_target ← (1 − τ)·V_target + τ·V
+(τ = 0.005). Learned temperature (α₀ = 1), log σ clamped to [−20, 2] in the actor. The same
+ã serves the V target and the policy loss, as the authors' code (rlkit) does, so an update
+costs 5 network forwards: π(s), Q(s, a), Q(s, ã), V(s), V_target(s').
+
+Why not TorchRL's ``SACLoss`` (which takes this form when given ``value_network``): its
+parameters are one set per loss and its temperature one scalar, so K agents would be K loss
+objects stepped in a Python loop (the overhead NOTES.md measured: ~70% of an update's time
+at batch 256), and running it over stacked parameters would need ``vmap`` over the networks,
+which ``nn.GRU`` does not support. Here the loss is written on TensorDicts over [K, ...]
+tensors, and nothing couples the agents:
+
+* the loss minimised is the SUM over agents of each agent's loss, so agent k's gradients are
+  exactly those it would get alone;
+* one Adam over the stacked tensors is K Adams (Adam is elementwise); all networks share
+  lr 3e-4, and α has its own entry per agent;
+* gradient clipping (off in every preset) is per agent: each agent's gradients are scaled by
+  its own norm;
+* the target update is a per-element lerp (TorchRL's ``SoftUpdate`` needs a ``LossModule``).
+
+BatchNorm (Oracle) normalises with each agent's batch statistics in every training forward;
+the running statistics, used when acting (collectors, evaluation), follow π's, Q's and V's
+forward on the batch's states s once per update.
+
+``compile`` (one setting): ``"off"``, ``"compile"`` (``torch.compile`` of the whole update,
+optimiser step included), ``"cudagraphs"`` (that, captured as a CUDA graph; CUDA only), or
+``"auto"``: CUDA graphs on CUDA, eager on the CPU (bench/learner_throughput.py measured
+no gain from compiling there).
 """
 from __future__ import annotations
 
+import math
+import time
 from dataclasses import dataclass
+from typing import Any
 
 import torch
-from tensordict import TensorDictBase
-from torch import Tensor
-from torchrl.objectives import SACLoss, SoftUpdate
+import torch.nn.functional as F
+from tensordict import TensorDict
+
+from glucorl.agents import stacked as S
+from glucorl.agents.networks import NetConfig
+
+COMPILE_MODES = ("auto", "off", "compile", "cudagraphs")
+LOSS_KEYS = ("loss_actor", "loss_qvalue", "loss_value", "loss_alpha", "alpha")
 
 
 @dataclass(frozen=True)
@@ -37,65 +65,161 @@ class SACConfig:
     target_entropy: float = -1.0
     alpha_init: float = 1.0
     policy_reg: float = 1e-3
-    grad_clip: float | None = None
+    grad_clip: float | None = None     #: per-agent gradient-norm clip (None: off)
+    compile: str = "auto"              #: auto, off, compile, cudagraphs
+
+    def __post_init__(self) -> None:
+        if self.compile not in COMPILE_MODES:
+            raise ValueError(f"invalid compile={self.compile!r}; valid: {', '.join(COMPILE_MODES)}")
+        for key in ("lr", "alpha_init"):
+            v = getattr(self, key)
+            if not (isinstance(v, (int, float)) and v > 0 and math.isfinite(v)):
+                raise ValueError(f"invalid {key}={v!r}; valid: a number > 0")
+        if not 0 <= self.gamma <= 1 or not 0 < self.tau <= 1:
+            raise ValueError("gamma must be in [0, 1] and tau in (0, 1]")
+        if self.grad_clip is not None and not self.grad_clip > 0:
+            raise ValueError(f"invalid grad_clip={self.grad_clip!r}; valid: null or a number > 0")
 
 
-class GlucoseSACLoss(SACLoss):
-    """SACLoss (value-network form) plus the policy mean/log-std regulariser of SPEC §6."""
-
-    policy_reg: float = 1e-3
-
-    def actor_loss(self, tensordict: TensorDictBase) -> tuple[Tensor, dict[str, Tensor]]:
-        loss, meta = super().actor_loss(tensordict)
-        if self.policy_reg:
-            with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
-                td = self.actor_network.module[0](tensordict.select(*self.actor_network.in_keys).copy())
-            loc, scale = td.get("loc"), td.get("scale")
-            loss = loss + self.policy_reg * (loc.pow(2).mean() + torch.log(scale).pow(2).mean())
-        return loss, meta
+def compile_mode(mode: str, device: torch.device) -> str:
+    """The mode ``"auto"`` resolves to on ``device``."""
+    if mode == "auto":
+        return "cudagraphs" if device.type == "cuda" else "off"
+    if mode == "cudagraphs" and device.type != "cuda":
+        raise ValueError("compile=cudagraphs needs a CUDA device")
+    return mode
 
 
-class SAC:
-    """Loss, optimisers (Adam, one per network and one for α) and the target update."""
+class StackedSAC:
+    """The networks, target V, temperatures and optimiser of K agents, on one device.
 
-    def __init__(self, actor, qvalue, value, cfg: SACConfig):
-        self.cfg = cfg
-        self.loss = GlucoseSACLoss(actor, qvalue, value_network=value, num_qvalue_nets=1,
-                                   loss_function="smooth_l1", alpha_init=cfg.alpha_init,
-                                   fixed_alpha=False, target_entropy=cfg.target_entropy,
-                                   delay_actor=False, delay_qvalue=False, delay_value=True,
-                                   deactivate_vmap=True)
-        self.loss.policy_reg = cfg.policy_reg
-        self.loss.make_value_estimator(gamma=cfg.gamma)
-        self.target = SoftUpdate(self.loss, tau=cfg.tau)
-        self.actor, self.qvalue, self.value = actor, qvalue, value
-        lp = self.loss
-        self.optims = {
-            "actor": torch.optim.Adam(lp.actor_network_params.values(True, True), lr=cfg.lr),
-            "qvalue": torch.optim.Adam(lp.qvalue_network_params.values(True, True), lr=cfg.lr),
-            "value": torch.optim.Adam(lp.value_network_params.values(True, True), lr=cfg.lr),
-            "alpha": torch.optim.Adam([lp.log_alpha], lr=cfg.lr),
+    params, stats: stacked networks (:func:`glucorl.agents.stacked.init_params`). ``update``
+    takes a batch TensorDict [K, B] with ``observation``, ``action`` [1], ``reward`` [1],
+    ``terminated`` [1] and ``next_observation``, and the policy noise ε [K, B, 1].
+    """
+
+    def __init__(self, params: TensorDict, stats: TensorDict, net: NetConfig, cfg: SACConfig,
+                 device: str | torch.device = "cpu"):
+        self.net, self.cfg = net, cfg
+        self.device = torch.device(device)
+        self.K = params.shape[0]
+        self.params = params.to(self.device).detach().clone()
+        self.stats = stats.to(self.device).detach().clone()
+        self.target_v = self.params["value"].detach().clone()
+        self.log_alpha = torch.full((self.K,), math.log(cfg.alpha_init), device=self.device)
+        leaves = list(self.params.values(True, True)) + [self.log_alpha]
+        for t in leaves:
+            t.requires_grad_(True)
+        self.mode = compile_mode(cfg.compile, self.device)
+        self.optim = torch.optim.Adam(leaves, lr=cfg.lr, capturable=self.mode == "cudagraphs")
+        self.updates = 0
+        self.compile_seconds: float | None = None
+        self._step = self._update
+        if self.mode != "off":
+            self._step = torch.compile(self._update, fullgraph=False)
+            if self.mode == "cudagraphs":
+                from tensordict.nn import CudaGraphModule
+                self._step = CudaGraphModule(self._step, in_keys=[], out_keys=[], warmup=5)
+
+    # ------------------------------------------------------------------ the update
+    def losses(self, batch: TensorDict, noise: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Per-agent losses [K] of SPEC §6 on ``batch`` [K, B] (see the module docstring)."""
+        net, cfg, p = self.net, self.cfg, self.params
+        obs, act = batch["observation"], batch["action"]
+        alpha = self.log_alpha.exp().detach()[:, None, None]
+        mu, log_std = S.actor(p["actor"], obs, net, self.stats.get("actor"))
+        a_new, logp = S.tanh_normal_sample(mu, log_std, noise)
+        q_pred = S.qvalue(p["qvalue"], obs, act, net, self.stats.get("qvalue"))
+        q_new = S.qvalue(p["qvalue"].detach(), obs, a_new, net)
+        v_pred = S.value(p["value"], obs, net, self.stats.get("value"))
+        with torch.no_grad():
+            v_next = S.value(self.target_v, batch["next_observation"], net)
+            q_target = batch["reward"] + cfg.gamma * (1.0 - batch["terminated"].float()) * v_next
+            v_target = q_new.detach() - alpha * logp.detach()
+        per_agent = (1, 2)
+        return {
+            "loss_qvalue": F.smooth_l1_loss(q_pred, q_target, reduction="none").mean(per_agent),
+            "loss_value": F.smooth_l1_loss(v_pred, v_target, reduction="none").mean(per_agent),
+            "loss_actor": (alpha * logp - q_new).mean(per_agent)
+            + cfg.policy_reg * (mu.pow(2).mean(per_agent) + log_std.pow(2).mean(per_agent)),
+            "loss_alpha": -(self.log_alpha * (logp.detach() + cfg.target_entropy).mean(per_agent)),
         }
 
-    def update(self, batch: TensorDictBase) -> dict[str, float]:
-        """One gradient step of every network on ``batch``; returns the losses."""
-        out = self.loss(batch)
-        total = out["loss_actor"] + out["loss_qvalue"] + out["loss_value"] + out["loss_alpha"]
-        for opt in self.optims.values():
-            opt.zero_grad(set_to_none=True)
+    def _update(self, batch: TensorDict, noise: torch.Tensor) -> torch.Tensor:
+        out = self.losses(batch, noise)
+        total = sum(v.sum() for v in out.values())
+        self.optim.zero_grad(set_to_none=False)
         total.backward()
         if self.cfg.grad_clip:
-            torch.nn.utils.clip_grad_norm_(self.loss.parameters(), self.cfg.grad_clip)
-        for opt in self.optims.values():
-            opt.step()
-        self.target.step()
-        return {k: float(out[k].detach()) for k in ("loss_actor", "loss_qvalue", "loss_value", "loss_alpha", "alpha")}
+            self._clip_per_agent(self.cfg.grad_clip)
+        self.optim.step()
+        with torch.no_grad():
+            for t, s in zip(self.target_v.values(True, True), self.params["value"].values(True, True)):
+                t.lerp_(s, self.cfg.tau)
+        return torch.stack([out[k].detach() for k in LOSS_KEYS[:-1]]
+                           + [self.log_alpha.detach().exp()])
 
-    def state_dict(self) -> dict:
-        return {"loss": self.loss.state_dict(),
-                "optims": {k: o.state_dict() for k, o in self.optims.items()}}
+    def _clip_per_agent(self, max_norm: float) -> None:
+        grads = [t.grad for t in self.params.values(True, True)] + [self.log_alpha.grad]
+        sq = sum(g.reshape(self.K, -1).pow(2).sum(1) for g in grads)
+        scale = torch.clamp(max_norm / (sq.sqrt() + 1e-6), max=1.0)
+        for g in grads:
+            g.mul_(scale.reshape(-1, *([1] * (g.dim() - 1))))
 
-    def load_state_dict(self, state: dict) -> None:
-        self.loss.load_state_dict(state["loss"])
-        for k, o in self.optims.items():
-            o.load_state_dict(state["optims"][k])
+    def update(self, batch: TensorDict, noise: torch.Tensor) -> torch.Tensor:
+        """One gradient step of every agent; returns the losses and α, [5, K] (LOSS_KEYS)."""
+        batch = batch.to(self.device)
+        noise = noise.to(self.device)
+        if self.compile_seconds is None and self.mode != "off":
+            t0 = time.perf_counter()
+            out = self._step(batch, noise)
+            self.compile_seconds = time.perf_counter() - t0
+        else:
+            out = self._step(batch, noise)
+        self.updates += 1
+        return out
+
+    # ------------------------------------------------------------------ acting, state
+    def act(self, obs: torch.Tensor, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """Actions [K, N, 1] for observations [K, N, ...]: tanh(μ + σ·ε) with ``noise`` ε,
+        else the deterministic tanh(μ); BatchNorm in eval mode (running statistics)."""
+        with torch.no_grad():
+            mu, log_std = S.actor(self.params["actor"], obs.to(self.device), self.net,
+                                  self.stats.get("actor"), training=False)
+            if noise is None:
+                return torch.tanh(mu)
+            return S.tanh_normal_sample(mu, log_std, noise.to(self.device))[0]
+
+    def policy_weights(self) -> TensorDict:
+        """The actors' parameters and statistics [K], on the CPU (what collectors load)."""
+        return TensorDict({"params": self.params["actor"].detach(),
+                           "stats": self.stats.get("actor", TensorDict({}, [self.K]))},
+                          [self.K]).to("cpu").clone()
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"params": self.params.detach().to("cpu").clone(), "stats": self.stats.to("cpu").clone(),
+                "target_v": self.target_v.detach().to("cpu").clone(),
+                "log_alpha": self.log_alpha.detach().to("cpu").clone(),
+                "optim": self.optim.state_dict(), "updates": self.updates}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        with torch.no_grad():
+            for dst, src in ((self.params, state["params"]), (self.stats, state["stats"]),
+                             (self.target_v, state["target_v"])):
+                for a, b in zip(dst.values(True, True), src.to(self.device).values(True, True)):
+                    a.copy_(b)
+            self.log_alpha.copy_(state["log_alpha"].to(self.device))
+        self.optim.load_state_dict(state["optim"])
+        self.updates = int(state["updates"])
+
+
+def stacked_policy(weights: TensorDict, net: NetConfig, obs: torch.Tensor,
+                   noise: torch.Tensor | None = None) -> torch.Tensor:
+    """Actions [K, N, 1] of the policies in ``weights`` (:meth:`StackedSAC.policy_weights`)
+    for observations [K, N, ...]: sampled with ε = ``noise``, or deterministic tanh(μ)."""
+    with torch.no_grad():
+        stats = weights["stats"] if net.batch_norm else None
+        mu, log_std = S.actor(weights["params"], obs, net, stats, training=False)
+        if noise is None:
+            return torch.tanh(mu)
+        return S.tanh_normal_sample(mu, log_std, noise)[0]

@@ -1,0 +1,101 @@
+"""Checkpoints of trained policies (format ``glucorl-policy-1``) and the torch-file loader.
+
+A checkpoint is one run's networks as the state dicts of its TorchRL modules
+(:func:`glucorl.agents.networks.make_modules`: ``ProbabilisticActor`` and two
+``ValueOperator``) with the settings that shaped them (method, patient, network, observation
+and environment settings) and the epoch's record. The stacked engine trains K runs at once;
+:func:`split` turns its stacked networks into K such checkpoints, and :func:`stacked_weights`
+turns checkpoints back into the stacked policy weights the collectors and evaluators act with.
+"""
+from __future__ import annotations
+
+import dataclasses
+import io
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+
+from glucorl.agents import stacked
+from glucorl.agents.config import TrainConfig
+from glucorl.io import atomic_write_bytes
+
+CHECKPOINT_FORMAT = "glucorl-policy-1"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used (corrupt, another format or network shape)."""
+
+
+def atomic_torch_save(path: Path, obj: Any) -> None:
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_torch_file(path: str | Path, fmt: str | None, error: type[Exception], what: str) -> Any:
+    """torch.load of a glucorl file; ``error`` with a one-line reason if it is missing,
+    corrupt, or (``fmt`` given) not a dict of that format."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise error(f"{what} {str(path)!r} does not exist") from None
+    except Exception as exc:  # noqa: BLE001 - torch raises many kinds on corrupt files
+        raise error(f"{what} {str(path)!r} is corrupt or not a glucorl {what} "
+                    f"({type(exc).__name__})") from None
+    if fmt is not None and (not isinstance(state, dict) or state.get("format") != fmt):
+        raise error(f"{str(path)!r} is not a {fmt} file")
+    return state
+
+
+def checkpoint(cfg: TrainConfig, patient: str, states: dict[str, Any], record: dict[str, Any]
+               ) -> dict[str, Any]:
+    """A checkpoint of one run from its three networks' state dicts."""
+    return {"format": CHECKPOINT_FORMAT, "method": cfg.method, "patient": patient,
+            "net": dataclasses.asdict(cfg.net), "obs_shape": list(cfg.env.obs_shape),
+            "env": dataclasses.asdict(cfg.env), "record": record,
+            **{k: states[k] for k in stacked.NETS}}
+
+
+def save(path: Path, cfg: TrainConfig, patient: str, states: dict[str, Any],
+         record: dict[str, Any]) -> None:
+    atomic_torch_save(path, checkpoint(cfg, patient, states, record))
+
+
+def load(path: str | Path) -> dict[str, Any]:
+    return load_torch_file(path, CHECKPOINT_FORMAT, CheckpointError, "checkpoint")
+
+
+def check_shape(state: dict[str, Any], cfg: TrainConfig) -> None:
+    """Refuse a checkpoint of another network shape or observation than ``cfg``'s."""
+    if state["net"] != dataclasses.asdict(cfg.net) or tuple(state["obs_shape"]) != cfg.env.obs_shape:
+        raise CheckpointError(f"checkpoint network {state['net']} / observation {state['obs_shape']} "
+                              f"does not match {dataclasses.asdict(cfg.net)} / {list(cfg.env.obs_shape)}")
+
+
+def split(params: TensorDict, stats: TensorDict, cfg: TrainConfig, patients: list[str],
+          records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """K per-run checkpoints from stacked networks (run k: ``patients[k]``, ``records[k]``)."""
+    states = stacked.to_states(params, stats, cfg.net, cfg.env.obs_shape)
+    return [checkpoint(cfg, p, s, r) for p, s, r in zip(patients, states, records)]
+
+
+def stacked_networks(states: list[dict[str, Any]], cfg: TrainConfig) -> tuple[TensorDict, TensorDict]:
+    """Stacked (params, stats) [K] of K checkpoints (or their state dicts), shape-checked."""
+    for s in states:
+        if "format" in s:
+            check_shape(s, cfg)
+    return stacked.load_states(states, cfg.net, cfg.env.obs_shape)
+
+
+def stacked_weights(states: list[dict[str, Any]], cfg: TrainConfig) -> TensorDict:
+    """The stacked policy weights [K] (``params``, ``stats`` of the actors) of K checkpoints:
+    what :func:`glucorl.agents.sac.stacked_policy` acts with."""
+    params, stats = stacked_networks(states, cfg)
+    return policy_weights(params, stats)
+
+
+def policy_weights(params: TensorDict, stats: TensorDict) -> TensorDict:
+    K = params.shape[0]
+    return TensorDict({"params": params["actor"], "stats": stats.get("actor", TensorDict({}, [K]))}, [K])

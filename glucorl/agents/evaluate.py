@@ -1,0 +1,167 @@
+"""Validation and test of trained policies with the evaluation harness (SPEC §6-§7).
+
+The policies of K runs are evaluated together: every (run, seed) rollout is a row of one
+simulator batch, and the stacked policy acts for all rows at once (deterministic tanh(μ),
+BatchNorm in eval mode). Run k uses its own seed base b_k: validation seeds
+b_k + 1,000,000 + i, test seeds b_k + 2,000,000 + i (SPEC §3), and the training run's
+environment settings (start, meals, sensor, action map).
+"""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from glucorl import seeds as seed_pools
+from glucorl.agents.config import TrainConfig
+from glucorl.agents.sac import stacked_policy
+from glucorl.envs import ActionMap, observation, oracle_reference
+from glucorl.evaluation import (Protocol, Rollouts, baseline_factory, get_protocol, run_rollouts,
+                                write_results)
+from glucorl.io import atomic_save_figure
+from glucorl.simulation.simulator import Simulator
+
+#: a run to evaluate: (patient, seed base)
+Run = tuple[str, int]
+
+
+def protocol_of(cfg: TrainConfig) -> Protocol:
+    """The evaluation protocol of a training config: its simulator and start settings."""
+    base = get_protocol("paper")
+    return dataclasses.replace(base, name=f"train-{cfg.preset}", sim=cfg.env.sim,
+                               warmup=cfg.env.warmup, warmup_days=cfg.env.warmup_days,
+                               warmup_controller=cfg.env.warmup_controller)
+
+
+class StackedPolicyController:
+    """K policies as one controller of the harness: the simulator's rows are K blocks of
+    equal size, block k acting with run k's policy."""
+
+    def __init__(self, sim: Simulator, cfg: TrainConfig, weights: TensorDict):
+        self.cfg, self.weights = cfg, weights
+        self.K = weights.shape[0]
+        if len(sim) % self.K:
+            raise ValueError(f"{len(sim)} rows do not split into {self.K} equal blocks")
+        self.actions = ActionMap(sim, cfg.env)
+        self._ref = oracle_reference(sim) if cfg.env.variant == "oracle" else None
+        self.name = cfg.method
+
+    def reset(self, sim: Simulator, rows: torch.Tensor | None = None) -> None:
+        self.actions.reset(rows)
+
+    def act(self, sim: Simulator) -> torch.Tensor:
+        obs = observation(sim, self.cfg.env, self._ref)
+        a = stacked_policy(self.weights, self.cfg.net, obs.reshape(self.K, -1, *obs.shape[1:]))
+        return self.actions(sim, a.reshape(-1, 1))
+
+
+def rollouts(weights: TensorDict, cfg: TrainConfig, runs: Sequence[Run], pool: str, n: int,
+             days: float) -> Rollouts:
+    """``n`` rollouts of ``days`` for each run, from its ``pool`` seeds, in one batch."""
+    patients = [p for p, _ in runs for _ in range(n)]
+    seeds = [seed_pools.pool_seed(pool, b, i) for _, b in runs for i in range(n)]
+    return run_rollouts(lambda sim: StackedPolicyController(sim, cfg, weights), patients, seeds,
+                        protocol_of(cfg), days, max_batch=len(patients))
+
+
+def _per_run(m: dict[str, np.ndarray], K: int) -> list[dict[str, np.ndarray]]:
+    return [{k: v.reshape(K, -1)[i] for k, v in m.items()} for i in range(K)]
+
+
+def validate(weights: TensorDict, cfg: TrainConfig, runs: Sequence[Run]) -> list[dict[str, float]]:
+    """Validation figures of each run (what model selection reads)."""
+    m = rollouts(weights, cfg, runs, "validation", cfg.val_rollouts, cfg.val_days).metrics()
+    return [{"val_risk": float(np.mean(r["risk"])), "val_min_bg": float(np.min(r["min_bg"])),
+             "val_terminated": bool(np.any(r["terminated"])), "val_eu": float(np.mean(r["eu"]))}
+            for r in _per_run(m, len(runs))]
+
+
+def test_metrics(m: dict[str, np.ndarray]) -> dict[str, float]:
+    """The test figures kept per checkpoint: median (IQR) risk, time in 70-180, failures."""
+    q25, med, q75 = np.percentile(m["risk"], [25, 50, 75])
+    return {"test_risk": float(med), "test_risk_q25": float(q25), "test_risk_q75": float(q75),
+            "test_eu": float(np.median(m["eu"])), "test_fail_rate": float(100 * np.mean(m["failure"])),
+            "test_terminated": float(100 * np.mean(m["terminated"]))}
+
+
+test_metrics.__test__ = False
+
+
+def test_figures(weights: TensorDict, cfg: TrainConfig, runs: Sequence[Run]) -> list[dict[str, float]]:
+    """Test figures of each run on its test seeds."""
+    m = rollouts(weights, cfg, runs, "test", cfg.test_rollouts, cfg.test_days).metrics()
+    return [test_metrics(r) for r in _per_run(m, len(runs))]
+
+
+test_figures.__test__ = False
+
+
+def test_results(weights: TensorDict, cfg: TrainConfig, run: Run, baselines: tuple[str, ...] = ()
+                 ) -> dict[str, tuple[Rollouts, dict[str, np.ndarray]]]:
+    """One policy (weights [1]) and ``baselines`` on the run's test seeds:
+    {method: (rollouts, metrics)}, the baselines from the same start as the policy."""
+    r = rollouts(weights, cfg, [run], "test", cfg.test_rollouts, cfg.test_days)
+    results = {cfg.method: (r, r.metrics())}
+    paper = get_protocol("paper")
+    for b in baselines:
+        rb = run_rollouts(baseline_factory(b, paper), r.patients, r.seeds, protocol_of(cfg), cfg.test_days)
+        results[b] = (rb, rb.metrics())
+    return results
+
+
+test_results.__test__ = False
+
+
+def write_test_results(cfg: TrainConfig, patient: str, results, out: Path, checkpoint: Path | str,
+                       record: dict[str, Any], seed_base: int) -> dict[str, Any]:
+    meta = {"train_config": cfg.to_dict(), "patient": patient, "checkpoint": str(checkpoint),
+            "selected": record, "protocol": protocol_of(cfg).to_dict(), "seed_base": seed_base,
+            "rollouts": cfg.test_rollouts, "days": cfg.test_days}
+    return write_results(out, results, meta, title=f"{cfg.method} on {patient} ({cfg.preset} preset)")
+
+
+def learning_curve(records: list[dict[str, Any]], path: Path, title: str) -> None:
+    """Training return, validation risk and min validation BG per epoch."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from glucorl.agents.selection import MIN_BG_SELECT
+
+    ep = [r["epoch"] for r in records]
+    fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+    axes[0].plot(ep, [r["train_return"] for r in records])
+    axes[0].set_ylabel("training return")
+    axes[1].plot(ep, [r["val_risk"] for r in records], color="C1")
+    axes[1].set_ylabel("validation risk")
+    axes[1].set_yscale("log")
+    axes[2].plot(ep, [r["val_min_bg"] for r in records], color="C2")
+    axes[2].axhline(MIN_BG_SELECT, color="k", lw=0.8, ls="--")
+    axes[2].set_ylabel("min validation BG (mg/dL)")
+    axes[2].set_xlabel("epoch")
+    fig.suptitle(title)
+    fig.tight_layout()
+    atomic_save_figure(fig, path, dpi=110)
+
+
+
+
+def test_evaluation(cfg: TrainConfig, patient: str, checkpoint: Path, out: Path,
+                    baselines: tuple[str, ...] = ("pid", "bb"), seed_base: int | None = None
+                    ) -> dict[str, Any]:
+    """A checkpoint on the test seeds (base ``seed_base``, default the config's), with the
+    baselines on the same seeds; writes the result files into ``out``."""
+    from glucorl.agents import checkpoints
+
+    state = checkpoints.load(checkpoint)
+    weights = checkpoints.stacked_weights([state], cfg)
+    base = cfg.seed_base if seed_base is None else seed_base
+    results = test_results(weights, cfg, (patient, base), baselines)
+    return write_test_results(cfg, patient, results, out, checkpoint, state["record"], base)
+
+
+test_evaluation.__test__ = False
