@@ -82,62 +82,55 @@ def counter_uniform(seeds: np.ndarray, minute: np.ndarray, stream: int) -> np.nd
     return ((bits >> np.uint64(11)).astype(np.float64) + 0.5) / float(1 << 53)
 
 
-class BolusCalculator:
-    """The BB bolus rule of SPEC §5 for a batch: carbs/CR plus a correction, +(CGM−140)/CF
-    above 140 mg/dL when no positive correction was given in the past 180 minutes, and
-    −(140−CGM)/CF below it. A bolus is never negative (a pump cannot take insulin back).
-    (PID-MA and RL-MA use :class:`AnnouncedBolus` instead; so did PID-MA before the protocol
-    fix, which the ``pidma-tuning`` variant keeps.)"""
+class _BolusRule:
+    """What both bolus rules hold per row: CR (g/U), CF (mg/dL per U) and the minute of the
+    event their 180-minute cooldown counts from (``last``; far in the past after a reset)."""
 
     def __init__(self, sim: Simulator):
         info = [patient_table.get(n) for n in sim.names]
         self.cr = torch.tensor([p.cr for p in info], dtype=sim.dtype, device=sim.device)
         self.cf = torch.tensor([p.cf for p in info], dtype=sim.dtype, device=sim.device)
-        self.last_correction = torch.full((len(sim),), -10**9, dtype=torch.int64, device=sim.device)
+        self.last = torch.full((len(sim),), -10**9, dtype=torch.int64, device=sim.device)
 
     def reset(self, rows: Tensor | None = None) -> None:
         if rows is None:
-            self.last_correction.fill_(-10**9)
+            self.last.fill_(-10**9)
         else:
-            self.last_correction[rows] = -10**9
+            self.last[rows] = -10**9
+
+
+class BolusCalculator(_BolusRule):
+    """The BB bolus rule of SPEC §5 for a batch: carbs/CR plus a correction, +(CGM−140)/CF
+    above 140 mg/dL when no positive correction was given in the past 180 minutes (``last``:
+    the last positive correction), and −(140−CGM)/CF below it. A bolus is never negative (a
+    pump cannot take insulin back). (PID-MA and RL-MA use :class:`AnnouncedBolus`; PID-MA
+    before the protocol fix used this rule, which the ``pidma-tuning`` variant keeps.)"""
 
     def __call__(self, carbs: Tensor, cgm: Tensor, t: Tensor, give: Tensor) -> Tensor:
         """Bolus (U) for ``carbs`` (g) at CGM (mg/dL) and time ``t`` (min), for rows where
         ``give`` (bool) is set; zero elsewhere. Records positive corrections."""
-        high = (cgm > TARGET) & (t - self.last_correction >= COOLDOWN)
+        high = (cgm > TARGET) & (t - self.last >= COOLDOWN)
         corr = torch.where(high, (cgm - TARGET) / self.cf,
                            torch.where(cgm < TARGET, -(TARGET - cgm) / self.cf, torch.zeros_like(cgm)))
         bolus = torch.clamp(carbs / self.cr + corr, min=0.0)
-        self.last_correction = torch.where(give & high, t, self.last_correction)
+        self.last = torch.where(give & high, t, self.last)
         return torch.where(give, bolus, torch.zeros_like(bolus))
 
 
-class AnnouncedBolus:
+class AnnouncedBolus(_BolusRule):
     """The authors' announced-meal bolus of PID-MA and RL-MA (SPEC §5), for a batch:
     carbs/CR + (CGM − 140)/CF, the correction (either sign) only when more than 180 minutes
-    have passed since the last meal bolus; every meal bolus restarts that timer and the
-    first meal may correct. The bolus is not floored: a negative one lowers the total rate,
-    which the controller floors at 0 (as the pump did)."""
-
-    def __init__(self, sim: Simulator):
-        info = [patient_table.get(n) for n in sim.names]
-        self.cr = torch.tensor([p.cr for p in info], dtype=sim.dtype, device=sim.device)
-        self.cf = torch.tensor([p.cf for p in info], dtype=sim.dtype, device=sim.device)
-        self.last_bolus = torch.full((len(sim),), -10**9, dtype=torch.int64, device=sim.device)
-
-    def reset(self, rows: Tensor | None = None) -> None:
-        if rows is None:
-            self.last_bolus.fill_(-10**9)
-        else:
-            self.last_bolus[rows] = -10**9
+    have passed since the last meal bolus (``last``); every meal bolus restarts that timer and
+    the first meal may correct. The bolus is not floored: a negative one lowers the total
+    rate, which the controller floors at 0 (as the pump did)."""
 
     def __call__(self, carbs: Tensor, cgm: Tensor, t: Tensor) -> Tensor:
         """Bolus (U, any sign) for the announced ``carbs`` (g) at CGM (mg/dL) and time ``t``
         (min, the start of the step); zero where no meal is announced."""
         give = carbs > 0
-        correct = give & (t - self.last_bolus > COOLDOWN)
+        correct = give & (t - self.last > COOLDOWN)
         bolus = carbs / self.cr + torch.where(correct, (cgm - TARGET) / self.cf, torch.zeros_like(cgm))
-        self.last_bolus = torch.where(give, t, self.last_bolus)
+        self.last = torch.where(give, t, self.last)
         return torch.where(give, bolus, torch.zeros_like(bolus))
 
 

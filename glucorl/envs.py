@@ -42,7 +42,6 @@ from glucorl.simulation.simulator import SimConfig, Simulator
 VARIANTS = ("scratch", "ma", "oracle")
 REWARDS = ("paper", "transfer")
 WINDOW = 48
-BG_LOW, BG_HIGH = 10.0, 1000.0
 
 
 @dataclass(frozen=True)
@@ -125,7 +124,7 @@ class ActionMap:
 
 def reward_and_termination(bg: Tensor, cfg: EnvConfig) -> tuple[Tensor, Tensor]:
     """(reward [B], terminated [B] bool) of a step whose mean BG is ``bg`` (mg/dL)."""
-    terminated = (bg < BG_LOW) | (bg > BG_HIGH)
+    terminated = (bg < evaluation.TERMINATION_LOW) | (bg > evaluation.TERMINATION_HIGH)
     r = -metrics.magni_risk(bg)
     if cfg.reward == "transfer":
         r = r + 100.0

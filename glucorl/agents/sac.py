@@ -197,10 +197,14 @@ class StackedSAC:
                           [self.K]).to("cpu").clone()
 
     def state_dict(self) -> dict[str, Any]:
+        """Everything to go on from, as CPU tensors (a CPU-only driver or evaluator loads it)."""
+        optim = self.optim.state_dict()
+        optim["state"] = {i: {k: v.detach().to("cpu").clone() if torch.is_tensor(v) else v
+                              for k, v in st.items()} for i, st in optim["state"].items()}
         return {"params": self.params.detach().to("cpu").clone(), "stats": self.stats.to("cpu").clone(),
                 "target_v": self.target_v.detach().to("cpu").clone(),
                 "log_alpha": self.log_alpha.detach().to("cpu").clone(),
-                "optim": self.optim.state_dict(), "updates": self.updates}
+                "optim": optim, "updates": self.updates}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         with torch.no_grad():
