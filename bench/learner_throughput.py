@@ -5,7 +5,7 @@ as a learner actor runs) and on CUDA where a GPU is present (eager, compiled, CU
 Beside them, in the same run, TorchRL's ``SACLoss`` (value-network form) updating one agent
 of the laptop networks: the per-agent path this engine replaced.
 
-    .venv/bin/python bench/learner_throughput.py [--seconds 10] [--gru-k 1,30] [--threads 1]
+    .venv/bin/python bench/learner_throughput.py [--seconds 10] [--gru-k 1,30] [--gru-compile-k 1]
 
 Also printed: the first call's compile time, and the GRU's FLOPs per update against the
 measured time (the CPU's achieved GFLOP/s).
@@ -101,6 +101,9 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--gru-k", default="1,30", help="K values for the GRU on the CPU")
+    ap.add_argument("--gru-compile-k", default="1",
+                    help="K values at which the GRU is also compiled on the CPU (the 48-step loop "
+                         "unrolled over 5 networks compiles for minutes)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (a learner actor: 1)")
     ap.add_argument("--no-compile", action="store_true", help="eager only")
     args = ap.parse_args()
@@ -111,8 +114,11 @@ def main() -> None:
     print(f"cpu  TorchRL SACLoss, 1 laptop agent: {ref:8.1f} agent-updates/s")
     plan = [("laptop", "mlp", K) for K in (1, 30, 90)] + \
            [("paper", "gru", int(k)) for k in args.gru_k.split(",") if k]
+    gru_compile = {int(k) for k in args.gru_compile_k.split(",") if k}
     for preset, kind, K in plan:
         for mode in modes:
+            if kind == "gru" and mode != "off" and K not in gru_compile:
+                continue
             seconds = args.seconds if kind == "mlp" else max(args.seconds, 1.0)
             rate, first = agent_updates_per_s(preset, K, "cpu", mode, seconds)
             extra = f" (first call {first:.0f} s)" if first is not None else ""
