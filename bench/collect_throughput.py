@@ -30,10 +30,10 @@ def collector_rate(K: int, seconds: float) -> float:
     runs = [(names[k % 3], k % 3) for k in range(K)]
     w = policy_weights(*stacked.init_params(cfg.net, cfg.env.obs_shape, list(range(K))))
     c = CollectorWorker(cfg, runs, rows=cfg.n_envs, first_seeds=[0] * K, random_frames=0, seed=0)
-    c.collect(w, 4, [0] * K)
+    cursors = c.collect(w, 4, [0] * K)[0]["seed_cursors"]
     steps, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        out, _ = c.collect(w, 32, out["seed_cursors"] if steps else [0] * K)
+        cursors = c.collect(w, 32, cursors)[0]["seed_cursors"]
         steps += 32 * K * cfg.n_envs
     return steps / (time.perf_counter() - t0)
 

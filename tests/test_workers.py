@@ -222,6 +222,28 @@ def test_killed_collector_and_evaluator_are_restarted_and_training_goes_on(ray_l
     assert (tmp_path / "adult001" / "summary.json").exists()
 
 
+def test_a_collector_out_of_restarts_is_dropped_and_the_others_go_on(ray_local, tmp_path):
+    import dataclasses
+
+    import ray
+
+    killed = {}
+
+    def on_epoch(driver, k, record):
+        if record["epoch"] == 0:
+            killed["pid"] = driver.pids[0]
+            os.kill(driver.pids[0], signal.SIGKILL)
+
+    cfg = make_config("smoke", "rl-scratch", epochs=10)
+    spec = jobs.JobSpec(cfg, ["adult#001"], restarts=1)
+    plan = jobs.plan(ray.cluster_resources()["CPU"], collectors=2, evaluators=1, groups=1)
+    plan = dataclasses.replace(plan, resources=dataclasses.replace(plan.resources, max_restarts=0))
+    res = jobs.Job(spec, tmp_path, plan, progress=False, tensorboard=False, on_epoch=on_epoch).run()
+    d, = res.groups
+    assert [r["epoch"] for r in d.records[0]] == list(range(10))
+    assert d.alive == {1} and d.collector_restarts == 0 and "pid" in killed
+
+
 def _launcher(out: Path, *args: str) -> subprocess.Popen:
     """``launch.py train ARGS`` in its own process group (with its own embedded Ray)."""
     env = dict(os.environ, RAY_AUTH_MODE="disabled", PYTHONWARNINGS="ignore")
@@ -230,15 +252,19 @@ def _launcher(out: Path, *args: str) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
 
 
-def _wait_for_epoch(out: Path, epoch: int, proc: subprocess.Popen, timeout: float = 240) -> None:
-    state = out / "groups" / "g000" / "state" / "state.pt"
+def _wait_for_records(run: Path, n: int, proc: subprocess.Popen, timeout: float = 240) -> None:
+    """Until the run's ``epochs.json`` holds ``n`` records (an epoch's record lands once its
+    evaluation is back, after its state: on a slow machine, several epochs later)."""
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         assert proc.poll() is None, proc.communicate()
-        if state.exists() and load_state(state)["epoch"] >= epoch:
-            return
+        try:
+            if len(json.loads((run / "epochs.json").read_text())) >= n:
+                return
+        except FileNotFoundError:
+            pass
         time.sleep(0.2)
-    raise AssertionError(f"no epoch {epoch} within {timeout} s")
+    raise AssertionError(f"no {n} records within {timeout} s")
 
 
 def test_killed_launcher_resumes_with_the_same_epochs_and_no_lost_records(tmp_path):
@@ -249,13 +275,14 @@ def test_killed_launcher_resumes_with_the_same_epochs_and_no_lost_records(tmp_pa
     p = _launcher(out, "--method", "rl-scratch", "--patients", "adult#001", "--preset", "smoke",
                   "--epochs", str(epochs), "--set", "test_every=0", "--set", "buffer_size=200",
                   "--out", str(out))
-    _wait_for_epoch(out, 2, p)
+    run = out / "adult001" / "restart_0"
+    _wait_for_records(run, 2, p)
     os.killpg(p.pid, signal.SIGKILL)
     p.wait(30)
-    records_before = json.loads((out / "adult001" / "restart_0" / "epochs.json").read_text())
+    records_before = json.loads((run / "epochs.json").read_text())
 
     p = _launcher(out, "--resume", str(out))
-    _wait_for_epoch(out, 4, p)
+    _wait_for_records(run, 4, p)
     os.killpg(p.pid, signal.SIGINT)
     stdout, stderr = p.communicate(timeout=60)
     assert p.returncode == 130, stderr[-2000:]
@@ -264,7 +291,6 @@ def test_killed_launcher_resumes_with_the_same_epochs_and_no_lost_records(tmp_pa
     p = _launcher(out, "--resume", str(out))
     stdout, stderr = p.communicate(timeout=300)
     assert p.returncode == 0, stderr[-3000:]
-    run = out / "adult001" / "restart_0"
     records = json.loads((run / "epochs.json").read_text())
     assert [r["epoch"] for r in records] == list(range(epochs))
     assert records[:len(records_before)] == records_before  # nothing written was lost or changed

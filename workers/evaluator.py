@@ -22,7 +22,7 @@ from tensordict import TensorDict
 from glucorl.agents.config import TrainConfig
 from glucorl.agents.evaluate import Run, test_figures, test_results, validate
 
-from workers.loop import RETRY_S
+from workers.loop import RETRY_S, gone_for_good
 
 
 class EvaluatorWorker:
@@ -59,6 +59,8 @@ class EvaluatorPool:
         self.queue: deque = deque()
         self.loop = loop
         self.restarts = 0
+        self.max_restarts = max_restarts
+        self.deaths: dict[int, int] = {}    # ActorDiedError answers per actor
         self.pids: dict[int, int] = {}
 
     def submit(self, method: str, args: tuple, done: Callable[[Any], None]) -> None:
@@ -82,15 +84,16 @@ class EvaluatorPool:
 
         try:
             result = ray.get(ref)
-        except ActorDiedError:  # out of restarts: the others take its jobs
+        except RayActorError as e:  # died: Ray restarts it; run the job again
             self.queue.appendleft(job)
-            if not any(a is not None for k, a in enumerate(self.actors) if k != i):
-                raise RuntimeError("every evaluator died for good") from None
-            self.actors[i] = None
-            self._pump()
-            return
-        except RayActorError:  # died or restarting: Ray restarts it; run the job again
-            self.queue.appendleft(job)
+            if isinstance(e, ActorDiedError):
+                self.deaths[i] = self.deaths.get(i, 0) + 1
+                if gone_for_good(self.deaths[i], self.max_restarts):  # the others take its jobs
+                    if not any(a is not None for k, a in enumerate(self.actors) if k != i):
+                        raise RuntimeError("every evaluator died for good") from None
+                    self.actors[i] = None
+                    self._pump()
+                    return
             self.loop.later(RETRY_S, lambda: (self.idle.append(i), self._pump()))
             return
         self.idle.append(i)

@@ -46,3 +46,15 @@ class Loop:
 
 #: seconds before a task is given again to an actor that Ray is restarting
 RETRY_S = 1.0
+
+
+def gone_for_good(deaths: int, max_restarts: int) -> bool:
+    """Whether an actor whose calls have raised ``ActorDiedError`` ``deaths`` times is dead
+    for good (out of its ``max_restarts``).
+
+    The exception alone does not say: a call that a killed actor was running may raise
+    ``ActorDiedError`` (not ``ActorUnavailableError``) even though Ray is restarting the actor
+    (seen on CI's machine). An actor dies at most ``max_restarts + 1`` times, and every call
+    to one that is dead for good raises at once, so one death more than that settles it.
+    """
+    return deaths > max_restarts + 1

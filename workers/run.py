@@ -43,20 +43,17 @@ import zlib
 from pathlib import Path
 from typing import Any, Callable
 
-import torch
-
 from glucorl import patients as patient_table
 from glucorl.agents import checkpoints, stacked
 from glucorl.agents.checkpoints import atomic_torch_save, load_torch_file
 from glucorl.agents.config import TrainConfig
 from glucorl.agents.evaluate import learning_curve
-from glucorl.agents.selection import select_epoch
 from glucorl.io import atomic_write_json
 from glucorl.seeds import POOL_SIZE
 
 from workers.collector import CollectorWorker
 from workers.learner import LearnerWorker
-from workers.loop import RETRY_S
+from workers.loop import RETRY_S, gone_for_good
 
 STATE_FORMAT = "glucorl-group-state-1"
 COLLECT_FRAMES = 256      #: frames per run per collector call
@@ -170,7 +167,7 @@ class GroupDriver:
         self.t0 = time.monotonic()
         self.collectors, self.learner = [], None
         if self.training_done:  # only evaluations were left
-            for epoch, recs in sorted(self.pending.items()):
+            for epoch in sorted(self.pending):
                 self._evaluate(epoch, self._checkpoint_weights(epoch))
             self._maybe_finish()
             return
@@ -213,6 +210,7 @@ class GroupDriver:
         self.steps = [max(1, cfg.collect_frames // n) for n in sizes]
         self.frames_per_call = [s * n for s, n in zip(self.steps, sizes)]
         self.pids: dict[int, int] = {}
+        self.deaths: dict[int, int] = {}    # ActorDiedError answers per collector
         self.alive = set(range(self.n_collectors))
         self.parked: set[int] = set()
         self._new_epoch()
@@ -262,12 +260,14 @@ class GroupDriver:
             return
         try:
             out = ray.get(ref)
-        except ActorDiedError:  # out of restarts: go on without it, unless none is left
-            self.alive.discard(c)
-            if not self.alive:
-                raise RuntimeError(f"{self.name}: every collector died for good") from None
-            return
-        except RayActorError:  # died or restarting: Ray restarts it; give it the call again
+        except RayActorError as e:  # died: Ray restarts it; give it the call again
+            if isinstance(e, ActorDiedError):
+                self.deaths[c] = self.deaths.get(c, 0) + 1
+                if gone_for_good(self.deaths[c], self.resources.max_restarts):
+                    self.alive.discard(c)  # out of restarts: go on without it, unless none is left
+                    if not self.alive:
+                        raise RuntimeError(f"{self.name}: every collector died for good") from None
+                    return
             self.loop.later(RETRY_S, lambda: self.collectors and self._collect(c))
             return
         self.learner.add.remote(data)   # the transitions go from the collector to the learner
@@ -433,9 +433,6 @@ class GroupDriver:
                 learning_curve(records, run.out / "learning_curve.png",
                                f"{self.cfg.method} {run.patient}, restart {run.restart}")
         self.done_cb(self)
-
-    def best(self, k: int) -> dict[str, Any] | None:
-        return select_epoch(self.records[k])
 
     # ------------------------------------------------------------------ shutdown
     def _stop_actors(self) -> None:
