@@ -391,6 +391,61 @@ def cmd_run(args: argparse.Namespace) -> int:
                  "--minutes", str(args.minutes), "--out", str(run_dir), *quiet])
 
 
+def cmd_paper(args: argparse.Namespace) -> int:
+    """The paper's experiments (SPEC §6-§7) as one resumable job; see workers/paper.py."""
+    import json
+
+    from glucorl import experiments
+    from workers import paper
+
+    if args.resume:
+        out = Path(args.resume)
+        f = out / "paper.json"
+        if not f.exists():
+            raise CliError(f"--resume {str(out)!r}: no paper.json there (not a paper job folder)")
+        try:
+            req = json.loads(f.read_text())["request"]
+        except (json.JSONDecodeError, KeyError):
+            raise CliError(f"{f} is corrupt") from None
+        for k in ("scale", "patients", "restarts"):
+            given = getattr(args, k)
+            if given is not None and given != req[k]:
+                raise CliError(f"--{k} {given!r}: the folder's job has {req[k]!r}")
+        scale, patients, restarts = experiments.SCALES[req["scale"]], req["patients"], req["restarts"]
+    else:
+        scale = experiments.SCALES[args.scale or "laptop"]
+        patients, restarts = args.patients, args.restarts
+        if not args.out and not args.dry_run:
+            raise CliError("paper needs --out DIR (or --resume DIR, or --dry-run)")
+        out = _output_dir(args.out) if args.out else None
+        if out is not None and not args.dry_run and (out / "paper.json").exists():
+            raise CliError(f"{out} already holds a paper job: go on with --resume {out}")
+    if args.dry_run:
+        import os
+        cpus = os.cpu_count() or 1
+        if args.address:
+            from workers import job as jobs
+            try:
+                cpus = jobs.connect(args.address, dashboard=False)["cpus"]
+            except jobs.JobError as exc:
+                raise CliError(str(exc)) from None
+        print(paper.dry_run(scale, patients, restarts, cpus))
+        return 0
+    job = paper.PaperJob(scale, out, patients, restarts, address=args.address, quiet=args.quiet,
+                         dashboard=not args.no_dashboard)
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        return job.run()
+    except KeyboardInterrupt:
+        print(f"interrupted: finished stages are kept; go on with `python launch.py paper --resume {out}`",
+              file=sys.stderr)
+        return 130
+    except paper.PaperError as exc:
+        raise CliError(str(exc)) from None
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def _insulin(text: str) -> str:
     if text == "basal":
         return text
@@ -486,6 +541,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out", help="output folder of the job")
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("paper", help="the paper's experiments: Table 1, Table 2, figures, analyses")
+    p.add_argument("--scale", choices=["smoke", "laptop", "paper"], help="default: laptop")
+    p.add_argument("--patients", type=_patients, help="default: the scale's (laptop: the three sources)")
+    p.add_argument("--restarts", type=_positive(int), help="default: the scale's (paper: 3)")
+    p.add_argument("--address", help="join a Ray cluster: auto or HOST:PORT (default: embedded local Ray)")
+    p.add_argument("--resume", metavar="DIR", help="go on with the paper job in DIR")
+    p.add_argument("--dry-run", action="store_true", help="print the plan and its estimated cost")
+    p.add_argument("--no-dashboard", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--out", help="output folder")
+    p.set_defaults(func=cmd_paper)
 
     p = sub.add_parser("evaluate", help="test a checkpoint (with PID and BB on the same seeds)")
     p.add_argument("--checkpoint", required=True)

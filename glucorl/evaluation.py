@@ -98,10 +98,13 @@ class Rollouts:
     cgm: np.ndarray
     insulin: np.ndarray
     cho: np.ndarray
+    step_minutes: float = 5.0    #: simulator minutes per trace step (the control step)
 
     def metrics(self) -> dict[str, np.ndarray]:
         m = metrics.rollout_metrics(self.bg, cgm=self.cgm, insulin=self.insulin)
         m["terminated"] = ((self.bg < TERMINATION_LOW) | (self.bg > TERMINATION_HIGH)).any(1)
+        m["post_meal_insulin"] = metrics.post_meal_insulin_share(self.insulin, self.cho,
+                                                                 self.step_minutes)
         return m
 
 
@@ -160,20 +163,22 @@ def run_rollouts(make: ControllerFactory, patients: Sequence[str], seeds: Sequen
             progress(steps % 32)
         parts.append(rec)
     cat = {k: torch.cat([p[k] for p in parts], dim=1).T.contiguous().numpy() for k in parts[0]}
-    return Rollouts(list(patients), [int(s) for s in seeds], **cat)
+    return Rollouts(list(patients), [int(s) for s in seeds], **cat, step_minutes=cfg.control_minutes)
 
 
 # ------------------------------------------------------------------------- outputs
 ROLLOUT_COLUMNS = ("risk", "eu", "hypo", "hyper", "failure", "terminated", "min_bg", "max_bg",
-                   "mean_bg", *metrics.CONSENSUS, "insulin_per_day",
+                   "mean_bg", *metrics.CONSENSUS, "insulin_per_day", "post_meal_insulin",
                    *(f"cgm_{k}" for k in metrics.CONSENSUS))
 
 
 def rollout_rows(method: str, r: Rollouts, m: dict[str, np.ndarray]) -> list[list[Any]]:
-    rows = []
-    for i, (p, s) in enumerate(zip(r.patients, r.seeds)):
-        rows.append([method, p, s, *(_fmt(m[k][i]) for k in ROLLOUT_COLUMNS)])
-    return rows
+    return [[method, p, s, *metric_cells(m, i)] for i, (p, s) in enumerate(zip(r.patients, r.seeds))]
+
+
+def metric_cells(m: dict[str, np.ndarray], i: int) -> list[Any]:
+    """Rollout ``i``'s ROLLOUT_COLUMNS as CSV cells."""
+    return [_fmt(m[k][i]) for k in ROLLOUT_COLUMNS]
 
 
 def _fmt(v: Any) -> Any:
@@ -260,21 +265,27 @@ def markdown_table(summary: dict[str, Any], title: str) -> str:
 
 def risk_figure(results: dict[str, tuple[Rollouts, dict[str, np.ndarray]]], path: Path) -> None:
     """One point per rollout per patient, the median as a line, methods side by side."""
+    risk_points_figure({k: (r.patients, m["risk"]) for k, (r, m) in results.items()}, path)
+
+
+def risk_points_figure(series: dict[str, tuple[Sequence[str], np.ndarray]], path: Path) -> None:
+    """``series``: {method: (patient of each rollout, risk of each rollout)}; one point per
+    rollout per patient, the median as a line, methods side by side."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    patients = list(dict.fromkeys(p for r, _ in results.values() for p in r.patients))
-    methods = list(results)
+    patients = [p for p in patient_table.all_names()
+                if any(p in set(names) for names, _ in series.values())]
+    methods = list(series)
     width = 0.8 / len(methods)
     fig, ax = plt.subplots(figsize=(max(8, 0.55 * len(patients) * max(1, len(methods) / 2)), 4.5))
     rng = np.random.default_rng(0)
     for j, method in enumerate(methods):
-        r, m = results[method]
-        names = np.array(r.patients)
+        names, risk = np.asarray(series[method][0]), np.asarray(series[method][1])
         color = f"C{j}"
         for i, p in enumerate(patients):
-            v = m["risk"][names == p]
+            v = risk[names == p]
             if not len(v):
                 continue
             x = i + (j - (len(methods) - 1) / 2) * width

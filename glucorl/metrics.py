@@ -299,6 +299,24 @@ def binomial_failure_test(fail_a: ArrayLike, fail_b: ArrayLike) -> float:
     return float(stats.fisher_exact(table, alternative="two-sided")[1])
 
 
+def post_meal_insulin_share(insulin: ArrayLike, cho: ArrayLike, step_minutes: float = 5.0,
+                            window_minutes: float = 60.0) -> np.ndarray:
+    """% of each rollout's insulin delivered in the hour after meal starts (SPEC §7's
+    analysis). ``insulin`` (U/min) and ``cho`` (g/min) are per-step traces [R, T]; a meal
+    starts at a step with carbohydrate after a step without; the window is that step and
+    the following ``window_minutes``. NaN for a rollout without insulin."""
+    ins = _as_2d(insulin, "insulin")
+    eating = _as_2d(cho, "cho") > 0
+    start = eating & ~np.concatenate([np.zeros_like(eating[:, :1]), eating[:, :-1]], axis=1)
+    w = max(1, int(round(window_minutes / step_minutes)))
+    # steps with a meal start among this and the previous w - 1 steps
+    c = np.cumsum(start, axis=1)
+    after = c - np.concatenate([np.zeros_like(c[:, :w]), c[:, :-w]], axis=1) > 0
+    total = ins.sum(1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(total > 0, 100.0 * (ins * after).sum(1) / total, np.nan)
+
+
 def summarize(metrics: Mapping[str, ArrayLike]) -> dict[str, Any]:
     """Per-method table entry from :func:`rollout_metrics` output (rollouts pooled).
 

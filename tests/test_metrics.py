@@ -15,6 +15,7 @@ from glucorl.metrics import (
     magni_risk_paper_typo,
     median_iqr,
     mood_median_test,
+    post_meal_insulin_share,
     rollout_metrics,
     summarize,
 )
@@ -275,3 +276,16 @@ def test_summarize():
     assert "failure" not in s["all"]
     assert s["all"]["insulin_per_day"]["median"] == pytest.approx(14.4)
     assert {"tir", "tbr54", "cv", "gmi", "lbgi", "hbgi", "min_bg"} <= set(s["all"])
+
+
+def test_post_meal_insulin_share_counts_the_hour_after_each_meal_start():
+    T = 288                                   # one day of 5-minute steps
+    insulin = np.ones((2, T))
+    cho = np.zeros((2, T))
+    cho[0, 100:102] = 10.0                    # one meal eaten over two steps: one start
+    cho[1, [50, 200]] = 5.0                   # two meals
+    share = post_meal_insulin_share(insulin, cho, step_minutes=5.0)
+    np.testing.assert_allclose(share, [100 * 12 / T, 100 * 24 / T])
+    insulin[0, 100:112] = 0.0                 # nothing delivered after the meal
+    assert post_meal_insulin_share(insulin, cho)[0] == 0.0
+    assert np.isnan(post_meal_insulin_share(np.zeros((1, T)), cho[:1]))[0]

@@ -1,0 +1,539 @@
+"""The paper job's report: Table 1, Table 2, the figures and the analyses of SPEC §7, from the
+stages' ``rollouts.csv`` and the training folders (``workers/paper.py`` writes both).
+
+The report is a list of blocks (headings, paragraphs, tables, figures) rendered twice: as
+``report.md`` (figures as relative links) and as a self-contained ``report.html`` (figures
+embedded as base64 PNG, no network needed). ``tables.json`` holds every number shown.
+
+Comparisons (Mood's median test on risk, binomial test on failures, scipy) are always made
+on the same rollouts: a method's rows against the baseline's rows of the same patients and
+seed bases (test seeds are shared by every method of a patient and restart).
+"""
+from __future__ import annotations
+
+import base64
+import csv
+import html
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from glucorl import experiments as ex
+from glucorl import metrics
+from glucorl import patients as patient_table
+from glucorl.evaluation import GROUP_TITLES, LABELS, ROLLOUT_COLUMNS, protocol_caption, risk_points_figure
+from glucorl.io import atomic_save_figure, atomic_write_json, atomic_write_text
+
+TABLE_METHODS = ("bb", "pid", "pidma", "rl-scratch", "rl-trans", "rl-ma", "oracle")
+RL_TABLE2 = ("rl-scratch", "rl-trans", "rl-ma")
+REFS = ("pid", "bb")
+
+
+# ---------------------------------------------------------------------- data
+@dataclass
+class Rows:
+    """Per-rollout results of one label: patient, restart, seed, epoch and metric columns."""
+
+    patient: np.ndarray
+    restart: np.ndarray
+    cols: dict[str, np.ndarray]
+
+    def __len__(self) -> int:
+        return len(self.patient)
+
+    def where(self, mask: np.ndarray) -> "Rows":
+        return Rows(self.patient[mask], self.restart[mask], {k: v[mask] for k, v in self.cols.items()})
+
+    def pairs(self) -> set[tuple[str, int]]:
+        return set(zip(self.patient.tolist(), self.restart.tolist()))
+
+    def on(self, pairs: set[tuple[str, int]]) -> "Rows":
+        return self.where(np.array([(p, r) in pairs for p, r in zip(self.patient, self.restart)], bool))
+
+    def metrics(self) -> dict[str, np.ndarray]:
+        return {k: self.cols[k] for k in ROLLOUT_COLUMNS}
+
+
+def read_rows(path: Path) -> dict[str, Rows]:
+    """{label: Rows} of one stage's rollouts.csv."""
+    with open(path, newline="") as f:
+        table = list(csv.DictReader(f))
+    out: dict[str, Rows] = {}
+    for label in dict.fromkeys(r["label"] for r in table):
+        sel = [r for r in table if r["label"] == label]
+        cols = {k: np.array([float(r[k]) for r in sel]) for k in ROLLOUT_COLUMNS}
+        cols["failure"] = cols["failure"].astype(bool)
+        cols["terminated"] = cols["terminated"].astype(bool)
+        out[label] = Rows(np.array([r["patient"] for r in sel]), np.array([int(r["restart"]) for r in sel]), cols)
+    return out
+
+
+def _concat(parts: Sequence[Rows]) -> Rows:
+    return Rows(np.concatenate([p.patient for p in parts]), np.concatenate([p.restart for p in parts]),
+                {k: np.concatenate([p.cols[k] for p in parts]) for k in parts[0].cols})
+
+
+def collect(out: Path, stages: Sequence[ex.Stage]) -> dict[str, dict[str, Rows]]:
+    """{stage name: {label: Rows}} of every finished evaluation stage."""
+    data = {}
+    for s in stages:
+        f = out / s.name / "rollouts.csv"
+        if s.kind in ("baselines", "test") and f.exists():
+            data[s.name] = read_rows(f)
+    return data
+
+
+def method_rows(data: dict[str, dict[str, Rows]], label: str, stage_names: Sequence[str]) -> Rows | None:
+    """The rows of ``label`` over the named stages."""
+    parts = [data[n][label] for n in stage_names if n in data and label in data[n]]
+    return _concat(parts) if parts else None
+
+
+# ---------------------------------------------------------------------- tables
+def entry(rows: Rows, refs: dict[str, Rows], name: str | None = None) -> dict[str, Any]:
+    """One table row (of method ``name``): median (IQR) risk and times, failure %, tests
+    against each other reference on the same patients and seed bases."""
+    m = rows.metrics()
+    e = metrics.summarize(m)
+    out = {"n_rollouts": len(rows), "n_patients": len(set(rows.patient.tolist())),
+           "risk": e["risk"], "eu": e["eu"], "hypo": e["hypo"], "hyper": e["hyper"],
+           "fail_rate": e["fail_rate"], "post_meal_insulin": e["all"]["post_meal_insulin"],
+           "insulin_per_day": e["all"]["insulin_per_day"]}
+    for ref_name, ref in refs.items():
+        same = ref.on(rows.pairs())
+        if len(same) and ref_name != name:
+            out[f"mood_p_vs_{ref_name}"] = metrics.mood_median_test(m["risk"], same.cols["risk"])
+            out[f"binom_p_vs_{ref_name}"] = metrics.binomial_failure_test(m["failure"], same.cols["failure"])
+    return out
+
+
+def table(methods: dict[str, Rows]) -> dict[str, Any]:
+    """{"all": {method: entry}, "child": {...}, ...} with tests against PID and BB."""
+    refs = {k: methods[k] for k in REFS if k in methods}
+    out: dict[str, Any] = {"all": {k: entry(v, refs, k) for k, v in methods.items()}}
+    for g in patient_table.GROUPS:
+        block = {}
+        for k, v in methods.items():
+            mask = np.char.startswith(v.patient.astype(str), g + "#")
+            if mask.any():
+                sub = v.where(mask)
+                block[k] = entry(sub, {n: r.where(np.char.startswith(r.patient.astype(str), g + "#"))
+                                       for n, r in refs.items()}, k)
+        if block:
+            out[g] = block
+    return out
+
+
+def _p(v: float | None) -> str:
+    if v is None or not np.isfinite(v):
+        return "–"
+    return "<0.001" if v < 1e-3 else f"{v:.3f}"
+
+
+def _iqr(d: dict[str, float], digits: int = 2) -> str:
+    if not np.isfinite(d["median"]):
+        return "–"
+    return f"{d['median']:.{digits}f} ({d['q25']:.{digits}f}–{d['q75']:.{digits}f})"
+
+
+def table_rows(block: dict[str, Any]) -> list[list[str]]:
+    return [[LABELS.get(k, k), str(v["n_patients"]), _iqr(v["risk"]), _iqr(v["eu"], 1), _iqr(v["hypo"], 1),
+             _iqr(v["hyper"], 1), f"{v['fail_rate']:.2f}",
+             _p(v.get("mood_p_vs_pid")), _p(v.get("mood_p_vs_bb")),
+             _p(v.get("binom_p_vs_pid")), _p(v.get("binom_p_vs_bb"))] for k, v in block.items()]
+
+
+TABLE_HEAD = ["Method", "Patients", "Risk", "% eu (70–180)", "% hypo (<70)", "% hyper (>180)",
+              "% failure", "Mood p vs PID", "Mood p vs BB", "binom. p vs PID", "binom. p vs BB"]
+
+
+# ---------------------------------------------------------------------- report blocks
+@dataclass
+class Report:
+    blocks: list[tuple[str, Any]] = field(default_factory=list)
+
+    def h(self, level: int, text: str) -> None:
+        self.blocks.append(("h", (level, text)))
+
+    def p(self, text: str) -> None:
+        self.blocks.append(("p", text))
+
+    def table(self, head: list[str], rows: list[list[str]]) -> None:
+        self.blocks.append(("table", (head, rows)))
+
+    def figure(self, path: Path, caption: str) -> None:
+        self.blocks.append(("figure", (path, caption)))
+
+    def markdown(self, root: Path) -> str:
+        out = []
+        for kind, v in self.blocks:
+            if kind == "h":
+                out.append("#" * v[0] + " " + v[1])
+            elif kind == "p":
+                out.append(v)
+            elif kind == "table":
+                head, rows = v
+                out.append("\n".join(["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+                                     + ["| " + " | ".join(r) + " |" for r in rows]))
+            else:
+                out.append(f"![{v[1]}]({v[0].relative_to(root).as_posix()})\n\n*{v[1]}*")
+        return "\n\n".join(out) + "\n"
+
+    def html(self, title: str) -> str:
+        out = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+               "<style>body{font-family:sans-serif;max-width:1200px;margin:2em auto;line-height:1.4}"
+               "table{border-collapse:collapse;margin:1em 0;font-size:90%}"
+               "td,th{border:1px solid #bbb;padding:3px 7px;text-align:right}"
+               "td:first-child,th:first-child{text-align:left}img{max-width:100%}"
+               "figcaption{font-style:italic;color:#444}</style></head><body>"]
+        for kind, v in self.blocks:
+            if kind == "h":
+                out.append(f"<h{v[0]}>{html.escape(v[1])}</h{v[0]}>")
+            elif kind == "p":
+                out.append(f"<p>{html.escape(v)}</p>")
+            elif kind == "table":
+                head, rows = v
+                out.append("<table><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in head) + "</tr>"
+                           + "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>"
+                                     for r in rows) + "</table>")
+            else:
+                data = base64.b64encode(Path(v[0]).read_bytes()).decode()
+                out.append(f"<figure><img alt='{html.escape(v[1])}' src='data:image/png;base64,{data}'>"
+                           f"<figcaption>{html.escape(v[1])}</figcaption></figure>")
+        out.append("</body></html>")
+        return "\n".join(out)
+
+
+# ---------------------------------------------------------------------- figures
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def learning_curves_figure(train_dir: Path, patients: Sequence[str], restarts: int, path: Path,
+                           title: str) -> bool:
+    """Validation risk per epoch, one panel per patient, one line per restart."""
+    plt = _plt()
+    n = len(patients)
+    cols = min(5, n)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.4 * rows), squeeze=False)
+    drawn = False
+    for ax, p in zip(axes.flat, patients):
+        for r in range(restarts):
+            f = train_dir / p.replace("#", "") / f"restart_{r}" / "epochs.json"
+            if f.exists():
+                recs = json.loads(f.read_text())
+                ax.plot([x["epoch"] for x in recs], [x["val_risk"] for x in recs], lw=1, label=f"restart {r}")
+                drawn = True
+        ax.set_title(p, fontsize=9)
+        ax.set_yscale("log")
+    for ax in list(axes.flat)[n:]:
+        ax.axis("off")
+    fig.supxlabel("epoch")
+    fig.supylabel("validation risk")
+    fig.suptitle(title)
+    fig.tight_layout()
+    atomic_save_figure(fig, path, dpi=100)
+    return drawn
+
+
+def one_day_figure(traces: dict[str, Any], patient: str, seed: int, path: Path) -> None:
+    """BG and insulin over one test day for each method on the same seed; meals marked."""
+    plt = _plt()
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    for j, (label, r) in enumerate(traces.items()):
+        t = np.arange(r.bg.shape[1]) * r.step_minutes / 60
+        a1.plot(t, r.bg[0], lw=1.2, color=f"C{j}", label=LABELS.get(label, label))
+        a2.plot(t, r.insulin[0] * 60, lw=1, color=f"C{j}")
+    r0 = next(iter(traces.values()))
+    t = np.arange(r0.bg.shape[1]) * r0.step_minutes / 60
+    eating = r0.cho[0] > 0
+    starts = t[eating & ~np.concatenate([[False], eating[:-1]])]
+    for x in starts:
+        for a in (a1, a2):
+            a.axvline(x, color="k", lw=0.6, ls=":")
+    a1.axhspan(70, 180, color="g", alpha=0.08)
+    a1.set_ylabel("BG (mg/dL)")
+    a2.set_ylabel("insulin (U/h)")
+    a2.set_yscale("symlog", linthresh=1)
+    a2.set_ylim(bottom=0)
+    a2.set_xlabel("hours into the test rollout (dotted: meal starts)")
+    a1.legend(fontsize=8)
+    fig.suptitle(f"One test day of {patient}, seed {seed}")
+    fig.tight_layout()
+    atomic_save_figure(fig, path, dpi=110)
+
+
+def transfer_figure(curve: list[dict[str, Any]], path: Path) -> None:
+    plt = _plt()
+    fig, a1 = plt.subplots(figsize=(7, 3.6))
+    e = [c["epochs"] for c in curve]
+    a1.plot(e, [c["median_risk"] for c in curve], "o-", label="median test risk")
+    a1.set_xlabel("epochs of patient data")
+    a1.set_ylabel("median test risk (targets)")
+    a2 = a1.twinx()
+    a2.plot(e, [c["share_beating_pid"] for c in curve], "s--", color="C1", label="% runs beating PID")
+    a2.set_ylabel("% of runs beating PID", color="C1")
+    a2.set_ylim(0, 100)
+    fig.suptitle("RL-Trans: transfer with 0…N epochs of the target patient's data")
+    fig.tight_layout()
+    atomic_save_figure(fig, path, dpi=110)
+
+
+# ---------------------------------------------------------------------- analyses
+def transfer_curve(out: Path, stages: Sequence[ex.Stage], data: dict[str, dict[str, Rows]],
+                   pid: Rows | None) -> list[dict[str, Any]]:
+    """Median test risk over the target runs after 0 (the source) and every tested epoch,
+    and the % of runs whose median risk is below PID's on the same seeds."""
+    if pid is None:
+        return []
+    pid_med = {(p, r): float(np.median(pid.cols["risk"][(pid.patient == p) & (pid.restart == r)]))
+               for p, r in pid.pairs()}
+    by_epochs: dict[int, list[tuple[float, float]]] = {}
+    for s in stages:
+        if s.study != "transfer" or s.name not in data or "rl-trans@0" not in data[s.name]:
+            continue
+        zero = data[s.name]["rl-trans@0"]
+        for p, r in zero.pairs():
+            v = float(np.median(zero.cols["risk"][(zero.patient == p) & (zero.restart == r)]))
+            by_epochs.setdefault(0, []).append((v, pid_med.get((p, r), np.nan)))
+            f = out / s.name.replace("test-", "train-", 1) / p.replace("#", "") / f"restart_{r}" / "epochs.json"
+            for rec in json.loads(f.read_text()) if f.exists() else []:
+                if "test_risk" in rec:
+                    by_epochs.setdefault(rec["epoch"] + 1, []).append((rec["test_risk"], pid_med.get((p, r), np.nan)))
+    curve = []
+    for e in sorted(by_epochs):
+        v = np.array(by_epochs[e])
+        curve.append({"epochs": e, "runs": len(v), "median_risk": float(np.median(v[:, 0])),
+                      "share_beating_pid": float(100 * np.mean(v[:, 0] < v[:, 1]))})
+    return curve
+
+
+def best_restarts(train_dir: Path, patients: Sequence[str], restarts: int) -> set[tuple[str, int]]:
+    """(patient, restart) chosen per patient by the selection rule (Table 2)."""
+    from glucorl.agents import selection
+
+    chosen = set()
+    for p in patients:
+        recs = [json.loads(f.read_text()) if (f := train_dir / p.replace("#", "") / f"restart_{r}" /
+                                              "epochs.json").exists() else [] for r in range(restarts)]
+        if any(recs):
+            chosen.add((p, selection.select(recs)[0]))
+    return chosen
+
+
+def _study_block(rep: Report, title: str, rows: dict[str, Rows]) -> dict[str, Any]:
+    t = {k: entry(v, {}) for k, v in rows.items() if v is not None and len(v)}
+    if t:
+        rep.h(3, title)
+        rep.table(["Variant", "Patients", "Risk", "% eu", "% hypo", "% hyper", "% failure"],
+                  [[k, str(v["n_patients"]), _iqr(v["risk"]), _iqr(v["eu"], 1), _iqr(v["hypo"], 1),
+                    _iqr(v["hyper"], 1), f"{v['fail_rate']:.2f}"] for k, v in t.items()])
+    return t
+
+
+def settings_text(scale: ex.Scale, stages: Sequence[ex.Stage], state: dict[str, Any]) -> list[str]:
+    from glucorl.agents.config import make_config
+    from glucorl.agents.evaluate import protocol_of
+    from glucorl.controllers import DESCRIPTIONS
+
+    cfg = make_config(scale.preset, "rl-scratch", **scale.train)
+    req = state["request"]
+    lines = [f"Scale `{scale.name}` (training preset `{scale.preset}`), patients: {', '.join(req['patients'])}; "
+             f"{req['restarts']} restart(s) per patient (restart r trains and tests on seed base r); "
+             f"{cfg.test_rollouts} test rollouts × {cfg.test_days:g} days per patient and restart.",
+             protocol_caption({"protocol": protocol_of(cfg).to_dict(),
+                               "methods": {b: DESCRIPTIONS.get(b, b) for b in ex.BASELINES}})]
+    if scale.train or scale.trans or scale.study:
+        lines.append(f"Training budgets (config overrides): RL-Scratch/RL-MA/Oracle {scale.train}, "
+                     f"RL-Trans {scale.trans}, studies {scale.study}; RL-Trans test figures every "
+                     f"{scale.trans_test_every} epoch(s).")
+    if scale.preset != "paper":
+        lines.append(f"Departures of the `{scale.preset}` preset from the paper (glucorl/agents/config.py): "
+                     f"{cfg.net.kind.upper()} {cfg.net.layers}×{cfg.net.hidden} networks instead of the GRU "
+                     f"2×128, {cfg.env.episode_days:g}-day episodes × {cfg.n_envs} rollouts per epoch, "
+                     f"rewards × {cfg.env.reward_scale:g}, residual-basal action "
+                     f"(ω_b = {cfg.env.action_scale:g}·basal), utd {cfg.utd:g}, replay {cfg.buffer_size:,}, "
+                     f"validation on {cfg.val_rollouts} × {cfg.val_days:g}-day rollouts.")
+    lines.append("RL-Trans fine-tunes each age group's RL-Scratch source (child#001, adolescent#004, "
+                 "adult#001; its selected restart and epoch) on every patient of the group here; on the "
+                 "source patient itself that is a fine-tuning of its own model. The sources are trained "
+                 "from scratch even when not asked for.")
+    subs = [s.name for s in stages if s.study in ("termination", "action", "meals") and s.kind == "train"]
+    lines.append("Studies on SPEC §6's subsets, restricted to this run's patients"
+                 + (" (smoke scale: the first patient where none is in the run)" if scale.subsets_fall_back else "")
+                 + f": {', '.join(subs) or 'none'}.")
+    lines += [f"Skipped: {s}." for s in ex.skipped_studies(scale, req["patients"])]
+    bad = {n: s for n, s in state["stages"].items() if s.get("status") not in ("done", "running")}
+    for n, s in bad.items():
+        lines.append(f"Stage {n}: {s.get('status')} ({s.get('error') or s.get('reason', '')}).")
+    return lines
+
+
+def write(out: Path, scale: ex.Scale, stages: Sequence[ex.Stage], state: dict[str, Any]) -> dict[str, Any]:
+    """report.md, report.html, tables.json and figures/ into ``out/report`` (written as a set)."""
+    import shutil
+
+    final, tmp = out / "report", out / ".report.tmp"
+    shutil.rmtree(tmp, ignore_errors=True)
+    figs = tmp / "figures"
+    figs.mkdir(parents=True)
+    data = collect(out, stages)
+    req = state["request"]
+    patients, R = req["patients"], req["restarts"]
+    rep = Report()
+    numbers: dict[str, Any] = {}
+    rep.h(1, "glucorl: the paper's experiments")
+    rep.h(2, "Settings")
+    for line in settings_text(scale, stages, state):
+        rep.p(line)
+
+    base = data.get("baselines", {})
+    methods: dict[str, Rows] = {}
+    for b in ex.BASELINES:
+        if b in base:
+            methods[b] = base[b].where(np.isin(base[b].patient, patients))
+    for m in ("rl-scratch", "rl-trans", "rl-ma", "oracle"):
+        names = [s.name for s in stages if s.kind == "test" and s.method == m and s.study in (None, "selection", "transfer")]
+        rows = method_rows(data, m, names)
+        if rows is not None:
+            methods[m] = rows.where(np.isin(rows.patient, patients))
+    methods = {k: methods[k] for k in TABLE_METHODS if k in methods}
+
+    rep.h(2, "Table 1: every restart")
+    rep.p(f"Median (IQR) over patients × restarts × test rollouts; % failure = rollouts with BG < 5 mg/dL. "
+          f"Tests against PID and BB on the same patients and test seeds (Mood's median test on risk, "
+          f"binomial test on failures).")
+    t1 = table(methods) if methods else {}
+    numbers["table1"] = t1
+    for g, block in t1.items():
+        rep.h(3, "All patients" if g == "all" else GROUP_TITLES[g])
+        rep.table(TABLE_HEAD, table_rows(block))
+
+    rep.h(2, "Table 2: the best restart per patient")
+    t2_methods = {k: v for k, v in methods.items() if k in ex.BASELINES}
+    for m in RL_TABLE2:
+        if m not in methods:
+            continue
+        if m == "rl-trans":
+            chosen = set().union(*[best_restarts(out / s.name, s.patients, R) for s in stages
+                                   if s.kind == "train" and s.method == "rl-trans"])
+        else:
+            chosen = best_restarts(out / f"train-{m}", patients, R)
+        t2_methods[m] = methods[m].on(chosen)
+    t2 = table(t2_methods) if t2_methods else {}
+    numbers["table2"] = t2
+    rep.p(f"The restart each patient's selection picks (validation risk of its selected epoch); "
+          f"baselines over every restart's seeds. With {R} restart(s), Table 2 "
+          + ("equals Table 1." if R == 1 else "is a subset of Table 1."))
+    if "all" in t2:
+        rep.table(TABLE_HEAD, table_rows(t2["all"]))
+
+    if base:
+        rep.h(2, "Baselines on all 30 patients")
+        tb = table({b: base[b] for b in ex.BASELINES if b in base})
+        numbers["baselines_all"] = tb
+        rep.table(TABLE_HEAD, table_rows(tb["all"]))
+
+    rep.h(2, "Figures")
+    if methods:
+        f = figs / "risk_by_patient.png"
+        risk_points_figure({LABELS.get(k, k): (v.patient.tolist(), v.cols["risk"]) for k, v in methods.items()}, f)
+        rep.figure(f, "Risk per patient and method: one point per test rollout (all restarts), median as a line")
+    day = _one_day(out, patients, scale, figs / "one_day.png")
+    if day:
+        rep.figure(figs / "one_day.png", day)
+    for s in stages:
+        if s.kind == "train" and (out / s.name).exists():
+            f = figs / f"learning_{s.name}.png"
+            if learning_curves_figure(out / s.name, s.patients, s.restarts, f, f"{s.name}: validation risk"):
+                rep.figure(f, f"Learning curves of {s.name} (validation risk per epoch, one line per restart)")
+
+    rep.h(2, "Analyses")
+    rep.h(3, "Insulin in the hour after meals")
+    post = {LABELS.get(k, k): v for k, v in methods.items() if k in ("rl-scratch", "bb", "pid", "pidma")}
+    if post:
+        rep.table(["Method", "% of daily insulin in the hour after meal starts, median (IQR)"],
+                  [[k, _iqr(metrics.median_iqr(v.cols["post_meal_insulin"]), 1)] for k, v in post.items()])
+        numbers["post_meal_insulin"] = {k: metrics.median_iqr(v.cols["post_meal_insulin"]) for k, v in post.items()}
+
+    sel_rows = data.get("test-rl-scratch", {})
+    if "rl-scratch@last" in sel_rows:
+        study = sel_rows["rl-scratch@last"].pairs()
+        rep.h(3, "Model selection three ways (RL-Scratch, restarts-study patients)")
+        rows_ = {"last epoch": sel_rows["rl-scratch@last"],
+                 "lowest validation risk": sel_rows["rl-scratch@lowest-risk"],
+                 "lowest risk with min BG ≥ 30 (the rule)": sel_rows["rl-scratch"].on(study)}
+        t = {k: entry(v, {}) for k, v in rows_.items()}
+        numbers["selection"] = t
+        rep.table(["Rule", "Patients", "% failure", "Risk"],
+                  [[k, str(v["n_patients"]), f"{v['fail_rate']:.2f}", _iqr(v["risk"])] for k, v in t.items()])
+
+    curve = transfer_curve(out, stages, data, methods.get("pid"))
+    if curve:
+        numbers["transfer"] = curve
+        rep.h(3, "Transfer with 0…N epochs of patient data")
+        rep.table(["Epochs", "Runs", "Median test risk", "% runs beating PID"],
+                  [[str(c["epochs"]), str(c["runs"]), f"{c['median_risk']:.2f}", f"{c['share_beating_pid']:.0f}"]
+                   for c in curve])
+        transfer_figure(curve, figs / "transfer.png")
+        rep.figure(figs / "transfer.png", "RL-Trans after 0…N epochs on the target patient")
+
+    scratch = methods.get("rl-scratch")
+    for study, title in (("termination", "Termination penalty"), ("action", "Action space")):
+        st = [s for s in stages if s.kind == "test" and s.study == study and s.name in data]
+        if st and scratch is not None:
+            variant = data[st[0].name]["rl-scratch"]
+            numbers[study] = _study_block(rep, f"{title} ({st[0].note})", {
+                "RL-Scratch (as in Table 1)": scratch.on(variant.pairs()), st[0].note: variant})
+    meal_stages = [s for s in stages if s.kind == "test" and s.study == "meals" and s.name in data]
+    if meal_stages:
+        rows_ = {}
+        for s in meal_stages:
+            sd = s.name.split("-", 2)[2]
+            rows_[f"PID, SD {sd} h"] = data[s.name].get("pid")
+            rows_[f"RL-Scratch, SD {sd} h"] = data[s.name].get("rl-scratch")
+        numbers["meals"] = _study_block(rep, "Meal predictability (adult#001, predictable meals)", rows_)
+
+    atomic_write_json(tmp / "tables.json", numbers)
+    atomic_write_text(tmp / "report.md", rep.markdown(tmp))
+    atomic_write_text(tmp / "report.html", rep.html("glucorl: the paper's experiments"))
+    old = out / ".report.old"
+    if final.exists():
+        shutil.rmtree(old, ignore_errors=True)
+        final.rename(old)
+    tmp.rename(final)
+    shutil.rmtree(old, ignore_errors=True)
+    return numbers
+
+
+def _one_day(out: Path, patients: Sequence[str], scale: ex.Scale, path: Path) -> str | None:
+    """One test day of RL-Scratch, PID, BB and PID-MA on the same seed (adult#001 where it is
+    in the run, else the first patient); returns the caption, or None without RL-Scratch."""
+    from glucorl.agents import checkpoints
+    from glucorl.agents.config import make_config
+    from glucorl.agents.evaluate import StackedPolicyController, protocol_of
+    from glucorl.evaluation import baseline_factory, get_protocol, run_rollouts
+
+    patient = "adult#001" if "adult#001" in patients else patients[0]
+    sel = out / "train-rl-scratch" / patient.replace("#", "") / "selection.json"
+    if not sel.exists():
+        return None
+    ckpt = json.loads(sel.read_text())
+    cfg = make_config(scale.preset, "rl-scratch", **scale.train)
+    restart = ckpt["restart"]
+    seed = ex.seed_pools.test_seed(restart, 0)
+    w = checkpoints.stacked_weights([checkpoints.load(ckpt["checkpoint"])], cfg)
+    traces = {"rl-scratch": run_rollouts(lambda sim: StackedPolicyController(sim, cfg, w), [patient], [seed],
+                                         protocol_of(cfg), 1.0)}
+    for b in ("pid", "bb", "pidma"):
+        traces[b] = run_rollouts(baseline_factory(b, get_protocol("paper")), [patient], [seed], protocol_of(cfg), 1.0)
+    one_day_figure(traces, patient, seed, path)
+    return (f"The first test day of {patient} (seed {seed}, test seeds of restart {restart}): BG and insulin "
+            f"of RL-Scratch (selected model), PID, BB and PID-MA on the same meals and sensor noise")

@@ -1,0 +1,300 @@
+"""``launch.py paper``: the paper's experiments as one resumable job on Ray.
+
+The plan (``glucorl.experiments.plan``) runs stage by stage, in order of dependency. Layout:
+
+    DIR/paper.json            request, plan, and each stage's status (atomic, after every stage)
+    DIR/baselines/            rollouts.csv, items.json            (written as a set)
+    DIR/train-METHOD/         a ``launch.py train`` job folder    (resumable on its own)
+    DIR/test-METHOD/          rollouts.csv, items.json            (written as a set)
+    DIR/report/               report.md, report.html, tables.json, figures/*.png
+
+A train stage is ``launch.py train`` run in this process on the job's Ray (``--resume`` when
+its folder already holds a job). A baselines or test stage sends its evaluations to Ray as
+tasks (one CPU each) and writes its folder into a temporary sibling renamed into place.
+A stage that fails is retried once; if it fails again it is recorded (with its error) and
+the stages that depend on it are skipped; the others go on. ``--resume`` continues at the
+first unfinished stage (a failed one gets its two tries again).
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+from glucorl import experiments as ex
+from glucorl.io import atomic_write_json
+
+PAPER_FORMAT = "glucorl-paper-1"
+ATTEMPTS = 2
+
+
+class PaperError(RuntimeError):
+    """A bad request or folder (printed as one ``error:`` line)."""
+
+
+def _slug(patient: str) -> str:
+    return patient.replace("#", "")
+
+
+def _records(run: Path) -> list[dict]:
+    f = run / "epochs.json"
+    return json.loads(f.read_text()) if f.exists() else []
+
+
+def selected_checkpoint(stage_dir: Path, patient: str) -> Path:
+    """The checkpoint a train stage selected for ``patient`` (its selection.json)."""
+    f = stage_dir / _slug(patient) / "selection.json"
+    if not f.exists():
+        raise PaperError(f"{f} is missing: the source's training has no selected model")
+    return Path(json.loads(f.read_text())["checkpoint"])
+
+
+def test_items(stage: ex.Stage, out: Path) -> list[ex.Item]:
+    """What a test stage evaluates: every restart's selected epoch (SPEC §6's rule; the
+    lowest validation risk where no epoch passes it), plus the study's extra checkpoints."""
+    from glucorl.agents import selection
+
+    train = out / stage.name.replace("test-", "train-", 1)
+    items = []
+    for p in stage.patients:
+        for r in range(stage.restarts):
+            run = train / _slug(p) / f"restart_{r}"
+            recs = _records(run)
+            if not recs:
+                raise PaperError(f"{run}/epochs.json is missing or empty")
+            sel = selection.select_epoch(recs) or min(recs, key=lambda x: x["val_risk"])
+            ck = lambda e: str(run / "checkpoints" / f"epoch_{e:04d}.pt")  # noqa: E731
+            items.append(ex.Item(stage.method, p, r, r, checkpoint=ck(sel["epoch"]), epoch=sel["epoch"]))
+            if stage.study == "selection" and p in _study_patients(stage):
+                last = recs[-1]
+                low = min(recs, key=lambda x: x["val_risk"])
+                items += [ex.Item(f"{stage.method}@last", p, r, r, checkpoint=ck(last["epoch"]), epoch=last["epoch"]),
+                          ex.Item(f"{stage.method}@lowest-risk", p, r, r, checkpoint=ck(low["epoch"]),
+                                  epoch=low["epoch"])]
+            if stage.study == "transfer":
+                src = selected_checkpoint(out / stage.source_stage, stage.source)
+                items.append(ex.Item(f"{stage.method}@0", p, r, r, checkpoint=str(src), epoch=0))
+            if stage.study == "meals":
+                items.append(ex.Item("pid", p, r, r, baseline="pid"))
+    return items
+
+
+def _study_patients(stage: ex.Stage) -> tuple[str, ...]:
+    chosen = tuple(p for p in ex.RESTARTS_STUDY if p in stage.patients)
+    return chosen or stage.patients[:1]
+
+
+def baseline_items(stage: ex.Stage) -> list[ex.Item]:
+    return [ex.Item(b, p, r, r, baseline=b) for b in ex.BASELINES for p in stage.patients
+            for r in range(stage.restarts)]
+
+
+def _evaluate(items: list[ex.Item], cfg, weights, rollouts: int, days: float):
+    """A Ray task: one group of items in one simulator batch; per-rollout metrics come back."""
+    import torch
+    torch.set_num_threads(1)
+    return ex.evaluate_items(items, cfg, weights, rollouts, days)
+
+
+class PaperJob:
+    def __init__(self, scale: ex.Scale, out: Path, patients: list[str] | None, restarts: int | None,
+                 *, address: str | None = None, quiet: bool = False, dashboard: bool = True,
+                 dry_run: bool = False):
+        self.scale, self.out, self.quiet, self.dashboard = scale, out, quiet, dashboard
+        self.address = address
+        self.patients = list(patients or scale.patients)
+        self.restarts = restarts or scale.restarts
+        self.stages = ex.plan(scale, self.patients, self.restarts)
+        self.request = {"scale": scale.name, "patients": self.patients, "restarts": self.restarts}
+
+    # ------------------------------------------------------------------ status file
+    def _load(self) -> dict[str, Any]:
+        f = self.out / "paper.json"
+        if not f.exists():
+            return {"format": PAPER_FORMAT, "request": self.request,
+                    "plan": [s.to_dict() for s in self.stages], "stages": {}}
+        try:
+            saved = json.loads(f.read_text())
+        except json.JSONDecodeError:
+            raise PaperError(f"{f} is corrupt") from None
+        if saved.get("format") != PAPER_FORMAT:
+            raise PaperError(f"{f}: not a glucorl paper job")
+        if saved["request"] != self.request:
+            raise PaperError(f"{self.out} holds another paper job ({saved['request']}); "
+                             f"asked: {self.request}")
+        return saved
+
+    def _save(self) -> None:
+        atomic_write_json(self.out / "paper.json", self.state)
+
+    def _log(self, text: str) -> None:
+        if not self.quiet:
+            print(text, flush=True)
+
+    # ------------------------------------------------------------------ the job
+    def run(self) -> int:
+        from workers import job as jobs
+
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.state = self._load()
+        self._save()
+        started = False
+        import ray
+        if not ray.is_initialized():
+            try:
+                self.info = jobs.connect(self.address, dashboard=self.dashboard)
+            except jobs.JobError as exc:
+                raise PaperError(str(exc)) from None
+            started = True
+        else:
+            self.info = jobs._cluster_info()
+        try:
+            for stage in self.stages:
+                st = self.state["stages"].get(stage.name, {})
+                if st.get("status") == "done":
+                    continue
+                failed = [d for d in stage.deps if self.state["stages"].get(d, {}).get("status") != "done"]
+                if failed and stage.kind != "report":
+                    self.state["stages"][stage.name] = {"status": "skipped",
+                                                        "reason": f"depends on {', '.join(failed)}"}
+                    self._save()
+                    continue
+                self._run_stage(stage)
+        finally:
+            if started and ray.is_initialized():
+                ray.shutdown()
+        bad = [n for n, s in self.state["stages"].items() if s.get("status") != "done"]
+        if bad:
+            print(f"stages not done: {', '.join(bad)} (paper.json has the reasons); "
+                  f"after a fix: launch.py paper --resume {self.out}", file=sys.stderr)
+            return 1
+        self._log(f"wrote {self.out}/report/report.md and report.html")
+        return 0
+
+    def _run_stage(self, stage: ex.Stage) -> None:
+        # every launch gives an unfinished stage ATTEMPTS tries; a kill is not a failure
+        st = self.state["stages"].setdefault(stage.name, {})
+        st.setdefault("attempts", 0)
+        failures = 0
+        while failures < ATTEMPTS:
+            st["attempts"] += 1
+            st["status"] = "running"
+            self._save()
+            self._log(f"== {stage.name} ({stage.kind}; attempt {st['attempts']})")
+            t0 = time.monotonic()
+            try:
+                getattr(self, f"_stage_{stage.kind}")(stage)
+            except KeyboardInterrupt:
+                st["status"] = "interrupted"
+                self._save()
+                raise
+            except Exception as exc:  # recorded, retried, then the job goes on without it
+                st["status"], st["error"] = "failed", f"{type(exc).__name__}: {exc}"
+                st["traceback"] = traceback.format_exc(limit=8)
+                self._log(f"   {stage.name} failed: {st['error']}")
+                self._save()
+                failures += 1
+                continue
+            st["status"], st["seconds"] = "done", time.monotonic() - t0
+            st.pop("error", None)
+            st.pop("traceback", None)
+            self._save()
+            return
+
+    # ------------------------------------------------------------------ stages
+    def _config(self, stage: ex.Stage):
+        from glucorl.agents.config import make_config
+        return make_config(self.scale.preset, stage.method or "rl-scratch", **stage.overrides)
+
+    def _stage_train(self, stage: ex.Stage) -> None:
+        from glucorl.cli import main
+
+        d = self.out / stage.name
+        if (d / "job.json").exists():
+            argv = ["train", "--resume", str(d)]
+        else:
+            argv = ["train", "--method", stage.method, "--patients", ",".join(stage.patients),
+                    "--preset", self.scale.preset, "--restarts", str(stage.restarts), "--out", str(d)]
+            for k, v in stage.overrides.items():
+                argv += ["--set", f"{k}={json.dumps(v) if not isinstance(v, str) else v}"]
+            if stage.source:
+                argv += ["--source-checkpoint", str(selected_checkpoint(self.out / stage.source_stage,
+                                                                        stage.source))]
+        if self.quiet:
+            argv.append("--quiet")
+        argv.append("--no-dashboard")
+        rc = main(argv)
+        if rc == 130:
+            raise KeyboardInterrupt
+        if rc != 0:
+            raise RuntimeError(f"launch.py {' '.join(argv)} exited with {rc}")
+
+    def _stage_baselines(self, stage: ex.Stage) -> None:
+        self._evaluate_stage(stage, baseline_items(stage), self._config(stage))
+
+    def _stage_test(self, stage: ex.Stage) -> None:
+        cfg = self._config(stage)
+        self._evaluate_stage(stage, test_items(stage, self.out), cfg)
+
+    def _evaluate_stage(self, stage: ex.Stage, items: list[ex.Item], cfg) -> None:
+        import ray
+
+        from glucorl.agents import checkpoints
+        from glucorl.evaluation import ROLLOUT_COLUMNS, metric_cells
+        from glucorl.io import atomic_write_csv
+
+        task = ray.remote(_evaluate).options(num_cpus=1, max_retries=2)
+        n = cfg.test_rollouts
+        pending = []
+        for group in ex.group_items(items):
+            ck = group[0].checkpoint
+            w = None if ck is None else checkpoints.stacked_weights([checkpoints.load(ck)], cfg)
+            pending.append((group, task.remote(group, cfg, w, n, cfg.test_days)))
+        rows = []
+        for group, ref in pending:
+            for it, m in zip(group, ray.get(ref)):
+                rows += [[it.label, it.patient, it.restart, ex.seed_pools.test_seed(it.base, k),
+                          "" if it.epoch is None else it.epoch, *metric_cells(m, k)] for k in range(n)]
+        final = self.out / stage.name
+        tmp = self.out / f".{stage.name}.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        atomic_write_csv(tmp / "rollouts.csv", ["label", "patient", "restart", "seed", "epoch",
+                                                *ROLLOUT_COLUMNS], rows)
+        atomic_write_json(tmp / "items.json", {"stage": stage.to_dict(), "rollouts": cfg.test_rollouts,
+                                               "days": cfg.test_days, "items": [vars(i) for i in items]})
+        old = self.out / f".{stage.name}.old"
+        if final.exists():
+            shutil.rmtree(old, ignore_errors=True)
+            final.rename(old)
+        tmp.rename(final)
+        shutil.rmtree(old, ignore_errors=True)
+
+    def _stage_report(self, stage: ex.Stage) -> None:
+        from glucorl import report
+        report.write(self.out, self.scale, self.stages, self.state)
+
+
+def dry_run(scale: ex.Scale, patients: list[str] | None, restarts: int | None, cpus: float) -> str:
+    """The plan as text: per stage its runs, updates per run, rollout-days and estimated wall
+    time on ``cpus`` CPUs, from the benches' measured rates (glucorl.experiments)."""
+    stages = ex.plan(scale, patients, restarts)
+    lines = [f"paper job, scale {scale.name} (preset {scale.preset}), {len(stages)} stages, "
+             f"estimated on {cpus:g} CPUs from measured rates (see glucorl/experiments.py):", "",
+             f"{'stage':<26} {'kind':<9} {'patients':>8} {'runs':>5} {'updates/run':>12} "
+             f"{'rollout-days':>13} {'hours':>8}"]
+    total = 0.0
+    for s in stages:
+        e = ex.estimate(s, scale, cpus)
+        total += e["seconds"]
+        lines.append(f"{s.name:<26} {s.kind:<9} {len(s.patients):>8} {e['runs']:>5} "
+                     f"{e['updates_per_run']:>12,.0f} {e['rollout_days']:>13,.0f} {e['seconds'] / 3600:>8.2f}")
+    lines += ["", f"total: {total / 3600:.1f} hours on this machine's measured rates "
+                  f"(one learner thread per stage; GPU learner rates are not measured here)"]
+    for s in ex.skipped_studies(scale, list(patients or scale.patients)):
+        lines.append(f"skipped: {s}")
+    return "\n".join(lines)
