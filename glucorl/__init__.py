@@ -10,5 +10,5 @@ except ImportError:  # pragma: no cover - gymnasium is a dependency
     _gym = None
 if _gym is not None and "glucorl/T1D-v0" not in _gym.registry:
     _gym.register(id="glucorl/T1D-v0", entry_point="glucorl.gym_env:GlucoseGymEnv",
-                  max_episode_steps=None)
+                  vector_entry_point="glucorl.gym_vector:GlucoseVectorEnv", max_episode_steps=None)
 del _gym

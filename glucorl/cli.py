@@ -429,7 +429,7 @@ def cmd_paper(args: argparse.Namespace) -> int:
                 cpus = jobs.connect(args.address, dashboard=False)["cpus"]
             except jobs.JobError as exc:
                 raise CliError(str(exc)) from None
-        print(paper.dry_run(scale, patients, restarts, cpus))
+        print(paper.dry_run(scale, patients, restarts, cpus, args.updates_per_s))
         return 0
     job = paper.PaperJob(scale, out, patients, restarts, address=args.address, quiet=args.quiet,
                          dashboard=not args.no_dashboard)
@@ -549,6 +549,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--address", help="join a Ray cluster: auto or HOST:PORT (default: embedded local Ray)")
     p.add_argument("--resume", metavar="DIR", help="go on with the paper job in DIR")
     p.add_argument("--dry-run", action="store_true", help="print the plan and its estimated cost")
+    p.add_argument("--updates-per-s", type=_positive(float),
+                   help="dry run: the learner's agent-updates/s (bench/learner_throughput.py on its "
+                        "device); default: this machine's measured CPU rates")
     p.add_argument("--no-dashboard", action="store_true")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out", help="output folder")

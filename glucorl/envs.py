@@ -133,6 +133,21 @@ def reward_and_termination(bg: Tensor, cfg: EnvConfig) -> tuple[Tensor, Tensor]:
     return r * cfg.reward_scale, terminated
 
 
+def termination_reason(bg: Tensor, terminated: Any, truncated: Any) -> np.ndarray:
+    """Why each row's episode ended at this step (object array): "bg<10", "bg>1000",
+    "time limit", or "" (still running)."""
+    low = f"bg<{evaluation.TERMINATION_LOW:g}"
+    high = f"bg>{evaluation.TERMINATION_HIGH:g}"
+    b = np.asarray(bg, dtype=np.float64).reshape(-1)
+    term = np.asarray(terminated, dtype=bool).reshape(-1)
+    trunc = np.asarray(truncated, dtype=bool).reshape(-1)
+    out = np.full(b.shape, "", dtype=object)
+    out[trunc] = "time limit"
+    out[term & (b < evaluation.TERMINATION_LOW)] = low
+    out[term & ~(b < evaluation.TERMINATION_LOW)] = high
+    return out
+
+
 def warmed_up(names: list[str], seeds: list[int], cfg: EnvConfig, days: float) -> Simulator:
     """A fresh simulator for these rows at the start of an episode (the evaluation harness's
     start, with this env's settings)."""

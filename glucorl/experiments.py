@@ -117,9 +117,12 @@ def plan(scale: Scale, patients: Sequence[str] | None = None, restarts: int | No
     scratch = tuple(dict.fromkeys(patients + tuple(SOURCES[g] for g in groups)))
     stages = [Stage("baselines", "baselines", patients=tuple(patient_table.all_names()), restarts=R,
                     note="the clinical baselines on every patient (all 30), one test-seed base per restart")]
+    # the test stages test the selected checkpoints: no test rollouts at every epoch
+    # (except for RL-Trans, whose test figures every few epochs are the transfer analysis)
+    train = {"test_every": 0} | scale.train
     for m in RL_METHODS:
         ps = scratch if m == "rl-scratch" else patients
-        stages += [Stage(f"train-{m}", "train", method=m, patients=ps, restarts=R, overrides=dict(scale.train)),
+        stages += [Stage(f"train-{m}", "train", method=m, patients=ps, restarts=R, overrides=dict(train)),
                    Stage(f"test-{m}", "test", deps=(f"train-{m}",), method=m, patients=ps, restarts=R,
                          study="selection" if m == "rl-scratch" else None)]
     for g in groups:
@@ -147,7 +150,7 @@ def plan(scale: Scale, patients: Sequence[str] | None = None, restarts: int | No
         if not ps:
             continue
         stages += [Stage(f"train-{name}", "train", method="rl-scratch", patients=ps, restarts=1,
-                         overrides=dict(scale.study) | over, study=name.split("-")[0], note=note),
+                         overrides={"test_every": 0} | scale.study | over, study=name.split("-")[0], note=note),
                    Stage(f"test-{name}", "test", deps=(f"train-{name}",), method="rl-scratch", patients=ps,
                          restarts=1, overrides=over, study=name.split("-")[0], note=note)]
     stages.append(Stage("report", "report", deps=tuple(s.name for s in stages)))
@@ -166,7 +169,8 @@ def skipped_studies(scale: Scale, patients: Sequence[str]) -> list[str]:
 
 # ------------------------------------------------------------------------ cost estimate
 #: measured rates (this 2-core machine, December 2026): agent-updates/s of one learner
-#: thread (bench/learner_throughput.py), simulated patient-minutes/s of the batched
+#: thread (bench/learner_throughput.py: the laptop MLP 2×64 and the paper GRU 2×128; other
+#: sizes, such as Oracle's MLP 2×256, are estimated with these), simulated patient-minutes/s of the batched
 #: simulator under the baselines (bench/sim_throughput.py at batch 30,000)
 UPDATE_RATES = {("mlp", 1): 272.5, ("mlp", 30): 634.1, ("mlp", 90): 672.0,
                 ("gru", 1): 1.2, ("gru", 30): 0.2}
@@ -183,9 +187,10 @@ def update_rate(net_kind: str, K: int) -> float:
     return float(np.interp(K, ks, rs))
 
 
-def estimate(stage: Stage, scale: Scale, cpus: float) -> dict[str, float]:
+def estimate(stage: Stage, scale: Scale, cpus: float, rate: float | None = None) -> dict[str, float]:
     """Updates per run and wall seconds of a stage on ``cpus`` CPUs, from the measured rates
-    (one learner thread per group; evaluation spread over the CPUs)."""
+    (one learner thread per group; evaluation spread over the CPUs); ``rate`` replaces the
+    learner's agent-updates/s (e.g. measured on a GPU)."""
     from glucorl.agents.config import make_config
 
     if stage.kind == "report":
@@ -199,13 +204,17 @@ def estimate(stage: Stage, scale: Scale, cpus: float) -> dict[str, float]:
         return {"runs": 0, "updates_per_run": 0, "rollout_days": days,
                 "seconds": days * 1440 / (SIM_RATE * max(1.0, cpus - 1))}
     if stage.kind == "test":
-        n_ckpt = 3 if stage.study == "selection" else 1
-        days = runs * cfg.test_rollouts * cfg.test_days * n_ckpt
+        extra = 0
+        if stage.study == "selection":  # two more checkpoints of the restarts-study patients
+            extra = 2 * stage.restarts * max(1, sum(p in RESTARTS_STUDY for p in stage.patients))
+        elif stage.study == "transfer":  # the source at epoch 0
+            extra = runs
+        days = (runs + extra) * cfg.test_rollouts * cfg.test_days
         if stage.study == "meals":
             days *= 2  # PID on the same seeds
         return {"runs": runs, "updates_per_run": 0, "rollout_days": days,
                 "seconds": POLICY_EVAL_FACTOR * days * 1440 / (SIM_RATE * max(1.0, cpus - 1))}
-    rate = update_rate(cfg.net.kind, runs)
+    rate = rate or update_rate(cfg.net.kind, runs)
     if cfg.minutes is not None:
         seconds = 60.0 * cfg.minutes
         updates = rate * seconds / runs

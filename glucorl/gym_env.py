@@ -38,7 +38,7 @@ from gymnasium import spaces
 from glucorl import patients as patient_table
 from glucorl import seeds as seed_pools
 from glucorl.envs import (ActionMap, EnvConfig, observation, oracle_reference,
-                          reward_and_termination, warmed_up)
+                          reward_and_termination, termination_reason, warmed_up)
 from glucorl.simulation.simulator import Simulator
 
 
@@ -53,8 +53,10 @@ class GlucoseGymEnv(gym.Env):
 
     ``info`` of ``step``: ``bg``, ``cgm`` (mg/dL), ``insulin`` (U/min delivered), ``cho``
     (g/min eaten): the step's means; ``seed`` (the rollout seed), ``patient``, ``minute``
-    (simulator minutes since the start at t = 1440). ``reset`` gives the same keys for the
-    last step of the warm-up day.
+    (simulator minutes since the start at t = 1440), ``reason`` ("" while running, "bg<10",
+    "bg>1000" or "time limit"). ``reset`` gives the same keys for the last step of the
+    warm-up day. For N rollouts as one batched simulator: ``gymnasium.make_vec(...,
+    vectorization_mode="vector_entry_point")`` (:mod:`glucorl.gym_vector`).
     """
 
     metadata: dict[str, Any] = {"render_modes": []}
@@ -91,10 +93,10 @@ class GlucoseGymEnv(gym.Env):
     def _obs(self) -> np.ndarray:
         return observation(self.sim, self.cfg, self._ref)[0].numpy().copy()
 
-    def _info(self, bg: float, cgm: float, insulin: float, cho: float) -> dict[str, Any]:
+    def _info(self, bg: float, cgm: float, insulin: float, cho: float, reason: str = "") -> dict[str, Any]:
         return {"bg": bg, "cgm": cgm, "insulin": insulin, "cho": cho,
                 "seed": self.rollout_seed, "patient": self.patient,
-                "minute": int(self.sim.t[0]) - self._start}
+                "minute": int(self.sim.t[0]) - self._start, "reason": reason}
 
     # ----------------------------------------------------------------- Gymnasium API
     def reset(self, *, seed: int | None = None,
@@ -142,7 +144,7 @@ class GlucoseGymEnv(gym.Env):
                      and elapsed >= self.cfg.episode_steps * sim.config.control_minutes)
         self._done = terminated or truncated
         info = self._info(float(res.bg[0]), float(res.cgm[0]), float(res.insulin[0]),
-                          float(res.cho[0]))
+                          float(res.cho[0]), termination_reason(res.bg, terminated, truncated)[0])
         return self._obs(), float(reward[0]), terminated, truncated, info
 
     def render(self) -> None:

@@ -15,6 +15,10 @@ import base64
 import csv
 import html
 import json
+import re
+import shutil
+import subprocess
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -193,7 +197,7 @@ class Report:
             if kind == "h":
                 out.append(f"<h{v[0]}>{html.escape(v[1])}</h{v[0]}>")
             elif kind == "p":
-                out.append(f"<p>{html.escape(v)}</p>")
+                out.append("<p>" + re.sub(r"`([^`]+)`", r"<code>\1</code>", html.escape(v)) + "</p>")
             elif kind == "table":
                 head, rows = v
                 out.append("<table><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in head) + "</tr>"
@@ -378,8 +382,6 @@ def settings_text(scale: ex.Scale, stages: Sequence[ex.Stage], state: dict[str, 
 
 def write(out: Path, scale: ex.Scale, stages: Sequence[ex.Stage], state: dict[str, Any]) -> dict[str, Any]:
     """report.md, report.html, tables.json and figures/ into ``out/report`` (written as a set)."""
-    import shutil
-
     final, tmp = out / "report", out / ".report.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     figs = tmp / "figures"
@@ -537,3 +539,37 @@ def _one_day(out: Path, patients: Sequence[str], scale: ex.Scale, path: Path) ->
     one_day_figure(traces, patient, seed, path)
     return (f"The first test day of {patient} (seed {seed}, test seeds of restart {restart}): BG and insulin "
             f"of RL-Scratch (selected model), PID, BB and PID-MA on the same meals and sensor noise")
+
+
+# ---------------------------------------------------------------------- browser check
+BROWSERS = ("chromium-headless-shell", "chromium", "chromium-browser", "google-chrome")
+_COUNT_IMAGES = ("<script>window.addEventListener('load',function(){var im=document.images,ok=0;"
+                 "for(var i=0;i<im.length;i++){if(im[i].complete&&im[i].naturalWidth>0)ok++;}"
+                 "document.title='figures '+ok+'/'+im.length;});</script>")
+
+
+def browser() -> str | None:
+    """A headless Chromium on this machine's PATH, or None."""
+    return next((b for b in map(shutil.which, BROWSERS) if b), None)
+
+
+def check_in_browser(report_html: Path, screenshot: Path | None = None,
+                     exe: str | None = None) -> tuple[int, int]:
+    """Open ``report_html`` in headless Chromium: (figures decoded, figures in the page);
+    with ``screenshot``, also a PNG of the page's top 1280 × 2400 pixels."""
+    exe = exe or browser()
+    if exe is None:
+        raise FileNotFoundError("no headless Chromium (apt-get install chromium-headless-shell)")
+    flags = [exe, "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=10000"]
+    with tempfile.TemporaryDirectory() as d:
+        probe = Path(d) / "probe.html"
+        probe.write_text(report_html.read_text().replace("</body>", _COUNT_IMAGES + "</body>"))
+        dom = subprocess.run(flags + ["--dump-dom", probe.as_uri()], capture_output=True, text=True,
+                             timeout=120).stdout
+    m = re.search(r"<title>figures (\d+)/(\d+)</title>", dom)
+    if m is None:
+        raise RuntimeError(f"{report_html} did not load in {exe}")
+    if screenshot is not None:
+        subprocess.run(flags + [f"--screenshot={screenshot}", "--window-size=1280,2400",
+                                report_html.resolve().as_uri()], capture_output=True, timeout=120, check=True)
+    return int(m.group(1)), int(m.group(2))

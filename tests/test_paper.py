@@ -14,6 +14,7 @@ from pathlib import Path
 from conftest import run_main
 
 from glucorl import experiments as ex
+from glucorl import report
 from glucorl.agents import selection
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -52,7 +53,7 @@ def test_dry_run_prints_every_stage_with_an_estimate_and_starts_nothing(tmp_path
     for s in ex.plan(ex.SCALES["paper"]):
         assert re.search(rf"^{re.escape(s.name)}\s", out, re.M), s.name
     assert "1,728,000" in out  # 300 epochs × 5,760 steps × utd 1 per RL-Scratch run
-    assert re.search(r"^total: [\d.]+ hours", out, re.M)
+    assert re.search(r"^total: [\d.,]+ hours", out, re.M)
     assert not (tmp_path / "p").exists()
 
 
@@ -64,6 +65,8 @@ def test_bad_paper_requests_are_refused(tmp_path, capsys):
     (tmp_path / "paper.json").write_text("{")
     rc, _, err = run_main(["paper", "--resume", tmp_path], capsys)
     assert rc == 2 and "corrupt" in err
+    rc, _, err = run_main(["paper", "--scale", "smoke", "--address", "127.0.0.1:9", "--out", tmp_path / "x"], capsys)
+    assert rc == 2 and "cannot reach" in err and not (tmp_path / "x").exists()
 
 
 def _launch(*args) -> subprocess.Popen:
@@ -128,6 +131,9 @@ def test_smoke_paper_job_every_stage_killed_between_stages_resumed_and_a_failed_
     assert all(f"figures/{f.name}" in md for f in figures)
     assert html.count("src='data:image/png;base64,") == len(figures)  # self-contained
     assert "Table 1" in html and "Table 2" in html and "Settings" in html
+    if report.browser():  # where a headless Chromium is installed: every figure decodes there
+        assert report.check_in_browser(rep / "report.html", tmp_path / "shot.png") == (len(figures),) * 2
+        assert (tmp_path / "shot.png").stat().st_size > 10_000
 
     # a stage that fails twice is recorded; the job goes on and the other results stay
     (out / "train-rl-ma" / "adult001" / "restart_0" / "epochs.json").unlink()
@@ -141,4 +147,5 @@ def test_smoke_paper_job_every_stage_killed_between_stages_resumed_and_a_failed_
     st = _status(out)["test-rl-ma"]
     assert st["status"] == "failed" and st["attempts"] == 2 and "epochs.json" in st["error"]
     assert (out / "test-rl-ma" / "rollouts.csv").exists()  # the earlier result is kept
+    assert "Stage test-rl-ma: failed" in (rep / "report.md").read_text()  # the report says so
     assert (out / "test-rl-scratch" / "rollouts.csv").read_bytes() == test_scratch

@@ -219,9 +219,10 @@ class Job:
         self.patients_left = [p for p in spec.patients if not (self.out / _slug(p) / "summary.json").exists()]
         todo = spec.runs()
         total = len(todo) * cfg.epochs if cfg.minutes is None else None
+        # a resumed job starts the bar at the epochs already done (so its rate is this launch's)
         self.bar = tqdm(total=total, unit="epoch", desc=f"{cfg.method} ×{len(todo)} runs",
+                        initial=sum(len(self._records(p, r)) for p, r in todo),
                         disable=not self.progress, dynamic_ncols=True)
-        self.bar.update(sum(len(self._records(p, r)) for p, r in todo))
         self.t0 = time.monotonic()
         try:
             for p in list(self.patients_left):

@@ -102,8 +102,7 @@ def _evaluate(items: list[ex.Item], cfg, weights, rollouts: int, days: float):
 
 class PaperJob:
     def __init__(self, scale: ex.Scale, out: Path, patients: list[str] | None, restarts: int | None,
-                 *, address: str | None = None, quiet: bool = False, dashboard: bool = True,
-                 dry_run: bool = False):
+                 *, address: str | None = None, quiet: bool = False, dashboard: bool = True):
         self.scale, self.out, self.quiet, self.dashboard = scale, out, quiet, dashboard
         self.address = address
         self.patients = list(patients or scale.patients)
@@ -139,24 +138,26 @@ class PaperJob:
     def run(self) -> int:
         from workers import job as jobs
 
-        self.out.mkdir(parents=True, exist_ok=True)
-        self.state = self._load()
-        self._save()
-        started = False
         import ray
-        if not ray.is_initialized():
-            try:
-                self.info = jobs.connect(self.address, dashboard=self.dashboard)
-            except jobs.JobError as exc:
-                raise PaperError(str(exc)) from None
-            started = True
-        else:
-            self.info = jobs._cluster_info()
+
+        self.state = self._load()  # a folder of another job is refused before anything starts
+        started = not ray.is_initialized()
+        try:
+            print(jobs.describe(jobs.connect(self.address, dashboard=self.dashboard),
+                                jobs.plan(ray.cluster_resources()["CPU"], collectors=None,
+                                          evaluators=None, groups=1)), flush=True)
+        except jobs.JobError as exc:
+            raise PaperError(str(exc)) from None
+        self.out.mkdir(parents=True, exist_ok=True)
+        self._save()
+        ran = False
         try:
             for stage in self.stages:
                 st = self.state["stages"].get(stage.name, {})
-                if st.get("status") == "done":
+                # the report is made again whenever a stage before it ran in this launch
+                if st.get("status") == "done" and not (stage.kind == "report" and ran):
                     continue
+                ran = True
                 failed = [d for d in stage.deps if self.state["stages"].get(d, {}).get("status") != "done"]
                 if failed and stage.kind != "report":
                     self.state["stages"][stage.name] = {"status": "skipped",
@@ -279,22 +280,26 @@ class PaperJob:
         report.write(self.out, self.scale, self.stages, self.state)
 
 
-def dry_run(scale: ex.Scale, patients: list[str] | None, restarts: int | None, cpus: float) -> str:
+def dry_run(scale: ex.Scale, patients: list[str] | None, restarts: int | None, cpus: float,
+            rate: float | None = None) -> str:
     """The plan as text: per stage its runs, updates per run, rollout-days and estimated wall
-    time on ``cpus`` CPUs, from the benches' measured rates (glucorl.experiments)."""
+    time on ``cpus`` CPUs, from the benches' measured rates (glucorl.experiments) or the
+    learner's agent-updates/s ``rate``."""
     stages = ex.plan(scale, patients, restarts)
+    source = (f"a learner at {rate:g} agent-updates/s" if rate else
+              "this machine's measured CPU rates (see glucorl/experiments.py)")
     lines = [f"paper job, scale {scale.name} (preset {scale.preset}), {len(stages)} stages, "
-             f"estimated on {cpus:g} CPUs from measured rates (see glucorl/experiments.py):", "",
+             f"estimated on {cpus:g} CPUs and {source}:", "",
              f"{'stage':<26} {'kind':<9} {'patients':>8} {'runs':>5} {'updates/run':>12} "
              f"{'rollout-days':>13} {'hours':>8}"]
     total = 0.0
     for s in stages:
-        e = ex.estimate(s, scale, cpus)
+        e = ex.estimate(s, scale, cpus, rate)
         total += e["seconds"]
         lines.append(f"{s.name:<26} {s.kind:<9} {len(s.patients):>8} {e['runs']:>5} "
                      f"{e['updates_per_run']:>12,.0f} {e['rollout_days']:>13,.0f} {e['seconds'] / 3600:>8.2f}")
-    lines += ["", f"total: {total / 3600:.1f} hours on this machine's measured rates "
-                  f"(one learner thread per stage; GPU learner rates are not measured here)"]
+    lines += ["", f"total: {total / 3600:,.1f} hours, one stage after another, one learner per stage"
+                  + ("" if rate else " (GPU learner rates are not measured here: give --updates-per-s)")]
     for s in ex.skipped_studies(scale, list(patients or scale.patients)):
         lines.append(f"skipped: {s}")
     return "\n".join(lines)

@@ -1,0 +1,178 @@
+"""A native Gymnasium vector env: N rollouts of ``glucorl/T1D-v0`` stepped as one batched
+simulator (one ``Simulator`` of N rows) instead of N Python objects::
+
+    import gymnasium, glucorl
+    envs = gymnasium.make_vec("glucorl/T1D-v0", num_envs=1000, vectorization_mode="vector_entry_point",
+                              patients="adult")        # rows cycle through the ten adults
+
+Each row is exactly what one ``GlucoseGymEnv`` would be with the same patient and seeds: the
+same observation, action map, reward and termination (the functions of :mod:`glucorl.envs`
+that the single env, the TorchRL env and the evaluation harness share), checked against
+Gymnasium's ``SyncVectorEnv`` over N single envs in the tests.
+
+patients: one name (every row), a group (``child``, ``adolescent``, ``adult``, ``all``), or a
+list / comma string of names and groups; rows take them in turn (row i: names[i % len]).
+
+Autoreset: Gymnasium 1.x's ``NEXT_STEP`` mode (``metadata["autoreset_mode"]``), as
+``SyncVectorEnv`` by default: the step after a row terminates or truncates resets that row
+(its action is ignored) and returns its first observation with reward 0 and both flags False.
+
+Seeds: as the single env, a row's seed is an index into the pool (``seed_pool``, ``seed_base``),
+every seed checked with :func:`glucorl.seeds.check_pool`. ``reset(seed=k)`` starts row i at
+index k + i (a list gives one index per row); each later reset of a row takes the row's next
+index (+1), so row i's j-th episode is index k + i + j, as N single envs under
+``SyncVectorEnv`` would do. Give ``seed=[0, M, 2M, ...]`` for rows whose first M episodes
+differ. ``reset()`` without a seed goes on from each row's next index (0, 1, ..., N−1 at first).
+
+info (dict of arrays of N, each with its ``_key`` mask as Gymnasium's vector envs give):
+``bg``, ``cgm`` (mg/dL), ``insulin`` (U/min delivered), ``cho`` (g/min eaten): the step's
+means; ``seed`` (rollout seed), ``patient``, ``minute`` (since the start at t = 1440),
+``reason`` ("" while running, "bg<10", "bg>1000" or "time limit").
+"""
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from glucorl import patients as patient_table
+from glucorl import seeds as seed_pools
+from glucorl.envs import (ActionMap, EnvConfig, observation, oracle_reference,
+                          reward_and_termination, termination_reason, warmed_up)
+from glucorl.simulation.simulator import Simulator
+
+
+def row_patients(patients: str | Sequence[str], num_envs: int) -> list[str]:
+    """One patient name per row from a name, a group, or a list of those (taken in turn)."""
+    names = patient_table.resolve(patients)
+    return [names[i % len(names)] for i in range(num_envs)]
+
+
+class GlucoseVectorEnv(VectorEnv):
+    """``num_envs`` rollouts of the paper's environment in one batched simulator (see the
+    module docstring); the constructor keywords are the single env's, with ``patients``."""
+
+    metadata: dict[str, Any] = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(self, num_envs: int = 1, patients: str | Sequence[str] = "adult#001",
+                 config: EnvConfig | None = None, seed_pool: str = "train", seed_base: int = 0,
+                 render_mode: str | None = None, patient: str | None = None):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+        if render_mode is not None:
+            raise ValueError(f"render_mode={render_mode!r} is not supported; valid: None")
+        if seed_pool not in seed_pools.POOLS:
+            raise ValueError(f"unknown seed_pool {seed_pool!r}; valid: {', '.join(seed_pools.POOLS)}")
+        if config is not None and not isinstance(config, EnvConfig):
+            raise TypeError(f"config must be a glucorl.envs.EnvConfig, got {type(config).__name__}")
+        self.num_envs = int(num_envs)
+        self.names = row_patients(patient if patient is not None else patients, self.num_envs)
+        self.cfg = config or EnvConfig()
+        self.seed_pool, self.seed_base = seed_pool, int(seed_base)
+        self.render_mode = None
+        self._next = np.arange(self.num_envs, dtype=np.int64)   # each row's next pool index
+        self.rollout_seeds = np.full(self.num_envs, -1, dtype=np.int64)
+        self.sim: Simulator | None = None
+        self.actions: ActionMap | None = None
+        self._ref: torch.Tensor | None = None
+        self._start: torch.Tensor | None = None
+        self._autoreset = np.zeros(self.num_envs, dtype=bool)
+        self.single_observation_space = spaces.Box(-np.inf, np.inf, shape=self.cfg.obs_shape, dtype=np.float32)
+        self.single_action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+
+    # ----------------------------------------------------------------- helpers
+    def _take(self, rows: np.ndarray) -> list[int]:
+        seeds = [seed_pools.pool_seed(self.seed_pool, self.seed_base, int(self._next[i])) for i in rows]
+        seed_pools.check_pool(seeds, self.seed_pool)
+        self._next[rows] += 1
+        self.rollout_seeds[rows] = seeds
+        return seeds
+
+    def _fresh(self, rows: np.ndarray) -> None:
+        """Start these rows' next episodes (all rows: a new simulator)."""
+        seeds = self._take(rows)
+        if self.sim is None or len(rows) == self.num_envs:
+            self.sim = warmed_up(self.names, seeds, self.cfg, self.cfg.episode_days)
+            self.actions = ActionMap(self.sim, self.cfg)
+            self._ref = oracle_reference(self.sim) if self.cfg.variant == "oracle" else None
+            self._start = self.sim.t.clone()
+            return
+        idx = torch.as_tensor(rows)
+        side = warmed_up([self.names[i] for i in rows], seeds, self.cfg, self.cfg.episode_days)
+        self.sim.load_rows(idx, side)
+        self.actions.reset(idx)
+        if self._ref is not None:
+            self._ref[idx] = oracle_reference(side)
+        self._start[idx] = side.t
+
+    def _obs(self) -> np.ndarray:
+        return observation(self.sim, self.cfg, self._ref).numpy().astype(np.float32, copy=True)
+
+    def _info(self, values: dict[str, np.ndarray], reason: np.ndarray) -> dict[str, Any]:
+        minute = (self.sim.t - self._start).numpy().astype(np.int64)
+        info = {**values, "seed": self.rollout_seeds.copy(), "patient": np.array(self.names, dtype=object),
+                "minute": minute, "reason": reason}
+        mask = np.ones(self.num_envs, dtype=bool)
+        return info | {f"_{k}": mask for k in info}
+
+    def _last(self) -> dict[str, np.ndarray]:
+        return {k: self.sim.last(k).numpy().astype(np.float64) for k in ("bg", "cgm", "insulin", "cho")}
+
+    # ----------------------------------------------------------------- Gymnasium API
+    def reset(self, *, seed: int | Sequence[int] | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        """Start every row's episode: with ``seed`` row i at pool index seed + i (or seed[i])."""
+        if seed is not None:
+            seeds = [seed + i for i in range(self.num_envs)] if isinstance(seed, (int, np.integer)) \
+                and not isinstance(seed, bool) else list(seed)
+            if len(seeds) != self.num_envs or any(isinstance(s, bool) or not isinstance(s, (int, np.integer))
+                                                  or s < 0 for s in seeds):
+                raise ValueError(f"seed must be a non-negative int or {self.num_envs} of them (pool indices)")
+            self._next[:] = seeds
+        self._fresh(np.arange(self.num_envs))
+        self._autoreset[:] = False
+        return self._obs(), self._info(self._last(), np.full(self.num_envs, "", dtype=object))
+
+    def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """One 5-minute control step of every row; ``actions`` of shape (N, 1) (or (N,))."""
+        if self.sim is None:
+            raise RuntimeError("call reset() before step()")
+        a = np.asarray(actions, dtype=np.float64)
+        if a.size != self.num_envs:
+            raise ValueError(f"actions must have shape ({self.num_envs}, 1), got shape {a.shape}")
+        a = a.reshape(self.num_envs)
+        if not np.isfinite(a).all():
+            bad = int(np.flatnonzero(~np.isfinite(a))[0])
+            raise ValueError(f"actions must be finite: row {bad} is {a[bad]!r} (check the policy's output)")
+        a = np.clip(a, -1.0, 1.0)
+        resetting = np.flatnonzero(self._autoreset)
+        a[resetting] = 0.0  # those rows' states are replaced below; their actions are ignored
+        sim = self.sim
+        res = sim.step(self.actions(sim, torch.as_tensor(a)))
+        reward, terminated = reward_and_termination(res.bg, self.cfg)
+        elapsed = sim.t - self._start
+        truncated = (elapsed >= self.cfg.episode_steps * sim.config.control_minutes) & ~terminated
+        reward = reward.numpy().astype(np.float64)
+        terminated, truncated = terminated.numpy().copy(), truncated.numpy().copy()
+        reason = termination_reason(res.bg, terminated, truncated)
+        values = {"bg": res.bg.numpy().astype(np.float64), "cgm": res.cgm.numpy().astype(np.float64),
+                  "insulin": res.insulin.numpy().astype(np.float64), "cho": res.cho.numpy().astype(np.float64)}
+        if len(resetting):
+            self._fresh(resetting)
+            last = self._last()
+            for k in values:
+                values[k][resetting] = last[k][resetting]
+            reward[resetting] = 0.0
+            terminated[resetting] = truncated[resetting] = False
+            reason[resetting] = ""
+        self._autoreset = terminated | truncated
+        return self._obs(), reward, terminated, truncated, self._info(values, reason)
+
+    def render(self) -> None:
+        return None
