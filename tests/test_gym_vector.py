@@ -87,7 +87,7 @@ def test_console_command_and_a_build_without_deprecation_warnings(tmp_path):
     exe = Path(sys.executable).with_name("glucorl")
     out = subprocess.run([str(exe), "paper", "--scale", "paper", "--dry-run"], capture_output=True, text=True)
     assert out.returncode == 0 and "train-rl-scratch" in out.stdout, out.stderr
-    build = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
+    build = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps",
                             "-w", str(tmp_path), str(ROOT)], capture_output=True, text=True)
     assert build.returncode == 0, build.stderr[-2000:]
     text = build.stdout + build.stderr
