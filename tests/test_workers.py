@@ -202,10 +202,13 @@ def test_killed_collector_and_evaluator_are_restarted_and_training_goes_on(ray_l
         # smoke epochs take ~1 s and a restart (a new process importing torch) longer: once
         # a process is killed, wait here until Ray has it back, so the run lasts long enough
         # for the restarted actor to take part
-        if record["epoch"] == 0:   # SIGKILL a collector process mid-run
-            killed["collector"] = driver.pids[0]
-            os.kill(driver.pids[0], signal.SIGKILL)
-            wait_until_alive(driver.collectors[0])
+        # SIGKILL a collector process mid-run: one that has answered (a collector that starts
+        # slowly may leave the first epoch to the other)
+        if record["epoch"] == 0:
+            c = killed["c"] = min(driver.pids)
+            killed["collector"] = driver.pids[c]
+            os.kill(driver.pids[c], signal.SIGKILL)
+            wait_until_alive(driver.collectors[c])
         elif record["epoch"] == 1:  # and then the evaluator
             killed["evaluator"] = driver.pool.pids[0]
             os.kill(driver.pool.pids[0], signal.SIGKILL)
@@ -215,7 +218,7 @@ def test_killed_collector_and_evaluator_are_restarted_and_training_goes_on(ray_l
     d, = res.groups
     records = d.records[0]
     assert [r["epoch"] for r in records] == list(range(8))
-    assert d.collector_restarts == 1 and d.pids[0] != killed["collector"]
+    assert d.collector_restarts == 1 and d.pids[killed["c"]] != killed["collector"]
     assert records[-1]["collector_restarts"] == 1
     assert records[-1]["updates"] > records[1]["updates"]  # learning went on after it
     assert d.pool.pids[0] != killed["evaluator"]
@@ -230,9 +233,9 @@ def test_a_collector_out_of_restarts_is_dropped_and_the_others_go_on(ray_local, 
     killed = {}
 
     def on_epoch(driver, k, record):
-        if record["epoch"] == 0:
-            killed["pid"] = driver.pids[0]
-            os.kill(driver.pids[0], signal.SIGKILL)
+        if record["epoch"] == 0:  # a collector that has answered
+            c = killed["c"] = min(driver.pids)
+            os.kill(driver.pids[c], signal.SIGKILL)
 
     cfg = make_config("smoke", "rl-scratch", epochs=10)
     spec = jobs.JobSpec(cfg, ["adult#001"], restarts=1)
@@ -241,7 +244,7 @@ def test_a_collector_out_of_restarts_is_dropped_and_the_others_go_on(ray_local, 
     res = jobs.Job(spec, tmp_path, plan, progress=False, tensorboard=False, on_epoch=on_epoch).run()
     d, = res.groups
     assert [r["epoch"] for r in d.records[0]] == list(range(10))
-    assert d.alive == {1} and d.collector_restarts == 0 and "pid" in killed
+    assert d.alive == {1 - killed["c"]} and d.collector_restarts == 0
 
 
 def _launcher(out: Path, *args: str) -> subprocess.Popen:
