@@ -176,6 +176,22 @@ class MealPlan:
         adds = [plate_additions(m, spread) for m in meals]
         return MealPlan(*_pad(meals, dtype, device), *_pad(adds, dtype, device))
 
+    def with_rows(self, rows: torch.Tensor, meals: list[list[tuple[int, float]]], spread: int) -> "MealPlan":
+        """This plan with ``rows`` holding ``meals`` instead (the other rows untouched, the
+        plan widened with padding where a new row needs more columns): what a batch's
+        per-row reset needs, without rebuilding every row's plan."""
+        new = MealPlan.from_lists(meals, spread, self.meal_grams.dtype, self.meal_minute.device)
+
+        def put(minute, grams, new_minute, new_grams):
+            w = max(minute.shape[1], new_minute.shape[1])
+            minute, grams = _widen(minute, grams, w)
+            new_minute, new_grams = _widen(new_minute, new_grams, w)
+            minute[rows], grams[rows] = new_minute, new_grams
+            return minute, grams
+
+        return MealPlan(*put(self.meal_minute, self.meal_grams, new.meal_minute, new.meal_grams),
+                        *put(self.add_minute, self.add_grams, new.add_minute, new.add_grams))
+
 
 def plate_additions(meals: list[tuple[int, float]], spread: int) -> list[tuple[int, float]]:
     """Per-minute plate additions of a meal list: each meal as ``spread`` additions of
@@ -196,3 +212,11 @@ def _pad(rows: list[list[tuple[int, float]]], dtype: torch.dtype, device) -> tup
             minute[b, : len(r)] = torch.tensor([m for m, _ in r], dtype=torch.int64)
             grams[b, : len(r)] = torch.tensor([g for _, g in r], dtype=dtype)
     return minute.to(device), grams.to(device)
+
+
+def _widen(minute: torch.Tensor, grams: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Copies of a padded (minute, grams) pair with ``width`` columns (more padding)."""
+    extra = width - minute.shape[1]
+    return (torch.cat([minute, torch.full((minute.shape[0], extra), MealPlan.PAD, dtype=minute.dtype,
+                                          device=minute.device)], 1),
+            torch.cat([grams, grams.new_zeros((grams.shape[0], extra))], 1))

@@ -239,7 +239,7 @@ class Simulator:
                             math.ceil(self.days))
         for i, m in zip(rows_np, new):
             self._meal_lists[i] = m
-        self._build_plan()
+        self.plan = self.plan.with_rows(rows_t, new, self._spread)
         self._init_rows(rows_t)
 
     def start_stored(self) -> None:
@@ -291,7 +291,7 @@ class Simulator:
         for src, dst in enumerate(rows_np):
             self._meal_lists[dst] = other._meal_lists[src]
         self.noise.load_rows(rows_np, other.noise)
-        self._build_plan()
+        self.plan = self.plan.with_rows(rows_t, other._meal_lists, self._spread)
         self._ptr[rows_t] = other._ptr
 
     # ----------------------------------------------------------------- views
