@@ -43,6 +43,16 @@ from glucorl.simulation.simulator import Simulator
 
 
 
+def check_env_args(config: EnvConfig | None, seed_pool: str, render_mode: str | None) -> None:
+    """The constructor keywords the single and the vector env share, checked alike."""
+    if render_mode is not None:
+        raise ValueError(f"render_mode={render_mode!r} is not supported; valid: None")
+    if seed_pool not in seed_pools.POOLS:
+        raise ValueError(f"unknown seed_pool {seed_pool!r}; valid: {', '.join(seed_pools.POOLS)}")
+    if config is not None and not isinstance(config, EnvConfig):
+        raise TypeError(f"config must be a glucorl.envs.EnvConfig, got {type(config).__name__}")
+
+
 class GlucoseGymEnv(gym.Env):
     """One rollout of the paper's environment as a ``gymnasium.Env``.
 
@@ -64,12 +74,7 @@ class GlucoseGymEnv(gym.Env):
     def __init__(self, patient: str = "adult#001", config: EnvConfig | None = None,
                  seed_pool: str = "train", seed_base: int = 0, render_mode: str | None = None):
         super().__init__()
-        if render_mode is not None:
-            raise ValueError(f"render_mode={render_mode!r} is not supported; valid: None")
-        if seed_pool not in seed_pools.POOLS:
-            raise ValueError(f"unknown seed_pool {seed_pool!r}; valid: {', '.join(seed_pools.POOLS)}")
-        if config is not None and not isinstance(config, EnvConfig):
-            raise TypeError(f"config must be a glucorl.envs.EnvConfig, got {type(config).__name__}")
+        check_env_args(config, seed_pool, render_mode)
         patient_table.get(patient)  # raises a clear error listing the valid names
         self.render_mode = render_mode
         self.patient = patient

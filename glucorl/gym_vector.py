@@ -43,6 +43,7 @@ from glucorl import patients as patient_table
 from glucorl import seeds as seed_pools
 from glucorl.envs import (ActionMap, EnvConfig, observation, oracle_reference,
                           reward_and_termination, termination_reason, warmed_up)
+from glucorl.gym_env import check_env_args
 from glucorl.simulation.simulator import Simulator
 
 
@@ -63,12 +64,7 @@ class GlucoseVectorEnv(VectorEnv):
                  render_mode: str | None = None, patient: str | None = None):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
-        if render_mode is not None:
-            raise ValueError(f"render_mode={render_mode!r} is not supported; valid: None")
-        if seed_pool not in seed_pools.POOLS:
-            raise ValueError(f"unknown seed_pool {seed_pool!r}; valid: {', '.join(seed_pools.POOLS)}")
-        if config is not None and not isinstance(config, EnvConfig):
-            raise TypeError(f"config must be a glucorl.envs.EnvConfig, got {type(config).__name__}")
+        check_env_args(config, seed_pool, render_mode)
         self.num_envs = int(num_envs)
         self.names = row_patients(patient if patient is not None else patients, self.num_envs)
         self.cfg = config or EnvConfig()

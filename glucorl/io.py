@@ -5,9 +5,11 @@ import csv
 import io
 import json
 import os
+import shutil
 import tempfile
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Iterable, Iterator, Sequence
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
@@ -73,3 +75,20 @@ def check_writable_dir(path: str | os.PathLike) -> Path:
     except OSError as exc:
         raise OSError(f"output folder {str(path)!r} is not writable: {exc.strerror or exc}") from None
     return path
+
+
+@contextmanager
+def folder_as_a_set(final: str | os.PathLike) -> Iterator[Path]:
+    """Write a result folder as a set: yields an empty temporary sibling of ``final``; when the
+    block ends without an error it replaces ``final`` (the old folder is moved aside first and
+    removed last), so a crash leaves the old folder or the new one, never half."""
+    final = Path(final)
+    tmp, old = final.with_name(f".{final.name}.tmp"), final.with_name(f".{final.name}.old")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    yield tmp
+    if final.exists():
+        shutil.rmtree(old, ignore_errors=True)
+        final.rename(old)
+    tmp.rename(final)
+    shutil.rmtree(old, ignore_errors=True)

@@ -29,7 +29,7 @@ from glucorl import experiments as ex
 from glucorl import metrics
 from glucorl import patients as patient_table
 from glucorl.evaluation import GROUP_TITLES, LABELS, ROLLOUT_COLUMNS, protocol_caption, risk_points_figure
-from glucorl.io import atomic_save_figure, atomic_write_json, atomic_write_text
+from glucorl.io import atomic_save_figure, atomic_write_json, atomic_write_text, folder_as_a_set
 
 TABLE_METHODS = ("bb", "pid", "pidma", "rl-scratch", "rl-trans", "rl-ma", "oracle")
 RL_TABLE2 = ("rl-scratch", "rl-trans", "rl-ma")
@@ -382,10 +382,14 @@ def settings_text(scale: ex.Scale, stages: Sequence[ex.Stage], state: dict[str, 
 
 def write(out: Path, scale: ex.Scale, stages: Sequence[ex.Stage], state: dict[str, Any]) -> dict[str, Any]:
     """report.md, report.html, tables.json and figures/ into ``out/report`` (written as a set)."""
-    final, tmp = out / "report", out / ".report.tmp"
-    shutil.rmtree(tmp, ignore_errors=True)
+    with folder_as_a_set(out / "report") as tmp:
+        return _write(out, tmp, scale, stages, state)
+
+
+def _write(out: Path, tmp: Path, scale: ex.Scale, stages: Sequence[ex.Stage],
+           state: dict[str, Any]) -> dict[str, Any]:
     figs = tmp / "figures"
-    figs.mkdir(parents=True)
+    figs.mkdir()
     data = collect(out, stages)
     req = state["request"]
     patients, R = req["patients"], req["restarts"]
@@ -506,12 +510,6 @@ def write(out: Path, scale: ex.Scale, stages: Sequence[ex.Stage], state: dict[st
     atomic_write_json(tmp / "tables.json", numbers)
     atomic_write_text(tmp / "report.md", rep.markdown(tmp))
     atomic_write_text(tmp / "report.html", rep.html("glucorl: the paper's experiments"))
-    old = out / ".report.old"
-    if final.exists():
-        shutil.rmtree(old, ignore_errors=True)
-        final.rename(old)
-    tmp.rename(final)
-    shutil.rmtree(old, ignore_errors=True)
     return numbers
 
 

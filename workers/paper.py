@@ -18,7 +18,6 @@ first unfinished stage (a failed one gets its two tries again).
 from __future__ import annotations
 
 import json
-import shutil
 import sys
 import time
 import traceback
@@ -246,7 +245,7 @@ class PaperJob:
 
         from glucorl.agents import checkpoints
         from glucorl.evaluation import ROLLOUT_COLUMNS, metric_cells
-        from glucorl.io import atomic_write_csv
+        from glucorl.io import atomic_write_csv, folder_as_a_set
 
         task = ray.remote(_evaluate).options(num_cpus=1, max_retries=2)
         n = cfg.test_rollouts
@@ -260,20 +259,11 @@ class PaperJob:
             for it, m in zip(group, ray.get(ref)):
                 rows += [[it.label, it.patient, it.restart, ex.seed_pools.test_seed(it.base, k),
                           "" if it.epoch is None else it.epoch, *metric_cells(m, k)] for k in range(n)]
-        final = self.out / stage.name
-        tmp = self.out / f".{stage.name}.tmp"
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
-        atomic_write_csv(tmp / "rollouts.csv", ["label", "patient", "restart", "seed", "epoch",
-                                                *ROLLOUT_COLUMNS], rows)
-        atomic_write_json(tmp / "items.json", {"stage": stage.to_dict(), "rollouts": cfg.test_rollouts,
-                                               "days": cfg.test_days, "items": [vars(i) for i in items]})
-        old = self.out / f".{stage.name}.old"
-        if final.exists():
-            shutil.rmtree(old, ignore_errors=True)
-            final.rename(old)
-        tmp.rename(final)
-        shutil.rmtree(old, ignore_errors=True)
+        with folder_as_a_set(self.out / stage.name) as tmp:
+            atomic_write_csv(tmp / "rollouts.csv", ["label", "patient", "restart", "seed", "epoch",
+                                                    *ROLLOUT_COLUMNS], rows)
+            atomic_write_json(tmp / "items.json", {"stage": stage.to_dict(), "rollouts": cfg.test_rollouts,
+                                                   "days": cfg.test_days, "items": [vars(i) for i in items]})
 
     def _stage_report(self, stage: ex.Stage) -> None:
         from glucorl import report
