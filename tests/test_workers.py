@@ -195,21 +195,49 @@ def wait_until_alive(actor, timeout: float = 120) -> None:
             time.sleep(0.5)
 
 
-def test_killed_collector_and_evaluator_are_restarted_and_training_goes_on(ray_local, tmp_path):
-    killed = {}
+def kill_a_collector(monkeypatch, settled, restarts: bool) -> dict:
+    """SIGKILL a collector from the driver's own callbacks, while training, once every
+    collector has answered (an epoch's record comes back only after its evaluation: on a slow
+    machine, when training is over). Until ``settled(driver)``, the other collectors' answers
+    wait for the killed one's newest call, so the run cannot end before the driver has seen
+    what became of it. With ``restarts``, the driver first waits for Ray to have the actor back
+    (smoke epochs take ~1 s and a restart, a new process importing torch, longer).
+    Returns ``{"c": index, "pid": pid}`` of the killed one."""
+    import ray
+
+    from workers.run import GroupDriver
+
+    killed: dict = {}
+    calls: dict[int, object] = {}   # collector -> the ref of its newest call since the kill
+    collect, collected = GroupDriver._collect, GroupDriver._collected
+
+    def _collect(driver, c):
+        collect(driver, c)
+        if killed:
+            calls[c] = next(reversed(driver.loop.owners))
+
+    def _collected(driver, c, ref, data):
+        c0 = killed.get("c")
+        if c0 is not None and c != c0 and c0 in calls and not settled(driver):
+            ray.wait([calls[c0]], timeout=120)
+        collected(driver, c, ref, data)
+        if not killed and len(driver.pids) == driver.n_collectors:
+            killed["c"], killed["pid"] = c, driver.pids[c]
+            os.kill(driver.pids[c], signal.SIGKILL)
+            if restarts:
+                wait_until_alive(driver.collectors[c])
+
+    monkeypatch.setattr(GroupDriver, "_collect", _collect)
+    monkeypatch.setattr(GroupDriver, "_collected", _collected)
+    return killed
+
+
+def test_killed_collector_and_evaluator_are_restarted_and_training_goes_on(ray_local, tmp_path,
+                                                                        monkeypatch):
+    killed = kill_a_collector(monkeypatch, lambda d: d.collector_restarts > 0, restarts=True)
 
     def on_epoch(driver, k, record):
-        # smoke epochs take ~1 s and a restart (a new process importing torch) longer: once
-        # a process is killed, wait here until Ray has it back, so the run lasts long enough
-        # for the restarted actor to take part
-        # SIGKILL a collector process mid-run: one that has answered (a collector that starts
-        # slowly may leave the first epoch to the other)
-        if record["epoch"] == 0:
-            c = killed["c"] = min(driver.pids)
-            killed["collector"] = driver.pids[c]
-            os.kill(driver.pids[c], signal.SIGKILL)
-            wait_until_alive(driver.collectors[c])
-        elif record["epoch"] == 1:  # and then the evaluator
+        if record["epoch"] == 1:  # the evaluator: epochs 2.. are evaluated after it is back
             killed["evaluator"] = driver.pool.pids[0]
             os.kill(driver.pool.pids[0], signal.SIGKILL)
             wait_until_alive(driver.pool.actors[0])
@@ -218,30 +246,24 @@ def test_killed_collector_and_evaluator_are_restarted_and_training_goes_on(ray_l
     d, = res.groups
     records = d.records[0]
     assert [r["epoch"] for r in records] == list(range(8))
-    assert d.collector_restarts == 1 and d.pids[killed["c"]] != killed["collector"]
+    assert d.collector_restarts == 1 and d.pids[killed["c"]] != killed["pid"]
     assert records[-1]["collector_restarts"] == 1
     assert records[-1]["updates"] > records[1]["updates"]  # learning went on after it
     assert d.pool.pids[0] != killed["evaluator"]
     assert (tmp_path / "adult001" / "summary.json").exists()
 
 
-def test_a_collector_out_of_restarts_is_dropped_and_the_others_go_on(ray_local, tmp_path):
+def test_a_collector_out_of_restarts_is_dropped_and_the_others_go_on(ray_local, tmp_path, monkeypatch):
     import dataclasses
 
     import ray
 
-    killed = {}
-
-    def on_epoch(driver, k, record):
-        if record["epoch"] == 0:  # a collector that has answered
-            c = killed["c"] = min(driver.pids)
-            os.kill(driver.pids[c], signal.SIGKILL)
-
+    killed = kill_a_collector(monkeypatch, lambda d: killed["c"] not in d.alive, restarts=False)
     cfg = make_config("smoke", "rl-scratch", epochs=10)
     spec = jobs.JobSpec(cfg, ["adult#001"], restarts=1)
     plan = jobs.plan(ray.cluster_resources()["CPU"], collectors=2, evaluators=1, groups=1)
     plan = dataclasses.replace(plan, resources=dataclasses.replace(plan.resources, max_restarts=0))
-    res = jobs.Job(spec, tmp_path, plan, progress=False, tensorboard=False, on_epoch=on_epoch).run()
+    res = jobs.Job(spec, tmp_path, plan, progress=False, tensorboard=False).run()
     d, = res.groups
     assert [r["epoch"] for r in d.records[0]] == list(range(10))
     assert d.alive == {1 - killed["c"]} and d.collector_restarts == 0
