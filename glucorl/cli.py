@@ -175,12 +175,26 @@ def _output_dir(path: str) -> Path:
     return out
 
 
+def _results_dir(path: str) -> Path:
+    """``_output_dir`` for a folder written as one result set (it replaces the folder)."""
+    from glucorl.evaluation import check_results_folder
+
+    out = _output_dir(path)
+    try:
+        check_results_folder(out)
+    except ValueError as exc:
+        raise CliError(f"--out: {exc}") from None
+    return out
+
+
 def cmd_baseline(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from glucorl.evaluation import baseline_factory, get_protocol, run_rollouts, test_seeds, write_results
+    from glucorl.evaluation import (baseline_factory, get_protocol, run_rollouts, test_seeds,
+                                    write_results)
+    from glucorl.io import folder_as_a_set
 
-    out = _output_dir(args.out)
+    out = _results_dir(args.out)
     sim_overrides = {k: v for k, v in (("substeps", args.substeps), ("meals", args.meals)) if v}
     protocol = get_protocol(args.preset, args.warmup, **sim_overrides)
     seeds = test_seeds(args.seed_base, args.rollouts)
@@ -198,8 +212,8 @@ def cmd_baseline(args: argparse.Namespace) -> int:
     meta = {"preset": args.preset, "protocol": protocol.to_dict(), "rollouts": args.rollouts,
             "days": args.days, "seed_base": args.seed_base, "patients": args.patients,
             "seeds": {"pool": "test", "first": seeds[0], "last": seeds[-1]}}
-    out.mkdir(parents=True, exist_ok=True)
-    summary = write_results(out, results, meta, title=f"Baselines, {args.preset} preset")
+    with folder_as_a_set(out) as tmp:
+        summary = write_results(tmp, results, meta, title=f"Baselines, {args.preset} preset")
     for method, v in summary["methods"].items():
         r = v["risk"]
         print(f"{method:>6}: risk {r['median']:.2f} ({r['q25']:.2f}-{r['q75']:.2f}), "
@@ -343,7 +357,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from glucorl.agents.config import make_config
     from glucorl.agents.evaluate import test_evaluation
 
-    out = _output_dir(args.out)
+    from glucorl.io import folder_as_a_set
+
+    out = _results_dir(args.out)
     try:
         state = load(args.checkpoint)
     except CheckpointError as exc:
@@ -355,9 +371,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     cfg = dc.replace(make_config("laptop", state["method"]), env=env, net=NetConfig(**state["net"]),
                      test_rollouts=args.rollouts, test_days=args.days, preset="checkpoint")
     patient = args.patient or state["patient"]
-    out.mkdir(parents=True, exist_ok=True)
-    summary = test_evaluation(cfg, patient, Path(args.checkpoint), out,
-                              baselines=tuple(b for b in args.baselines.split(",") if b))
+    with folder_as_a_set(out) as tmp:
+        summary = test_evaluation(cfg, patient, Path(args.checkpoint), tmp,
+                                  baselines=tuple(b for b in args.baselines.split(",") if b))
     for method, v in summary["methods"].items():
         print(f"{method:>10}: median risk {v['risk']['median']:.2f} "
               f"({v['risk']['q25']:.2f}-{v['risk']['q75']:.2f}), failure {v['fail_rate']:.2f}%")

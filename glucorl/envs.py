@@ -91,6 +91,39 @@ def observation(sim: Simulator, cfg: EnvConfig, ref: Tensor | None = None) -> Te
     return torch.stack([torch.log(cgm / 140.0), torch.log1p(ins / sim.basal[:, None])], dim=1).float()
 
 
+def observation_bounds(cfg: EnvConfig, patients: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The range of :func:`observation` over rollouts of ``patients`` (all 30 by default: the
+    Gymnasium envs use that, so every patient's env has the same space, as
+    ``SyncVectorEnv`` requires), as float32 arrays of ``cfg.obs_shape``, each bound one
+    float32 step outside the exact value.
+
+    CGM channel: ln(sensor min / 140) … ln(sensor max / 140) (the sensor's clip; a reading of 0
+    before any warm-up reads as 140, i.e. 0); insulin channel: ln(1 + pump min / basal) …
+    ln(1 + pump max / basal), over the patients' basal rates (the step mean of the delivered
+    rate lies within the pump's limits). Both are finite for every clipping sensor; the
+    unclipped ``none`` sensor leaves the CGM channel unbounded. Oracle: [0, ∞) (the true states
+    are floored at 0 and have no upper bound).
+    """
+    patients = patient_table.all_names() if patients is None else list(patients)
+    if not patients:
+        raise ValueError("observation_bounds needs at least one patient")
+    shape = cfg.obs_shape
+    if cfg.variant == "oracle":
+        return np.zeros(shape, np.float32), np.full(shape, np.inf, np.float32)
+    from glucorl.simulation.sensor import get_pump, get_sensor
+
+    sensor, pump = get_sensor(cfg.sim.sensor), get_pump(cfg.sim.pump)
+    basal = np.array([patient_table.get(p).basal for p in patients])
+    with np.errstate(divide="ignore"):
+        cgm = (min(np.log(sensor.min / 140.0), 0.0), max(np.log(sensor.max / 140.0), 0.0))
+    ins = (np.log1p(pump.min_rate / basal.max()), np.log1p(pump.max_rate / basal.min()))
+    low = np.empty(shape, np.float32)
+    high = np.empty(shape, np.float32)
+    low[0], low[1] = cgm[0], ins[0]
+    high[0], high[1] = cgm[1], ins[1]
+    return np.nextafter(low, np.float32(-np.inf)), np.nextafter(high, np.float32(np.inf))
+
+
 def oracle_reference(sim: Simulator) -> Tensor:
     init = patient_table.init_states(sim.names, sim.dtype, sim.device).T
     return torch.where(init > 0, init, torch.full_like(init, 1000.0))

@@ -302,6 +302,23 @@ def risk_points_figure(series: dict[str, tuple[Sequence[str], np.ndarray]], path
     atomic_save_figure(fig, path, dpi=130)
 
 
+#: the files of one result set (``write_results``)
+RESULT_FILES = ("rollouts.csv", "summary.json", "table.md", "risk_by_patient.png")
+
+
+def check_results_folder(out: Path) -> None:
+    """Refuse (``ValueError``) to replace ``out`` by a new result set when it holds anything
+    but a previous result set (a user's ``--out runs`` must not lose the runs in it)."""
+    out = Path(out)
+    if not out.is_dir():
+        return
+    other = sorted(p.name for p in out.iterdir() if p.name not in RESULT_FILES)
+    if other:
+        shown = ", ".join(other[:5]) + (", ..." if len(other) > 5 else "")
+        raise ValueError(f"{out} holds files that are not a result set ({shown}): the results "
+                         "replace the folder as a whole; choose a new or empty folder")
+
+
 def write_results(out: Path, results: dict[str, tuple[Rollouts, dict[str, np.ndarray]]],
                   meta: dict[str, Any], title: str = "Test evaluation") -> dict[str, Any]:
     """rollouts.csv, summary.json, table.md and risk_by_patient.png, each written atomically."""

@@ -37,7 +37,7 @@ from gymnasium import spaces
 
 from glucorl import patients as patient_table
 from glucorl import seeds as seed_pools
-from glucorl.envs import (ActionMap, EnvConfig, observation, oracle_reference,
+from glucorl.envs import (ActionMap, EnvConfig, observation, observation_bounds, oracle_reference,
                           reward_and_termination, termination_reason, warmed_up)
 from glucorl.simulation.simulator import Simulator
 
@@ -88,10 +88,8 @@ class GlucoseGymEnv(gym.Env):
         self._start = 0
         self._done = False
         self.rollout_seed: int | None = None
-        # unbounded, as the TorchRL env's observation spec (CGM-window values lie in about
-        # [-1.25, 1.05] and [0, ln(1 + pump max / basal)]; oracle states have no upper bound)
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=self.cfg.obs_shape,
-                                            dtype=np.float32)
+        low, high = observation_bounds(self.cfg)
+        self.observation_space = spaces.Box(low, high, dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
 
     # ----------------------------------------------------------------- helpers

@@ -41,7 +41,7 @@ from gymnasium.vector.utils import batch_space
 
 from glucorl import patients as patient_table
 from glucorl import seeds as seed_pools
-from glucorl.envs import (ActionMap, EnvConfig, observation, oracle_reference,
+from glucorl.envs import (ActionMap, EnvConfig, observation, observation_bounds, oracle_reference,
                           reward_and_termination, termination_reason, warmed_up)
 from glucorl.gym_env import check_env_args
 from glucorl.simulation.simulator import Simulator
@@ -77,7 +77,7 @@ class GlucoseVectorEnv(VectorEnv):
         self._ref: torch.Tensor | None = None
         self._start: torch.Tensor | None = None
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
-        self.single_observation_space = spaces.Box(-np.inf, np.inf, shape=self.cfg.obs_shape, dtype=np.float32)
+        self.single_observation_space = spaces.Box(*observation_bounds(self.cfg), dtype=np.float32)
         self.single_action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)

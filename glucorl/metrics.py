@@ -108,7 +108,9 @@ def _glycemic(b: np.ndarray, valid: np.ndarray, n: np.ndarray) -> dict[str, np.n
         return 100.0 * (cond & valid).sum(axis=1) / n
 
     mean = _masked_mean(b, valid, n)
-    var = _masked_mean((b - mean[:, None]) ** 2, valid, n)
+    # sample variance (n - 1), as iglu's and cgmquantify's CV; undefined for one sample
+    with np.errstate(invalid="ignore", divide="ignore"):
+        var = np.where(valid, (b - mean[:, None]) ** 2, 0.0).sum(axis=1) / np.where(n > 1, n - 1, np.nan)
     rl, rh = kovatchev_risk(b)
     return {
         "tir": pct((b >= EU_LOW) & (b <= EU_HIGH)),
@@ -194,7 +196,7 @@ def rollout_metrics(
         ``hyper`` % > 180; ``min_bg``/``max_bg``/``mean_bg`` mg/dL; ``failure`` (bool)
         min BG < 5 mg/dL. Consensus metrics on BG: ``tir`` (= eu), ``tbr70`` (= hypo),
         ``tbr54``, ``tar180`` (= hyper), ``tar250`` (%), ``cv`` (% = 100·SD/mean,
-        population SD), ``gmi`` (% = 3.31 + 0.02392·mean BG), ``lbgi``/``hbgi``
+        sample SD with n − 1, NaN for one sample), ``gmi`` (% = 3.31 + 0.02392·mean BG), ``lbgi``/``hbgi``
         (Kovatchev, dimensionless). ``n_valid`` (samples used) and ``hours`` (their
         duration). With ``cgm``: ``cgm_``-prefixed consensus metrics. With ``insulin``:
         ``insulin_per_day`` = mean U/min × 1440 (U/day).

@@ -207,6 +207,36 @@ def test_baseline_read_only_folder(tmp_path, capsys):
         ro.chmod(0o700)
 
 
+def test_baseline_results_replace_the_folder_as_a_set(tmp_path, capsys, monkeypatch):
+    import glucorl.evaluation
+    from glucorl.evaluation import RESULT_FILES
+
+    out = tmp_path / "out"
+    rc, _, _ = run_main(BASELINE + ["--out", out, "--quiet"], capsys)
+    assert rc == 0 and sorted(os.listdir(out)) == sorted(RESULT_FILES)
+    first = {f: (out / f).read_bytes() for f in RESULT_FILES}
+
+    def disk_full(*a, **k):  # the last file of the set fails
+        raise OSError("No space left on device")
+
+    monkeypatch.setattr(glucorl.evaluation, "risk_figure", disk_full)
+    rc, _, err = run_main(_replace(BASELINE, "--days", 0.05) + ["--out", out, "--quiet"], capsys)
+    assert_one_line_error(rc, err, "No space left")
+    assert {f: (out / f).read_bytes() for f in RESULT_FILES} == first  # the old set, whole
+    assert os.listdir(tmp_path) == ["out"]                             # no temporary folder
+    monkeypatch.undo()
+    rc, _, _ = run_main(_replace(BASELINE, "--days", 0.05) + ["--out", out, "--quiet"], capsys)
+    assert rc == 0 and json.loads((out / "summary.json").read_text())["settings"]["days"] == 0.05
+    assert sorted(os.listdir(out)) == sorted(RESULT_FILES) and os.listdir(tmp_path) == ["out"]
+
+    mine = tmp_path / "mine"   # a folder holding other things is never replaced
+    mine.mkdir()
+    (mine / "notes.txt").write_text("x")
+    rc, _, err = run_main(BASELINE + ["--out", mine], capsys)
+    assert_one_line_error(rc, err, "notes.txt", "new or empty folder")
+    assert os.listdir(mine) == ["notes.txt"]
+
+
 SIMULATE = ["simulate", "--patient", "adult#001", "--days", 0.125]
 BAD_SIMULATE = {
     "unknown patient": (_replace(SIMULATE, "--patient", "adult#0"),

@@ -28,7 +28,7 @@ def run_until_done(env, action, limit=2000):
     raise AssertionError("episode did not end")
 
 
-@pytest.mark.filterwarnings("ignore:.*Box observation space m.* is (-)?infinity")
+@pytest.mark.filterwarnings("error:.*Box observation space m.* is (-)?infinity")
 def test_check_env_passes():
     env = gym.make("glucorl/T1D-v0", config=SHORT)
     check_env(env.unwrapped)
@@ -39,6 +39,23 @@ def test_check_env_passes():
     assert env.observation_space.shape == (2, 48)
     assert env.observation_space.dtype == np.float32
     assert env.action_space == gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+
+def test_observations_lie_in_finite_bounds_down_to_the_sensor_clip():
+    env = GlucoseGymEnv("child#001", EnvConfig(episode_days=2))
+    low, high = env.observation_space.low, env.observation_space.high
+    assert np.isfinite(low).all() and np.isfinite(high).all()
+    # ln(40/140), ln(400/140) (the paper's sensor); ln(1 + pump max / basal) above ln(1 + 43.2)
+    assert low[0, 0] == pytest.approx(np.log(40 / 140), abs=1e-6)
+    assert high[0, 0] == pytest.approx(np.log(400 / 140), abs=1e-6)
+    assert low[1, 0] <= 0 and high[1, 0] > np.log1p(43.2)
+    obs, _ = env.reset(seed=0)
+    assert obs in env.observation_space
+    term = trunc = False
+    while not (term or trunc):  # the pump's maximum action until BG < 10 mg/dL
+        obs, _, term, trunc, _ = env.step(MAX)
+        assert obs in env.observation_space
+    assert term and obs[0].min() == pytest.approx(low[0, 0], abs=1e-5)  # CGM at its clip
 
 
 def test_registration_is_idempotent_and_cheap():

@@ -53,12 +53,13 @@ def test_cleanrl_style_random_loop_resets_rows_independently_and_stays_finite():
                         patients="all", config=EnvConfig(episode_days=0.25))
     assert isinstance(envs.unwrapped, GlucoseVectorEnv)
     assert list(envs.unwrapped.names[:31:10]) == ["child#001", "adolescent#001", "adult#001", "child#001"]
+    assert np.isfinite(envs.observation_space.low).all() and np.isfinite(envs.observation_space.high).all()
     obs, _ = envs.reset(seed=0)
     envs.action_space.seed(0)
     episodes = np.zeros(64, int)
     for _ in range(2000):
         obs, reward, term, trunc, info = envs.step(envs.action_space.sample())
-        assert np.isfinite(obs).all() and np.isfinite(reward).all()
+        assert np.isfinite(reward).all() and obs in envs.observation_space  # finite bounds
         assert obs.shape == (64, 2, 48) and obs.dtype == np.float32
         episodes += term | trunc
     # rows end at different steps (terminations), and each starts again on its own

@@ -100,7 +100,7 @@ def test_half_hypo_half_hyper_trace():
     assert m["risk"][0] == pytest.approx(expected_risk)
     assert m["lbgi"][0] == pytest.approx(0.5 * _kov_by_hand(60.0))
     assert m["hbgi"][0] == pytest.approx(0.5 * _kov_by_hand(200.0))
-    assert m["cv"][0] == pytest.approx(100 * 70 / 130)  # population SD = 70
+    assert m["cv"][0] == pytest.approx(100 * 70 * np.sqrt(100 / 99) / 130)  # sample SD (n - 1)
     assert not m["failure"][0]
 
 
@@ -122,6 +122,14 @@ def test_failure_when_dipping_below_5():
     assert m["failure"].dtype == bool
     assert m["failure"].tolist() == [True, False, False]
     assert m["min_bg"][0] == 4.0
+
+
+def test_cv_of_a_single_sample_is_undefined_and_masked_samples_are_left_out():
+    bg = np.array([[100.0, 300.0, 200.0], [120.0, 50.0, 999.0]])
+    valid = np.array([[True, True, True], [True, False, False]])
+    m = rollout_metrics(bg, valid=valid)
+    assert m["cv"][0] == pytest.approx(100 * 100 / 200)  # sample SD of 100, 300, 200 is 100
+    assert np.isnan(m["cv"][1]) and m["mean_bg"][1] == 120
 
 
 def test_constant_100_trace():
@@ -155,7 +163,7 @@ def test_chunking_matches_unchunked():
     m = rollout_metrics(bg)
     assert m["risk"] == pytest.approx(magni_risk(bg).mean(axis=1))
     assert m["mean_bg"] == pytest.approx(bg.mean(axis=1))
-    assert m["cv"] == pytest.approx(100 * bg.std(axis=1) / bg.mean(axis=1))
+    assert m["cv"] == pytest.approx(100 * bg.std(axis=1, ddof=1) / bg.mean(axis=1))
 
 
 def test_valid_mask_measures_up_to_termination():

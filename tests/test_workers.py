@@ -47,6 +47,15 @@ def test_plan_fits_a_two_core_machine_and_scales():
     assert big.parallel_groups * (1 + big.collectors) + big.evaluators <= 64
 
 
+def test_time_left_of_a_minutes_job_fills_the_free_slots_first():
+    left = jobs.training_seconds_left
+    assert left(600, [100.0], 0, 1) == 500                 # one group, 100 s into 600
+    assert left(600, [100.0, 550.0], 1, 2) == 650          # the queued one starts at 50 s
+    assert left(600, [], 3, 2) == 1200                     # waves of 2: 600 + 600
+    assert left(600, [700.0], 0, 1) == 0                   # over budget: ends at its epoch
+    assert left(600, [], 0, 4) == 0
+
+
 def test_groups_of_a_job():
     cfg = make_config("smoke", "rl-scratch")
     spec = jobs.JobSpec(cfg, ["adult#001", "child#001", "adult#002"], restarts=2)
@@ -422,6 +431,7 @@ def test_evaluate_and_report_commands(smoke_cli_job, tmp_path, capsys):
     assert set(summary["methods"]) == {"rl-scratch", "pid", "bb"}
     assert summary["methods"]["rl-scratch"]["n_rollouts"] == 3
     assert summary["settings"]["patient"] == "adult#001"  # from the checkpoint
+    assert not (tmp_path / ".ev.tmp").exists()            # written as a set, then renamed
     (tmp_path / "junk.pt").write_bytes(b"junk")
     rc, err, _ = _cli(["evaluate", "--checkpoint", str(tmp_path / "junk.pt"), "--out", str(tmp_path / "e2")],
                       capsys)

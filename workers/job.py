@@ -51,6 +51,18 @@ class JobError(RuntimeError):
 
 
 # ---------------------------------------------------------------------- Ray
+def training_seconds_left(budget_s: float, elapsed_s: list[float], queued: int, parallel: int) -> float:
+    """Seconds of training left in a ``--minutes`` job: the running groups' budgets (each
+    group trains ``budget_s``), then ``queued`` groups starting in the ``parallel`` slots as
+    they free up (a queued group counts at its whole budget; evaluations after training are
+    not counted)."""
+    slots = sorted([max(0.0, budget_s - e) for e in elapsed_s] + [0.0] * max(0, parallel - len(elapsed_s)))
+    for _ in range(queued):
+        slots[0] += budget_s
+        slots.sort()
+    return max(slots, default=0.0)
+
+
 def connect(address: str | None, *, num_cpus: int | None = None, dashboard: bool = True,
             timeout_s: float = 5.0) -> dict[str, Any]:
     """Start an embedded local Ray sized to this machine (``address`` None) or join a cluster
@@ -281,6 +293,12 @@ class Job:
         steps = sum(d.frames * d.K for d in active)
         ups = sum((d.updates - d.updates0) * d.K for d in active) / max(1e-9, time.monotonic() - self.t0)
         post = {"steps": steps, "agent-upd/s": f"{ups:.0f}"}
+        minutes = self.spec.config.minutes
+        if minutes is not None:  # no epoch total to count down: the time budget instead
+            now = time.monotonic()
+            running = [d.elapsed0 + now - d.t0 for d in active if not d.training_done]
+            left = training_seconds_left(minutes * 60, running, len(self.queue), self.plan.parallel_groups)
+            post["left"] = self.bar.format_interval(left)
         if getattr(self, "last", None):
             name, rec = self.last
             post["val_risk"] = f"{rec['val_risk']:.2f} ({name} ep {rec['epoch']})"
