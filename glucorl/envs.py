@@ -38,6 +38,7 @@ from torchrl.envs import EnvBase
 from glucorl import evaluation, metrics, patients as patient_table, seeds as seed_pools
 from glucorl.controllers import AnnouncedBolus
 from glucorl.simulation.simulator import SimConfig, Simulator
+from glucorl.validation import check, flags, is_number, positive
 
 VARIANTS = ("scratch", "ma", "oracle")
 REWARDS = ("paper", "transfer")
@@ -66,6 +67,13 @@ class EnvConfig:
         if self.reward not in REWARDS:
             raise ValueError(f"unknown reward {self.reward!r}; valid: {', '.join(REWARDS)}")
         evaluation.check_warmup(self.warmup, self.warmup_days, self.warmup_controller)
+        check(self, {**positive(self, "reward_scale", "episode_days", "action_scale"),
+                     "termination_penalty": (is_number(self.termination_penalty, 0.0, open_low=False),
+                                             "a number >= 0"),
+                     **flags(self, "residual_basal")})
+        if self.episode_steps < 1:
+            raise ValueError(f"invalid episode_days={self.episode_days!r}: shorter than one "
+                             f"{self.sim.control_minutes}-minute control step")
 
     @property
     def obs_shape(self) -> tuple[int, ...]:

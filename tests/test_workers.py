@@ -184,10 +184,42 @@ def test_corrupt_run_state_is_refused_and_kept(smoke_cli_job, tmp_path, capsys):
     ("bogus=1", "unknown setting(s) ['bogus']"),
     ("env.nope=1", "env: unknown setting(s) ['nope']"),
     ("utd", "expected KEY=VALUE"),
+    ("utd=abc", "invalid utd='abc'; valid: a number > 0"),
+    ("utd=0", "invalid utd=0"),
+    ("batch_size=0", "invalid batch_size=0; valid: an integer >= 1"),
+    ("batch_size=12.5", "invalid batch_size=12.5"),
+    ("batch_size=100000", "larger than buffer_size"),
+    ("n_envs=-2", "invalid n_envs=-2"),
+    ("val_days=0", "invalid val_days=0"),
+    ("test_days=nan", "invalid test_days='nan'"),
+    ("test_every=true", "invalid test_every=True"),
+    ("minutes=-1", "invalid minutes=-1"),
+    ("--device tpu", "invalid device='tpu'"),
+    ("env=3", "settings of env are set one by one"),
+    ("env.episode_days=0", "env: invalid episode_days=0"),
+    ("env.episode_days=0.001", "shorter than one 5-minute control step"),
+    ("env.reward_scale=-1", "env: invalid reward_scale=-1"),
+    ("env.residual_basal=1", "env: invalid residual_basal=1; valid: true or false"),
+    ("env.warmup=cold", "env: invalid warmup='cold'"),
+    ("env.sim.sensor=libre", "env: sim: unknown sensor 'libre'"),
+    ("env.sim.meals=lots", "env: sim: invalid meals='lots'"),
+    ("net.hidden=0", "net: invalid hidden=0"),
+    ("net.kind=lstm", "net: unknown network kind 'lstm'"),
+    ("sac.gamma=x", "sac: invalid gamma='x'"),
+    ("sac.tau=2", "sac: invalid tau=2"),
 ])
-def test_wrong_config_key_is_refused(tmp_path, capsys, setting, message):
-    rc, err, _ = _cli(SMOKE + ["--set", setting, "--out", str(tmp_path / "j")], capsys)
-    assert rc == 2 and message in err and not (tmp_path / "j").exists()
+def test_wrong_config_key_or_value_is_refused(tmp_path, capsys, setting, message):
+    """Refused when the config is built: one error line, exit 2, nothing written."""
+    extra = setting.split() if setting.startswith("--") else ["--set", setting]
+    rc, err, _ = _cli(SMOKE + extra + ["--out", str(tmp_path / "j")], capsys)
+    lines = err.strip().splitlines()
+    assert rc == 2 and len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], err
+    assert not (tmp_path / "j").exists()
+
+
+def test_integral_floats_are_integers_for_integer_settings():
+    cfg = make_config("smoke", "rl-scratch", buffer_size=1e4, epochs=3.0)
+    assert cfg.buffer_size == 10_000 and isinstance(cfg.buffer_size, int) and cfg.epochs == 3
 
 
 def wait_until_alive(actor, timeout: float = 120) -> None:

@@ -24,6 +24,7 @@ from glucorl.agents.networks import NetConfig
 from glucorl.agents.sac import SACConfig
 from glucorl.envs import EnvConfig
 from glucorl.simulation.simulator import SimConfig
+from glucorl.validation import check, ints, is_number, positive
 
 METHODS = ("rl-scratch", "rl-trans", "rl-ma", "oracle")
 PRESETS = ("paper", "laptop", "smoke")
@@ -53,6 +54,26 @@ class TrainConfig:
     seed_base: int = 0               #: restart r trains and is evaluated on seed base seed_base + r
     minutes: float | None = None     #: wall-time budget of the training loop
 
+    def __post_init__(self) -> None:
+        check(self, {
+            # "checkpoint": a config rebuilt from a checkpoint's settings (``evaluate``)
+            "preset": (self.preset in PRESETS + ("checkpoint",), ", ".join(PRESETS)),
+            "method": (self.method in METHODS, ", ".join(METHODS)),
+            **ints(self, 1, "n_envs", "epochs", "batch_size", "buffer_size", "collect_frames",
+                   "val_rollouts", "test_rollouts", "learn_chunk"),
+            **ints(self, 0, "random_frames", "test_every", "seed_base"),
+            **positive(self, "utd", "val_days", "test_days"),
+            "minutes": (self.minutes is None or is_number(self.minutes, 0.0), "a number > 0 or null"),
+            "device": (isinstance(self.device, str) and (self.device == "cpu" or self.device.startswith("cuda")),
+                       "cpu, cuda or cuda:N"),
+        })
+        for key, typ in (("env", EnvConfig), ("net", NetConfig), ("sac", SACConfig)):
+            if not isinstance(getattr(self, key), typ):
+                raise ValueError(f"invalid {key}={getattr(self, key)!r}: settings of {key} are set "
+                                 f"one by one, e.g. {key}.{fields(typ)[0].name}=...")
+        if self.batch_size > self.buffer_size:
+            raise ValueError(f"batch_size={self.batch_size} is larger than buffer_size={self.buffer_size}")
+
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
@@ -71,6 +92,10 @@ def _with(obj, values: dict[str, Any]):
         f"{h}.*" for h in nested if h not in names or not dataclasses.is_dataclass(getattr(obj, h)))
     if unknown:
         raise ValueError(f"unknown setting(s) {unknown} of {type(obj).__name__}; valid: {sorted(names)}")
+    types = {f.name: f.type for f in fields(obj)}
+    for k, v in top.items():  # --set buffer_size=1e6 reads 1e6 as a float: an integer it is
+        if types[k] in ("int", int) and isinstance(v, float) and v.is_integer():
+            top[k] = int(v)
     for head, vals in nested.items():
         try:
             top[head] = _with(getattr(obj, head), vals)

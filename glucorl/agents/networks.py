@@ -19,6 +19,8 @@ from torch import Tensor, nn
 from torchrl.data import Bounded
 from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 
+from glucorl.validation import check, flags, ints
+
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
 
@@ -32,6 +34,7 @@ class NetConfig:
     def __post_init__(self) -> None:
         if self.kind not in ("gru", "mlp"):
             raise ValueError(f"unknown network kind {self.kind!r}; valid: gru, mlp")
+        check(self, {**ints(self, 1, "hidden", "layers"), **flags(self, "batch_norm")})
 
 
 class Encoder(nn.Module):

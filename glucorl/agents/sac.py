@@ -69,16 +69,18 @@ class SACConfig:
     compile: str = "auto"              #: auto, off, compile, cudagraphs
 
     def __post_init__(self) -> None:
-        if self.compile not in COMPILE_MODES:
-            raise ValueError(f"invalid compile={self.compile!r}; valid: {', '.join(COMPILE_MODES)}")
-        for key in ("lr", "alpha_init"):
-            v = getattr(self, key)
-            if not (isinstance(v, (int, float)) and v > 0 and math.isfinite(v)):
-                raise ValueError(f"invalid {key}={v!r}; valid: a number > 0")
-        if not 0 <= self.gamma <= 1 or not 0 < self.tau <= 1:
-            raise ValueError("gamma must be in [0, 1] and tau in (0, 1]")
-        if self.grad_clip is not None and not self.grad_clip > 0:
-            raise ValueError(f"invalid grad_clip={self.grad_clip!r}; valid: null or a number > 0")
+        from glucorl.validation import check, is_number, positive
+
+        g, t = self.gamma, self.tau
+        check(self, {
+            "compile": (self.compile in COMPILE_MODES, ", ".join(COMPILE_MODES)),
+            **positive(self, "lr", "alpha_init"),
+            "gamma": (is_number(g, 0.0, open_low=False) and g <= 1, "a number in [0, 1]"),
+            "tau": (is_number(t, 0.0) and t <= 1, "a number in (0, 1]"),
+            "target_entropy": (is_number(self.target_entropy, -math.inf), "a number"),
+            "policy_reg": (is_number(self.policy_reg, 0.0, open_low=False), "a number >= 0"),
+            "grad_clip": (self.grad_clip is None or is_number(self.grad_clip, 0.0), "null or a number > 0"),
+        })
 
 
 def compile_mode(mode: str, device: torch.device) -> str:
