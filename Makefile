@@ -22,7 +22,7 @@ run: venv
 	$(PY) launch.py run $(RUN_ARGS)
 
 test: venv
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=10
 
 bench: venv
 	$(PY) bench/sim_throughput.py
