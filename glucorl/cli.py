@@ -47,6 +47,17 @@ def _events(text: str, what: str, unit: str) -> list[tuple[int, float]]:
     return out
 
 
+def _count(text: str) -> int:
+    """An integer >= 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return value
+
+
 def _positive(kind):
     def parse(text: str):
         try:
@@ -314,7 +325,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     try:
         plan = jobs.plan(info["cpus"], collectors=req["collectors"], evaluators=args.evaluators,
                          groups=len(spec.groups()), parallel_groups=args.parallel_groups,
-                         learner_gpus=args.gpus_per_group if cfg.device.startswith("cuda") else 0.0)
+                         learner_gpus=args.gpus_per_group if cfg.device.startswith("cuda") else 0.0,
+                         max_recoveries=args.max_recoveries)
         record = {"format": jobs.JOB_FORMAT, "request": req, "config": cfg.to_dict()}
         if saved is not None:
             try:
@@ -343,10 +355,13 @@ def cmd_train(args: argparse.Namespace) -> int:
     for patient, methods in result.summary.get("patients", {}).items():
         cells = ", ".join(f"{m} {v['risk_median']:.2f} ({v['fail_rate']:.1f}% fail)" for m, v in methods.items())
         print(f"{patient}: median test risk {cells}")
-    if result.collector_restarts or result.evaluator_restarts:
-        print(f"actor restarts: {result.collector_restarts} collector, {result.evaluator_restarts} evaluator")
+    if result.collector_restarts or result.evaluator_restarts or result.recoveries:
+        print(f"actor restarts: {result.collector_restarts} collector, {result.evaluator_restarts} "
+              f"evaluator; learner recoveries: {result.recoveries}")
     print(f"wrote {out} (report.md, summary.json; per patient and run below it)")
-    return 0
+    for line in result.failed:
+        print(f"error: {line}", file=sys.stderr)
+    return 1 if result.failed else 0
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -550,6 +565,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gpus-per-group", type=_positive(float), default=1.0,
                    help="with --device cuda: the GPU share of each group's learner (e.g. 0.25: "
                         "four groups share one GPU)")
+    p.add_argument("--max-recoveries", type=_count, default=3,
+                   help="rebuilds of a group's dead learner from its last epoch before the group "
+                        "fails and the job goes on without it (default 3)")
     p.add_argument("--address", help="join a Ray cluster: auto or HOST:PORT (default: embedded local Ray)")
     p.add_argument("--resume", metavar="DIR", help="go on with the job in DIR from its last epoch")
     p.add_argument("--device", help="learner device: cpu (default) or cuda")

@@ -273,9 +273,31 @@ def kill_a_collector(monkeypatch, settled, restarts: bool) -> dict:
     return killed
 
 
-def test_killed_collector_and_evaluator_are_restarted_and_training_goes_on(ray_local, tmp_path,
-                                                                        monkeypatch):
+def kill_the_learner_after(monkeypatch, epoch: int, when=lambda driver: True) -> list[int]:
+    """SIGKILL a group's learner (with its replay buffer), once, when the state of ``epoch``
+    or a later one is written and ``when(driver)``. Returns the killed pid."""
+    import ray
+
+    from workers.run import GroupDriver
+
+    killed: list[int] = []
+    snapshot = GroupDriver._snapshot
+
+    def _snapshot(driver, ref):
+        snapshot(driver, ref)
+        if driver.epoch > epoch and driver.learner is not None and not killed and when(driver):
+            killed.append(ray.get(driver.learner.pid.remote()))
+            os.kill(killed[-1], signal.SIGKILL)
+
+    monkeypatch.setattr(GroupDriver, "_snapshot", _snapshot)
+    return killed
+
+
+def test_killed_collector_evaluator_and_learner_come_back_and_training_goes_on(ray_local, tmp_path,
+                                                                            monkeypatch):
     killed = kill_a_collector(monkeypatch, lambda d: d.collector_restarts > 0, restarts=True)
+    # the learner after the collector's restart is counted (a rebuild starts new collectors)
+    learners = kill_the_learner_after(monkeypatch, epoch=2, when=lambda d: d.collector_restarts > 0)
 
     def on_epoch(driver, k, record):
         if record["epoch"] == 1:  # the evaluator: epochs 2.. are evaluated after it is back
@@ -286,12 +308,39 @@ def test_killed_collector_and_evaluator_are_restarted_and_training_goes_on(ray_l
     res = smoke_job(tmp_path, epochs=8, on_epoch=on_epoch)
     d, = res.groups
     records = d.records[0]
-    assert [r["epoch"] for r in records] == list(range(8))
+    assert [r["epoch"] for r in records] == list(range(8))   # each epoch's record once
     assert d.collector_restarts == 1 and d.pids[killed["c"]] != killed["pid"]
     assert records[-1]["collector_restarts"] == 1
-    assert records[-1]["updates"] > records[1]["updates"]  # learning went on after it
     assert d.pool.pids[0] != killed["evaluator"]
+    # the learner: rebuilt in the job from the last epoch's state, the epoch under way redone
+    assert len(learners) == 1 and d.recoveries == res.recoveries == 1 and not res.failed
+    rec = [r["recoveries"] for r in records]
+    assert rec[:3] == [0, 0, 0] and rec[-1] == 1 and rec == sorted(rec)
+    assert all(a["updates"] < b["updates"] for a, b in zip(records, records[1:]))
+    run = tmp_path / "adult001" / "restart_0"
+    for e in range(8):
+        assert load_checkpoint(run / "checkpoints" / f"epoch_{e:04d}.pt")["record"]["epoch"] == e
+    assert load_state(tmp_path / "groups" / "g000" / "state" / "state.pt")["recoveries"] == 1
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["runs"]["adult001 restart_0"] == {"epochs": 8, "collector_restarts": 1, "recoveries": 1}
     assert (tmp_path / "adult001" / "summary.json").exists()
+
+
+def test_a_group_out_of_recoveries_fails_and_the_job_goes_on(ray_local, tmp_path, monkeypatch):
+    import ray
+
+    learners = kill_the_learner_after(monkeypatch, epoch=0)
+    cfg = make_config("smoke", "rl-scratch", epochs=3)
+    spec = jobs.JobSpec(cfg, ["adult#001", "child#001"], restarts=1, group_size=1)
+    plan = jobs.plan(ray.cluster_resources()["CPU"], collectors=1, evaluators=1, groups=2,
+                     parallel_groups=1, max_recoveries=0)
+    res = jobs.Job(spec, tmp_path, plan, progress=False, tensorboard=False).run()
+    assert len(learners) == 1 and res.recoveries == 1
+    assert len(res.failed) == 1 and "adult#001" in res.failed[0] and "max_recoveries=0" in res.failed[0]
+    assert not (tmp_path / "adult001" / "summary.json").exists()    # stopped: no test results
+    assert not load_state(tmp_path / "groups" / "g000" / "state" / "state.pt")["training_done"]
+    child = json.loads((tmp_path / "child001" / "restart_0" / "epochs.json").read_text())
+    assert [r["epoch"] for r in child] == [0, 1, 2] and (tmp_path / "child001" / "summary.json").exists()
 
 
 def test_a_collector_out_of_restarts_is_dropped_and_the_others_go_on(ray_local, tmp_path, monkeypatch):

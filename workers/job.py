@@ -125,7 +125,7 @@ class Plan:
 
 
 def plan(cpus: float, *, collectors: int | None, evaluators: int | None, groups: int,
-         parallel_groups: int | None = None, learner_gpus: float = 0.0) -> Plan:
+         parallel_groups: int | None = None, learner_gpus: float = 0.0, max_recoveries: int = 3) -> Plan:
     """Defaults from the cluster's CPUs: 2 collectors per group (more on big machines), one
     evaluator per 4 CPUs; as many groups at once as fit; each actor's CPU share is what the
     cluster allows (fractions on a laptop, so that a 2-core machine runs the whole shape)."""
@@ -135,7 +135,7 @@ def plan(cpus: float, *, collectors: int | None, evaluators: int | None, groups:
     p = parallel_groups or max(1, min(groups, int((cpus - e) // per_group)))
     share = min(1.0, cpus / (p * per_group + e))
     return Plan(c, e, p, Resources(learner_cpus=share, learner_gpus=learner_gpus,
-                                   collector_cpus=share), share)
+                                   collector_cpus=share, max_recoveries=max_recoveries), share)
 
 
 def default_counts(cpus: int | None = None) -> tuple[int, int]:
@@ -202,6 +202,8 @@ class JobResult:
     groups: list[GroupDriver] = field(default_factory=list)
     collector_restarts: int = 0
     evaluator_restarts: int = 0
+    recoveries: int = 0                  #: learner rebuilds, all groups
+    failed: list[str] = field(default_factory=list)   #: one line per group out of recoveries
 
 
 class Job:
@@ -253,12 +255,13 @@ class Job:
             self.pool.shutdown()
         summary = write_report(self.out)
         return JobResult(self.out, summary, self.drivers,
-                         sum(d.collector_restarts for d in self.drivers), self.pool.restarts)
+                         sum(d.collector_restarts for d in self.drivers), self.pool.restarts,
+                         sum(d.recoveries for d in self.drivers), [d.failed for d in self.drivers if d.failed])
 
     def _start_groups(self) -> None:
         """Start queued groups while fewer than ``parallel_groups`` are training (a group whose
-        training is over holds no actors while its last evaluations finish)."""
-        active = sum(1 for d in self.drivers if not d.training_done)
+        training is over, or that failed, holds no actors while its last evaluations finish)."""
+        active = sum(1 for d in self.drivers if not d.training_done and not d.failed)
         while self.queue and active < self.plan.parallel_groups:
             g = self.queue.pop(0)
             runs = [Run(p, r, self._run_dir(p, r)) for p, r in self.groups[g]]
@@ -383,7 +386,19 @@ def write_report(out: Path) -> dict[str, Any]:
         cells = [f"{methods[m]['risk_median']:.2f} ({methods[m]['risk_q25']:.2f}–{methods[m]['risk_q75']:.2f}), "
                  f"{methods[m]['fail_rate']:.1f}%" if m in methods else "–" for m in names]
         lines.append(f"| {patient} | " + " | ".join(cells) + " |")
-    summary = {"patients": per_patient}
+    runs = {}
+    for f in sorted(out.glob("*/restart_*/epochs.json")):
+        recs = json.loads(f.read_text())
+        if recs:
+            runs[f"{f.parent.parent.name} {f.parent.name}"] = {
+                "epochs": len(recs), "collector_restarts": recs[-1].get("collector_restarts", 0),
+                "recoveries": recs[-1].get("recoveries", 0)}
+    if runs:
+        lines += ["", "Per run: epochs, collector restarts by Ray, learner recoveries in the job.", "",
+                  "| run | epochs | collector restarts | recoveries |", "|---|---|---|---|"]
+        lines += [f"| {name} | {r['epochs']} | {r['collector_restarts']} | {r['recoveries']} |"
+                  for name, r in runs.items()]
+    summary = {"patients": per_patient, "runs": runs}
     atomic_write_json(out / "summary.json", summary)
     atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
     return summary

@@ -46,6 +46,10 @@ class LearnerWorker:
             if resume.get("cuda_rng") is not None and self.device.type == "cuda":
                 torch.cuda.set_rng_state(resume["cuda_rng"], self.device)
 
+    def pid(self) -> int:
+        """This actor's process id (tests and ``bench/chaos.py`` kill it by id)."""
+        return os.getpid()
+
     # ------------------------------------------------------------------ data
     def add(self, data: TensorDict) -> int:
         """Append transitions [n, K]; returns the buffer's write count."""

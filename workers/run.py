@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 import time
 import zlib
 from pathlib import Path
@@ -71,6 +72,7 @@ class Resources:
     learner_gpus: float = 0.0
     collector_cpus: float = 1.0
     max_restarts: int = 10        #: Ray restarts of a collector before it is dropped
+    max_recoveries: int = 3       #: in-job rebuilds of a group's learner before the group fails
 
 
 @dataclasses.dataclass(frozen=True)
@@ -126,6 +128,10 @@ class GroupDriver:
         self.finished = False
         self.training_done = False
         self.collector_restarts = 0
+        self.recoveries = 0               # learner rebuilds in this job (and before: from the state)
+        self.failed: str | None = None    # why the group stopped, once out of recoveries
+        self.gen = 0                      # the actors' generation: answers of older ones are dropped
+        self.eval_submitted: set[int] = set()   # epochs whose evaluation is with the pool
         self.eval_runs = [(r.patient, seed_base(cfg, r.restart)) for r in runs]
         # RL-Trans starts from the transferred policy: no uniform-random frames
         self.random_frames = 0 if source is not None else cfg.random_frames
@@ -158,7 +164,8 @@ class GroupDriver:
         self.training_done = state["training_done"] if state else False
         self.n_shards = state["shards"] if state else 0
         self.shard_rows: dict[int, int] = dict(state["shard_rows"]) if state else {}  # kept shards
-        self.collector_restarts = state.get("collector_restarts", 0) if state else 0
+        self.collector_restarts = max(self.collector_restarts, state.get("collector_restarts", 0) if state else 0)
+        self.recoveries = max(self.recoveries, state.get("recoveries", 0) if state else 0)
         done_epochs = set.intersection(*({r["epoch"] for r in rs} for rs in self.records))
         self.pending = {e: r for e, r in (state["pending"] if state else {}).items() if e not in done_epochs}
         cursors = state["seed_cursors"] if state else None
@@ -167,8 +174,7 @@ class GroupDriver:
         self.t0 = time.monotonic()
         self.collectors, self.learner = [], None
         if self.training_done:  # only evaluations were left
-            for epoch in sorted(self.pending):
-                self._evaluate(epoch, self._checkpoint_weights(epoch))
+            self._evaluate_pending()
             self._maybe_finish()
             return
 
@@ -217,10 +223,43 @@ class GroupDriver:
         self.losses: list[dict[str, float]] = [{} for _ in self.runs]
         self.compile_seconds = None
 
-        for epoch in sorted(self.pending):  # evaluations that had not come back
-            self._evaluate(epoch, self._checkpoint_weights(epoch))
+        self._evaluate_pending()
         for c in range(self.n_collectors):
             self._collect(c)
+
+    def _evaluate_pending(self) -> None:
+        """Evaluations that had not come back (and are not with the pool already)."""
+        for epoch in sorted(self.pending):
+            if epoch not in self.eval_submitted:
+                self._evaluate(epoch, self._checkpoint_weights(epoch))
+
+    def _watch(self, ref, callback: Callable[[Any], None]) -> None:
+        """``watch`` for the answer of one of this generation's actors (after a rebuild, the
+        old actors' answers are dropped)."""
+        g = self.gen
+        self.watch(ref, lambda r: callback(r) if g == self.gen else None)
+
+    def _recover(self, exc: Exception) -> None:
+        """The learner (with its replay buffer) died: rebuild the group's actors from its last
+        epoch state (``state.pt`` and the kept buffer shards) and go on; the epoch under way is
+        redone. Once out of ``max_recoveries``, the group stops (``failed``) and the job goes
+        on without it; ``--resume`` continues it from the same state."""
+        self.recoveries += 1
+        self._stop_actors()
+        self.gen += 1
+        why = type(exc).__name__
+        if self.recoveries > self.resources.max_recoveries:
+            self.failed = (f"{self.name}: the learner died {self.recoveries} times ({why}), more "
+                           f"than max_recoveries={self.resources.max_recoveries}; stopped at epoch "
+                           f"{self.epoch} (go on with --resume)")
+            print(f"glucorl: {self.failed}", file=sys.stderr, flush=True)
+            self.finished = True
+            self.done_cb(self)
+            return
+        print(f"glucorl: {self.name}: the learner died ({why}); rebuilding it from the last epoch "
+              f"state (recovery {self.recoveries} of at most {self.resources.max_recoveries})",
+              file=sys.stderr, flush=True)
+        self.start()
 
     def _new_epoch(self) -> None:
         self.epoch_frames = 0
@@ -250,7 +289,7 @@ class GroupDriver:
     def _collect(self, c: int) -> None:
         counters, data = self.collectors[c].collect.options(num_returns=2).remote(
             self.weights, self.steps[c], self.cursors[c])
-        self.watch(counters, lambda r, c=c, d=data: self._collected(c, r, d))
+        self._watch(counters, lambda r, c=c, d=data: self._collected(c, r, d))
 
     def _collected(self, c: int, ref, data) -> None:
         import ray
@@ -268,7 +307,8 @@ class GroupDriver:
                     if not self.alive:
                         raise RuntimeError(f"{self.name}: every collector died for good") from None
                     return
-            self.loop.later(RETRY_S, lambda: self.collectors and self._collect(c))
+            g = self.gen
+            self.loop.later(RETRY_S, lambda: g == self.gen and self.collectors and self._collect(c))
             return
         self.learner.add.remote(data)   # the transitions go from the collector to the learner
         if c in self.pids and out["pid"] != self.pids[c]:
@@ -313,14 +353,19 @@ class GroupDriver:
             losses_ref, weights_ref = self.learner.learn.options(num_returns=2).remote(n)
             self.in_flight_updates += n
             self.learn_calls += 1
-            self.watch(losses_ref, lambda r, n=n, w=weights_ref: self._learned(n, r, w))
+            self._watch(losses_ref, lambda r, n=n, w=weights_ref: self._learned(n, r, w))
 
     def _learned(self, n: int, ref, weights_ref) -> None:
         import ray
+        from ray.exceptions import RayActorError
 
         if self.learner is None:
             return
-        out = ray.get(ref)
+        try:
+            out = ray.get(ref)
+        except RayActorError as exc:
+            self._recover(exc)
+            return
         self.updates = out["updates"]
         self.compile_seconds = out["compile_seconds"]
         self.losses = [{key: v[k] for key, v in out["losses"].items()} for k in range(self.K)]
@@ -346,13 +391,21 @@ class GroupDriver:
         self.cut = {"frames": self.frames, "reward": self.epoch_reward, "episodes": self.epoch_episodes,
                     "terminated": self.epoch_terminated, "seconds": time.monotonic() - self.t_epoch}
         self._new_epoch()
-        self.watch(self.learner.snapshot.remote(), self._snapshot)
+        self._watch(self.learner.snapshot.remote(), self._snapshot)
 
     def _snapshot(self, ref) -> None:
         import ray
+        from ray.exceptions import RayActorError
 
         cfg = self.cfg
-        snap = ray.get(ref)
+        try:
+            snap = ray.get(ref)
+            wc = snap["write_count"]
+            new = min(wc - self.written, cfg.buffer_size)
+            rows = ray.get(self.learner.rows.remote(wc - new, wc)) if new > 0 else None
+        except RayActorError as exc:
+            self._recover(exc)
+            return
         epoch = self.epoch
         now = time.monotonic()
         elapsed = self.elapsed0 + now - self.t0
@@ -362,13 +415,11 @@ class GroupDriver:
                     "updates_per_s": (snap["updates"] - self.updates0) / max(1e-9, now - self.t0),
                     "group_size": self.K, "epoch_seconds": cut["seconds"],
                     "episodes": cut["episodes"][k], "terminated_episodes": cut["terminated"][k],
-                    "collector_restarts": self.collector_restarts, "wall_minutes": elapsed / 60,
+                    "collector_restarts": self.collector_restarts, "recoveries": self.recoveries,
+                    "wall_minutes": elapsed / 60,
                     **self.losses[k]} for k in range(self.K)]
         # the transitions written since the last epoch, then the checkpoints, then the state
-        wc = snap["write_count"]
-        new = min(wc - self.written, cfg.buffer_size)
-        if new > 0:
-            rows = ray.get(self.learner.rows.remote(wc - new, wc))
+        if rows is not None:
             atomic_torch_save(self.out / "state" / f"buffer_{self.n_shards:04d}.pt", rows)
             self.shard_rows[self.n_shards] = new
             self.n_shards += 1
@@ -394,7 +445,7 @@ class GroupDriver:
             "learn_from": self.learn_from, "training_done": self.training_done,
             "shards": self.n_shards, "shard_rows": {i: r for i, r in self.shard_rows.items() if i not in stale},
             "seed_cursors": self.cursors, "pending": self.pending,
-            "collector_restarts": self.collector_restarts,
+            "collector_restarts": self.collector_restarts, "recoveries": self.recoveries,
             "learner": {k: snap[k] for k in ("updates", "rng", "cuda_rng", "sac", "write_count")}})
         for i in stale:  # only once the state that no longer lists them is written
             (self.out / "state" / f"buffer_{i:04d}.pt").unlink(missing_ok=True)
@@ -410,11 +461,15 @@ class GroupDriver:
 
     def _evaluate(self, epoch: int, weights) -> None:
         test = self.cfg.test_every > 0 and (epoch + 1) % self.cfg.test_every == 0
+        self.eval_submitted.add(epoch)
         self.pool.submit("checkpoint", (self.cfg, self.eval_runs, weights, test),
                          lambda result, e=epoch: self._evaluated(e, result))
 
     def _evaluated(self, epoch: int, results: list[dict]) -> None:
-        trained = self.pending.pop(epoch)
+        self.eval_submitted.discard(epoch)
+        trained = self.pending.pop(epoch, None)
+        if trained is None:  # recorded already
+            return
         for k, run in enumerate(self.runs):
             record = trained[k] | {key: v for key, v in results[k].items() if key != "eval_pid"}
             self.records[k] = sorted([r for r in self.records[k] if r["epoch"] != epoch] + [record],
