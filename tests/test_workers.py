@@ -184,8 +184,8 @@ def test_corrupt_run_state_is_refused_and_kept(smoke_cli_job, tmp_path, capsys):
     ("bogus=1", "unknown setting(s) ['bogus']"),
     ("env.nope=1", "env: unknown setting(s) ['nope']"),
     ("utd", "expected KEY=VALUE"),
-    ("utd=abc", "invalid utd='abc'; valid: a number > 0"),
-    ("utd=0", "invalid utd=0"),
+    ("utd=abc", "invalid utd='abc'; valid: a number >= 0"),
+    ("utd=-1", "invalid utd=-1; valid: a number >= 0"),
     ("batch_size=0", "invalid batch_size=0; valid: an integer >= 1"),
     ("batch_size=12.5", "invalid batch_size=12.5"),
     ("batch_size=100000", "larger than buffer_size"),
@@ -240,27 +240,21 @@ def kill_a_collector(monkeypatch, settled, restarts: bool) -> dict:
     """SIGKILL a collector from the driver's own callbacks, while training, once every
     collector has answered (an epoch's record comes back only after its evaluation: on a slow
     machine, when training is over). Until ``settled(driver)``, the other collectors' answers
-    wait for the killed one's newest call, so the run cannot end before the driver has seen
-    what became of it. With ``restarts``, the driver first waits for Ray to have the actor back
-    (smoke epochs take ~1 s and a restart, a new process importing torch, longer).
+    are put back on the loop (a timer) instead of being taken, so training waits for what
+    becomes of the killed one (Ray's restart, the driver's 1 s retry, its answer) on a fast
+    machine as on a slow one. With ``restarts``, the driver first waits for Ray to have the
+    actor back (a restart, a new process importing torch, takes seconds).
     Returns ``{"c": index, "pid": pid}`` of the killed one."""
-    import ray
-
     from workers.run import GroupDriver
 
     killed: dict = {}
-    calls: dict[int, object] = {}   # collector -> the ref of its newest call since the kill
-    collect, collected = GroupDriver._collect, GroupDriver._collected
-
-    def _collect(driver, c):
-        collect(driver, c)
-        if killed:
-            calls[c] = next(reversed(driver.loop.owners))
+    collected = GroupDriver._collected
 
     def _collected(driver, c, ref, data):
         c0 = killed.get("c")
-        if c0 is not None and c != c0 and c0 in calls and not settled(driver):
-            ray.wait([calls[c0]], timeout=120)
+        if c0 is not None and c != c0 and not settled(driver):
+            driver.loop.later(0.1, lambda: _collected(driver, c, ref, data))
+            return
         collected(driver, c, ref, data)
         if not killed and len(driver.pids) == driver.n_collectors:
             killed["c"], killed["pid"] = c, driver.pids[c]
@@ -268,7 +262,6 @@ def kill_a_collector(monkeypatch, settled, restarts: bool) -> dict:
             if restarts:
                 wait_until_alive(driver.collectors[c])
 
-    monkeypatch.setattr(GroupDriver, "_collect", _collect)
     monkeypatch.setattr(GroupDriver, "_collected", _collected)
     return killed
 
