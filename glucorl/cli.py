@@ -371,7 +371,6 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from glucorl.agents.checkpoints import CheckpointError, load
     from glucorl.agents.config import make_config
     from glucorl.agents.evaluate import test_evaluation
-
     from glucorl.io import folder_as_a_set
 
     out = _results_dir(args.out)

@@ -52,6 +52,7 @@ from tensordict import TensorDict
 
 from glucorl.agents import stacked as S
 from glucorl.agents.networks import NetConfig
+from glucorl.validation import check, is_number, positive
 
 COMPILE_MODES = ("auto", "off", "compile", "cudagraphs")
 LOSS_KEYS = ("loss_actor", "loss_qvalue", "loss_value", "loss_alpha", "alpha")
@@ -69,8 +70,6 @@ class SACConfig:
     compile: str = "auto"              #: auto, off, compile, cudagraphs
 
     def __post_init__(self) -> None:
-        from glucorl.validation import check, is_number, positive
-
         g, t = self.gamma, self.tau
         check(self, {
             "compile": (self.compile in COMPILE_MODES, ", ".join(COMPILE_MODES)),

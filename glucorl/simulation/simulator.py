@@ -24,6 +24,7 @@ from glucorl.simulation import kernel, model
 from glucorl.simulation.meals import (MealPlan, draw_days, meal_rng, paper_slots,
                                       predictable_slots, simglucose_random_scenario)
 from glucorl.simulation.sensor import NoiseStream, get_pump, get_sensor
+from glucorl.validation import check, ints
 
 HISTORY_KEYS = ("bg", "cgm", "cho", "insulin", "meal")
 #: meal sources; ``predictable:H`` and ``predictable-kg:H`` take a meal-time SD of H hours
@@ -66,18 +67,12 @@ class SimConfig:
     history: int = 48             #: control steps of history kept per row
 
     def __post_init__(self) -> None:
-        checks = {
+        check(self, {
             "dbar_units": (self.dbar_units in ("mg", "paper"), "mg, paper"),
             "dtype": (self.dtype in ("float64", "float32"), "float64, float32"),
             "backend": (self.backend in ("auto", "kernel", "torch"), "auto, kernel, torch"),
-            "substeps": (isinstance(self.substeps, int) and self.substeps >= 1, "an integer >= 1"),
-            "control_minutes": (isinstance(self.control_minutes, int) and self.control_minutes >= 1,
-                                "an integer >= 1"),
-            "history": (isinstance(self.history, int) and self.history >= 1, "an integer >= 1"),
-        }
-        for key, (ok, valid) in checks.items():
-            if not ok:
-                raise ValueError(f"invalid {key}={getattr(self, key)!r}; valid: {valid}")
+            **ints(self, 1, "substeps", "control_minutes", "history"),
+        })
         parse_meals(self.meals)
         get_sensor(self.sensor)
         get_pump(self.pump)
