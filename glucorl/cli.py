@@ -70,6 +70,17 @@ def _positive(kind):
     return parse
 
 
+def _minutes_or_zero(text: str) -> float:
+    """A training budget in minutes: finite and >= 0 (0: no training)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0 (0: baselines only)")
+    return value
+
+
 def _meal_source(text: str) -> str:
     try:
         parse_meals(text)
@@ -314,7 +325,10 @@ def cmd_train(args: argparse.Namespace) -> int:
     if cfg.method == "rl-trans" and not req["source_checkpoint"]:
         raise CliError("rl-trans fine-tunes a trained model: give --source-checkpoint")
     if req["source_checkpoint"]:  # refuse a bad source before anything starts
-        checkpoints.stacked_networks([checkpoints.load(req["source_checkpoint"])], cfg)
+        if cfg.method != "rl-trans":
+            raise CliError(f"--source-checkpoint: only rl-trans starts from a trained model "
+                           f"({cfg.method} trains from scratch)")
+        checkpoints.check_source(checkpoints.load(req["source_checkpoint"]), cfg)
     spec = jobs.JobSpec(cfg, req["patients"], req["restarts"], req["collectors"], req["source_checkpoint"],
                         req.get("group_size"))
     started_ray = not ray.is_initialized()
@@ -538,7 +552,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/main")
     p.add_argument("--rollouts", type=_positive(int), default=100)
     p.add_argument("--patient", type=_patient, default="adult#001")
-    p.add_argument("--minutes", type=float, default=12.0, help="training budget (0: baselines only)")
+    p.add_argument("--minutes", type=_minutes_or_zero, default=12.0,
+                   help="training budget (0: baselines only)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_run)
 

@@ -295,3 +295,68 @@ def test_run_command_writes_the_baseline_table_and_a_trained_agent(ray_local, tm
     assert set(trained["methods"]) == {"rl-scratch", "pid", "bb"}
     assert (tmp_path / "rl-scratch" / "adult001" / "learning_curve.png").exists()
     assert "adult#001" in (tmp_path / "rl-scratch" / "report.md").read_text()
+
+
+# ------------------------------------------------------- every subcommand, bad values
+def _checkpoint(path: Path, preset: str, method: str) -> Path:
+    """A real checkpoint file of ``method`` under ``preset`` (fresh networks)."""
+    from glucorl.agents import checkpoints, stacked
+    from glucorl.agents.config import make_config
+
+    cfg = make_config(preset, method)
+    states = stacked.to_states(*stacked.init_params(cfg.net, cfg.env.obs_shape, [0]), cfg.net,
+                               cfg.env.obs_shape)
+    checkpoints.save(path, cfg, "adult#001", states[0], {"epoch": 0})
+    return path
+
+
+TRAIN = ["train", "--method", "rl-trans", "--patients", "adult#001", "--preset", "smoke"]
+
+#: (argv with {d} for the test's folder, what the one error line must name); the folder must
+#: hold the same files afterwards, and nothing may raise past main()
+BAD_EVERYWHERE = {
+    "simulate: negative days": (["simulate", "--patient", "adult#001", "--days", "-1", "--out", "{d}/t.csv"], ["--days"]),
+    "baseline: unknown method": (["baseline", "--method", "mpc", "--out", "{d}/b"], ["mpc"]),
+    "baseline: into a folder of other files": (["baseline", "--patients", "adult#001", "--rollouts", "1",
+                                                "--days", "0.1", "--out", "{d}"], ["new or empty"]),
+    "run: negative minutes": (["run", "--minutes", "-1", "--out", "{d}/r"], ["--minutes"]),
+    "run: nan minutes": (["run", "--minutes", "nan", "--out", "{d}/r"], ["--minutes"]),
+    "run: unknown patient": (["run", "--patient", "adult#999", "--out", "{d}/r"], ["adult#999"]),
+    "run: zero rollouts": (["run", "--rollouts", "0", "--out", "{d}/r"], ["--rollouts"]),
+    "run: a file as the folder": (["run", "--out", "{d}/scratch.ckpt"], ["not a folder"]),
+    "train: source of another method's action map": (TRAIN + ["--source-checkpoint", "{d}/ma.pt", "--out", "{d}/t"],
+                                                      ["variant='ma'"]),
+    "train: source of another network": (TRAIN + ["--source-checkpoint", "{d}/laptop.pt", "--out", "{d}/t"],
+                                         ["does not match"]),
+    "train: source for a method from scratch": (["train", "--method", "rl-scratch", "--patients", "adult#001",
+                                                 "--preset", "smoke", "--source-checkpoint", "{d}/scratch.ckpt",
+                                                 "--out", "{d}/t"], ["only rl-trans"]),
+    "train: corrupt source": (TRAIN + ["--source-checkpoint", "{d}/corrupt.pt", "--out", "{d}/t"], ["corrupt"]),
+    "train: type of a setting": (TRAIN + ["--set", "utd=abc", "--out", "{d}/t"], ["utd"]),
+    "train: resume of no job": (["train", "--resume", "{d}"], ["job.json"]),
+    "paper: unknown scale": (["paper", "--scale", "huge", "--out", "{d}/p"], ["huge"]),
+    "paper: resume of no job": (["paper", "--resume", "{d}"], ["paper.json"]),
+    "evaluate: corrupt checkpoint": (["evaluate", "--checkpoint", "{d}/corrupt.pt", "--out", "{d}/e"], ["corrupt"]),
+    "evaluate: unknown baseline": (["evaluate", "--checkpoint", "{d}/scratch.ckpt", "--baselines", "mpc",
+                                    "--rollouts", "1", "--days", "0.1", "--out", "{d}/e"], ["mpc"]),
+    "evaluate: unknown patient": (["evaluate", "--checkpoint", "{d}/scratch.ckpt", "--patient", "adult#999",
+                                   "--out", "{d}/e"], ["adult#999"]),
+    "report: no folder": (["report", "{d}/missing"], ["not a folder"]),
+    "report: not a job folder": (["report", "{d}"], ["summary.json"]),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_EVERYWHERE))
+def test_every_subcommand_refuses_bad_values_with_one_line_and_writes_nothing(case, tmp_path, capsys):
+    (tmp_path / "corrupt.pt").write_bytes(b"not a checkpoint")
+    _checkpoint(tmp_path / "ma.pt", "smoke", "rl-ma")
+    _checkpoint(tmp_path / "laptop.pt", "laptop", "rl-scratch")
+    _checkpoint(tmp_path / "scratch.ckpt", "smoke", "rl-scratch")
+    def files():
+        return {p: p.is_file() and p.read_bytes() for p in tmp_path.rglob("*")}
+
+    before = files()
+    argv, needles = BAD_EVERYWHERE[case]
+    rc, _, err = run_main([a.format(d=tmp_path) for a in argv], capsys)
+    assert_one_line_error(rc, err, *needles)
+    assert files() == before

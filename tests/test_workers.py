@@ -286,11 +286,34 @@ def kill_the_learner_after(monkeypatch, epoch: int, when=lambda driver: True) ->
     return killed
 
 
+def kill_the_rebuilt_learner_in_its_refill(monkeypatch) -> list[int]:
+    """SIGKILL the learner of a group's first rebuild, once, while its buffer is refilled
+    from the shards (before the first shard goes in). Returns the killed pid."""
+    import ray
+
+    from workers.run import GroupDriver
+
+    killed: list[int] = []
+    refill = GroupDriver._refill
+
+    def _refill(driver):
+        if driver.recoveries == 1 and not killed:
+            assert driver.shard_rows, "no shard to refill from: the kill would not be in the refill"
+            killed.append(ray.get(driver.learner.pid.remote()))
+            os.kill(killed[-1], signal.SIGKILL)
+        refill(driver)
+
+    monkeypatch.setattr(GroupDriver, "_refill", _refill)
+    return killed
+
+
 def test_killed_collector_evaluator_and_learner_come_back_and_training_goes_on(ray_local, tmp_path,
                                                                             monkeypatch):
     killed = kill_a_collector(monkeypatch, lambda d: d.collector_restarts > 0, restarts=True)
-    # the learner after the collector's restart is counted (a rebuild starts new collectors)
+    # the learner after the collector's restart is counted (a rebuild starts new collectors),
+    # then the new learner while it refills its buffer: a second rebuild
     learners = kill_the_learner_after(monkeypatch, epoch=2, when=lambda d: d.collector_restarts > 0)
+    rebuilt = kill_the_rebuilt_learner_in_its_refill(monkeypatch)
 
     def on_epoch(driver, k, record):
         if record["epoch"] == 1:  # the evaluator: epochs 2.. are evaluated after it is back
@@ -305,17 +328,19 @@ def test_killed_collector_evaluator_and_learner_come_back_and_training_goes_on(r
     assert d.collector_restarts == 1 and d.pids[killed["c"]] != killed["pid"]
     assert records[-1]["collector_restarts"] == 1
     assert d.pool.pids[0] != killed["evaluator"]
-    # the learner: rebuilt in the job from the last epoch's state, the epoch under way redone
-    assert len(learners) == 1 and d.recoveries == res.recoveries == 1 and not res.failed
+    # the learner: rebuilt in the job from the last epoch's state, the epoch under way redone;
+    # the rebuilt one killed in its refill: rebuilt again
+    assert len(learners) == len(rebuilt) == 1 and learners != rebuilt
+    assert d.recoveries == res.recoveries == 2 and not res.failed
     rec = [r["recoveries"] for r in records]
-    assert rec[:3] == [0, 0, 0] and rec[-1] == 1 and rec == sorted(rec)
+    assert rec[:3] == [0, 0, 0] and rec[-1] == 2 and rec == sorted(rec)
     assert all(a["updates"] < b["updates"] for a, b in zip(records, records[1:]))
     run = tmp_path / "adult001" / "restart_0"
     for e in range(8):
         assert load_checkpoint(run / "checkpoints" / f"epoch_{e:04d}.pt")["record"]["epoch"] == e
-    assert load_state(tmp_path / "groups" / "g000" / "state" / "state.pt")["recoveries"] == 1
+    assert load_state(tmp_path / "groups" / "g000" / "state" / "state.pt")["recoveries"] == 2
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["runs"]["adult001 restart_0"] == {"epochs": 8, "collector_restarts": 1, "recoveries": 1}
+    assert summary["runs"]["adult001 restart_0"] == {"epochs": 8, "collector_restarts": 1, "recoveries": 2}
     assert (tmp_path / "adult001" / "summary.json").exists()
 
 

@@ -225,7 +225,8 @@ class Job:
 
         spec, cfg = self.spec, self.spec.config
         self.source = checkpoints.load(spec.source_checkpoint) if spec.source_checkpoint else None
-        self.pool = EvaluatorPool(self.plan.evaluators, self.plan.evaluator_cpus, self.loop)
+        self.pool = EvaluatorPool(self.plan.evaluators, self.plan.evaluator_cpus, self.loop,
+                                  max_restarts=self.plan.resources.max_restarts)
         groups = spec.groups()
         self.group_of = {run: g for g, runs in enumerate(groups) for run in runs}
         self.queue = [g for g in range(len(groups)) if not self._group_complete(g)]

@@ -71,7 +71,7 @@ class Resources:
     learner_cpus: float = 1.0
     learner_gpus: float = 0.0
     collector_cpus: float = 1.0
-    max_restarts: int = 10        #: Ray restarts of a collector before it is dropped
+    max_restarts: int = 10        #: Ray restarts of a collector or evaluator before it is dropped
     max_recoveries: int = 3       #: in-job rebuilds of a group's learner before the group fails
 
 
@@ -129,6 +129,7 @@ class GroupDriver:
         self.training_done = False
         self.collector_restarts = 0
         self.recoveries = 0               # learner rebuilds in this job (and before: from the state)
+        self.carried_s = 0.0              # training seconds up to the last rebuild (wall time goes on)
         self.failed: str | None = None    # why the group stopped, once out of recoveries
         self.gen = 0                      # the actors' generation: answers of older ones are dropped
         self.eval_submitted: set[int] = set()   # epochs whose evaluation is with the pool
@@ -159,7 +160,9 @@ class GroupDriver:
                 self.records[k] = json.loads((run.out / "epochs.json").read_text())
         self.epoch = state["epoch"] if state else 0            # next epoch to train
         self.frames = state["frames"] if state else 0           # per run
-        self.elapsed0 = state["elapsed_s"] if state else 0.0    # training seconds before now
+        # training seconds before now: after an in-job rebuild, the time since the state counts
+        # too (the epoch redone is paid from the --minutes budget)
+        self.elapsed0 = max(state["elapsed_s"] if state else 0.0, self.carried_s)
         self.learn_from = state["learn_from"] if state else None
         self.training_done = state["training_done"] if state else False
         self.n_shards = state["shards"] if state else 0
@@ -187,11 +190,17 @@ class GroupDriver:
                                        [run_seed(cfg, r.patient, r.restart) for r in self.runs])
         threads = max(1, int(res.learner_cpus))
         group_seed = zlib.crc32(json.dumps([[r.patient, r.restart] for r in self.runs]).encode())
+        from ray.exceptions import RayActorError
+
         self.learner = ray.remote(LearnerWorker).options(
             num_cpus=res.learner_cpus, num_gpus=res.learner_gpus, max_restarts=0).remote(
             cfg, init, seed=group_seed + 1000 * cfg.seed_base,
             resume=state["learner"] if state else None, threads=threads)
-        self._refill()
+        try:
+            self._refill()  # waits for the learner: for a free CPU, after a lost node
+        except RayActorError as exc:  # the new learner died while its buffer was refilled
+            self._recover(exc)
+            return
         self.weights = self.learner.weights.remote()
         self.in_flight_updates = 0
         self.learn_calls = 0
@@ -245,6 +254,7 @@ class GroupDriver:
         redone. Once out of ``max_recoveries``, the group stops (``failed``) and the job goes
         on without it; ``--resume`` continues it from the same state."""
         self.recoveries += 1
+        self.carried_s = self.elapsed0 + time.monotonic() - self.t0
         self._stop_actors()
         self.gen += 1
         why = type(exc).__name__
@@ -293,13 +303,16 @@ class GroupDriver:
 
     def _collected(self, c: int, ref, data) -> None:
         import ray
-        from ray.exceptions import ActorDiedError, RayActorError
+        from ray.exceptions import ActorDiedError, ObjectLostError, RayActorError
 
         if not self.collectors:  # training is over; a late answer
             return
         try:
             out = ray.get(ref)
-        except RayActorError as e:  # died: Ray restarts it; give it the call again
+        except (RayActorError, ObjectLostError) as e:
+            # died: Ray restarts it; give it the call again. Or the weights it was given were
+            # lost with the learner's node: the learner's own calls fail too, the group is
+            # rebuilt (a new generation), and this retry is dropped or uses the new weights.
             if isinstance(e, ActorDiedError):
                 self.deaths[c] = self.deaths.get(c, 0) + 1
                 if gone_for_good(self.deaths[c], self.resources.max_restarts):

@@ -74,6 +74,22 @@ def check_shape(state: dict[str, Any], cfg: TrainConfig) -> None:
                               f"does not match {dataclasses.asdict(cfg.net)} / {list(cfg.env.obs_shape)}")
 
 
+#: what a policy's outputs mean: a source must share them with the run that starts from it
+ACTION_SETTINGS = ("variant", "residual_basal", "action_scale")
+
+
+def check_source(state: dict[str, Any], cfg: TrainConfig) -> None:
+    """Refuse a source checkpoint (RL-Trans) that ``cfg``'s run cannot start from: another
+    network shape or observation, or another action map (its actions would mean other doses)."""
+    check_shape(state, cfg)
+    env = state.get("env") or {}
+    other = [f"{k}={env.get(k)!r} (this run: {getattr(cfg.env, k)!r})"
+             for k in ACTION_SETTINGS if env.get(k) != getattr(cfg.env, k)]
+    if other:
+        raise CheckpointError(f"source checkpoint of {state.get('method')} acts with another action "
+                              f"map: {', '.join(other)}")
+
+
 def split(params: TensorDict, stats: TensorDict, cfg: TrainConfig, patients: list[str],
           records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """K per-run checkpoints from stacked networks (run k: ``patients[k]``, ``records[k]``)."""

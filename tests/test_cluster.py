@@ -1,0 +1,181 @@
+"""A real multi-node Ray cluster on loopback (``ray start --head`` and ``ray start --address``,
+each node its own processes): a job that joins it with ``--address`` loses the worker node
+that runs every one of its actors (SIGKILL to the node's processes, by their ids), a
+replacement node joins, and the job heals itself; then its launcher is killed and
+``--resume`` finishes it. The head runs no work (``--num-cpus=0``, as on a production
+cluster), so the job's learner, collectors and evaluator are all on the node that dies."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from glucorl.agents.checkpoints import load as load_checkpoint
+from workers.run import load_state
+
+ROOT = Path(__file__).resolve().parents[1]
+RAY = str(Path(sys.executable).parent / "ray")
+#: node processes: token auth off (set explicitly), and a lost node noticed within seconds
+#: (Ray's default health check takes about 15 s to declare a node dead)
+NODE_ENV = dict(os.environ, RAY_AUTH_MODE="disabled", RAY_health_check_period_ms="1000",
+                RAY_health_check_timeout_ms="1000", RAY_health_check_failure_threshold="3",
+                RAY_health_check_initial_delay_ms="1000", PYTHONWARNINGS="ignore")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class LoopbackCluster:
+    """Ray nodes on 127.0.0.1, each a ``ray start --block`` process in its own session, with
+    its own ports (several raylets share this host)."""
+
+    def __init__(self) -> None:
+        self.nodes: list[subprocess.Popen] = []
+        self.port = free_port()
+        self.address = f"127.0.0.1:{self.port}"
+
+    def _start(self, *args: str) -> subprocess.Popen:
+        ports = [f"--{name}={free_port()}" for name in (
+            "node-manager-port", "object-manager-port", "dashboard-agent-listen-port",
+            "dashboard-agent-grpc-port", "runtime-env-agent-port", "metrics-export-port")]
+        proc = subprocess.Popen([RAY, "start", "--block", "--node-ip-address=127.0.0.1",
+                                 "--disable-usage-stats", *ports, *args],
+                                env=NODE_ENV, cwd=ROOT, start_new_session=True,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        self.nodes.append(proc)
+        return proc
+
+    def head(self) -> subprocess.Popen:
+        proc = self._start("--head", f"--port={self.port}", "--num-cpus=0",
+                           "--include-dashboard=false", f"--ray-client-server-port={free_port()}")
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 60:
+            assert proc.poll() is None, proc.stderr.read()
+            try:
+                socket.create_connection(("127.0.0.1", self.port), timeout=1).close()
+                return proc
+            except OSError:
+                time.sleep(0.2)
+        raise AssertionError("the head did not open its port within 60 s")
+
+    def worker(self, cpus: int) -> subprocess.Popen:
+        return self._start(f"--address={self.address}", f"--num-cpus={cpus}")
+
+    def wait_for_cpus(self, cpus: float, timeout: float = 90) -> None:
+        """Until the cluster's alive nodes offer ``cpus`` CPUs (asked by a driver of its own)."""
+        code = ("import ray, sys, time\n"
+                f"ray.init(address='{self.address}', logging_level='ERROR')\n"
+                f"t0 = time.monotonic()\n"
+                f"while ray.cluster_resources().get('CPU', 0) != {cpus}:\n"
+                f"    assert time.monotonic() - t0 < {timeout}, ray.cluster_resources()\n"
+                "    time.sleep(0.5)\n")
+        subprocess.run([sys.executable, "-c", code], env=NODE_ENV, check=True, timeout=timeout + 30,
+                       capture_output=True)
+
+    @staticmethod
+    def kill(proc: subprocess.Popen) -> list[int]:
+        """SIGKILL a node: its ``ray start`` process and every process under it (raylet,
+        agents, the actors' workers), by their ids, listed before any of them dies."""
+        import psutil
+
+        try:
+            root = psutil.Process(proc.pid)
+            procs = [root, *root.children(recursive=True)]
+        except psutil.NoSuchProcess:
+            return []
+        for p in procs:
+            try:
+                p.send_signal(signal.SIGKILL)
+            except psutil.NoSuchProcess:
+                pass
+        proc.wait(30)
+        return [p.pid for p in procs]
+
+    def shutdown(self) -> None:
+        for proc in reversed(self.nodes):
+            self.kill(proc)
+
+
+@pytest.fixture
+def cluster():
+    c = LoopbackCluster()
+    try:
+        c.head()
+        yield c
+    finally:
+        c.shutdown()
+
+
+def launcher(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, str(ROOT / "launch.py"), "train", *args,
+                             "--no-dashboard", "--quiet"], cwd=ROOT, env=NODE_ENV, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+
+
+def records_of(run: Path) -> list[dict]:
+    try:
+        return json.loads((run / "epochs.json").read_text())
+    except FileNotFoundError:
+        return []
+
+
+def wait_for_records(run: Path, n: int, proc: subprocess.Popen, timeout: float = 240) -> None:
+    t0 = time.monotonic()
+    while len(records_of(run)) < n:
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() - t0 < timeout, f"no {n} records within {timeout} s"
+        time.sleep(0.2)
+
+
+def test_a_job_survives_the_loss_of_its_worker_node_and_of_its_launcher(cluster, tmp_path):
+    out, epochs = tmp_path / "job", 8
+    node_a = cluster.worker(3)
+    cluster.wait_for_cpus(3)
+    p = launcher("--address", cluster.address, "--method", "rl-scratch", "--patients", "adult#001",
+                 "--preset", "smoke", "--epochs", str(epochs), "--set", "test_every=0",
+                 "--collectors", "2", "--evaluators", "1", "--out", str(out))
+    run, group = out / "adult001" / "restart_0", out / "groups" / "g000"
+    wait_for_records(run, 2, p)
+
+    # the node with the learner (and its replay buffer), both collectors and the evaluator
+    killed = cluster.kill(node_a)
+    assert len(killed) >= 5                # ray start, raylet, agents, the job's actors
+    time.sleep(3)                          # lost for a while; then a replacement joins
+    cluster.worker(3)
+    wait_for_records(run, 5, p)
+    healed = records_of(run)
+    assert healed[-1]["recoveries"] >= 1, healed[-1]               # rebuilt in the job
+
+    # the launcher dies (the head and the new node go on): --resume finishes the job
+    os.killpg(p.pid, signal.SIGKILL)
+    p.wait(30)
+    before = records_of(run)
+    p = launcher("--resume", str(out), "--address", cluster.address)
+    stdout, stderr = p.communicate(timeout=300)
+    assert p.returncode == 0, stderr[-3000:]
+
+    records = records_of(run)
+    assert [r["epoch"] for r in records] == list(range(epochs))      # every epoch once
+    assert records[:len(before)] == before                          # nothing written was changed
+    updates = [r["updates"] for r in records]
+    assert updates == sorted(updates) and updates[0] > 0
+    for e in range(epochs):                                          # checkpoints intact
+        ckpt = load_checkpoint(run / "checkpoints" / f"epoch_{e:04d}.pt")
+        assert ckpt["record"]["epoch"] == e
+    assert sorted(f.name for f in (run / "checkpoints").iterdir()) == \
+        [f"epoch_{e:04d}.pt" for e in range(epochs)]
+    recoveries = load_state(group / "state" / "state.pt")["recoveries"]
+    assert recoveries >= 1 and records[-1]["recoveries"] == recoveries
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["runs"]["adult001 restart_0"]["recoveries"] == recoveries
+    assert (out / "adult001" / "summary.json").exists()            # tested after training
