@@ -140,6 +140,7 @@ class GroupDriver:
     # ------------------------------------------------------------------ start / resume
     def start(self) -> None:
         import ray
+        from ray.exceptions import RayActorError
 
         cfg, res = self.cfg, self.resources
         (self.out / "state").mkdir(parents=True, exist_ok=True)
@@ -190,8 +191,6 @@ class GroupDriver:
                                        [run_seed(cfg, r.patient, r.restart) for r in self.runs])
         threads = max(1, int(res.learner_cpus))
         group_seed = zlib.crc32(json.dumps([[r.patient, r.restart] for r in self.runs]).encode())
-        from ray.exceptions import RayActorError
-
         self.learner = ray.remote(LearnerWorker).options(
             num_cpus=res.learner_cpus, num_gpus=res.learner_gpus, max_restarts=0).remote(
             cfg, init, seed=group_seed + 1000 * cfg.seed_base,
