@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from glucorl.agents.checkpoints import load as load_checkpoint
-from workers.run import load_state
+from workers.run import RunStateError, load_state
 
 ROOT = Path(__file__).resolve().parents[1]
 RAY = str(Path(sys.executable).parent / "ray")
@@ -41,6 +41,7 @@ class LoopbackCluster:
 
     def __init__(self) -> None:
         self.nodes: list[subprocess.Popen] = []
+        self.drivers: list[subprocess.Popen] = []
         self.port = free_port()
         self.address = f"127.0.0.1:{self.port}"
 
@@ -101,7 +102,19 @@ class LoopbackCluster:
         proc.wait(30)
         return [p.pid for p in procs]
 
+    def launcher(self, *args: str) -> subprocess.Popen:
+        """``launch.py train ARGS`` in its own process group (a driver of this cluster)."""
+        proc = subprocess.Popen([sys.executable, str(ROOT / "launch.py"), "train", *args,
+                                 "--no-dashboard", "--quiet"], cwd=ROOT, env=NODE_ENV, text=True,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+        self.drivers.append(proc)
+        return proc
+
     def shutdown(self) -> None:
+        for proc in self.drivers:   # a launcher left by a failed test first
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(30)
         for proc in reversed(self.nodes):
             self.kill(proc)
 
@@ -116,12 +129,6 @@ def cluster():
         c.shutdown()
 
 
-def launcher(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, str(ROOT / "launch.py"), "train", *args,
-                             "--no-dashboard", "--quiet"], cwd=ROOT, env=NODE_ENV, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
-
-
 def records_of(run: Path) -> list[dict]:
     try:
         return json.loads((run / "epochs.json").read_text())
@@ -129,38 +136,48 @@ def records_of(run: Path) -> list[dict]:
         return []
 
 
-def wait_for_records(run: Path, n: int, proc: subprocess.Popen, timeout: float = 240) -> None:
+def state_of(group: Path) -> dict:
+    """The group's last epoch state (written atomically), or {} before the first."""
+    try:
+        return load_state(group / "state" / "state.pt")
+    except RunStateError:
+        return {}
+
+
+def wait_for(what: str, ready, proc: subprocess.Popen, timeout: float = 240):
+    """Until ``ready()`` is true, while the launcher runs. Waits on the group's state, not on
+    the records: a record lands after its evaluation, several epochs late on a slow machine."""
     t0 = time.monotonic()
-    while len(records_of(run)) < n:
+    while not (got := ready()):
         assert proc.poll() is None, proc.communicate()
-        assert time.monotonic() - t0 < timeout, f"no {n} records within {timeout} s"
+        assert time.monotonic() - t0 < timeout, f"{what}: not within {timeout} s"
         time.sleep(0.2)
+    return got
 
 
 def test_a_job_survives_the_loss_of_its_worker_node_and_of_its_launcher(cluster, tmp_path):
     out, epochs = tmp_path / "job", 8
-    node_a = cluster.worker(3)
+    cluster.worker(3)
     cluster.wait_for_cpus(3)
-    p = launcher("--address", cluster.address, "--method", "rl-scratch", "--patients", "adult#001",
+    p = cluster.launcher("--address", cluster.address, "--method", "rl-scratch", "--patients", "adult#001",
                  "--preset", "smoke", "--epochs", str(epochs), "--set", "test_every=0",
                  "--collectors", "2", "--evaluators", "1", "--out", str(out))
     run, group = out / "adult001" / "restart_0", out / "groups" / "g000"
-    wait_for_records(run, 2, p)
+    lost_at = wait_for("two epochs trained", lambda: (e := state_of(group).get("epoch", 0)) >= 2 and e, p)
 
     # the node with the learner (and its replay buffer), both collectors and the evaluator
-    killed = cluster.kill(node_a)
+    killed = cluster.kill(cluster.nodes[1])
     assert len(killed) >= 5                # ray start, raylet, agents, the job's actors
     time.sleep(3)                          # lost for a while; then a replacement joins
     cluster.worker(3)
-    wait_for_records(run, 5, p)
-    healed = records_of(run)
-    assert healed[-1]["recoveries"] >= 1, healed[-1]               # rebuilt in the job
+    wait_for("an epoch trained after the rebuild",
+             lambda: (st := state_of(group)).get("recoveries", 0) >= 1 and st["epoch"] >= lost_at + 2, p)
 
     # the launcher dies (the head and the new node go on): --resume finishes the job
     os.killpg(p.pid, signal.SIGKILL)
     p.wait(30)
     before = records_of(run)
-    p = launcher("--resume", str(out), "--address", cluster.address)
+    p = cluster.launcher("--resume", str(out), "--address", cluster.address)
     stdout, stderr = p.communicate(timeout=300)
     assert p.returncode == 0, stderr[-3000:]
 
@@ -174,8 +191,9 @@ def test_a_job_survives_the_loss_of_its_worker_node_and_of_its_launcher(cluster,
         assert ckpt["record"]["epoch"] == e
     assert sorted(f.name for f in (run / "checkpoints").iterdir()) == \
         [f"epoch_{e:04d}.pt" for e in range(epochs)]
-    recoveries = load_state(group / "state" / "state.pt")["recoveries"]
+    recoveries = state_of(group)["recoveries"]
     assert recoveries >= 1 and records[-1]["recoveries"] == recoveries
+    assert all(r["recoveries"] >= 1 for r in records[lost_at + 1:])  # trained after the loss
     summary = json.loads((out / "summary.json").read_text())
     assert summary["runs"]["adult001 restart_0"]["recoveries"] == recoveries
     assert (out / "adult001" / "summary.json").exists()            # tested after training
