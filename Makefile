@@ -1,11 +1,14 @@
 # make run   - create .venv, install, run the main job on an embedded local Ray
 # make test  - create .venv, install, run the test suite
+# make docker-engine - a Docker engine and compose tool (Debian's packages), dockerd started
+# make docker-image  - that, the stand-in base image and glucorl's image (docker/dev-engine.sh)
+# make test-docker   - build the image, run head + 2 workers + a smoke job with compose
 VENV ?= .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 RUN_ARGS ?=
 
-.PHONY: venv run test bench clean
+.PHONY: venv run test bench clean docker-engine docker-image test-docker
 
 venv: $(VENV)/.installed
 
@@ -23,6 +26,15 @@ run: venv
 
 test: venv
 	$(PY) -m pytest -q --durations=10
+
+docker-engine:
+	docker/dev-engine.sh engine
+
+docker-image:
+	docker/dev-engine.sh all
+
+test-docker: venv
+	GLUCORL_DOCKER_TEST=1 $(PY) -m pytest -q -s tests/test_docker.py
 
 bench: venv
 	$(PY) bench/sim_throughput.py
