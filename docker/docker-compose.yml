@@ -1,24 +1,42 @@
 # A local Ray cluster (head + scalable workers) and a launcher that trains against it.
+# Runs with `docker compose` (v2) and with `docker-compose` 1.29 (v1, Debian's). From the
+# repository root, with the results in ./runs/compose, owned by you:
 #
-#   docker compose -f docker/docker-compose.yml up --build --scale ray-worker=3
-#   dashboard: http://127.0.0.1:8265      results: ./runs/compose/ on the host
-#   resume:    docker compose -f docker/docker-compose.yml run --rm launcher \
-#                python launch.py train --address ray-head:6379 --resume /runs/compose
+#   mkdir -p runs && export GLUCORL_UID=$(id -u) GLUCORL_GID=$(id -g)
+#   docker compose -f docker/docker-compose.yml -p glucorl up --build --scale ray-worker=3
+#   dashboard: http://127.0.0.1:8265 (GLUCORL_DASHBOARD_PORT=8266 for another host port)
+#   resume:    docker compose -f docker/docker-compose.yml -p glucorl run --rm launcher \
+#                python launch.py train --address ray://ray-head:10001 --resume /runs/compose
+#
+# The launcher is a Ray Client driver (ray://, port 10001): it is no Ray node itself (a driver
+# that joins by the GCS address, ray-head:6379, must run on one), so the cluster's nodes are
+# the head and the workers; it writes every result file itself, under /runs.
+#
+# Settings (environment, or a .env file beside this one): GLUCORL_UID/GLUCORL_GID the
+# launcher's user (default 1000:1000), GLUCORL_RUNS the host folder mounted at /runs
+# (default ../runs, relative to this file), GLUCORL_DASHBOARD_PORT, HEAD_CPUS, WORKER_CPUS,
+# WORKERS, OBJECT_STORE_BYTES, GLUCORL_IMAGE (default glucorl:latest); GLUCORL_BASE, GLUCORL_TORCH_FIND_LINKS, GLUCORL_EXTRA_CA_CERTS the image's build
+# arguments (docker/Dockerfile; `docker/dev-engine.sh env` prints them for a machine without
+# registries).
 #
 # Token authentication is set explicitly: off by default (the dashboard is published on the
 # host's loopback only); RAY_AUTH_MODE=token RAY_AUTH_TOKEN=<secret> docker compose ... up
 # turns it on for every node (the dashboard then asks for that token).
-name: glucorl
 
 x-glucorl: &glucorl
   build:
     context: ..
     dockerfile: docker/Dockerfile
-  image: glucorl:latest
-  shm_size: "2gb"            # Ray's object store lives in /dev/shm
-  environment: &env
+    args:
+      BASE: ${GLUCORL_BASE:-python:3.11-slim}
+      TORCH_FIND_LINKS: ${GLUCORL_TORCH_FIND_LINKS:-}
+      EXTRA_CA_CERTS: ${GLUCORL_EXTRA_CA_CERTS:-}
+  image: ${GLUCORL_IMAGE:-glucorl:latest}
+  shm_size: "2gb"            # Ray's object store lives in /dev/shm (1 GB of it by default)
+  environment:
     RAY_AUTH_MODE: ${RAY_AUTH_MODE:-disabled}
     RAY_AUTH_TOKEN: ${RAY_AUTH_TOKEN:-}
+    RAY_USAGE_STATS_ENABLED: "0"
     RL_LOGGING_LEVEL: WARNING
 
 services:
@@ -26,18 +44,20 @@ services:
     <<: *glucorl
     command: >-
       ray start --head --port=6379 --dashboard-host=0.0.0.0 --dashboard-port=8265
-      --num-cpus=${HEAD_CPUS:-1} --block
+      --num-cpus=${HEAD_CPUS:-1} --object-store-memory=${OBJECT_STORE_BYTES:-1000000000} --block
     ports:
-      - "127.0.0.1:8265:8265"
+      - "127.0.0.1:${GLUCORL_DASHBOARD_PORT:-8265}:8265"
     healthcheck:
       test: ["CMD", "ray", "status", "--address", "127.0.0.1:6379"]
       interval: 5s
-      timeout: 10s
+      timeout: 20s
       retries: 24
 
   ray-worker:
     <<: *glucorl
-    command: ray start --address=ray-head:6379 --num-cpus=${WORKER_CPUS:-2} --block
+    command: >-
+      ray start --address=ray-head:6379 --num-cpus=${WORKER_CPUS:-2}
+      --object-store-memory=${OBJECT_STORE_BYTES:-1000000000} --block
     depends_on:
       ray-head:
         condition: service_healthy
@@ -46,11 +66,12 @@ services:
 
   launcher:
     <<: *glucorl
-    command: ["python", "launch.py", "train", "--address", "ray-head:6379",
+    command: ["python", "launch.py", "train", "--address", "ray://ray-head:10001",
               "--method", "rl-scratch", "--patients", "adult#001", "--preset", "laptop",
               "--minutes", "15", "--quiet", "--out", "/runs/compose"]
+    user: "${GLUCORL_UID:-1000}:${GLUCORL_GID:-1000}"
     volumes:
-      - ../runs:/runs         # only the launcher writes result files
+      - ${GLUCORL_RUNS:-../runs}:/runs         # only the launcher writes result files
     depends_on:
       ray-head:
         condition: service_healthy
