@@ -168,6 +168,21 @@ def test_resume_refuses_another_job(smoke_cli_job, tmp_path, capsys):
     assert after == before  # refusing wrote nothing
 
 
+def test_resume_after_training_is_done_trains_no_more(smoke_cli_job, tmp_path, capsys):
+    """A job whose training ended (killed during its final test, or finished): resume runs
+    the final test of the patients without a summary and trains nothing."""
+    import shutil
+
+    out = tmp_path / "done"
+    shutil.copytree(smoke_cli_job[0], out)
+    (out / "adult001" / "summary.json").unlink()
+    records = (out / "adult001" / "restart_0" / "epochs.json").read_bytes()
+    rc, err, _ = _cli(["train", "--resume", str(out), "--quiet"], capsys)
+    assert rc == 0, err
+    assert (out / "adult001" / "summary.json").exists()
+    assert (out / "adult001" / "restart_0" / "epochs.json").read_bytes() == records
+
+
 def test_corrupt_run_state_is_refused_and_kept(smoke_cli_job, tmp_path, capsys):
     import shutil
 

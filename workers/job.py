@@ -228,8 +228,8 @@ class Job:
         self.pool = EvaluatorPool(self.plan.evaluators, self.plan.evaluator_cpus, self.loop)
         groups = spec.groups()
         self.group_of = {run: g for g, runs in enumerate(groups) for run in runs}
+        self.groups = groups  # before the queue: _group_complete reads it
         self.queue = [g for g in range(len(groups)) if not self._group_complete(g)]
-        self.groups = groups
         self.patients_left = [p for p in spec.patients if not (self.out / _slug(p) / "summary.json").exists()]
         todo = spec.runs()
         total = len(todo) * cfg.epochs if cfg.minutes is None else None
