@@ -130,7 +130,8 @@ image() {
     done < <(build_env)
     log "docker build -f docker/Dockerfile ${args[*]} -t $IMAGE ."
     local t0=$SECONDS
-    # the classic builder (the engine from Debian has no buildx); DOCKER_BUILDKIT=1 works too
+    # the classic builder: the CLI here (28.x) has no buildx plugin, and docker-compose 1.29
+    # builds that way too (Debian's CLI, /usr/bin/docker, does BuildKit with DOCKER_BUILDKIT=1)
     local logf=/tmp/dev-engine-build.log
     (cd "$ROOT" && DOCKER_BUILDKIT=${DOCKER_BUILDKIT:-0} docker build -f docker/Dockerfile \
         "${args[@]}" -t "$IMAGE" .) > "$logf" 2>&1 || { tail -30 "$logf" >&2; exit 1; }
