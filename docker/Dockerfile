@@ -50,7 +50,9 @@ RUN set -eu; \
     $pip install -q "torch==$TORCH_VERSION"; \
     /opt/venv/bin/python -c "import torch; assert not torch.version.cuda, torch.__version__"; \
     if $pip list 2>/dev/null | grep -qi '^nvidia-'; then echo "CUDA packages pulled in" >&2; exit 1; fi
-# The package's dependencies (a layer that only pyproject.toml invalidates), then the package.
+# The package's dependencies (a layer that only pyproject.toml invalidates), then the package
+# as a wheel (not into the venv: the image copies the venv, then installs the wheel, so that a
+# change of the code rebuilds a layer of a few hundred kB, not the venv's 1.6 GB).
 COPY pyproject.toml /src/
 RUN set -eu; export PIP_CONFIG_FILE=/tmp/pip.conf PIP_CONSTRAINT=/tmp/constraints.txt; \
     /opt/venv/bin/python -c "import tomllib; print('\n'.join(tomllib.load(open('/src/pyproject.toml', 'rb'))['project']['dependencies']))" > /tmp/requirements.txt; \
@@ -59,21 +61,23 @@ COPY README.md LICENSE launch.py /src/
 COPY glucorl /src/glucorl
 COPY workers /src/workers
 RUN PIP_CONFIG_FILE=/tmp/pip.conf PIP_CONSTRAINT=/tmp/constraints.txt \
-    /opt/venv/bin/pip install -q --no-deps /src
+    /opt/venv/bin/pip wheel -q --no-deps -w /wheels /src
 
-# ---- the image: the base, a C compiler, the environment -----------------------------------
+# ---- the image: the base, a C compiler, the environment, the package ----------------------
 FROM ${BASE}
 RUN if ! command -v gcc > /dev/null; then \
       apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev \
       && rm -rf /var/lib/apt/lists/*; fi
 COPY --from=build /opt/venv /opt/venv
+COPY --from=build /wheels /tmp/wheels
 COPY launch.py /app/
 WORKDIR /app
 # Any uid may run it (compose runs the launcher as the host's user, so that its result files
 # are the user's): HOME, the kernel's cache and Ray's temp dir (/tmp) are writable by all.
 ENV PATH=/opt/venv/bin:$PATH HOME=/home/glucorl GLUCORL_CACHE=/var/cache/glucorl \
-    PYTHONDONTWRITEBYTECODE=1
-RUN mkdir -p "$HOME" "$GLUCORL_CACHE" && chmod 1777 "$HOME" "$GLUCORL_CACHE" \
+    PYTHONDONTWRITEBYTECODE=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_ROOT_USER_ACTION=ignore
+RUN pip install -q --no-cache-dir --no-index --no-deps /tmp/wheels/*.whl && rm -rf /tmp/wheels \
+ && mkdir -p "$HOME" "$GLUCORL_CACHE" && chmod 1777 "$HOME" "$GLUCORL_CACHE" \
  && python -c "from glucorl.simulation import kernel; assert kernel.available()" \
  && chmod -R a+rwX "$GLUCORL_CACHE"
 

@@ -14,6 +14,7 @@
 #   GLUCORL_BASE   base image name          (default glucorl-base:bookworm)
 #   GLUCORL_IMAGE  the project's image name (default glucorl:latest)
 #   DOCKERD_LOG    dockerd's log            (default /var/log/dockerd.log)
+#   GLUCORL_BUILD_FLAGS  more docker build flags, e.g. --no-cache (a cold build)
 set -euo pipefail
 
 ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -128,13 +129,13 @@ image() {
             GLUCORL_EXTRA_CA_CERTS=*) args+=(--build-arg "EXTRA_CA_CERTS=${line#*=}") ;;
         esac
     done < <(build_env)
-    log "docker build -f docker/Dockerfile ${args[*]} -t $IMAGE ."
+    log "docker build -f docker/Dockerfile ${GLUCORL_BUILD_FLAGS:-}${GLUCORL_BUILD_FLAGS:+ }${args[*]} -t $IMAGE ."
     local t0=$SECONDS
     # the classic builder: the CLI here (28.x) has no buildx plugin, and docker-compose 1.29
     # builds that way too (Debian's CLI, /usr/bin/docker, does BuildKit with DOCKER_BUILDKIT=1)
     local logf=/tmp/dev-engine-build.log
     (cd "$ROOT" && DOCKER_BUILDKIT=${DOCKER_BUILDKIT:-0} docker build -f docker/Dockerfile \
-        "${args[@]}" -t "$IMAGE" .) > "$logf" 2>&1 || { tail -30 "$logf" >&2; exit 1; }
+        ${GLUCORL_BUILD_FLAGS:-} "${args[@]}" -t "$IMAGE" .) > "$logf" 2>&1 || { tail -30 "$logf" >&2; exit 1; }
     grep -m1 'Sending build context' "$logf" | sed 's/^/dev-engine: /' || true
     log "built $IMAGE in $((SECONDS - t0)) s ($(docker image inspect -f '{{.Size}}' "$IMAGE" | awk '{printf "%.0f MB", $1/1e6}'))"
 }

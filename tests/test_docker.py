@@ -87,7 +87,7 @@ def test_image_installs_what_the_makefile_installs():
     assert args["BASE"] == "python:3.11-slim" and {"TORCH_FIND_LINKS", "PIP_INDEX", "EXTRA_CA_CERTS"} <= set(args)
     # torch first, alone (--no-deps) from the CPU source, then everything else under a constraint
     assert docker.index('--no-deps --index-url "$TORCH_INDEX_URL" "torch==$TORCH_VERSION"') \
-        < docker.index("COPY pyproject.toml") < docker.index("pip install -q --no-deps /src")
+        < docker.index("COPY pyproject.toml") < docker.index("pip wheel -q --no-deps -w /wheels /src")
     assert 'echo "torch==$TORCH_VERSION" > /tmp/constraints.txt' in docker
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())
     for pattern in project["tool"]["setuptools"]["packages"]["find"]["include"]:
