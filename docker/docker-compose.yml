@@ -47,10 +47,11 @@ services:
       --num-cpus=${HEAD_CPUS:-1} --object-store-memory=${OBJECT_STORE_BYTES:-1000000000} --block
     ports:
       - "127.0.0.1:${GLUCORL_DASHBOARD_PORT:-8265}:8265"
-    healthcheck:
-      test: ["CMD", "ray", "status", "--address", "127.0.0.1:6379"]
+    healthcheck:             # the GCS and the Ray Client server accept connections (cheap:
+      test: ["CMD", "python", "-c",   # `ray status` would take a core-second every time)
+             "import socket; [socket.create_connection(('127.0.0.1', p), 2).close() for p in (6379, 10001)]"]
       interval: 5s
-      timeout: 20s
+      timeout: 10s
       retries: 24
 
   ray-worker:
