@@ -133,6 +133,45 @@ def _cli(args, capsys):
     return rc, err, time.monotonic() - t0
 
 
+def test_ray_client_initialization_failure_is_tried_again(monkeypatch):
+    """A busy head's Ray Client server can fail to start a client's server ("Initialization
+    failure from server"): connect() tries ray:// twice more before it gives up."""
+    import socket
+
+    import ray
+
+    calls = []
+
+    def init(**kw):
+        calls.append(kw["address"])
+        if len(calls) < 3:
+            raise ConnectionAbortedError("Initialization failure from server:\nTraceback ...")
+        return type("Ctx", (), {"dashboard_url": None})()
+
+    monkeypatch.setattr(ray, "init", init)
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "cluster_resources", lambda: {"CPU": 3.0})
+    monkeypatch.setattr(jobs.time, "sleep", lambda s: None)
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        address = f"ray://127.0.0.1:{server.getsockname()[1]}"
+        assert jobs.connect(address)["cpus"] == 3.0 and len(calls) == 3
+
+    def always(**kw):
+        calls.append(kw["address"])
+        raise ConnectionAbortedError("Initialization failure from server:")
+
+    calls.clear()
+    monkeypatch.setattr(ray, "init", always)
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        with pytest.raises(jobs.JobError, match="Initialization failure"):  # 3 failures: the job's
+            jobs.connect(f"ray://127.0.0.1:{server.getsockname()[1]}")
+    assert len(calls) == 3
+
+
 @pytest.mark.parametrize("address, message", [
     ("127.0.0.1:9", "cannot reach a Ray cluster at 127.0.0.1:9"),
     ("no-such-host.invalid:6379", "cannot reach a Ray cluster at no-such-host.invalid:6379"),

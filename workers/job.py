@@ -94,7 +94,17 @@ def connect(address: str | None, *, num_cpus: int | None = None, dashboard: bool
                            include_dashboard=dashboard, dashboard_host="127.0.0.1",
                            runtime_env={"env_vars": env}, logging_level="WARNING")
         else:
-            ctx = ray.init(address=address, runtime_env={"env_vars": env}, logging_level="WARNING")
+            for attempt in range(3):
+                try:
+                    ctx = ray.init(address=address, runtime_env={"env_vars": env}, logging_level="WARNING")
+                    break
+                except ConnectionError as exc:
+                    # a Ray Client server that could not start this client's server in time
+                    # (a busy head) says so at once; a second try usually gets one
+                    if not (address.startswith("ray://") and attempt < 2
+                            and str(exc).startswith("Initialization failure")):
+                        raise
+                    time.sleep(2.0)
     except (ConnectionError, RuntimeError, ValueError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise JobError(f"cannot join the Ray cluster at {address}: {first}") from None
