@@ -133,6 +133,45 @@ def _cli(args, capsys):
     return rc, err, time.monotonic() - t0
 
 
+def test_ray_client_initialization_failure_is_tried_again(monkeypatch):
+    """A busy head's Ray Client server can fail to start a client's server ("Initialization
+    failure from server"): connect() tries ray:// twice more before it gives up."""
+    import socket
+
+    import ray
+
+    calls = []
+
+    def init(**kw):
+        calls.append(kw["address"])
+        if len(calls) < 3:
+            raise ConnectionAbortedError("Initialization failure from server:\nTraceback ...")
+        return type("Ctx", (), {"dashboard_url": None})()
+
+    monkeypatch.setattr(ray, "init", init)
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "cluster_resources", lambda: {"CPU": 3.0})
+    monkeypatch.setattr(jobs.time, "sleep", lambda s: None)
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        address = f"ray://127.0.0.1:{server.getsockname()[1]}"
+        assert jobs.connect(address)["cpus"] == 3.0 and len(calls) == 3
+
+    def always(**kw):
+        calls.append(kw["address"])
+        raise ConnectionAbortedError("Initialization failure from server:")
+
+    calls.clear()
+    monkeypatch.setattr(ray, "init", always)
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        with pytest.raises(jobs.JobError, match="Initialization failure"):  # 3 failures: the job's
+            jobs.connect(f"ray://127.0.0.1:{server.getsockname()[1]}")
+    assert len(calls) == 3
+
+
 @pytest.mark.parametrize("address, message", [
     ("127.0.0.1:9", "cannot reach a Ray cluster at 127.0.0.1:9"),
     ("no-such-host.invalid:6379", "cannot reach a Ray cluster at no-such-host.invalid:6379"),
@@ -166,6 +205,21 @@ def test_resume_refuses_another_job(smoke_cli_job, tmp_path, capsys):
     assert rc == 2 and "already holds a training job" in err
     after = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
     assert after == before  # refusing wrote nothing
+
+
+def test_resume_after_training_is_done_trains_no_more(smoke_cli_job, tmp_path, capsys):
+    """A job whose training ended (killed during its final test, or finished): resume runs
+    the final test of the patients without a summary and trains nothing."""
+    import shutil
+
+    out = tmp_path / "done"
+    shutil.copytree(smoke_cli_job[0], out)
+    (out / "adult001" / "summary.json").unlink()
+    records = (out / "adult001" / "restart_0" / "epochs.json").read_bytes()
+    rc, err, _ = _cli(["train", "--resume", str(out), "--quiet"], capsys)
+    assert rc == 0, err
+    assert (out / "adult001" / "summary.json").exists()
+    assert (out / "adult001" / "restart_0" / "epochs.json").read_bytes() == records
 
 
 def test_corrupt_run_state_is_refused_and_kept(smoke_cli_job, tmp_path, capsys):
