@@ -5,9 +5,10 @@ Docker engine answers, the real thing: build the image, start a head, 2 workers 
 launcher with compose, train a smoke job, find its results on the host and the cluster's
 nodes through the dashboard on the host's loopback.
 
-The real thing runs when ``docker info`` answers or when ``GLUCORL_DOCKER_TEST=1`` asks for it
-(then ``docker/dev-engine.sh`` installs and starts an engine first, if needed: root on a
-Debian machine); ``GLUCORL_DOCKER_TEST=0`` skips it. ``make test-docker`` runs it."""
+The real thing is opt-in (it builds an image and starts four containers: minutes on a
+2-core machine): ``GLUCORL_DOCKER_TEST=1`` (``make test-docker``) runs it, after
+``docker/dev-engine.sh`` has installed and started an engine if none answers (root on a
+Debian machine). CI (``.ci/run``: ``make test``) does not opt in."""
 from __future__ import annotations
 
 import json
@@ -135,19 +136,18 @@ def _compose_cmd() -> list[str]:
 @pytest.fixture(scope="module")
 def docker_image():
     """glucorl:test (its own tag, kept between runs as the build cache), built with
-    docker/dev-engine.sh where this is a machine like the dev machine (asked for, or its
-    stand-in base image is there), else with the Dockerfile's public defaults."""
+    docker/dev-engine.sh where this is a machine like the dev machine (an engine this test
+    installed, or its stand-in base image is there), else with the Dockerfile's public defaults."""
     asked = os.environ.get("GLUCORL_DOCKER_TEST")
-    if asked == "0":
-        pytest.skip("GLUCORL_DOCKER_TEST=0")
-    if not _engine_answers():
-        if asked != "1":
-            pytest.skip("no Docker engine answers `docker info`; GLUCORL_DOCKER_TEST=1 (make "
-                        "test-docker) runs docker/dev-engine.sh to install and start one")
+    if asked != "1":
+        pytest.skip("opt-in: GLUCORL_DOCKER_TEST=1 (make test-docker) builds the image and trains "
+                    "on a compose cluster (docker/dev-engine.sh installs an engine where none answers)")
+    installed = not _engine_answers()
+    if installed:  # a machine like the dev machine: its engine, base image and wheels
         subprocess.run([str(DOCKER / "dev-engine.sh"), "engine"], check=True)
     image = os.environ.get("GLUCORL_TEST_IMAGE", "glucorl:test")
-    dev = asked == "1" or subprocess.run(["docker", "image", "inspect", "glucorl-base:bookworm"],
-                                         capture_output=True).returncode == 0
+    dev = installed or subprocess.run(["docker", "image", "inspect", "glucorl-base:bookworm"],
+                                      capture_output=True).returncode == 0
     t0 = time.monotonic()
     if dev:
         subprocess.run([str(DOCKER / "dev-engine.sh"), "image"], check=True,
