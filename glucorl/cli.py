@@ -58,27 +58,18 @@ def _count(text: str) -> int:
     return value
 
 
-def _positive(kind):
+def _positive(kind, zero: str | None = None):
+    """A finite number > 0 of ``kind``; with ``zero`` (what 0 means), >= 0."""
     def parse(text: str):
         try:
             value = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-        if not (value > 0 and math.isfinite(value)):
-            raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
+        if not ((value > 0 or (zero is not None and value == 0)) and math.isfinite(value)):
+            raise argparse.ArgumentTypeError(f"{text!r} must be > 0" if zero is None
+                                             else f"{text!r} must be >= 0 ({zero})")
         return value
     return parse
-
-
-def _minutes_or_zero(text: str) -> float:
-    """A training budget in minutes: finite and >= 0 (0: no training)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0 (0: baselines only)")
-    return value
 
 
 def _meal_source(text: str) -> str:
@@ -552,7 +543,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/main")
     p.add_argument("--rollouts", type=_positive(int), default=100)
     p.add_argument("--patient", type=_patient, default="adult#001")
-    p.add_argument("--minutes", type=_minutes_or_zero, default=12.0,
+    p.add_argument("--minutes", type=_positive(float, zero="0: baselines only"), default=12.0,
                    help="training budget (0: baselines only)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_run)

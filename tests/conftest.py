@@ -47,3 +47,12 @@ def ray_local():
                                        "RL_LOGGING_LEVEL": "WARNING"}})
     yield ray
     ray.shutdown()
+
+
+def free_port() -> int:
+    """A TCP port free on the loopback now."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

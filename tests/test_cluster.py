@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import free_port
 
 from glucorl.agents.checkpoints import load as load_checkpoint
 from workers.run import RunStateError, load_state
@@ -27,12 +28,6 @@ RAY = str(Path(sys.executable).parent / "ray")
 NODE_ENV = dict(os.environ, RAY_AUTH_MODE="disabled", RAY_health_check_period_ms="1000",
                 RAY_health_check_timeout_ms="1000", RAY_health_check_failure_threshold="3",
                 RAY_health_check_initial_delay_ms="1000", PYTHONWARNINGS="ignore")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class LoopbackCluster:

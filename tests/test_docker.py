@@ -16,7 +16,6 @@ import os
 import re
 import shlex
 import shutil
-import socket
 import subprocess
 import time
 import tomllib
@@ -24,6 +23,7 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+from conftest import free_port
 
 yaml = pytest.importorskip("yaml")
 ROOT = Path(__file__).resolve().parents[1]
@@ -159,12 +159,6 @@ def docker_image():
     return image
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _get_json(url: str):
     with urllib.request.urlopen(url, timeout=10) as r:
         return json.loads(r.read())
@@ -177,7 +171,7 @@ def cluster(docker_image, tmp_path_factory):
     uid, gid = (os.getuid(), os.getgid()) if os.getuid() else (4242, 4242)  # root: a plain uid
     if not os.getuid():
         os.chown(runs, uid, gid)
-    port = _free_port()
+    port = free_port()
     env = {**os.environ, "GLUCORL_IMAGE": docker_image, "GLUCORL_RUNS": str(runs),
            "GLUCORL_UID": str(uid), "GLUCORL_GID": str(gid), "GLUCORL_DASHBOARD_PORT": str(port),
            "HEAD_CPUS": "1", "WORKER_CPUS": "1", "RAY_AUTH_MODE": "disabled"}
