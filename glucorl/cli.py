@@ -252,13 +252,34 @@ def _setting(text: str) -> tuple[str, object]:
 
 #: train options that define the job (a resume may repeat them, never change them)
 JOB_OPTIONS = ("method", "patients", "preset", "restarts", "epochs", "minutes", "settings",
-               "source_checkpoint", "collectors", "device", "group_size")
+               "source_checkpoint", "collectors", "device", "group_size", "train_patients",
+               "test_patients")
+
+
+def _population_patients(given: dict, method: str | None) -> None:
+    """rl-pop's --train-patients / --test-patients (default all 30 each) into the request's
+    ``train_patients`` and ``patients`` (its test patients); refused for other methods."""
+    if method != "rl-pop":
+        for k in ("train_patients", "test_patients"):
+            if k in given:
+                raise CliError(f"--{k.replace('_', '-')}: only rl-pop trains on one set of patients "
+                               f"and tests on another (use --patients)")
+        return
+    if "patients" in given:
+        raise CliError("rl-pop trains one policy for a set of patients: give --train-patients and "
+                       "--test-patients (default: all 30 each), not --patients")
+    given["patients"] = given.pop("test_patients", None) or patient_table.all_names()
+    given.setdefault("train_patients", patient_table.all_names())
 
 
 def _train_request(args: argparse.Namespace, saved: dict | None) -> dict:
-    given = {k: getattr(args, k) for k in JOB_OPTIONS if getattr(args, k) not in (None, [])}
+    given = {k: getattr(args, k) for k in JOB_OPTIONS if getattr(args, k, None) not in (None, [])}
     if "settings" in given:
         given["settings"] = dict(given["settings"])
+    if saved is not None and saved["request"].get("method") == "rl-pop" and "test_patients" in given:
+        given["patients"] = given.pop("test_patients")
+    elif saved is None:
+        _population_patients(given, given.get("method"))
     if saved is not None:
         req = saved["request"]
         changed = [f"--{k.replace('_', '-')} {v!r} (saved: {req.get(k)!r})" for k, v in given.items()
@@ -273,7 +294,7 @@ def _train_request(args: argparse.Namespace, saved: dict | None) -> dict:
             "epochs": given.get("epochs"), "minutes": given.get("minutes"),
             "settings": given.get("settings", {}), "source_checkpoint": given.get("source_checkpoint"),
             "collectors": given.get("collectors"), "device": given.get("device", "cpu"),
-            "group_size": given.get("group_size")}
+            "group_size": given.get("group_size"), "train_patients": given.get("train_patients")}
 
 
 def _interrupt(signum, frame):
@@ -310,6 +331,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     for k in ("epochs", "minutes"):
         if req[k] is not None:
             overrides[k] = req[k]
+    if req.get("train_patients"):
+        overrides["patients"] = tuple(req["train_patients"])
+    source = checkpoints.load(req["source_checkpoint"]) if req["source_checkpoint"] else None
+    if source is not None and "env.context" not in overrides and (source.get("env") or {}).get("context"):
+        overrides["env.context"] = True   # fine-tuning a population policy: it reads the context
     cfg = make_config(req["preset"], req["method"], **overrides)
     if cfg.device.startswith("cuda") and not torch.cuda.is_available() and args.address is None:
         raise CliError("--device cuda: no CUDA device is available")
@@ -319,7 +345,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         if cfg.method != "rl-trans":
             raise CliError(f"--source-checkpoint: only rl-trans starts from a trained model "
                            f"({cfg.method} trains from scratch)")
-        checkpoints.check_source(checkpoints.load(req["source_checkpoint"]), cfg)
+        checkpoints.check_source(source, cfg)
     spec = jobs.JobSpec(cfg, req["patients"], req["restarts"], req["collectors"], req["source_checkpoint"],
                         req.get("group_size"))
     started_ray = not ray.is_initialized()
@@ -390,6 +416,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     cfg = dc.replace(make_config("laptop", state["method"]), env=env, net=NetConfig(**state["net"]),
                      test_rollouts=args.rollouts, test_days=args.days, preset="checkpoint")
     patient = args.patient or state["patient"]
+    if patient not in patient_table.all_names():
+        raise CliError(f"the checkpoint is a population policy (trained on "
+                       f"{len(state.get('train_patients') or [])} patients): give --patient")
     with folder_as_a_set(out) as tmp:
         summary = test_evaluation(cfg, patient, Path(args.checkpoint), tmp,
                                   baselines=tuple(b for b in args.baselines.split(",") if b))
@@ -549,9 +578,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("train", help="train RL agents on Ray (collectors, learner, evaluator pool)")
-    p.add_argument("--method", choices=["rl-scratch", "rl-trans", "rl-ma", "oracle"])
+    p.add_argument("--method", choices=["rl-scratch", "rl-trans", "rl-ma", "oracle", "rl-pop"])
     p.add_argument("--patients", "--patient", dest="patients", type=_patients,
                    help="all, a group (child/adolescent/adult), or NAME,NAME: one run per patient")
+    p.add_argument("--train-patients", type=_patients,
+                   help="rl-pop: the patients its one policy trains on (default all; heldin: the "
+                        "21 of the held-out study)")
+    p.add_argument("--test-patients", type=_patients,
+                   help="rl-pop: the patients it is tested on, each apart (default all; heldout: "
+                        "%s)" % ", ".join(patient_table.HELD_OUT))
     p.add_argument("--preset", choices=["paper", "laptop", "smoke"], help="default: laptop")
     p.add_argument("--restarts", type=_positive(int), help="random restarts per patient (default 1)")
     p.add_argument("--epochs", type=_positive(int), help="override the preset's epoch count")
@@ -598,7 +633,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("evaluate", help="test a checkpoint (with PID and BB on the same seeds)")
     p.add_argument("--checkpoint", required=True)
-    p.add_argument("--patient", type=_patient, help="default: the checkpoint's patient")
+    p.add_argument("--patient", type=_patient,
+                   help="default: the checkpoint's patient (required for a population policy)")
     p.add_argument("--rollouts", type=_positive(int), default=100)
     p.add_argument("--days", type=_positive(float), default=10.0)
     p.add_argument("--baselines", default="pid,bb", help="comma list of baselines beside it")

@@ -9,6 +9,10 @@ ln(1 + insulin / basal) (0 at no insulin, 0.69 at the basal rate, 3.79 at ω_b).
 13 true states as ln(1 + max(x, 0) / x_ref), x_ref the patient's initial state (1,000 mg
 for the empty gut).
 
+Patient context (``context``, for the population policy): the patient's
+:func:`glucorl.patients.context` (standardized ln basal, ln body weight, ln CR, ln CF, age
+group one-hot) as 7 constant channels after CGM and insulin, [9, 48].
+
 Action a ∈ (−1, 1) (a tanh output): insulin = max(0, a)·ω_b U/min, ω_b = 43.2·basal; with
 ``residual_basal`` (a documented departure, not in the paper preset) insulin =
 max(0, basal + a·ω_b) instead, so a = 0 is the basal rate and a < 0 lowers it;
@@ -25,6 +29,7 @@ every reward and has no penalty. ``reward_scale`` multiplies the result (1 in th
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any, Sequence
 
 import numpy as np
@@ -60,6 +65,7 @@ class EnvConfig:
     warmup_controller: str = "bb"       #: controller of a simulated warm-up
     action_scale: float = 43.2          #: ω_b / basal
     residual_basal: bool = False
+    context: bool = False               #: the patient context as extra constant channels
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -70,14 +76,19 @@ class EnvConfig:
         check(self, {**positive(self, "reward_scale", "episode_days", "action_scale"),
                      "termination_penalty": (is_number(self.termination_penalty, 0.0, open_low=False),
                                              "a number >= 0"),
-                     **flags(self, "residual_basal")})
+                     **flags(self, "residual_basal", "context")})
+        if self.context and self.variant == "oracle":
+            raise ValueError("invalid context=True: the patient context extends the CGM/insulin "
+                             "window; Oracle observes the true states")
         if self.episode_steps < 1:
             raise ValueError(f"invalid episode_days={self.episode_days!r}: shorter than one "
                              f"{self.sim.control_minutes}-minute control step")
 
     @property
     def obs_shape(self) -> tuple[int, ...]:
-        return (13,) if self.variant == "oracle" else (2, WINDOW)
+        if self.variant == "oracle":
+            return (13,)
+        return (2 + len(patient_table.CONTEXT_FEATURES) * self.context, WINDOW)
 
     @property
     def episode_steps(self) -> int:
@@ -96,7 +107,17 @@ def observation(sim: Simulator, cfg: EnvConfig, ref: Tensor | None = None) -> Te
         raise ValueError("non-finite observation (NaN or infinite CGM/insulin)")
     # zeros before the first reading (only before any warm-up) read as 140 mg/dL
     cgm = torch.where(cgm > 0, cgm, torch.full_like(cgm, 140.0))
-    return torch.stack([torch.log(cgm / 140.0), torch.log1p(ins / sim.basal[:, None])], dim=1).float()
+    obs = torch.stack([torch.log(cgm / 140.0), torch.log1p(ins / sim.basal[:, None])], dim=1).float()
+    if cfg.context:
+        ctx = _context(tuple(sim.names)).to(obs.device)
+        obs = torch.cat([obs, ctx[:, :, None].expand(-1, -1, obs.shape[-1])], dim=1)
+    return obs
+
+
+@lru_cache(maxsize=32)
+def _context(names: tuple[str, ...]) -> Tensor:
+    """The rows' patient context [B, 7] (float32), cached: a batch keeps its patients."""
+    return torch.from_numpy(patient_table.context(list(names))).float()
 
 
 def observation_bounds(cfg: EnvConfig, patients: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -108,7 +129,7 @@ def observation_bounds(cfg: EnvConfig, patients: Sequence[str] | None = None) ->
     CGM channel: ln(sensor min / 140) … ln(sensor max / 140) (the sensor's clip; a reading of 0
     before any warm-up reads as 140, i.e. 0); insulin channel: ln(1 + pump min / basal) …
     ln(1 + pump max / basal), over the patients' basal rates (the step mean of the delivered
-    rate lies within the pump's limits). Both are finite for every clipping sensor; the
+    rate lies within the pump's limits); context channels: their range over the 30 patients. All are finite for every clipping sensor; the
     unclipped ``none`` sensor leaves the CGM channel unbounded. Oracle: [0, ∞) (the true states
     are floored at 0 and have no upper bound).
     """
@@ -129,6 +150,10 @@ def observation_bounds(cfg: EnvConfig, patients: Sequence[str] | None = None) ->
     high = np.empty(shape, np.float32)
     low[0], low[1] = cgm[0], ins[0]
     high[0], high[1] = cgm[1], ins[1]
+    if cfg.context:
+        ctx = patient_table.context(patient_table.all_names())
+        low[2:] = ctx.min(0)[:, None]
+        high[2:] = ctx.max(0)[:, None]
     return np.nextafter(low, np.float32(-np.inf)), np.nextafter(high, np.float32(np.inf))
 
 

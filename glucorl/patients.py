@@ -27,6 +27,14 @@ import torch
 from glucorl.simulation.model import N_STATES, PARAM_NAMES
 
 GROUPS = ("child", "adolescent", "adult")
+#: the held-out split of the population study: the first three patients of each group are
+#: never trained on (``heldout``), the other seven of each group are the training set
+#: (``heldin``); both names work wherever a patient list is read
+HELD_OUT = tuple(f"{g}#{i:03d}" for g in GROUPS for i in (1, 2, 3))
+SPLITS = ("heldout", "heldin")
+#: the patient context of the population policy (:func:`context`): four standardized logs and
+#: the age group one-hot
+CONTEXT_FEATURES = ("ln_basal", "ln_bw", "ln_cr", "ln_cf", *GROUPS)
 
 
 class UnknownPatientError(ValueError):
@@ -97,11 +105,12 @@ def get(name: str) -> Patient:
     except KeyError:
         raise UnknownPatientError(
             f"unknown patient {name!r}; valid: {', '.join(all_names())}, "
-            f"or a group: all, {', '.join(GROUPS)}") from None
+            f"or a group: all, {', '.join(GROUPS + SPLITS)}") from None
 
 
 def resolve(spec: str | list[str]) -> list[str]:
-    """Names from ``all``, a group (``child``), a name, or a comma-separated mix of those."""
+    """Names from ``all``, a group (``child``), a split of the population study (``heldout``:
+    :data:`HELD_OUT`, ``heldin``: the other 21), a name, or a comma-separated mix of those."""
     items = spec.split(",") if isinstance(spec, str) else list(spec)
     names: list[str] = []
     for item in (s.strip() for s in items):
@@ -109,12 +118,35 @@ def resolve(spec: str | list[str]) -> list[str]:
             found = all_names()
         elif item in GROUPS:
             found = [n for n in all_names() if n.startswith(item + "#")]
+        elif item == "heldout":
+            found = list(HELD_OUT)
+        elif item == "heldin":
+            found = [n for n in all_names() if n not in HELD_OUT]
         else:
             found = [get(item).name]
         names.extend(n for n in found if n not in names)
     if not names:
         raise UnknownPatientError("no patient given")
     return names
+
+
+@lru_cache(maxsize=1)
+def _context_table() -> dict[str, np.ndarray]:
+    t = _table()
+    names = all_names()
+    logs = np.log([[t[n].basal, t[n].bw, t[n].cr, t[n].cf] for n in names])
+    z = (logs - logs.mean(0)) / logs.std(0)   # standardized over the 30 patients of the table
+    onehot = np.array([[float(t[n].group == g) for g in GROUPS] for n in names])
+    return {n: np.concatenate([z[i], onehot[i]]) for i, n in enumerate(names)}
+
+
+def context(names: list[str]) -> np.ndarray:
+    """The patient context of each name, [len(names), 7] float64 (:data:`CONTEXT_FEATURES`):
+    ln basal (U/min), ln body weight (kg), ln CR (g/U), ln CF (mg/dL/U), each standardized
+    by its mean and SD over the 30 patients (the table's constants, whatever the training
+    set), then the age group one-hot."""
+    table = _context_table()
+    return np.stack([table[get(n).name] for n in names]) if names else np.zeros((0, len(CONTEXT_FEATURES)))
 
 
 STORED_START_MINUTE = 1440  #: the stored start's time (min): the end of the warm-up day

@@ -1,7 +1,9 @@
 """Collector actor of a run group: the rollouts of all K runs in one batched environment.
 
 One TorchRL ``GlucoseEnv`` holds ``rows`` rollouts of each of the group's K runs (any mix of
-patients is one simulator batch); each run's rows take training seeds from that run's own
+patients is one simulator batch; an rl-pop run's rows cycle through its training patients,
+row i of the run — this collector's rows start at ``row_offset`` — being patient
+i mod len(patients), so a run's collectors together hold every patient equally often); each run's rows take training seeds from that run's own
 stream (its seed base, from its cursor on). The stacked policy of the group acts for every
 row at once (``glucorl.agents.sac.stacked_policy``: row block k uses run k's weights,
 BatchNorm in eval mode), with ε drawn from this actor's seeded torch RNG. The loop is
@@ -40,7 +42,8 @@ class CollectorWorker:
     """
 
     def __init__(self, cfg: TrainConfig, runs: list[tuple[str, int]], *, rows: int,
-                 first_seeds: list[int], random_frames: int, seed: int, threads: int = 1):
+                 first_seeds: list[int], random_frames: int, seed: int, threads: int = 1,
+                 row_offset: int = 0):
         import ray
 
         torch.set_num_threads(threads)
@@ -50,7 +53,10 @@ class CollectorWorker:
             ray.WORKER_MODE and ray.get_runtime_context().was_current_actor_reconstructed
         self.cfg, self.K, self.rows = cfg, len(runs), int(rows)
         self.window = len(cfg.env.obs_shape) == 2
-        patients = [p for p, _ in runs for _ in range(self.rows)]
+        patients = []
+        for p, _ in runs:
+            names = cfg.run_patients(p)
+            patients += [names[(row_offset + j) % len(names)] for j in range(self.rows)]
         streams = [k for k in range(self.K) for _ in range(self.rows)]
         self.env = GlucoseEnv(patients, cfg.env, seed_base=[b for _, b in runs], pool="train",
                               first_seed=first_seeds, streams=streams)

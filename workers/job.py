@@ -16,6 +16,10 @@ them by default): each group is one stacked learner and its collectors
 
 Groups are started as the cluster's CPUs allow (``parallel_groups``); the evaluator pool is
 shared by all of them.
+
+rl-pop: the job's runs are the restarts of one :data:`~glucorl.agents.config.POPULATION` run
+(folder ``population/restart_R/``) that trains on ``config.patients``; the job's ``patients``
+are its test patients, each tested (``PATIENT/``) with the one selected checkpoint.
 """
 from __future__ import annotations
 
@@ -30,7 +34,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from glucorl.agents import checkpoints, selection
-from glucorl.agents.config import TrainConfig
+from glucorl.agents.config import POPULATION, TrainConfig
 from glucorl.agents.evaluate import learning_curve, write_test_results
 from glucorl.io import atomic_write_json, atomic_write_text
 
@@ -164,8 +168,13 @@ class JobSpec:
     source_checkpoint: str | None = None
     group_size: int | None = None      #: runs per group (None: every run in one group)
 
+    def run_name(self, patient: str) -> str:
+        """The run that a test patient's policy comes from: its own, or rl-pop's population."""
+        return POPULATION if self.config.method == "rl-pop" else patient
+
     def runs(self) -> list[tuple[str, int]]:
-        return [(p, r) for p in self.patients for r in range(self.restarts)]
+        names = dict.fromkeys(self.run_name(p) for p in self.patients)
+        return [(p, r) for p in names for r in range(self.restarts)]
 
     def groups(self) -> list[list[tuple[str, int]]]:
         """The job's runs, in groups of ``group_size``."""
@@ -339,7 +348,8 @@ class Job:
 
     def _group_done(self, d: GroupDriver) -> None:
         self._start_groups()
-        for p in dict.fromkeys(r.patient for r in d.runs):
+        names = {r.patient for r in d.runs}
+        for p in [p for p in self.spec.patients if self.spec.run_name(p) in names]:
             self._maybe_final(p)
 
     def _maybe_final(self, patient: str) -> None:
@@ -347,11 +357,12 @@ class Job:
         if patient not in self.patients_left or patient in self.finals_pending:
             return
         restarts = range(self.spec.restarts)
-        if not all(self._group_complete(self.group_of[(patient, r)]) for r in restarts):
+        run = self.spec.run_name(patient)
+        if not all(self._group_complete(self.group_of[(run, r)]) for r in restarts):
             return
-        records = [self._records(patient, r) for r in restarts]
+        records = [self._records(run, r) for r in restarts]
         i, rec, rule = selection.select(records)
-        ckpt = self._run_dir(patient, i) / "checkpoints" / f"epoch_{rec['epoch']:04d}.pt"
+        ckpt = self._run_dir(run, i) / "checkpoints" / f"epoch_{rec['epoch']:04d}.pt"
         cfg = self.spec.config
         weights = checkpoints.stacked_weights([checkpoints.load(ckpt)], cfg)
         base = seed_base(cfg, i)
@@ -363,7 +374,9 @@ class Job:
     def _final(self, patient, i, rec, ckpt, rule, records, results, base) -> None:
         cfg = self.spec.config
         pdir = self.out / _slug(patient)
-        learning_curve(records[i], pdir / "learning_curve.png", f"{cfg.method} {patient} (restart {i})")
+        pdir.mkdir(parents=True, exist_ok=True)  # an rl-pop test patient has no run folder
+        run = "" if self.spec.run_name(patient) == patient else " (population policy)"
+        learning_curve(records[i], pdir / "learning_curve.png", f"{cfg.method} {patient}{run} (restart {i})")
         atomic_write_json(pdir / "selection.json", {
             "restart": i, "epoch": rec["epoch"], "rule": rule, "checkpoint": str(ckpt), "record": rec,
             "compared": selection.comparison(records[i])})

@@ -99,8 +99,10 @@ def seed_base(cfg: TrainConfig, restart: int) -> int:
 
 
 def run_seed(cfg: TrainConfig, patient: str, restart: int) -> int:
-    """The torch seed of a run's initial networks: its seed base and patient, nothing else."""
-    return 1000 * seed_base(cfg, restart) + patient_table.all_names().index(patient)
+    """The torch seed of a run's initial networks: its seed base and patient (an rl-pop run:
+    30, after the 30 patients), nothing else."""
+    names = patient_table.all_names()
+    return 1000 * seed_base(cfg, restart) + (names.index(patient) if patient in names else len(names))
 
 
 def load_state(path: Path) -> dict[str, Any]:
@@ -218,8 +220,10 @@ class GroupDriver:
         remote = ray.remote(CollectorWorker).options(
             num_cpus=res.collector_cpus, max_restarts=res.max_restarts, max_task_retries=0)
         runs = [(r.patient, seed_base(cfg, r.restart)) for r in self.runs]
+        offsets = [sum(sizes[:c]) for c in range(len(sizes))]
         self.collectors = [remote.remote(cfg, runs, rows=n, first_seeds=self.cursors[c],
-                                         random_frames=random_each, seed=group_seed + 7919 * c + self.epoch)
+                                         random_frames=random_each, seed=group_seed + 7919 * c + self.epoch,
+                                         row_offset=offsets[c])
                            for c, n in enumerate(sizes)]
         self.steps = [max(1, cfg.collect_frames // n) for n in sizes]
         self.frames_per_call = [s * n for s, n in zip(self.steps, sizes)]

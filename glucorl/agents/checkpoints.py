@@ -53,6 +53,7 @@ def checkpoint(cfg: TrainConfig, patient: str, states: dict[str, Any], record: d
                ) -> dict[str, Any]:
     """A checkpoint of one run from its three networks' state dicts."""
     return {"format": CHECKPOINT_FORMAT, "method": cfg.method, "patient": patient,
+            "train_patients": list(cfg.run_patients(patient)),
             "net": dataclasses.asdict(cfg.net), "obs_shape": list(cfg.env.obs_shape),
             "env": dataclasses.asdict(cfg.env), "record": record,
             **{k: states[k] for k in stacked.NETS}}

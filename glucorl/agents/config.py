@@ -13,6 +13,12 @@
             paper's 43.2·basal puts "basal" at a = 0.023 and half the action space at "no
             insulin", the trap NOTES.md measured). Validation on 4 two-day rollouts.
 ``smoke``   seconds, for tests: tiny MLP, short episodes, few updates.
+
+``rl-pop`` (one policy for a set of patients, ``patients``) takes its preset's settings with
+one rollout row per training patient (``n_envs`` = the number of patients; a multiple gives
+each patient that many rows), the residual-basal action in every preset (insulin relative to
+each patient's basal rate), the patient context (``env.context``) on, and no test rollouts
+during training (its test is per test patient, after selection).
 """
 from __future__ import annotations
 
@@ -26,7 +32,9 @@ from glucorl.envs import EnvConfig
 from glucorl.simulation.simulator import SimConfig
 from glucorl.validation import check, ints, is_number, positive
 
-METHODS = ("rl-scratch", "rl-trans", "rl-ma", "oracle")
+METHODS = ("rl-scratch", "rl-trans", "rl-ma", "oracle", "rl-pop")
+#: the name of an rl-pop run (in place of a patient's): its rows are its training patients
+POPULATION = "population"
 PRESETS = ("paper", "laptop", "smoke")
 
 
@@ -53,8 +61,29 @@ class TrainConfig:
     device: str = "cpu"
     seed_base: int = 0               #: restart r trains and is evaluated on seed base seed_base + r
     minutes: float | None = None     #: wall-time budget of the training loop
+    #: rl-pop: the training patients; rollout row i of a run is patient i mod len(patients)
+    patients: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        from glucorl import patients as patient_table
+
+        if isinstance(self.patients, (list, tuple)):
+            object.__setattr__(self, "patients", tuple(self.patients))
+        else:
+            raise ValueError(f"invalid patients={self.patients!r}: a list of patient names")
+        for name in self.patients:
+            patient_table.get(name)
+        if self.method == "rl-pop":
+            if not self.patients:
+                raise ValueError("rl-pop needs its training patients (patients=...)")
+            if len(set(self.patients)) != len(self.patients):
+                raise ValueError(f"invalid patients={list(self.patients)}: a patient twice")
+            if isinstance(self.n_envs, int) and self.n_envs % len(self.patients):
+                raise ValueError(f"invalid n_envs={self.n_envs}: rl-pop needs a multiple of its "
+                                 f"{len(self.patients)} training patients (every patient the same rows)")
+        elif self.patients:
+            raise ValueError(f"invalid patients={list(self.patients)}: only rl-pop trains on a "
+                             f"set of patients ({self.method} trains one run per patient)")
         check(self, {
             # "checkpoint": a config rebuilt from a checkpoint's settings (``evaluate``)
             "preset": (self.preset in PRESETS + ("checkpoint",), ", ".join(PRESETS)),
@@ -77,6 +106,11 @@ class TrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    def run_patients(self, name: str) -> tuple[str, ...]:
+        """The patients of the rows of a run called ``name``: rl-pop's :data:`POPULATION` run
+        has its training patients, any other run its one patient."""
+        return self.patients if self.method == "rl-pop" and name == POPULATION else (name,)
 
 
 def _with(obj, values: dict[str, Any]):
@@ -112,24 +146,37 @@ def make_config(preset: str, method: str, **overrides: Any) -> TrainConfig:
         raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
+    pop = method == "rl-pop"
+    pop_kw: dict[str, Any] = {}
+    if pop:  # one row per training patient to start with; overrides may give more
+        from glucorl import patients as patient_table
+
+        names = overrides.pop("patients", None)
+        names = tuple(patient_table.all_names()) if names is None else names
+        pop_kw = {"patients": names, "n_envs": len(names) if isinstance(names, (list, tuple)) else 1,
+                  "test_every": 0}
+        for k, v in (("env.residual_basal", True), ("env.context", True)):
+            overrides.setdefault(k, v)
+        if preset == "paper":  # the residual-basal action of the action study
+            overrides.setdefault("env.action_scale", 5.0)
     sim = SimConfig(dbar_units="paper", sensor="dexcom", meals="paper")
     variant = {"rl-ma": "ma", "oracle": "oracle"}.get(method, "scratch")
     reward = "transfer" if method == "rl-trans" else "paper"
     if preset == "paper":
         env = EnvConfig(sim=sim, variant=variant, reward=reward, episode_days=20.0)
         net = NetConfig("mlp", 256, 2, batch_norm=True) if method == "oracle" else NetConfig("gru", 128, 2)
-        cfg = TrainConfig(preset, method, env, net, epochs=50 if method == "rl-trans" else 300)
+        kw = dict(epochs=50 if method == "rl-trans" else 300)
     elif preset == "laptop":
         env = EnvConfig(sim=sim, variant=variant, reward=reward, episode_days=2.0,
                         reward_scale=0.01, residual_basal=True, action_scale=5.0)
         net = NetConfig("mlp", 64, 2, batch_norm=method == "oracle")
-        cfg = TrainConfig(preset, method, env, net, n_envs=8, epochs=1000, buffer_size=300_000,
-                          utd=0.5, random_frames=2000, val_rollouts=4, val_days=2.0, minutes=45.0)
+        kw = dict(n_envs=8, epochs=1000, buffer_size=300_000, utd=0.5, random_frames=2000,
+                  val_rollouts=4, val_days=2.0, minutes=45.0)
     else:
         env = EnvConfig(sim=sim, variant=variant, reward=reward, episode_days=0.1,
                         reward_scale=0.01, residual_basal=True, action_scale=10.0)
         net = NetConfig("mlp", 16, 1, batch_norm=method == "oracle")
-        cfg = TrainConfig(preset, method, env, net, n_envs=2, epochs=2, batch_size=32,
-                          buffer_size=5000, utd=0.25, random_frames=32, collect_frames=16,
-                          val_rollouts=1, val_days=0.1, test_rollouts=2, test_days=0.2)
+        kw = dict(n_envs=2, epochs=2, batch_size=32, buffer_size=5000, utd=0.25, random_frames=32,
+                  collect_frames=16, val_rollouts=1, val_days=0.1, test_rollouts=2, test_days=0.2)
+    cfg = TrainConfig(preset, method, env, net, **(kw | pop_kw))
     return _with(cfg, overrides)

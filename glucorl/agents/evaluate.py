@@ -4,7 +4,11 @@ The policies of K runs are evaluated together: every (run, seed) rollout is a ro
 simulator batch, and the stacked policy acts for all rows at once (deterministic tanh(μ),
 BatchNorm in eval mode). Run k uses its own seed base b_k: validation seeds
 b_k + 1,000,000 + i, test seeds b_k + 2,000,000 + i (SPEC §3), and the training run's
-environment settings (start, meals, sensor, action map).
+environment settings (start, meals, sensor, action map). An rl-pop run
+(:data:`~glucorl.agents.config.POPULATION`) is validated on every one of its training
+patients (the same seeds each): its figures are over all of them, with each patient's mean
+risk beside them (``val_risk_by_patient``); its test is per test patient (a run named by the
+patient).
 """
 from __future__ import annotations
 
@@ -61,9 +65,11 @@ class StackedPolicyController:
 
 def rollouts(weights: TensorDict, cfg: TrainConfig, runs: Sequence[Run], pool: str, n: int,
              days: float) -> Rollouts:
-    """``n`` rollouts of ``days`` for each run, from its ``pool`` seeds, in one batch."""
-    patients = [p for p, _ in runs for _ in range(n)]
-    seeds = [seed_pools.pool_seed(pool, b, i) for _, b in runs for i in range(n)]
+    """``n`` rollouts of ``days`` for each run (for each of its patients), from its ``pool``
+    seeds, in one batch: run k's rows are a block, as the stacked policy expects."""
+    patients = [q for p, _ in runs for q in cfg.run_patients(p) for _ in range(n)]
+    seeds = [seed_pools.pool_seed(pool, b, i) for p, b in runs for _ in cfg.run_patients(p)
+             for i in range(n)]
     return run_rollouts(lambda sim: StackedPolicyController(sim, cfg, weights), patients, seeds,
                         protocol_of(cfg), days, max_batch=len(patients))
 
@@ -75,9 +81,16 @@ def _per_run(m: dict[str, np.ndarray], K: int) -> list[dict[str, np.ndarray]]:
 def validate(weights: TensorDict, cfg: TrainConfig, runs: Sequence[Run]) -> list[dict[str, float]]:
     """Validation figures of each run (what model selection reads)."""
     m = rollouts(weights, cfg, runs, "validation", cfg.val_rollouts, cfg.val_days).metrics()
-    return [{"val_risk": float(np.mean(r["risk"])), "val_min_bg": float(np.min(r["min_bg"])),
-             "val_terminated": bool(np.any(r["terminated"])), "val_eu": float(np.mean(r["eu"]))}
-            for r in _per_run(m, len(runs))]
+    out = []
+    for (name, _), r in zip(runs, _per_run(m, len(runs))):
+        fig = {"val_risk": float(np.mean(r["risk"])), "val_min_bg": float(np.min(r["min_bg"])),
+               "val_terminated": bool(np.any(r["terminated"])), "val_eu": float(np.mean(r["eu"]))}
+        patients = cfg.run_patients(name)
+        if len(patients) > 1:  # rows: patient-major blocks of val_rollouts
+            risk = r["risk"].reshape(len(patients), -1).mean(1)
+            fig["val_risk_by_patient"] = {p: float(v) for p, v in zip(patients, risk)}
+        out.append(fig)
+    return out
 
 
 def test_metrics(m: dict[str, np.ndarray]) -> dict[str, float]:
