@@ -61,18 +61,29 @@ class Rows:
         return {k: self.cols[k] for k in ROLLOUT_COLUMNS}
 
 
-def read_rows(path: Path) -> dict[str, Rows]:
-    """{label: Rows} of one stage's rollouts.csv."""
+def read_rows(path: Path, key: str = "label") -> dict[str, Rows]:
+    """{label: Rows} of one stage's rollouts.csv (``key="method"``: of a result set written by
+    ``evaluation.write_results``, which has no restart column: restart 0)."""
     with open(path, newline="") as f:
         table = list(csv.DictReader(f))
     out: dict[str, Rows] = {}
-    for label in dict.fromkeys(r["label"] for r in table):
-        sel = [r for r in table if r["label"] == label]
+    for label in dict.fromkeys(r[key] for r in table):
+        sel = [r for r in table if r[key] == label]
         cols = {k: np.array([float(r[k]) for r in sel]) for k in ROLLOUT_COLUMNS}
         cols["failure"] = cols["failure"].astype(bool)
         cols["terminated"] = cols["terminated"].astype(bool)
-        out[label] = Rows(np.array([r["patient"] for r in sel]), np.array([int(r["restart"]) for r in sel]), cols)
+        out[label] = Rows(np.array([r["patient"] for r in sel]),
+                          np.array([int(r.get("restart", 0)) for r in sel]), cols)
     return out
+
+
+def job_rows(out: Path) -> dict[str, Rows]:
+    """{method: Rows} over every patient's test results of a training job (PATIENT/rollouts.csv)."""
+    parts: dict[str, list[Rows]] = {}
+    for f in sorted(out.glob("*/rollouts.csv")):
+        for method, rows in read_rows(f, key="method").items():
+            parts.setdefault(method, []).append(rows)
+    return {m: _concat(p) for m, p in parts.items()}
 
 
 def _concat(parts: Sequence[Rows]) -> Rows:

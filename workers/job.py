@@ -33,6 +33,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
+
 from glucorl.agents import checkpoints, selection
 from glucorl.agents.config import POPULATION, TrainConfig
 from glucorl.agents.evaluate import learning_curve, write_test_results
@@ -183,8 +185,14 @@ class JobSpec:
         return [runs[i:i + size] for i in range(0, len(runs), size)]
 
 
+#: settings added since earlier job folders were made, with the value those jobs ran with: a
+#: folder without them is the same job as one that asks for that value
+ADDED_SETTINGS = {"config.patients": (), "config.env.context": False, "request.train_patients": None}
+
+
 def check_resume(saved: dict[str, Any], asked: dict[str, Any]) -> None:
-    """Refuse to resume a folder made by another job (any difference but the paths)."""
+    """Refuse to resume a folder made by another job (any difference but the paths; a setting
+    added since the folder was made counts as its old value, :data:`ADDED_SETTINGS`)."""
     if saved.get("format") != JOB_FORMAT:
         raise JobError("not a glucorl job folder (job.json of another format)")
     diffs = _diff(saved, asked)
@@ -196,7 +204,8 @@ def _diff(a: Any, b: Any, path: str = "") -> list[str]:
     if isinstance(a, dict) and isinstance(b, dict):
         out = []
         for k in sorted(set(a) | set(b)):
-            out += _diff(a.get(k), b.get(k), f"{path}.{k}" if path else k)
+            sub = f"{path}.{k}" if path else k
+            out += _diff(a.get(k, ADDED_SETTINGS.get(sub)), b.get(k), sub)
         return out
     if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)) and len(a) == len(b):
         return [d for i, (x, y) in enumerate(zip(a, b)) for d in _diff(x, y, f"{path}[{i}]")]
@@ -423,9 +432,45 @@ def write_report(out: Path) -> dict[str, Any]:
         lines += [f"| {name} | {r['epochs']} | {r['collector_restarts']} | {r['recoveries']} |"
                   for name, r in runs.items()]
     summary = {"patients": per_patient, "runs": runs}
+    if len(rows) > 1:
+        summary |= _table_one(out, per_patient, lines)
     atomic_write_json(out / "summary.json", summary)
     atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
     return summary
+
+
+def _table_one(out: Path, per_patient: dict[str, dict], lines: list[str]) -> dict[str, Any]:
+    """The paper's Table-1 layout over the job's patients (rollouts pooled, each age group
+    apart, Mood and binomial tests against PID and BB on the same seeds), the median over
+    patients of each patient's median risk, and the per-patient figure; appended to ``lines``."""
+    from glucorl import patients as patient_table
+    from glucorl import report
+    from glucorl.evaluation import GROUP_TITLES, LABELS, risk_points_figure
+
+    methods = report.job_rows(out)
+    tables = report.table(methods)
+    lines += ["", "# Table-1 layout", "", "Rollouts of the patients above pooled: median (IQR), "
+              "% failure, p-values against PID and BB on the same test seeds.", ""]
+    for g, block in tables.items():
+        lines += [f"## {'All patients' if g == 'all' else GROUP_TITLES[g]}", "",
+                  "| " + " | ".join(report.TABLE_HEAD) + " |", "|" + "---|" * len(report.TABLE_HEAD)]
+        lines += ["| " + " | ".join(r) + " |" for r in report.table_rows(block)] + [""]
+    names = list(next(iter(per_patient.values())))
+    medians: dict[str, dict[str, float]] = {}
+    for g in ("all",) + patient_table.GROUPS:
+        ps = [p for p in per_patient if g == "all" or p.startswith(g + "#")]
+        if ps:
+            medians[g] = {m: float(np.median([per_patient[p][m]["risk_median"] for p in ps if m in per_patient[p]]))
+                          for m in names}
+            medians[g]["n_patients"] = len(ps)
+    lines += ["## Median over patients of each patient's median risk", "",
+              "| patients | n | " + " | ".join(LABELS.get(m, m) for m in names) + " |",
+              "|---|---|" + "---|" * len(names)]
+    lines += [f"| {g} | {v['n_patients']} | " + " | ".join(f"{v[m]:.2f}" for m in names) + " |"
+              for g, v in medians.items()]
+    risk_points_figure({m: (r.patient, r.cols["risk"]) for m, r in methods.items()}, out / "risk_by_patient.png")
+    lines += ["", "![risk per patient](risk_by_patient.png)"]
+    return {"table": tables, "median_of_patient_medians": medians}
 
 
 def describe(info: dict[str, Any], p: Plan) -> str:

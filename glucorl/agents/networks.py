@@ -4,7 +4,9 @@ GRU (paper): the observation [*, 2, 48] (scaled CGM and insulin windows, see glu
 is read as a sequence of 48 steps of 2 channels by a GRU (``layers`` × ``hidden``); the last
 step's output feeds a linear head. Q reads the action as a third channel repeated along the
 window. MLP (Oracle, and the laptop preset's fast variant): two hidden layers with ReLU and,
-for Oracle, BatchNorm, over the flattened observation (and the action for Q).
+for Oracle, BatchNorm, over the flattened observation (and the action for Q); of a window
+with the patient context ([2 + 7, 48], channels 2… constant along it) the MLP reads the two
+windows and the context once (:func:`mlp_input`: 96 + 7 inputs, not 9 × 48).
 
 The actor outputs (mu, log_std), log_std clamped to [-20, 2]; the action is tanh of a
 sample of N(mu, std) (TorchRL's TanhNormal on (-1, 1)); at test time the action is tanh(mu).
@@ -37,19 +39,35 @@ class NetConfig:
         check(self, {**ints(self, 1, "hidden", "layers"), **flags(self, "batch_norm")})
 
 
+def mlp_input(obs: Tensor, obs_shape: tuple[int, ...]) -> Tensor:
+    """The MLP's input [*, D] of observations [*, *obs_shape]: flattened; of a window whose
+    channels after the first two are the constant patient context, the CGM and insulin windows
+    and the context's last column (the same numbers, 48 times fewer inputs)."""
+    lead = obs.shape[: obs.dim() - len(obs_shape)]
+    if len(obs_shape) == 2 and obs_shape[0] > 2:
+        return torch.cat([obs[..., :2, :].reshape(*lead, -1), obs[..., 2:, -1]], -1)
+    return obs.reshape(*lead, -1)
+
+
+def mlp_input_size(obs_shape: tuple[int, ...]) -> int:
+    if len(obs_shape) == 2 and obs_shape[0] > 2:
+        return 2 * obs_shape[1] + obs_shape[0] - 2
+    return int(torch.tensor(obs_shape).prod())
+
+
 class Encoder(nn.Module):
     """[*, C, T] (GRU) or [*, D] (MLP) → features [*, hidden]."""
 
     def __init__(self, cfg: NetConfig, obs_shape: tuple[int, ...], extra: int = 0):
         super().__init__()
         self.cfg = cfg
-        self.obs_dims = len(obs_shape)
+        self.obs_shape = tuple(obs_shape)
         if cfg.kind == "gru":
             if len(obs_shape) != 2:
                 raise ValueError("the GRU networks need a [channels, window] observation")
             self.rnn = nn.GRU(obs_shape[0] + extra, cfg.hidden, cfg.layers, batch_first=True)
         else:
-            d = int(torch.tensor(obs_shape).prod()) + extra
+            d = mlp_input_size(self.obs_shape) + extra
             layers: list[nn.Module] = []
             for i in range(cfg.layers):
                 layers.append(nn.Linear(d if i == 0 else cfg.hidden, cfg.hidden))
@@ -66,7 +84,7 @@ class Encoder(nn.Module):
             lead = x.shape[:-2]
             out, _ = self.rnn(x.reshape(-1, *x.shape[-2:]))
             return out[:, -1].reshape(*lead, -1)
-        x = obs.reshape(*obs.shape[: obs.dim() - self.obs_dims], -1)
+        x = mlp_input(obs, self.obs_shape)
         if action is not None:
             x = torch.cat([x, action], -1)
         lead = x.shape[:-1]

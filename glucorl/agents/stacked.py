@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torch import Tensor, nn
 
-from glucorl.agents.networks import LOG_STD_MAX, LOG_STD_MIN, NetConfig, make_modules
+from glucorl.agents.networks import LOG_STD_MAX, LOG_STD_MIN, NetConfig, make_modules, mlp_input
 
 NETS = ("actor", "qvalue", "value")
 BN_EPS, BN_MOMENTUM = 1e-5, 0.1   # nn.BatchNorm1d's defaults
@@ -93,8 +93,7 @@ def encode(p: TensorDict, obs: Tensor, cfg: NetConfig, action: Tensor | None = N
         for i in range(cfg.layers):
             x = gru_layer(x, p[f"l{i}"], last_only=i == cfg.layers - 1)
         return x
-    K, N = obs.shape[:2]
-    x = obs.reshape(K, N, -1)
+    x = mlp_input(obs, tuple(obs.shape[2:]))
     if action is not None:
         x = torch.cat([x, action], -1)
     for i in range(cfg.layers):
