@@ -212,7 +212,7 @@ GROUP_TITLES = {"child": "Children", "adolescent": "Adolescents", "adult": "Adul
 LABELS = {"bb": "BB", "bb-noisy": "BB (carb errors, missed boluses)", "pid": "PID",
           "pid-tuning": "PID (tuning form)", "pidma": "PID-MA",
           "pidma-tuning": "PID-MA (tuning form)", "basal": "Basal", "rl-scratch": "RL-Scratch", "rl-trans": "RL-Trans",
-          "rl-ma": "RL-MA", "oracle": "Oracle"}
+          "rl-ma": "RL-MA", "oracle": "Oracle", "rl-pop": "RL-Pop"}
 
 
 def protocol_caption(settings: dict[str, Any]) -> str:

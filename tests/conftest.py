@@ -28,6 +28,16 @@ def run_main(argv, capsys):
     return rc, cap.out, cap.err
 
 
+def assert_one_line_error(rc, err, *needles):
+    """A refusal: a non-zero exit and one ``error: ...`` line naming every needle."""
+    assert rc not in (0, None), err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    for n in needles:
+        assert n in lines[0], lines[0]
+    assert "Traceback" not in err
+
+
 def load_json(name: str):
     return json.loads((FIXTURES / name).read_text())
 

@@ -16,8 +16,10 @@ from glucorl.envs import EnvConfig, GlucoseEnv, observation
 from glucorl.simulation.simulator import SimConfig, Simulator
 
 NETS = [(NetConfig("mlp", 32, 2), (2, 48)), (NetConfig("gru", 8, 2), (2, 12)),
-        (NetConfig("mlp", 32, 2, batch_norm=True), (13,))]
-IDS = ["mlp", "gru", "batchnorm"]
+        (NetConfig("mlp", 32, 2, batch_norm=True), (13,)),
+        # rl-pop's window with the 7 context channels (the MLP reads them once)
+        (NetConfig("mlp", 32, 2), (9, 48)), (NetConfig("gru", 8, 2), (9, 12))]
+IDS = ["mlp", "gru", "batchnorm", "mlp-context", "gru-context"]
 
 
 def _batch(K, B, shape, seed=0, dtype=torch.float32):

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from glucorl import patients as patient_table
-from conftest import run_main
+from conftest import assert_one_line_error, run_main
 from glucorl.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -28,14 +28,6 @@ def read_csv(path):
         r = csv.DictReader(fh)
         return r.fieldnames, list(r)
 
-
-def assert_one_line_error(rc, err, *needles):
-    assert rc not in (0, None), err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), err
-    for n in needles:
-        assert n in lines[0], lines[0]
-    assert "Traceback" not in err
 
 
 # ---------------------------------------------------------------------------- baseline

@@ -310,7 +310,9 @@ class Job:
             if w is None:
                 from torch.utils.tensorboard import SummaryWriter
                 w = self.writers[(run.patient, run.restart)] = SummaryWriter(str(run.out / "tensorboard"))
-            for key, v in record.items():
+            scalars = {f"{key}/{sub}": x for key, v in record.items() if isinstance(v, dict)
+                       for sub, x in v.items()}   # rl-pop: val_risk_by_patient/child#001, ...
+            for key, v in {**record, **scalars}.items():
                 if isinstance(v, (int, float)) and key != "epoch" and math.isfinite(float(v)):
                     w.add_scalar(key, float(v), record["epoch"])
             w.flush()
