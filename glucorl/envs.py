@@ -129,9 +129,10 @@ def observation_bounds(cfg: EnvConfig, patients: Sequence[str] | None = None) ->
     CGM channel: ln(sensor min / 140) … ln(sensor max / 140) (the sensor's clip; a reading of 0
     before any warm-up reads as 140, i.e. 0); insulin channel: ln(1 + pump min / basal) …
     ln(1 + pump max / basal), over the patients' basal rates (the step mean of the delivered
-    rate lies within the pump's limits); context channels: their range over the 30 patients. All are finite for every clipping sensor; the
-    unclipped ``none`` sensor leaves the CGM channel unbounded. Oracle: [0, ∞) (the true states
-    are floored at 0 and have no upper bound).
+    rate lies within the pump's limits); context channels: their range over the 30 patients.
+    All are finite for every clipping sensor; the unclipped ``none`` sensor leaves the CGM
+    channel unbounded. Oracle: [0, ∞) (the true states are floored at 0 and have no upper
+    bound).
     """
     patients = patient_table.all_names() if patients is None else list(patients)
     if not patients:
