@@ -15,6 +15,8 @@ Jobs (folders under ``--out``):
     heldout-nocontext   the same without the patient context (``env.context=false``)
     finetune            rl-trans on adult#001 and child#001 from heldout's selected checkpoint,
                         ``--finetune-epochs`` epochs, test rollouts after every epoch
+    finetune-paper-reward  the same with the paper's reward (the source's) instead of RL-Trans's
+                        transfer reward (+100, no termination penalty)
 ``--parallel`` runs heldout and heldout-nocontext side by side (each gets half the machine).
 ``--scratch``: a per-patient RL-Scratch job over the same patients (the laptop preset, e.g.
 ``runs/laptop30``) printed beside RL-Pop. All test figures: 100 × 10-day rollouts per patient
@@ -41,6 +43,7 @@ from glucorl.agents.config import make_config
 
 FINETUNE = ("adult#001", "child#001")
 AFTER = (2, 5, 10)
+FT_JOBS = {"finetune": [], "finetune-paper-reward": ["--set", "env.reward=paper"]}
 
 
 def jobs(out: Path, minutes: float, ft_epochs: int) -> dict[str, list[str]]:
@@ -49,9 +52,10 @@ def jobs(out: Path, minutes: float, ft_epochs: int) -> dict[str, list[str]]:
     return {"all30": base + ["--out", str(out / "all30")],
             "heldout": base + held + ["--out", str(out / "heldout")],
             "heldout-nocontext": base + held + ["--set", "env.context=false", "--out", str(out / "heldout-nocontext")],
-            "finetune": ["train", "--method", "rl-trans", "--preset", "laptop", "--patients", ",".join(FINETUNE),
-                         "--epochs", str(ft_epochs), "--source-checkpoint", "SOURCE", "--quiet",
-                         "--out", str(out / "finetune")]}
+            **{name: ["train", "--method", "rl-trans", "--preset", "laptop", "--patients", ",".join(FINETUNE),
+                      "--epochs", str(ft_epochs), "--source-checkpoint", "SOURCE", "--quiet", *extra,
+                      "--out", str(out / name)]
+               for name, extra in FT_JOBS.items()}}
 
 
 def _done(folder: Path) -> bool:
@@ -68,14 +72,14 @@ def _start(argv: list[str], folder: Path) -> subprocess.Popen:
 def run_missing(out: Path, minutes: float, ft_epochs: int, parallel: bool) -> None:
     todo = jobs(out, minutes, ft_epochs)
     waves = [["all30"], ["heldout", "heldout-nocontext"] if parallel else ["heldout"],
-             [] if parallel else ["heldout-nocontext"], ["finetune"]]
+             [] if parallel else ["heldout-nocontext"], list(FT_JOBS)]
     for wave in waves:
         procs = []
         for name in wave:
             if _done(out / name):
                 continue
             argv = todo[name]
-            if name == "finetune":
+            if name in FT_JOBS:
                 argv = [a if a != "SOURCE" else selected(out / "heldout") for a in argv]
             procs.append((name, _start(argv, out / name)))
         for name, p in procs:
@@ -143,13 +147,15 @@ def describe(name: str, job: Path, scratch: dict[str, dict] | None) -> dict[str,
             "pid_fail": table_one(job)["all"]["pid"]["fail_rate"]}
 
 
-def finetune(out: Path, scratch: dict[str, dict] | None, solo: Path | None) -> dict[str, list[float]]:
+def finetune(out: Path, name: str, scratch: dict[str, dict] | None, solo: Path | None) -> dict[str, list[float]]:
     held = per_patient(out / "heldout")
-    print("\n## fine-tuning from heldout's policy (rl-trans recipe), median test risk after N epochs")
-    print("  patient     " + "  ".join(f"{n:>5}" for n in (0,) + AFTER) + "    PID  RL-Scratch")
+    sel = per_patient(out / name)
+    print(f"\n## {name}: from heldout's policy (epoch 0: the policy itself, never trained on the "
+          f"patient); median test risk after N epochs, and at the epoch its validation selects")
+    print("  patient     " + "  ".join(f"{n:>5}" for n in (0,) + AFTER) + "  selected    PID  RL-Scratch")
     res = {}
     for p in FINETUNE:
-        recs = json.loads((out / "finetune" / p.replace("#", "") / "restart_0" / "epochs.json").read_text())
+        recs = json.loads((out / name / p.replace("#", "") / "restart_0" / "epochs.json").read_text())
         by = {r["epoch"] + 1: r["test_risk"] for r in recs if "test_risk" in r}
         row = [held[p]["rl-pop"]["risk_median"]] + [by.get(n, float("nan")) for n in AFTER]
         ref = []
@@ -159,9 +165,27 @@ def finetune(out: Path, scratch: dict[str, dict] | None, solo: Path | None) -> d
             s = json.loads((solo / "adult001" / "summary.json").read_text())["methods"]["rl-scratch"]
             ref.append(f"{s['risk']['median']:.2f} (alone)")
         print(f"  {p:<11} " + "  ".join(f"{v:5.2f}" for v in row) +
-              f"  {held[p]['pid']['risk_median']:5.2f}  " + ", ".join(ref))
-        res[p] = row
+              f"  {sel[p]['rl-trans']['risk_median']:8.2f}  {held[p]['pid']['risk_median']:5.2f}  " + ", ".join(ref))
+        res[p] = row + [sel[p]["rl-trans"]["risk_median"]]
     return res
+
+
+def context_line(out: Path) -> dict[str, float]:
+    """Context on against off on the held-out nine (the same test seeds): pooled median risk,
+    Mood's test, and the best validation risk on the 21 training patients."""
+    from glucorl import metrics, report
+
+    on, off = (report.job_rows(out / n)["rl-pop"] for n in ("heldout", "heldout-nocontext"))
+    p = metrics.mood_median_test(on.cols["risk"], off.cols["risk"])
+    best = {}
+    for n in ("heldout", "heldout-nocontext"):
+        recs = json.loads((out / n / "population" / "restart_0" / "epochs.json").read_text())
+        best[n] = min(r["val_risk"] for r in recs if not r["val_terminated"] and r["val_min_bg"] >= 30)
+    print(f"\n## context on / off (held-out nine, pooled): median risk "
+          f"{statistics.median(on.cols['risk']):.2f} / {statistics.median(off.cols['risk']):.2f}, "
+          f"Mood p = {p:.3g}; best validation risk on the 21: {best['heldout']:.2f} / "
+          f"{best['heldout-nocontext']:.2f}")
+    return {"p": p}
 
 
 def learner_rates(seconds: float) -> dict[str, float]:
@@ -226,13 +250,19 @@ def main() -> None:
     for name in ("all30", "heldout", "heldout-nocontext"):
         if _done(args.out / name):
             figs[name] = describe(name, args.out / name, scratch)
-    ft = finetune(args.out, scratch, args.solo) if _done(args.out / "finetune") else {}
+    if "heldout" in figs and "heldout-nocontext" in figs:
+        figs["context"] = context_line(args.out)
+    ft = {f"{name}_{p}": row for name in FT_JOBS if _done(args.out / name)
+          for p, row in finetune(args.out, name, scratch, args.solo).items()}
     line = []
     for name, f in figs.items():
+        if name == "context":
+            line += [f"context_p={f['p']:.3g}"]
+            continue
         line += [f"{name}_median={f['median']:.2f}", f"{name}_pid={f['pid']:.2f}",
                  f"{name}_wins={f['wins']}/{f['n']}", f"{name}_fail={f['fail']:.2f}"]
     for p, row in ft.items():
-        line += [f"finetune_{p}=" + "/".join(f"{v:.2f}" for v in row)]
+        line += [f"{p}=" + "/".join(f"{v:.2f}" for v in row)]
     print("\n" + " ".join(line))
 
 
