@@ -17,7 +17,12 @@ Jobs (folders under ``--out``):
                         ``--finetune-epochs`` epochs, test rollouts after every epoch
     finetune-paper-reward  the same with the paper's reward (the source's) instead of RL-Trans's
                         transfer reward (+100, no termination penalty)
-``--parallel`` runs heldout and heldout-nocontext side by side (each gets half the machine).
+    restarts-context-on, restarts-context-off
+                        the held-out split with 3 restarts each (one stacked learner of 3),
+                        context on and off, ``--restart-minutes`` each: the context
+                        comparison with its run-to-run spread
+``--parallel`` runs the pairs (heldout and heldout-nocontext, the two restarts jobs) side by
+side (each gets half the machine).
 ``--scratch``: a per-patient RL-Scratch job over the same patients (the laptop preset, e.g.
 ``runs/laptop30``) printed beside RL-Pop. All test figures: 100 × 10-day rollouts per patient
 on the test seeds of base 0, the same for every method.
@@ -46,12 +51,16 @@ AFTER = (2, 5, 10)
 FT_JOBS = {"finetune": [], "finetune-paper-reward": ["--set", "env.reward=paper"]}
 
 
-def jobs(out: Path, minutes: float, ft_epochs: int) -> dict[str, list[str]]:
+def jobs(out: Path, minutes: float, ft_epochs: int, restart_minutes: float = 25.0) -> dict[str, list[str]]:
     base = ["train", "--method", "rl-pop", "--preset", "laptop", "--minutes", f"{minutes:g}", "--quiet"]
     held = ["--train-patients", "heldin", "--test-patients", "heldout"]
     return {"all30": base + ["--out", str(out / "all30")],
             "heldout": base + held + ["--out", str(out / "heldout")],
             "heldout-nocontext": base + held + ["--set", "env.context=false", "--out", str(out / "heldout-nocontext")],
+            **{f"restarts-context-{v}": ["train", "--method", "rl-pop", "--preset", "laptop", "--minutes",
+                                         f"{restart_minutes:g}", "--restarts", "3", "--quiet", *held,
+                                         "--set", f"env.context={'true' if v == 'on' else 'false'}",
+                                         "--out", str(out / f"restarts-context-{v}")] for v in ("on", "off")},
             **{name: ["train", "--method", "rl-trans", "--preset", "laptop", "--patients", ",".join(FINETUNE),
                       "--epochs", str(ft_epochs), "--source-checkpoint", "SOURCE", "--quiet", *extra,
                       "--out", str(out / name)]
@@ -69,10 +78,13 @@ def _start(argv: list[str], folder: Path) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, str(ROOT / "launch.py"), *argv])
 
 
-def run_missing(out: Path, minutes: float, ft_epochs: int, parallel: bool) -> None:
-    todo = jobs(out, minutes, ft_epochs)
-    waves = [["all30"], ["heldout", "heldout-nocontext"] if parallel else ["heldout"],
-             [] if parallel else ["heldout-nocontext"], list(FT_JOBS)]
+def run_missing(out: Path, minutes: float, ft_epochs: int, parallel: bool, restart_minutes: float) -> None:
+    todo = jobs(out, minutes, ft_epochs, restart_minutes)
+    pairs = [["heldout", "heldout-nocontext"], ["restarts-context-on", "restarts-context-off"]]
+    waves = [["all30"]]
+    for pair in pairs:
+        waves += [pair] if parallel else [[name] for name in pair]
+    waves.append(list(FT_JOBS))
     for wave in waves:
         procs = []
         for name in wave:
@@ -188,6 +200,40 @@ def context_line(out: Path) -> dict[str, float]:
     return {"p": p}
 
 
+def restarts_lines(out: Path) -> dict[str, float]:
+    """The 3 restarts of context on and off: each restart's best validation risk on the 21
+    (SPEC §6's filter), the selected restart's test on the nine."""
+    from glucorl import metrics, report
+
+    from glucorl.agents.selection import select_epoch
+
+    print("\n## context on / off, 3 restarts each (held-out split): best validation risk per "
+          "restart; the selected restart on the nine unseen patients")
+    figs, rows = {}, {}
+    for v in ("on", "off"):
+        job = out / f"restarts-context-{v}"
+        best = []
+        for r in range(3):
+            recs = json.loads((job / "population" / f"restart_{r}" / "epochs.json").read_text())
+            sel = select_epoch(recs)
+            best.append(sel["val_risk"] if sel else float("nan"))
+        t = training(job)
+        rows[v] = report.job_rows(job)["rl-pop"]
+        pp = per_patient(job)
+        med = _median(pp, "rl-pop")
+        shown = " / ".join("none passed the filter" if b != b else f"{b:.2f}" for b in best)
+        print(f"  context {v:>3}: validation {shown} ({t['epochs']} epochs, "
+              f"{t['updates']} updates per restart); test median of medians {med:.2f}, pooled "
+              f"{statistics.median(rows[v].cols['risk']):.2f}, below PID on "
+              f"{sum(pp[p]['rl-pop']['risk_median'] < pp[p]['pid']['risk_median'] for p in pp)} of {len(pp)}")
+        figs[f"{v}_val_mean"] = statistics.mean(b for b in best if b == b)   # over the restarts that passed
+        figs[f"{v}_test"] = med
+    p = metrics.mood_median_test(rows["on"].cols["risk"], rows["off"].cols["risk"])
+    print(f"  Mood p (selected policies, pooled test rollouts) = {p:.3g}")
+    figs["p"] = p
+    return figs
+
+
 def learner_rates(seconds: float) -> dict[str, float]:
     import time
 
@@ -228,6 +274,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "population")
     ap.add_argument("--minutes", type=float, default=45.0, help="training budget of each rl-pop job")
     ap.add_argument("--finetune-epochs", type=int, default=max(AFTER))
+    ap.add_argument("--restart-minutes", type=float, default=25.0, help="each restarts-context job")
     ap.add_argument("--parallel", action="store_true", help="the two held-out jobs side by side")
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--scratch", type=Path, help="a per-patient RL-Scratch job (e.g. runs/laptop30)")
@@ -244,7 +291,7 @@ def main() -> None:
               f" context_over_flattened={r['context'] / r['context_flattened']:.2f}")
         return
     if not args.report_only:
-        run_missing(args.out, args.minutes, args.finetune_epochs, args.parallel)
+        run_missing(args.out, args.minutes, args.finetune_epochs, args.parallel, args.restart_minutes)
     scratch = per_patient(args.scratch) if args.scratch else None
     figs = {}
     for name in ("all30", "heldout", "heldout-nocontext"):
@@ -252,12 +299,17 @@ def main() -> None:
             figs[name] = describe(name, args.out / name, scratch)
     if "heldout" in figs and "heldout-nocontext" in figs:
         figs["context"] = context_line(args.out)
+    if all(_done(args.out / f"restarts-context-{v}") for v in ("on", "off")):
+        figs["restarts"] = restarts_lines(args.out)
     ft = {f"{name}_{p}": row for name in FT_JOBS if _done(args.out / name)
           for p, row in finetune(args.out, name, scratch, args.solo).items()}
     line = []
     for name, f in figs.items():
         if name == "context":
             line += [f"context_p={f['p']:.3g}"]
+            continue
+        if name == "restarts":
+            line += [f"restarts_{k}={v:.2f}" for k, v in f.items()]
             continue
         line += [f"{name}_median={f['median']:.2f}", f"{name}_pid={f['pid']:.2f}",
                  f"{name}_wins={f['wins']}/{f['n']}", f"{name}_fail={f['fail']:.2f}"]
