@@ -43,7 +43,6 @@ from pathlib import Path
 
 import _common  # noqa: F401  (puts the repo on sys.path)
 from _common import ROOT
-from glucorl import patients as patient_table
 from glucorl.agents.config import make_config
 
 FINETUNE = ("adult#001", "child#001")
@@ -99,10 +98,14 @@ def run_missing(out: Path, minutes: float, ft_epochs: int, parallel: bool, resta
                 raise SystemExit(f"{name}: launch.py exited with {p.returncode}")
 
 
+def _selection(job: Path) -> dict:
+    """A job's selection (an rl-pop job's test patients all have the same one)."""
+    return json.loads(next(job.glob("*/selection.json")).read_text())
+
+
 def selected(job: Path) -> str:
-    """The population checkpoint a job selected (every test patient's selection is the same)."""
-    sel = next(job.glob("*/selection.json"))
-    return json.loads(sel.read_text())["checkpoint"]
+    """The population checkpoint a job selected."""
+    return _selection(job)["checkpoint"]
 
 
 # ---------------------------------------------------------------------- figures
@@ -117,46 +120,36 @@ def _median(pp: dict[str, dict], method: str, patients=None) -> float:
 
 def training(job: Path) -> dict:
     recs = json.loads((job / "population" / "restart_0" / "epochs.json").read_text())
-    sel = json.loads(next(job.glob("*/selection.json")).read_text())
+    sel = _selection(job)
     return {"epochs": len(recs), "updates": recs[-1]["updates"], "minutes": recs[-1]["wall_minutes"],
             "selected_epoch": sel["epoch"], "rule": sel["rule"]}
 
 
-def table_one(job: Path) -> dict:
-    return json.loads((job / "summary.json").read_text())["table"]
-
-
 def describe(name: str, job: Path, scratch: dict[str, dict] | None) -> dict[str, float]:
-    pp = per_patient(job)
+    summary = json.loads((job / "summary.json").read_text())   # written by the job's report
+    pp, table, medians = summary["patients"], summary["table"]["all"], summary["median_of_patient_medians"]
     t = training(job)
     patients = list(pp)
     print(f"\n## {name}: {len(patients)} test patients; trained {t['minutes']:.1f} min, {t['epochs']} "
           f"epochs, {t['updates']} updates; selected epoch {t['selected_epoch']} ({t['rule']})")
     print("Table-1 layout (rollouts pooled): method, risk median (IQR), % failure, Mood p vs PID")
-    for m, e in table_one(job)["all"].items():
+    for m, e in table.items():
         r = e["risk"]
         print(f"  {m:>7}: {r['median']:.2f} ({r['q25']:.2f}-{r['q75']:.2f}), {e['fail_rate']:.2f}% failure, "
               f"p vs PID {e.get('mood_p_vs_pid', float('nan')):.3g}")
-    groups = ("all",) + patient_table.GROUPS
     print("median over patients of each patient's median risk: group  n  RL-Pop  PID  BB" +
           ("  RL-Scratch" if scratch else ""))
-    out = {}
-    for g in groups:
-        ps = [p for p in patients if g == "all" or p.startswith(g + "#")]
-        if not ps:
-            continue
-        row = [_median(pp, m, ps) for m in ("rl-pop", "pid", "bb")]
-        if scratch:
-            row.append(_median(scratch, "rl-scratch", ps))
-        print(f"  {g:>10}  {len(ps):2d}  " + "  ".join(f"{v:.2f}" for v in row))
-        out[g] = row[0]
+    for g, v in medians.items():
+        row = [v[m] for m in ("rl-pop", "pid", "bb")]
+        if scratch:  # the per-patient job's medians over the same patients
+            row.append(_median(scratch, "rl-scratch", [p for p in patients if g == "all" or p.startswith(g + "#")]))
+        print(f"  {g:>10}  {v['n_patients']:2d}  " + "  ".join(f"{x:.2f}" for x in row))
     wins = sum(pp[p]["rl-pop"]["risk_median"] < pp[p]["pid"]["risk_median"] for p in patients)
     fails = {m: sum(pp[p][m]["fail_rate"] > 0 for p in patients) for m in ("rl-pop", "pid", "bb")}
     print(f"RL-Pop's median risk is below PID's on {wins} of {len(patients)} patients; patients with "
           f"any failure: RL-Pop {fails['rl-pop']}, PID {fails['pid']}, BB {fails['bb']}")
-    return {"median": out["all"], "pid": _median(pp, "pid"), "wins": wins, "n": len(patients),
-            "fail": table_one(job)["all"]["rl-pop"]["fail_rate"],
-            "pid_fail": table_one(job)["all"]["pid"]["fail_rate"]}
+    return {"median": medians["all"]["rl-pop"], "pid": medians["all"]["pid"], "wins": wins,
+            "n": len(patients), "fail": table["rl-pop"]["fail_rate"]}
 
 
 def finetune(out: Path, name: str, scratch: dict[str, dict] | None, solo: Path | None) -> dict[str, list[float]]:
@@ -186,13 +179,12 @@ def context_line(out: Path) -> dict[str, float]:
     """Context on against off on the held-out nine (the same test seeds): pooled median risk,
     Mood's test, and the best validation risk on the 21 training patients."""
     from glucorl import metrics, report
+    from glucorl.agents.selection import select_epoch
 
     on, off = (report.job_rows(out / n)["rl-pop"] for n in ("heldout", "heldout-nocontext"))
     p = metrics.mood_median_test(on.cols["risk"], off.cols["risk"])
-    best = {}
-    for n in ("heldout", "heldout-nocontext"):
-        recs = json.loads((out / n / "population" / "restart_0" / "epochs.json").read_text())
-        best[n] = min(r["val_risk"] for r in recs if not r["val_terminated"] and r["val_min_bg"] >= 30)
+    best = {n: select_epoch(json.loads((out / n / "population" / "restart_0" / "epochs.json")
+                                       .read_text()))["val_risk"] for n in ("heldout", "heldout-nocontext")}
     print(f"\n## context on / off (held-out nine, pooled): median risk "
           f"{statistics.median(on.cols['risk']):.2f} / {statistics.median(off.cols['risk']):.2f}, "
           f"Mood p = {p:.3g}; best validation risk on the 21: {best['heldout']:.2f} / "

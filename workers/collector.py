@@ -3,8 +3,8 @@
 One TorchRL ``GlucoseEnv`` holds ``rows`` rollouts of each of the group's K runs (any mix of
 patients is one simulator batch; an rl-pop run's rows cycle through its training patients,
 row i of the run — this collector's rows start at ``row_offset`` — being patient
-i mod len(patients), so a run's collectors together hold every patient equally often); each run's rows take training seeds from that run's own
-stream (its seed base, from its cursor on). The stacked policy of the group acts for every
+i mod len(patients), so a run's collectors together hold every patient equally often); each
+run's rows take training seeds from that run's own stream (its seed base, from its cursor on). The stacked policy of the group acts for every
 row at once (``glucorl.agents.sac.stacked_policy``: row block k uses run k's weights,
 BatchNorm in eval mode), with ε drawn from this actor's seeded torch RNG. The loop is
 TorchRL's ``EnvBase.step_and_maybe_reset`` (partial resets of the rows that ended) without a

@@ -451,12 +451,13 @@ def _table_one(out: Path, per_patient: dict[str, dict], lines: list[str]) -> dic
 
     methods = report.job_rows(out)
     tables = report.table(methods)
-    lines += ["", "# Table-1 layout", "", "Rollouts of the patients above pooled: median (IQR), "
-              "% failure, p-values against PID and BB on the same test seeds.", ""]
+    rep = report.Report()
+    rep.h(1, "Table-1 layout")
+    rep.p("Rollouts of the patients above pooled: median (IQR), % failure, p-values against PID "
+          "and BB on the same test seeds.")
     for g, block in tables.items():
-        lines += [f"## {'All patients' if g == 'all' else GROUP_TITLES[g]}", "",
-                  "| " + " | ".join(report.TABLE_HEAD) + " |", "|" + "---|" * len(report.TABLE_HEAD)]
-        lines += ["| " + " | ".join(r) + " |" for r in report.table_rows(block)] + [""]
+        rep.h(2, "All patients" if g == "all" else GROUP_TITLES[g])
+        rep.table(report.TABLE_HEAD, report.table_rows(block))
     names = list(next(iter(per_patient.values())))
     medians: dict[str, dict[str, float]] = {}
     for g in ("all",) + patient_table.GROUPS:
@@ -465,13 +466,13 @@ def _table_one(out: Path, per_patient: dict[str, dict], lines: list[str]) -> dic
             medians[g] = {m: float(np.median([per_patient[p][m]["risk_median"] for p in ps if m in per_patient[p]]))
                           for m in names}
             medians[g]["n_patients"] = len(ps)
-    lines += ["## Median over patients of each patient's median risk", "",
-              "| patients | n | " + " | ".join(LABELS.get(m, m) for m in names) + " |",
-              "|---|---|" + "---|" * len(names)]
-    lines += [f"| {g} | {v['n_patients']} | " + " | ".join(f"{v[m]:.2f}" for m in names) + " |"
-              for g, v in medians.items()]
-    risk_points_figure({m: (r.patient, r.cols["risk"]) for m, r in methods.items()}, out / "risk_by_patient.png")
-    lines += ["", "![risk per patient](risk_by_patient.png)"]
+    rep.h(2, "Median over patients of each patient's median risk")
+    rep.table(["patients", "n", *(LABELS.get(m, m) for m in names)],
+              [[g, str(v["n_patients"]), *(f"{v[m]:.2f}" for m in names)] for g, v in medians.items()])
+    figure = out / "risk_by_patient.png"
+    risk_points_figure({m: (r.patient, r.cols["risk"]) for m, r in methods.items()}, figure)
+    rep.figure(figure, "Risk per patient: one point per test rollout, the median as a line")
+    lines += ["", rep.markdown(out).rstrip("\n")]
     return {"table": tables, "median_of_patient_medians": medians}
 
 

@@ -26,6 +26,7 @@ import dataclasses
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+from glucorl import patients as patient_table
 from glucorl.agents.networks import NetConfig
 from glucorl.agents.sac import SACConfig
 from glucorl.envs import EnvConfig
@@ -65,8 +66,6 @@ class TrainConfig:
     patients: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
-        from glucorl import patients as patient_table
-
         if isinstance(self.patients, (list, tuple)):
             object.__setattr__(self, "patients", tuple(self.patients))
         else:
@@ -149,8 +148,6 @@ def make_config(preset: str, method: str, **overrides: Any) -> TrainConfig:
     pop = method == "rl-pop"
     pop_kw: dict[str, Any] = {}
     if pop:  # one row per training patient to start with; overrides may give more
-        from glucorl import patients as patient_table
-
         names = overrides.pop("patients", None)
         names = tuple(patient_table.all_names()) if names is None else names
         pop_kw = {"patients": names, "n_envs": len(names) if isinstance(names, (list, tuple)) else 1,

@@ -49,12 +49,6 @@ def mlp_input(obs: Tensor, obs_shape: tuple[int, ...]) -> Tensor:
     return obs.reshape(*lead, -1)
 
 
-def mlp_input_size(obs_shape: tuple[int, ...]) -> int:
-    if len(obs_shape) == 2 and obs_shape[0] > 2:
-        return 2 * obs_shape[1] + obs_shape[0] - 2
-    return int(torch.tensor(obs_shape).prod())
-
-
 class Encoder(nn.Module):
     """[*, C, T] (GRU) or [*, D] (MLP) → features [*, hidden]."""
 
@@ -67,7 +61,7 @@ class Encoder(nn.Module):
                 raise ValueError("the GRU networks need a [channels, window] observation")
             self.rnn = nn.GRU(obs_shape[0] + extra, cfg.hidden, cfg.layers, batch_first=True)
         else:
-            d = mlp_input_size(self.obs_shape) + extra
+            d = mlp_input(torch.zeros(1, *self.obs_shape), self.obs_shape).shape[-1] + extra
             layers: list[nn.Module] = []
             for i in range(cfg.layers):
                 layers.append(nn.Linear(d if i == 0 else cfg.hidden, cfg.hidden))
