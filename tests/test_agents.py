@@ -62,6 +62,74 @@ def test_stacked_networks_equal_the_torchrl_modules(net, shape):
                     torch.testing.assert_close(back[k][name][key], t)
 
 
+@pytest.mark.parametrize("K", [1, 3])
+def test_stacked_gru_gradients_equal_nn_grus(K):
+    """The stacked GRU's forward and its gradients (inputs and every weight) are nn.GRU's,
+    for one agent and for K stacked (a 2-layer GRU over a 48-step window, the paper's T)."""
+    torch.manual_seed(0)
+    grus = [torch.nn.GRU(3, 16, num_layers=2, batch_first=True) for _ in range(K)]
+    params = TensorDict({f"l{i}": TensorDict({
+        key: torch.stack([getattr(g, f"{name}_l{i}") for g in grus]).detach().clone().requires_grad_(True)
+        for key, name in (("w_ih", "weight_ih"), ("w_hh", "weight_hh"), ("b_ih", "bias_ih"), ("b_hh", "bias_hh"))},
+        [K]) for i in range(2)}, [K])
+    x = torch.randn(K, 5, 48, 3)
+    xs = x.clone().requires_grad_(True)
+    h = stacked.gru_layer(stacked.gru_layer(xs, params["l0"], False), params["l1"], True)
+    weight = torch.randn(K, 5, 16)
+    (h * weight).sum().backward()
+    for k, g in enumerate(grus):
+        xk = x[k].clone().requires_grad_(True)
+        out, _ = g(xk)
+        torch.testing.assert_close(h[k], out[:, -1], rtol=1e-5, atol=1e-6)
+        (out[:, -1] * weight[k]).sum().backward()
+        torch.testing.assert_close(xs.grad[k], xk.grad, rtol=1e-5, atol=1e-6)
+        for i in range(2):
+            for key, name in (("w_ih", "weight_ih"), ("w_hh", "weight_hh"), ("b_ih", "bias_ih"), ("b_hh", "bias_hh")):
+                torch.testing.assert_close(params[f"l{i}", key].grad[k], getattr(g, f"{name}_l{i}").grad,
+                                           rtol=1e-4, atol=1e-6)
+
+
+def test_the_update_is_one_function_of_one_tensordict():
+    """Every compile mode calls the update with one TensorDict that holds the batch and the
+    noise ε (what a captured CUDA graph replays with new inputs: tensordict's CudaGraphModule
+    refuses tensors passed beside it), and it returns the losses of ``losses``."""
+    net, shape = NETS[0]
+    p, s = stacked.init_params(net, shape, [0, 1])
+    sac, ref = StackedSAC(p, s, net, SACConfig()), StackedSAC(p, s, net, SACConfig())
+    calls = []
+    step = sac._step
+    sac._step = lambda *args, **kw: calls.append((args, kw)) or step(*args, **kw)
+    batch, noise = _batch(2, 16, shape)
+    out = sac.update(batch, noise)
+    (args, kw), = calls
+    assert kw == {} and len(args) == 1 and isinstance(args[0], TensorDict)
+    assert set(args[0].keys()) == set(batch.keys()) | {"noise"} and torch.equal(args[0]["noise"], noise)
+    losses = ref.losses(batch, noise)
+    for j, key in enumerate(("loss_actor", "loss_qvalue", "loss_value", "loss_alpha")):
+        torch.testing.assert_close(out[j], losses[key].detach())
+
+
+def test_updates_at_one_and_two_threads_agree():
+    """The laptop learner (MLP 2×64, K = 30, batch 256) gives the same networks at 1 and 2
+    torch threads, bit for bit on this machine's CPU (the threads split the matmuls' rows, not
+    their sums), so the learner's default thread count changes no result."""
+    cfg = make_config("laptop", "rl-scratch")
+    p, s = stacked.init_params(cfg.net, cfg.env.obs_shape, list(range(30)))
+    batches = [_batch(30, cfg.batch_size, cfg.env.obs_shape, seed=i) for i in range(20)]
+    threads = torch.get_num_threads()
+    results = []
+    try:
+        for t in (1, 2):
+            torch.set_num_threads(t)
+            sac = StackedSAC(p, s, cfg.net, SACConfig())
+            for batch, noise in batches:
+                sac.update(batch, noise)
+            results.append(sac.params)
+    finally:
+        torch.set_num_threads(threads)
+    assert all(torch.equal(a, b) for a, b in zip(results[0].values(True, True), results[1].values(True, True)))
+
+
 @pytest.mark.parametrize("net, shape", NETS, ids=IDS)
 def test_three_runs_stacked_train_exactly_as_alone(net, shape):
     """K = 3 runs updated as one give the weights of the same 3 runs updated alone on the same

@@ -35,9 +35,11 @@ the running statistics, used when acting (collectors, evaluation), follow π's, 
 forward on the batch's states s once per update.
 
 ``compile`` (one setting): ``"off"``, ``"compile"`` (``torch.compile`` of the whole update,
-optimiser step included), ``"cudagraphs"`` (that, captured as a CUDA graph; CUDA only), or
-``"auto"``: CUDA graphs on CUDA, eager on the CPU (bench/learner_throughput.py measured
-no gain from compiling there).
+optimiser step included), ``"cudagraphs"`` (that, captured as a CUDA graph by tensordict's
+``CudaGraphModule``; CUDA only), or ``"auto"``: CUDA graphs on CUDA, eager on the CPU
+(bench/learner_throughput.py measured no gain from compiling there). In every mode the
+update is one function of one TensorDict (:func:`update_inputs`: the batch and the policy
+noise ε under ``"noise"``), the only call a captured CUDA graph can replay with new inputs.
 """
 from __future__ import annotations
 
@@ -115,7 +117,7 @@ class StackedSAC:
         self.optim = torch.optim.Adam(leaves, lr=cfg.lr, capturable=self.mode == "cudagraphs")
         self.updates = 0
         self.compile_seconds: float | None = None
-        self._step = self._update
+        self._step = self._update   # one TensorDict in (update_inputs), the losses out
         if self.mode != "off":
             self._step = torch.compile(self._update, fullgraph=False)
             if self.mode == "cudagraphs":
@@ -146,8 +148,8 @@ class StackedSAC:
             "loss_alpha": -(self.log_alpha * (logp.detach() + cfg.target_entropy).mean(per_agent)),
         }
 
-    def _update(self, batch: TensorDict, noise: torch.Tensor) -> torch.Tensor:
-        out = self.losses(batch, noise)
+    def _update(self, inputs: TensorDict) -> torch.Tensor:
+        out = self.losses(inputs, inputs["noise"])
         total = sum(v.sum() for v in out.values())
         self.optim.zero_grad(set_to_none=False)
         total.backward()
@@ -169,14 +171,13 @@ class StackedSAC:
 
     def update(self, batch: TensorDict, noise: torch.Tensor) -> torch.Tensor:
         """One gradient step of every agent; returns the losses and α, [5, K] (LOSS_KEYS)."""
-        batch = batch.to(self.device)
-        noise = noise.to(self.device)
+        inputs = update_inputs(batch, noise).to(self.device)
         if self.compile_seconds is None and self.mode != "off":
             t0 = time.perf_counter()
-            out = self._step(batch, noise)
+            out = self._step(inputs)
             self.compile_seconds = time.perf_counter() - t0
         else:
-            out = self._step(batch, noise)
+            out = self._step(inputs)
         self.updates += 1
         return out
 
@@ -216,6 +217,14 @@ class StackedSAC:
             self.log_alpha.copy_(state["log_alpha"].to(self.device))
         self.optim.load_state_dict(state["optim"])
         self.updates = int(state["updates"])
+
+
+def update_inputs(batch: TensorDict, noise: torch.Tensor) -> TensorDict:
+    """What one update reads, as one TensorDict [K, B]: the batch's entries (not copied) and
+    the policy noise ε [K, B, 1] under ``"noise"``."""
+    inputs = batch.copy()
+    inputs["noise"] = noise
+    return inputs
 
 
 def stacked_policy(weights: TensorDict, net: NetConfig, obs: torch.Tensor,

@@ -48,14 +48,16 @@ def gru_layer(x: Tensor, p: TensorDict, last_only: bool) -> Tensor:
     w_hh_t, b_hh = p["w_hh"].transpose(1, 2), p["b_hh"].unsqueeze(1)
     H = w_hh_t.shape[1]
     gi = linear(x.reshape(K, N * T, -1), p["w_ih"], p["b_ih"]).reshape(K, N, T, 3 * H)
+    # r and z side by side ([.., 2H]: one sigmoid for both), n apart. The steps come from
+    # ``unbind``, not ``gi[:, :, t]``: autograd's backward of a slice writes a zero gradient
+    # the size of the whole tensor at every step (cost ∝ T²), unbind's stacks them once.
+    gi_rz, gi_n = gi.split([2 * H, H], -1)
     h = x.new_zeros(K, N, H)
     outs = []
-    for t in range(T):
+    for i_rz, i_n in zip(gi_rz.unbind(2), gi_n.unbind(2)):
         gh = torch.baddbmm(b_hh, h, w_hh_t)
-        i_r, i_z, i_n = gi[:, :, t].chunk(3, -1)
-        h_r, h_z, h_n = gh.chunk(3, -1)
-        r = torch.sigmoid(i_r + h_r)
-        z = torch.sigmoid(i_z + h_z)
+        h_rz, h_n = gh.split([2 * H, H], -1)
+        r, z = torch.sigmoid(i_rz + h_rz).chunk(2, -1)
         n = torch.tanh(i_n + r * h_n)
         h = n + z * (h - n)
         if not last_only:
