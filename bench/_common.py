@@ -12,11 +12,11 @@ sys.path.insert(0, str(ROOT))
 
 def worker_environment() -> None:
     """Re-run this benchmark with the environment of glucorl's Ray workers (glibc malloc
-    settings, ``workers.job.MALLOC_ENV``), so its figures are those an actor gets."""
-    from workers.job import MALLOC_ENV
+    settings, ``workers.job.WORKER_ENV``), so its figures are those an actor gets."""
+    from workers.job import WORKER_ENV
 
-    if any(os.environ.get(k) != v for k, v in MALLOC_ENV.items()):
-        os.execve(sys.executable, [sys.executable, *sys.argv], {**os.environ, **MALLOC_ENV})
+    if any(os.environ.get(k) != v for k, v in WORKER_ENV.items()):
+        os.execve(sys.executable, [sys.executable, *sys.argv], {**os.environ, **WORKER_ENV})
 
 
 def simglucose_patient_minutes_per_s(minutes: int = 2000) -> float | None:

@@ -32,7 +32,7 @@ from glucorl.agents.checkpoints import policy_weights
 from glucorl.agents.config import make_config
 from workers.collector import CollectorWorker
 from workers.evaluator import EvaluatorPool
-from workers.job import MALLOC_ENV
+from workers.job import WORKER_ENV
 from workers.learner import LearnerWorker
 from workers.loop import Loop
 
@@ -83,7 +83,7 @@ def main() -> None:
     os.environ["RL_LOGGING_LEVEL"] = "WARNING"
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     ray.init(address="local", num_cpus=2, include_dashboard=False, logging_level="WARNING",
-             runtime_env={"env_vars": {"RL_LOGGING_LEVEL": "WARNING", **MALLOC_ENV,
+             runtime_env={"env_vars": {"RL_LOGGING_LEVEL": "WARNING", **WORKER_ENV,
                                        "PYTHONWARNINGS": "ignore::DeprecationWarning,ignore::UserWarning"}})
     cfg = make_config("laptop", "rl-scratch")
     torch.set_num_threads(1)

@@ -1,57 +1,115 @@
 """Learner throughput of the stacked engine: agent-updates per second (K agents × updates/s,
-batch 256 per agent) for the laptop networks (MLP 2×64) and the paper's (GRU 2×128), for
-K ∈ {1, 30, 90} agents updated as one, eager and compiled, on the CPU (one torch thread,
-as a learner actor runs) and on CUDA where a GPU is present (eager, compiled, CUDA graphs).
-Beside them, in the same run, TorchRL's ``SACLoss`` (value-network form) updating one agent
-of the laptop networks: the per-agent path this engine replaced.
+batch 256 per agent) for the laptop networks (MLP 2×64) and the paper's (GRU 2×128), K agents
+updated as one, on the CPU and, with ``--device cuda``, on a GPU.
 
-    .venv/bin/python bench/learner_throughput.py [--seconds 10] [--gru-k 1,30] [--gru-compile-k 1]
+    .venv/bin/python bench/learner_throughput.py --quick        # eager only, a few minutes
+    .venv/bin/python bench/learner_throughput.py                # + compiled, TorchRL, K = 90
+    .venv/bin/python bench/learner_throughput.py --device cuda  # GPU: eager, compiled, CUDA graphs
 
-Also printed: the first call's compile time, and the GRU's FLOPs per update against the
-measured time (the CPU's achieved GFLOP/s).
-Last line: mlp_k1=… mlp_k30=… mlp_k90=… gru_k1=… gru_k30=… (best of eager/compiled,
-agent-updates/s, this machine's CPU)
+Measured side by side in the same process, so that the hour's speed of a shared machine
+moves both figures of a ratio alike:
+
+* the laptop MLP at K = 30 with 1 torch thread and with the learner's default thread count
+  (``workers.job.plan`` on this machine's cores), interleaved (1, N, 1, N; best of each);
+* the paper GRU at K = 1 with today's layer against the former one that sliced ``gi[:, :, t]``
+  in its time loop (a backward ∝ T²: every slice's backward wrote a zero gradient the size of
+  the whole input projection), same batch;
+* the GRU's achieved GFLOP/s against this machine's: a large single-precision matmul and one
+  of the GRU's own recurrent shape ([K, 256, 128] × [K, 128, 384]), same threads.
+
+Full mode adds the compiled update (``torch.compile``; the GRU's 48-step loop over 5 networks
+compiles for minutes, hence at K = 1 only unless ``--gru-compile-k``), K = 90, and TorchRL's
+``SACLoss`` (value-network form) on one laptop agent, the per-agent path this engine replaced.
+``--device cuda`` runs the paper GRU at K = 1, 30, 90 (and the MLP at 30, 90) eager, compiled
+and with CUDA graphs (``sac.compile=cudagraphs``).
+
+Last line (agent-updates/s; each figure the best of the modes run):
+``mlp_k1=… mlp_k30=… [mlp_k90=…] gru_k1=… [gru_k30=…] threads=N mlp_k30_1t=… gru_speedup=…``
+where ``mlp_k30`` is at N threads. With ``--device cuda`` the keys are the GPU's and
+``threads`` is omitted.
 """
 from __future__ import annotations
 
 import argparse
 import time
+from contextlib import contextmanager
 
 import torch
 from tensordict import TensorDict
 
-import _common  # noqa: F401
+import _common
 from glucorl.agents import stacked
 from glucorl.agents.config import make_config
-from glucorl.agents.sac import SACConfig, StackedSAC
+from glucorl.calibration import timed_updates
 
 
-def batch(K: int, B: int, shape, device) -> tuple[TensorDict, torch.Tensor]:
-    td = TensorDict({"observation": torch.randn(K, B, *shape), "action": torch.rand(K, B, 1) * 2 - 1,
-                     "reward": -torch.rand(K, B, 1), "terminated": torch.zeros(K, B, 1, dtype=torch.bool),
-                     "next_observation": torch.randn(K, B, *shape)}, [K, B]).to(device)
-    return td, torch.randn(K, B, 1, device=device)
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
 
 
 def agent_updates_per_s(preset: str, K: int, device: str, mode: str, seconds: float
                         ) -> tuple[float, float | None]:
-    """(agent-updates/s, first-call seconds when compiling)."""
-    cfg = make_config(preset, "rl-scratch")
-    params, stats = stacked.init_params(cfg.net, cfg.env.obs_shape, list(range(K)))
-    sac = StackedSAC(params, stats, cfg.net, SACConfig(compile=mode), device)
-    td, noise = batch(K, cfg.batch_size, cfg.env.obs_shape, device)
-    sac.update(td, noise)                       # the first call (compiles where asked)
-    first = sac.compile_seconds
-    for _ in range(2 if mode != "off" else 0):  # CUDA graphs: warm-up calls before capture
-        sac.update(td, noise)
-    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
-    sync()
+    """(agent-updates/s, first-call seconds when compiling) of the preset's networks."""
+    cfg = make_config(preset, "rl-scratch", device=device, **{"sac.compile": mode})
+    return timed_updates(cfg, K, seconds)
+
+
+# ------------------------------------------------------------------ the former GRU layer
+def sliced_gru_layer(x, p, last_only):
+    """The GRU layer as it was before the fix (``gi[:, :, t]`` in the loop): the reference of
+    ``gru_speedup``. Same forward, bit for bit."""
+    K, N, T, _ = x.shape
+    w_hh_t, b_hh = p["w_hh"].transpose(1, 2), p["b_hh"].unsqueeze(1)
+    H = w_hh_t.shape[1]
+    gi = stacked.linear(x.reshape(K, N * T, -1), p["w_ih"], p["b_ih"]).reshape(K, N, T, 3 * H)
+    h = x.new_zeros(K, N, H)
+    outs = []
+    for t in range(T):
+        gh = torch.baddbmm(b_hh, h, w_hh_t)
+        i_r, i_z, i_n = gi[:, :, t].chunk(3, -1)
+        h_r, h_z, h_n = gh.chunk(3, -1)
+        r = torch.sigmoid(i_r + h_r)
+        z = torch.sigmoid(i_z + h_z)
+        n = torch.tanh(i_n + r * h_n)
+        h = n + z * (h - n)
+        if not last_only:
+            outs.append(h)
+    return h if last_only else torch.stack(outs, 2)
+
+
+@contextmanager
+def gru_layer(fn):
+    saved = stacked.gru_layer
+    stacked.gru_layer = fn
+    try:
+        yield
+    finally:
+        stacked.gru_layer = saved
+
+
+# ------------------------------------------------------------------ what bounds the GRU
+def gru_flops_per_update(K: int, B: int = 256, H: int = 128, T: int = 48) -> float:
+    """Multiply-adds ×2 of the paper's networks in one update: 5 forwards (π, Q, Q, V, V̄) of a
+    2-layer GRU over 48 steps, backward ≈ 2× the forward of the 3 trained passes (π, Q, V)."""
+    def gru(inp):   # per row: 3 gates × (input + recurrent) projections, both layers
+        return T * 3 * H * ((inp + H) + (H + H)) * 2
+    fwd = B * (gru(2) * 4 + gru(3))   # Q reads the action as a third channel
+    return K * (fwd + 2 * 3 / 5 * fwd)
+
+
+def matmul_gflops(shape: tuple[int, int, int, int], device: str, seconds: float = 1.0) -> float:
+    """Achieved GFLOP/s of ``torch.bmm`` of [K, M, k] × [K, k, N] (float32)."""
+    K, M, k, N = shape
+    a, b = torch.randn(K, M, k, device=device), torch.randn(K, k, N, device=device)
+    torch.bmm(a, b)
+    _sync(device)
     n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds or n < 2:
-        sac.update(td, noise)
+    while time.perf_counter() - t0 < seconds:
+        torch.bmm(a, b)
         n += 1
-    sync()
-    return K * n / (time.perf_counter() - t0), first
+    _sync(device)
+    return 2 * K * M * k * N * n / (time.perf_counter() - t0) / 1e9
 
 
 def torchrl_reference(seconds: float) -> float:
@@ -87,58 +145,112 @@ def torchrl_reference(seconds: float) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def gru_flops_per_update(K: int, B: int = 256, H: int = 128, T: int = 48) -> float:
-    """Multiply-adds ×2 of the paper's networks in one update: 5 forwards (π, Q, Q, V, V̄) of a
-    2-layer GRU over 48 steps, backward ≈ 2× the forward of the 3 trained passes (π, Q, V)."""
-    def gru(inp):   # per row: 3 gates × (input + recurrent) projections, both layers
-        return T * 3 * H * ((inp + H) + (H + H)) * 2
-    fwd = B * (gru(2) * 4 + gru(3))   # Q reads the action as a third channel
-    return K * (fwd + 2 * 3 / 5 * fwd)
+def default_threads() -> int:
+    """The learner's torch threads that a job on this machine's cores gets (workers.job.plan)."""
+    import os
+
+    from workers.job import plan
+
+    return plan(float(os.cpu_count() or 1), collectors=None, evaluators=None, groups=1
+                ).resources.learner_threads
 
 
-def main() -> None:
-    _common.worker_environment()
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--seconds", type=float, default=10.0)
-    ap.add_argument("--gru-k", default="1,30", help="K values for the GRU on the CPU")
-    ap.add_argument("--gru-compile-k", default="1",
-                    help="K values at which the GRU is also compiled on the CPU (the 48-step loop "
-                         "unrolled over 5 networks compiles for minutes)")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads (a learner actor: 1)")
-    ap.add_argument("--no-compile", action="store_true", help="eager only")
-    args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    modes = ["off"] if args.no_compile else ["off", "compile"]
+def line(device: str, what: str, rate: float, extra: str = "") -> None:
+    print(f"{device:<5}{what}: {rate:8.1f} agent-updates/s{extra}", flush=True)
+
+
+def cpu(args) -> str:
+    modes = ["off"] if args.quick else ["off", "compile"]
     best: dict[str, float] = {}
-    ref = torchrl_reference(args.seconds)
-    print(f"cpu  TorchRL SACLoss, 1 laptop agent: {ref:8.1f} agent-updates/s")
-    plan = [("laptop", "mlp", K) for K in (1, 30, 90)] + \
+    threads = args.threads or default_threads()
+    seconds = args.seconds
+
+    def record(key: str, rate: float) -> None:
+        best[key] = max(best.get(key, 0.0), rate)
+
+    # the laptop MLP at K = 30: 1 thread and the default, interleaved
+    per_threads = {1: 0.0, threads: 0.0}
+    for _ in range(2):
+        for t in per_threads:
+            torch.set_num_threads(t)
+            rate, _ = agent_updates_per_s("laptop", 30, "cpu", "off", seconds)
+            per_threads[t] = max(per_threads[t], rate)
+            line("cpu", f"  mlp K= 30 {'off':>10} {t} thread(s)", rate)
+    torch.set_num_threads(threads)
+    record("mlp_k30", per_threads[threads])
+    if not args.quick:
+        ref = torchrl_reference(seconds)
+        line("cpu", f"  TorchRL SACLoss, 1 laptop agent, {threads} thread(s)", ref)
+    plan = [("laptop", "mlp", K) for K in ((1,) if args.quick else (1, 30, 90))] + \
            [("paper", "gru", int(k)) for k in args.gru_k.split(",") if k]
     gru_compile = {int(k) for k in args.gru_compile_k.split(",") if k}
     for preset, kind, K in plan:
         for mode in modes:
             if kind == "gru" and mode != "off" and K not in gru_compile:
                 continue
-            seconds = args.seconds if kind == "mlp" else max(args.seconds, 1.0)
             rate, first = agent_updates_per_s(preset, K, "cpu", mode, seconds)
             extra = f" (first call {first:.0f} s)" if first is not None else ""
             if kind == "gru":
-                gflops = gru_flops_per_update(K) * rate / K / 1e9
-                extra += f", {gflops:.1f} GFLOP/s achieved"
-            print(f"cpu  {kind} K={K:3d} {mode:>10}: {rate:8.1f} agent-updates/s{extra}", flush=True)
+                extra += f", {gru_flops_per_update(K) * rate / K / 1e9:.1f} GFLOP/s achieved"
+            line("cpu", f"  {kind} K={K:3d} {mode:>10} {threads} thread(s)", rate, extra)
+            record(f"{kind}_k{K}", rate)
+    # the GRU fix, side by side (K = 1, eager, the same batch shapes)
+    with gru_layer(sliced_gru_layer):
+        old, _ = agent_updates_per_s("paper", 1, "cpu", "off", seconds)
+    new, _ = agent_updates_per_s("paper", 1, "cpu", "off", seconds)
+    line("cpu", f"  gru K=  1 sliced (before)  {threads} thread(s)", old)
+    line("cpu", f"  gru K=  1 unbind (now)     {threads} thread(s)", new)
+    record("gru_k1", new)
+    big = matmul_gflops((1, 1024, 1024, 1024), "cpu")
+    rec = matmul_gflops((30, 256, 128, 384), "cpu")
+    print(f"cpu    matmul {threads} thread(s): {big:.1f} GFLOP/s (1024³), {rec:.1f} GFLOP/s "
+          f"(the GRU's recurrent bmm, K = 30); the GRU at K = 1 reaches "
+          f"{gru_flops_per_update(1) * best['gru_k1'] / 1e9:.1f}")
+    if not args.quick:
+        print(f"cpu    mlp K=30 against TorchRL's per-agent SACLoss: {best['mlp_k30'] / ref:.1f}x")
+    head = " ".join(f"{k}={v:.1f}" for k, v in sorted(best.items(), key=lambda kv: (kv[0][:3] != "mlp", int(kv[0][5:]))))
+    return (f"{head} threads={threads} mlp_k30_1t={per_threads[1]:.1f} "
+            f"gru_speedup={new / old:.2f}")
+
+
+def cuda(args) -> str:
+    name = torch.cuda.get_device_name()
+    best: dict[str, float] = {}
+    plan = [("paper", "gru", K) for K in (1, 30, 90)] + [("laptop", "mlp", K) for K in (30, 90)]
+    for preset, kind, K in plan:
+        for mode in ("off", "compile", "cudagraphs"):
+            rate, first = agent_updates_per_s(preset, K, "cuda", mode, args.seconds)
+            extra = f" (first call {first:.0f} s)" if first is not None else ""
+            line("cuda", f" {name} {kind} K={K:3d} {mode:>10}", rate, extra)
             key = f"{kind}_k{K}"
             best[key] = max(best.get(key, 0.0), rate)
-    print(f"cpu  mlp K=30 against TorchRL's per-agent SACLoss: {best['mlp_k30'] / ref:.1f}x")
-    if torch.cuda.is_available():
-        name = torch.cuda.get_device_name()
-        for preset, kind, K in [("laptop", "mlp", 30), ("laptop", "mlp", 90), ("paper", "gru", 1),
-                                ("paper", "gru", 30), ("paper", "gru", 90)]:
-            for mode in ("off", "compile", "cudagraphs"):
-                rate, first = agent_updates_per_s(preset, K, "cuda", mode, args.seconds)
-                extra = f" (first call {first:.0f} s)" if first is not None else ""
-                print(f"cuda {name} {kind} K={K:3d} {mode:>10}: {rate:8.1f} agent-updates/s{extra}",
-                      flush=True)
-    print(" ".join(f"{k}={v:.1f}" for k, v in best.items()))
+    return " ".join(f"{k}={v:.1f}" for k, v in best.items())
+
+
+def main() -> None:
+    _common.worker_environment()
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true",
+                    help="eager only, MLP at K = 1 and 30, the GRU at K = 1: a few minutes")
+    ap.add_argument("--seconds", type=float, default=None,
+                    help="seconds per figure (default 3 with --quick, else 10)")
+    ap.add_argument("--gru-k", default=None, help="K values for the GRU on the CPU (default 1,30; "
+                                                    "--quick: 1)")
+    ap.add_argument("--gru-compile-k", default="1",
+                    help="K values at which the GRU is also compiled on the CPU")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch threads of the figures (default: the learner's default here)")
+    ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    args = ap.parse_args()
+    args.seconds = args.seconds or (3.0 if args.quick else 10.0)
+    args.gru_k = args.gru_k if args.gru_k is not None else ("1" if args.quick else "1,30")
+    if args.device == "cuda":
+        if not torch.cuda.is_available():
+            raise SystemExit("error: --device cuda: no CUDA device is available")
+        last = cuda(args)
+    else:
+        last = cpu(args)
+    print(last, flush=True)
 
 
 if __name__ == "__main__":

@@ -2,6 +2,11 @@
 
 Every command fails with a one-line ``error: ...`` and a non-zero exit on bad input, and
 writes its result files atomically.
+
+Only the command given gets its options built (``build_parser``), and the modules a command
+needs (torch, the simulator; Ray and TorchRL for training) are imported where it needs them:
+``--help`` imports neither, and ``simulate`` and ``baseline`` import no Ray, TorchRL or
+``workers`` (tests/test_cli.py checks it).
 """
 from __future__ import annotations
 
@@ -11,14 +16,9 @@ import os
 import signal
 import sys
 from pathlib import Path
+from typing import Callable, Sequence
 
-import torch
-
-from glucorl import patients as patient_table
-from glucorl.controllers import CONTROLLERS
-from glucorl.io import atomic_write_csv
-from glucorl.simulation.sensor import sensor_names
-from glucorl.simulation.simulator import MEAL_SOURCES, SimConfig, Simulator, parse_meals
+from glucorl.actor_counts import default_collectors, default_evaluators
 
 
 class CliError(Exception):
@@ -73,6 +73,8 @@ def _positive(kind, zero: str | None = None):
 
 
 def _meal_source(text: str) -> str:
+    from glucorl.simulation.simulator import parse_meals
+
     try:
         parse_meals(text)
     except ValueError as exc:
@@ -81,6 +83,8 @@ def _meal_source(text: str) -> str:
 
 
 def _patient(text: str) -> str:
+    from glucorl import patients as patient_table
+
     try:
         return patient_table.get(text).name
     except patient_table.UnknownPatientError as exc:
@@ -88,6 +92,9 @@ def _patient(text: str) -> str:
 
 
 def _add_sim_options(p: argparse.ArgumentParser) -> None:
+    from glucorl.simulation.sensor import sensor_names
+    from glucorl.simulation.simulator import SimConfig
+
     p.add_argument("--sensor", default="dexcom", choices=sensor_names(),
                    help="CGM sensor (default: the paper's Dexcom clipped to [40, 400])")
     p.add_argument("--dbar-units", default="mg", choices=["mg", "paper"],
@@ -99,6 +106,8 @@ def _add_sim_options(p: argparse.ArgumentParser) -> None:
 
 
 def _add_protocol_options(p: argparse.ArgumentParser) -> None:
+    from glucorl.simulation.simulator import MEAL_SOURCES
+
     p.add_argument("--meals", type=_meal_source, metavar="SOURCE",
                    help=f"meal schedule: {', '.join(MEAL_SOURCES)}; predictable:H is the paper's "
                         "predictable-meal experiment with a meal-time SD of H hours "
@@ -109,6 +118,11 @@ def _add_protocol_options(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
+    import torch
+
+    from glucorl.io import atomic_write_csv
+    from glucorl.simulation.simulator import SimConfig, Simulator
+
     warm = 1440 if args.warmup else 0
     res = args.resolution
     minutes = int(round(args.days * 1440))
@@ -155,6 +169,8 @@ BASELINES = ("bb", "pid", "pidma")
 
 
 def _methods(text: str) -> list[str]:
+    from glucorl.controllers import CONTROLLERS
+
     items = [m.strip() for m in text.split(",") if m.strip()]
     out = []
     for m in items:
@@ -171,6 +187,8 @@ def _methods(text: str) -> list[str]:
 
 
 def _patients(text: str) -> list[str]:
+    from glucorl import patients as patient_table
+
     try:
         return patient_table.resolve(text)
     except patient_table.UnknownPatientError as exc:
@@ -259,6 +277,8 @@ JOB_OPTIONS = ("method", "patients", "preset", "restarts", "epochs", "minutes", 
 def _population_patients(given: dict, method: str | None) -> None:
     """rl-pop's --train-patients / --test-patients (default all 30 each) into the request's
     ``train_patients`` and ``patients`` (its test patients); refused for other methods."""
+    from glucorl import patients as patient_table
+
     if method != "rl-pop":
         for k in ("train_patients", "test_patients"):
             if k in given:
@@ -304,6 +324,7 @@ def _interrupt(signum, frame):
 def cmd_train(args: argparse.Namespace) -> int:
     """Train on Ray: collectors, replay buffer, learner per run; a shared evaluator pool."""
     import ray
+    import torch
 
     from glucorl.agents import checkpoints
     from glucorl.agents.config import make_config
@@ -356,6 +377,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     try:
         plan = jobs.plan(info["cpus"], collectors=req["collectors"], evaluators=args.evaluators,
                          groups=len(spec.groups()), parallel_groups=args.parallel_groups,
+                         learner_threads=args.learner_threads,
                          learner_gpus=args.gpus_per_group if cfg.device.startswith("cuda") else 0.0,
                          max_recoveries=args.max_recoveries)
         record = {"format": jobs.JOB_FORMAT, "request": req, "config": cfg.to_dict()}
@@ -399,6 +421,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     """A checkpoint on the test seeds, with PID and BB on the same seeds."""
     import dataclasses as dc
 
+    from glucorl import patients as patient_table
     from glucorl.agents.checkpoints import CheckpointError, load
     from glucorl.agents.config import make_config
     from glucorl.agents.evaluate import test_evaluation
@@ -412,7 +435,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from glucorl.agents.networks import NetConfig
     from glucorl.envs import EnvConfig
 
-    env = EnvConfig(**{**state["env"], "sim": SimConfig(**state["env"]["sim"])})
+    env = EnvConfig.from_saved(state["env"])
     cfg = dc.replace(make_config("laptop", state["method"]), env=env, net=NetConfig(**state["net"]),
                      test_rollouts=args.rollouts, test_days=args.days, preset="checkpoint")
     patient = args.patient or state["patient"]
@@ -484,16 +507,28 @@ def cmd_paper(args: argparse.Namespace) -> int:
         out = _output_dir(args.out) if args.out else None
         if out is not None and not args.dry_run and (out / "paper.json").exists():
             raise CliError(f"{out} already holds a paper job: go on with --resume {out}")
+    if args.calibrate and not args.dry_run:
+        raise CliError("--calibrate measures the rates of a --dry-run's estimate: give --dry-run")
+    if args.calibrate and args.updates_per_s:
+        raise CliError("--calibrate measures the learner's rate and --updates-per-s gives it: not both")
     if args.dry_run:
-        import os
+        from workers import job as jobs
+
         cpus = os.cpu_count() or 1
+        measured = None
+        if args.calibrate:  # on this machine, its learner on the threads a job would give it
+            from glucorl.calibration import calibrate
+
+            threads = jobs.plan(cpus, collectors=None, evaluators=None, groups=1).resources.learner_threads
+            print(f"calibrating the plan's learners and evaluations on this machine "
+                  f"({args.calibrate:g} s each) ...", file=sys.stderr, flush=True)
+            measured = calibrate(experiments.plan(scale, patients, restarts), scale, args.calibrate, threads)
         if args.address:
-            from workers import job as jobs
             try:
                 cpus = jobs.connect(args.address, dashboard=False)["cpus"]
             except jobs.JobError as exc:
                 raise CliError(str(exc)) from None
-        print(paper.dry_run(scale, patients, restarts, cpus, args.updates_per_s))
+        print(paper.dry_run(scale, patients, restarts, cpus, args.updates_per_s, measured))
         return 0
     job = paper.PaperJob(scale, out, patients, restarts, address=args.address, quiet=args.quiet,
                          dashboard=not args.no_dashboard)
@@ -522,16 +557,10 @@ def _insulin(text: str) -> str:
     return text
 
 
-def _defaults() -> tuple[int, int]:
-    from workers.job import default_counts
-    return default_counts()
+def _simulate_options(p: argparse.ArgumentParser) -> None:
+    from glucorl.controllers import CONTROLLERS
+    from glucorl.simulation.simulator import MEAL_SOURCES
 
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="launch.py", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-
-    p = sub.add_parser("simulate", help="simulate one patient and write a CSV trace")
     p.add_argument("--patient", type=_patient, required=True, help="e.g. adult#001")
     p.add_argument("--days", type=_positive(float), default=1.0)
     p.add_argument("--seed", type=int, default=0, help="seed of the CGM noise and meal schedule")
@@ -552,7 +581,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sim_options(p)
     p.set_defaults(func=cmd_simulate)
 
-    p = sub.add_parser("baseline", help="evaluate the clinical baselines with the test protocol")
+
+def _baseline_options(p: argparse.ArgumentParser) -> None:
+    from glucorl import patients as patient_table
+    from glucorl.controllers import CONTROLLERS
+
     p.add_argument("--method", type=_methods, default=list(BASELINES),
                    help=f"{', '.join(CONTROLLERS)}, a comma list, or all (bb,pid,pidma)")
     p.add_argument("--patients", type=_patients, default=patient_table.all_names(),
@@ -568,7 +601,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=cmd_baseline)
 
-    p = sub.add_parser("run", help="the main job: baseline table, then a short RL training")
+
+def _run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs/main")
     p.add_argument("--rollouts", type=_positive(int), default=100)
     p.add_argument("--patient", type=_patient, default="adult#001")
@@ -577,7 +611,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("train", help="train RL agents on Ray (collectors, learner, evaluator pool)")
+
+def _train_options(p: argparse.ArgumentParser) -> None:
+    from glucorl import patients as patient_table
+
+    cpus = os.cpu_count() or 1
     p.add_argument("--method", choices=["rl-scratch", "rl-trans", "rl-ma", "oracle", "rl-pop"])
     p.add_argument("--patients", "--patient", dest="patients", type=_patients,
                    help="all, a group (child/adolescent/adult), or NAME,NAME: one run per patient")
@@ -596,12 +634,16 @@ def build_parser() -> argparse.ArgumentParser:
     _add_protocol_options(p)
     p.add_argument("--source-checkpoint", help="RL-Trans: checkpoint of a trained source patient")
     p.add_argument("--collectors", type=_positive(int),
-                   help="collector actors per group (default from the CPUs: %d here)" % _defaults()[0])
+                   help="collector actors per group (default from the CPUs: %d here)"
+                        % default_collectors(cpus))
     p.add_argument("--group-size", type=_positive(int),
                    help="runs trained together by one stacked learner (default: all runs of the job)")
     p.add_argument("--evaluators", type=_positive(int),
-                   help="evaluator actors (default from the CPUs: %d here)" % _defaults()[1])
+                   help="evaluator actors (default from the CPUs: %d here)" % default_evaluators(cpus))
     p.add_argument("--parallel-groups", type=_positive(int), help="groups at once (default: what fits)")
+    p.add_argument("--learner-threads", type=_positive(int),
+                   help="torch threads of each group's learner (default: the cores of its share of the "
+                        "cluster that no evaluator holds whole, at most 8)")
     p.add_argument("--gpus-per-group", type=_positive(float), default=1.0,
                    help="with --device cuda: the GPU share of each group's learner (e.g. 0.25: "
                         "four groups share one GPU)")
@@ -616,7 +658,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="output folder of the job")
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("paper", help="the paper's experiments: Table 1, Table 2, figures, analyses")
+
+def _paper_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scale", choices=["smoke", "laptop", "paper"], help="default: laptop")
     p.add_argument("--patients", type=_patients, help="default: the scale's (laptop: the three sources)")
     p.add_argument("--restarts", type=_positive(int), help="default: the scale's (paper: 3)")
@@ -624,14 +667,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", metavar="DIR", help="go on with the paper job in DIR")
     p.add_argument("--dry-run", action="store_true", help="print the plan and its estimated cost")
     p.add_argument("--updates-per-s", type=_positive(float),
-                   help="dry run: the learner's agent-updates/s (bench/learner_throughput.py on its "
-                        "device); default: this machine's measured CPU rates")
+                   help="dry run: every learner's agent-updates/s (bench/learner_throughput.py on its "
+                        "device); default: the reference rates, measured once in December 2026 on a "
+                        "2-core machine (glucorl/experiments.py), not this machine's")
+    p.add_argument("--calibrate", type=_positive(float), nargs="?", const=3.0, metavar="SECONDS",
+                   help="dry run: also measure the rates on this machine (the plan's learners and "
+                        "evaluations, about SECONDS each, default 3: about a minute for the laptop scale, "
+                        "a few for the paper's) and "
+                        "print the estimate at them beside the reference one")
     p.add_argument("--no-dashboard", action="store_true")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out", help="output folder")
     p.set_defaults(func=cmd_paper)
 
-    p = sub.add_parser("evaluate", help="test a checkpoint (with PID and BB on the same seeds)")
+
+def _evaluate_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--patient", type=_patient,
                    help="default: the checkpoint's patient (required for a population policy)")
@@ -641,14 +691,41 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_evaluate)
 
-    p = sub.add_parser("report", help="report.md and summary.json of a training job folder")
+
+def _report_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("folder")
     p.set_defaults(func=cmd_report)
+
+
+#: name: (one-line help, what adds its options and its function)
+COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None]]] = {
+    "simulate": ("simulate one patient and write a CSV trace", _simulate_options),
+    "baseline": ("evaluate the clinical baselines with the test protocol", _baseline_options),
+    "run": ("the main job: baseline table, then a short RL training", _run_options),
+    "train": ("train RL agents on Ray (collectors, learner, evaluator pool)", _train_options),
+    "paper": ("the paper's experiments: Table 1, Table 2, figures, analyses", _paper_options),
+    "evaluate": ("test a checkpoint (with PID and BB on the same seeds)", _evaluate_options),
+    "report": ("report.md and summary.json of a training job folder", _report_options),
+}
+
+
+def build_parser(commands: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The command line; only the ``commands`` named (default: all) get their options (the
+    others are listed with their help line), since building a command's options imports what
+    its checks need (the patients, the simulator's settings: torch)."""
+    parser = _Parser(prog="launch.py", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for name, (summary, add_options) in COMMANDS.items():
+        p = sub.add_parser(name, help=summary)
+        if commands is None or name in commands:
+            add_options(p)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    command = next((a for a in argv if not a.startswith("-")), None)  # the top level has -h only
+    args = build_parser([command] if command else []).parse_args(argv)
     try:
         if hasattr(args, "out") and args.out and Path(args.out).suffix == ".csv":
             parent = Path(args.out).resolve().parent

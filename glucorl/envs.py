@@ -15,9 +15,18 @@ group one-hot) as 7 constant channels after CGM and insulin, [9, 48].
 
 Action a ∈ (−1, 1) (a tanh output): insulin = max(0, a)·ω_b U/min, ω_b = 43.2·basal; with
 ``residual_basal`` (a documented departure, not in the paper preset) insulin =
-max(0, basal + a·ω_b) instead, so a = 0 is the basal rate and a < 0 lowers it;
-RL-MA adds PID-MA's announced bolus (SPEC §5, :class:`~glucorl.controllers.AnnouncedBolus`)
-and floors the total rate at 0.
+max(0, basal + a·ω_b) instead, so a = 0 is the basal rate and a < 0 lowers it.
+RL-MA adds PID-MA's announced bolus (SPEC §5, :class:`~glucorl.controllers.AnnouncedBolus`,
+U, spread over the 5-minute step as bolus/5 U/min) by one of two maps (``ma_map``):
+
+* ``"authors"`` (every preset; the authors' env): insulin = max(0, a·ω_b + bolus/5), floored
+  once, as their pump did. The agent's rate a·ω_b is not floored on its own: a < 0 trims the
+  bolus (by up to ω_b·5 U in a meal's step) and is 0 insulin between meals; a = 0 is "bolus
+  only". No basal lies under the bolus, so ``residual_basal`` is refused with this map (its
+  basal would sit under the bolus, which is the other map's behaviour).
+* ``"floored"`` (glucorl's map before it followed the authors; jobs and checkpoints without
+  ``ma_map`` ran it): the scratch map above, floored, plus bolus/5, the sum floored again.
+  The agent cannot trim a positive bolus; with ``residual_basal`` the basal lies under it.
 
 Start: every episode starts from the authors' stored state at t = 1440 min
 (``warmup="stored"``, SPEC §3), or after a warm-up day simulated per seed (``"simulated"``).
@@ -28,6 +37,7 @@ every reward and has no penalty. ``reward_scale`` multiplies the result (1 in th
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Any, Sequence
@@ -47,6 +57,9 @@ from glucorl.validation import check, flags, is_number, positive
 
 VARIANTS = ("scratch", "ma", "oracle")
 REWARDS = ("paper", "transfer")
+#: RL-MA's action maps (module docstring); the second is what glucorl ran before the first
+MA_MAPS = ("authors", "floored")
+LEGACY_MA_MAP = "floored"
 WINDOW = 48
 
 
@@ -65,6 +78,7 @@ class EnvConfig:
     warmup_controller: str = "bb"       #: controller of a simulated warm-up
     action_scale: float = 43.2          #: ω_b / basal
     residual_basal: bool = False
+    ma_map: str = "authors"             #: RL-MA's bolus + action: authors (one floor) or floored
     context: bool = False               #: the patient context as extra constant channels
 
     def __post_init__(self) -> None:
@@ -76,13 +90,24 @@ class EnvConfig:
         check(self, {**positive(self, "reward_scale", "episode_days", "action_scale"),
                      "termination_penalty": (is_number(self.termination_penalty, 0.0, open_low=False),
                                              "a number >= 0"),
+                     "ma_map": (self.ma_map in MA_MAPS, ", ".join(MA_MAPS)),
                      **flags(self, "residual_basal", "context")})
+        if self.variant == "ma" and self.ma_map == "authors" and self.residual_basal:
+            raise ValueError("invalid residual_basal=True: the authors' RL-MA map (ma_map=authors) "
+                             "has no basal under the bolus; residual basal needs ma_map=floored")
         if self.context and self.variant == "oracle":
             raise ValueError("invalid context=True: the patient context extends the CGM/insulin "
                              "window; Oracle observes the true states")
         if self.episode_steps < 1:
             raise ValueError(f"invalid episode_days={self.episode_days!r}: shorter than one "
                              f"{self.sim.control_minutes}-minute control step")
+
+    @classmethod
+    def from_saved(cls, values: dict[str, Any]) -> "EnvConfig":
+        """The settings as ``dataclasses.asdict`` saved them (a checkpoint's ``env``); a setting
+        saved before it existed takes the value those ran with (RL-MA: :data:`LEGACY_MA_MAP`)."""
+        old = {"ma_map": LEGACY_MA_MAP} if values.get("variant") == "ma" else {}
+        return cls(**(old | values | {"sim": SimConfig.from_dict(values["sim"])}))
 
     @property
     def obs_shape(self) -> tuple[int, ...]:
@@ -164,7 +189,8 @@ def oracle_reference(sim: Simulator) -> Tensor:
 
 
 class ActionMap:
-    """a ∈ (−1, 1) → insulin (U/min) for the rows of a simulator (with RL-MA's bolus)."""
+    """a ∈ (−1, 1) → insulin (U/min) for the rows of a simulator (with RL-MA's bolus, by
+    ``cfg.ma_map``: see the module docstring)."""
 
     def __init__(self, sim: Simulator, cfg: EnvConfig):
         self.cfg = cfg
@@ -179,13 +205,17 @@ class ActionMap:
         a = action.reshape(len(sim)).to(sim.dtype)
         if not torch.isfinite(a).all():
             raise ValueError("non-finite action")
+        if self.bolus is not None:
+            bolus = self.bolus(sim.upcoming_meals(), sim.last("cgm"), sim.t)   # U, any sign
+            bolus_rate = bolus / sim.config.control_minutes
+            if self.cfg.ma_map == "authors":  # one floor: a < 0 trims the bolus
+                return torch.clamp(a * self.omega + bolus_rate, min=0.0)
         if self.cfg.residual_basal:  # a < 0 lowers the basal rate, down to 0
             ins = torch.clamp(sim.basal + a * self.omega, min=0.0)
         else:
             ins = torch.clamp(a, min=0.0) * self.omega
-        if self.bolus is not None:
-            bolus = self.bolus(sim.upcoming_meals(), sim.last("cgm"), sim.t)
-            ins = torch.clamp(ins + bolus / sim.config.control_minutes, min=0.0)
+        if self.bolus is not None:   # "floored": the agent's part floored, then the sum
+            ins = torch.clamp(ins + bolus_rate, min=0.0)
         return ins
 
 
@@ -198,6 +228,21 @@ def reward_and_termination(bg: Tensor, cfg: EnvConfig) -> tuple[Tensor, Tensor]:
     else:
         r = r - cfg.termination_penalty * terminated.to(r.dtype)
     return r * cfg.reward_scale, terminated
+
+
+def episode_figures(bg: np.ndarray, cfg: EnvConfig) -> dict[str, np.ndarray]:
+    """What this env would have returned for rollouts of per-step mean BG ``bg`` [R, T]
+    (mg/dL; the evaluation harness runs every rollout its full length): ``steps`` [R], the
+    control steps up to and including the one that terminates the episode (T if none does),
+    and ``reward`` [R], the sum of the rewards of those steps, unscaled (``reward_scale``
+    set aside: the reward of SPEC §3, penalty included)."""
+    b = torch.as_tensor(np.asarray(bg, dtype=np.float64))
+    r, terminated = reward_and_termination(b, dataclasses.replace(cfg, reward_scale=1.0))
+    T = b.shape[1]
+    last = torch.where(terminated.any(1), terminated.to(torch.int8).argmax(1),   # first terminating
+                       torch.full((b.shape[0],), T - 1))
+    alive = torch.arange(T)[None, :] <= last[:, None]
+    return {"steps": (last + 1).numpy(), "reward": (r * alive).sum(1).numpy()}
 
 
 def termination_reason(bg: Tensor, terminated: Any, truncated: Any) -> np.ndarray:

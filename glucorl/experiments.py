@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -96,8 +96,21 @@ class Stage:
     study: str | None = None            #: which analysis reads the stage
     note: str = ""
 
+    @property
+    def runs(self) -> int:
+        """Training runs (patients × restarts) of the stage: one stacked group."""
+        return len(self.patients) * self.restarts
+
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+
+def stage_config(stage: Stage, scale: Scale):
+    """The training config a stage trains, tests or evaluates with (its method's under the
+    scale's preset, with the stage's overrides)."""
+    from glucorl.agents.config import make_config
+
+    return make_config(scale.preset, stage.method or "rl-scratch", **stage.overrides)
 
 
 def subset(study: Sequence[str], patients: Sequence[str], scale: Scale) -> tuple[str, ...]:
@@ -168,63 +181,106 @@ def skipped_studies(scale: Scale, patients: Sequence[str]) -> list[str]:
 
 
 # ------------------------------------------------------------------------ cost estimate
-#: measured rates (this 2-core machine, December 2026): agent-updates/s of one learner
-#: thread (bench/learner_throughput.py: the laptop MLP 2×64 and the paper GRU 2×128; other
-#: sizes, such as Oracle's MLP 2×256, are estimated with these), simulated patient-minutes/s of the batched
-#: simulator under the baselines (bench/sim_throughput.py at batch 30,000)
-UPDATE_RATES = {("mlp", 1): 272.5, ("mlp", 30): 634.1, ("mlp", 90): 672.0,
-                ("gru", 1): 1.2, ("gru", 30): 0.2}
-SIM_RATE = 2.4e6
-#: RL-policy evaluation is slower than the baselines' (the policy's forward pass per step):
-#: bench/distributed_throughput.py measured 36 s per evaluation of a group of 30 laptop runs
-POLICY_EVAL_FACTOR = 3.0
+# Reference rates: each measured once, in December 2026, on this project's 2-core development
+# machine (whose speed varied ~2x by the hour: NOTES.md) by the bench named, and typed in
+# here. They are not the speeds of the machine that reads them: ``launch.py paper --dry-run
+# --calibrate`` measures the same quantities there (glucorl/calibration.py).
+
+#: agent-updates/s of one stacked learner on one torch thread, eager (the CPU default: SAC's
+#: ``compile="auto"`` is eager there), batch 256 per agent, by network kind and group size K:
+#: bench/learner_throughput.py, the README's learner table, the laptop MLP 2x64 at K = 1, 30,
+#: 90 and the paper GRU 2x128 at K = 1, 30 (the GRU with its former layer that sliced its
+#: input in the time loop). Other networks of a kind (Oracle's, with BatchNorm) get these.
+REFERENCE_UPDATE_RATES = {("mlp", 1): 272.5, ("mlp", 30): 634.1, ("mlp", 90): 672.0,
+                          ("gru", 1): 0.5, ("gru", 30): 0.2}
+#: patient-minutes/s of one process running the baselines end to end (set-up, 5-minute steps,
+#: metrics; batches of 3,000 rollouts): bench/baseline_table.py ran BB, PID and PID-MA on
+#: 3 x 3,000 ten-day rollouts in 140 s (the README's baseline section), 0.93 M. On the same
+#: day bench/sim_throughput.py measured the simulator's steps alone at 2.4 M (batch 30,000).
+REFERENCE_BASELINE_RATE = 3 * 3000 * 10 * 1440 / 140.0
+#: patient-minutes/s of one process evaluating RL policies end to end: bench/distributed_throughput.py,
+#: one evaluator actor took a checkpoint of 30 laptop runs (MLP 2x64, the 30 policies stacked
+#: in one batch of 3,000 rows) to their validation (4 rollouts x 2 days) and test (100 x 10
+#: days) figures in 36.3 s (README): 30 x 1,008 rollout-days x 1,440 min / 36.3 s = 1.2 M.
+#: A test stage evaluates one checkpoint per task (100 rows), slower per patient-minute.
+REFERENCE_POLICY_RATE = 30 * (4 * 2 + 100 * 10) * 1440 / 36.3
+#: seconds of the report stage (a round figure: it reads the results and draws the figures)
+REPORT_SECONDS = 30.0
 
 
-def update_rate(net_kind: str, K: int) -> float:
-    """Agent-updates/s at group size K, interpolated between the measured Ks."""
-    pts = sorted((k, r) for (n, k), r in UPDATE_RATES.items() if n == net_kind)
+@dataclass(frozen=True)
+class StageRates:
+    """The two speeds a stage's cost follows from (:func:`estimate`)."""
+
+    updates: float = 0.0   #: train: agent-updates/s of the stage's learner (its runs as one group)
+    sim: float = 0.0       #: patient-minutes/s of one process running the stage's evaluations
+
+
+def reference_update_rate(net_kind: str, K: int) -> float:
+    """Agent-updates/s of :data:`REFERENCE_UPDATE_RATES` at group size K, interpolated
+    between the Ks measured (the nearest one's beyond them)."""
+    pts = sorted((k, r) for (n, k), r in REFERENCE_UPDATE_RATES.items() if n == net_kind)
     ks, rs = [k for k, _ in pts], [r for _, r in pts]
     return float(np.interp(K, ks, rs))
 
 
-def estimate(stage: Stage, scale: Scale, cpus: float, rate: float | None = None) -> dict[str, float]:
-    """Updates per run and wall seconds of a stage on ``cpus`` CPUs, from the measured rates
-    (one learner thread per group; evaluation spread over the CPUs); ``rate`` replaces the
-    learner's agent-updates/s (e.g. measured on a GPU)."""
-    from glucorl.agents.config import make_config
-
+def reference_rates(stage: Stage, scale: Scale) -> StageRates:
+    """The reference rates (above) of a stage: the baselines' or the policies' simulation
+    rate, and a train stage's learner at its K (and its validations' rate, with an epoch
+    budget)."""
     if stage.kind == "report":
-        return {"runs": 0, "updates_per_run": 0, "rollout_days": 0, "seconds": 30.0}
-    method = stage.method or "rl-scratch"
-    over = dict(stage.overrides)
-    cfg = make_config(scale.preset, method, **over)
-    runs = len(stage.patients) * stage.restarts
+        return StageRates()
+    if stage.kind == "baselines":
+        return StageRates(sim=REFERENCE_BASELINE_RATE)
+    if stage.kind == "test":
+        return StageRates(sim=REFERENCE_POLICY_RATE)
+    cfg = stage_config(stage, scale)  # an epoch budget validates every epoch
+    return StageRates(reference_update_rate(cfg.net.kind, stage.runs),
+                      REFERENCE_POLICY_RATE if cfg.minutes is None else 0.0)
+
+
+def _evaluation_seconds(days: float, rates: StageRates, cpus: float, tasks: int) -> float:
+    """Wall seconds of ``days`` rollout-days in ``tasks`` equal evaluation tasks, one process
+    each, on ``cpus`` CPUs less one (the driver's)."""
+    return days * 1440 / (rates.sim * max(1, min(tasks, cpus - 1)))
+
+
+def estimate(stage: Stage, scale: Scale, cpus: float, rates: StageRates) -> dict[str, float]:
+    """Updates per run, rollout-days and wall seconds of a stage on ``cpus`` CPUs at ``rates``
+    (a pure function of them): a training stage's learner at ``rates.updates`` (its budget of
+    minutes, or its epochs' updates) and, with an epoch budget, its validations in one
+    process at ``rates.sim``; an evaluation stage's tasks (one per baseline, one per tested
+    checkpoint) at ``rates.sim`` each, as many at once as the CPUs allow."""
+    if stage.kind == "report":
+        return {"runs": 0, "updates_per_run": 0, "rollout_days": 0, "seconds": REPORT_SECONDS}
+    cfg = stage_config(stage, scale)
+    runs = stage.runs
     if stage.kind == "baselines":
         days = runs * cfg.test_rollouts * cfg.test_days * len(BASELINES)
         return {"runs": 0, "updates_per_run": 0, "rollout_days": days,
-                "seconds": days * 1440 / (SIM_RATE * max(1.0, cpus - 1))}
+                "seconds": _evaluation_seconds(days, rates, cpus, len(BASELINES))}
     if stage.kind == "test":
-        extra = 0
+        extra, tasks = 0, runs  # one task per tested checkpoint
         if stage.study == "selection":  # two more checkpoints of the restarts-study patients
             extra = 2 * stage.restarts * max(1, sum(p in RESTARTS_STUDY for p in stage.patients))
-        elif stage.study == "transfer":  # the source at epoch 0
-            extra = runs
+            tasks += extra
+        elif stage.study == "transfer":  # the source at epoch 0 on every patient: one task
+            extra, tasks = runs, runs + 1
         days = (runs + extra) * cfg.test_rollouts * cfg.test_days
-        if stage.study == "meals":
-            days *= 2  # PID on the same seeds
+        if stage.study == "meals":  # PID on the same seeds: one task
+            days, tasks = 2 * days, runs + 1
         return {"runs": runs, "updates_per_run": 0, "rollout_days": days,
-                "seconds": POLICY_EVAL_FACTOR * days * 1440 / (SIM_RATE * max(1.0, cpus - 1))}
-    rate = rate or update_rate(cfg.net.kind, runs)
+                "seconds": _evaluation_seconds(days, rates, cpus, tasks)}
     if cfg.minutes is not None:
         seconds = 60.0 * cfg.minutes
-        updates = rate * seconds / runs
+        updates = rates.updates * seconds / runs
+        val_days = 0.0
     else:
-        frames = cfg.epochs * cfg.env.episode_steps * cfg.n_envs
-        updates = cfg.utd * frames
-        seconds = updates * runs / rate
-    val_days = cfg.epochs * runs * cfg.val_rollouts * cfg.val_days if cfg.minutes is None else 0.0
+        updates = cfg.utd * cfg.epochs * cfg.env.episode_steps * cfg.n_envs
+        seconds = updates * runs / rates.updates
+        val_days = cfg.epochs * runs * cfg.val_rollouts * cfg.val_days
     return {"runs": runs, "updates_per_run": updates, "rollout_days": val_days,
-            "seconds": seconds + POLICY_EVAL_FACTOR * val_days * 1440 / SIM_RATE}
+            "seconds": seconds + (val_days * 1440 / rates.sim if val_days else 0.0)}
 
 
 # ------------------------------------------------------------------------ evaluation items
@@ -251,11 +307,12 @@ def group_items(items: Sequence[Item]) -> list[list[Item]]:
     return list(groups.values())
 
 
-def evaluate_items(items: Sequence[Item], cfg, weights, rollouts: int, days: float
-                   ) -> list[dict[str, np.ndarray]]:
+def evaluate_items(items: Sequence[Item], cfg, weights, rollouts: int, days: float,
+                   progress: Callable[[int], None] | None = None) -> list[dict[str, np.ndarray]]:
     """Per-rollout metrics of each item (one group of :func:`group_items`, one batch);
     ``cfg`` is the training config whose protocol (simulator, meals, start) the rollouts
-    use; ``weights`` the stacked policy [1] of a checkpoint group (None for a baseline)."""
+    use; ``weights`` the stacked policy [1] of a checkpoint group, or one policy per item
+    (None for a baseline); ``progress``: :func:`~glucorl.evaluation.run_rollouts`'s."""
     from glucorl.agents.evaluate import StackedPolicyController, protocol_of
     from glucorl.evaluation import baseline_factory, get_protocol, run_rollouts
 
@@ -264,9 +321,9 @@ def evaluate_items(items: Sequence[Item], cfg, weights, rollouts: int, days: flo
     baseline = items[0].baseline
     if baseline is not None:
         make = baseline_factory(baseline, get_protocol("paper"))
-        r = run_rollouts(make, patients, seeds, protocol_of(cfg), days)
+        r = run_rollouts(make, patients, seeds, protocol_of(cfg), days, progress=progress)
     else:
         r = run_rollouts(lambda sim: StackedPolicyController(sim, cfg, weights), patients, seeds,
-                         protocol_of(cfg), days, max_batch=len(patients))
+                         protocol_of(cfg), days, max_batch=len(patients), progress=progress)
     m = r.metrics()
     return [{k: v[i * rollouts:(i + 1) * rollouts] for k, v in m.items()} for i in range(len(items))]

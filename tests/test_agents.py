@@ -1,5 +1,6 @@
 """SAC agents: the stacked networks and loss, learning on a small task, model selection,
 checkpoints, seeds, specs."""
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
@@ -238,17 +239,20 @@ def test_model_selection_rule():
     assert select_restart([None, recs[3], recs[2]]) == 1
     assert select_restart([None, None]) is None
     assert select([recs[:2], recs]) == (1, recs[3], RULE)
-    assert select([recs[:2], recs[:1]]) == (0, recs[1], FALLBACK)   # lowest risk, said so
+    assert select([recs[:2], recs[:1]]) == (0, recs[0], FALLBACK)   # the authors' rule, said so
 
 
 def test_checkpoint_split_round_trip_gives_identical_actions(tmp_path):
-    cfg = make_config("smoke", "oracle")
+    cfg = make_config("smoke", "oracle", **{"net.batch_norm": True})
     p, s = stacked.init_params(cfg.net, cfg.env.obs_shape, [4, 5])
     s = s.apply(lambda t: t + torch.rand_like(t))   # running statistics of a trained BatchNorm
-    for k, ckpt in enumerate(checkpoints.split(p, s, cfg, ["adult#001", "child#002"], [{"epoch": 0}] * 2)):
+    log_alpha = torch.tensor([-0.5, 0.25])
+    for k, ckpt in enumerate(checkpoints.split(p, s, cfg, ["adult#001", "child#002"], [{"epoch": 0}] * 2,
+                                               log_alpha)):
         checkpoints.atomic_torch_save(tmp_path / f"{k}.pt", ckpt)
     states = [checkpoints.load(tmp_path / f"{k}.pt") for k in range(2)]
     assert states[1]["patient"] == "child#002" and states[1]["format"] == checkpoints.CHECKPOINT_FORMAT
+    assert [st["log_alpha"] for st in states] == [-0.5, 0.25]   # each run's temperature
     obs = torch.randn(2, 16, *cfg.env.obs_shape)
     w = checkpoints.stacked_weights(states, cfg)
     torch.testing.assert_close(stacked_policy(w, cfg.net, obs),
@@ -272,7 +276,7 @@ def test_bad_checkpoints_are_refused(tmp_path):
     with pytest.raises(CheckpointError, match="not a glucorl"):
         checkpoints.load(tmp_path / "other.pt")
     p, s = stacked.init_params(cfg.net, cfg.env.obs_shape, [0])
-    checkpoints.atomic_torch_save(tmp_path / "p.pt", checkpoints.split(p, s, cfg, ["adult#001"], [{}])[0])
+    checkpoints.atomic_torch_save(tmp_path / "p.pt", checkpoints.split(p, s, cfg, ["adult#001"], [{}], torch.zeros(1))[0])
     bigger = make_config("smoke", "rl-scratch", net=NetConfig("mlp", 32, 1))
     with pytest.raises(CheckpointError, match="does not match"):
         checkpoints.stacked_weights([checkpoints.load(tmp_path / "p.pt")], bigger)
@@ -319,3 +323,25 @@ def test_seed_streams_are_per_run_and_never_test_seeds():
     env.reset(td)
     assert env.sim.seeds.tolist() == [12, 14, 504] and env.seed_cursors == [15, 503]   # seed = base 2 + index
     assert all(seeds.pool_of(int(x)) == "train" for x in env.sim.seeds)
+
+
+def test_final_tests_of_several_policies_in_one_batch_equal_each_alone():
+    """The final test of K selected policies runs as one simulator batch per method (run k's
+    rows a block); each run's policy and baseline rollouts are those it gets tested alone."""
+    from glucorl.agents.evaluate import test_results
+
+    cfg = make_config("smoke", "rl-scratch", test_rollouts=2, test_days=0.2)
+    runs = [("child#001", 0), ("adult#001", 1), ("adolescent#004", 0)]
+    p, s = stacked.init_params(cfg.net, cfg.env.obs_shape, [5, 6, 7])
+    weights = checkpoints.policy_weights(p, s)
+    together = test_results(weights, cfg, runs, ("pid", "bb"))
+    for k, run in enumerate(runs):
+        alone, = test_results(weights[k:k + 1], cfg, [run], ("pid", "bb"))
+        assert set(together[k]) == set(alone) == {"rl-scratch", "pid", "bb"}
+        for method, (r, m) in alone.items():
+            r2, m2 = together[k][method]
+            assert r2.patients == r.patients == [run[0]] * 2 and r2.seeds == r.seeds
+            np.testing.assert_array_equal(r2.bg, r.bg)
+            np.testing.assert_array_equal(r2.insulin, r.insulin)
+            np.testing.assert_array_equal(m2["risk"], m["risk"])
+    assert not np.array_equal(together[0]["rl-scratch"][0].bg, together[1]["rl-scratch"][0].bg)

@@ -270,6 +270,37 @@ def test_simulate_unwritable_output(tmp_path, capsys):
     assert sorted(os.listdir(tmp_path)) == ["afile", "folder"]
 
 
+# ---------------------------------------------------------------------------- light CLI
+def _modules_after(code: str) -> set[str]:
+    """The modules a fresh interpreter (from the repository root) holds after running ``code``."""
+    probe = f"{code}\nimport json, sys\nprint(json.dumps(sorted(sys.modules)))"
+    p = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr
+    return set(json.loads(p.stdout.splitlines()[-1]))
+
+
+def _training_stack(modules: set[str]) -> list[str]:
+    return sorted(m for m in modules if m.split(".")[0] in ("ray", "torchrl", "workers"))
+
+
+def test_help_imports_neither_torch_nor_the_training_stack():
+    modules = _modules_after("from glucorl.cli import main\n"
+                             "try:\n    main(['--help'])\nexcept SystemExit:\n    pass")
+    assert _training_stack(modules) == [] and "torch" not in modules
+
+
+def test_simulate_and_baseline_run_without_ray_torchrl_or_workers(tmp_path):
+    modules = _modules_after(
+        "from glucorl.cli import main\n"
+        f"assert main(['simulate', '--patient', 'adult#001', '--days', '0.25', "
+        f"'--out', {str(tmp_path / 't.csv')!r}]) == 0\n"
+        f"assert main(['baseline', '--method', 'pid', '--patients', 'adult#001', '--rollouts', '1', "
+        f"'--days', '0.25', '--quiet', '--out', {str(tmp_path / 'b')!r}]) == 0")
+    assert (tmp_path / "t.csv").exists() and (tmp_path / "b" / "summary.json").exists()
+    assert _training_stack(modules) == []
+
+
 def test_run_command_writes_the_baseline_table_and_a_trained_agent(ray_local, tmp_path, capsys,
                                                                     monkeypatch):
     """`make run`'s job, shrunk: the baseline table of all patients, then a training whose

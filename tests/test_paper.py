@@ -55,6 +55,59 @@ def test_dry_run_prints_every_stage_with_an_estimate_and_starts_nothing(tmp_path
     assert "1,728,000" in out  # 300 epochs × 5,760 steps × utd 1 per RL-Scratch run
     assert re.search(r"^total: [\d.,]+ hours", out, re.M)
     assert not (tmp_path / "p").exists()
+    assert "not this machine's" in out and "measured here" not in out
+
+
+def test_the_estimate_is_a_function_of_the_rates_given():
+    laptop, paper = ex.SCALES["laptop"], ex.SCALES["paper"]
+    by = {s.name: s for s in ex.plan(paper)}
+    # an epoch budget: 1,728,000 updates for each of 90 runs at 1,000 agent-updates/s, plus
+    # 300 epochs × 90 runs of validation rollouts at 1 M patient-minutes/s
+    cfg = ex.stage_config(by["train-rl-scratch"], paper)
+    val_days = 300 * 90 * cfg.val_rollouts * cfg.val_days
+    e = ex.estimate(by["train-rl-scratch"], paper, 8, ex.StageRates(updates=1000.0, sim=1e6))
+    assert e["updates_per_run"] == 1_728_000 and e["rollout_days"] == val_days
+    assert e["seconds"] == 1_728_000 * 90 / 1000 + val_days * 1440 / 1e6
+    # the baselines: 3 tasks (one per baseline), so 3 processes of the 7 CPUs free
+    e = ex.estimate(by["baselines"], paper, 8, ex.StageRates(sim=1e6))
+    assert e["rollout_days"] == 90 * 100 * 10 * 3 and e["seconds"] == 270_000 * 1440 / 3e6
+    # a test stage: one task per checkpoint (90), on the 7 CPUs free
+    e = ex.estimate(by["test-oracle"], paper, 8, ex.StageRates(sim=1e6))
+    assert e["seconds"] == 90_000 * 1440 / 7e6
+    # a wall-time budget: the rate decides the updates, not the time
+    stage = {s.name: s for s in ex.plan(laptop)}["train-rl-scratch"]
+    e = ex.estimate(stage, laptop, 2, ex.StageRates(updates=300.0))
+    assert e["seconds"] == 1200.0 and e["updates_per_run"] == 300.0 * 1200 / 3
+    # the reference GRU rate is the eager one (the CPU default), interpolated in K
+    assert ex.reference_update_rate("gru", 1) == 0.5 and ex.reference_update_rate("gru", 90) == 0.2
+
+
+def test_calibrated_dry_run_prints_the_rates_measured_here_beside_the_reference(capsys):
+    rc, out, err = run_main(["paper", "--scale", "smoke", "--patients", "adult#001,child#001",
+                             "--dry-run", "--calibrate", "0.0001"], capsys)
+    assert rc == 0, err
+    assert "calibrating" in err
+    assert "reference rates" in out and "measured here" in out
+    assert re.search(r"^total: [\d.,]+ hours \(reference rates\), [\d.,]+ hours \(measured here\)", out, re.M)
+    # one update of the two runs takes longer than 0.1 ms: measured at K=1, and said so
+    assert re.search(r"train-rl-scratch: learner measured at K=1, not 2", out)
+    row = re.search(r"^baselines\s.*$", out, re.M).group(0).split()
+    assert float(row[-3]) > 0  # the baselines' patient-minutes/s measured here
+
+
+def test_calibration_times_set_up_and_steps_apart():
+    from glucorl.calibration import patient_minutes_per_s
+
+    def evaluate(progress, setup=0.05, chunks=10):  # 320 steps of 10 ms per 32 after a set-up
+        time.sleep(setup)
+        for _ in range(chunks):
+            time.sleep(0.01)
+            progress(32)
+
+    whole = 320 * 5 / (0.05 + 10 * 0.01)  # one row of 320 five-minute steps in 0.15 s
+    stopped = patient_minutes_per_s(evaluate, 1, 320, 5, seconds=0.03)  # stopped after ~4 chunks
+    finished = patient_minutes_per_s(evaluate, 1, 320, 5, seconds=10.0)
+    assert 0.6 * whole < stopped < 1.2 * whole and 0.6 * whole < finished < 1.05 * whole
 
 
 def test_bad_paper_requests_are_refused(tmp_path, capsys):
@@ -67,6 +120,10 @@ def test_bad_paper_requests_are_refused(tmp_path, capsys):
     assert rc == 2 and "corrupt" in err
     rc, _, err = run_main(["paper", "--scale", "smoke", "--address", "127.0.0.1:9", "--out", tmp_path / "x"], capsys)
     assert rc == 2 and "cannot reach" in err and not (tmp_path / "x").exists()
+    rc, _, err = run_main(["paper", "--scale", "smoke", "--calibrate", "--out", tmp_path / "x"], capsys)
+    assert rc == 2 and "--dry-run" in err and not (tmp_path / "x").exists()
+    rc, _, err = run_main(["paper", "--dry-run", "--calibrate", "--updates-per-s", "1000"], capsys)
+    assert rc == 2 and "not both" in err
 
 
 def _launch(*args) -> subprocess.Popen:
@@ -111,7 +168,7 @@ def test_smoke_paper_job_every_stage_killed_between_stages_resumed_and_a_failed_
     for it in (i for i in items if i["label"] == "rl-scratch"):
         recs = json.loads((out / "train-rl-scratch" / it["patient"].replace("#", "") / "restart_0" /
                            "epochs.json").read_text())
-        rec = selection.select_epoch(recs) or min(recs, key=lambda r: r["val_risk"])
+        rec = selection.select_epoch(recs) or selection.fallback_epoch(recs)
         assert it["epoch"] == rec["epoch"]
     assert {i["label"] for i in items} >= {"rl-scratch", "rl-scratch@last", "rl-scratch@lowest-risk"}
 

@@ -37,14 +37,27 @@ def test_rollouts_split_over_collectors():
     assert split(8, 2) == [4, 4] and split(5, 2) == [3, 2] and split(3, 3) == [1, 1, 1]
 
 
-def test_plan_fits_a_two_core_machine_and_scales():
-    p = jobs.plan(2, collectors=None, evaluators=None, groups=1)
-    used = p.parallel_groups * (p.resources.learner_cpus + p.collectors * p.resources.collector_cpus) \
+def _logical_cpus(p: jobs.Plan) -> float:
+    return p.parallel_groups * (p.resources.learner_cpus + p.collectors * p.resources.collector_cpus) \
         + p.evaluators * p.evaluator_cpus
-    assert (p.collectors, p.evaluators, p.parallel_groups) == (2, 1, 1) and used <= 2 + 1e-9
+
+
+def test_plan_fits_a_two_core_machine_and_scales():
+    """A 2-core laptop: the whole shape fits its 2 logical CPUs and the learner, the one actor
+    busy all the time, gets both cores' threads. A big cluster: groups side by side, a core
+    per evaluator, light collectors, the spare cores in the learners' threads (at most 8)."""
+    p = jobs.plan(2, collectors=None, evaluators=None, groups=1)
+    assert (p.collectors, p.evaluators, p.parallel_groups) == (2, 1, 1)
+    assert _logical_cpus(p) <= 2 + 1e-9 and p.resources.learner_threads == 2
+    assert p.resources.learner_cpus > p.resources.collector_cpus
+    assert jobs.plan(2, collectors=None, evaluators=None, groups=1, learner_threads=1).resources.learner_threads == 1
     big = jobs.plan(64, collectors=None, evaluators=None, groups=12)
-    assert big.parallel_groups > 1 and big.resources.collector_cpus == 1.0
+    assert big.parallel_groups > 1 and big.evaluator_cpus == 1.0
+    assert big.resources.collector_cpus == jobs.COLLECTOR_CPUS and _logical_cpus(big) <= 64 + 1e-9
+    assert big.resources.learner_threads == min(jobs.MAX_LEARNER_THREADS, (64 - big.evaluators) // big.parallel_groups)
     assert big.parallel_groups * (1 + big.collectors) + big.evaluators <= 64
+    huge = jobs.plan(256, collectors=None, evaluators=None, groups=1)
+    assert huge.resources.learner_threads == jobs.MAX_LEARNER_THREADS
 
 
 def test_time_left_of_a_minutes_job_fills_the_free_slots_first():
@@ -95,7 +108,8 @@ def test_smoke_training_end_to_end(smoke_cli_job):
     assert [r["epoch"] for r in records] == [0, 1, 2]
     cfg = make_config("smoke", "rl-scratch")
     for r in records:  # validation and per-checkpoint test figures came back from the pool
-        assert {"val_risk", "val_min_bg", "test_risk", "test_fail_rate", "train_return"} <= set(r)
+        assert {"val_risk", "val_min_bg", "val_steps", "val_reward", "test_risk", "test_fail_rate",
+                "train_return"} <= set(r)
     # the learner kept to utd updates per transition after the random frames, within one
     # collector call per collector and the learn calls under way
     last = records[-1]
@@ -105,6 +119,7 @@ def test_smoke_training_end_to_end(smoke_cli_job):
     assert last["updates"] > 0 and last["group_size"] == 1
     ck = load_checkpoint(run / "checkpoints" / "epoch_0002.pt")
     assert ck["patient"] == "adult#001" and ck["record"]["epoch"] == 2
+    assert ck["log_alpha"] == st["learner"]["sac"]["log_alpha"][0].item()   # the run's α then
     summary = json.loads((tmp_path / "adult001" / "summary.json").read_text())
     assert set(summary["methods"]) == {"rl-scratch", "pid", "bb"}
     assert summary["methods"]["pid"]["n_rollouts"] == cfg.test_rollouts
@@ -560,11 +575,11 @@ def test_rl_trans_starts_from_the_source_without_random_frames(smoke_cli_job, tm
 
 
 def test_oracle_with_batchnorm_collects_with_one_rollout_per_collector(ray_local, tmp_path):
-    """The paper's Oracle shape (MLP with BatchNorm) acts in eval mode when collecting, so one
-    rollout per collector works once the random frames end."""
+    """Oracle with the BatchNorm option (``net.batch_norm``; no preset has it) acts in eval
+    mode when collecting, so one rollout per collector works once the random frames end."""
     import ray
 
-    cfg = make_config("smoke", "oracle", epochs=2, n_envs=1, test_every=0)
+    cfg = make_config("smoke", "oracle", epochs=2, n_envs=1, test_every=0, **{"net.batch_norm": True})
     assert cfg.net.batch_norm
     spec = jobs.JobSpec(cfg, ["adult#001"], restarts=1)
     plan = jobs.plan(ray.cluster_resources()["CPU"], collectors=1, evaluators=1, groups=1)

@@ -3,7 +3,8 @@
 An evaluator takes stacked policy weights and returns the harness's figures:
 ``checkpoint`` = validation (model selection) and, where the config asks, the test
 rollouts of one epoch's policies of a whole group (all K runs in one simulator batch);
-``final`` = the test rollouts of one selected policy with the baselines on the same seeds
+``final`` = the test rollouts of selected policies with the baselines on the same seeds, every
+policy a block of one simulator batch
 (the traces come back; the driver writes the files, so nothing here needs the launcher's disk).
 
 The pool keeps a queue and gives each idle evaluator the next job. An evaluator that dies is
@@ -37,9 +38,10 @@ class EvaluatorWorker:
             out = [v | t for v, t in zip(out, test_figures(weights, cfg, runs))]
         return [o | {"eval_pid": os.getpid()} for o in out]
 
-    def final(self, cfg: TrainConfig, run: Run, weights: TensorDict,
-              baselines: tuple[str, ...]) -> dict:
-        return test_results(weights, cfg, run, baselines)
+    def final(self, cfg: TrainConfig, runs: list[Run], weights: TensorDict,
+              baselines: tuple[str, ...]) -> list[dict]:
+        """The test rollouts of K selected policies (weights [K]) and the baselines."""
+        return test_results(weights, cfg, runs, baselines)
 
 
 class EvaluatorPool:

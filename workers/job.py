@@ -35,9 +35,11 @@ from typing import Any, Callable
 
 import numpy as np
 
+from glucorl.actor_counts import default_collectors, default_evaluators
 from glucorl.agents import checkpoints, selection
 from glucorl.agents.config import POPULATION, TrainConfig
 from glucorl.agents.evaluate import learning_curve, write_test_results
+from glucorl.envs import LEGACY_MA_MAP
 from glucorl.io import atomic_write_json, atomic_write_text
 
 from workers.evaluator import EvaluatorPool
@@ -45,11 +47,19 @@ from workers.loop import Loop
 from workers.run import GroupDriver, Resources, Run, load_state, seed_base
 
 JOB_FORMAT = "glucorl-job-2"
-#: glibc malloc settings of every worker: the learner's per-update tensors (MBs each) would
-#: otherwise be mmap-ed and page-faulted afresh at every allocation; keeping them in the heap
-#: made the stacked update 1.2-1.4x faster (bench/learner_throughput.py, 2-core machine)
-MALLOC_ENV = {"MALLOC_MMAP_THRESHOLD_": "268435456", "MALLOC_TRIM_THRESHOLD_": "1073741824"}
+#: the environment of every worker. glibc malloc: the learner's per-update tensors (MBs each)
+#: would otherwise be mmap-ed and page-faulted afresh at every allocation; keeping them in the
+#: heap made the stacked update 1.2-1.4x faster (bench/learner_throughput.py, 2-core machine).
+#: OpenMP threads that wait passively (sleep, not spin) at the end of a parallel region: a
+#: 2-thread learner beside one other busy process (an evaluator's validation) fell from ~300
+#: to ~60 agent-updates/s with spinning threads, and stayed at ~340-390 with passive ones
+#: (laptop MLP, K = 30, 2-core machine, December 2026)
+WORKER_ENV = {"MALLOC_MMAP_THRESHOLD_": "268435456", "MALLOC_TRIM_THRESHOLD_": "1073741824",
+              "OMP_WAIT_POLICY": "PASSIVE"}
 BASELINES = ("pid", "bb")
+#: test rollouts (policy rows) of one evaluator job of final tests: 3,000 rows × 10 days hold
+#: ~140 MB of float32 traces per method (30 patients × 100 rollouts: one job)
+FINAL_ROWS = 3000
 
 
 class JobError(RuntimeError):
@@ -93,7 +103,7 @@ def connect(address: str | None, *, num_cpus: int | None = None, dashboard: bool
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     logging.getLogger("torchrl").setLevel(logging.WARNING)
     env = {"PYTHONWARNINGS": "ignore::DeprecationWarning,ignore::UserWarning",
-           "RL_LOGGING_LEVEL": "WARNING", **MALLOC_ENV}
+           "RL_LOGGING_LEVEL": "WARNING", **WORKER_ENV}
     try:
         if address is None:
             ctx = ray.init(address="local", num_cpus=num_cpus or os.cpu_count(),
@@ -140,24 +150,40 @@ class Plan:
     evaluator_cpus: float
 
 
+#: logical CPUs of a collector: it steps its rows' simulator and the policy's forward, about
+#: 3 % of a core at K = 30 and utd 0.5 (NOTES.md), so it never holds a whole core
+COLLECTOR_CPUS = 0.25
+#: torch threads of one learner at most (measured up to 2 on this project's 2-core machine:
+#: bench/learner_throughput.py; more threads help small matmuls less and less)
+MAX_LEARNER_THREADS = 8
+
+
 def plan(cpus: float, *, collectors: int | None, evaluators: int | None, groups: int,
-         parallel_groups: int | None = None, learner_gpus: float = 0.0, max_recoveries: int = 3) -> Plan:
+         parallel_groups: int | None = None, learner_gpus: float = 0.0, max_recoveries: int = 3,
+         learner_threads: int | None = None) -> Plan:
     """Defaults from the cluster's CPUs: 2 collectors per group (more on big machines), one
-    evaluator per 4 CPUs; as many groups at once as fit; each actor's CPU share is what the
-    cluster allows (fractions on a laptop, so that a 2-core machine runs the whole shape)."""
-    c = collectors or max(2, min(8, int(cpus) // 8))
-    e = evaluators or max(1, int(cpus) // 4)
+    evaluator per 4 CPUs; as many groups at once as fit.
+
+    The learner is the one actor that is busy all the time, so it gets the cores: its torch
+    threads are the cores of its share of the cluster that no evaluator holds whole
+    (``learner_threads`` overrides; at most :data:`MAX_LEARNER_THREADS`), and its logical
+    CPUs what the collectors (:data:`COLLECTOR_CPUS` each) and evaluators leave. Evaluators
+    hold a core each where the cluster has one per actor; on a machine short of cores they
+    are as light as the collectors (they run between epochs), and a 2-core laptop gives its
+    learner 2 threads."""
+    c = collectors or default_collectors(cpus)
+    e = evaluators or default_evaluators(cpus)
     per_group = 1 + c
     p = parallel_groups or max(1, min(groups, int((cpus - e) // per_group)))
     share = min(1.0, cpus / (p * per_group + e))
-    return Plan(c, e, p, Resources(learner_cpus=share, learner_gpus=learner_gpus,
-                                   collector_cpus=share, max_recoveries=max_recoveries), share)
-
-
-def default_counts(cpus: int | None = None) -> tuple[int, int]:
-    """(collectors, evaluators) that ``plan`` picks on a machine of ``cpus`` CPUs."""
-    p = plan(float(cpus or os.cpu_count() or 1), collectors=None, evaluators=None, groups=1)
-    return p.collectors, p.evaluators
+    collector_cpus = min(COLLECTOR_CPUS, share)
+    evaluator_cpus = share if share >= 1.0 else collector_cpus
+    learner_cpus = max(collector_cpus, (cpus - e * evaluator_cpus - p * c * collector_cpus) / p)
+    whole = e if share >= 1.0 else 0
+    threads = learner_threads or max(1, min(MAX_LEARNER_THREADS, int((cpus - whole) // p)))
+    return Plan(c, e, p, Resources(learner_cpus=learner_cpus, learner_threads=threads,
+                                   learner_gpus=learner_gpus, collector_cpus=collector_cpus,
+                                   max_recoveries=max_recoveries), evaluator_cpus)
 
 
 # ---------------------------------------------------------------------- job spec
@@ -185,9 +211,17 @@ class JobSpec:
         return [runs[i:i + size] for i in range(0, len(runs), size)]
 
 
-#: settings added since earlier job folders were made, with the value those jobs ran with: a
-#: folder without them is the same job as one that asks for that value
-ADDED_SETTINGS = {"config.patients": (), "config.env.context": False, "request.train_patients": None}
+def _old_ma_map(env: dict[str, Any]) -> str:
+    """The RL-MA map of a saved env without ``ma_map``: RL-MA ran the legacy one; to other
+    variants the map means nothing (they count as the default)."""
+    return LEGACY_MA_MAP if env.get("variant") == "ma" else "authors"
+
+
+#: settings added since earlier job folders were made, with the value those jobs ran with (or a
+#: function of the saved settings beside it that gives it): a folder without them is the same
+#: job as one that asks for that value
+ADDED_SETTINGS = {"config.patients": (), "config.env.context": False, "request.train_patients": None,
+                  "config.env.ma_map": _old_ma_map}
 
 
 def check_resume(saved: dict[str, Any], asked: dict[str, Any]) -> None:
@@ -205,7 +239,8 @@ def _diff(a: Any, b: Any, path: str = "") -> list[str]:
         out = []
         for k in sorted(set(a) | set(b)):
             sub = f"{path}.{k}" if path else k
-            out += _diff(a.get(k, ADDED_SETTINGS.get(sub)), b.get(k), sub)
+            old = ADDED_SETTINGS.get(sub)
+            out += _diff(a.get(k, old(a) if callable(old) else old), b.get(k), sub)
         return out
     if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)) and len(a) == len(b):
         return [d for i, (x, y) in enumerate(zip(a, b)) for d in _diff(x, y, f"{path}[{i}]")]
@@ -268,8 +303,7 @@ class Job:
                         disable=not self.progress, dynamic_ncols=True)
         self.t0 = time.monotonic()
         try:
-            for p in list(self.patients_left):
-                self._maybe_final(p)
+            self._maybe_finals(list(self.patients_left))
             self._start_groups()
             while not self.loop.idle or self.queue:
                 self.loop.step(timeout=1.0)
@@ -360,40 +394,60 @@ class Job:
     def _group_done(self, d: GroupDriver) -> None:
         self._start_groups()
         names = {r.patient for r in d.runs}
-        for p in [p for p in self.spec.patients if self.spec.run_name(p) in names]:
-            self._maybe_final(p)
+        self._maybe_finals([p for p in self.spec.patients if self.spec.run_name(p) in names])
 
-    def _maybe_final(self, patient: str) -> None:
-        """Once every restart of ``patient`` is done: pick the run and epoch, test it."""
-        if patient not in self.patients_left or patient in self.finals_pending:
-            return
-        restarts = range(self.spec.restarts)
-        run = self.spec.run_name(patient)
-        if not all(self._group_complete(self.group_of[(run, r)]) for r in restarts):
-            return
-        records = [self._records(run, r) for r in restarts]
-        i, rec, rule = selection.select(records)
-        ckpt = self._run_dir(run, i) / "checkpoints" / f"epoch_{rec['epoch']:04d}.pt"
+    def _maybe_finals(self, patients: list[str]) -> None:
+        """Test every patient of ``patients`` whose restarts are all done: pick its run and
+        epoch, then test the picked policies together, :data:`FINAL_RUNS` patients to an
+        evaluator job (one simulator batch per method)."""
         cfg = self.spec.config
-        weights = checkpoints.stacked_weights([checkpoints.load(ckpt)], cfg)
-        base = seed_base(cfg, i)
-        self.finals_pending.add(patient)
-        self.pool.submit("final", (cfg, (patient, base), weights, BASELINES),
-                         lambda results, p=patient, i=i, rec=rec, ckpt=ckpt, rule=rule, rs=records, b=base:
-                         self._final(p, i, rec, ckpt, rule, rs, results, b))
+        ready = []
+        for patient in patients:
+            if patient not in self.patients_left or patient in self.finals_pending:
+                continue
+            restarts = range(self.spec.restarts)
+            run = self.spec.run_name(patient)
+            if not all(self._group_complete(self.group_of[(run, r)]) for r in restarts):
+                continue
+            records = [self._records(run, r) for r in restarts]
+            i, rec, rule = selection.select(records)
+            ckpt = self._run_dir(run, i) / "checkpoints" / f"epoch_{rec['epoch']:04d}.pt"
+            ready.append(_Final(patient, i, rec, rule, ckpt, records, seed_base(cfg, i)))
+            self.finals_pending.add(patient)
+        per_job = max(1, FINAL_ROWS // cfg.test_rollouts)
+        for start in range(0, len(ready), per_job):
+            chunk = ready[start:start + per_job]
+            weights = checkpoints.stacked_weights([checkpoints.load(f.checkpoint) for f in chunk], cfg)
+            self.pool.submit("final", (cfg, [(f.patient, f.seed_base) for f in chunk], weights, BASELINES),
+                             lambda results, chunk=chunk: [self._final(f, r) for f, r in zip(chunk, results)])
 
-    def _final(self, patient, i, rec, ckpt, rule, records, results, base) -> None:
+    def _final(self, f: "_Final", results) -> None:
         cfg = self.spec.config
-        pdir = self.out / _slug(patient)
+        pdir = self.out / _slug(f.patient)
         pdir.mkdir(parents=True, exist_ok=True)  # an rl-pop test patient has no run folder
-        run = "" if self.spec.run_name(patient) == patient else " (population policy)"
-        learning_curve(records[i], pdir / "learning_curve.png", f"{cfg.method} {patient}{run} (restart {i})")
+        run = "" if self.spec.run_name(f.patient) == f.patient else " (population policy)"
+        learning_curve(f.records[f.restart], pdir / "learning_curve.png",
+                       f"{cfg.method} {f.patient}{run} (restart {f.restart})")
         atomic_write_json(pdir / "selection.json", {
-            "restart": i, "epoch": rec["epoch"], "rule": rule, "checkpoint": str(ckpt), "record": rec,
-            "compared": selection.comparison(records[i])})
-        write_test_results(cfg, patient, results, pdir, ckpt, rec, base)  # summary.json last
-        self.finals_pending.discard(patient)
-        self.patients_left.remove(patient)
+            "restart": f.restart, "epoch": f.record["epoch"], "rule": f.rule, "checkpoint": str(f.checkpoint),
+            "record": f.record, "compared": selection.comparison(f.records[f.restart])})
+        write_test_results(cfg, f.patient, results, pdir, f.checkpoint, f.record, f.seed_base)  # summary.json last
+        self.finals_pending.discard(f.patient)
+        self.patients_left.remove(f.patient)
+
+
+@dataclass(frozen=True)
+class _Final:
+    """A test patient's selected policy: restart, epoch record, rule, checkpoint, the records
+    of every restart (for the figure and the comparison), and the restart's seed base."""
+
+    patient: str
+    restart: int
+    record: dict
+    rule: str
+    checkpoint: Path
+    records: list
+    seed_base: int
 
 
 def _slug(patient: str) -> str:
@@ -482,7 +536,8 @@ def describe(info: dict[str, Any], p: Plan) -> str:
         dash = "http://" + dash
     text = [f"Ray: {info['cpus']:g} CPUs, {info['gpus']:g} GPUs; {p.collectors} collectors per group, "
             f"{p.evaluators} evaluators, {p.parallel_groups} group(s) at once, "
-            f"{p.resources.collector_cpus:.2g} CPU per actor"]
+            f"learner: {p.resources.learner_threads} torch thread(s), {p.resources.learner_cpus:.3g} CPU; "
+            f"{p.resources.collector_cpus:.2g} CPU per collector, {p.evaluator_cpus:.2g} per evaluator"]
     if dash:
         text.append(f"Ray dashboard: {dash}" + (" (token auth: `ray get-auth-token` prints the token)"
                                                 if info.get("token_auth") else ""))

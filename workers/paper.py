@@ -17,15 +17,19 @@ first unfinished stage (a failed one gets its two tries again).
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
 import traceback
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from glucorl import experiments as ex
 from glucorl.io import atomic_write_json
+
+if TYPE_CHECKING:
+    from glucorl.calibration import Calibration
 
 PAPER_FORMAT = "glucorl-paper-1"
 ATTEMPTS = 2
@@ -54,7 +58,7 @@ def selected_checkpoint(stage_dir: Path, patient: str) -> Path:
 
 def test_items(stage: ex.Stage, out: Path) -> list[ex.Item]:
     """What a test stage evaluates: every restart's selected epoch (SPEC §6's rule; the
-    lowest validation risk where no epoch passes it), plus the study's extra checkpoints."""
+    authors' fallback where no epoch passes it), plus the study's extra checkpoints."""
     from glucorl.agents import selection
 
     train = out / stage.name.replace("test-", "train-", 1)
@@ -65,7 +69,7 @@ def test_items(stage: ex.Stage, out: Path) -> list[ex.Item]:
             recs = _records(run)
             if not recs:
                 raise PaperError(f"{run}/epochs.json is missing or empty")
-            sel = selection.select_epoch(recs) or min(recs, key=lambda x: x["val_risk"])
+            sel = selection.select_epoch(recs) or selection.fallback_epoch(recs)
             ck = lambda e: str(run / "checkpoints" / f"epoch_{e:04d}.pt")  # noqa: E731
             items.append(ex.Item(stage.method, p, r, r, checkpoint=ck(sel["epoch"]), epoch=sel["epoch"]))
             if stage.study == "selection" and p in _study_patients(stage):
@@ -206,10 +210,6 @@ class PaperJob:
             return
 
     # ------------------------------------------------------------------ stages
-    def _config(self, stage: ex.Stage):
-        from glucorl.agents.config import make_config
-        return make_config(self.scale.preset, stage.method or "rl-scratch", **stage.overrides)
-
     def _stage_train(self, stage: ex.Stage) -> None:
         from glucorl.cli import main
 
@@ -234,10 +234,10 @@ class PaperJob:
             raise RuntimeError(f"launch.py {' '.join(argv)} exited with {rc}")
 
     def _stage_baselines(self, stage: ex.Stage) -> None:
-        self._evaluate_stage(stage, baseline_items(stage), self._config(stage))
+        self._evaluate_stage(stage, baseline_items(stage), ex.stage_config(stage, self.scale))
 
     def _stage_test(self, stage: ex.Stage) -> None:
-        cfg = self._config(stage)
+        cfg = ex.stage_config(stage, self.scale)
         self._evaluate_stage(stage, test_items(stage, self.out), cfg)
 
     def _evaluate_stage(self, stage: ex.Stage, items: list[ex.Item], cfg) -> None:
@@ -270,26 +270,57 @@ class PaperJob:
         report.write(self.out, self.scale, self.stages, self.state)
 
 
+def _cell(value: float, scale: float = 1.0) -> str:
+    """A rate for the dry run's table: 3 significant digits, ``-`` where it is unused."""
+    return f"{value / scale:.3g}" if value else "-"
+
+
 def dry_run(scale: ex.Scale, patients: list[str] | None, restarts: int | None, cpus: float,
-            rate: float | None = None) -> str:
-    """The plan as text: per stage its runs, updates per run, rollout-days and estimated wall
-    time on ``cpus`` CPUs, from the benches' measured rates (glucorl.experiments) or the
-    learner's agent-updates/s ``rate``."""
+            rate: float | None = None, measured: Calibration | None = None) -> str:
+    """The plan as text: per stage its runs and rollout-days, and for each set of rates the
+    learner's agent-updates/s, the evaluations' patient-minutes/s of one process, updates per
+    run and wall time on ``cpus`` CPUs (glucorl.experiments.estimate). The rates: the
+    reference ones (measured once on another machine), every learner at ``rate``
+    agent-updates/s where given; beside them the ones ``measured`` on this machine."""
     stages = ex.plan(scale, patients, restarts)
-    source = (f"a learner at {rate:g} agent-updates/s" if rate else
-              "this machine's measured CPU rates (see glucorl/experiments.py)")
+    reference = {s.name: ex.reference_rates(s, scale) for s in stages}
+    source = ("reference rates: measured once, December 2026, on this project's 2-core development "
+              "machine by the benches glucorl/experiments.py names; not this machine's")
+    if rate:
+        reference = {n: dataclasses.replace(r, updates=rate) if r.updates else r
+                     for n, r in reference.items()}
+        source += f"; every learner at {rate:g} agent-updates/s (--updates-per-s)"
+    sets = [("reference rates", reference)]
     lines = [f"paper job, scale {scale.name} (preset {scale.preset}), {len(stages)} stages, "
-             f"estimated on {cpus:g} CPUs and {source}:", "",
-             f"{'stage':<26} {'kind':<9} {'patients':>8} {'runs':>5} {'updates/run':>12} "
-             f"{'rollout-days':>13} {'hours':>8}"]
-    total = 0.0
+             f"estimated on {cpus:g} CPUs", source]
+    if measured is not None:
+        sets.append(("measured here", measured.rates))
+        lines.append(f"measured here: on this machine just now (--calibrate: {measured.seconds:g} s "
+                     f"per measurement, the learner on {measured.threads} torch thread(s); "
+                     f"glucorl/calibration.py)")
+        lines += [f"  {note}" for note in measured.notes]
+    lines += ["upd/s: the learner's agent-updates/s; Mpm/s: million patient-minutes/s of one "
+              "evaluation process", ""]
+    per_set = f"{'upd/s':>8} {'Mpm/s':>7} {'updates/run':>12} {'hours':>9}"
+    lines += [" " * 66 + "  ".join(f"{'-- ' + label + ' --':^39}" for label, _ in sets),
+              f"{'stage':<26} {'kind':<9} {'patients':>8} {'runs':>5} {'rollout-days':>12}  "
+              + "  ".join(per_set for _ in sets)]
+    totals = [0.0] * len(sets)
     for s in stages:
-        e = ex.estimate(s, scale, cpus, rate)
-        total += e["seconds"]
-        lines.append(f"{s.name:<26} {s.kind:<9} {len(s.patients):>8} {e['runs']:>5} "
-                     f"{e['updates_per_run']:>12,.0f} {e['rollout_days']:>13,.0f} {e['seconds'] / 3600:>8.2f}")
-    lines += ["", f"total: {total / 3600:,.1f} hours, one stage after another, one learner per stage"
-                  + ("" if rate else " (GPU learner rates are not measured here: give --updates-per-s)")]
+        cells = []
+        for i, (_, rates) in enumerate(sets):
+            r = rates[s.name]
+            e = ex.estimate(s, scale, cpus, r)
+            totals[i] += e["seconds"]
+            cells.append(f"{_cell(r.updates):>8} {_cell(r.sim, 1e6):>7} {e['updates_per_run']:>12,.0f} "
+                         f"{e['seconds'] / 3600:>9,.2f}")
+        lines.append(f"{s.name:<26} {s.kind:<9} {len(s.patients):>8} {e['runs']:>5} "  # rate-free
+                     f"{e['rollout_days']:>12,.0f}  " + "  ".join(cells))
+    hours = ", ".join(f"{t / 3600:,.1f} hours ({label})" for t, (label, _) in zip(totals, sets))
+    lines += ["", f"total: {hours}; one stage after another, one learner per stage"]
+    if not rate:
+        lines.append("a GPU learner is not among these rates: give --updates-per-s "
+                     "(bench/learner_throughput.py --device cuda)")
     for s in ex.skipped_studies(scale, list(patients or scale.patients)):
         lines.append(f"skipped: {s}")
     return "\n".join(lines)

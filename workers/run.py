@@ -69,6 +69,7 @@ class Resources:
     """Logical Ray resources of each actor of a group (fractions share a small machine)."""
 
     learner_cpus: float = 1.0
+    learner_threads: int = 1      #: torch threads of the learner (``workers.job.plan`` picks them)
     learner_gpus: float = 0.0
     collector_cpus: float = 1.0
     max_restarts: int = 10        #: Ray restarts of a collector or evaluator before it is dropped
@@ -186,17 +187,16 @@ class GroupDriver:
 
         if state is not None:
             init = (state["learner"]["sac"]["params"], state["learner"]["sac"]["stats"])
-        elif self.source is not None:   # RL-Trans: every run starts from the source's networks
+        elif self.source is not None:   # RL-Trans: the source's networks, not its α (SPEC §6)
             init = checkpoints.stacked_networks([self.source] * self.K, cfg)
         else:
             init = stacked.init_params(cfg.net, cfg.env.obs_shape,
                                        [run_seed(cfg, r.patient, r.restart) for r in self.runs])
-        threads = max(1, int(res.learner_cpus))
         group_seed = zlib.crc32(json.dumps([[r.patient, r.restart] for r in self.runs]).encode())
         self.learner = ray.remote(LearnerWorker).options(
             num_cpus=res.learner_cpus, num_gpus=res.learner_gpus, max_restarts=0).remote(
             cfg, init, seed=group_seed + 1000 * cfg.seed_base,
-            resume=state["learner"] if state else None, threads=threads)
+            resume=state["learner"] if state else None, threads=res.learner_threads)
         try:
             self._refill()  # waits for the learner: for a free CPU, after a lost node
         except RayActorError as exc:  # the new learner died while its buffer was refilled
@@ -448,7 +448,8 @@ class GroupDriver:
         self.written = wc
         sac = snap["sac"]
         for run, ckpt in zip(self.runs, checkpoints.split(sac["params"], sac["stats"], cfg,
-                                                          [r.patient for r in self.runs], records)):
+                                                          [r.patient for r in self.runs], records,
+                                                          sac["log_alpha"])):
             atomic_torch_save(run.out / "checkpoints" / f"epoch_{epoch:04d}.pt", ckpt)
         self.epoch += 1
         stop_minutes = cfg.minutes is not None and elapsed / 60 >= cfg.minutes

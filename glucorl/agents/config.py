@@ -11,8 +11,16 @@
             of wall time), rewards × 0.01 (order-1 targets for the critics), and insulin =
             max(0, basal + a·ω_b) with ω_b = 5·basal (a = 0 is the basal rate; the
             paper's 43.2·basal puts "basal" at a = 0.023 and half the action space at "no
-            insulin", the trap NOTES.md measured). Validation on 4 two-day rollouts.
+            insulin", the trap NOTES.md measured). RL-MA has no residual basal: the
+            authors' map max(0, a·ω_b + bolus/5) puts no basal under the bolus (SPEC §5;
+            ``env.ma_map``), with the same ω_b = 5·basal. Validation on 4 two-day rollouts.
 ``smoke``   seconds, for tests: tiny MLP, short episodes, few updates.
+
+In every preset: RL-MA uses the authors' action map (``env.ma_map="authors"``; the map glucorl
+ran before, ``"floored"``, is a setting away), Oracle's MLPs have no normalisation layer as in
+the authors' code (``net.batch_norm=true`` adds BatchNorm), and the temperature starts at the
+reward scale, α₀ = ``env.reward_scale`` (SPEC §6: α₀ = 1 with unscaled rewards; rewards × s
+need α₀ = s for the same balance of entropy and reward) unless ``sac.alpha_init`` is set.
 
 ``rl-pop`` (one policy for a set of patients, ``patients``) takes its preset's settings with
 one rollout row per training patient (``n_envs`` = the number of patients; a multiple gives
@@ -140,7 +148,9 @@ def _with(obj, values: dict[str, Any]):
 
 def make_config(preset: str, method: str, **overrides: Any) -> TrainConfig:
     """The config of ``method`` under ``preset``; ``overrides`` replace fields (dotted keys
-    such as ``env.reward_scale`` reach nested settings)."""
+    such as ``env.reward_scale`` reach nested settings). ``sac.alpha_init`` is set to the
+    final ``env.reward_scale`` unless an override gives it, so the config (and a job's
+    job.json) holds the number the temperature starts at."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
     if method not in METHODS:
@@ -161,19 +171,21 @@ def make_config(preset: str, method: str, **overrides: Any) -> TrainConfig:
     reward = "transfer" if method == "rl-trans" else "paper"
     if preset == "paper":
         env = EnvConfig(sim=sim, variant=variant, reward=reward, episode_days=20.0)
-        net = NetConfig("mlp", 256, 2, batch_norm=True) if method == "oracle" else NetConfig("gru", 128, 2)
+        net = NetConfig("mlp", 256, 2) if method == "oracle" else NetConfig("gru", 128, 2)
         kw = dict(epochs=50 if method == "rl-trans" else 300)
     elif preset == "laptop":
         env = EnvConfig(sim=sim, variant=variant, reward=reward, episode_days=2.0,
-                        reward_scale=0.01, residual_basal=True, action_scale=5.0)
-        net = NetConfig("mlp", 64, 2, batch_norm=method == "oracle")
+                        reward_scale=0.01, residual_basal=variant != "ma", action_scale=5.0)
+        net = NetConfig("mlp", 64, 2)
         kw = dict(n_envs=8, epochs=1000, buffer_size=300_000, utd=0.5, random_frames=2000,
                   val_rollouts=4, val_days=2.0, minutes=45.0)
     else:
         env = EnvConfig(sim=sim, variant=variant, reward=reward, episode_days=0.1,
-                        reward_scale=0.01, residual_basal=True, action_scale=10.0)
-        net = NetConfig("mlp", 16, 1, batch_norm=method == "oracle")
+                        reward_scale=0.01, residual_basal=variant != "ma", action_scale=10.0)
+        net = NetConfig("mlp", 16, 1)
         kw = dict(n_envs=2, epochs=2, batch_size=32, buffer_size=5000, utd=0.25, random_frames=32,
                   collect_frames=16, val_rollouts=1, val_days=0.1, test_rollouts=2, test_days=0.2)
-    cfg = TrainConfig(preset, method, env, net, **(kw | pop_kw))
-    return _with(cfg, overrides)
+    cfg = _with(TrainConfig(preset, method, env, net, **(kw | pop_kw)), overrides)
+    if "sac.alpha_init" not in overrides:  # α₀ = the reward scale (SPEC §6), once it is known
+        cfg = _with(cfg, {"sac.alpha_init": cfg.env.reward_scale})
+    return cfg

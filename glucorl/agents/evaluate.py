@@ -79,12 +79,21 @@ def _per_run(m: dict[str, np.ndarray], K: int) -> list[dict[str, np.ndarray]]:
 
 
 def validate(weights: TensorDict, cfg: TrainConfig, runs: Sequence[Run]) -> list[dict[str, float]]:
-    """Validation figures of each run (what model selection reads)."""
-    m = rollouts(weights, cfg, runs, "validation", cfg.val_rollouts, cfg.val_days).metrics()
+    """Validation figures of each run (what model selection reads): mean risk, min BG, any
+    termination, mean % time 70-180 over its rollouts (run full length), and, as the training
+    env would have stopped them, ``val_steps`` (mean control steps up to the terminating one)
+    and ``val_reward`` (mean unscaled reward per step over those steps: the authors' fallback
+    selection reads both)."""
+    from glucorl.envs import episode_figures
+
+    ro = rollouts(weights, cfg, runs, "validation", cfg.val_rollouts, cfg.val_days)
+    m = ro.metrics() | episode_figures(ro.bg, cfg.env)
     out = []
     for (name, _), r in zip(runs, _per_run(m, len(runs))):
         fig = {"val_risk": float(np.mean(r["risk"])), "val_min_bg": float(np.min(r["min_bg"])),
-               "val_terminated": bool(np.any(r["terminated"])), "val_eu": float(np.mean(r["eu"]))}
+               "val_terminated": bool(np.any(r["terminated"])), "val_eu": float(np.mean(r["eu"])),
+               "val_steps": float(np.mean(r["steps"])),
+               "val_reward": float(np.sum(r["reward"]) / np.sum(r["steps"]))}
         patients = cfg.run_patients(name)
         if len(patients) > 1:  # rows: patient-major blocks of val_rollouts
             risk = r["risk"].reshape(len(patients), -1).mean(1)
@@ -113,17 +122,30 @@ def test_figures(weights: TensorDict, cfg: TrainConfig, runs: Sequence[Run]) -> 
 test_figures.__test__ = False
 
 
-def test_results(weights: TensorDict, cfg: TrainConfig, run: Run, baselines: tuple[str, ...] = ()
-                 ) -> dict[str, tuple[Rollouts, dict[str, np.ndarray]]]:
-    """One policy (weights [1]) and ``baselines`` on the run's test seeds:
-    {method: (rollouts, metrics)}, the baselines from the same start as the policy."""
-    r = rollouts(weights, cfg, [run], "test", cfg.test_rollouts, cfg.test_days)
-    results = {cfg.method: (r, r.metrics())}
+def test_results(weights: TensorDict, cfg: TrainConfig, runs: Sequence[Run], baselines: tuple[str, ...] = ()
+                 ) -> list[dict[str, tuple[Rollouts, dict[str, np.ndarray]]]]:
+    """K policies (weights [K], run k's row block) and ``baselines`` on each run's test seeds,
+    one simulator batch per method: per run {method: (rollouts, metrics)}, the baselines from
+    the same start as the policy."""
+    r = rollouts(weights, cfg, runs, "test", cfg.test_rollouts, cfg.test_days)
+    by_method = {cfg.method: r}
     paper = get_protocol("paper")
     for b in baselines:
-        rb = run_rollouts(baseline_factory(b, paper), r.patients, r.seeds, protocol_of(cfg), cfg.test_days)
-        results[b] = (rb, rb.metrics())
-    return results
+        by_method[b] = run_rollouts(baseline_factory(b, paper), r.patients, r.seeds, protocol_of(cfg),
+                                    cfg.test_days, max_batch=len(r.patients))
+    n = cfg.test_rollouts
+    out = []
+    for k in range(len(runs)):
+        rows = slice(k * n, (k + 1) * n)
+        parts = {m: _rows(ro, rows) for m, ro in by_method.items()}
+        out.append({m: (ro, ro.metrics()) for m, ro in parts.items()})
+    return out
+
+
+def _rows(r: Rollouts, rows: slice) -> Rollouts:
+    """The rollouts ``rows`` of ``r``."""
+    return dataclasses.replace(r, patients=r.patients[rows], seeds=r.seeds[rows], bg=r.bg[rows],
+                               cgm=r.cgm[rows], insulin=r.insulin[rows], cho=r.cho[rows])
 
 
 test_results.__test__ = False
@@ -173,7 +195,7 @@ def test_evaluation(cfg: TrainConfig, patient: str, checkpoint: Path, out: Path,
     state = checkpoints.load(checkpoint)
     weights = checkpoints.stacked_weights([state], cfg)
     base = cfg.seed_base if seed_base is None else seed_base
-    results = test_results(weights, cfg, (patient, base), baselines)
+    results, = test_results(weights, cfg, [(patient, base)], baselines)
     return write_test_results(cfg, patient, results, out, checkpoint, state["record"], base)
 
 

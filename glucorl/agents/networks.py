@@ -3,8 +3,9 @@
 GRU (paper): the observation [*, 2, 48] (scaled CGM and insulin windows, see glucorl.envs)
 is read as a sequence of 48 steps of 2 channels by a GRU (``layers`` × ``hidden``); the last
 step's output feeds a linear head. Q reads the action as a third channel repeated along the
-window. MLP (Oracle, and the laptop preset's fast variant): two hidden layers with ReLU and,
-for Oracle, BatchNorm, over the flattened observation (and the action for Q); of a window
+window. MLP (Oracle, and the laptop preset's fast variant): two hidden layers with ReLU (no
+normalisation, as the authors' rlkit ``FlattenMlp``; BatchNorm after each hidden layer with
+``batch_norm``) over the flattened observation (and the action for Q); of a window
 with the patient context ([2 + 7, 48], channels 2… constant along it) the MLP reads the two
 windows and the context once (:func:`mlp_input`: 96 + 7 inputs, not 9 × 48).
 
@@ -31,7 +32,7 @@ class NetConfig:
     kind: str = "gru"        #: gru (paper) or mlp
     hidden: int = 128
     layers: int = 2
-    batch_norm: bool = False  #: MLP only (Oracle in the paper)
+    batch_norm: bool = False  #: MLP only; off in every preset (the authors' Oracle has none)
 
     def __post_init__(self) -> None:
         if self.kind not in ("gru", "mlp"):

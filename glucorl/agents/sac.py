@@ -11,7 +11,8 @@ Per agent k, on its own batch (s, a, r, s', terminated) of B transitions, with o
     loss_alpha = −log α · (log π(ã|s) + target_entropy)         (target entropy −1)
 
 each a mean over the agent's B transitions; then V_target ← (1 − τ)·V_target + τ·V
-(τ = 0.005). Learned temperature (α₀ = 1), log σ clamped to [−20, 2] in the actor. The same
+(τ = 0.005). Learned temperature (α₀ = ``alpha_init``: 1 with the paper's unscaled rewards,
+s with rewards × s), log σ clamped to [−20, 2] in the actor. The same
 ã serves the V target and the policy loss, as the authors' code (rlkit) does, so an update
 costs 5 network forwards: π(s), Q(s, a), Q(s, ã), V(s), V_target(s').
 
@@ -30,9 +31,9 @@ tensors, and nothing couples the agents:
   its own norm;
 * the target update is a per-element lerp (TorchRL's ``SoftUpdate`` needs a ``LossModule``).
 
-BatchNorm (Oracle) normalises with each agent's batch statistics in every training forward;
-the running statistics, used when acting (collectors, evaluation), follow π's, Q's and V's
-forward on the batch's states s once per update.
+BatchNorm (``net.batch_norm``, off in every preset) normalises with each agent's batch
+statistics in every training forward; the running statistics, used when acting (collectors,
+evaluation), follow π's, Q's and V's forward on the batch's states s once per update.
 
 ``compile`` (one setting): ``"off"``, ``"compile"`` (``torch.compile`` of the whole update,
 optimiser step included), ``"cudagraphs"`` (that, captured as a CUDA graph by tensordict's
@@ -66,6 +67,8 @@ class SACConfig:
     lr: float = 3e-4
     tau: float = 0.005
     target_entropy: float = -1.0
+    #: α₀, the temperature's start (log α₀ in the optimiser): 1 for the paper's unscaled
+    #: rewards; ``make_config`` sets it to ``env.reward_scale`` unless given (SPEC §6)
     alpha_init: float = 1.0
     policy_reg: float = 1e-3
     grad_clip: float | None = None     #: per-agent gradient-norm clip (None: off)
