@@ -20,9 +20,11 @@ A plan is a list of :class:`Stage`, in order of dependency:
     report                     report.md, report.html, figures, tables.json
 
 Scales: ``smoke`` (seconds per stage: every stage and file, for tests), ``laptop`` (the
-laptop preset with a wall-time budget per training stage that fits a 2-core machine, see
-:data:`SCALES`), ``paper`` (the paper preset exactly: 300 epochs, 50 for transfer, 3
-restarts; a cluster job with GPU learners).
+laptop preset with a budget of updates per run for each training stage, the same for
+RL-Scratch, RL-MA and Oracle, and wall minutes as a cap, see :data:`SCALES`), ``paper`` (the
+paper preset exactly: 300 epochs, 50 for transfer, 3 restarts, i.e. 299 and 49 epochs of
+5,760 updates per run for every method after the first epoch's collection; a cluster job
+with GPU learners).
 """
 from __future__ import annotations
 
@@ -50,8 +52,10 @@ RL_METHODS = ("rl-scratch", "rl-ma", "oracle")
 
 @dataclass(frozen=True)
 class Scale:
-    """How big each stage is. ``train`` and ``trans`` are config overrides of the training
-    stages (``minutes``: the wall-time budget of one training stage on the resources it sees)."""
+    """How big each stage is. ``train`` (RL-Scratch, RL-MA, Oracle), ``trans`` (RL-Trans) and
+    ``study`` (the studies) are config overrides of the training stages: ``updates`` (per run),
+    ``epochs``, ``minutes`` (the wall-time cap of one training stage on the resources it
+    sees); a stage ends at the first epoch end where one of them is spent."""
 
     name: str
     preset: str
@@ -70,10 +74,14 @@ SCALES = {
     "smoke": Scale("smoke", "smoke", 1, ("child#001", "adult#001"),
                    train={"epochs": 2}, trans={"epochs": 2}, study={"epochs": 2},
                    trans_test_every=1, subsets_fall_back=True),
-    # 2 cores: 3 × 20 min (RL-Scratch, RL-MA, Oracle) + 3 × 10 (transfer) + up to 5 × 10
-    # (studies) = 140 min of training, plus the evaluation stages
+    # equal compute: 120,000 updates per run for RL-Scratch, RL-MA and Oracle (~20 min for a
+    # group of 3 at the reference rate; 53 epochs, the budget spent within the last one);
+    # RL-Trans a sixth of it as in the paper (50 epochs against 300: 20,000, 10 epochs with
+    # the collection-only first one); the studies RL-Scratch's, whose figures they are
+    # compared with. The minutes are caps, at least twice the time at the reference rates.
     "laptop": Scale("laptop", "laptop", 1, tuple(SOURCES.values()),
-                    train={"minutes": 20.0}, trans={"minutes": 10.0}, study={"minutes": 10.0}),
+                    train={"updates": 120_000, "minutes": 40.0}, trans={"updates": 20_000, "minutes": 10.0},
+                    study={"updates": 120_000, "minutes": 20.0}),
     "paper": Scale("paper", "paper", 3, tuple(patient_table.all_names())),
 }
 
@@ -226,15 +234,15 @@ def reference_update_rate(net_kind: str, K: int) -> float:
 
 def reference_rates(stage: Stage, scale: Scale) -> StageRates:
     """The reference rates (above) of a stage: the baselines' or the policies' simulation
-    rate, and a train stage's learner at its K (and its validations' rate, with an epoch
-    budget)."""
+    rate, and a train stage's learner at its K (and its validations' rate, without a minutes
+    cap: :func:`estimate` counts them only then)."""
     if stage.kind == "report":
         return StageRates()
     if stage.kind == "baselines":
         return StageRates(sim=REFERENCE_BASELINE_RATE)
     if stage.kind == "test":
         return StageRates(sim=REFERENCE_POLICY_RATE)
-    cfg = stage_config(stage, scale)  # an epoch budget validates every epoch
+    cfg = stage_config(stage, scale)
     return StageRates(reference_update_rate(cfg.net.kind, stage.runs),
                       REFERENCE_POLICY_RATE if cfg.minutes is None else 0.0)
 
@@ -247,9 +255,11 @@ def _evaluation_seconds(days: float, rates: StageRates, cpus: float, tasks: int)
 
 def estimate(stage: Stage, scale: Scale, cpus: float, rates: StageRates) -> dict[str, float]:
     """Updates per run, rollout-days and wall seconds of a stage on ``cpus`` CPUs at ``rates``
-    (a pure function of them): a training stage's learner at ``rates.updates`` (its budget of
-    minutes, or its epochs' updates) and, with an epoch budget, its validations in one
-    process at ``rates.sim``; an evaluation stage's tasks (one per baseline, one per tested
+    (a pure function of them): a training stage's learner at ``rates.updates`` for the updates
+    its budget of epochs and updates gives (``TrainConfig.budget``; ``capped``: its
+    ``minutes`` end it sooner at these rates, and the updates are what the minutes allow) and,
+    without a minutes cap, its validations in one process at ``rates.sim`` (rollout-days: the
+    validation of every epoch); an evaluation stage's tasks (one per baseline, one per tested
     checkpoint) at ``rates.sim`` each, as many at once as the CPUs allow."""
     if stage.kind == "report":
         return {"runs": 0, "updates_per_run": 0, "rollout_days": 0, "seconds": REPORT_SECONDS}
@@ -271,16 +281,18 @@ def estimate(stage: Stage, scale: Scale, cpus: float, rates: StageRates) -> dict
             days, tasks = 2 * days, runs + 1
         return {"runs": runs, "updates_per_run": 0, "rollout_days": days,
                 "seconds": _evaluation_seconds(days, rates, cpus, tasks)}
-    if cfg.minutes is not None:
+    epochs, updates = cfg.budget()
+    seconds = updates * runs / rates.updates
+    capped = cfg.minutes is not None and seconds > 60.0 * cfg.minutes
+    if capped:
         seconds = 60.0 * cfg.minutes
         updates = rates.updates * seconds / runs
-        val_days = 0.0
-    else:
-        updates = cfg.utd * cfg.epochs * cfg.env.episode_steps * cfg.n_envs
-        seconds = updates * runs / rates.updates
-        val_days = cfg.epochs * runs * cfg.val_rollouts * cfg.val_days
-    return {"runs": runs, "updates_per_run": updates, "rollout_days": val_days,
-            "seconds": seconds + (val_days * 1440 / rates.sim if val_days else 0.0)}
+        epochs = min(epochs, cfg.epochs_for(updates))
+    val_days = epochs * runs * cfg.val_rollouts * cfg.val_days
+    if cfg.minutes is None:  # within a minutes cap the validations run beside the learner
+        seconds += val_days * 1440 / rates.sim
+    return {"runs": runs, "updates_per_run": updates, "rollout_days": val_days, "seconds": seconds,
+            "capped": capped}
 
 
 # ------------------------------------------------------------------------ evaluation items

@@ -343,6 +343,42 @@ def best_restarts(train_dir: Path, patients: Sequence[str], restarts: int) -> se
     return chosen
 
 
+def training_compute(out: Path, stages: Sequence[ex.Stage], scale: ex.Scale) -> list[dict[str, Any]]:
+    """Per training stage with records: its budget (updates per run, epochs, the wall-minutes
+    cap) and what its runs did at their last epoch (updates per run, fewest and most over
+    the runs; epochs; wall minutes of training, the longest run's)."""
+    rows = []
+    for s in stages:
+        if s.kind != "train":
+            continue
+        last = [recs[-1] for p in s.patients for r in range(s.restarts)
+                if (f := out / s.name / p.replace("#", "") / f"restart_{r}" / "epochs.json").exists()
+                and (recs := json.loads(f.read_text()))]
+        if not last:
+            continue
+        cfg = ex.stage_config(s, scale)
+        rows.append({"stage": s.name, "method": s.method, "runs": len(last),
+                     "budget_updates": cfg.updates, "budget_epochs": cfg.epochs, "cap_minutes": cfg.minutes,
+                     "updates_min": min(r["updates"] for r in last), "updates_max": max(r["updates"] for r in last),
+                     "epochs": max(r["epoch"] for r in last) + 1,
+                     "wall_minutes": max(r["wall_minutes"] for r in last)})
+    return rows
+
+
+def _compute_rows(rows: list[dict[str, Any]]) -> list[list[str]]:
+    """The cells of :func:`training_compute`'s table."""
+    out = []
+    for r in rows:
+        budget = (f"{r['budget_updates']:,} updates" if r["budget_updates"] is not None
+                  else f"{r['budget_epochs']} epochs")
+        if r["cap_minutes"] is not None:
+            budget += f", ≤ {r['cap_minutes']:g} min"
+        done = f"{r['updates_min']:,}" + (f"–{r['updates_max']:,}" if r["updates_max"] != r["updates_min"] else "")
+        out.append([r["stage"], LABELS.get(r["method"], r["method"]), str(r["runs"]), budget, done,
+                    str(r["epochs"]), f"{r['wall_minutes']:.1f}"])
+    return out
+
+
 def _study_block(rep: Report, title: str, rows: dict[str, Rows]) -> dict[str, Any]:
     t = {k: entry(v, {}) for k, v in rows.items() if v is not None and len(v)}
     if t:
@@ -375,7 +411,10 @@ def settings_text(scale: ex.Scale, stages: Sequence[ex.Stage], state: dict[str, 
                      f"2×128, {cfg.env.episode_days:g}-day episodes × {cfg.n_envs} rollouts per epoch, "
                      f"rewards × {cfg.env.reward_scale:g}, residual-basal action "
                      f"(ω_b = {cfg.env.action_scale:g}·basal), utd {cfg.utd:g}, replay {cfg.buffer_size:,}, "
-                     f"validation on {cfg.val_rollouts} × {cfg.val_days:g}-day rollouts.")
+                     f"validation on {cfg.val_rollouts} × {cfg.val_days:g}-day rollouts "
+                     f"({'the same seeds every epoch' if cfg.val_seeds == 'fixed' else 'new seeds every epoch'}), "
+                     f"{cfg.random_frames:,} uniform-random frames per run before learning starts "
+                     f"(RL-Trans: none, and no update before one epoch of its own transitions).")
     lines.append("RL-Trans fine-tunes each age group's RL-Scratch source (child#001, adolescent#004, "
                  "adult#001; its selected restart and epoch) on every patient of the group here; on the "
                  "source patient itself that is a fine-tuning of its own model. The sources are trained "
@@ -410,6 +449,15 @@ def _write(out: Path, tmp: Path, scale: ex.Scale, stages: Sequence[ex.Stage],
     rep.h(2, "Settings")
     for line in settings_text(scale, stages, state):
         rep.p(line)
+    compute = training_compute(out, stages, scale)
+    numbers["training_compute"] = compute
+    if compute:
+        rep.h(2, "Training compute")
+        rep.p("Updates per run of every training stage at its last epoch (one update: one gradient "
+              "step of each network of a run on a batch), beside its budget; a stage whose updates "
+              "fall short of its budget was ended by its wall-minutes cap.")
+        rep.table(["Stage", "Method", "Runs", "Budget", "Updates per run", "Epochs", "Wall minutes"],
+                  _compute_rows(compute))
 
     base = data.get("baselines", {})
     methods: dict[str, Rows] = {}

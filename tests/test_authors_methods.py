@@ -1,6 +1,7 @@
 """The paper's RL methods as the authors ran them (SPEC §5-§6): RL-MA's action map, Oracle
 without normalisation, the temperature's start at the reward scale (kept in checkpoints, not
-carried by RL-Trans), and the authors' fallback of model selection."""
+carried by RL-Trans), no update before one epoch of a run's own transitions, budgets of
+updates, validation on a new seed every epoch, and the authors' fallback of model selection."""
 import json
 import math
 
@@ -242,6 +243,98 @@ def test_rl_trans_restarts_alpha_and_checkpoints_carry_it():
     assert torch.equal(learner.sac.params["actor", "head", "w"][1], p["actor", "head", "w"][0])
 
 
+# ------------------------------------------------------------------ warm start
+def test_no_update_before_one_epoch_as_the_authors_in_the_paper_preset_and_for_rl_trans():
+    """The authors' loop (SPEC §6): no uniform-random phase and no update before one epoch of
+    the run's own transitions: every method of the paper preset, RL-Trans in every preset.
+    The laptop and smoke presets keep their random frames for the methods from scratch."""
+    for method in ("rl-scratch", "rl-trans", "rl-ma", "oracle"):
+        cfg = make_config("paper", method)
+        assert cfg.random_frames == 0 and cfg.learn_after == cfg.epoch_frames == 5760 == cfg.learn_start
+        assert cfg.budget() == ((50, 49 * 5760) if method == "rl-trans" else (300, 299 * 5760))
+    for preset in PRESETS:
+        cfg = make_config(preset, "rl-trans")
+        assert cfg.random_frames == 0 and cfg.learn_start == cfg.learn_after == cfg.epoch_frames
+    laptop = make_config("laptop", "rl-scratch")
+    assert (laptop.random_frames, laptop.learn_after, laptop.learn_start) == (2000, 0, 2000)
+    assert make_config("laptop", "rl-trans").epoch_frames == 576 * 8
+    # one epoch of the final config's episodes and rollouts, unless learn_after is given
+    assert make_config("laptop", "rl-trans", n_envs=2, **{"env.episode_days": 1.0}).learn_after == 288 * 2
+    assert make_config("paper", "rl-trans", learn_after=300).learn_start == 300
+    with pytest.raises(ValueError, match="invalid random_frames=100 for rl-trans"):
+        make_config("laptop", "rl-trans", random_frames=100)
+
+
+def test_an_updates_budget_gives_its_epochs_and_needs_learning():
+    cfg = make_config("laptop", "rl-scratch", updates=120_000)
+    # 2,000 frames before learning, 2,304 updates per epoch: spent within epoch 52
+    assert cfg.budget() == (53, 120_000) and cfg.epochs_for(120_000) == 53
+    assert make_config("laptop", "rl-scratch", updates=120_000, epochs=10).budget() == (10, 0.5 * (10 * 4608 - 2000))
+    assert make_config("laptop", "rl-trans", updates=20_000).budget() == (10, 20_000)
+    assert make_config("laptop", "rl-scratch", updates=1.2e5).updates == 120_000   # --set reads 1.2e5 as a float
+    with pytest.raises(ValueError, match="invalid updates=0"):
+        make_config("laptop", "rl-scratch", updates=0)
+    with pytest.raises(ValueError, match="utd=0"):
+        make_config("laptop", "rl-scratch", updates=10, utd=0)
+
+
+def test_job_folders_without_the_warm_start_budget_and_validation_settings_resume_as_they_ran():
+    """A job.json from before ``learn_after``, ``val_seeds`` and ``updates``: those jobs learned
+    from their random frames, validated on fixed seeds and had no updates budget."""
+    asked = {"format": JOB_FORMAT, "request": {"method": "rl-scratch"},
+             "config": make_config("laptop", "rl-scratch").to_dict()}
+    old = json.loads(json.dumps(asked))
+    for key in ("learn_after", "val_seeds", "updates"):
+        del old["config"][key]
+    check_resume(old, asked)
+    asked["config"] = make_config("paper", "rl-scratch").to_dict()
+    old = json.loads(json.dumps(asked))
+    for key in ("learn_after", "val_seeds", "updates"):
+        del old["config"][key]
+    with pytest.raises(JobError, match="config.learn_after: 0 \\(saved\\) vs 5760; config.val_seeds: "
+                                       "'fixed' \\(saved\\) vs 'per-epoch'"):
+        check_resume(old, asked)
+
+
+# ------------------------------------------------------------------ validation seeds
+def test_validation_takes_a_new_seed_every_epoch_or_the_same_ones(monkeypatch):
+    """``val_seeds=per-epoch`` (the paper preset's, SPEC §6): epoch e validates on validation
+    seeds base + 1,000,000 + e·n + i, new ones every epoch; ``fixed`` (laptop, smoke) on the
+    same n every epoch. Never a seed of another pool: past the validation pool it raises."""
+    from glucorl import seeds
+    from glucorl.agents import evaluate
+
+    assert make_config("paper", "rl-scratch").val_seeds == "per-epoch"
+    assert make_config("laptop", "rl-scratch").val_seeds == make_config("smoke", "rl-trans").val_seeds == "fixed"
+    with pytest.raises(ValueError, match="invalid val_seeds='daily'; valid: per-epoch, fixed"):
+        make_config("smoke", "rl-scratch", val_seeds="daily")
+    used = []
+
+    def spy(make, patients, seed_list, *args, **kw):
+        used.append(list(seed_list))
+        return real(make, patients, seed_list, *args, **kw)
+
+    real = evaluate.run_rollouts
+    monkeypatch.setattr(evaluate, "run_rollouts", spy)
+    runs = [("adult#001", 0), ("child#001", 1)]
+    figures = {}
+    for mode in ("per-epoch", "fixed"):
+        cfg = make_config("smoke", "rl-scratch", val_rollouts=2, val_seeds=mode)
+        p, st = stacked.init_params(cfg.net, cfg.env.obs_shape, [0, 1])
+        for epoch in (0, 1, 7):
+            figures[mode, epoch] = evaluate.validate(checkpoints.policy_weights(p, st), cfg, runs, epoch)
+    first = {(mode, e): 2 * e if mode == "per-epoch" else 0 for mode in ("per-epoch", "fixed") for e in (0, 1, 7)}
+    assert used == [[1_000_000 + b + first[key] + i for _, b in runs for i in range(2)] for key in first]
+    assert all(seeds.pool_of(x) == "validation" for u in used for x in u)
+    assert figures["per-epoch", 0] == figures["fixed", 0] == figures["fixed", 7]   # the same seeds
+    assert figures["per-epoch", 1] != figures["per-epoch", 0]                      # new seeds
+    cfg = make_config("smoke", "rl-scratch", val_seeds="per-epoch")
+    assert list(evaluate.validation_indices(cfg, 5)) == [5]
+    p, st = stacked.init_params(cfg.net, cfg.env.obs_shape, [0])
+    with pytest.raises(seeds.SeedPoolError, match="leaves its pool"):   # it would be a test seed
+        evaluate.validate(checkpoints.policy_weights(p, st), cfg, [("adult#001", 0)], seeds.POOL_SIZE)
+
+
 # ------------------------------------------------------------------ selection fallback
 def _rec(epoch, steps, min_bg, reward, risk=5.0):
     return {"epoch": epoch, "val_risk": risk, "val_min_bg": min_bg, "val_terminated": steps < 2880,
@@ -295,7 +388,7 @@ def test_validation_records_its_run_length_and_mean_reward():
 
     cfg = make_config("smoke", "rl-scratch", val_rollouts=2)
     p, st = stacked.init_params(cfg.net, cfg.env.obs_shape, [0, 1])
-    figs = validate(checkpoints.policy_weights(p, st), cfg, [("adult#001", 0), ("child#001", 1)])
+    figs = validate(checkpoints.policy_weights(p, st), cfg, [("adult#001", 0), ("child#001", 1)], 0)
     steps = round(cfg.val_days * 1440 / 5)
     for f in figs:
         assert f["val_steps"] == (steps if not f["val_terminated"] else f["val_steps"])

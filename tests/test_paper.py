@@ -52,7 +52,7 @@ def test_dry_run_prints_every_stage_with_an_estimate_and_starts_nothing(tmp_path
     assert rc == 0, err
     for s in ex.plan(ex.SCALES["paper"]):
         assert re.search(rf"^{re.escape(s.name)}\s", out, re.M), s.name
-    assert "1,728,000" in out  # 300 epochs × 5,760 steps × utd 1 per RL-Scratch run
+    assert "1,722,240" in out  # 299 epochs × 5,760 steps × utd 1 per RL-Scratch run (epoch 0 collects)
     assert re.search(r"^total: [\d.,]+ hours", out, re.M)
     assert not (tmp_path / "p").exists()
     assert "not this machine's" in out and "measured here" not in out
@@ -61,25 +61,63 @@ def test_dry_run_prints_every_stage_with_an_estimate_and_starts_nothing(tmp_path
 def test_the_estimate_is_a_function_of_the_rates_given():
     laptop, paper = ex.SCALES["laptop"], ex.SCALES["paper"]
     by = {s.name: s for s in ex.plan(paper)}
-    # an epoch budget: 1,728,000 updates for each of 90 runs at 1,000 agent-updates/s, plus
-    # 300 epochs × 90 runs of validation rollouts at 1 M patient-minutes/s
+    # an epoch budget: 1,722,240 updates for each of 90 runs at 1,000 agent-updates/s (no update
+    # in the first epoch), plus 300 epochs × 90 runs of validation rollouts at 1 M patient-minutes/s
     cfg = ex.stage_config(by["train-rl-scratch"], paper)
     val_days = 300 * 90 * cfg.val_rollouts * cfg.val_days
     e = ex.estimate(by["train-rl-scratch"], paper, 8, ex.StageRates(updates=1000.0, sim=1e6))
-    assert e["updates_per_run"] == 1_728_000 and e["rollout_days"] == val_days
-    assert e["seconds"] == 1_728_000 * 90 / 1000 + val_days * 1440 / 1e6
+    assert e["updates_per_run"] == 1_722_240 and e["rollout_days"] == val_days and not e["capped"]
+    assert e["seconds"] == 1_722_240 * 90 / 1000 + val_days * 1440 / 1e6
     # the baselines: 3 tasks (one per baseline), so 3 processes of the 7 CPUs free
     e = ex.estimate(by["baselines"], paper, 8, ex.StageRates(sim=1e6))
     assert e["rollout_days"] == 90 * 100 * 10 * 3 and e["seconds"] == 270_000 * 1440 / 3e6
     # a test stage: one task per checkpoint (90), on the 7 CPUs free
     e = ex.estimate(by["test-oracle"], paper, 8, ex.StageRates(sim=1e6))
     assert e["seconds"] == 90_000 * 1440 / 7e6
-    # a wall-time budget: the rate decides the updates, not the time
+    # an updates budget: the rate decides the time, up to the minutes cap; past the cap the
+    # rate decides the updates
     stage = {s.name: s for s in ex.plan(laptop)}["train-rl-scratch"]
-    e = ex.estimate(stage, laptop, 2, ex.StageRates(updates=300.0))
-    assert e["seconds"] == 1200.0 and e["updates_per_run"] == 300.0 * 1200 / 3
+    e = ex.estimate(stage, laptop, 2, ex.StageRates(updates=600.0))
+    assert e["updates_per_run"] == 120_000 and e["seconds"] == 120_000 * 3 / 600 and not e["capped"]
+    assert e["rollout_days"] == 53 * 3 * 4 * 2   # its 53 epochs' validations, beside the learner
+    e = ex.estimate(stage, laptop, 2, ex.StageRates(updates=100.0))
+    assert e["capped"] and e["seconds"] == 40 * 60 and e["updates_per_run"] == 100.0 * 2400 / 3
     # the reference GRU rate is the eager one (the CPU default), interpolated in K
     assert ex.reference_update_rate("gru", 1) == 0.5 and ex.reference_update_rate("gru", 90) == 0.2
+
+
+def test_laptop_scale_gives_every_method_its_training_as_updates_per_run(capsys):
+    """Equal compute: RL-Scratch, RL-MA and Oracle the same updates per run; RL-Trans and the
+    studies their own; the wall minutes only a cap. The dry run prints the updates per stage."""
+    laptop = ex.SCALES["laptop"]
+    stages = [s for s in ex.plan(laptop) if s.kind == "train"]
+    configs = {s.name: ex.stage_config(s, laptop) for s in stages}
+    main = {configs[f"train-{m}"].budget() for m in ex.RL_METHODS}
+    assert main == {(53, 120_000)}
+    assert all(c.updates is not None and c.minutes is not None for c in configs.values())
+    assert {c.budget()[1] for n, c in configs.items() if n.startswith("train-rl-trans-")} == {20_000}
+    rc, out, err = run_main(["paper", "--scale", "laptop", "--dry-run"], capsys)
+    assert rc == 0, err
+    for s in stages:
+        row = re.search(rf"^{re.escape(s.name)}\s.*$", out, re.M).group(0)
+        assert f"{configs[s.name].updates:,} " in row, row
+
+
+def test_the_report_states_the_updates_per_run_of_every_training_stage(tmp_path):
+    laptop = ex.SCALES["laptop"]
+    stages = ex.plan(laptop)
+    for name, updates in (("train-rl-scratch", 120_000), ("train-oracle", 80_000)):
+        for r, p in enumerate(laptop.patients):
+            run = tmp_path / name / p.replace("#", "") / "restart_0"
+            run.mkdir(parents=True)
+            recs = [{"epoch": e, "updates": min(updates - r, 2400 * e), "wall_minutes": 0.5 * e} for e in range(53)]
+            (run / "epochs.json").write_text(json.dumps(recs))
+    rows = report.training_compute(tmp_path, stages, laptop)
+    assert [(r["stage"], r["runs"], r["updates_min"], r["updates_max"], r["epochs"]) for r in rows] == \
+        [("train-rl-scratch", 3, 119_998, 120_000, 53), ("train-oracle", 3, 79_998, 80_000, 53)]
+    cells = report._compute_rows(rows)
+    assert cells[0][3:] == ["120,000 updates, ≤ 40 min", "119,998–120,000", "53", "26.0"]
+    assert cells[1][1] == "Oracle" and cells[1][4] == "79,998–80,000"
 
 
 def test_calibrated_dry_run_prints_the_rates_measured_here_beside_the_reference(capsys):

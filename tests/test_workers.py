@@ -555,8 +555,10 @@ def test_two_patients_with_two_restarts_in_groups(ray_local, tmp_path):
 
 
 def test_rl_trans_starts_from_the_source_without_random_frames(smoke_cli_job, tmp_path, capsys):
-    """RL-Trans: every run starts from the source's networks (no updates: epoch 0 is the
-    source), and learning starts at once although random_frames is huge."""
+    """RL-Trans as the authors' warm start (SPEC §6): every run starts from the source's
+    networks, collects with them (random frames are refused) and makes no update before one
+    epoch of its own transitions: epoch 0's checkpoint is the source and its record has 0
+    updates; learning starts at that epoch's frames and goes on at utd per frame."""
     source = smoke_cli_job[0] / "adult001" / "restart_0" / "checkpoints" / "epoch_0002.pt"
     common = ["train", "--method", "rl-trans", "--patients", "adult#002,child#001", "--preset", "smoke",
               "--source-checkpoint", str(source), "--collectors", "1", "--evaluators", "1", "--quiet",
@@ -567,11 +569,38 @@ def test_rl_trans_starts_from_the_source_without_random_frames(smoke_cli_job, tm
     for slug in ("adult002", "child001"):
         ck = load_checkpoint(tmp_path / "frozen" / slug / "restart_0" / "checkpoints" / "epoch_0000.pt")
         assert all(torch.equal(ck[n][k], src[n][k]) for n in ("actor", "qvalue", "value") for k in src[n])
-    rc, err, _ = _cli(common + ["--epochs", "2", "--set", "random_frames=1000000", "--out",
-                                str(tmp_path / "learns")], capsys)
+    rc, err, _ = _cli(common + ["--epochs", "1", "--set", "random_frames=8", "--out", str(tmp_path / "r")], capsys)
+    assert rc == 2 and "invalid random_frames=8 for rl-trans" in err
+    rc, err, _ = _cli(common + ["--epochs", "2", "--out", str(tmp_path / "learns")], capsys)
     assert rc == 0, err
-    recs = json.loads((tmp_path / "learns" / "adult002" / "restart_0" / "epochs.json").read_text())
-    assert recs[-1]["updates"] > 0
+    cfg = make_config("smoke", "rl-trans")
+    assert cfg.random_frames == 0 and cfg.learn_after == cfg.epoch_frames
+    st = load_state(tmp_path / "learns" / "groups" / "g000" / "state" / "state.pt")
+    for slug in ("adult002", "child001"):
+        recs = json.loads((tmp_path / "learns" / slug / "restart_0" / "epochs.json").read_text())
+        first, last = recs
+        assert first["updates"] == 0 and cfg.epoch_frames <= first["frames"] < cfg.epoch_frames + cfg.collect_frames
+        assert st["learn_from"] == first["frames"]      # the first update came after epoch 0's frames
+        assert last["updates"] > 0
+        ck = load_checkpoint(tmp_path / "learns" / slug / "restart_0" / "checkpoints" / "epoch_0000.pt")
+        assert all(torch.equal(ck[n][k], src[n][k]) for n in ("actor", "qvalue", "value") for k in src[n])
+
+
+def test_an_updates_budget_ends_training_at_the_first_epoch_end_past_it(ray_local, tmp_path, capsys):
+    """``updates``: the learner stops at the budget, and training at the first epoch end where
+    every run has done it (long before ``epochs``); validation on a new seed every epoch
+    (``val_seeds=per-epoch``) on the way."""
+    cfg = make_config("smoke", "rl-scratch", updates=20)
+    rc, err, _ = _cli(["train", "--method", "rl-scratch", "--patients", "adult#001,child#001", "--preset", "smoke",
+                       "--epochs", "50", "--collectors", "1", "--evaluators", "1", "--quiet",
+                       "--set", "updates=20", "--set", "val_seeds=per-epoch", "--set", "test_every=0",
+                       "--out", str(tmp_path)], capsys)
+    assert rc == 0, err
+    for slug in ("adult001", "child001"):
+        recs = json.loads((tmp_path / slug / "restart_0" / "epochs.json").read_text())
+        assert recs[-1]["updates"] == cfg.updates and all(r["updates"] < cfg.updates for r in recs[:-1])
+        assert len(recs) <= cfg.budget()[0] + 1 < 50
+    assert json.loads((tmp_path / "job.json").read_text())["config"]["val_seeds"] == "per-epoch"
 
 
 def test_oracle_with_batchnorm_collects_with_one_rollout_per_collector(ray_local, tmp_path):

@@ -1,8 +1,8 @@
 """Evaluator actors and the pool that feeds them, so the learner never waits for evaluation.
 
 An evaluator takes stacked policy weights and returns the harness's figures:
-``checkpoint`` = validation (model selection) and, where the config asks, the test
-rollouts of one epoch's policies of a whole group (all K runs in one simulator batch);
+``checkpoint`` = validation (model selection, on the epoch's validation seeds) and, where
+the config asks, the test rollouts of one epoch's policies of a whole group (all K runs in one simulator batch);
 ``final`` = the test rollouts of selected policies with the baselines on the same seeds, every
 policy a block of one simulator batch
 (the traces come back; the driver writes the files, so nothing here needs the launcher's disk).
@@ -31,9 +31,9 @@ class EvaluatorWorker:
         torch.set_num_threads(threads)
 
     def checkpoint(self, cfg: TrainConfig, runs: list[Run], weights: TensorDict,
-                   test: bool) -> list[dict[str, Any]]:
-        """Per run: its validation figures (and test figures when ``test``)."""
-        out = validate(weights, cfg, runs)
+                   test: bool, epoch: int) -> list[dict[str, Any]]:
+        """Per run: its validation figures of epoch ``epoch`` (and test figures when ``test``)."""
+        out = validate(weights, cfg, runs, epoch)
         if test:
             out = [v | t for v, t in zip(out, test_figures(weights, cfg, runs))]
         return [o | {"eval_pid": os.getpid()} for o in out]

@@ -221,7 +221,8 @@ def _old_ma_map(env: dict[str, Any]) -> str:
 #: function of the saved settings beside it that gives it): a folder without them is the same
 #: job as one that asks for that value
 ADDED_SETTINGS = {"config.patients": (), "config.env.context": False, "request.train_patients": None,
-                  "config.env.ma_map": _old_ma_map}
+                  "config.env.ma_map": _old_ma_map, "config.learn_after": 0, "config.val_seeds": "fixed",
+                  "config.updates": None}
 
 
 def check_resume(saved: dict[str, Any], asked: dict[str, Any]) -> None:
@@ -296,7 +297,7 @@ class Job:
         self.queue = [g for g in range(len(groups)) if not self._group_complete(g)]
         self.patients_left = [p for p in spec.patients if not (self.out / _slug(p) / "summary.json").exists()]
         todo = spec.runs()
-        total = len(todo) * cfg.epochs if cfg.minutes is None else None
+        total = len(todo) * cfg.budget()[0] if cfg.minutes is None else None
         # a resumed job starts the bar at the epochs already done (so its rate is this launch's)
         self.bar = tqdm(total=total, unit="epoch", desc=f"{cfg.method} ×{len(todo)} runs",
                         initial=sum(len(self._records(p, r)) for p, r in todo),

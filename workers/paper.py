@@ -279,7 +279,8 @@ def dry_run(scale: ex.Scale, patients: list[str] | None, restarts: int | None, c
             rate: float | None = None, measured: Calibration | None = None) -> str:
     """The plan as text: per stage its runs and rollout-days, and for each set of rates the
     learner's agent-updates/s, the evaluations' patient-minutes/s of one process, updates per
-    run and wall time on ``cpus`` CPUs (glucorl.experiments.estimate). The rates: the
+    run (its budget's, or with ``*`` what its wall-minutes cap allows) and wall time on
+    ``cpus`` CPUs (glucorl.experiments.estimate). The rates: the
     reference ones (measured once on another machine), every learner at ``rate``
     agent-updates/s where given; beside them the ones ``measured`` on this machine."""
     stages = ex.plan(scale, patients, restarts)
@@ -306,18 +307,24 @@ def dry_run(scale: ex.Scale, patients: list[str] | None, restarts: int | None, c
               f"{'stage':<26} {'kind':<9} {'patients':>8} {'runs':>5} {'rollout-days':>12}  "
               + "  ".join(per_set for _ in sets)]
     totals = [0.0] * len(sets)
+    capped = False
     for s in stages:
         cells = []
         for i, (_, rates) in enumerate(sets):
             r = rates[s.name]
             e = ex.estimate(s, scale, cpus, r)
             totals[i] += e["seconds"]
-            cells.append(f"{_cell(r.updates):>8} {_cell(r.sim, 1e6):>7} {e['updates_per_run']:>12,.0f} "
+            capped |= bool(e.get("capped"))
+            mark = "*" if e.get("capped") else " "
+            cells.append(f"{_cell(r.updates):>8} {_cell(r.sim, 1e6):>7} {e['updates_per_run']:>11,.0f}{mark} "
                          f"{e['seconds'] / 3600:>9,.2f}")
         lines.append(f"{s.name:<26} {s.kind:<9} {len(s.patients):>8} {e['runs']:>5} "  # rate-free
                      f"{e['rollout_days']:>12,.0f}  " + "  ".join(cells))
     hours = ", ".join(f"{t / 3600:,.1f} hours ({label})" for t, (label, _) in zip(totals, sets))
     lines += ["", f"total: {hours}; one stage after another, one learner per stage"]
+    if capped:
+        lines.append("*: the stage's wall-minutes cap ends it before its budget of updates at these "
+                     "rates; the updates are those the cap allows")
     if not rate:
         lines.append("a GPU learner is not among these rates: give --updates-per-s "
                      "(bench/learner_throughput.py --device cuda)")

@@ -12,10 +12,12 @@ and starts from networks drawn with its own torch seed (:func:`run_seed`), so a 
 the same start in any group.
 
 The driver keeps the learner at ``cfg.utd`` updates per collected transition of each run
-(after the ``random_frames``): a collector is given its next call only while the learner is
-less than one call per collector behind, and the learner is kept two ``learn(chunk)`` calls
+after its first ``cfg.learn_start`` frames (the random frames, ``learn_after``, one batch),
+and at most ``cfg.updates`` in all: a collector is given its next call only while the learner
+is less than one call per collector behind, and the learner is kept two ``learn(chunk)`` calls
 ahead. An epoch ends when one training episode per rollout has been collected
-(``episode_steps × n_envs`` frames per run); neither collection nor learning stops for it.
+(``cfg.epoch_frames`` frames per run); neither collection nor learning stops for it. Training
+ends at the first epoch end where ``epochs``, ``updates`` or ``minutes`` is spent.
 The learner's snapshot is queued behind its ``learn`` calls, so it is one consistent point.
 Then, each file atomically:
 
@@ -137,8 +139,6 @@ class GroupDriver:
         self.gen = 0                      # the actors' generation: answers of older ones are dropped
         self.eval_submitted: set[int] = set()   # epochs whose evaluation is with the pool
         self.eval_runs = [(r.patient, seed_base(cfg, r.restart)) for r in runs]
-        # RL-Trans starts from the transferred policy: no uniform-random frames
-        self.random_frames = 0 if source is not None else cfg.random_frames
 
     # ------------------------------------------------------------------ start / resume
     def start(self) -> None:
@@ -216,7 +216,7 @@ class GroupDriver:
             base = max(max(c) for c in cursors) if cursors else 0
             stride = (POOL_SIZE - base - cfg.seed_base - len(self.runs)) // self.n_collectors
             self.cursors = [[base + c * stride] * self.K for c in range(self.n_collectors)]
-        random_each = 0 if self.frames >= self.random_frames else self.random_frames // self.n_collectors
+        random_each = 0 if self.frames >= cfg.random_frames else cfg.random_frames // self.n_collectors
         remote = ray.remote(CollectorWorker).options(
             num_cpus=res.collector_cpus, max_restarts=res.max_restarts, max_task_retries=0)
         runs = [(r.patient, seed_base(cfg, r.restart)) for r in self.runs]
@@ -337,7 +337,7 @@ class GroupDriver:
             self.epoch_reward[k] += out["reward"][k]
             self.epoch_episodes[k] += out["episodes"][k]
             self.epoch_terminated[k] += out["terminated"][k]
-        if self.learn_from is None and self.frames >= max(self.random_frames, self.cfg.batch_size):
+        if self.learn_from is None and self.frames >= self.cfg.learn_start:
             self.learn_from = self.frames
         self._learn()
         if self.training_done:
@@ -349,7 +349,12 @@ class GroupDriver:
         self._maybe_end_epoch()
 
     def _owed(self) -> float:
-        return 0.0 if self.learn_from is None else self.cfg.utd * (self.frames - self.learn_from)
+        """Updates owed for the frames collected so far: ``utd`` per frame since learning
+        started, at most the ``updates`` budget."""
+        if self.learn_from is None:
+            return 0.0
+        owed = self.cfg.utd * (self.frames - self.learn_from)
+        return owed if self.cfg.updates is None else min(owed, float(self.cfg.updates))
 
     def _lag(self) -> float:
         """Updates owed for the frames collected so far, minus those done or under way
@@ -400,7 +405,7 @@ class GroupDriver:
         cfg = self.cfg
         if self.snapshot_due or self.training_done:
             return
-        if self.epoch_frames < cfg.env.episode_steps * cfg.n_envs:
+        if self.epoch_frames < cfg.epoch_frames:
             return
         self.snapshot_due = True
         # this epoch's figures stop here; frames collected from now count towards the next
@@ -453,7 +458,8 @@ class GroupDriver:
             atomic_torch_save(run.out / "checkpoints" / f"epoch_{epoch:04d}.pt", ckpt)
         self.epoch += 1
         stop_minutes = cfg.minutes is not None and elapsed / 60 >= cfg.minutes
-        self.training_done = self.epoch >= cfg.epochs or stop_minutes
+        stop_updates = cfg.updates is not None and snap["updates"] >= cfg.updates
+        self.training_done = self.epoch >= cfg.epochs or stop_minutes or stop_updates
         self.pending[epoch] = records
         atomic_torch_save(self.out / "state" / "state.pt", {
             "format": STATE_FORMAT, "runs": [[r.patient, r.restart] for r in self.runs],
@@ -479,7 +485,7 @@ class GroupDriver:
     def _evaluate(self, epoch: int, weights) -> None:
         test = self.cfg.test_every > 0 and (epoch + 1) % self.cfg.test_every == 0
         self.eval_submitted.add(epoch)
-        self.pool.submit("checkpoint", (self.cfg, self.eval_runs, weights, test),
+        self.pool.submit("checkpoint", (self.cfg, self.eval_runs, weights, test, epoch),
                          lambda result, e=epoch: self._evaluated(e, result))
 
     def _evaluated(self, epoch: int, results: list[dict]) -> None:

@@ -1,8 +1,11 @@
 """Hyper-parameters of a training job in one typed config, with three presets.
 
 ``paper``   SPEC §6 exactly: GRU 2×128 for π, Q and V, batch 256, replay 1e6, one update per
-            transition, one 20-day episode per epoch, validation on one 10-day rollout,
-            300 epochs (50 for RL-Trans), paper reward, no reward scaling.
+            transition, one 20-day episode per epoch, validation on one 10-day rollout on a
+            new validation seed every epoch (``val_seeds="per-epoch"``), 300 epochs (50 for
+            RL-Trans), paper reward, no reward scaling; as the authors' loop, no
+            uniform-random actions and no update before one epoch of the run's own
+            transitions (``learn_after`` = 5,760 frames: epoch 0 only collects).
 ``laptop``  what learns something useful on 2 CPU cores in an hour. The paper's GRU 2×128
             does about 1 update/s on this machine (bench/learner_throughput.py), so the
             laptop preset uses an MLP 2×64 over the flattened 4-hour window (~270 updates/s alone,
@@ -13,14 +16,25 @@
             paper's 43.2·basal puts "basal" at a = 0.023 and half the action space at "no
             insulin", the trap NOTES.md measured). RL-MA has no residual basal: the
             authors' map max(0, a·ω_b + bolus/5) puts no basal under the bolus (SPEC §5;
-            ``env.ma_map``), with the same ω_b = 5·basal. Validation on 4 two-day rollouts.
+            ``env.ma_map``), with the same ω_b = 5·basal. Validation on 4 two-day rollouts,
+            the same 4 seeds every epoch (``val_seeds="fixed"``: epochs are compared on the
+            same meals and sensor noise, which 4 rollouts need for a selection that follows
+            the policy rather than the seeds), and 2,000 uniform-random frames per run
+            before learning starts (RL-Scratch, RL-MA, Oracle, RL-Pop).
 ``smoke``   seconds, for tests: tiny MLP, short episodes, few updates.
 
 In every preset: RL-MA uses the authors' action map (``env.ma_map="authors"``; the map glucorl
 ran before, ``"floored"``, is a setting away), Oracle's MLPs have no normalisation layer as in
 the authors' code (``net.batch_norm=true`` adds BatchNorm), and the temperature starts at the
 reward scale, α₀ = ``env.reward_scale`` (SPEC §6: α₀ = 1 with unscaled rewards; rewards × s
-need α₀ = s for the same balance of entropy and reward) unless ``sac.alpha_init`` is set.
+need α₀ = s for the same balance of entropy and reward) unless ``sac.alpha_init`` is set, and
+RL-Trans warm-starts as the authors' (SPEC §6): no uniform-random frames (``random_frames`` must
+be 0: the loaded policy collects) and no update before one epoch of its own transitions
+(``learn_after`` = one epoch's frames, :attr:`TrainConfig.epoch_frames`).
+
+Budgets: ``epochs``, ``updates`` (per run; the paper runner's laptop scale gives every method
+its training as a number of updates) and ``minutes`` (wall time); training ends at the first
+epoch end where any of them is spent.
 
 ``rl-pop`` (one policy for a set of patients, ``patients``) takes its preset's settings with
 one rollout row per training patient (``n_envs`` = the number of patients; a multiple gives
@@ -31,6 +45,7 @@ during training (its test is per test patient, after selection).
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -39,12 +54,14 @@ from glucorl.agents.networks import NetConfig
 from glucorl.agents.sac import SACConfig
 from glucorl.envs import EnvConfig
 from glucorl.simulation.simulator import SimConfig
-from glucorl.validation import check, ints, is_number, positive
+from glucorl.validation import check, ints, is_int, is_number, positive
 
 METHODS = ("rl-scratch", "rl-trans", "rl-ma", "oracle", "rl-pop")
 #: the name of an rl-pop run (in place of a patient's): its rows are its training patients
 POPULATION = "population"
 PRESETS = ("paper", "laptop", "smoke")
+#: ``val_seeds``: a new validation seed per rollout every epoch (the authors'), or the same ones
+VAL_SEEDS = ("per-epoch", "fixed")
 
 
 @dataclass(frozen=True)
@@ -59,17 +76,26 @@ class TrainConfig:
     batch_size: int = 256
     buffer_size: int = 1_000_000
     utd: float = 1.0                 #: gradient updates per collected transition
-    random_frames: int = 1000        #: uniform random actions (frames per run) before learning starts
+    random_frames: int = 0           #: frames per run of uniform random actions at the start
+    #: frames per run collected before a run's first update (see :attr:`learn_start`)
+    learn_after: int = 0
     collect_frames: int = 256        #: frames per run per collector call
     val_rollouts: int = 1
     val_days: float = 10.0
+    #: validation seeds of epoch e: "per-epoch" indices e·val_rollouts + i (a new seed each
+    #: epoch, the authors' +1 per reset), "fixed" indices i (the same ones every epoch);
+    #: i < val_rollouts, seeds of the validation pool (SPEC §3)
+    val_seeds: str = "fixed"
     test_rollouts: int = 100
     test_days: float = 10.0
     test_every: int = 1              #: test rollouts for every n-th checkpoint (0: selected only)
     learn_chunk: int = 32            #: updates per learner call in the distributed loop
     device: str = "cpu"
     seed_base: int = 0               #: restart r trains and is evaluated on seed base seed_base + r
-    minutes: float | None = None     #: wall-time budget of the training loop
+    minutes: float | None = None     #: wall-time budget of the training loop (minutes)
+    #: updates per run: training ends at the first epoch end where every run has done this many
+    #: (the learner stops there, so every run ends with exactly this many)
+    updates: int | None = None
     #: rl-pop: the training patients; rollout row i of a run is patient i mod len(patients)
     patients: tuple[str, ...] = ()
 
@@ -97,10 +123,12 @@ class TrainConfig:
             "method": (self.method in METHODS, ", ".join(METHODS)),
             **ints(self, 1, "n_envs", "epochs", "batch_size", "buffer_size", "collect_frames",
                    "val_rollouts", "test_rollouts", "learn_chunk"),
-            **ints(self, 0, "random_frames", "test_every", "seed_base"),
+            **ints(self, 0, "random_frames", "learn_after", "test_every", "seed_base"),
             "utd": (is_number(self.utd, 0.0, open_low=False), "a number >= 0 (0: collect only)"),
             **positive(self, "val_days", "test_days"),
+            "val_seeds": (self.val_seeds in VAL_SEEDS, ", ".join(VAL_SEEDS)),
             "minutes": (self.minutes is None or is_number(self.minutes, 0.0), "a number > 0 or null"),
+            "updates": (self.updates is None or is_int(self.updates, 1), "an integer >= 1 or null"),
             "device": (isinstance(self.device, str) and (self.device == "cpu" or self.device.startswith("cuda")),
                        "cpu, cuda or cuda:N"),
         })
@@ -110,6 +138,36 @@ class TrainConfig:
                                  f"one by one, e.g. {key}.{fields(typ)[0].name}=...")
         if self.batch_size > self.buffer_size:
             raise ValueError(f"batch_size={self.batch_size} is larger than buffer_size={self.buffer_size}")
+        if self.updates is not None and self.utd == 0:
+            raise ValueError(f"updates={self.updates} with utd=0: a run that collects only makes no update")
+        if self.method == "rl-trans" and self.random_frames:
+            raise ValueError(f"invalid random_frames={self.random_frames} for rl-trans: the loaded policy "
+                             f"collects from the start (SPEC §6); valid: 0")
+
+    @property
+    def epoch_frames(self) -> int:
+        """Frames per run of one epoch: one training episode of each of its ``n_envs`` rollouts."""
+        return self.env.episode_steps * self.n_envs
+
+    @property
+    def learn_start(self) -> int:
+        """Frames per run collected before a run's first update: its random frames, ``learn_after``
+        and one batch, whichever is most; from then on ``utd`` updates per frame."""
+        return max(self.learn_after, self.random_frames, self.batch_size)
+
+    def epochs_for(self, updates: float) -> int:
+        """Epochs of a run until it has done ``updates`` updates (utd > 0): epoch e ends once
+        (e + 1)·:attr:`epoch_frames` frames per run are collected (a collector call may
+        overshoot that by a few frames), and a run owes ``utd`` updates per frame after
+        :attr:`learn_start`."""
+        return max(1, math.ceil((updates / self.utd + self.learn_start) / self.epoch_frames))
+
+    def budget(self) -> tuple[int, float]:
+        """(epochs, updates per run) that ``epochs`` and ``updates`` give a run, ``minutes``
+        aside (:meth:`epochs_for`; at most ``updates``)."""
+        epochs = self.epochs if self.updates is None else min(self.epochs, self.epochs_for(self.updates))
+        owed = max(0.0, self.utd * (epochs * self.epoch_frames - self.learn_start))
+        return epochs, owed if self.updates is None else min(owed, float(self.updates))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -136,7 +194,7 @@ def _with(obj, values: dict[str, Any]):
         raise ValueError(f"unknown setting(s) {unknown} of {type(obj).__name__}; valid: {sorted(names)}")
     types = {f.name: f.type for f in fields(obj)}
     for k, v in top.items():  # --set buffer_size=1e6 reads 1e6 as a float: an integer it is
-        if types[k] in ("int", int) and isinstance(v, float) and v.is_integer():
+        if types[k] in ("int", int, "int | None") and isinstance(v, float) and v.is_integer():
             top[k] = int(v)
     for head, vals in nested.items():
         try:
@@ -150,7 +208,9 @@ def make_config(preset: str, method: str, **overrides: Any) -> TrainConfig:
     """The config of ``method`` under ``preset``; ``overrides`` replace fields (dotted keys
     such as ``env.reward_scale`` reach nested settings). ``sac.alpha_init`` is set to the
     final ``env.reward_scale`` unless an override gives it, so the config (and a job's
-    job.json) holds the number the temperature starts at."""
+    job.json) holds the number the temperature starts at; likewise ``learn_after`` to the final
+    :attr:`TrainConfig.epoch_frames` in the paper preset and for rl-trans (the authors' loop:
+    no update before one epoch of the run's own transitions)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid: {', '.join(PRESETS)}")
     if method not in METHODS:
@@ -172,7 +232,7 @@ def make_config(preset: str, method: str, **overrides: Any) -> TrainConfig:
     if preset == "paper":
         env = EnvConfig(sim=sim, variant=variant, reward=reward, episode_days=20.0)
         net = NetConfig("mlp", 256, 2) if method == "oracle" else NetConfig("gru", 128, 2)
-        kw = dict(epochs=50 if method == "rl-trans" else 300)
+        kw = dict(epochs=50 if method == "rl-trans" else 300, val_seeds="per-epoch")
     elif preset == "laptop":
         env = EnvConfig(sim=sim, variant=variant, reward=reward, episode_days=2.0,
                         reward_scale=0.01, residual_basal=variant != "ma", action_scale=5.0)
@@ -185,7 +245,11 @@ def make_config(preset: str, method: str, **overrides: Any) -> TrainConfig:
         net = NetConfig("mlp", 16, 1)
         kw = dict(n_envs=2, epochs=2, batch_size=32, buffer_size=5000, utd=0.25, random_frames=32,
                   collect_frames=16, val_rollouts=1, val_days=0.1, test_rollouts=2, test_days=0.2)
+    if method == "rl-trans":  # the loaded policy collects from the start (SPEC §6)
+        kw["random_frames"] = 0
     cfg = _with(TrainConfig(preset, method, env, net, **(kw | pop_kw)), overrides)
     if "sac.alpha_init" not in overrides:  # α₀ = the reward scale (SPEC §6), once it is known
         cfg = _with(cfg, {"sac.alpha_init": cfg.env.reward_scale})
+    if "learn_after" not in overrides and (preset == "paper" or method == "rl-trans"):
+        cfg = _with(cfg, {"learn_after": cfg.epoch_frames})   # once the epoch's size is known
     return cfg

@@ -3,7 +3,8 @@
 The policies of K runs are evaluated together: every (run, seed) rollout is a row of one
 simulator batch, and the stacked policy acts for all rows at once (deterministic tanh(μ),
 BatchNorm in eval mode). Run k uses its own seed base b_k: validation seeds
-b_k + 1,000,000 + i, test seeds b_k + 2,000,000 + i (SPEC §3), and the training run's
+b_k + 1,000,000 + i (i from :func:`validation_indices`: new ones each epoch, or the same),
+test seeds b_k + 2,000,000 + i (SPEC §3), every seed checked against its pool, and the training run's
 environment settings (start, meals, sensor, action map). An rl-pop run
 (:data:`~glucorl.agents.config.POPULATION`) is validated on every one of its training
 patients (the same seeds each): its figures are over all of them, with each patient's mean
@@ -64,12 +65,15 @@ class StackedPolicyController:
 
 
 def rollouts(weights: TensorDict, cfg: TrainConfig, runs: Sequence[Run], pool: str, n: int,
-             days: float) -> Rollouts:
-    """``n`` rollouts of ``days`` for each run (for each of its patients), from its ``pool``
-    seeds, in one batch: run k's rows are a block, as the stacked policy expects."""
+             days: float, first: int = 0) -> Rollouts:
+    """``n`` rollouts of ``days`` for each run (for each of its patients), on seeds
+    ``first`` … ``first + n - 1`` of its ``pool`` (checked: a seed that would leave the pool
+    raises :class:`~glucorl.seeds.SeedPoolError`), in one batch: run k's rows are a block, as
+    the stacked policy expects."""
     patients = [q for p, _ in runs for q in cfg.run_patients(p) for _ in range(n)]
-    seeds = [seed_pools.pool_seed(pool, b, i) for p, b in runs for _ in cfg.run_patients(p)
+    seeds = [seed_pools.pool_seed(pool, b, first + i) for p, b in runs for _ in cfg.run_patients(p)
              for i in range(n)]
+    seed_pools.check_pool(seeds, pool)
     return run_rollouts(lambda sim: StackedPolicyController(sim, cfg, weights), patients, seeds,
                         protocol_of(cfg), days, max_batch=len(patients))
 
@@ -78,15 +82,25 @@ def _per_run(m: dict[str, np.ndarray], K: int) -> list[dict[str, np.ndarray]]:
     return [{k: v.reshape(K, -1)[i] for k, v in m.items()} for i in range(K)]
 
 
-def validate(weights: TensorDict, cfg: TrainConfig, runs: Sequence[Run]) -> list[dict[str, float]]:
-    """Validation figures of each run (what model selection reads): mean risk, min BG, any
-    termination, mean % time 70-180 over its rollouts (run full length), and, as the training
-    env would have stopped them, ``val_steps`` (mean control steps up to the terminating one)
-    and ``val_reward`` (mean unscaled reward per step over those steps: the authors' fallback
-    selection reads both)."""
+def validation_indices(cfg: TrainConfig, epoch: int) -> range:
+    """The validation seeds of epoch ``epoch`` (indices i of seed base + 1,000,000 + i):
+    ``val_seeds="per-epoch"`` a new one per rollout and epoch, epoch·val_rollouts + 0 … (SPEC §6:
+    the authors' validation env took the next seed at every reset), ``"fixed"`` 0 … val_rollouts - 1
+    every epoch."""
+    first = epoch * cfg.val_rollouts if cfg.val_seeds == "per-epoch" else 0
+    return range(first, first + cfg.val_rollouts)
+
+
+def validate(weights: TensorDict, cfg: TrainConfig, runs: Sequence[Run], epoch: int) -> list[dict[str, float]]:
+    """Validation figures of each run at epoch ``epoch`` (what model selection reads), on the
+    epoch's :func:`validation_indices`: mean risk, min BG, any termination, mean % time 70-180
+    over its rollouts (run full length), and, as the training env would have stopped them,
+    ``val_steps`` (mean control steps up to the terminating one) and ``val_reward`` (mean
+    unscaled reward per step over those steps: the authors' fallback selection reads both)."""
     from glucorl.envs import episode_figures
 
-    ro = rollouts(weights, cfg, runs, "validation", cfg.val_rollouts, cfg.val_days)
+    seeds = validation_indices(cfg, epoch)
+    ro = rollouts(weights, cfg, runs, "validation", len(seeds), cfg.val_days, seeds.start)
     m = ro.metrics() | episode_figures(ro.bg, cfg.env)
     out = []
     for (name, _), r in zip(runs, _per_run(m, len(runs))):
