@@ -7,8 +7,11 @@ fidelity bar). simglucose steps one patient per minute with scipy's dopri5.
 
     .venv/bin/python bench/sim_throughput.py [--seconds 3]
 
-Last line: patient_minutes_per_s=... ratio_vs_simglucose=... batch=...
-(float64, best batch >= 3,000).
+Every batch size's figure is printed with the OpenMP threads the C kernel ran it on (batches
+of fewer than 8 tiles of 64 rows run on one) beside torch's intra-op threads.
+
+Last line: patient_minutes_per_s=... ratio_vs_simglucose=... batch=... threads=...
+(float64, best batch >= 3,000; threads: the kernel's OpenMP threads at that batch).
 """
 from __future__ import annotations
 
@@ -19,6 +22,7 @@ import torch
 
 import _common
 from glucorl import patients as patient_table
+from glucorl.simulation import kernel
 from glucorl.simulation.simulator import SimConfig, Simulator
 
 
@@ -50,21 +54,24 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=3.0)
     ap.add_argument("--simglucose-minutes", type=int, default=2000)
     args = ap.parse_args()
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} intra-op threads; C kernel "
+          f"{'available' if kernel.available() else 'unavailable (torch backend)'}")
     ref = _common.simglucose_patient_minutes_per_s(args.simglucose_minutes)
     print(f"simglucose 0.2.11 (dopri5, 1 patient): {ref:,.0f} patient-minutes/s" if ref else
           "simglucose: not measured")
-    best = (0.0, 0)
+    best = (0.0, 0, 0)
     for dtype in ("float64", "float32"):
         for batch in (30, 3000, 30000):
             pm, mem = measure(batch, dtype, args.seconds)
+            threads = kernel.threads(batch) if kernel.available() else 0
             ratio = f"{pm / ref:,.0f}x simglucose" if ref else ""
             print(f"{dtype} batch {batch:>6}: {pm:>13,.0f} patient-minutes/s  {ratio:>20}  "
-                  f"{mem / 1024:.1f} KiB per rollout")
+                  f"{mem / 1024:.1f} KiB per rollout  kernel on {threads} OpenMP thread(s)")
             if dtype == "float64" and batch >= 3000 and pm > best[0]:
-                best = (pm, batch)
+                best = (pm, batch, threads)
     ratio = best[0] / ref if ref else float("nan")
-    print(f"patient_minutes_per_s={best[0]:.0f} ratio_vs_simglucose={ratio:.0f} batch={best[1]}")
+    print(f"patient_minutes_per_s={best[0]:.0f} ratio_vs_simglucose={ratio:.0f} batch={best[1]} "
+          f"threads={best[2]}")
 
 
 if __name__ == "__main__":

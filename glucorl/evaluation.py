@@ -5,8 +5,10 @@ given a controller factory (``make(sim) -> controller``), patients and seeds, it
 every (patient, seed) rollout as a row of one batch from the same start for every method:
 the authors' stored state at t = 1440 min (``warmup="stored"``, the paper preset, SPEC §3)
 or a warm-up day simulated per seed under a baseline (``warmup="simulated"``), then ``days``
-days under the controller, with metrics on true BG after the start. Rollouts run their full length; a rollout whose BG left [10, 1000] mg/dL
-is flagged ``terminated`` (the training environment would have ended it there).
+days under the controller, with metrics on true BG after the start. Several methods can
+share the batches (``run_methods``: each method drives its own block of rows). Rollouts run
+their full length; a rollout whose BG left [10, 1000] mg/dL is flagged ``terminated`` (the
+training environment would have ended it there).
 """
 from __future__ import annotations
 
@@ -133,26 +135,65 @@ def warmed_up(names: Sequence[str], seeds: Sequence[int], sim_config: SimConfig,
     return sim
 
 
-def run_rollouts(make: ControllerFactory, patients: Sequence[str], seeds: Sequence[int],
-                 protocol: Protocol, days: float, max_batch: int = 3000,
-                 progress: Callable[[int], None] | None = None) -> Rollouts:
-    """Simulate one rollout per (patients[i], seeds[i]) row, in batches of ``max_batch``.
-    ``progress(n)`` is called with the number of control steps done in each batch."""
+class RowBlocks:
+    """Controllers of equal blocks of one batch: block i, rows [i·n, (i+1)·n) of B = K·n,
+    is driven by the controller that ``makes[i]`` builds on a view of those rows
+    (:meth:`~glucorl.simulation.simulator.Simulator.rows`); ``act`` joins their insulin."""
+
+    def __init__(self, sim: Simulator, makes: Sequence[ControllerFactory]):
+        n, rest = divmod(len(sim), len(makes))
+        if rest:
+            raise ValueError(f"{len(sim)} rows do not split into {len(makes)} equal blocks")
+        self.blocks = []  #: (view of the block's rows, its controller)
+        for i, make in enumerate(makes):
+            view = sim.rows(i * n, (i + 1) * n)
+            self.blocks.append((view, make(view)))
+
+    def reset(self, sim: Simulator, rows: torch.Tensor | None = None) -> None:
+        for view, controller in self.blocks:
+            if rows is None:
+                controller.reset(view)
+                continue
+            mine = rows[(rows >= view.start) & (rows < view.stop)] - view.start
+            if len(mine):
+                controller.reset(view, mine)
+
+    def act(self, sim: Simulator) -> torch.Tensor:
+        return torch.cat([controller.act(view) for view, controller in self.blocks])
+
+
+TRACES = ("bg", "cgm", "insulin", "cho")  #: the per-step traces a rollout keeps
+
+
+def run_methods(makes: dict[str, ControllerFactory], patients: Sequence[str], seeds: Sequence[int],
+                protocol: Protocol, days: float, max_batch: int = 3000,
+                progress: Callable[[int], None] | None = None) -> dict[str, Rollouts]:
+    """Simulate one rollout per (patients[i], seeds[i]) row under every method of ``makes``
+    ({method: controller factory}), all methods in the same simulator batches: a batch holds
+    a chunk of max(1, max_batch // len(makes)) rows once per method, method by method, each
+    block driven by its method's controller (:class:`RowBlocks`). A rollout does not depend
+    on the rest of its batch, so each method gets the rollouts it would get alone; sharing
+    the batch shares the per-step cost of the loop. ``progress(n)`` is called with the
+    number of control steps done in each batch."""
     if len(patients) != len(seeds):
         raise ValueError("one seed per rollout")
     if days <= 0:
         raise ValueError(f"days must be > 0 (got {days})")
+    if not makes:
+        raise ValueError("no method to run")
     cfg = protocol.sim
     steps = int(round(days * 1440 / cfg.control_minutes))
-    parts = []
-    for start in range(0, len(patients), max_batch):
-        names = list(patients[start:start + max_batch])
-        sim = warmed_up(names, seeds[start:start + max_batch], cfg, days,
+    K = len(makes)
+    chunk = max(1, max_batch // K)
+    parts: dict[str, list[dict[str, torch.Tensor]]] = {m: [] for m in makes}
+    for start in range(0, len(patients), chunk):
+        names = list(patients[start:start + chunk])
+        sim = warmed_up(names * K, list(seeds[start:start + chunk]) * K, cfg, days,
                         protocol.warmup, protocol.warmup_days, protocol.warmup_controller)
-        controller = make(sim)
+        controller = (next(iter(makes.values()))(sim) if K == 1
+                      else RowBlocks(sim, list(makes.values())))
         controller.reset(sim)
-        rec = {k: torch.empty((steps, len(names)), dtype=torch.float32)
-               for k in ("bg", "cgm", "insulin", "cho")}
+        rec = {k: torch.empty((steps, len(sim)), dtype=torch.float32) for k in TRACES}
         for i in range(steps):
             r = sim.step(controller.act(sim))
             for k, v in rec.items():
@@ -161,9 +202,25 @@ def run_rollouts(make: ControllerFactory, patients: Sequence[str], seeds: Sequen
                 progress(32)
         if progress is not None:
             progress(steps % 32)
-        parts.append(rec)
-    cat = {k: torch.cat([p[k] for p in parts], dim=1).T.contiguous().numpy() for k in parts[0]}
-    return Rollouts(list(patients), [int(s) for s in seeds], **cat, step_minutes=cfg.control_minutes)
+        n = len(names)
+        for j, method in enumerate(makes):
+            parts[method].append({k: v[:, j * n:(j + 1) * n] for k, v in rec.items()})
+    out = {}
+    for method, chunks in parts.items():
+        cat = {k: torch.cat([c[k] for c in chunks], dim=1).T.contiguous().numpy() for k in TRACES}
+        out[method] = Rollouts(list(patients), [int(s) for s in seeds], **cat,
+                               step_minutes=cfg.control_minutes)
+    return out
+
+
+def run_rollouts(make: ControllerFactory, patients: Sequence[str], seeds: Sequence[int],
+                 protocol: Protocol, days: float, max_batch: int = 3000,
+                 progress: Callable[[int], None] | None = None) -> Rollouts:
+    """Simulate one rollout per (patients[i], seeds[i]) row, in batches of ``max_batch``
+    (:func:`run_methods` with one method). ``progress(n)`` is called with the number of
+    control steps done in each batch."""
+    return run_methods({"rollouts": make}, patients, seeds, protocol, days, max_batch,
+                       progress)["rollouts"]
 
 
 # ------------------------------------------------------------------------- outputs

@@ -5,8 +5,8 @@
  * within 1e-9 mg/dL in float64). Included twice by _kernel.c, with REAL = double and
  * REAL = float. Layout is component-major: x[s * B + i] is state s of row i.
  *
- * Parameters, in PARAM_NAMES order (model.py), p[j * B + i]. */
-#define TILE 64
+ * Parameters, in PARAM_NAMES order (model.py), p[j * B + i]. TILE and PARALLEL_TILES come
+ * from _kernel.c. */
 
 static void FN(deriv)(int n, REAL (*x)[TILE], REAL (*dx)[TILE], const REAL *cho,
                       const REAL *ins, const REAL *dbar, const REAL *const *p) {
@@ -66,12 +66,15 @@ static void FN(deriv)(int n, REAL (*x)[TILE], REAL (*dx)[TILE], const REAL *cho,
  *   insulin  [minutes][B]  U/min over each minute
  *   bg_out   [minutes][B]  Gsub (mg/dL) after each minute
  *   cho_out  [minutes][B]  grams eaten in each minute (g/min)
- *   dbar_scale  1000 (simglucose 0.2.11) or 1 (the paper's code) */
+ *   dbar_scale  1000 (simglucose 0.2.11) or 1 (the paper's code)
+ *   threads  OpenMP threads for batches of at least PARALLEL_TILES tiles. Each tile is one
+ *            thread's, so results do not depend on it; tiles are handed out a few at a time,
+ *            so a thread the OS puts aside on a busy machine holds up little. */
 void FN(glucorl_advance)(long B, int minutes, int substeps, REAL dbar_scale, REAL *x, REAL *eat,
                          const REAL *params, const REAL *meal, const REAL *insulin,
-                         REAL *bg_out, REAL *cho_out) {
+                         REAL *bg_out, REAL *cho_out, int threads) {
     long ntiles = (B + TILE - 1) / TILE;
-#pragma omp parallel for schedule(static) if (ntiles >= 8) /* small batches: no thread wake-ups */
+#pragma omp parallel for schedule(dynamic, 4) num_threads(threads) if (ntiles >= PARALLEL_TILES)
     for (long t = 0; t < ntiles; t++) {
         long i0 = t * TILE;
         int n = (int)((B - i0) < TILE ? (B - i0) : TILE);
@@ -140,4 +143,3 @@ void FN(glucorl_advance)(long B, int minutes, int substeps, REAL dbar_scale, REA
             for (int i = 0; i < n; i++) x[s * B + i0 + i] = xs[s][i];
     }
 }
-#undef TILE

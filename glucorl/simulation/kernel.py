@@ -8,7 +8,10 @@ compiler (``cc``/``gcc``; ``$CC`` overrides) into ``$GLUCORL_CACHE`` (default
 second. If no compiler is found, :func:`available` is False and the simulator falls back to
 the torch implementation of :mod:`glucorl.simulation.model`.
 
-Threads: OpenMP, ``OMP_NUM_THREADS`` (Ray sets it from an actor's ``num_cpus``).
+Threads: OpenMP, as many as torch's intra-op threads unless a call asks for a number
+(``torch.get_num_threads()``: ``OMP_NUM_THREADS``, which Ray sets from an actor's ``num_cpus``,
+or ``torch.set_num_threads``); batches of fewer than 8 tiles of 64 rows run on the calling
+thread alone (:func:`threads`).
 """
 from __future__ import annotations
 
@@ -83,7 +86,10 @@ def _build() -> ctypes.CDLL:
     for suffix, real in (("f64", ctypes.c_double), ("f32", ctypes.c_float)):
         fn = getattr(lib, f"glucorl_advance_{suffix}")
         fn.restype = None
-        fn.argtypes = [ctypes.c_long, ctypes.c_int, ctypes.c_int, real] + [ctypes.c_void_p] * 7
+        fn.argtypes = ([ctypes.c_long, ctypes.c_int, ctypes.c_int, real] + [ctypes.c_void_p] * 7
+                       + [ctypes.c_int])
+    lib.glucorl_threads.restype = ctypes.c_int
+    lib.glucorl_threads.argtypes = [ctypes.c_long, ctypes.c_int]
     return lib
 
 
@@ -110,9 +116,16 @@ def available() -> bool:
         return False
 
 
+def threads(batch: int, requested: int | None = None) -> int:
+    """OpenMP threads :func:`advance` runs a batch of ``batch`` rows on when asked for
+    ``requested`` (default: torch's intra-op threads)."""
+    return load().glucorl_threads(batch, torch.get_num_threads() if requested is None else requested)
+
+
 def advance(x: Tensor, eat: Tensor, params: Tensor, meal: Tensor, insulin: Tensor,
-            substeps: int, dbar_scale: float) -> tuple[Tensor, Tensor]:
-    """Advance ``meal.shape[0]`` minutes in place.
+            substeps: int, dbar_scale: float, threads: int | None = None) -> tuple[Tensor, Tensor]:
+    """Advance ``meal.shape[0]`` minutes in place, on ``threads`` OpenMP threads (default:
+    torch's intra-op threads; rows are split between threads, results do not depend on it).
 
     x [13, B], eat [4, B] (plate, last_cho, last_qsto, last_food), params [31, B],
     meal [M, B] (g put on the plate), insulin [M, B] (U/min): contiguous CPU tensors of one
@@ -129,5 +142,6 @@ def advance(x: Tensor, eat: Tensor, params: Tensor, meal: Tensor, insulin: Tenso
     cho = torch.empty((minutes, batch), dtype=dtype)
     fn = lib.glucorl_advance_f64 if dtype == torch.float64 else lib.glucorl_advance_f32
     fn(batch, minutes, substeps, dbar_scale, x.data_ptr(), eat.data_ptr(), params.data_ptr(),
-       meal.data_ptr(), insulin.data_ptr(), bg.data_ptr(), cho.data_ptr())
+       meal.data_ptr(), insulin.data_ptr(), bg.data_ptr(), cho.data_ptr(),
+       torch.get_num_threads() if threads is None else threads)
     return bg, cho

@@ -19,6 +19,7 @@ from functools import lru_cache
 from importlib import resources
 
 import numpy as np
+from numpy.random.bit_generator import ISeedSequence
 from scipy.interpolate import interp1d
 
 _NOISE_BLOCK = 10   # 15-minute values per block (simglucose's PRECOMPUTE)
@@ -127,11 +128,29 @@ def get_pump(name: str = "insulet") -> PumpSpec:
                     float(r["inc_basal"]))
 
 
+class _Unseeded(ISeedSequence):
+    """Zeros as the initial state of an MT19937 that is seeded right after (see legacy_rng)."""
+
+    def generate_state(self, n_words: int, dtype=np.uint32) -> np.ndarray:
+        return np.zeros(n_words, dtype)
+
+
+def legacy_rng(seed: int, rng: np.random.RandomState | None = None) -> np.random.RandomState:
+    """``numpy.random.RandomState(seed)`` (the same stream), made in a third of the time, or
+    ``rng`` re-seeded in place: RandomState(seed) first seeds a new MT19937 from OS entropy
+    through a SeedSequence, then re-seeds it from ``seed``; this skips the first seeding."""
+    if rng is None:
+        rng = np.random.RandomState(np.random.MT19937(_Unseeded()))
+    rng.seed(int(seed))
+    return rng
+
+
 class NoiseStream:
     """CGM noise of a batch of rollouts, produced block by block from each row's own
     ``RandomState(seed)`` (same values as :func:`noise`), so memory does not grow with the
     rollout's length. ``readings(k)`` gives the noise of reading index k per row (k only
-    moves forward, as time does)."""
+    moves forward, as time does). The buffer is time-major, [L, B]: the rows' noise of one
+    reading index is one contiguous row of it, what a batch on one clock reads."""
 
     def __init__(self, spec: SensorSpec, seeds: np.ndarray | list[int], blocks: int = 10):
         self.spec = spec
@@ -146,77 +165,103 @@ class NoiseStream:
             self._rng = [None] * n
             self._e = np.zeros(n)
             self._carry = np.zeros(n)
-            self._start = np.zeros(n, dtype=np.int64)
-            self._buf = np.zeros((n, self._BLOCKS * self.per_block))
+            self._start = np.zeros(n, dtype=np.int64)   #: reading index of each row's buffer[0]
+            self._buf = np.zeros((self._BLOCKS * self.per_block, n))
         if not self.spec.noise:
             return
         rows = np.asarray(rows)
         for r, s in zip(rows, seeds):
-            self._rng[r] = np.random.RandomState(int(s))
+            self._rng[r] = legacy_rng(s, self._rng[r])
             self._e[r] = self._rng[r].randn()
         self._carry[rows] = self._johnson(self._e[rows])
         self._start[rows] = 0
-        self._buf[rows] = self._blocks(rows, self._BLOCKS)
+        self._buf[:, rows] = self._blocks(rows, self._BLOCKS).T
 
     def load_rows(self, rows: np.ndarray, other: "NoiseStream") -> None:
         """Continue ``other``'s streams (all its rows, in order) in ``rows`` of this one."""
         if not self.spec.noise:
             return
         for stream, ref in ((self, other), (other, self)):
-            short = ref._buf.shape[1] - stream._buf.shape[1]
+            short = len(ref._buf) - len(stream._buf)
             if short > 0:  # equal buffer lengths: grow the shorter one
                 n = len(stream._start)
                 stream._buf = np.concatenate(
-                    [stream._buf, stream._blocks(np.arange(n), short // self.per_block)], 1)
+                    [stream._buf, stream._blocks(np.arange(n), short // self.per_block).T])
                 stream._BLOCKS = ref._BLOCKS
         for dst, src in zip(rows, range(len(other._start))):
             self._rng[dst] = copy.deepcopy(other._rng[src])
-        for attr in ("_e", "_carry", "_start", "_buf"):
+        for attr in ("_e", "_carry", "_start"):
             getattr(self, attr)[rows] = getattr(other, attr)
+        self._buf[:, rows] = other._buf
 
     def _johnson(self, e: np.ndarray) -> np.ndarray:
         s = self.spec
         return s.xi + s.lam * np.sinh((e - s.gamma) / s.delta)
 
-    def _blocks(self, rows: np.ndarray, n_blocks: int) -> np.ndarray:
-        draws = np.stack([self._rng[r].randn(n_blocks * _NOISE_BLOCK) for r in rows])
-        e = np.empty_like(draws)
+    def _blocks(self, rows: np.ndarray, n_blocks: int, one_by_one: bool = False) -> np.ndarray:
+        """The next ``n_blocks`` blocks of readings of ``rows`` [rows, n_blocks·per_block].
+        ``one_by_one``: interpolate each block in a product of its own, as a block drawn alone
+        is (a product over several blocks rounds differently in the last bit)."""
+        draws = np.stack([self._rng[r].randn(n_blocks * _NOISE_BLOCK) for r in rows], axis=1)
+        e = np.empty_like(draws)                  # [draws, rows]: one contiguous row per step
         prev = self._e[rows]
-        for j in range(draws.shape[1]):
-            prev = self.spec.pacf * (prev + draws[:, j])
-            e[:, j] = prev
+        for j in range(len(draws)):
+            prev = self.spec.pacf * (prev + draws[j])
+            e[j] = prev
         self._e[rows] = prev
+        e = e.T
         eps = self._johnson(e).reshape(len(rows), n_blocks, _NOISE_BLOCK)
         first = np.concatenate([self._carry[rows, None], eps[:, :-1, -1]], axis=1)
         blocks = np.concatenate([first[:, :, None], eps], axis=2)  # [rows, n_blocks, 11]
         self._carry[rows] = eps[:, -1, -1]
+        if one_by_one:
+            blocks = blocks.reshape(-1, 1, _NOISE_BLOCK + 1)
         return (blocks @ self._w.T).reshape(len(rows), -1)
 
     def window(self) -> np.ndarray:
-        """The buffered readings [B, L], valid for rows that have not advanced (start 0)."""
-        return self._buf
+        """The buffered readings [B, L] (a view), valid for rows that have not advanced
+        (start 0)."""
+        return self._buf.T
 
     def readings(self, k: np.ndarray) -> np.ndarray:
-        """Noise (mg/dL) of reading indices ``k`` ([B] or [B, n], int) for every row."""
+        """Noise (mg/dL) of reading indices ``k`` for every row: ``k`` [B] or [B, n] per row
+        gives that shape, [1, n] the same n indices for every row (rows on one clock) [B, n]."""
         k = np.asarray(k, dtype=np.int64)
+        B = len(self._start)
+        shared = k.ndim == 2 and len(k) == 1
+        shape = (B, k.shape[1]) if shared else k.shape
         if not self.spec.noise or k.size == 0:  # no reading due (a step shorter than sample_time)
-            return np.zeros(k.shape)
-        k2 = k.reshape(len(self._start), -1)
-        L = self._buf.shape[1]
-        if (k2.min(1) < self._start).any():
+            return np.zeros(shape)
+        k2 = k.reshape(len(k), -1)
+        if shared and self._start.min() == self._start.max():  # one row of the buffer per index
+            at = k2[0] - self._start[0]
+            if at.min() >= 0 and at.max() < len(self._buf):
+                return self._buf[at].T
+        k2 = np.broadcast_to(k2, (B, k2.shape[1]))
+        at = k2 - self._start[:, None]
+        if at.min() < 0:
             raise ValueError("CGM noise is read forward only; reset the row first")
-        span = int((k2.max(1) - self._start).max()) + 1
-        if span > L:  # read far ahead at once: grow the buffer of every row
-            extra = -(-(span - L) // self.per_block)
-            self._buf = np.concatenate([self._buf, self._blocks(np.arange(len(k2)), extra)], 1)
+        if at.max() >= len(self._buf):
+            self._move(k2.min(1), k2.max(1))
+            at = k2 - self._start[:, None]
+        return self._buf[at, np.arange(B)[:, None]].reshape(shape)
+
+    def _move(self, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Make every row's readings lo … hi (indices, [B]) available: a row that reads past
+        its buffer drops the whole blocks before lo and draws as many new ones (one by one:
+        the values a row's stream gives never depend on when it was read); if one row needs
+        more readings than a buffer holds, every row's buffer grows first."""
+        P = self.per_block
+        over = np.nonzero(hi >= self._start + len(self._buf))[0]
+        drop = (lo[over] - self._start[over]) // P
+        short = int((hi[over] - self._start[over] - drop * P).max()) + 1 - len(self._buf)
+        if short > 0:
+            extra = -(-short // P)
+            self._buf = np.concatenate([self._buf, self._blocks(np.arange(len(lo)), extra).T])
             self._BLOCKS += extra
-            L = self._buf.shape[1]
-        need = np.nonzero(k2.max(1) >= self._start + L)[0]
-        while len(need):
-            # keep the last block, so readings just before the boundary stay available
-            keep = self._buf[need, L - self.per_block:]
-            self._buf[need] = np.concatenate([keep, self._blocks(need, self._BLOCKS - 1)], axis=1)
-            self._start[need] += L - self.per_block
-            need = need[k2[need].max(1) >= self._start[need] + L]
-        rows = np.arange(len(k2))[:, None]
-        return self._buf[rows, k2 - self._start[:, None]].reshape(k.shape)
+        for d in np.unique(drop[drop > 0]).tolist():
+            rows = over[drop == d]
+            cols = slice(None) if len(rows) == len(lo) else rows  # all rows: no fancy copy
+            self._buf[:, cols] = np.concatenate([self._buf[d * P:, cols],
+                                                 self._blocks(rows, d, True).T])
+            self._start[rows] += d * P

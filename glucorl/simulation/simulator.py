@@ -12,8 +12,10 @@ the others go on.
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from dataclasses import dataclass, fields
-from typing import Callable, NamedTuple, Protocol, Sequence
+from functools import lru_cache
+from typing import Callable, Iterator, NamedTuple, Protocol, Sequence
 
 import numpy as np
 import torch
@@ -89,6 +91,11 @@ class SimConfig:
     def torch_dtype(self) -> torch.dtype:
         return torch.float64 if self.dtype == "float64" else torch.float32
 
+    @property
+    def dbar_scale(self) -> float:
+        """Factor of last_foodtaken (g) in Dbar (SPEC §2): 1000 (mg) or 1 (the paper's code)."""
+        return 1000.0 if self.dbar_units == "mg" else 1.0
+
 
 class StepResult(NamedTuple):
     """What one control step returns; [B] are per-step means, [B, M] per-minute values."""
@@ -120,21 +127,76 @@ def meal_spread(source: str) -> int:
 
 def meal_lists(source: str, names: Sequence[str], seeds: Sequence[int],
                days: int) -> list[list[tuple[int, float]]]:
-    """Meals (start minute, grams) of every row for ``days`` days from a named source."""
+    """Meals (start minute, grams) of every row for ``days`` days from a named source, sorted
+    by minute. Rows of the same (patient, seed) share one list object, drawn once (lists are
+    never modified in place)."""
     if source == "none":
         return [[] for _ in names]
-    if source == "simglucose":
-        return [simglucose_random_scenario(int(s), days) for s in seeds]
     kind, sd = parse_meals(source)
-    out = []
-    for name, seed in zip(names, seeds):
+    drawn: dict[tuple[str, int], list[tuple[int, float]]] = {}
+
+    def draw(name: str, seed: int) -> list[tuple[int, float]]:
+        if kind == "simglucose":
+            return simglucose_random_scenario(seed, days)
         p = patient_table.get(name)
         if sd is not None:
             slots = predictable_slots(p, sd, "per-kg" if kind == "predictable-kg" else "harris-benedict")
         else:
             slots = paper_slots(p, real_age=kind == "paper-real-age")
-        out.append(draw_days(meal_rng(int(seed)), slots, days))
+        return draw_days(meal_rng(seed), slots, days)
+
+    out = []
+    for name, seed in zip(names, seeds):
+        key = (name, int(seed))
+        if key not in drawn:
+            drawn[key] = draw(*key)
+        out.append(drawn[key])
     return out
+
+
+@contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """Torch's CPU operations on one thread inside (the caller's count restored after). The
+    simulator's own operations are on small tensors (minutes × rows): a second thread saves
+    microseconds when the machine is quiet, and costs milliseconds per operation when its
+    cores are busy, as every parallel operation then waits for a thread the OS put aside."""
+    n = torch.get_num_threads()
+    if n == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
+
+
+def announced(meal_minute: Tensor, meal_grams: Tensor, t: Tensor, minutes: int) -> Tensor:
+    """Grams of the meals that start in (t, t + minutes] per row [B], from a plan's meals
+    (``meal_minute`` [B, K] sorted per row, ``meal_grams`` [B, K]) and the rows' clocks t [B]."""
+    with one_torch_thread():
+        col = torch.searchsorted(meal_minute, t[:, None], right=True)  # [B, 1]: first after t
+        total = torch.zeros(len(t), dtype=meal_grams.dtype, device=meal_grams.device)
+        while True:  # once per meal in the window (the last column is padding, never in it)
+            inside = meal_minute.gather(1, col)[:, 0] <= t + minutes
+            if not bool(inside.any()):
+                return total
+            total = total + torch.where(inside, meal_grams.gather(1, col)[:, 0], 0.0)
+            col = (col + 1).clamp_(max=meal_minute.shape[1] - 1)
+
+
+@lru_cache(maxsize=32)
+def _cgm_tables(sample_time: int, minutes: int, device: torch.device) -> tuple[Tensor, Tensor]:
+    """For a step of ``minutes`` starting at phase p = t0 mod sample_time (the row): the
+    minute of the step (0-based, clamped to its last) at which the row takes its j-th reading
+    of the step, at[p, j] = (j + 1)·sample_time − 1 − p, j < ceil(minutes / sample_time); and
+    how many it has taken after each minute m, slot[p, m] = (p + m + 1) // sample_time, i.e.
+    the index of the reading shown in [previous reading, this step's readings]."""
+    p = torch.arange(sample_time, device=device)[:, None]
+    j = torch.arange(1, -(-minutes // sample_time) + 1, device=device)
+    at = (j * sample_time - 1 - p).clamp(max=minutes - 1)
+    slot = (p + torch.arange(1, minutes + 1, device=device)) // sample_time
+    return at, slot
 
 
 class Simulator:
@@ -189,7 +251,7 @@ class Simulator:
                       for k in HISTORY_KEYS}
         self._hpos = 0
         self._explicit_meals = meals is not None
-        self._meal_lists = (list(meals) if meals is not None
+        self._meal_lists = ([sorted(row, key=lambda m: m[0]) for row in meals] if meals is not None
                             else meal_lists(cfg.meals, self.names, self.seeds, math.ceil(days)))
         self._spread = 1 if meals is not None else meal_spread(cfg.meals)
         self._ptr = torch.zeros(B, dtype=torch.int64, device=self.device)
@@ -201,7 +263,16 @@ class Simulator:
         return len(self.names)
 
     def _build_plan(self) -> None:
-        self.plan = MealPlan.from_lists(self._meal_lists, self._spread, self.dtype, self.device)
+        """The meal plan of every row, built once per distinct meal list object (rows of one
+        (patient, seed) share theirs, see :func:`meal_lists`) and gathered into rows."""
+        first: dict[int, int] = {}
+        index = [first.setdefault(id(m), len(first)) for m in self._meal_lists]
+        distinct = list({id(m): m for m in self._meal_lists}.values())
+        plan = MealPlan.from_lists(distinct, self._spread, self.dtype, self.device)
+        if len(distinct) < len(self._meal_lists):
+            rows = torch.tensor(index, device=self.device)
+            plan = MealPlan(*(getattr(plan, f.name)[rows] for f in fields(MealPlan)))
+        self.plan = plan
 
     def _init_rows(self, rows: Tensor) -> None:
         names = [self.names[i] for i in rows.tolist()]
@@ -304,9 +375,11 @@ class Simulator:
         """Grams of the meals that start in (t, t + minutes] per row (meal announcements);
         ``minutes`` defaults to one control step."""
         m = self.config.control_minutes if minutes is None else minutes
-        t = self.t[:, None]
-        inside = (self.plan.meal_minute > t) & (self.plan.meal_minute <= t + m)
-        return (self.plan.meal_grams * inside).sum(1)
+        return announced(self.plan.meal_minute, self.plan.meal_grams, self.t, m)
+
+    def rows(self, start: int, stop: int) -> "RowView":
+        """Rows [start, stop) as a controller of their own sees them (:class:`RowView`)."""
+        return RowView(self, start, stop)
 
     def _clip(self, cgm: Tensor) -> Tensor:
         return torch.clamp(cgm, self.sensor.min, self.sensor.max)
@@ -319,53 +392,62 @@ class Simulator:
             ins = ins.expand(B)
         if ins.shape not in ((B,), (B, M)):
             raise ValueError(f"insulin must have shape [{B}] or [{B}, {M}], got {list(ins.shape)}")
-        if not torch.isfinite(ins).all():
-            raise ValueError("insulin must be finite (got NaN or infinity)")
-        if (ins < 0).any():
-            raise ValueError(f"insulin must be >= 0 U/min (got {ins.min().item():.4g})")
+        lo, hi = (v.item() for v in torch.aminmax(ins))  # both NaN where one is
+        if not (lo >= 0 and hi < math.inf):
+            if not torch.isfinite(ins).all():
+                raise ValueError("insulin must be finite (got NaN or infinity)")
+            raise ValueError(f"insulin must be >= 0 U/min (got {lo:.4g})")
         ins = torch.clamp(ins, self.pump.min_rate, self.pump.max_rate)
-        return (ins[:, None].expand(B, M) if ins.dim() == 1 else ins).T.contiguous()
+        return ins.expand(M, B).contiguous() if ins.dim() == 1 else ins.T.contiguous()
 
     def _meal_additions(self, M: int) -> Tensor:
+        """Grams put on the plate at each of the next M minutes [M, B]. A row's plate additions
+        are sorted, at distinct minutes, and its pointer is at the first one at or after t:
+        those due before t + M are among its next M, put on the plate at their minute and
+        passed."""
         adds = torch.zeros((M, len(self)), dtype=self.dtype, device=self.device)
         end = self.t + M
-        while True:
-            nxt = self.plan.add_minute.gather(1, self._ptr[:, None])[:, 0]
-            due = nxt < end
-            if not bool(due.any()):
-                return adds
-            rows = due.nonzero()[:, 0]
-            grams = self.plan.add_grams[rows, self._ptr[rows]]
-            offset = torch.clamp(nxt[rows] - self.t[rows], min=0)
-            adds.index_put_((offset, rows), grams, accumulate=True)
-            self._ptr[rows] += 1
+        rows = (self.plan.add_minute.gather(1, self._ptr[:, None])[:, 0] < end).nonzero()[:, 0]
+        if len(rows):
+            col = (self._ptr[rows, None] + torch.arange(M, device=self.device)).clamp_(
+                max=self.plan.add_minute.shape[1] - 1)                 # [R, M]
+            minute = self.plan.add_minute[rows[:, None], col]
+            due = minute < end[rows, None]
+            offset = torch.where(due, minute - self.t[rows, None], 0)
+            grams = torch.where(due, self.plan.add_grams[rows[:, None], col], 0.0)
+            adds.index_put_((offset, rows[:, None].expand_as(offset)), grams, accumulate=True)
+            self._ptr[rows] += due.sum(1)
+        return adds
 
     def step(self, insulin: Tensor | float, minutes: int | None = None) -> StepResult:
         """Advance every row by one control step (``minutes`` overrides its length).
 
         insulin: U/min, [B] held over the step or [B, minutes] per minute; NaN, infinite or
-        negative values are refused; rates are capped at the pump's maximum.
+        negative values are refused; rates are capped at the pump's maximum. The step's own
+        tensor operations run on one torch thread (:func:`one_torch_thread`), the C kernel on
+        as many threads as the caller's torch.
         """
-        M = self.config.control_minutes if minutes is None else int(minutes)
-        ins = self._check_insulin(insulin, M)          # [M, B]
-        meal = self._meal_additions(M)                  # [M, B]
-        scale = 1000.0 if self.config.dbar_units == "mg" else 1.0
-        if self.use_kernel:
-            bg, cho = kernel.advance(self.x, self.eat, self.params, meal, ins,
-                                     self.config.substeps, scale)
-        else:
-            bg, cho = self._advance_torch(meal, ins, scale)
-        t0 = self.t
-        self.t = self.t + M
-        cgm = self._read_cgm(t0, bg)
-        res = StepResult(bg.mean(0), cgm.mean(0), cho.mean(0), ins.mean(0), meal.mean(0),
-                         bg.T, cgm.T, cho.T, ins.T)
-        H = self.config.history
-        for k, buf in self._hist.items():
-            v = getattr(res, k)
-            buf[self._hpos] = v
-            buf[self._hpos + H] = v
-        self._hpos = (self._hpos + 1) % H
+        threads = torch.get_num_threads()
+        with one_torch_thread():
+            M = self.config.control_minutes if minutes is None else int(minutes)
+            ins = self._check_insulin(insulin, M)          # [M, B]
+            meal = self._meal_additions(M)                  # [M, B]
+            if self.use_kernel:
+                bg, cho = kernel.advance(self.x, self.eat, self.params, meal, ins,
+                                         self.config.substeps, self.config.dbar_scale, threads)
+            else:
+                bg, cho = self._advance_torch(meal, ins, self.config.dbar_scale)
+            t0 = self.t
+            self.t = self.t + M
+            cgm = self._read_cgm(t0, bg)
+            res = StepResult(bg.mean(0), cgm.mean(0), cho.mean(0), ins.mean(0), meal.mean(0),
+                             bg.T, cgm.T, cho.T, ins.T)
+            H = self.config.history
+            for k, buf in self._hist.items():
+                v = getattr(res, k)
+                buf[self._hpos] = v
+                buf[self._hpos + H] = v
+            self._hpos = (self._hpos + 1) % H
         return res
 
     def _advance_torch(self, meal: Tensor, ins: Tensor, scale: float) -> tuple[Tensor, Tensor]:
@@ -384,22 +466,32 @@ class Simulator:
         return torch.stack(bgs), torch.stack(chos)
 
     def _read_cgm(self, t0: Tensor, bg: Tensor) -> Tensor:
-        """Per-minute CGM [M, B]: a new reading where the minute is a multiple of the sensor's
-        sample time, the previous reading held otherwise."""
+        """Per-minute CGM [M, B] over minutes t0 + 1 … t0 + M: reading k is taken at minute
+        k·st (st: the sensor's sample time) as clip(Gsub + noise of reading k) and shown until
+        the next one. A row takes readings t0 // st + 1 + j, j < J = ceil(M / st), the last
+        possibly after the step (then unused); where each is taken and which one each minute
+        shows depend only on the row's phase t0 mod st (:func:`_cgm_tables`). Rows on one
+        clock (the common case) share the phase: plain row indexing then serves them all."""
         st = self.sensor.sample_time
-        M = bg.shape[0]
-        steps = torch.arange(1, M + 1, device=self.device)[:, None]
-        minute = t0[None, :] + steps                                  # [M, B]
-        due = minute % st == 0
-        # only the minutes at which some row reads (with rows in step, 1-2 of 5)
-        cols = due.any(1).nonzero()[:, 0]
-        k = (minute[cols] // st).T.cpu().numpy()                      # [B, n]
-        nz = torch.as_tensor(self.noise.readings(k).T, dtype=self.dtype, device=self.device)
-        vals = torch.cat([self.reading[None], self._clip(bg[cols] + nz)])   # [n + 1, B]
-        # index into vals of the reading shown at each minute: last due minute so far
-        slot = torch.zeros((M, len(self)), dtype=torch.int64, device=self.device)
-        slot[cols] = torch.where(due[cols], torch.arange(1, len(cols) + 1, device=self.device)[:, None], 0)
-        out = vals.gather(0, torch.cummax(slot, dim=0).values)
+        at_table, slot_table = _cgm_tables(st, bg.shape[0], self.device)
+        J = at_table.shape[1]
+        first, last = (int(v) for v in torch.aminmax(t0))
+        if first == last:
+            before, phase = divmod(first, st)
+            k = before + 1 + np.arange(J)[None]                       # [1, J]: every row's
+
+            def pick(values: Tensor, table: Tensor) -> Tensor:
+                return values.index_select(0, table[phase])
+        else:
+            before = t0 // st
+            phase = t0 - before * st
+            k = (before[:, None] + torch.arange(1, J + 1, device=self.device)).cpu().numpy()
+
+            def pick(values: Tensor, table: Tensor) -> Tensor:
+                return values.gather(0, table[phase].T)
+        nz = torch.as_tensor(self.noise.readings(k), dtype=self.dtype, device=self.device)
+        new = self._clip(pick(bg, at_table) + nz.T)                    # [J, B]
+        out = pick(torch.cat([self.reading[None], new]), slot_table)   # [M, B]
         self.reading = out[-1]
         return out
 
@@ -445,3 +537,53 @@ class Simulator:
         return {k: (torch.stack(v, 1) if v else torch.zeros((len(self), 0), dtype=self.dtype,
                                                             device=self.device))
                 for k, v in out.items()}
+
+
+class RowView:
+    """Rows [start, stop) of a :class:`Simulator`, as a controller of their own reads them:
+    names, seeds, basal rates, clock, config, model state, per-step history and announced
+    meals, each a view into the batch at the time it is read. Several controllers can so
+    drive blocks of one batch (``glucorl.evaluation.run_methods``); stepping stays with the
+    batch."""
+
+    def __init__(self, sim: Simulator, start: int, stop: int):
+        if not 0 <= start < stop <= len(sim):
+            raise ValueError(f"rows [{start}, {stop}) are not inside a batch of {len(sim)}")
+        self.sim, self.start, self.stop = sim, start, stop
+        self.config, self.dtype, self.device = sim.config, sim.dtype, sim.device
+        self.sensor, self.pump = sim.sensor, sim.pump
+        self.names = sim.names[start:stop]
+
+    def __len__(self) -> int:
+        return self.stop - self.start
+
+    @property
+    def _rows(self) -> slice:
+        return slice(self.start, self.stop)
+
+    @property
+    def seeds(self) -> np.ndarray:
+        return self.sim.seeds[self._rows]
+
+    @property
+    def basal(self) -> Tensor:
+        return self.sim.basal[self._rows]
+
+    @property
+    def t(self) -> Tensor:
+        return self.sim.t[self._rows]
+
+    @property
+    def state(self) -> Tensor:
+        return self.sim.state[self._rows]
+
+    def last(self, key: str) -> Tensor:
+        return self.sim.last(key)[self._rows]
+
+    def history(self, key: str) -> Tensor:
+        return self.sim.history(key)[self._rows]
+
+    def upcoming_meals(self, minutes: int | None = None) -> Tensor:
+        m = self.config.control_minutes if minutes is None else minutes
+        plan = self.sim.plan
+        return announced(plan.meal_minute[self._rows], plan.meal_grams[self._rows], self.t, m)
