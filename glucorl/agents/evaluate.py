@@ -25,7 +25,7 @@ from glucorl import seeds as seed_pools
 from glucorl.agents.config import TrainConfig
 from glucorl.agents.sac import stacked_policy
 from glucorl.envs import ActionMap, observation, oracle_reference
-from glucorl.evaluation import (Protocol, Rollouts, baseline_factory, get_protocol, run_rollouts,
+from glucorl.evaluation import (Protocol, Rollouts, baseline_factory, get_protocol, run_methods, run_rollouts,
                                 write_results)
 from glucorl.io import atomic_save_figure
 from glucorl.simulation.simulator import Simulator
@@ -143,10 +143,10 @@ def test_results(weights: TensorDict, cfg: TrainConfig, runs: Sequence[Run], bas
     the same start as the policy."""
     r = rollouts(weights, cfg, runs, "test", cfg.test_rollouts, cfg.test_days)
     by_method = {cfg.method: r}
-    paper = get_protocol("paper")
-    for b in baselines:
-        by_method[b] = run_rollouts(baseline_factory(b, paper), r.patients, r.seeds, protocol_of(cfg),
-                                    cfg.test_days, max_batch=len(r.patients))
+    if baselines:   # every baseline in the same simulator batches
+        paper = get_protocol("paper")
+        by_method |= run_methods({b: baseline_factory(b, paper) for b in baselines}, r.patients, r.seeds,
+                                 protocol_of(cfg), cfg.test_days, max_batch=len(r.patients) * len(baselines))
     n = cfg.test_rollouts
     out = []
     for k in range(len(runs)):
