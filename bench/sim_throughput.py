@@ -28,7 +28,7 @@ from glucorl.simulation.simulator import SimConfig, Simulator
 
 def bytes_per_row(sim: Simulator) -> float:
     """Memory the simulator holds per rollout (tensors and noise buffers), bytes."""
-    tensors = [sim.x, sim.eat, sim.params, sim.t, sim.reading, sim.basal, sim._ptr,
+    tensors = [sim.x, sim.eat, sim.params, sim.t, sim.reading, sim.basal, sim._ptr, sim._next_add,
                *sim._hist.values(), *vars(sim.plan).values()]
     total = sum(t.element_size() * t.nelement() for t in tensors)
     total += sim.noise._buf.nbytes + 3 * 8 * len(sim)

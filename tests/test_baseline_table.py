@@ -19,7 +19,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _bench():
     sys.path.insert(0, str(ROOT / "bench"))
-    spec = importlib.util.spec_from_file_location("baseline_table", ROOT / "bench/baseline_table.py")
+    spec = importlib.util.spec_from_file_location("baseline_table",
+                                                  ROOT / "bench/baseline_table.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module

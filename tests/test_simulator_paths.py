@@ -52,7 +52,8 @@ def test_legacy_rng_is_numpys_random_state():
         mine, numpys = legacy_rng(seed), np.random.RandomState(seed)
         assert np.array_equal(mine.randn(101), numpys.randn(101))
         reseeded = legacy_rng(seed, mine)
-        assert reseeded is mine and np.array_equal(mine.rand(5), np.random.RandomState(seed).rand(5))
+        assert reseeded is mine
+        assert np.array_equal(mine.rand(5), np.random.RandomState(seed).rand(5))
 
 
 def test_kernel_results_do_not_depend_on_its_threads():
@@ -74,7 +75,8 @@ def test_kernel_results_do_not_depend_on_its_threads():
 def test_meals_given_in_any_order_are_announced_and_eaten_in_time():
     meals = [(300, 20.0), (12, 30.0), (12, 5.0), (14, 10.0)]
     a = Simulator(["adult#001"], [0], SimConfig(sensor="none"), days=1, meals=[meals])
-    b = Simulator(["adult#001"], [0], SimConfig(sensor="none"), days=1, meals=[sorted(meals, key=lambda m: m[0])])
+    in_order = sorted(meals, key=lambda m: m[0])
+    b = Simulator(["adult#001"], [0], SimConfig(sensor="none"), days=1, meals=[in_order])
     assert a.upcoming_meals(20).item() == 45.0 and a.upcoming_meals(300).item() == 65.0
     ra, rb = a.step(a.basal, minutes=400), b.step(b.basal, minutes=400)
     assert torch.equal(ra.cho_minutes, rb.cho_minutes) and ra.cho_minutes.sum().item() == 60.0

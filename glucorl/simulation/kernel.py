@@ -119,7 +119,8 @@ def available() -> bool:
 def threads(batch: int, requested: int | None = None) -> int:
     """OpenMP threads :func:`advance` runs a batch of ``batch`` rows on when asked for
     ``requested`` (default: torch's intra-op threads)."""
-    return load().glucorl_threads(batch, torch.get_num_threads() if requested is None else requested)
+    asked = torch.get_num_threads() if requested is None else requested
+    return load().glucorl_threads(batch, asked)
 
 
 def advance(x: Tensor, eat: Tensor, params: Tensor, meal: Tensor, insulin: Tensor,

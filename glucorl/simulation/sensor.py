@@ -262,6 +262,7 @@ class NoiseStream:
         for d in np.unique(drop[drop > 0]).tolist():
             rows = over[drop == d]
             cols = slice(None) if len(rows) == len(lo) else rows  # all rows: no fancy copy
-            self._buf[:, cols] = np.concatenate([self._buf[d * P:, cols],
-                                                 self._blocks(rows, d, True).T])
+            keep = len(self._buf) - d * P
+            self._buf[:keep, cols] = self._buf[d * P:, cols]
+            self._buf[keep:, cols] = self._blocks(rows, d, True).T
             self._start[rows] += d * P

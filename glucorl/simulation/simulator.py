@@ -140,7 +140,8 @@ def meal_lists(source: str, names: Sequence[str], seeds: Sequence[int],
             return simglucose_random_scenario(seed, days)
         p = patient_table.get(name)
         if sd is not None:
-            slots = predictable_slots(p, sd, "per-kg" if kind == "predictable-kg" else "harris-benedict")
+            amounts = "per-kg" if kind == "predictable-kg" else "harris-benedict"
+            slots = predictable_slots(p, sd, amounts)
         else:
             slots = paper_slots(p, real_age=kind == "paper-real-age")
         return draw_days(meal_rng(seed), slots, days)
@@ -254,7 +255,9 @@ class Simulator:
         self._meal_lists = ([sorted(row, key=lambda m: m[0]) for row in meals] if meals is not None
                             else meal_lists(cfg.meals, self.names, self.seeds, math.ceil(days)))
         self._spread = 1 if meals is not None else meal_spread(cfg.meals)
+        #: per row: index of its next plate addition in the plan, and that addition's minute
         self._ptr = torch.zeros(B, dtype=torch.int64, device=self.device)
+        self._next_add = torch.zeros(B, dtype=torch.int64, device=self.device)
         self._build_plan()
         self._init_rows(torch.arange(B, device=self.device))
 
@@ -280,7 +283,7 @@ class Simulator:
         self.eat[:, rows] = 0.0
         self.eat[2, rows] = self.x[0, rows] + self.x[1, rows]
         self.t[rows] = 0
-        self._ptr[rows] = 0
+        self._point(rows, 0)
         bg0 = model.glucose(tuple(self.x[:, rows]), tuple(self.params[:, rows]))
         noise0 = torch.as_tensor(self.noise.window()[rows.cpu().numpy(), 0],
                                  dtype=self.dtype, device=self.device)
@@ -330,7 +333,7 @@ class Simulator:
         self.eat.zero_()
         self.eat[2] = init[0] + init[1]
         self.t.fill_(t0)
-        self._ptr = (self.plan.add_minute < t0).sum(1)
+        self._point(rows, (self.plan.add_minute < t0).sum(1))
         noise = self.noise.readings(np.full(len(self), t0 // self.sensor.sample_time))
         self.reading = self._clip(self.glucose + torch.as_tensor(noise, dtype=self.dtype,
                                                                  device=self.device))
@@ -358,7 +361,7 @@ class Simulator:
             self._meal_lists[dst] = other._meal_lists[src]
         self.noise.load_rows(rows_np, other.noise)
         self.plan = self.plan.with_rows(rows_t, other._meal_lists, self._spread)
-        self._ptr[rows_t] = other._ptr
+        self._point(rows_t, other._ptr)
 
     # ----------------------------------------------------------------- views
     @property
@@ -407,7 +410,7 @@ class Simulator:
         passed."""
         adds = torch.zeros((M, len(self)), dtype=self.dtype, device=self.device)
         end = self.t + M
-        rows = (self.plan.add_minute.gather(1, self._ptr[:, None])[:, 0] < end).nonzero()[:, 0]
+        rows = (self._next_add < end).nonzero()[:, 0]
         if len(rows):
             col = (self._ptr[rows, None] + torch.arange(M, device=self.device)).clamp_(
                 max=self.plan.add_minute.shape[1] - 1)                 # [R, M]
@@ -416,8 +419,13 @@ class Simulator:
             offset = torch.where(due, minute - self.t[rows, None], 0)
             grams = torch.where(due, self.plan.add_grams[rows[:, None], col], 0.0)
             adds.index_put_((offset, rows[:, None].expand_as(offset)), grams, accumulate=True)
-            self._ptr[rows] += due.sum(1)
+            self._point(rows, self._ptr[rows] + due.sum(1))
         return adds
+
+    def _point(self, rows: Tensor, ptr: Tensor | int) -> None:
+        """Point rows at plate addition ``ptr`` of their plan (and note its minute)."""
+        self._ptr[rows] = ptr
+        self._next_add[rows] = self.plan.add_minute[rows, self._ptr[rows]]
 
     def step(self, insulin: Tensor | float, minutes: int | None = None) -> StepResult:
         """Advance every row by one control step (``minutes`` overrides its length).
