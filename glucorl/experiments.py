@@ -68,20 +68,27 @@ class Scale:
     #: where a SPEC §6 subset has no patient of the run: use the run's first patient (smoke
     #: only, so that every stage runs) or skip the study
     subsets_fall_back: bool = False
+    #: restarts of the restarts study (SPEC §6) where the scale trains one restart per
+    #: patient: its patients get a stage of their own with this many (0: no such stage; a
+    #: scale of several restarts studies them in its RL-Scratch stage)
+    restarts_study: int = 0
 
 
 SCALES = {
     "smoke": Scale("smoke", "smoke", 1, ("child#001", "adult#001"),
                    train={"epochs": 2}, trans={"epochs": 2}, study={"epochs": 2},
                    trans_test_every=1, subsets_fall_back=True),
-    # equal compute: 120,000 updates per run for RL-Scratch, RL-MA and Oracle (~20 min for a
-    # group of 3 at the reference rate; 53 epochs, the budget spent within the last one);
-    # RL-Trans a sixth of it as in the paper (50 epochs against 300: 20,000, 10 epochs with
-    # the collection-only first one); the studies RL-Scratch's, whose figures they are
-    # compared with. The minutes are caps, at least twice the time at the reference rates.
+    # equal compute: 36,000 updates per run for RL-Scratch, RL-MA and Oracle, the studies
+    # the same (RL-Scratch's, whose figures they are compared with), RL-Trans a sixth of it as
+    # in the paper (50 epochs against 300; 4 epochs here, so its test figures come every
+    # epoch: the transfer curve). The budget is what one sitting allows: the whole
+    # plan on all 30 patients at the reference rates in ≤ 2.5 hours (``--dry-run``); at
+    # 2,304 updates per epoch (8 × 2-day rollouts, utd 0.5) it is 16 epochs of updates after
+    # the collection-only first one. The minutes are caps, about twice the time at the
+    # reference rates of the largest group (44 runs: RL-Scratch with the restarts study).
     "laptop": Scale("laptop", "laptop", 1, tuple(SOURCES.values()),
-                    train={"updates": 120_000, "minutes": 40.0}, trans={"updates": 20_000, "minutes": 10.0},
-                    study={"updates": 120_000, "minutes": 20.0}),
+                    train={"updates": 36_000, "minutes": 90.0}, trans={"updates": 6_000, "minutes": 10.0},
+                    study={"updates": 36_000, "minutes": 30.0}, trans_test_every=1, restarts_study=3),
     "paper": Scale("paper", "paper", 3, tuple(patient_table.all_names())),
 }
 
@@ -141,11 +148,13 @@ def plan(scale: Scale, patients: Sequence[str] | None = None, restarts: int | No
     # the test stages test the selected checkpoints: no test rollouts at every epoch
     # (except for RL-Trans, whose test figures every few epochs are the transfer analysis)
     train = {"test_every": 0} | scale.train
+    # the restarts study: in RL-Scratch's stage where it has several restarts, else its own
+    restarts_stage = R == 1 and scale.restarts_study > 1 and subset(RESTARTS_STUDY, patients, scale)
     for m in RL_METHODS:
         ps = scratch if m == "rl-scratch" else patients
         stages += [Stage(f"train-{m}", "train", method=m, patients=ps, restarts=R, overrides=dict(train)),
                    Stage(f"test-{m}", "test", deps=(f"train-{m}",), method=m, patients=ps, restarts=R,
-                         study="selection" if m == "rl-scratch" else None)]
+                         study="selection" if m == "rl-scratch" and not restarts_stage else None)]
     for g in groups:
         targets = tuple(p for p in patients if p.startswith(g + "#"))
         over = dict(scale.trans) | {"test_every": scale.trans_test_every}
@@ -166,6 +175,13 @@ def plan(scale: Scale, patients: Sequence[str] | None = None, restarts: int | No
     for sd in MEAL_SDS:
         studies.append((f"meals-{sd:g}", MEALS_STUDY, {"env.sim.meals": f"predictable:{sd:g}"},
                         f"RL-Scratch and PID with predictable meals, meal-time SD {sd:g} h"))
+    if restarts_stage:
+        ps, n = restarts_stage, scale.restarts_study
+        note = f"RL-Scratch with {n} restarts (restart r on seed base r), model selection three ways"
+        stages += [Stage("train-restarts", "train", method="rl-scratch", patients=ps, restarts=n,
+                         overrides=dict(train), study="restarts", note=note),
+                   Stage("test-restarts", "test", deps=("train-restarts",), method="rl-scratch",
+                         patients=ps, restarts=n, study="restarts", note=note)]
     for name, study, over, note in studies:
         ps = subset(study, patients, scale)
         if not ps:
@@ -271,7 +287,7 @@ def estimate(stage: Stage, scale: Scale, cpus: float, rates: StageRates) -> dict
                 "seconds": _evaluation_seconds(days, rates, cpus, len(BASELINES))}
     if stage.kind == "test":
         extra, tasks = 0, runs  # one task per tested checkpoint
-        if stage.study == "selection":  # two more checkpoints of the restarts-study patients
+        if stage.study in ("selection", "restarts"):  # two more checkpoints of the restarts-study patients
             extra = 2 * stage.restarts * max(1, sum(p in RESTARTS_STUDY for p in stage.patients))
             tasks += extra
         elif stage.study == "transfer":  # the source at epoch 0 on every patient: one task

@@ -528,16 +528,31 @@ def _write(out: Path, tmp: Path, scale: ex.Scale, stages: Sequence[ex.Stage],
                   [[k, _iqr(metrics.median_iqr(v.cols["post_meal_insulin"]), 1)] for k, v in post.items()])
         numbers["post_meal_insulin"] = {k: metrics.median_iqr(v.cols["post_meal_insulin"]) for k, v in post.items()}
 
-    sel_rows = data.get("test-rl-scratch", {})
-    if "rl-scratch@last" in sel_rows:
+    sel_stage = next((s for s in stages if s.kind == "test" and s.study in ("selection", "restarts")
+                      and "rl-scratch@last" in data.get(s.name, {})), None)
+    if sel_stage is not None:
+        sel_rows = data[sel_stage.name]
         study = sel_rows["rl-scratch@last"].pairs()
-        rep.h(3, "Model selection three ways (RL-Scratch, restarts-study patients)")
+        rep.h(3, f"Model selection three ways (RL-Scratch, restarts-study patients: {sel_stage.name})")
         rows_ = {"last epoch": sel_rows["rl-scratch@last"],
                  "lowest validation risk": sel_rows["rl-scratch@lowest-risk"],
                  "lowest risk with min BG ≥ 30 (the rule)": sel_rows["rl-scratch"].on(study)}
         t = {k: entry(v, {}) for k, v in rows_.items()}
         numbers["selection"] = t
         rep.table(["Rule", "Patients", "% failure", "Risk"],
+                  [[k, str(v["n_patients"]), f"{v['fail_rate']:.2f}", _iqr(v["risk"])] for k, v in t.items()])
+    restarts = next((s for s in stages if s.kind == "test" and s.study == "restarts" and s.name in data), None)
+    if restarts is not None:
+        rows = data[restarts.name]["rl-scratch"]
+        chosen = best_restarts(out / restarts.name.replace("test-", "train-", 1), restarts.patients,
+                               restarts.restarts)
+        t = {"every restart": entry(rows, {}), "restart 0 only": entry(rows.where(rows.restart == 0), {}),
+             "the restart the rule picks": entry(rows.on(chosen), {})}
+        numbers["restarts"] = t
+        rep.h(3, f"Random restarts ({restarts.note}; {len(restarts.patients)} patients)")
+        rep.p("Test figures of each restart's selected epoch; the rule picks one restart per patient by "
+              "its validation records (SPEC §6: Table 2's choice).")
+        rep.table(["Restarts", "Patients", "% failure", "Risk"],
                   [[k, str(v["n_patients"]), f"{v['fail_rate']:.2f}", _iqr(v["risk"])] for k, v in t.items()])
 
     curve = transfer_curve(out, stages, data, methods.get("pid"))

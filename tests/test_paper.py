@@ -14,6 +14,7 @@ from pathlib import Path
 from conftest import run_main
 
 from glucorl import experiments as ex
+from glucorl import patients as patient_table
 from glucorl import report
 from glucorl.agents import selection
 
@@ -77,11 +78,13 @@ def test_the_estimate_is_a_function_of_the_rates_given():
     # an updates budget: the rate decides the time, up to the minutes cap; past the cap the
     # rate decides the updates
     stage = {s.name: s for s in ex.plan(laptop)}["train-rl-scratch"]
+    U, cap = laptop.train["updates"], laptop.train["minutes"]
+    epochs = ex.stage_config(stage, laptop).epochs_for(U)
     e = ex.estimate(stage, laptop, 2, ex.StageRates(updates=600.0))
-    assert e["updates_per_run"] == 120_000 and e["seconds"] == 120_000 * 3 / 600 and not e["capped"]
-    assert e["rollout_days"] == 53 * 3 * 4 * 2   # its 53 epochs' validations, beside the learner
-    e = ex.estimate(stage, laptop, 2, ex.StageRates(updates=100.0))
-    assert e["capped"] and e["seconds"] == 40 * 60 and e["updates_per_run"] == 100.0 * 2400 / 3
+    assert e["updates_per_run"] == U and e["seconds"] == U * 3 / 600 and not e["capped"]
+    assert e["rollout_days"] == epochs * 3 * 4 * 2   # its epochs' validations, beside the learner
+    e = ex.estimate(stage, laptop, 2, ex.StageRates(updates=10.0))
+    assert e["capped"] and e["seconds"] == cap * 60 and e["updates_per_run"] == 10.0 * cap * 60 / 3
     # the reference GRU rate is the eager one (the CPU default), interpolated in K
     assert ex.reference_update_rate("gru", 1) == 0.5 and ex.reference_update_rate("gru", 90) == 0.2
 
@@ -93,9 +96,10 @@ def test_laptop_scale_gives_every_method_its_training_as_updates_per_run(capsys)
     stages = [s for s in ex.plan(laptop) if s.kind == "train"]
     configs = {s.name: ex.stage_config(s, laptop) for s in stages}
     main = {configs[f"train-{m}"].budget() for m in ex.RL_METHODS}
-    assert main == {(53, 120_000)}
+    assert main == {(17, 36_000)}   # 16 epochs of 2,304 updates after the collection-only one
     assert all(c.updates is not None and c.minutes is not None for c in configs.values())
-    assert {c.budget()[1] for n, c in configs.items() if n.startswith("train-rl-trans-")} == {20_000}
+    assert {c.budget()[1] for n, c in configs.items() if n.startswith("train-rl-trans-")} == {6_000}
+    assert {configs[s.name].budget()[1] for s in stages if s.study} == {36_000}   # the studies
     rc, out, err = run_main(["paper", "--scale", "laptop", "--dry-run"], capsys)
     assert rc == 0, err
     for s in stages:
@@ -116,7 +120,7 @@ def test_the_report_states_the_updates_per_run_of_every_training_stage(tmp_path)
     assert [(r["stage"], r["runs"], r["updates_min"], r["updates_max"], r["epochs"]) for r in rows] == \
         [("train-rl-scratch", 3, 119_998, 120_000, 53), ("train-oracle", 3, 79_998, 80_000, 53)]
     cells = report._compute_rows(rows)
-    assert cells[0][3:] == ["120,000 updates, ≤ 40 min", "119,998–120,000", "53", "26.0"]
+    assert cells[0][3:] == ["36,000 updates, ≤ 90 min", "119,998–120,000", "53", "26.0"]
     assert cells[1][1] == "Oracle" and cells[1][4] == "79,998–80,000"
 
 
@@ -244,3 +248,22 @@ def test_smoke_paper_job_every_stage_killed_between_stages_resumed_and_a_failed_
     assert (out / "test-rl-ma" / "rollouts.csv").exists()  # the earlier result is kept
     assert "Stage test-rl-ma: failed" in (rep / "report.md").read_text()  # the report says so
     assert (out / "test-rl-scratch" / "rollouts.csv").read_bytes() == test_scratch
+
+
+def test_laptop_scale_studies_restarts_in_a_stage_of_their_own_outside_table_1():
+    """One restart per patient at laptop scale, so SPEC §6's restarts study (3 restarts on its
+    7 patients) is a stage of its own; its rows are not in Table 1 (every patient once), and
+    model selection three ways is tested there, not in test-rl-scratch."""
+    laptop = ex.SCALES["laptop"]
+    by = {s.name: s for s in ex.plan(laptop, patient_table.all_names())}
+    tr, te = by["train-restarts"], by["test-restarts"]
+    assert tr.patients == ex.RESTARTS_STUDY and tr.restarts == te.restarts == 3 and tr.runs == 21
+    assert tr.overrides == by["train-rl-scratch"].overrides   # RL-Scratch's budget
+    assert by["test-rl-scratch"].study is None and te.study == "restarts"
+    assert by["train-rl-scratch"].restarts == 1
+    # the paper scale studies its restarts in RL-Scratch's own stage (3 restarts for all)
+    paper = {s.name: s for s in ex.plan(ex.SCALES["paper"])}
+    assert "train-restarts" not in paper and paper["test-rl-scratch"].study == "selection"
+    # three restarts of the 7, each with its selected, last and lowest-risk checkpoints
+    e = ex.estimate(te, laptop, 2, ex.StageRates(sim=1e6))
+    assert e["rollout_days"] == 3 * 21 * 100 * 10

@@ -72,7 +72,7 @@ def test_items(stage: ex.Stage, out: Path) -> list[ex.Item]:
             sel = selection.select_epoch(recs) or selection.fallback_epoch(recs)
             ck = lambda e: str(run / "checkpoints" / f"epoch_{e:04d}.pt")  # noqa: E731
             items.append(ex.Item(stage.method, p, r, r, checkpoint=ck(sel["epoch"]), epoch=sel["epoch"]))
-            if stage.study == "selection" and p in _study_patients(stage):
+            if stage.study in ("selection", "restarts") and p in _study_patients(stage):
                 last = recs[-1]
                 low = min(recs, key=lambda x: x["val_risk"])
                 items += [ex.Item(f"{stage.method}@last", p, r, r, checkpoint=ck(last["epoch"]), epoch=last["epoch"]),
