@@ -79,33 +79,35 @@ def one_job(preset: str, minutes: float, out: Path, monkey: Monkey | None) -> di
     from glucorl.agents.checkpoints import CheckpointError
     from glucorl.agents.checkpoints import load as load_checkpoint
     from glucorl.agents.config import make_config
+    from glucorl.jobs import JobFolder, JobSpec
     from workers import job as jobs
     from workers.run import load_state
 
     cfg = make_config(preset, "rl-scratch", minutes=minutes, epochs=100_000, test_every=0,
                       test_rollouts=4, test_days=1.0)
-    spec = jobs.JobSpec(cfg, ["adult#001"], restarts=1)
+    spec = JobSpec(cfg, ["adult#001"], restarts=1)
     info = jobs.connect(None, dashboard=False)
-    plan = jobs.plan(info["cpus"], collectors=None, evaluators=None, groups=1, max_recoveries=10**6)
+    plan = jobs.plan_actors(info["cpus"], collectors=None, evaluators=None, groups=1, max_recoveries=10**6)
     plan = dataclasses.replace(plan, resources=dataclasses.replace(plan.resources, max_restarts=10**6))
     t0 = time.monotonic()
     if monkey is not None:
         monkey.start()
     try:
-        res = jobs.Job(spec, out, plan, progress=False, tensorboard=False).run()
+        res = jobs.Job(spec, out, plan, progress=False, logger="none").run()
     finally:
         if monkey is not None:
             monkey.stop.set()
         ray.shutdown()
     wall = time.monotonic() - t0
-    run = out / "adult001" / "restart_0"
-    records = json.loads((run / "epochs.json").read_text())
-    trained = load_state(out / "groups" / "g000" / "state" / "state.pt")["epoch"]
+    folder = JobFolder(out)
+    run = folder.run("adult#001", 0)
+    records = run.records()
+    trained = load_state(folder.group(0).state)["epoch"]
     epochs = [r["epoch"] for r in records]
     bad_ckpts = 0
     for e in range(trained):
         try:
-            bad_ckpts += load_checkpoint(run / "checkpoints" / f"epoch_{e:04d}.pt")["record"]["epoch"] != e
+            bad_ckpts += load_checkpoint(run.checkpoint(e))["record"]["epoch"] != e
         except CheckpointError:
             bad_ckpts += 1
     train_min = records[-1]["wall_minutes"]
@@ -118,7 +120,7 @@ def one_job(preset: str, minutes: float, out: Path, monkey: Monkey | None) -> di
         "recoveries": res.recoveries, "failed": res.failed,
         "lost_records": len(set(range(trained)) - set(epochs)),
         "duplicate_records": len(epochs) - len(set(epochs)),
-        "bad_checkpoints": bad_ckpts, "tested": (out / "adult001" / "summary.json").exists(),
+        "bad_checkpoints": bad_ckpts, "tested": folder.patient_summary("adult#001").exists(),
         "kill_log": kills,
     }
 

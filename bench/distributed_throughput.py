@@ -127,12 +127,12 @@ def main() -> None:
     pool = EvaluatorPool(1, 0.5, loop)
     weights = policy_weights(*init)
     got = []
-    pool.submit("checkpoint", (cfg, runs[:1], weights[:1], False, 0), got.append)  # warm the actor
+    pool.submit("epoch", (cfg, runs[:1], weights[:1], False, 0), got.append)  # warm the actor
     while not got:
         loop.step()
     got.clear()
     t0 = time.perf_counter()
-    pool.submit("checkpoint", (cfg, runs, weights, True, 0), got.append)
+    pool.submit("epoch", (cfg, runs, weights, True, 0), got.append)
     while not got:
         loop.step()
     latency = time.perf_counter() - t0

@@ -14,16 +14,16 @@ group_median_test_risk=… solo_median_test_risk=…
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 from pathlib import Path
 
 import _common  # noqa: F401  (puts the repo on sys.path)
 from glucorl.agents.selection import select_epoch
+from glucorl.jobs import JobFolder
 
 
 def records(job: Path, patient: str) -> list[dict]:
-    return json.loads((job / patient.replace("#", "") / "restart_0" / "epochs.json").read_text())
+    return JobFolder(job).run(patient, 0).records()
 
 
 def main() -> None:

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import _common  # noqa: F401  (puts the repo on sys.path)
 from glucorl.cli import main as launch
+from glucorl.jobs import JobFolder
 
 
 def main() -> None:
@@ -33,8 +34,9 @@ def main() -> None:
                  "--minutes", str(args.minutes), "--no-dashboard", "--out", str(out)])
     if rc:
         raise SystemExit(rc)
-    summary = json.loads((out / "adult001" / "summary.json").read_text())
-    records = json.loads((out / "adult001" / "restart_0" / "epochs.json").read_text())
+    folder = JobFolder(out)
+    summary = json.loads(folder.patient_summary("adult#001").read_text())
+    records = folder.run("adult#001", 0).records()
     m = summary["methods"]
     print(f"selected: {summary['settings']['selected']}")
     print(f"rl_median_risk={m['rl-scratch']['risk']['median']:.3f} "

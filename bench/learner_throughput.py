@@ -149,9 +149,9 @@ def default_threads() -> int:
     """The learner's torch threads that a job on this machine's cores gets (workers.job.plan)."""
     import os
 
-    from workers.job import plan
+    from workers.job import plan_actors
 
-    return plan(float(os.cpu_count() or 1), collectors=None, evaluators=None, groups=1
+    return plan_actors(float(os.cpu_count() or 1), collectors=None, evaluators=None, groups=1
                 ).resources.learner_threads
 
 

@@ -43,7 +43,8 @@ from pathlib import Path
 
 import _common  # noqa: F401  (puts the repo on sys.path)
 from _common import ROOT
-from glucorl.agents.config import make_config
+from glucorl.agents.config import POPULATION, make_config
+from glucorl.jobs import JobFolder
 
 FINETUNE = ("adult#001", "child#001")
 AFTER = (2, 5, 10)
@@ -67,11 +68,11 @@ def jobs(out: Path, minutes: float, ft_epochs: int, restart_minutes: float = 25.
 
 
 def _done(folder: Path) -> bool:
-    return (folder / "summary.json").exists()
+    return JobFolder(folder).summary.exists()
 
 
 def _start(argv: list[str], folder: Path) -> subprocess.Popen:
-    if (folder / "job.json").exists():
+    if JobFolder(folder).job.exists():
         argv = ["train", "--resume", str(folder), "--quiet"]
     print("+ launch.py " + " ".join(argv), flush=True)
     return subprocess.Popen([sys.executable, str(ROOT / "launch.py"), *argv])
@@ -110,7 +111,7 @@ def selected(job: Path) -> str:
 
 # ---------------------------------------------------------------------- figures
 def per_patient(job: Path) -> dict[str, dict]:
-    return json.loads((job / "summary.json").read_text())["patients"]
+    return json.loads(JobFolder(job).summary.read_text())["patients"]
 
 
 def _median(pp: dict[str, dict], method: str, patients=None) -> float:
@@ -119,14 +120,14 @@ def _median(pp: dict[str, dict], method: str, patients=None) -> float:
 
 
 def training(job: Path) -> dict:
-    recs = json.loads((job / "population" / "restart_0" / "epochs.json").read_text())
+    recs = JobFolder(job).run(POPULATION, 0).records()
     sel = _selection(job)
     return {"epochs": len(recs), "updates": recs[-1]["updates"], "minutes": recs[-1]["wall_minutes"],
             "selected_epoch": sel["epoch"], "rule": sel["rule"]}
 
 
 def describe(name: str, job: Path, scratch: dict[str, dict] | None) -> dict[str, float]:
-    summary = json.loads((job / "summary.json").read_text())   # written by the job's report
+    summary = json.loads(JobFolder(job).summary.read_text())   # written by the job's report
     pp, table, medians = summary["patients"], summary["table"]["all"], summary["median_of_patient_medians"]
     t = training(job)
     patients = list(pp)
@@ -160,14 +161,14 @@ def finetune(out: Path, name: str, scratch: dict[str, dict] | None, solo: Path |
     print("  patient     " + "  ".join(f"{n:>5}" for n in (0,) + AFTER) + "  selected    PID  RL-Scratch")
     res = {}
     for p in FINETUNE:
-        recs = json.loads((out / name / p.replace("#", "") / "restart_0" / "epochs.json").read_text())
+        recs = JobFolder(out / name).run(p, 0).records()
         by = {r["epoch"] + 1: r["test_risk"] for r in recs if "test_risk" in r}
         row = [held[p]["rl-pop"]["risk_median"]] + [by.get(n, float("nan")) for n in AFTER]
         ref = []
         if scratch and p in scratch:
             ref.append(f"{scratch[p]['rl-scratch']['risk_median']:.2f} (group job)")
-        if solo is not None and p == "adult#001" and (solo / "adult001" / "summary.json").exists():
-            s = json.loads((solo / "adult001" / "summary.json").read_text())["methods"]["rl-scratch"]
+        if solo is not None and p == "adult#001" and (f := JobFolder(solo).patient_summary(p)).exists():
+            s = json.loads(f.read_text())["methods"]["rl-scratch"]
             ref.append(f"{s['risk']['median']:.2f} (alone)")
         print(f"  {p:<11} " + "  ".join(f"{v:5.2f}" for v in row) +
               f"  {sel[p]['rl-trans']['risk_median']:8.2f}  {held[p]['pid']['risk_median']:5.2f}  " + ", ".join(ref))
@@ -183,8 +184,8 @@ def context_line(out: Path) -> dict[str, float]:
 
     on, off = (report.job_rows(out / n)["rl-pop"] for n in ("heldout", "heldout-nocontext"))
     p = metrics.mood_median_test(on.cols["risk"], off.cols["risk"])
-    best = {n: select_epoch(json.loads((out / n / "population" / "restart_0" / "epochs.json")
-                                       .read_text()))["val_risk"] for n in ("heldout", "heldout-nocontext")}
+    best = {n: select_epoch(JobFolder(out / n).run(POPULATION, 0).records())["val_risk"]
+            for n in ("heldout", "heldout-nocontext")}
     print(f"\n## context on / off (held-out nine, pooled): median risk "
           f"{statistics.median(on.cols['risk']):.2f} / {statistics.median(off.cols['risk']):.2f}, "
           f"Mood p = {p:.3g}; best validation risk on the 21: {best['heldout']:.2f} / "
@@ -206,7 +207,7 @@ def restarts_lines(out: Path) -> dict[str, float]:
         job = out / f"restarts-context-{v}"
         best = []
         for r in range(3):
-            recs = json.loads((job / "population" / f"restart_{r}" / "epochs.json").read_text())
+            recs = JobFolder(job).run(POPULATION, r).records()
             sel = select_epoch(recs)
             best.append(sel["val_risk"] if sel else float("nan"))
         t = training(job)

@@ -165,11 +165,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-BASELINES = ("bb", "pid", "pidma")
-
-
 def _methods(text: str) -> list[str]:
-    from glucorl.controllers import CONTROLLERS
+    from glucorl.controllers import BASELINES, CONTROLLERS
 
     items = [m.strip() for m in text.split(",") if m.strip()]
     out = []
@@ -268,7 +265,8 @@ def _setting(text: str) -> tuple[str, object]:
     return key.strip(), parsed
 
 
-#: train options that define the job (a resume may repeat them, never change them)
+#: train options that define the job (a resume may repeat them, never change them): the
+#: fields of :class:`glucorl.jobs.TrainRequest` (rl-pop's --test-patients are its patients)
 JOB_OPTIONS = ("method", "patients", "preset", "restarts", "epochs", "minutes", "settings",
                "source_checkpoint", "collectors", "device", "group_size", "train_patients",
                "test_patients")
@@ -292,7 +290,11 @@ def _population_patients(given: dict, method: str | None) -> None:
     given.setdefault("train_patients", patient_table.all_names())
 
 
-def _train_request(args: argparse.Namespace, saved: dict | None) -> dict:
+def _train_request(args: argparse.Namespace, saved: dict | None):
+    """The :class:`~glucorl.jobs.TrainRequest` of the command line, or the saved one of a
+    resume (which the options given must repeat)."""
+    from glucorl.jobs import TrainRequest
+
     given = {k: getattr(args, k) for k in JOB_OPTIONS if getattr(args, k, None) not in (None, [])}
     if "settings" in given:
         given["settings"] = dict(given["settings"])
@@ -306,15 +308,10 @@ def _train_request(args: argparse.Namespace, saved: dict | None) -> dict:
                    if req.get(k) != v]
         if changed:
             raise CliError("the resume folder was made by another job: " + ", ".join(changed))
-        return req
+        return TrainRequest.from_dict(req)
     if "method" not in given or "patients" not in given:
         raise CliError("train needs --method and --patients (or --resume DIR)")
-    return {"method": given["method"], "patients": given["patients"],
-            "preset": given.get("preset", "laptop"), "restarts": given.get("restarts", 1),
-            "epochs": given.get("epochs"), "minutes": given.get("minutes"),
-            "settings": given.get("settings", {}), "source_checkpoint": given.get("source_checkpoint"),
-            "collectors": given.get("collectors"), "device": given.get("device", "cpu"),
-            "group_size": given.get("group_size"), "train_patients": given.get("train_patients")}
+    return TrainRequest(**given)
 
 
 def _interrupt(signum, frame):
@@ -322,96 +319,39 @@ def _interrupt(signum, frame):
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    """Train on Ray: collectors, replay buffer, learner per run; a shared evaluator pool."""
-    import ray
-    import torch
-
-    from glucorl.agents import checkpoints
-    from glucorl.agents.config import make_config
+    """Train on Ray: collectors, replay buffer, learner per run; a shared evaluator pool
+    (``workers.job.train``)."""
+    from glucorl.jobs import JobError, JobFolder
     from workers import job as jobs
 
-    if args.resume:
-        out = Path(args.resume)
-        try:
-            saved = jobs.saved_job(out)
-        except jobs.JobError as exc:
-            raise CliError(str(exc)) from None
-    else:
-        if not args.out:
-            raise CliError("train needs --out DIR (or --resume DIR)")
-        out = _output_dir(args.out)
-        if (out / "job.json").exists():
-            raise CliError(f"{out} already holds a training job: resume it with --resume {out}, "
-                           f"or choose another --out")
-        saved = None
-    # --meals and --warmup are shorthands of --set env.sim.meals=… and --set env.warmup=…
-    args.settings += [(k, v) for k, v in (("env.sim.meals", args.meals), ("env.warmup", args.warmup)) if v]
-    req = _train_request(args, saved)
-    overrides = dict(req["settings"])
-    overrides["device"] = req["device"]
-    for k in ("epochs", "minutes"):
-        if req[k] is not None:
-            overrides[k] = req[k]
-    if req.get("train_patients"):
-        overrides["patients"] = tuple(req["train_patients"])
-    source = checkpoints.load(req["source_checkpoint"]) if req["source_checkpoint"] else None
-    if source is not None and "env.context" not in overrides and (source.get("env") or {}).get("context"):
-        overrides["env.context"] = True   # fine-tuning a population policy: it reads the context
-    cfg = make_config(req["preset"], req["method"], **overrides)
-    if cfg.device.startswith("cuda") and not torch.cuda.is_available() and args.address is None:
-        raise CliError("--device cuda: no CUDA device is available")
-    if cfg.method == "rl-trans" and not req["source_checkpoint"]:
-        raise CliError("rl-trans fine-tunes a trained model: give --source-checkpoint")
-    if req["source_checkpoint"]:  # refuse a bad source before anything starts
-        if cfg.method != "rl-trans":
-            raise CliError(f"--source-checkpoint: only rl-trans starts from a trained model "
-                           f"({cfg.method} trains from scratch)")
-        checkpoints.check_source(source, cfg)
-    spec = jobs.JobSpec(cfg, req["patients"], req["restarts"], req["collectors"], req["source_checkpoint"],
-                        req.get("group_size"))
-    started_ray = not ray.is_initialized()
     try:
-        info = jobs.connect(args.address, dashboard=not args.no_dashboard)
-    except jobs.JobError as exc:
-        raise CliError(str(exc)) from None
-    try:
-        plan = jobs.plan(info["cpus"], collectors=req["collectors"], evaluators=args.evaluators,
-                         groups=len(spec.groups()), parallel_groups=args.parallel_groups,
-                         learner_threads=args.learner_threads,
-                         learner_gpus=args.gpus_per_group if cfg.device.startswith("cuda") else 0.0,
-                         max_recoveries=args.max_recoveries)
-        record = {"format": jobs.JOB_FORMAT, "request": req, "config": cfg.to_dict()}
-        if saved is not None:
-            try:
-                jobs.check_resume({k: saved.get(k) for k in record}, record)
-            except jobs.JobError as exc:
-                raise CliError(str(exc)) from None
+        if args.resume:
+            out = Path(args.resume)
+            saved = JobFolder(out).saved()
         else:
-            out.mkdir(parents=True, exist_ok=True)
-            from glucorl.io import atomic_write_json
-            atomic_write_json(out / "job.json", record)
-        print(jobs.describe(info, plan), flush=True)
+            if not args.out:
+                raise CliError("train needs --out DIR (or --resume DIR)")
+            out = _output_dir(args.out)
+            saved = None
+        # --meals and --warmup are shorthands of --set env.sim.meals=… and --set env.warmup=…
+        args.settings += [(k, v) for k, v in (("env.sim.meals", args.meals), ("env.warmup", args.warmup)) if v]
+        request = _train_request(args, saved)
         previous = signal.signal(signal.SIGTERM, _interrupt)  # `docker stop`: as on Ctrl-C
         try:
-            result = jobs.Job(spec, out, plan, progress=not args.quiet).run()
-        except KeyboardInterrupt:
-            print(f"interrupted: the run state is saved at every epoch; go on with "
-                  f"`python launch.py train --resume {out}`", file=sys.stderr)
-            return 130
-        except jobs.JobError as exc:
-            raise CliError(str(exc)) from None
+            result = jobs.train(request, out, resume=saved is not None, address=args.address,
+                                dashboard=not args.no_dashboard, progress=not args.quiet,
+                                evaluators=args.evaluators, parallel_groups=args.parallel_groups,
+                                learner_threads=args.learner_threads, gpus_per_group=args.gpus_per_group,
+                                max_recoveries=args.max_recoveries, logger=args.logger)
         finally:
             signal.signal(signal.SIGTERM, previous)
-    finally:
-        if started_ray and ray.is_initialized():
-            ray.shutdown()
-    for patient, methods in result.summary.get("patients", {}).items():
-        cells = ", ".join(f"{m} {v['risk_median']:.2f} ({v['fail_rate']:.1f}% fail)" for m, v in methods.items())
-        print(f"{patient}: median test risk {cells}")
-    if result.collector_restarts or result.evaluator_restarts or result.recoveries:
-        print(f"actor restarts: {result.collector_restarts} collector, {result.evaluator_restarts} "
-              f"evaluator; learner recoveries: {result.recoveries}")
-    print(f"wrote {out} (report.md, summary.json; per patient and run below it)")
+    except KeyboardInterrupt:
+        print(f"interrupted: the run state is saved at every epoch; go on with "
+              f"`python launch.py train --resume {out}`", file=sys.stderr)
+        return 130
+    except JobError as exc:
+        raise CliError(str(exc)) from None
+    print("\n".join(jobs.result_lines(result)))
     for line in result.failed:
         print(f"error: {line}", file=sys.stderr)
     return 1 if result.failed else 0
@@ -453,7 +393,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from workers.job import write_report
+    from glucorl.jobs import write_report
 
     folder = Path(args.folder)
     if not folder.is_dir():
@@ -519,7 +459,7 @@ def cmd_paper(args: argparse.Namespace) -> int:
         if args.calibrate:  # on this machine, its learner on the threads a job would give it
             from glucorl.calibration import calibrate
 
-            threads = jobs.plan(cpus, collectors=None, evaluators=None, groups=1).resources.learner_threads
+            threads = jobs.plan_actors(cpus, collectors=None, evaluators=None, groups=1).resources.learner_threads
             print(f"calibrating the plan's learners and evaluations on this machine "
                   f"({args.calibrate:g} s each) ...", file=sys.stderr, flush=True)
             measured = calibrate(experiments.plan(scale, patients, restarts), scale, args.calibrate, threads)
@@ -531,7 +471,7 @@ def cmd_paper(args: argparse.Namespace) -> int:
         print(paper.dry_run(scale, patients, restarts, cpus, args.updates_per_s, measured))
         return 0
     job = paper.PaperJob(scale, out, patients, restarts, address=args.address, quiet=args.quiet,
-                         dashboard=not args.no_dashboard)
+                         dashboard=not args.no_dashboard, logger=args.logger)
     previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         return job.run()
@@ -584,7 +524,7 @@ def _simulate_options(p: argparse.ArgumentParser) -> None:
 
 def _baseline_options(p: argparse.ArgumentParser) -> None:
     from glucorl import patients as patient_table
-    from glucorl.controllers import CONTROLLERS
+    from glucorl.controllers import BASELINES, CONTROLLERS
 
     p.add_argument("--method", type=_methods, default=list(BASELINES),
                    help=f"{', '.join(CONTROLLERS)}, a comma list, or all (bb,pid,pidma)")
@@ -614,6 +554,7 @@ def _run_options(p: argparse.ArgumentParser) -> None:
 
 def _train_options(p: argparse.ArgumentParser) -> None:
     from glucorl import patients as patient_table
+    from glucorl.loggers import LOGGERS
 
     cpus = os.cpu_count() or 1
     p.add_argument("--method", choices=["rl-scratch", "rl-trans", "rl-ma", "oracle", "rl-pop"])
@@ -654,12 +595,17 @@ def _train_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", metavar="DIR", help="go on with the job in DIR from its last epoch")
     p.add_argument("--device", help="learner device: cpu (default) or cuda")
     p.add_argument("--no-dashboard", action="store_true", help="embedded Ray without its dashboard")
+    p.add_argument("--logger", default="tensorboard", choices=LOGGERS,
+                   help="experiment logger of every run (TorchRL's; default tensorboard; mlflow and "
+                        "wandb need their extras: pip install 'glucorl[mlflow]')")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out", help="output folder of the job")
     p.set_defaults(func=cmd_train)
 
 
 def _paper_options(p: argparse.ArgumentParser) -> None:
+    from glucorl.loggers import LOGGERS
+
     p.add_argument("--scale", choices=["smoke", "laptop", "paper"], help="default: laptop")
     p.add_argument("--patients", type=_patients, help="default: the scale's (laptop: the three sources)")
     p.add_argument("--restarts", type=_positive(int), help="default: the scale's (paper: 3)")
@@ -676,18 +622,23 @@ def _paper_options(p: argparse.ArgumentParser) -> None:
                         "a few for the paper's) and "
                         "print the estimate at them beside the reference one")
     p.add_argument("--no-dashboard", action="store_true")
+    p.add_argument("--logger", default="tensorboard", choices=LOGGERS,
+                   help="experiment logger of every run (TorchRL's; default tensorboard; mlflow and "
+                        "wandb need their extras: pip install 'glucorl[mlflow]')")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out", help="output folder")
     p.set_defaults(func=cmd_paper)
 
 
 def _evaluate_options(p: argparse.ArgumentParser) -> None:
+    from glucorl.controllers import REFERENCES
+
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--patient", type=_patient,
                    help="default: the checkpoint's patient (required for a population policy)")
     p.add_argument("--rollouts", type=_positive(int), default=100)
     p.add_argument("--days", type=_positive(float), default=10.0)
-    p.add_argument("--baselines", default="pid,bb", help="comma list of baselines beside it")
+    p.add_argument("--baselines", default=",".join(REFERENCES), help="comma list of baselines beside it")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_evaluate)
 

@@ -28,6 +28,10 @@ from glucorl.simulation.simulator import Simulator
 TARGET = 140.0          # mg/dL, correction target of the bolus rules
 COOLDOWN = 180          # minutes between corrections
 BB_STREAM = 0x5EED_BB   # keys of the counter-based streams
+#: the paper's clinical baselines (SPEC §5), in the order of its tables
+BASELINES = ("bb", "pid", "pidma")
+#: the baselines a trained policy is tested beside, on its own test seeds
+REFERENCES = ("pid", "bb")
 CONTROLLERS = ("basal", "bb", "bb-noisy", "pid", "pid-tuning", "pidma", "pidma-tuning")
 #: one line per baseline: what it does (written into every result's settings and caption)
 DESCRIPTIONS = {

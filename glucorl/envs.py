@@ -1,7 +1,9 @@
 """RL environments over the batched simulator (SPEC §3): TorchRL ``GlucoseEnv`` with
 ``batch_size=[N]`` (N rollouts stepped together), and the pieces it shares with the policy
 adapter used in evaluation (observation, action → insulin, reward), so training and
-evaluation see exactly the same thing.
+evaluation see exactly the same thing. :class:`Episodes` (seeds, start, partial reset,
+truncation) is what ``GlucoseEnv`` and the two Gymnasium envs (:mod:`glucorl.gym_vector`,
+:mod:`glucorl.gym_env`) run underneath.
 
 Observation (paper): the last 48 per-step means of CGM and of insulin (4 hours), [2, 48],
 scaled to order 1 as ln(CGM / 140 mg/dL) (−1.25 … 1.05 over the sensor's range) and
@@ -52,7 +54,7 @@ from torchrl.envs import EnvBase
 
 from glucorl import evaluation, metrics, patients as patient_table, seeds as seed_pools
 from glucorl.controllers import AnnouncedBolus
-from glucorl.simulation.simulator import SimConfig, Simulator
+from glucorl.simulation.simulator import SimConfig, Simulator, StepResult
 from glucorl.validation import check, flags, is_number, positive
 
 VARIANTS = ("scratch", "ma", "oracle")
@@ -145,7 +147,8 @@ def _context(names: tuple[str, ...]) -> Tensor:
     return torch.from_numpy(patient_table.context(list(names))).float()
 
 
-def observation_bounds(cfg: EnvConfig, patients: Sequence[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
+def observation_bounds(cfg: EnvConfig, patients: Sequence[str] | None = None
+                       ) -> tuple[np.ndarray, np.ndarray]:
     """The range of :func:`observation` over rollouts of ``patients`` (all 30 by default: the
     Gymnasium envs use that, so every patient's env has the same space, as
     ``SyncVectorEnv`` requires), as float32 arrays of ``cfg.obs_shape``, each bound one
@@ -274,8 +277,101 @@ def _per_stream(value: int | Sequence[int], n: int, what: str) -> list[int]:
     return values
 
 
+class Episodes:
+    """The episodes of B rows stepped together: what every face of the environment runs
+    (the TorchRL :class:`GlucoseEnv`, Gymnasium's :class:`~glucorl.gym_vector.GlucoseVectorEnv`
+    and :class:`~glucorl.gym_env.GlucoseGymEnv`), so they seed, start, reset and truncate alike.
+    Units: simulator minutes (an episode starts at t = 1440 min, after the stored or simulated
+    warm-up day), BG and CGM in mg/dL, insulin in U/min.
+
+    Seeds (SPEC §3): row i takes its seeds from stream ``streams[i]`` (default: one stream for
+    all rows); stream k's seed is ``pool_seed(pool, seed_bases[k], cursors[k])`` and each reset
+    of one of its rows advances ``cursors[k]`` by one (starting at ``first_seed[k]``). Every
+    seed goes through :func:`glucorl.seeds.check_pool` before a cursor moves, so a training
+    env can never see a test seed. ``seed_base`` and ``first_seed``: an int or one per stream.
+
+    * :meth:`reset` starts the next episode of some rows: all of them in a new simulator (with
+      its action map and Oracle reference), or a few warmed up apart and copied in while the
+      other rows go on;
+    * :meth:`step` maps the actions to insulin (:class:`ActionMap`), runs one control step and
+      gives its reward and flags (:func:`reward_and_termination`; truncated: ``episode_days``
+      elapsed and not terminated);
+    * :meth:`observe` is every row's :func:`observation`, :meth:`elapsed` its minutes since the
+      episode's start.
+    """
+
+    def __init__(self, names: Sequence[str], cfg: EnvConfig, *, pool: str = "train",
+                 seed_base: int | Sequence[int] = 0, first_seed: int | Sequence[int] = 0,
+                 streams: Sequence[int] | None = None):
+        self.names = list(names)
+        self.cfg = cfg
+        self.pool = pool
+        self.streams = [0] * len(self.names) if streams is None else [int(k) for k in streams]
+        if len(self.streams) != len(self.names):
+            raise ValueError(f"{len(self.names)} patients but {len(self.streams)} streams")
+        n_streams = max(self.streams, default=0) + 1
+        self.seed_bases = _per_stream(seed_base, n_streams, "seed_base")
+        self.cursors = _per_stream(first_seed, n_streams, "first_seed")  #: per stream: next pool index
+        self.seeds = np.full(len(self.names), -1, dtype=np.int64)    #: each row's rollout seed (-1: none)
+        self.sim: Simulator | None = None
+        self.actions: ActionMap | None = None
+        self.ref: Tensor | None = None    #: Oracle's reference states (None for the other variants)
+        self.start: Tensor | None = None  #: [B] each row's episode start (simulator minute)
+
+    def _take_seeds(self, rows: list[int]) -> list[int]:
+        """The next seed of each row's stream, in order; the cursors move once all are checked."""
+        cursors = list(self.cursors)
+        seeds = []
+        for i in rows:
+            k = self.streams[i]
+            seeds.append(seed_pools.pool_seed(self.pool, self.seed_bases[k], cursors[k]))
+            cursors[k] += 1
+        seed_pools.check_pool(seeds, self.pool)
+        self.cursors = cursors
+        self.seeds[rows] = seeds
+        return seeds
+
+    def reset(self, rows: Sequence[int] | None = None) -> None:
+        """Start the next episode of ``rows`` with their next seeds: all rows (``None``, every
+        row, or no simulator yet) in a new simulator; else those rows' warm-up apart, copied in
+        (their action-map state reset, the Oracle reference kept: a row keeps its patient)."""
+        B = len(self.names)
+        rows = list(range(B)) if rows is None or self.sim is None else [int(i) for i in rows]
+        if not rows:
+            return
+        seeds = self._take_seeds(rows)
+        if len(rows) == B:
+            self.sim = warmed_up(self.names, seeds, self.cfg, self.cfg.episode_days)
+            self.actions = ActionMap(self.sim, self.cfg)
+            self.ref = oracle_reference(self.sim) if self.cfg.variant == "oracle" else None
+            self.start = self.sim.t.clone()
+            return
+        idx = torch.as_tensor(rows)
+        side = warmed_up([self.names[i] for i in rows], seeds, self.cfg, self.cfg.episode_days)
+        self.sim.load_rows(idx, side)
+        self.actions.reset(idx)
+        self.start[idx] = side.t
+
+    def step(self, action: Tensor) -> tuple[StepResult, Tensor, Tensor, Tensor]:
+        """One control step of every row for actions a ∈ [−1, 1] ([B] or [B, 1]): the step's
+        means, and reward [B], terminated [B] and truncated [B] (bool)."""
+        sim = self.sim
+        res = sim.step(self.actions(sim, action))
+        reward, terminated = reward_and_termination(res.bg, self.cfg)
+        truncated = (self.elapsed() >= self.cfg.episode_steps * sim.config.control_minutes) & ~terminated
+        return res, reward, terminated, truncated
+
+    def observe(self) -> Tensor:
+        return observation(self.sim, self.cfg, self.ref)
+
+    def elapsed(self) -> Tensor:
+        """[B] minutes since each row's episode started (int64)."""
+        return self.sim.t - self.start
+
+
 class GlucoseEnv(EnvBase):
-    """N rollouts of the paper's environment stepped together (TorchRL ``EnvBase``).
+    """N rollouts of the paper's environment stepped together (TorchRL ``EnvBase``) over
+    :class:`Episodes`.
 
     patients: one name per row. Seeds come from ``pool`` (train by default): each reset of a
     row takes the next seed of its stream (SPEC §3: base + 0, 1, 2, ...), checked with
@@ -298,15 +394,8 @@ class GlucoseEnv(EnvBase):
         self.names = list(patients)
         for n in self.names:
             patient_table.get(n)
-        self.pool = pool
-        self.streams = [0] * len(self.names) if streams is None else [int(k) for k in streams]
-        if len(self.streams) != len(self.names):
-            raise ValueError(f"{len(self.names)} patients but {len(self.streams)} streams")
-        n_streams = max(self.streams, default=0) + 1
-        self.seed_bases = _per_stream(seed_base, n_streams, "seed_base")
-        self._next = _per_stream(first_seed, n_streams, "first_seed")
-        self.sim: Simulator | None = None
-        self.actions: ActionMap | None = None
+        self.episodes = Episodes(self.names, self.cfg, pool=pool, seed_base=seed_base,
+                                 first_seed=first_seed, streams=streams)
         N = len(patients)
         self.observation_spec = Composite(
             observation=Unbounded(shape=(N, *self.cfg.obs_shape), dtype=torch.float32, device=device),
@@ -320,34 +409,29 @@ class GlucoseEnv(EnvBase):
             {k: Binary(n=1, shape=(N, 1), dtype=torch.bool, device=device)
              for k in ("done", "terminated", "truncated")}, shape=(N,), device=device)
 
+    @property
+    def sim(self) -> Simulator | None:
+        return self.episodes.sim
+
     # -- seeds
     @property
     def seed_cursors(self) -> list[int]:
         """Per stream, the index in the pool of the seed its next reset will take."""
-        return list(self._next)
+        return list(self.episodes.cursors)
 
     @seed_cursors.setter
     def seed_cursors(self, cursors: Sequence[int]) -> None:
-        self._next = _per_stream(list(cursors), len(self._next), "seed_cursors")
-
-    def _take_seeds(self, rows: Sequence[int]) -> list[int]:
-        seeds = []
-        for i in rows:
-            k = self.streams[i]
-            seeds.append(seed_pools.pool_seed(self.pool, self.seed_bases[k], self._next[k]))
-            self._next[k] += 1
-        seed_pools.check_pool(seeds, self.pool)
-        return seeds
+        self.episodes.cursors = _per_stream(list(cursors), len(self.episodes.cursors), "seed_cursors")
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:
-            self.seed_bases = [int(seed)] * len(self.seed_bases)
-            self._next = [0] * len(self._next)
+            n = len(self.episodes.cursors)
+            self.episodes.seed_bases, self.episodes.cursors = [int(seed)] * n, [0] * n
 
     # -- TorchRL API
     def _obs_td(self, extra: dict[str, Tensor] | None = None) -> TensorDict:
         sim = self.sim
-        td = {"observation": observation(sim, self.cfg, self._ref).to(self.device),
+        td = {"observation": self.episodes.observe().to(self.device),
               "bg": sim.last("bg").float()[:, None].to(self.device),
               "cgm": sim.last("cgm").float()[:, None].to(self.device),
               "insulin": sim.last("insulin").float()[:, None].to(self.device)}
@@ -356,53 +440,16 @@ class GlucoseEnv(EnvBase):
         return TensorDict(td, batch_size=self.batch_size, device=self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
-        N = len(self.names)
-        mask = None
+        rows = None
         if tensordict is not None and "_reset" in tensordict.keys():
-            mask = tensordict.get("_reset").reshape(N).cpu()
-        if self.sim is None or mask is None or bool(mask.all()):
-            self.sim = warmed_up(self.names, self._take_seeds(range(N)), self.cfg, self.cfg.episode_days)
-            self.actions = ActionMap(self.sim, self.cfg)
-            self._ref = oracle_reference(self.sim) if self.cfg.variant == "oracle" else None
-            self._start = self.sim.t.clone()
-        else:
-            rows = mask.nonzero()[:, 0]
-            if len(rows):
-                names = [self.names[i] for i in rows.tolist()]
-                side = warmed_up(names, self._take_seeds(rows.tolist()), self.cfg, self.cfg.episode_days)
-                self.sim.load_rows(rows, side)
-                self.actions.reset(rows)
-                self._start[rows] = side.t
+            rows = tensordict.get("_reset").reshape(len(self.names)).cpu().nonzero()[:, 0].tolist()
+        self.episodes.reset(rows)
         return self._obs_td()
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        sim = self.sim
-        action = tensordict.get("action")
-        ins = self.actions(sim, action.cpu())
-        res = sim.step(ins)
-        reward, terminated = reward_and_termination(res.bg, self.cfg)
-        truncated = (sim.t - self._start) >= self.cfg.episode_steps * sim.config.control_minutes
+        _, reward, terminated, truncated = self.episodes.step(tensordict.get("action").cpu())
         terminated = terminated[:, None].to(self.device)
-        truncated = truncated[:, None].to(self.device) & ~terminated
+        truncated = truncated[:, None].to(self.device)
         return self._obs_td({"reward": reward.float()[:, None].to(self.device),
                              "terminated": terminated, "truncated": truncated,
                              "done": terminated | truncated})
-
-
-class PolicyController:
-    """An RL policy as a controller for the evaluation harness (deterministic action)."""
-
-    def __init__(self, sim: Simulator, cfg: EnvConfig, act_fn):
-        self.sim_cfg, self.cfg, self.act_fn = sim.config, cfg, act_fn
-        self.actions = ActionMap(sim, cfg)
-        self._ref = oracle_reference(sim) if cfg.variant == "oracle" else None
-        self.name = "rl"
-
-    def reset(self, sim: Simulator, rows: Tensor | None = None) -> None:
-        self.actions.reset(rows)
-
-    def act(self, sim: Simulator) -> Tensor:
-        obs = observation(sim, self.cfg, self._ref)
-        with torch.no_grad():
-            a = self.act_fn(obs)
-        return self.actions(sim, a)

@@ -36,6 +36,7 @@ import numpy as np
 
 from glucorl import patients as patient_table
 from glucorl import seeds as seed_pools
+from glucorl.controllers import BASELINES
 
 #: RL-Trans sources, one per age group (SPEC §6: the tuning patients)
 SOURCES = {"child": "child#001", "adolescent": "adolescent#004", "adult": "adult#001"}
@@ -46,7 +47,6 @@ RESTARTS_STUDY = ("child#001", "child#006", "child#008", "adolescent#002", "adol
                   "adult#001", "adult#009")
 MEALS_STUDY = ("adult#001",)
 MEAL_SDS = (0.1, 1.0, 10.0)         #: hours (SPEC §4's predictable meals)
-BASELINES = ("bb", "pid", "pidma")
 RL_METHODS = ("rl-scratch", "rl-ma", "oracle")
 
 

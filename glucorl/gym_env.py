@@ -2,7 +2,8 @@
 
 ``GlucoseGymEnv`` is one rollout (a :class:`~glucorl.simulation.simulator.Simulator` with one
 row) built only from the pieces that the TorchRL ``GlucoseEnv`` and the evaluation harness
-share (:mod:`glucorl.envs`): :func:`~glucorl.envs.warmed_up`, :func:`~glucorl.envs.observation`,
+share (:mod:`glucorl.envs`): :class:`~glucorl.envs.Episodes` (seeds, start, truncation; the
+TorchRL and the vector env run it too) over :func:`~glucorl.envs.observation`,
 :class:`~glucorl.envs.ActionMap` and :func:`~glucorl.envs.reward_and_termination`. It is
 registered as ``glucorl/T1D-v0``::
 
@@ -37,10 +38,8 @@ from gymnasium import spaces
 
 from glucorl import patients as patient_table
 from glucorl import seeds as seed_pools
-from glucorl.envs import (ActionMap, EnvConfig, observation, observation_bounds, oracle_reference,
-                          reward_and_termination, termination_reason, warmed_up)
+from glucorl.envs import EnvConfig, Episodes, observation_bounds, termination_reason
 from glucorl.simulation.simulator import Simulator
-
 
 
 def check_env_args(config: EnvConfig | None, seed_pool: str, render_mode: str | None) -> None:
@@ -79,27 +78,30 @@ class GlucoseGymEnv(gym.Env):
         self.render_mode = render_mode
         self.patient = patient
         self.cfg = config or EnvConfig()
-        self.seed_pool = seed_pool
-        self.seed_base = int(seed_base)
-        self._next = 0
-        self.sim: Simulator | None = None
-        self.actions: ActionMap | None = None
-        self._ref: torch.Tensor | None = None
-        self._start = 0
+        self.episodes = Episodes([patient], self.cfg, pool=seed_pool, seed_base=int(seed_base))
         self._done = False
-        self.rollout_seed: int | None = None
         low, high = observation_bounds(self.cfg)
         self.observation_space = spaces.Box(low, high, dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
 
+    @property
+    def sim(self) -> Simulator | None:
+        return self.episodes.sim
+
+    @property
+    def rollout_seed(self) -> int | None:
+        """The rollout's seed (None before the first reset)."""
+        seed = int(self.episodes.seeds[0])
+        return None if seed < 0 else seed
+
     # ----------------------------------------------------------------- helpers
     def _obs(self) -> np.ndarray:
-        return observation(self.sim, self.cfg, self._ref)[0].numpy().copy()
+        return self.episodes.observe()[0].numpy().copy()
 
     def _info(self, bg: float, cgm: float, insulin: float, cho: float, reason: str = "") -> dict[str, Any]:
         return {"bg": bg, "cgm": cgm, "insulin": insulin, "cho": cho,
                 "seed": self.rollout_seed, "patient": self.patient,
-                "minute": int(self.sim.t[0]) - self._start, "reason": reason}
+                "minute": int(self.episodes.elapsed()[0]), "reason": reason}
 
     # ----------------------------------------------------------------- Gymnasium API
     def reset(self, *, seed: int | None = None,
@@ -109,16 +111,9 @@ class GlucoseGymEnv(gym.Env):
         if seed is not None:
             if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
                 raise ValueError(f"seed must be a non-negative int (a pool index), got {seed!r}")
-            self._next = int(seed)
+            self.episodes.cursors = [int(seed)]
         super().reset(seed=seed)
-        rollout_seed = seed_pools.pool_seed(self.seed_pool, self.seed_base, self._next)
-        seed_pools.check_pool([rollout_seed], self.seed_pool)
-        self._next += 1
-        self.rollout_seed = rollout_seed
-        self.sim = warmed_up([self.patient], [rollout_seed], self.cfg, self.cfg.episode_days)
-        self.actions = ActionMap(self.sim, self.cfg)
-        self._ref = oracle_reference(self.sim) if self.cfg.variant == "oracle" else None
-        self._start = int(self.sim.t[0])
+        self.episodes.reset()
         self._done = False
         sim = self.sim
         info = self._info(float(sim.last("bg")[0]), float(sim.last("cgm")[0]),
@@ -138,13 +133,8 @@ class GlucoseGymEnv(gym.Env):
             raise ValueError(f"action must be finite, got {a.reshape(-1)[0]!r} "
                              "(NaN or infinity; check the policy's output)")
         a = np.clip(a.reshape(1), -1.0, 1.0)
-        sim = self.sim
-        res = sim.step(self.actions(sim, torch.as_tensor(a)))
-        reward, terminated = reward_and_termination(res.bg, self.cfg)
-        terminated = bool(terminated[0])
-        elapsed = int(sim.t[0]) - self._start
-        truncated = (not terminated
-                     and elapsed >= self.cfg.episode_steps * sim.config.control_minutes)
+        res, reward, terminated, truncated = self.episodes.step(torch.as_tensor(a))
+        terminated, truncated = bool(terminated[0]), bool(truncated[0])
         self._done = terminated or truncated
         info = self._info(float(res.bg[0]), float(res.cgm[0]), float(res.insulin[0]),
                           float(res.cho[0]), termination_reason(res.bg, terminated, truncated)[0])

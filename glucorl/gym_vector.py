@@ -7,8 +7,9 @@ simulator (one ``Simulator`` of N rows) instead of N Python objects::
 
 Each row is exactly what one ``GlucoseGymEnv`` would be with the same patient and seeds: the
 same observation, action map, reward and termination (the functions of :mod:`glucorl.envs`
-that the single env, the TorchRL env and the evaluation harness share), checked against
-Gymnasium's ``SyncVectorEnv`` over N single envs in the tests.
+that the single env, the TorchRL env and the evaluation harness share) and the same episodes
+(:class:`glucorl.envs.Episodes`, as those two envs), checked against Gymnasium's
+``SyncVectorEnv`` over N single envs in the tests.
 
 patients: one name (every row), a group (``child``, ``adolescent``, ``adult``, ``all``), or a
 list / comma string of names and groups; rows take them in turn (row i: names[i % len]).
@@ -40,9 +41,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from glucorl import patients as patient_table
-from glucorl import seeds as seed_pools
-from glucorl.envs import (ActionMap, EnvConfig, observation, observation_bounds, oracle_reference,
-                          reward_and_termination, termination_reason, warmed_up)
+from glucorl.envs import EnvConfig, Episodes, observation_bounds, termination_reason
 from glucorl.gym_env import check_env_args
 from glucorl.simulation.simulator import Simulator
 
@@ -68,50 +67,31 @@ class GlucoseVectorEnv(VectorEnv):
         self.num_envs = int(num_envs)
         self.names = row_patients(patient if patient is not None else patients, self.num_envs)
         self.cfg = config or EnvConfig()
-        self.seed_pool, self.seed_base = seed_pool, int(seed_base)
         self.render_mode = None
-        self._next = np.arange(self.num_envs, dtype=np.int64)   # each row's next pool index
-        self.rollout_seeds = np.full(self.num_envs, -1, dtype=np.int64)
-        self.sim: Simulator | None = None
-        self.actions: ActionMap | None = None
-        self._ref: torch.Tensor | None = None
-        self._start: torch.Tensor | None = None
+        rows = list(range(self.num_envs))   # a seed stream per row, row i from pool index i
+        self.episodes = Episodes(self.names, self.cfg, pool=seed_pool, seed_base=int(seed_base),
+                                 first_seed=rows, streams=rows)
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
         self.single_observation_space = spaces.Box(*observation_bounds(self.cfg), dtype=np.float32)
         self.single_action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
 
+    @property
+    def sim(self) -> Simulator | None:
+        return self.episodes.sim
+
+    @property
+    def rollout_seeds(self) -> np.ndarray:
+        """Each row's rollout seed (-1 before the first reset)."""
+        return self.episodes.seeds
+
     # ----------------------------------------------------------------- helpers
-    def _take(self, rows: np.ndarray) -> list[int]:
-        seeds = [seed_pools.pool_seed(self.seed_pool, self.seed_base, int(self._next[i])) for i in rows]
-        seed_pools.check_pool(seeds, self.seed_pool)
-        self._next[rows] += 1
-        self.rollout_seeds[rows] = seeds
-        return seeds
-
-    def _fresh(self, rows: np.ndarray) -> None:
-        """Start these rows' next episodes (all rows: a new simulator)."""
-        seeds = self._take(rows)
-        if self.sim is None or len(rows) == self.num_envs:
-            self.sim = warmed_up(self.names, seeds, self.cfg, self.cfg.episode_days)
-            self.actions = ActionMap(self.sim, self.cfg)
-            self._ref = oracle_reference(self.sim) if self.cfg.variant == "oracle" else None
-            self._start = self.sim.t.clone()
-            return
-        idx = torch.as_tensor(rows)
-        side = warmed_up([self.names[i] for i in rows], seeds, self.cfg, self.cfg.episode_days)
-        self.sim.load_rows(idx, side)
-        self.actions.reset(idx)
-        if self._ref is not None:
-            self._ref[idx] = oracle_reference(side)
-        self._start[idx] = side.t
-
     def _obs(self) -> np.ndarray:
-        return observation(self.sim, self.cfg, self._ref).numpy().astype(np.float32, copy=True)
+        return self.episodes.observe().numpy().astype(np.float32, copy=True)
 
     def _info(self, values: dict[str, np.ndarray], reason: np.ndarray) -> dict[str, Any]:
-        minute = (self.sim.t - self._start).numpy().astype(np.int64)
+        minute = self.episodes.elapsed().numpy().astype(np.int64)
         info = {**values, "seed": self.rollout_seeds.copy(), "patient": np.array(self.names, dtype=object),
                 "minute": minute, "reason": reason}
         mask = np.ones(self.num_envs, dtype=bool)
@@ -130,8 +110,8 @@ class GlucoseVectorEnv(VectorEnv):
             if len(seeds) != self.num_envs or any(isinstance(s, bool) or not isinstance(s, (int, np.integer))
                                                   or s < 0 for s in seeds):
                 raise ValueError(f"seed must be a non-negative int or {self.num_envs} of them (pool indices)")
-            self._next[:] = seeds
-        self._fresh(np.arange(self.num_envs))
+            self.episodes.cursors = [int(s) for s in seeds]
+        self.episodes.reset()
         self._autoreset[:] = False
         return self._obs(), self._info(self._last(), np.full(self.num_envs, "", dtype=object))
 
@@ -149,18 +129,13 @@ class GlucoseVectorEnv(VectorEnv):
         a = np.clip(a, -1.0, 1.0)
         resetting = np.flatnonzero(self._autoreset)
         a[resetting] = 0.0  # those rows' states are replaced below; their actions are ignored
-        sim = self.sim
-        res = sim.step(self.actions(sim, torch.as_tensor(a)))
-        reward, terminated = reward_and_termination(res.bg, self.cfg)
-        elapsed = sim.t - self._start
-        truncated = (elapsed >= self.cfg.episode_steps * sim.config.control_minutes) & ~terminated
+        res, reward, terminated, truncated = self.episodes.step(torch.as_tensor(a))
         reward = reward.numpy().astype(np.float64)
         terminated, truncated = terminated.numpy().copy(), truncated.numpy().copy()
         reason = termination_reason(res.bg, terminated, truncated)
-        values = {"bg": res.bg.numpy().astype(np.float64), "cgm": res.cgm.numpy().astype(np.float64),
-                  "insulin": res.insulin.numpy().astype(np.float64), "cho": res.cho.numpy().astype(np.float64)}
+        values = {k: getattr(res, k).numpy().astype(np.float64) for k in ("bg", "cgm", "insulin", "cho")}
         if len(resetting):
-            self._fresh(resetting)
+            self.episodes.reset(resetting)
             last = self._last()
             for k in values:
                 values[k][resetting] = last[k][resetting]

@@ -63,20 +63,6 @@ def atomic_write_csv(path: str | os.PathLike, header: Sequence[str],
     return atomic_write_text(path, buf.getvalue())
 
 
-def check_writable_dir(path: str | os.PathLike) -> Path:
-    """Create ``path`` if needed and check a file can be written there; raises OSError with a
-    clear message otherwise (before any long job starts)."""
-    path = Path(path)
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".write-test-", dir=path)
-        os.close(fd)
-        os.unlink(tmp)
-    except OSError as exc:
-        raise OSError(f"output folder {str(path)!r} is not writable: {exc.strerror or exc}") from None
-    return path
-
-
 @contextmanager
 def folder_as_a_set(final: str | os.PathLike) -> Iterator[Path]:
     """Write a result folder as a set: yields an empty temporary sibling of ``final``; when the

@@ -28,12 +28,13 @@ import numpy as np
 from glucorl import experiments as ex
 from glucorl import metrics
 from glucorl import patients as patient_table
+from glucorl.controllers import REFERENCES
 from glucorl.evaluation import GROUP_TITLES, LABELS, ROLLOUT_COLUMNS, protocol_caption, risk_points_figure
 from glucorl.io import atomic_save_figure, atomic_write_json, atomic_write_text, folder_as_a_set
+from glucorl.jobs import JobFolder
 
 TABLE_METHODS = ("bb", "pid", "pidma", "rl-scratch", "rl-trans", "rl-ma", "oracle")
 RL_TABLE2 = ("rl-scratch", "rl-trans", "rl-ma")
-REFS = ("pid", "bb")
 
 
 # ---------------------------------------------------------------------- data
@@ -127,7 +128,7 @@ def entry(rows: Rows, refs: dict[str, Rows], name: str | None = None) -> dict[st
 
 def table(methods: dict[str, Rows]) -> dict[str, Any]:
     """{"all": {method: entry}, "child": {...}, ...} with tests against PID and BB."""
-    refs = {k: methods[k] for k in REFS if k in methods}
+    refs = {k: methods[k] for k in REFERENCES if k in methods}
     out: dict[str, Any] = {"all": {k: entry(v, refs, k) for k, v in methods.items()}}
     for g in patient_table.GROUPS:
         block = {}
@@ -241,9 +242,7 @@ def learning_curves_figure(train_dir: Path, patients: Sequence[str], restarts: i
     drawn = False
     for ax, p in zip(axes.flat, patients):
         for r in range(restarts):
-            f = train_dir / p.replace("#", "") / f"restart_{r}" / "epochs.json"
-            if f.exists():
-                recs = json.loads(f.read_text())
+            if recs := JobFolder(train_dir).run(p, r).records():
                 ax.plot([x["epoch"] for x in recs], [x["val_risk"] for x in recs], lw=1, label=f"restart {r}")
                 drawn = True
         ax.set_title(p, fontsize=9)
@@ -318,8 +317,7 @@ def transfer_curve(out: Path, stages: Sequence[ex.Stage], data: dict[str, dict[s
         for p, r in zero.pairs():
             v = float(np.median(zero.cols["risk"][(zero.patient == p) & (zero.restart == r)]))
             by_epochs.setdefault(0, []).append((v, pid_med.get((p, r), np.nan)))
-            f = out / s.name.replace("test-", "train-", 1) / p.replace("#", "") / f"restart_{r}" / "epochs.json"
-            for rec in json.loads(f.read_text()) if f.exists() else []:
+            for rec in JobFolder(out / s.name.replace("test-", "train-", 1)).run(p, r).records():
                 if "test_risk" in rec:
                     by_epochs.setdefault(rec["epoch"] + 1, []).append((rec["test_risk"], pid_med.get((p, r), np.nan)))
     curve = []
@@ -336,8 +334,7 @@ def best_restarts(train_dir: Path, patients: Sequence[str], restarts: int) -> se
 
     chosen = set()
     for p in patients:
-        recs = [json.loads(f.read_text()) if (f := train_dir / p.replace("#", "") / f"restart_{r}" /
-                                              "epochs.json").exists() else [] for r in range(restarts)]
+        recs = [JobFolder(train_dir).run(p, r).records() for r in range(restarts)]
         if any(recs):
             chosen.add((p, selection.select(recs)[0]))
     return chosen
@@ -352,8 +349,7 @@ def training_compute(out: Path, stages: Sequence[ex.Stage], scale: ex.Scale) -> 
         if s.kind != "train":
             continue
         last = [recs[-1] for p in s.patients for r in range(s.restarts)
-                if (f := out / s.name / p.replace("#", "") / f"restart_{r}" / "epochs.json").exists()
-                and (recs := json.loads(f.read_text()))]
+                if (recs := JobFolder(out / s.name).run(p, r).records())]
         if not last:
             continue
         cfg = ex.stage_config(s, scale)
@@ -436,20 +432,85 @@ def write(out: Path, scale: ex.Scale, stages: Sequence[ex.Stage], state: dict[st
         return _write(out, tmp, scale, stages, state)
 
 
+TITLE = "glucorl: the paper's experiments"
+
+
 def _write(out: Path, tmp: Path, scale: ex.Scale, stages: Sequence[ex.Stage],
            state: dict[str, Any]) -> dict[str, Any]:
+    """Every section in order into ``tmp`` (report.md, report.html, tables.json, figures/);
+    returns the numbers of tables.json."""
     figs = tmp / "figures"
     figs.mkdir()
-    data = collect(out, stages)
-    req = state["request"]
-    patients, R = req["patients"], req["restarts"]
+    ctx = _context(out, figs, scale, stages, state)
     rep = Report()
     numbers: dict[str, Any] = {}
-    rep.h(1, "glucorl: the paper's experiments")
+    rep.h(1, TITLE)
+    for section in (_section_settings, _section_training_compute, _section_table1, _section_table2,
+                    _section_baselines_all, _section_figures, _section_analyses):
+        section(rep, numbers, ctx)
+    atomic_write_json(tmp / "tables.json", numbers)
+    atomic_write_text(tmp / "report.md", rep.markdown(tmp))
+    atomic_write_text(tmp / "report.html", rep.html(TITLE))
+    return numbers
+
+
+@dataclass(frozen=True)
+class _Context:
+    """What the report's sections share: the job folder ``out`` and its plan, scale and state;
+    the evaluation stages' rows (``data``, :func:`collect`); Table 1's rows per method
+    (``methods``: the run's patients); the run's patients and restarts; the figures folder."""
+
+    out: Path
+    stages: Sequence[ex.Stage]
+    scale: ex.Scale
+    state: dict[str, Any]
+    data: dict[str, dict[str, Rows]]
+    methods: dict[str, Rows]
+    patients: Sequence[str]
+    R: int
+    figs: Path
+
+
+def _context(out: Path, figs: Path, scale: ex.Scale, stages: Sequence[ex.Stage],
+             state: dict[str, Any]) -> _Context:
+    """The sections' shared context of the job folder ``out``, its figures going to ``figs``."""
+    data = collect(out, stages)
+    req = state["request"]
+    patients = req["patients"]
+    return _Context(out, stages, scale, state, data, _table1_methods(data, stages, patients), patients,
+                    req["restarts"], figs)
+
+
+def _table1_methods(data: dict[str, dict[str, Rows]], stages: Sequence[ex.Stage],
+                    patients: Sequence[str]) -> dict[str, Rows]:
+    """Table 1's rows per method, in TABLE_METHODS order: the baselines and the RL methods'
+    test stages (with selection and transfer, without the other studies) on the run's patients."""
+    base = data.get("baselines", {})
+    methods: dict[str, Rows] = {}
+    for b in ex.BASELINES:
+        if b in base:
+            methods[b] = base[b].where(np.isin(base[b].patient, patients))
+    for m in ("rl-scratch", "rl-trans", "rl-ma", "oracle"):
+        names = [s.name for s in stages
+                 if s.kind == "test" and s.method == m and s.study in (None, "selection", "transfer")]
+        rows = method_rows(data, m, names)
+        if rows is not None:
+            methods[m] = rows.where(np.isin(rows.patient, patients))
+    return {k: methods[k] for k in TABLE_METHODS if k in methods}
+
+
+def _section_settings(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
+    """Settings: scale, patients, restarts, protocol, budgets, preset departures, studies,
+    skipped studies and stages that did not finish (:func:`settings_text`)."""
     rep.h(2, "Settings")
-    for line in settings_text(scale, stages, state):
+    for line in settings_text(ctx.scale, ctx.stages, ctx.state):
         rep.p(line)
-    compute = training_compute(out, stages, scale)
+
+
+def _section_training_compute(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
+    """Training compute: each training stage's updates per run, epochs and wall minutes at its
+    last epoch beside its budget (:func:`training_compute`); no section without records."""
+    compute = training_compute(ctx.out, ctx.stages, ctx.scale)
     numbers["training_compute"] = compute
     if compute:
         rep.h(2, "Training compute")
@@ -459,132 +520,185 @@ def _write(out: Path, tmp: Path, scale: ex.Scale, stages: Sequence[ex.Stage],
         rep.table(["Stage", "Method", "Runs", "Budget", "Updates per run", "Epochs", "Wall minutes"],
                   _compute_rows(compute))
 
-    base = data.get("baselines", {})
-    methods: dict[str, Rows] = {}
-    for b in ex.BASELINES:
-        if b in base:
-            methods[b] = base[b].where(np.isin(base[b].patient, patients))
-    for m in ("rl-scratch", "rl-trans", "rl-ma", "oracle"):
-        names = [s.name for s in stages if s.kind == "test" and s.method == m and s.study in (None, "selection", "transfer")]
-        rows = method_rows(data, m, names)
-        if rows is not None:
-            methods[m] = rows.where(np.isin(rows.patient, patients))
-    methods = {k: methods[k] for k in TABLE_METHODS if k in methods}
 
+def _section_table1(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
+    """Table 1: every method over every restart, on all patients and per age group, with the
+    tests against PID and BB."""
     rep.h(2, "Table 1: every restart")
-    rep.p(f"Median (IQR) over patients × restarts × test rollouts; % failure = rollouts with BG < 5 mg/dL. "
-          f"Tests against PID and BB on the same patients and test seeds (Mood's median test on risk, "
-          f"binomial test on failures).")
-    t1 = table(methods) if methods else {}
+    rep.p("Median (IQR) over patients × restarts × test rollouts; % failure = rollouts with BG < 5 mg/dL. "
+          "Tests against PID and BB on the same patients and test seeds (Mood's median test on risk, "
+          "binomial test on failures).")
+    t1 = table(ctx.methods) if ctx.methods else {}
     numbers["table1"] = t1
     for g, block in t1.items():
         rep.h(3, "All patients" if g == "all" else GROUP_TITLES[g])
         rep.table(TABLE_HEAD, table_rows(block))
 
+
+def _section_table2(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
+    """Table 2: the RL methods on the restart each patient's selection picks (RL-Trans: over
+    its age groups' stages), the baselines on every restart; all patients only."""
     rep.h(2, "Table 2: the best restart per patient")
-    t2_methods = {k: v for k, v in methods.items() if k in ex.BASELINES}
+    t2_methods = {k: v for k, v in ctx.methods.items() if k in ex.BASELINES}
     for m in RL_TABLE2:
-        if m not in methods:
+        if m not in ctx.methods:
             continue
         if m == "rl-trans":
-            chosen = set().union(*[best_restarts(out / s.name, s.patients, R) for s in stages
+            chosen = set().union(*[best_restarts(ctx.out / s.name, s.patients, ctx.R) for s in ctx.stages
                                    if s.kind == "train" and s.method == "rl-trans"])
         else:
-            chosen = best_restarts(out / f"train-{m}", patients, R)
-        t2_methods[m] = methods[m].on(chosen)
+            chosen = best_restarts(ctx.out / f"train-{m}", ctx.patients, ctx.R)
+        t2_methods[m] = ctx.methods[m].on(chosen)
     t2 = table(t2_methods) if t2_methods else {}
     numbers["table2"] = t2
     rep.p(f"The restart each patient's selection picks (validation risk of its selected epoch); "
-          f"baselines over every restart's seeds. With {R} restart(s), Table 2 "
-          + ("equals Table 1." if R == 1 else "is a subset of Table 1."))
+          f"baselines over every restart's seeds. With {ctx.R} restart(s), Table 2 "
+          + ("equals Table 1." if ctx.R == 1 else "is a subset of Table 1."))
     if "all" in t2:
         rep.table(TABLE_HEAD, table_rows(t2["all"]))
 
+
+def _section_baselines_all(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
+    """Baselines on all 30 patients (the baselines stage tests every patient, not only the
+    run's); no section without the baselines stage."""
+    base = ctx.data.get("baselines", {})
     if base:
         rep.h(2, "Baselines on all 30 patients")
         tb = table({b: base[b] for b in ex.BASELINES if b in base})
         numbers["baselines_all"] = tb
         rep.table(TABLE_HEAD, table_rows(tb["all"]))
 
-    rep.h(2, "Figures")
-    if methods:
-        f = figs / "risk_by_patient.png"
-        risk_points_figure({LABELS.get(k, k): (v.patient.tolist(), v.cols["risk"]) for k, v in methods.items()}, f)
-        rep.figure(f, "Risk per patient and method: one point per test rollout (all restarts), median as a line")
-    day = _one_day(out, patients, scale, figs / "one_day.png")
-    if day:
-        rep.figure(figs / "one_day.png", day)
-    for s in stages:
-        if s.kind == "train" and (out / s.name).exists():
-            f = figs / f"learning_{s.name}.png"
-            if learning_curves_figure(out / s.name, s.patients, s.restarts, f, f"{s.name}: validation risk"):
-                rep.figure(f, f"Learning curves of {s.name} (validation risk per epoch, one line per restart)")
 
+def _section_figures(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
+    """Figures: risk per patient and method (Table 1's rollouts), one test day of RL-Scratch
+    and the baselines (:func:`_one_day`), the learning curves of every training stage."""
+    rep.h(2, "Figures")
+    if ctx.methods:
+        f = ctx.figs / "risk_by_patient.png"
+        risk_points_figure({LABELS.get(k, k): (v.patient.tolist(), v.cols["risk"])
+                            for k, v in ctx.methods.items()}, f)
+        rep.figure(f, "Risk per patient and method: one point per test rollout (all restarts), "
+                      "median as a line")
+    day = _one_day(ctx.out, ctx.patients, ctx.scale, ctx.figs / "one_day.png")
+    if day:
+        rep.figure(ctx.figs / "one_day.png", day)
+    for s in ctx.stages:
+        if s.kind == "train" and (ctx.out / s.name).exists():
+            f = ctx.figs / f"learning_{s.name}.png"
+            if learning_curves_figure(ctx.out / s.name, s.patients, s.restarts, f,
+                                      f"{s.name}: validation risk"):
+                rep.figure(f, f"Learning curves of {s.name} (validation risk per epoch, "
+                              "one line per restart)")
+
+
+def _section_analyses(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
+    """Analyses (SPEC §7): each of its subsections in order, each left out without its data
+    (the heading of insulin after meals is always there)."""
     rep.h(2, "Analyses")
+    for analysis in (_section_insulin_after_meals, _section_model_selection, _section_random_restarts,
+                     _section_transfer, _section_termination, _section_action_space,
+                     _section_meal_predictability):
+        analysis(rep, numbers, ctx)
+
+
+def _section_insulin_after_meals(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
+    """Insulin in the hour after meals: the share of daily insulin given in the hour after
+    meal starts, RL-Scratch against the baselines (Table 1's rollouts)."""
     rep.h(3, "Insulin in the hour after meals")
-    post = {LABELS.get(k, k): v for k, v in methods.items() if k in ("rl-scratch", "bb", "pid", "pidma")}
+    post = {LABELS.get(k, k): v for k, v in ctx.methods.items() if k in ("rl-scratch", "bb", "pid", "pidma")}
     if post:
         rep.table(["Method", "% of daily insulin in the hour after meal starts, median (IQR)"],
                   [[k, _iqr(metrics.median_iqr(v.cols["post_meal_insulin"]), 1)] for k, v in post.items()])
-        numbers["post_meal_insulin"] = {k: metrics.median_iqr(v.cols["post_meal_insulin"]) for k, v in post.items()}
+        numbers["post_meal_insulin"] = {k: metrics.median_iqr(v.cols["post_meal_insulin"])
+                                        for k, v in post.items()}
 
-    sel_stage = next((s for s in stages if s.kind == "test" and s.study in ("selection", "restarts")
-                      and "rl-scratch@last" in data.get(s.name, {})), None)
-    if sel_stage is not None:
-        sel_rows = data[sel_stage.name]
-        study = sel_rows["rl-scratch@last"].pairs()
-        rep.h(3, f"Model selection three ways (RL-Scratch, restarts-study patients: {sel_stage.name})")
-        rows_ = {"last epoch": sel_rows["rl-scratch@last"],
-                 "lowest validation risk": sel_rows["rl-scratch@lowest-risk"],
-                 "lowest risk with min BG ≥ 30 (the rule)": sel_rows["rl-scratch"].on(study)}
-        t = {k: entry(v, {}) for k, v in rows_.items()}
-        numbers["selection"] = t
-        rep.table(["Rule", "Patients", "% failure", "Risk"],
-                  [[k, str(v["n_patients"]), f"{v['fail_rate']:.2f}", _iqr(v["risk"])] for k, v in t.items()])
-    restarts = next((s for s in stages if s.kind == "test" and s.study == "restarts" and s.name in data), None)
-    if restarts is not None:
-        rows = data[restarts.name]["rl-scratch"]
-        chosen = best_restarts(out / restarts.name.replace("test-", "train-", 1), restarts.patients,
-                               restarts.restarts)
-        t = {"every restart": entry(rows, {}), "restart 0 only": entry(rows.where(rows.restart == 0), {}),
-             "the restart the rule picks": entry(rows.on(chosen), {})}
-        numbers["restarts"] = t
-        rep.h(3, f"Random restarts ({restarts.note}; {len(restarts.patients)} patients)")
-        rep.p("Test figures of each restart's selected epoch; the rule picks one restart per patient by "
-              "its validation records (SPEC §6: Table 2's choice).")
-        rep.table(["Restarts", "Patients", "% failure", "Risk"],
-                  [[k, str(v["n_patients"]), f"{v['fail_rate']:.2f}", _iqr(v["risk"])] for k, v in t.items()])
 
-    curve = transfer_curve(out, stages, data, methods.get("pid"))
-    if curve:
-        numbers["transfer"] = curve
-        rep.h(3, "Transfer with 0…N epochs of patient data")
-        rep.table(["Epochs", "Runs", "Median test risk", "% runs beating PID"],
-                  [[str(c["epochs"]), str(c["runs"]), f"{c['median_risk']:.2f}", f"{c['share_beating_pid']:.0f}"]
-                   for c in curve])
-        transfer_figure(curve, figs / "transfer.png")
-        rep.figure(figs / "transfer.png", "RL-Trans after 0…N epochs on the target patient")
+def _section_model_selection(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
+    """Model selection three ways: RL-Scratch's test figures at the last epoch, at the lowest
+    validation risk and by the rule, on the first selection or restarts test stage."""
+    sel_stage = next((s for s in ctx.stages if s.kind == "test" and s.study in ("selection", "restarts")
+                      and "rl-scratch@last" in ctx.data.get(s.name, {})), None)
+    if sel_stage is None:
+        return
+    sel_rows = ctx.data[sel_stage.name]
+    study = sel_rows["rl-scratch@last"].pairs()
+    rep.h(3, f"Model selection three ways (RL-Scratch, restarts-study patients: {sel_stage.name})")
+    rows_ = {"last epoch": sel_rows["rl-scratch@last"],
+             "lowest validation risk": sel_rows["rl-scratch@lowest-risk"],
+             "lowest risk with min BG ≥ 30 (the rule)": sel_rows["rl-scratch"].on(study)}
+    t = {k: entry(v, {}) for k, v in rows_.items()}
+    numbers["selection"] = t
+    rep.table(["Rule", "Patients", "% failure", "Risk"],
+              [[k, str(v["n_patients"]), f"{v['fail_rate']:.2f}", _iqr(v["risk"])] for k, v in t.items()])
 
-    scratch = methods.get("rl-scratch")
-    for study, title in (("termination", "Termination penalty"), ("action", "Action space")):
-        st = [s for s in stages if s.kind == "test" and s.study == study and s.name in data]
-        if st and scratch is not None:
-            variant = data[st[0].name]["rl-scratch"]
-            numbers[study] = _study_block(rep, f"{title} ({st[0].note})", {
-                "RL-Scratch (as in Table 1)": scratch.on(variant.pairs()), st[0].note: variant})
-    meal_stages = [s for s in stages if s.kind == "test" and s.study == "meals" and s.name in data]
-    if meal_stages:
-        rows_ = {}
-        for s in meal_stages:
-            sd = s.name.split("-", 2)[2]
-            rows_[f"PID, SD {sd} h"] = data[s.name].get("pid")
-            rows_[f"RL-Scratch, SD {sd} h"] = data[s.name].get("rl-scratch")
-        numbers["meals"] = _study_block(rep, "Meal predictability (adult#001, predictable meals)", rows_)
 
-    atomic_write_json(tmp / "tables.json", numbers)
-    atomic_write_text(tmp / "report.md", rep.markdown(tmp))
-    atomic_write_text(tmp / "report.html", rep.html("glucorl: the paper's experiments"))
-    return numbers
+def _section_random_restarts(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
+    """Random restarts: the restarts study's RL-Scratch over every restart, restart 0 only and
+    the restart the selection rule picks per patient."""
+    restarts = next((s for s in ctx.stages if s.kind == "test" and s.study == "restarts"
+                     and s.name in ctx.data), None)
+    if restarts is None:
+        return
+    rows = ctx.data[restarts.name]["rl-scratch"]
+    chosen = best_restarts(ctx.out / restarts.name.replace("test-", "train-", 1), restarts.patients,
+                           restarts.restarts)
+    t = {"every restart": entry(rows, {}), "restart 0 only": entry(rows.where(rows.restart == 0), {}),
+         "the restart the rule picks": entry(rows.on(chosen), {})}
+    numbers["restarts"] = t
+    rep.h(3, f"Random restarts ({restarts.note}; {len(restarts.patients)} patients)")
+    rep.p("Test figures of each restart's selected epoch; the rule picks one restart per patient by "
+          "its validation records (SPEC §6: Table 2's choice).")
+    rep.table(["Restarts", "Patients", "% failure", "Risk"],
+              [[k, str(v["n_patients"]), f"{v['fail_rate']:.2f}", _iqr(v["risk"])] for k, v in t.items()])
+
+
+def _section_transfer(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
+    """Transfer with 0…N epochs of patient data: RL-Trans's median test risk and share of runs
+    beating PID after each number of epochs (:func:`transfer_curve`), table and figure."""
+    curve = transfer_curve(ctx.out, ctx.stages, ctx.data, ctx.methods.get("pid"))
+    if not curve:
+        return
+    numbers["transfer"] = curve
+    rep.h(3, "Transfer with 0…N epochs of patient data")
+    rep.table(["Epochs", "Runs", "Median test risk", "% runs beating PID"],
+              [[str(c["epochs"]), str(c["runs"]), f"{c['median_risk']:.2f}", f"{c['share_beating_pid']:.0f}"]
+               for c in curve])
+    transfer_figure(curve, ctx.figs / "transfer.png")
+    rep.figure(ctx.figs / "transfer.png", "RL-Trans after 0…N epochs on the target patient")
+
+
+def _section_termination(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
+    """Termination penalty: RL-Scratch without it against Table 1's RL-Scratch on the same runs."""
+    _variant_study(rep, numbers, ctx, "termination", "Termination penalty")
+
+
+def _section_action_space(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
+    """Action space: RL-Scratch with the other action against Table 1's RL-Scratch on the same runs."""
+    _variant_study(rep, numbers, ctx, "action", "Action space")
+
+
+def _variant_study(rep: Report, numbers: dict[str, Any], ctx: _Context, study: str, title: str) -> None:
+    """A study of one RL-Scratch variant (its first test stage) beside Table 1's RL-Scratch on
+    the variant's patients and restarts; left out without either."""
+    st = [s for s in ctx.stages if s.kind == "test" and s.study == study and s.name in ctx.data]
+    scratch = ctx.methods.get("rl-scratch")
+    if st and scratch is not None:
+        variant = ctx.data[st[0].name]["rl-scratch"]
+        numbers[study] = _study_block(rep, f"{title} ({st[0].note})", {
+            "RL-Scratch (as in Table 1)": scratch.on(variant.pairs()), st[0].note: variant})
+
+
+def _section_meal_predictability(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
+    """Meal predictability: PID and RL-Scratch with predictable meals, per meal-time SD."""
+    meal_stages = [s for s in ctx.stages if s.kind == "test" and s.study == "meals" and s.name in ctx.data]
+    if not meal_stages:
+        return
+    rows_ = {}
+    for s in meal_stages:
+        sd = s.name.split("-", 2)[2]
+        rows_[f"PID, SD {sd} h"] = ctx.data[s.name].get("pid")
+        rows_[f"RL-Scratch, SD {sd} h"] = ctx.data[s.name].get("rl-scratch")
+    numbers["meals"] = _study_block(rep, "Meal predictability (adult#001, predictable meals)", rows_)
 
 
 def _one_day(out: Path, patients: Sequence[str], scale: ex.Scale, path: Path) -> str | None:
@@ -596,7 +710,7 @@ def _one_day(out: Path, patients: Sequence[str], scale: ex.Scale, path: Path) ->
     from glucorl.evaluation import baseline_factory, get_protocol, run_rollouts
 
     patient = "adult#001" if "adult#001" in patients else patients[0]
-    sel = out / "train-rl-scratch" / patient.replace("#", "") / "selection.json"
+    sel = JobFolder(out / "train-rl-scratch").selection(patient)
     if not sel.exists():
         return None
     ckpt = json.loads(sel.read_text())

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs.utils import check_env_specs
 
 from glucorl import seeds
@@ -214,6 +215,24 @@ def test_agent_solves_a_small_control_task_in_seconds():
     assert (err < 0.1 * (0.8 * c).pow(2).mean()).all(), err
 
 
+def test_the_replay_buffer_holds_no_multiprocessing_semaphore(monkeypatch):
+    """The learner's buffer is one process's: TorchRL's default counters are
+    ``multiprocessing.Value``s, each a named semaphore that the learner's resource tracker
+    unlinked twice at exit (``KeyError: '/mp-…'`` tracebacks from a successful job)."""
+    import multiprocessing.synchronize as sync
+
+    made = []
+    real = sync.SemLock.__init__
+    monkeypatch.setattr(sync.SemLock, "__init__", lambda self, *a, **k: (made.append(a), real(self, *a, **k))[1])
+    buf = replay.make_buffer(100)
+    buf.extend(TensorDict({"x": torch.arange(30.0).reshape(10, 3)}, [10, 3]))
+    assert buf.sample(4).shape == (4, 3) and len(buf) == 10 and buf._writer._write_count == 10
+    assert made == []
+    torchrl_default = ReplayBuffer(storage=LazyTensorStorage(100))   # what it replaces: the test can fail
+    torchrl_default.extend(TensorDict({"x": torch.zeros(2, 3)}, [2, 3]))
+    assert made
+
+
 def test_compact_replay_rebuilds_the_next_window():
     obs = torch.arange(2 * 2 * 5, dtype=torch.float32).reshape(2, 1, 2, 5)
     nxt = torch.cat([obs[..., 1:], torch.full((2, 1, 2, 1), -1.0)], -1)
@@ -247,7 +266,7 @@ def test_checkpoint_split_round_trip_gives_identical_actions(tmp_path):
     p, s = stacked.init_params(cfg.net, cfg.env.obs_shape, [4, 5])
     s = s.apply(lambda t: t + torch.rand_like(t))   # running statistics of a trained BatchNorm
     log_alpha = torch.tensor([-0.5, 0.25])
-    for k, ckpt in enumerate(checkpoints.split(p, s, cfg, ["adult#001", "child#002"], [{"epoch": 0}] * 2,
+    for k, ckpt in enumerate(checkpoints.per_run(p, s, cfg, ["adult#001", "child#002"], [{"epoch": 0}] * 2,
                                                log_alpha)):
         checkpoints.atomic_torch_save(tmp_path / f"{k}.pt", ckpt)
     states = [checkpoints.load(tmp_path / f"{k}.pt") for k in range(2)]
@@ -276,7 +295,7 @@ def test_bad_checkpoints_are_refused(tmp_path):
     with pytest.raises(CheckpointError, match="not a glucorl"):
         checkpoints.load(tmp_path / "other.pt")
     p, s = stacked.init_params(cfg.net, cfg.env.obs_shape, [0])
-    checkpoints.atomic_torch_save(tmp_path / "p.pt", checkpoints.split(p, s, cfg, ["adult#001"], [{}], torch.zeros(1))[0])
+    checkpoints.atomic_torch_save(tmp_path / "p.pt", checkpoints.per_run(p, s, cfg, ["adult#001"], [{}], torch.zeros(1))[0])
     bigger = make_config("smoke", "rl-scratch", net=NetConfig("mlp", 32, 1))
     with pytest.raises(CheckpointError, match="does not match"):
         checkpoints.stacked_weights([checkpoints.load(tmp_path / "p.pt")], bigger)

@@ -20,7 +20,7 @@ from glucorl.agents.selection import FALLBACK, fallback_epoch, select
 from glucorl.controllers import AnnouncedBolus
 from glucorl.envs import ActionMap, EnvConfig, episode_figures
 from glucorl.simulation.simulator import SimConfig
-from workers.job import JOB_FORMAT, JobError, check_resume
+from glucorl.jobs import JOB_FORMAT, JobError, check_resume
 
 PATIENTS = ["child#001", "adolescent#004", "adult#001"]
 
@@ -231,7 +231,7 @@ def test_rl_trans_restarts_alpha_and_checkpoints_carry_it():
 
     src_cfg = make_config("smoke", "rl-scratch")
     p, st = stacked.init_params(src_cfg.net, src_cfg.env.obs_shape, [0])
-    source, = checkpoints.split(p, st, src_cfg, ["adult#001"], [{"epoch": 7}], torch.tensor([1.5]))
+    source, = checkpoints.per_run(p, st, src_cfg, ["adult#001"], [{"epoch": 7}], torch.tensor([1.5]))
     assert source["log_alpha"] == 1.5
     cfg = make_config("smoke", "rl-trans")
     threads = torch.get_num_threads()

@@ -320,6 +320,48 @@ def test_run_command_writes_the_baseline_table_and_a_trained_agent(ray_local, tm
     assert "adult#001" in (tmp_path / "rl-scratch" / "report.md").read_text()
 
 
+def test_a_train_job_off_a_terminal_logs_every_scalar_to_csv_and_prints_no_traceback(tmp_path):
+    """A smoke ``train`` in its own process (its own embedded Ray), its output to pipes as in
+    a log file: TorchRL's CSV logger gets every epoch's scalars (the records' figures), the
+    screen one plain line per epoch (no progress-bar redraws) and no traceback."""
+    import shutil
+    import tempfile
+
+    out = tmp_path / "job"
+    ray_tmp = tempfile.mkdtemp(prefix="ray-", dir="/tmp")   # short: Ray's socket paths
+    try:
+        p = subprocess.run([sys.executable, str(ROOT / "launch.py"), "train", "--method", "rl-scratch",
+                            "--patients", "adult#001", "--preset", "smoke", "--logger", "csv",
+                            "--no-dashboard", "--out", str(out)],
+                           cwd=ROOT, capture_output=True, text=True, timeout=900,
+                           env=os.environ | {"RAY_TMPDIR": ray_tmp})
+        # the actors' own stderr too (what Ray forwards to the screen while the driver runs)
+        workers = {f.name: f.read_text(errors="replace")
+                   for f in Path(ray_tmp).glob("**/logs/worker-*.err")}
+    finally:
+        shutil.rmtree(ray_tmp, ignore_errors=True)
+    assert p.returncode == 0, p.stderr[-4000:]
+    assert workers, "no worker logs under RAY_TMPDIR"
+    assert "Traceback" not in p.stdout + p.stderr, p.stderr[-4000:]
+    assert {f: t for f, t in workers.items() if "Traceback" in t} == {}
+    run = out / "adult001" / "restart_0"
+    recs = json.loads((run / "epochs.json").read_text())
+    scalars = run / "csv" / "scalars"
+
+    def logged(name):
+        rows = [line.split(",") for line in (scalars / f"{name}.csv").read_text().splitlines()]
+        return {int(e): float(v) for e, v in rows}
+
+    assert logged("val_risk") == pytest.approx({r["epoch"]: r["val_risk"] for r in recs})
+    assert logged("updates_per_s") == pytest.approx({r["epoch"]: r["updates_per_s"] for r in recs})
+    trained = [r for r in recs if "alpha" in r]
+    assert trained, recs
+    for name in ("loss_actor", "loss_qvalue", "loss_value", "alpha"):
+        assert logged(name) == pytest.approx({r["epoch"]: r[name] for r in trained}), name
+    assert not (run / "tensorboard").exists()
+    assert p.stderr.count("validation risk") == len(recs) and "\r" not in p.stderr
+
+
 # ------------------------------------------------------- every subcommand, bad values
 def _checkpoint(path: Path, preset: str, method: str) -> Path:
     """A real checkpoint file of ``method`` under ``preset`` (fresh networks)."""

@@ -13,8 +13,8 @@ from glucorl.agents import checkpoints, replay
 from glucorl.agents.config import POPULATION, make_config
 from glucorl.envs import GlucoseEnv, observation, observation_bounds
 from workers.collector import CollectorWorker
-from workers.job import check_resume, JOB_FORMAT, JobError
-from workers.run import split
+from glucorl.jobs import JOB_FORMAT, JobError, check_resume
+from workers.run import share_rollouts
 
 from conftest import assert_one_line_error, run_main
 
@@ -54,7 +54,7 @@ def test_rollout_rows_mix_patients_over_the_collectors():
     same number of rows, each row simulates its patient (its basal rate), no other patient
     is there."""
     cfg = make_config("smoke", "rl-pop", patients=TRAIN, n_envs=6)
-    sizes = split(cfg.n_envs, 2)
+    sizes = share_rollouts(cfg.n_envs, 2)
     names, basal = [], []
     for c, n in enumerate(sizes):
         w = CollectorWorker(cfg, [(POPULATION, 0)], rows=n, first_seeds=[1000 * c], random_frames=0,

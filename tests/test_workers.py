@@ -18,8 +18,9 @@ from conftest import run_main
 from glucorl import seeds
 from glucorl.agents.checkpoints import load as load_checkpoint
 from glucorl.agents.config import make_config
+from glucorl.jobs import JobError, JobSpec
 from workers import job as jobs
-from workers.run import load_state, split
+from workers.run import load_state, share_rollouts
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -28,16 +29,16 @@ def smoke_job(tmp_path: Path, epochs: int, on_epoch=None, **plan_kw) -> jobs.Job
     import ray
 
     cfg = make_config("smoke", "rl-scratch", epochs=epochs)
-    spec = jobs.JobSpec(cfg, ["adult#001"], restarts=1)
-    plan = jobs.plan(ray.cluster_resources()["CPU"], collectors=2, evaluators=1, groups=1, **plan_kw)
-    return jobs.Job(spec, tmp_path, plan, progress=False, tensorboard=True, on_epoch=on_epoch).run()
+    spec = JobSpec(cfg, ["adult#001"], restarts=1)
+    plan = jobs.plan_actors(ray.cluster_resources()["CPU"], collectors=2, evaluators=1, groups=1, **plan_kw)
+    return jobs.Job(spec, tmp_path, plan, progress=False, on_epoch=on_epoch).run()
 
 
 def test_rollouts_split_over_collectors():
-    assert split(8, 2) == [4, 4] and split(5, 2) == [3, 2] and split(3, 3) == [1, 1, 1]
+    assert share_rollouts(8, 2) == [4, 4] and share_rollouts(5, 2) == [3, 2] and share_rollouts(3, 3) == [1, 1, 1]
 
 
-def _logical_cpus(p: jobs.Plan) -> float:
+def _logical_cpus(p: jobs.ActorPlan) -> float:
     return p.parallel_groups * (p.resources.learner_cpus + p.collectors * p.resources.collector_cpus) \
         + p.evaluators * p.evaluator_cpus
 
@@ -46,17 +47,17 @@ def test_plan_fits_a_two_core_machine_and_scales():
     """A 2-core laptop: the whole shape fits its 2 logical CPUs and the learner, the one actor
     busy all the time, gets both cores' threads. A big cluster: groups side by side, a core
     per evaluator, light collectors, the spare cores in the learners' threads (at most 8)."""
-    p = jobs.plan(2, collectors=None, evaluators=None, groups=1)
+    p = jobs.plan_actors(2, collectors=None, evaluators=None, groups=1)
     assert (p.collectors, p.evaluators, p.parallel_groups) == (2, 1, 1)
     assert _logical_cpus(p) <= 2 + 1e-9 and p.resources.learner_threads == 2
     assert p.resources.learner_cpus > p.resources.collector_cpus
-    assert jobs.plan(2, collectors=None, evaluators=None, groups=1, learner_threads=1).resources.learner_threads == 1
-    big = jobs.plan(64, collectors=None, evaluators=None, groups=12)
+    assert jobs.plan_actors(2, collectors=None, evaluators=None, groups=1, learner_threads=1).resources.learner_threads == 1
+    big = jobs.plan_actors(64, collectors=None, evaluators=None, groups=12)
     assert big.parallel_groups > 1 and big.evaluator_cpus == 1.0
     assert big.resources.collector_cpus == jobs.COLLECTOR_CPUS and _logical_cpus(big) <= 64 + 1e-9
     assert big.resources.learner_threads == min(jobs.MAX_LEARNER_THREADS, (64 - big.evaluators) // big.parallel_groups)
     assert big.parallel_groups * (1 + big.collectors) + big.evaluators <= 64
-    huge = jobs.plan(256, collectors=None, evaluators=None, groups=1)
+    huge = jobs.plan_actors(256, collectors=None, evaluators=None, groups=1)
     assert huge.resources.learner_threads == jobs.MAX_LEARNER_THREADS
 
 
@@ -71,7 +72,7 @@ def test_time_left_of_a_minutes_job_fills_the_free_slots_first():
 
 def test_groups_of_a_job():
     cfg = make_config("smoke", "rl-scratch")
-    spec = jobs.JobSpec(cfg, ["adult#001", "child#001", "adult#002"], restarts=2)
+    spec = JobSpec(cfg, ["adult#001", "child#001", "adult#002"], restarts=2)
     assert spec.groups() == [spec.runs()] and len(spec.runs()) == 6
     spec.group_size = 4
     assert spec.groups() == [spec.runs()[:4], spec.runs()[4:]]
@@ -182,7 +183,7 @@ def test_ray_client_initialization_failure_is_tried_again(monkeypatch):
     with socket.socket() as server:
         server.bind(("127.0.0.1", 0))
         server.listen()
-        with pytest.raises(jobs.JobError, match="Initialization failure"):  # 3 failures: the job's
+        with pytest.raises(JobError, match="Initialization failure"):  # 3 failures: the job's
             jobs.connect(f"ray://127.0.0.1:{server.getsockname()[1]}")
     assert len(calls) == 3
 
@@ -325,9 +326,10 @@ def kill_a_collector(monkeypatch, settled, restarts: bool) -> dict:
             driver.loop.later(0.1, lambda: _collected(driver, c, ref, data))
             return
         collected(driver, c, ref, data)
-        if not killed and len(driver.pids) == driver.n_collectors:
-            killed["c"], killed["pid"] = c, driver.pids[c]
-            os.kill(driver.pids[c], signal.SIGKILL)
+        pids = driver.health.pids
+        if not killed and len(pids) == driver.n_collectors:
+            killed["c"], killed["pid"] = c, pids[c]
+            os.kill(pids[c], signal.SIGKILL)
             if restarts:
                 wait_until_alive(driver.collectors[c])
 
@@ -386,17 +388,17 @@ def test_killed_collector_evaluator_and_learner_come_back_and_training_goes_on(r
 
     def on_epoch(driver, k, record):
         if record["epoch"] == 1:  # the evaluator: epochs 2.. are evaluated after it is back
-            killed["evaluator"] = driver.pool.pids[0]
-            os.kill(driver.pool.pids[0], signal.SIGKILL)
+            killed["evaluator"] = driver.pool.health.pids[0]
+            os.kill(driver.pool.health.pids[0], signal.SIGKILL)
             wait_until_alive(driver.pool.actors[0])
 
     res = smoke_job(tmp_path, epochs=8, on_epoch=on_epoch)
     d, = res.groups
     records = d.records[0]
     assert [r["epoch"] for r in records] == list(range(8))   # each epoch's record once
-    assert d.collector_restarts == 1 and d.pids[killed["c"]] != killed["pid"]
+    assert d.collector_restarts == 1 and d.health.pids[killed["c"]] != killed["pid"]
     assert records[-1]["collector_restarts"] == 1
-    assert d.pool.pids[0] != killed["evaluator"]
+    assert d.pool.health.pids[0] != killed["evaluator"]
     # the learner: rebuilt in the job from the last epoch's state, the epoch under way redone;
     # the rebuilt one killed in its refill: rebuilt again
     assert len(learners) == len(rebuilt) == 1 and learners != rebuilt
@@ -418,10 +420,10 @@ def test_a_group_out_of_recoveries_fails_and_the_job_goes_on(ray_local, tmp_path
 
     learners = kill_the_learner_after(monkeypatch, epoch=0)
     cfg = make_config("smoke", "rl-scratch", epochs=3)
-    spec = jobs.JobSpec(cfg, ["adult#001", "child#001"], restarts=1, group_size=1)
-    plan = jobs.plan(ray.cluster_resources()["CPU"], collectors=1, evaluators=1, groups=2,
+    spec = JobSpec(cfg, ["adult#001", "child#001"], restarts=1, group_size=1)
+    plan = jobs.plan_actors(ray.cluster_resources()["CPU"], collectors=1, evaluators=1, groups=2,
                      parallel_groups=1, max_recoveries=0)
-    res = jobs.Job(spec, tmp_path, plan, progress=False, tensorboard=False).run()
+    res = jobs.Job(spec, tmp_path, plan, progress=False, logger="none").run()
     assert len(learners) == 1 and res.recoveries == 1
     assert len(res.failed) == 1 and "adult#001" in res.failed[0] and "max_recoveries=0" in res.failed[0]
     assert not (tmp_path / "adult001" / "summary.json").exists()    # stopped: no test results
@@ -435,15 +437,15 @@ def test_a_collector_out_of_restarts_is_dropped_and_the_others_go_on(ray_local, 
 
     import ray
 
-    killed = kill_a_collector(monkeypatch, lambda d: killed["c"] not in d.alive, restarts=False)
+    killed = kill_a_collector(monkeypatch, lambda d: killed["c"] not in d.health.alive, restarts=False)
     cfg = make_config("smoke", "rl-scratch", epochs=10)
-    spec = jobs.JobSpec(cfg, ["adult#001"], restarts=1)
-    plan = jobs.plan(ray.cluster_resources()["CPU"], collectors=2, evaluators=1, groups=1)
+    spec = JobSpec(cfg, ["adult#001"], restarts=1)
+    plan = jobs.plan_actors(ray.cluster_resources()["CPU"], collectors=2, evaluators=1, groups=1)
     plan = dataclasses.replace(plan, resources=dataclasses.replace(plan.resources, max_restarts=0))
-    res = jobs.Job(spec, tmp_path, plan, progress=False, tensorboard=False).run()
+    res = jobs.Job(spec, tmp_path, plan, progress=False, logger="none").run()
     d, = res.groups
     assert [r["epoch"] for r in d.records[0]] == list(range(10))
-    assert d.alive == {1 - killed["c"]} and d.collector_restarts == 0
+    assert d.health.alive == {1 - killed["c"]} and d.collector_restarts == 0
 
 
 def _launcher(out: Path, *args: str) -> subprocess.Popen:
@@ -522,15 +524,15 @@ def test_two_patients_with_two_restarts_in_groups(ray_local, tmp_path):
     import ray
 
     cfg = make_config("smoke", "rl-scratch", epochs=2, test_every=0)
-    spec = jobs.JobSpec(cfg, ["adult#001", "child#001"], restarts=2, group_size=2)
-    plan = jobs.plan(ray.cluster_resources()["CPU"], collectors=1, evaluators=1, groups=2, parallel_groups=2)
+    spec = JobSpec(cfg, ["adult#001", "child#001"], restarts=2, group_size=2)
+    plan = jobs.plan_actors(ray.cluster_resources()["CPU"], collectors=1, evaluators=1, groups=2, parallel_groups=2)
     assert plan.parallel_groups == 2 and plan.resources.collector_cpus < 0.5
-    res = jobs.Job(spec, tmp_path, plan, progress=False, tensorboard=False).run()
+    res = jobs.Job(spec, tmp_path, plan, progress=False, logger="none").run()
     assert [[(r.patient, r.restart) for r in d.runs] for d in res.groups] == [
         [("adult#001", 0), ("adult#001", 1)], [("child#001", 0), ("child#001", 1)]]
     for d in res.groups:   # each run's collectors took seeds of its own base
-        st = load_state(d.out / "state" / "state.pt")
-        assert [json.loads((r.out / "config.json").read_text())["seed_base"] for r in d.runs] == [0, 1]
+        st = load_state(d.folder.state)
+        assert [json.loads(r.folder.config.read_text())["seed_base"] for r in d.runs] == [0, 1]
         assert len(st["seed_cursors"][0]) == 2
     for slug, patient in (("adult001", "adult#001"), ("child001", "child#001")):
         sel = json.loads((tmp_path / slug / "selection.json").read_text())
@@ -610,9 +612,9 @@ def test_oracle_with_batchnorm_collects_with_one_rollout_per_collector(ray_local
 
     cfg = make_config("smoke", "oracle", epochs=2, n_envs=1, test_every=0, **{"net.batch_norm": True})
     assert cfg.net.batch_norm
-    spec = jobs.JobSpec(cfg, ["adult#001"], restarts=1)
-    plan = jobs.plan(ray.cluster_resources()["CPU"], collectors=1, evaluators=1, groups=1)
-    res = jobs.Job(spec, tmp_path, plan, progress=False, tensorboard=False).run()
+    spec = JobSpec(cfg, ["adult#001"], restarts=1)
+    plan = jobs.plan_actors(ray.cluster_resources()["CPU"], collectors=1, evaluators=1, groups=1)
+    res = jobs.Job(spec, tmp_path, plan, progress=False, logger="none").run()
     records = res.groups[0].records[0]
     assert len(records) == 2 and records[-1]["updates"] > 0
     assert records[-1]["frames"] > cfg.random_frames

@@ -9,6 +9,12 @@
                   group's checkpoint (all runs in one batch), off the learner's path.
     run.py        GroupDriver: one run group (K runs: patients × restarts) as an event loop
                   over those actors; per-run checkpoints and records, the group's resume state.
-    job.py        Job: Ray start/connect, resources, groups over the cluster, progress,
-                  TensorBoard, the final test evaluation and summaries.
+    loop.py       the event loop they share, and ActorHealth (deaths, restarts, retries of a
+                  set of actors: the collectors of a group, the evaluator pool).
+    job.py        train(request, folder): the one way a training job runs (launch.py train and
+                  the paper's training stages): Ray start/connect, the actor plan, groups over
+                  the cluster, progress, the experiment logger, the final tests and summaries.
+    paper.py      PaperJob: launch.py paper, the plan's stages one after another.
+
+The job's request, folder layout and report are Ray-free, in ``glucorl.jobs``.
 """

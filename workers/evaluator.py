@@ -21,24 +21,24 @@ import torch
 from tensordict import TensorDict
 
 from glucorl.agents.config import TrainConfig
-from glucorl.agents.evaluate import Run, test_figures, test_results, validate
+from glucorl.agents.evaluate import EvalRun, test_figures, test_results, validate
 
-from workers.loop import RETRY_S, gone_for_good
+from workers.loop import RETRY_S, ActorHealth
 
 
 class EvaluatorWorker:
     def __init__(self, threads: int = 1):
         torch.set_num_threads(threads)
 
-    def checkpoint(self, cfg: TrainConfig, runs: list[Run], weights: TensorDict,
-                   test: bool, epoch: int) -> list[dict[str, Any]]:
+    def epoch(self, cfg: TrainConfig, runs: list[EvalRun], weights: TensorDict,
+              test: bool, epoch: int) -> list[dict[str, Any]]:
         """Per run: its validation figures of epoch ``epoch`` (and test figures when ``test``)."""
         out = validate(weights, cfg, runs, epoch)
         if test:
             out = [v | t for v, t in zip(out, test_figures(weights, cfg, runs))]
         return [o | {"eval_pid": os.getpid()} for o in out]
 
-    def final(self, cfg: TrainConfig, runs: list[Run], weights: TensorDict,
+    def final(self, cfg: TrainConfig, runs: list[EvalRun], weights: TensorDict,
               baselines: tuple[str, ...]) -> list[dict]:
         """The test rollouts of K selected policies (weights [K]) and the baselines."""
         return test_results(weights, cfg, runs, baselines)
@@ -61,17 +61,11 @@ class EvaluatorPool:
         self.queue: deque = deque()
         self.loop = loop
         self.restarts = 0
-        self.max_restarts = max_restarts
-        self.deaths: dict[int, int] = {}    # ActorDiedError answers per actor
-        self.pids: dict[int, int] = {}
+        self.health = ActorHealth(n, max_restarts, "evaluator")
 
     def submit(self, method: str, args: tuple, done: Callable[[Any], None]) -> None:
         self.queue.append((method, args, done))
         self._pump()
-
-    @property
-    def busy(self) -> int:
-        return len(self.actors) - len(self.idle) + len(self.queue)
 
     def _pump(self) -> None:
         while self.idle and self.queue:
@@ -82,27 +76,21 @@ class EvaluatorPool:
 
     def _finished(self, i: int, job, ref) -> None:
         import ray
-        from ray.exceptions import ActorDiedError, RayActorError
+        from ray.exceptions import RayActorError
 
         try:
             result = ray.get(ref)
         except RayActorError as e:  # died: Ray restarts it; run the job again
             self.queue.appendleft(job)
-            if isinstance(e, ActorDiedError):
-                self.deaths[i] = self.deaths.get(i, 0) + 1
-                if gone_for_good(self.deaths[i], self.max_restarts):  # the others take its jobs
-                    if not any(a is not None for k, a in enumerate(self.actors) if k != i):
-                        raise RuntimeError("every evaluator died for good") from None
-                    self.actors[i] = None
-                    self._pump()
-                    return
-            self.loop.later(RETRY_S, lambda: (self.idle.append(i), self._pump()))
+            if self.health.failed(i, e):
+                self.loop.later(RETRY_S, lambda: (self.idle.append(i), self._pump()))
+            else:  # dead for good: the others take its jobs
+                self.actors[i] = None
+                self._pump()
             return
         self.idle.append(i)
         if isinstance(result, list) and result and "eval_pid" in result[0]:
-            if i in self.pids and self.pids[i] != result[0]["eval_pid"]:
-                self.restarts += 1
-            self.pids[i] = result[0]["eval_pid"]
+            self.restarts += self.health.answered(i, result[0]["eval_pid"])
         self._pump()
         job[2](result)
 

@@ -3,16 +3,7 @@ TensorBoard, and the per-patient selection and test evaluation.
 
 The job's runs (patients × restarts of one method) train in groups of ``group_size`` (all of
 them by default): each group is one stacked learner and its collectors
-(``workers.run.GroupDriver``). Layout of a job folder (``--out``):
-
-    job.json                       what was asked (config, patients, restarts, collectors,
-                                   group size); a resume must ask the same
-    groups/gNNN/                   group.json (its runs), state/ (state.pt, buffer shards)
-    PATIENT/restart_R/             one folder per run: config.json, checkpoints/, epochs.json,
-                                   tensorboard/, learning_curve.png
-    PATIENT/                       selection.json, summary.json, rollouts.csv, table.md,
-                                   risk_by_patient.png, learning_curve.png (the selected run)
-    summary.json, report.md        every patient, the method beside PID and BB
+(``workers.run.GroupDriver``). The folder's layout: ``glucorl.jobs``.
 
 Groups are started as the cluster's CPUs allow (``parallel_groups``); the evaluator pool is
 shared by all of them.
@@ -23,10 +14,9 @@ are its test patients, each tested (``PATIENT/``) with the one selected checkpoi
 """
 from __future__ import annotations
 
-import json
-import math
 import os
 import socket
+import sys
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -35,18 +25,19 @@ from typing import Any, Callable
 
 import numpy as np
 
+from glucorl import loggers
 from glucorl.actor_counts import default_collectors, default_evaluators
 from glucorl.agents import checkpoints, selection
-from glucorl.agents.config import POPULATION, TrainConfig
 from glucorl.agents.evaluate import learning_curve, write_test_results
-from glucorl.envs import LEGACY_MA_MAP
-from glucorl.io import atomic_write_json, atomic_write_text
+from glucorl.controllers import REFERENCES
+from glucorl.io import atomic_write_json
+from glucorl.jobs import (JobError, JobFolder, JobSpec, TrainRequest, check_resume, job_record, slug,
+                          write_report)
 
 from workers.evaluator import EvaluatorPool
 from workers.loop import Loop
 from workers.run import GroupDriver, Resources, Run, load_state, seed_base
 
-JOB_FORMAT = "glucorl-job-2"
 #: the environment of every worker. glibc malloc: the learner's per-update tensors (MBs each)
 #: would otherwise be mmap-ed and page-faulted afresh at every allocation; keeping them in the
 #: heap made the stacked update 1.2-1.4x faster (bench/learner_throughput.py, 2-core machine).
@@ -56,14 +47,9 @@ JOB_FORMAT = "glucorl-job-2"
 #: (laptop MLP, K = 30, 2-core machine, December 2026)
 WORKER_ENV = {"MALLOC_MMAP_THRESHOLD_": "268435456", "MALLOC_TRIM_THRESHOLD_": "1073741824",
               "OMP_WAIT_POLICY": "PASSIVE"}
-BASELINES = ("pid", "bb")
 #: test rollouts (policy rows) of one evaluator job of final tests: 3,000 rows × 10 days hold
 #: ~140 MB of float32 traces per method (30 patients × 100 rollouts: one job)
 FINAL_ROWS = 3000
-
-
-class JobError(RuntimeError):
-    """A job that cannot start or go on (unreachable cluster, resume mismatch)."""
 
 
 # ---------------------------------------------------------------------- Ray
@@ -140,7 +126,7 @@ def _cluster_info() -> dict[str, Any]:
 
 
 @dataclass(frozen=True)
-class Plan:
+class ActorPlan:
     """How many actors of each kind, and their logical CPUs."""
 
     collectors: int
@@ -158,9 +144,9 @@ COLLECTOR_CPUS = 0.25
 MAX_LEARNER_THREADS = 8
 
 
-def plan(cpus: float, *, collectors: int | None, evaluators: int | None, groups: int,
+def plan_actors(cpus: float, *, collectors: int | None, evaluators: int | None, groups: int,
          parallel_groups: int | None = None, learner_gpus: float = 0.0, max_recoveries: int = 3,
-         learner_threads: int | None = None) -> Plan:
+         learner_threads: int | None = None) -> ActorPlan:
     """Defaults from the cluster's CPUs: 2 collectors per group (more on big machines), one
     evaluator per 4 CPUs; as many groups at once as fit.
 
@@ -181,81 +167,9 @@ def plan(cpus: float, *, collectors: int | None, evaluators: int | None, groups:
     learner_cpus = max(collector_cpus, (cpus - e * evaluator_cpus - p * c * collector_cpus) / p)
     whole = e if share >= 1.0 else 0
     threads = learner_threads or max(1, min(MAX_LEARNER_THREADS, int((cpus - whole) // p)))
-    return Plan(c, e, p, Resources(learner_cpus=learner_cpus, learner_threads=threads,
+    return ActorPlan(c, e, p, Resources(learner_cpus=learner_cpus, learner_threads=threads,
                                    learner_gpus=learner_gpus, collector_cpus=collector_cpus,
                                    max_recoveries=max_recoveries), evaluator_cpus)
-
-
-# ---------------------------------------------------------------------- job spec
-@dataclass
-class JobSpec:
-    config: TrainConfig
-    patients: list[str]
-    restarts: int = 1
-    collectors: int | None = None
-    source_checkpoint: str | None = None
-    group_size: int | None = None      #: runs per group (None: every run in one group)
-
-    def run_name(self, patient: str) -> str:
-        """The run that a test patient's policy comes from: its own, or rl-pop's population."""
-        return POPULATION if self.config.method == "rl-pop" else patient
-
-    def runs(self) -> list[tuple[str, int]]:
-        names = dict.fromkeys(self.run_name(p) for p in self.patients)
-        return [(p, r) for p in names for r in range(self.restarts)]
-
-    def groups(self) -> list[list[tuple[str, int]]]:
-        """The job's runs, in groups of ``group_size``."""
-        runs = self.runs()
-        size = self.group_size or len(runs)
-        return [runs[i:i + size] for i in range(0, len(runs), size)]
-
-
-def _old_ma_map(env: dict[str, Any]) -> str:
-    """The RL-MA map of a saved env without ``ma_map``: RL-MA ran the legacy one; to other
-    variants the map means nothing (they count as the default)."""
-    return LEGACY_MA_MAP if env.get("variant") == "ma" else "authors"
-
-
-#: settings added since earlier job folders were made, with the value those jobs ran with (or a
-#: function of the saved settings beside it that gives it): a folder without them is the same
-#: job as one that asks for that value
-ADDED_SETTINGS = {"config.patients": (), "config.env.context": False, "request.train_patients": None,
-                  "config.env.ma_map": _old_ma_map, "config.learn_after": 0, "config.val_seeds": "fixed",
-                  "config.updates": None}
-
-
-def check_resume(saved: dict[str, Any], asked: dict[str, Any]) -> None:
-    """Refuse to resume a folder made by another job (any difference but the paths; a setting
-    added since the folder was made counts as its old value, :data:`ADDED_SETTINGS`)."""
-    if saved.get("format") != JOB_FORMAT:
-        raise JobError("not a glucorl job folder (job.json of another format)")
-    diffs = _diff(saved, asked)
-    if diffs:
-        raise JobError("the folder was made by another job; different: " + "; ".join(diffs[:6]))
-
-
-def _diff(a: Any, b: Any, path: str = "") -> list[str]:
-    if isinstance(a, dict) and isinstance(b, dict):
-        out = []
-        for k in sorted(set(a) | set(b)):
-            sub = f"{path}.{k}" if path else k
-            old = ADDED_SETTINGS.get(sub)
-            out += _diff(a.get(k, old(a) if callable(old) else old), b.get(k), sub)
-        return out
-    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)) and len(a) == len(b):
-        return [d for i, (x, y) in enumerate(zip(a, b)) for d in _diff(x, y, f"{path}[{i}]")]
-    return [] if a == b else [f"{path}: {a!r} (saved) vs {b!r}"]
-
-
-def saved_job(out: Path) -> dict[str, Any]:
-    path = out / "job.json"
-    if not path.exists():
-        raise JobError(f"--resume {str(out)!r}: no job.json there (not a glucorl training folder)")
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError:
-        raise JobError(f"{path} is corrupt") from None
 
 
 # ---------------------------------------------------------------------- the job
@@ -273,35 +187,45 @@ class JobResult:
 class Job:
     """Every run group of ``spec``, then the per-patient test evaluation."""
 
-    def __init__(self, spec: JobSpec, out: Path, plan: Plan, *, progress: bool = True,
-                 tensorboard: bool = True,
+    def __init__(self, spec: JobSpec, out: Path, plan: ActorPlan, *, progress: bool = True,
+                 logger: str = "tensorboard",
                  on_epoch: Callable[[GroupDriver, int, dict], None] | None = None):
         self.spec, self.out, self.plan = spec, out, plan
-        self.progress, self.tensorboard, self.on_epoch = progress, tensorboard, on_epoch
+        self.folder = JobFolder(out)
+        loggers.check(logger)
+        self.progress, self.logger, self.on_epoch = progress, logger, on_epoch
         self.loop = Loop()
         self.drivers: list[GroupDriver] = []
         self.finals_pending: set[str] = set()
         self.writers: dict[tuple[str, int], Any] = {}
+        self.groups = spec.groups()
+        self.group_of = {run: g for g, runs in enumerate(self.groups) for run in runs}
+        self.source = checkpoints.load(spec.source_checkpoint) if spec.source_checkpoint else None
+        self.pool: EvaluatorPool | None = None      # started by run()
+        self.queue: list[int] = []                  # groups not started yet
+        self.patients_left: list[str] = []          # patients not tested yet
+        self.bar = None
+        self.t0 = time.monotonic()
+        self.last: tuple[str, dict] | None = None   # the newest epoch record, for the bar
+        #: no terminal (a log file, CI): one plain line per group epoch instead of the bar
+        self.lines = progress and not sys.stderr.isatty()
+        self.epoch_records: dict[tuple[int, int], list[dict]] = {}   # (group, epoch) → records
 
     # -- main loop
     def run(self) -> JobResult:
         from tqdm import tqdm
 
         spec, cfg = self.spec, self.spec.config
-        self.source = checkpoints.load(spec.source_checkpoint) if spec.source_checkpoint else None
         self.pool = EvaluatorPool(self.plan.evaluators, self.plan.evaluator_cpus, self.loop,
                                   max_restarts=self.plan.resources.max_restarts)
-        groups = spec.groups()
-        self.group_of = {run: g for g, runs in enumerate(groups) for run in runs}
-        self.groups = groups  # before the queue: _group_complete reads it
-        self.queue = [g for g in range(len(groups)) if not self._group_complete(g)]
-        self.patients_left = [p for p in spec.patients if not (self.out / _slug(p) / "summary.json").exists()]
+        self.queue = [g for g in range(len(self.groups)) if not self._group_complete(g)]
+        self.patients_left = [p for p in spec.patients if not self.folder.patient_summary(p).exists()]
         todo = spec.runs()
         total = len(todo) * cfg.budget()[0] if cfg.minutes is None else None
         # a resumed job starts the bar at the epochs already done (so its rate is this launch's)
         self.bar = tqdm(total=total, unit="epoch", desc=f"{cfg.method} ×{len(todo)} runs",
                         initial=sum(len(self._records(p, r)) for p, r in todo),
-                        disable=not self.progress, dynamic_ncols=True)
+                        disable=not self.progress or self.lines, dynamic_ncols=True)
         self.t0 = time.monotonic()
         try:
             self._maybe_finals(list(self.patients_left))
@@ -313,7 +237,7 @@ class Job:
         finally:
             self.bar.close()
             for w in self.writers.values():
-                w.close()
+                loggers.close(w)
             for d in self.drivers:
                 d.shutdown()
             self.pool.shutdown()
@@ -328,8 +252,8 @@ class Job:
         active = sum(1 for d in self.drivers if not d.training_done and not d.failed)
         while self.queue and active < self.plan.parallel_groups:
             g = self.queue.pop(0)
-            runs = [Run(p, r, self._run_dir(p, r)) for p, r in self.groups[g]]
-            d = GroupDriver(self.spec.config, runs, self._group_dir(g), collectors=self.plan.collectors,
+            runs = [Run(p, r, self.folder.run(p, r)) for p, r in self.groups[g]]
+            d = GroupDriver(self.spec.config, runs, self.folder.group(g), collectors=self.plan.collectors,
                             resources=self.plan.resources, pool=self.pool, loop=self.loop,
                             done=self._group_done, source=self.source, on_epoch=self._epoch)
             self.drivers.append(d)
@@ -340,52 +264,57 @@ class Job:
     def _epoch(self, d: GroupDriver, k: int, record: dict) -> None:
         run = d.runs[k]
         self.bar.update(1)
-        if self.tensorboard:
+        if self.logger != "none":
             w = self.writers.get((run.patient, run.restart))
             if w is None:
-                from torch.utils.tensorboard import SummaryWriter
-                w = self.writers[(run.patient, run.restart)] = SummaryWriter(str(run.out / "tensorboard"))
-            scalars = {f"{key}/{sub}": x for key, v in record.items() if isinstance(v, dict)
-                       for sub, x in v.items()}   # rl-pop: val_risk_by_patient/child#001, ...
-            for key, v in {**record, **scalars}.items():
-                if isinstance(v, (int, float)) and key != "epoch" and math.isfinite(float(v)):
-                    w.add_scalar(key, float(v), record["epoch"])
-            w.flush()
+                w = self.writers[(run.patient, run.restart)] = loggers.open_logger(
+                    self.logger, self.out, run.folder.path, f"{slug(run.patient)}-r{run.restart}")
+            loggers.log_record(w, record)
         self.last = (run.name, record)
+        if self.lines:
+            self._epoch_line(d, record)
         if self.on_epoch is not None:
             self.on_epoch(d, k, record)
 
+    def _epoch_line(self, d: GroupDriver, record: dict) -> None:
+        """Once every run of a group has its record of an epoch: one line (no terminal)."""
+        key = (self.drivers.index(d), record["epoch"])
+        recs = self.epoch_records.setdefault(key, [])
+        recs.append(record)
+        if len(recs) < d.K:
+            return
+        del self.epoch_records[key]
+        risks = sorted(r["val_risk"] for r in recs)
+        cfg = self.spec.config
+        epoch = f"{record['epoch'] + 1}" + (f"/{cfg.budget()[0]}" if cfg.minutes is None else "")
+        spread = f" ({risks[0]:.2f}–{risks[-1]:.2f})" if len(risks) > 1 else ""
+        print(f"{d.name}: epoch {epoch}, validation risk {float(np.median(risks)):.2f}{spread}, "
+              f"{record['updates']:,} updates per run, {record['updates_per_s'] * d.K:.0f} agent-updates/s, "
+              f"{record['wall_minutes']:.1f} min", file=sys.stderr, flush=True)
+
     def _refresh(self) -> None:
-        active = [d for d in self.drivers if not d.finished and hasattr(d, "frames")]
+        active = [p for p in (d.progress() for d in self.drivers) if not p.finished]
         if not active:
             return
-        steps = sum(d.frames * d.K for d in active)
-        ups = sum((d.updates - d.updates0) * d.K for d in active) / max(1e-9, time.monotonic() - self.t0)
+        steps = sum(p.frames * p.runs for p in active)
+        ups = sum(p.updates_here * p.runs for p in active) / max(1e-9, time.monotonic() - self.t0)
         post = {"steps": steps, "agent-upd/s": f"{ups:.0f}"}
         minutes = self.spec.config.minutes
         if minutes is not None:  # no epoch total to count down: the time budget instead
-            now = time.monotonic()
-            running = [d.elapsed0 + now - d.t0 for d in active if not d.training_done]
+            running = [p.training_s for p in active if not p.training_done]
             left = training_seconds_left(minutes * 60, running, len(self.queue), self.plan.parallel_groups)
             post["left"] = self.bar.format_interval(left)
-        if getattr(self, "last", None):
+        if self.last is not None:
             name, rec = self.last
             post["val_risk"] = f"{rec['val_risk']:.2f} ({name} ep {rec['epoch']})"
         self.bar.set_postfix(post, refresh=True)
 
     # -- per group, run and patient
-    def _group_dir(self, g: int) -> Path:
-        return self.out / "groups" / f"g{g:03d}"
-
-    def _run_dir(self, p: str, r: int) -> Path:
-        return self.out / _slug(p) / f"restart_{r}"
-
     def _records(self, p: str, r: int) -> list[dict]:
-        f = self._run_dir(p, r) / "epochs.json"
-        return json.loads(f.read_text()) if f.exists() else []
+        return self.folder.run(p, r).records()
 
     def _group_complete(self, g: int) -> bool:
-        s = self._group_dir(g) / "state" / "state.pt"
+        s = self.folder.group(g).state
         if not s.exists():
             return False
         st = load_state(s)
@@ -412,24 +341,24 @@ class Job:
                 continue
             records = [self._records(run, r) for r in restarts]
             i, rec, rule = selection.select(records)
-            ckpt = self._run_dir(run, i) / "checkpoints" / f"epoch_{rec['epoch']:04d}.pt"
+            ckpt = self.folder.run(run, i).checkpoint(rec["epoch"])
             ready.append(_Final(patient, i, rec, rule, ckpt, records, seed_base(cfg, i)))
             self.finals_pending.add(patient)
         per_job = max(1, FINAL_ROWS // cfg.test_rollouts)
         for start in range(0, len(ready), per_job):
             chunk = ready[start:start + per_job]
             weights = checkpoints.stacked_weights([checkpoints.load(f.checkpoint) for f in chunk], cfg)
-            self.pool.submit("final", (cfg, [(f.patient, f.seed_base) for f in chunk], weights, BASELINES),
+            self.pool.submit("final", (cfg, [(f.patient, f.seed_base) for f in chunk], weights, REFERENCES),
                              lambda results, chunk=chunk: [self._final(f, r) for f, r in zip(chunk, results)])
 
     def _final(self, f: "_Final", results) -> None:
         cfg = self.spec.config
-        pdir = self.out / _slug(f.patient)
+        pdir = self.folder.patient(f.patient)
         pdir.mkdir(parents=True, exist_ok=True)  # an rl-pop test patient has no run folder
         run = "" if self.spec.run_name(f.patient) == f.patient else " (population policy)"
         learning_curve(f.records[f.restart], pdir / "learning_curve.png",
                        f"{cfg.method} {f.patient}{run} (restart {f.restart})")
-        atomic_write_json(pdir / "selection.json", {
+        atomic_write_json(self.folder.selection(f.patient), {
             "restart": f.restart, "epoch": f.record["epoch"], "rule": f.rule, "checkpoint": str(f.checkpoint),
             "record": f.record, "compared": selection.comparison(f.records[f.restart])})
         write_test_results(cfg, f.patient, results, pdir, f.checkpoint, f.record, f.seed_base)  # summary.json last
@@ -451,87 +380,68 @@ class _Final:
     seed_base: int
 
 
-def _slug(patient: str) -> str:
-    return patient.replace("#", "")
+def train(request: TrainRequest, out: Path, *, resume: bool = False, address: str | None = None,
+          dashboard: bool = True, progress: bool = True, evaluators: int | None = None,
+          parallel_groups: int | None = None, learner_threads: int | None = None,
+          gpus_per_group: float = 1.0, max_recoveries: int = 3, logger: str = "tensorboard") -> JobResult:
+    """Run a training job: check the request (and, with ``resume``, that ``out`` holds the
+    same job), start or join Ray (``address``: None for an embedded local Ray, ``auto`` or
+    HOST:PORT), plan the actors, write job.json, train every group, select and test each
+    patient, write the job's report. The one entry point of ``launch.py train`` and of the
+    paper runner's training stages. Raises :class:`JobError` on a job that cannot start;
+    Ctrl-C (KeyboardInterrupt) leaves the state of the last epoch to resume from."""
+    import ray
+    import torch
+
+    loggers.check(logger)
+    folder = JobFolder(out)
+    saved = folder.saved() if resume else None
+    if saved is None and folder.job.exists():
+        raise JobError(f"{out} already holds a training job: resume it with --resume {out}, "
+                       f"or choose another --out")
+    source = checkpoints.load(request.source_checkpoint) if request.source_checkpoint else None
+    spec = request.spec(source)
+    cfg = spec.config
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available() and address is None:
+        raise JobError("--device cuda: no CUDA device is available")
+    if source is not None:  # refuse a bad source before anything starts
+        checkpoints.check_source(source, cfg)
+    record = job_record(request, cfg)
+    if saved is not None:
+        check_resume({k: saved.get(k) for k in record}, record)
+    started_ray = not ray.is_initialized()
+    info = connect(address, dashboard=dashboard)
+    try:
+        p = plan_actors(info["cpus"], collectors=request.collectors, evaluators=evaluators,
+                 groups=len(spec.groups()), parallel_groups=parallel_groups,
+                 learner_threads=learner_threads,
+                 learner_gpus=gpus_per_group if cfg.device.startswith("cuda") else 0.0,
+                 max_recoveries=max_recoveries)
+        if saved is None:
+            folder.path.mkdir(parents=True, exist_ok=True)
+            atomic_write_json(folder.job, record)
+        print(describe(info, p), flush=True)
+        return Job(spec, folder.path, p, progress=progress, logger=logger).run()
+    finally:
+        if started_ray and ray.is_initialized():
+            ray.shutdown()
 
 
-def write_report(out: Path) -> dict[str, Any]:
-    """summary.json and report.md of a job folder from its patients' summaries."""
-    rows, per_patient = [], {}
-    for s in sorted(out.glob("*/summary.json")):
-        summ = json.loads(s.read_text())
-        patient = summ["settings"]["patient"]
-        methods = {m: {"risk_median": v["risk"]["median"], "risk_q25": v["risk"]["q25"],
-                       "risk_q75": v["risk"]["q75"], "eu_median": v["eu"]["median"],
-                       "fail_rate": v["fail_rate"]} for m, v in summ["methods"].items()}
-        per_patient[patient] = methods
-        rows.append((patient, methods))
-    if not rows:
-        return {}
-    names = list(rows[0][1])
-    lines = ["# Test results per patient", "", "Median risk (IQR) over the test rollouts; failure "
-             "= % of rollouts with BG < 5 mg/dL.", "",
-             "| patient | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
-    for patient, methods in rows:
-        cells = [f"{methods[m]['risk_median']:.2f} ({methods[m]['risk_q25']:.2f}–{methods[m]['risk_q75']:.2f}), "
-                 f"{methods[m]['fail_rate']:.1f}%" if m in methods else "–" for m in names]
-        lines.append(f"| {patient} | " + " | ".join(cells) + " |")
-    runs = {}
-    for f in sorted(out.glob("*/restart_*/epochs.json")):
-        recs = json.loads(f.read_text())
-        if recs:
-            runs[f"{f.parent.parent.name} {f.parent.name}"] = {
-                "epochs": len(recs), "collector_restarts": recs[-1].get("collector_restarts", 0),
-                "recoveries": recs[-1].get("recoveries", 0)}
-    if runs:
-        lines += ["", "Per run: epochs, collector restarts by Ray, learner recoveries in the job.", "",
-                  "| run | epochs | collector restarts | recoveries |", "|---|---|---|---|"]
-        lines += [f"| {name} | {r['epochs']} | {r['collector_restarts']} | {r['recoveries']} |"
-                  for name, r in runs.items()]
-    summary = {"patients": per_patient, "runs": runs}
-    if len(rows) > 1:
-        summary |= _table_one(out, per_patient, lines)
-    atomic_write_json(out / "summary.json", summary)
-    atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
-    return summary
+def result_lines(result: JobResult) -> list[str]:
+    """What a finished job prints: each patient's median test risk beside the baselines, the
+    actors' restarts, where the results are."""
+    lines = []
+    for patient, methods in result.summary.get("patients", {}).items():
+        cells = ", ".join(f"{m} {v['risk_median']:.2f} ({v['fail_rate']:.1f}% fail)" for m, v in methods.items())
+        lines.append(f"{patient}: median test risk {cells}")
+    if result.collector_restarts or result.evaluator_restarts or result.recoveries:
+        lines.append(f"actor restarts: {result.collector_restarts} collector, {result.evaluator_restarts} "
+                     f"evaluator; learner recoveries: {result.recoveries}")
+    lines.append(f"wrote {result.out} (report.md, summary.json; per patient and run below it)")
+    return lines
 
 
-def _table_one(out: Path, per_patient: dict[str, dict], lines: list[str]) -> dict[str, Any]:
-    """The paper's Table-1 layout over the job's patients (rollouts pooled, each age group
-    apart, Mood and binomial tests against PID and BB on the same seeds), the median over
-    patients of each patient's median risk, and the per-patient figure; appended to ``lines``."""
-    from glucorl import patients as patient_table
-    from glucorl import report
-    from glucorl.evaluation import GROUP_TITLES, LABELS, risk_points_figure
-
-    methods = report.job_rows(out)
-    tables = report.table(methods)
-    rep = report.Report()
-    rep.h(1, "Table-1 layout")
-    rep.p("Rollouts of the patients above pooled: median (IQR), % failure, p-values against PID "
-          "and BB on the same test seeds.")
-    for g, block in tables.items():
-        rep.h(2, "All patients" if g == "all" else GROUP_TITLES[g])
-        rep.table(report.TABLE_HEAD, report.table_rows(block))
-    names = list(next(iter(per_patient.values())))
-    medians: dict[str, dict[str, float]] = {}
-    for g in ("all",) + patient_table.GROUPS:
-        ps = [p for p in per_patient if g == "all" or p.startswith(g + "#")]
-        if ps:
-            medians[g] = {m: float(np.median([per_patient[p][m]["risk_median"] for p in ps if m in per_patient[p]]))
-                          for m in names}
-            medians[g]["n_patients"] = len(ps)
-    rep.h(2, "Median over patients of each patient's median risk")
-    rep.table(["patients", "n", *(LABELS.get(m, m) for m in names)],
-              [[g, str(v["n_patients"]), *(f"{v[m]:.2f}" for m in names)] for g, v in medians.items()])
-    figure = out / "risk_by_patient.png"
-    risk_points_figure({m: (r.patient, r.cols["risk"]) for m, r in methods.items()}, figure)
-    rep.figure(figure, "Risk per patient: one point per test rollout, the median as a line")
-    lines += ["", rep.markdown(out).rstrip("\n")]
-    return {"table": tables, "median_of_patient_medians": medians}
-
-
-def describe(info: dict[str, Any], p: Plan) -> str:
+def describe(info: dict[str, Any], p: ActorPlan) -> str:
     dash = info.get("dashboard")
     if dash and not dash.startswith("http"):
         dash = "http://" + dash

@@ -58,3 +58,41 @@ def gone_for_good(deaths: int, max_restarts: int) -> bool:
     to one that is dead for good raises at once, so one death more than that settles it.
     """
     return deaths > max_restarts + 1
+
+
+class ActorHealth:
+    """Deaths and restarts of a set of ``n`` actors that Ray restarts (``max_restarts``), for
+    whoever gives them calls (a group's collectors, the evaluator pool): the one place that
+    decides whether a failed call is given again, or its actor is dead for good and the
+    others go on without it (RLlib's ``FaultTolerantActorManager`` does this for its actors).
+
+    ``failed(i, exc)`` after actor i's call raised; ``answered(i, pid)`` after it answered
+    (True: a new process answers, i.e. Ray restarted it)."""
+
+    def __init__(self, n: int, max_restarts: int, what: str):
+        self.max_restarts, self.what = max_restarts, what
+        self.alive = set(range(n))
+        self.deaths: dict[int, int] = {}    # ActorDiedError answers per actor
+        self.pids: dict[int, int] = {}
+
+    def failed(self, i: int, exc: Exception) -> bool:
+        """Whether to give actor i's call again (after :data:`RETRY_S`): yes while Ray may be
+        restarting it; no once it is dead for good (:func:`gone_for_good`); raises
+        RuntimeError when no actor of the set is left."""
+        from ray.exceptions import ActorDiedError
+
+        if not isinstance(exc, ActorDiedError):
+            return True
+        self.deaths[i] = self.deaths.get(i, 0) + 1
+        if not gone_for_good(self.deaths[i], self.max_restarts):
+            return True
+        self.alive.discard(i)
+        if not self.alive:
+            raise RuntimeError(f"every {self.what} died for good") from None
+        return False
+
+    def answered(self, i: int, pid: int) -> bool:
+        """Note that actor i answered from process ``pid``; True if that is a restart."""
+        restarted = i in self.pids and self.pids[i] != pid
+        self.pids[i] = pid
+        return restarted

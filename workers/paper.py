@@ -8,8 +8,8 @@ The plan (``glucorl.experiments.plan``) runs stage by stage, in order of depende
     DIR/test-METHOD/          rollouts.csv, items.json            (written as a set)
     DIR/report/               report.md, report.html, tables.json, figures/*.png
 
-A train stage is ``launch.py train`` run in this process on the job's Ray (``--resume`` when
-its folder already holds a job). A baselines or test stage sends its evaluations to Ray as
+A train stage is a training job (``workers.job.train``, what ``launch.py train`` runs) in this
+process on the job's Ray, resumed where its folder already holds one. A baselines or test stage sends its evaluations to Ray as
 tasks (one CPU each) and writes its folder into a temporary sibling renamed into place.
 A stage that fails is retried once; if it fails again it is recorded (with its error) and
 the stages that depend on it are skipped; the others go on. ``--resume`` continues at the
@@ -27,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 from glucorl import experiments as ex
 from glucorl.io import atomic_write_json
+from glucorl.jobs import JobFolder, TrainRequest
 
 if TYPE_CHECKING:
     from glucorl.calibration import Calibration
@@ -39,18 +40,9 @@ class PaperError(RuntimeError):
     """A bad request or folder (printed as one ``error:`` line)."""
 
 
-def _slug(patient: str) -> str:
-    return patient.replace("#", "")
-
-
-def _records(run: Path) -> list[dict]:
-    f = run / "epochs.json"
-    return json.loads(f.read_text()) if f.exists() else []
-
-
 def selected_checkpoint(stage_dir: Path, patient: str) -> Path:
     """The checkpoint a train stage selected for ``patient`` (its selection.json)."""
-    f = stage_dir / _slug(patient) / "selection.json"
+    f = JobFolder(stage_dir).selection(patient)
     if not f.exists():
         raise PaperError(f"{f} is missing: the source's training has no selected model")
     return Path(json.loads(f.read_text())["checkpoint"])
@@ -61,16 +53,16 @@ def test_items(stage: ex.Stage, out: Path) -> list[ex.Item]:
     authors' fallback where no epoch passes it), plus the study's extra checkpoints."""
     from glucorl.agents import selection
 
-    train = out / stage.name.replace("test-", "train-", 1)
+    train = JobFolder(out / stage.name.replace("test-", "train-", 1))
     items = []
     for p in stage.patients:
         for r in range(stage.restarts):
-            run = train / _slug(p) / f"restart_{r}"
-            recs = _records(run)
+            run = train.run(p, r)
+            recs = run.records()
             if not recs:
-                raise PaperError(f"{run}/epochs.json is missing or empty")
+                raise PaperError(f"{run.epochs} is missing or empty")
             sel = selection.select_epoch(recs) or selection.fallback_epoch(recs)
-            ck = lambda e: str(run / "checkpoints" / f"epoch_{e:04d}.pt")  # noqa: E731
+            ck = lambda e: str(run.checkpoint(e))  # noqa: E731
             items.append(ex.Item(stage.method, p, r, r, checkpoint=ck(sel["epoch"]), epoch=sel["epoch"]))
             if stage.study in ("selection", "restarts") and p in _study_patients(stage):
                 last = recs[-1]
@@ -105,8 +97,10 @@ def _evaluate(items: list[ex.Item], cfg, weights, rollouts: int, days: float):
 
 class PaperJob:
     def __init__(self, scale: ex.Scale, out: Path, patients: list[str] | None, restarts: int | None,
-                 *, address: str | None = None, quiet: bool = False, dashboard: bool = True):
+                 *, address: str | None = None, quiet: bool = False, dashboard: bool = True,
+                 logger: str = "tensorboard"):
         self.scale, self.out, self.quiet, self.dashboard = scale, out, quiet, dashboard
+        self.logger = logger
         self.address = address
         self.patients = list(patients or scale.patients)
         self.restarts = restarts or scale.restarts
@@ -147,7 +141,7 @@ class PaperJob:
         started = not ray.is_initialized()
         try:
             print(jobs.describe(jobs.connect(self.address, dashboard=self.dashboard),
-                                jobs.plan(ray.cluster_resources()["CPU"], collectors=None,
+                                jobs.plan_actors(ray.cluster_resources()["CPU"], collectors=None,
                                           evaluators=None, groups=1)), flush=True)
         except jobs.JobError as exc:
             raise PaperError(str(exc)) from None
@@ -211,27 +205,22 @@ class PaperJob:
 
     # ------------------------------------------------------------------ stages
     def _stage_train(self, stage: ex.Stage) -> None:
-        from glucorl.cli import main
+        from workers.job import result_lines, train
 
-        d = self.out / stage.name
-        if (d / "job.json").exists():
-            argv = ["train", "--resume", str(d)]
+        folder = JobFolder(self.out / stage.name)
+        if folder.job.exists():
+            request = TrainRequest.from_dict(folder.saved()["request"])
         else:
-            argv = ["train", "--method", stage.method, "--patients", ",".join(stage.patients),
-                    "--preset", self.scale.preset, "--restarts", str(stage.restarts), "--out", str(d)]
-            for k, v in stage.overrides.items():
-                argv += ["--set", f"{k}={json.dumps(v) if not isinstance(v, str) else v}"]
-            if stage.source:
-                argv += ["--source-checkpoint", str(selected_checkpoint(self.out / stage.source_stage,
-                                                                        stage.source))]
-        if self.quiet:
-            argv.append("--quiet")
-        argv.append("--no-dashboard")
-        rc = main(argv)
-        if rc == 130:
-            raise KeyboardInterrupt
-        if rc != 0:
-            raise RuntimeError(f"launch.py {' '.join(argv)} exited with {rc}")
+            source = stage.source and str(selected_checkpoint(self.out / stage.source_stage, stage.source))
+            request = TrainRequest(stage.method, stage.patients, preset=self.scale.preset,
+                                   restarts=stage.restarts, settings=stage.overrides,
+                                   source_checkpoint=source or None)
+        result = train(request, folder.path, resume=folder.job.exists(), address=self.address,
+                       dashboard=False, progress=not self.quiet, logger=self.logger)
+        for line in result_lines(result):
+            self._log(line)
+        if result.failed:
+            raise RuntimeError("; ".join(result.failed))
 
     def _stage_baselines(self, stage: ex.Stage) -> None:
         self._evaluate_stage(stage, baseline_items(stage), ex.stage_config(stage, self.scale))

@@ -52,14 +52,14 @@ from glucorl.agents.checkpoints import atomic_torch_save, load_torch_file
 from glucorl.agents.config import TrainConfig
 from glucorl.agents.evaluate import learning_curve
 from glucorl.io import atomic_write_json
+from glucorl.jobs import GroupFolder, RunFolder
 from glucorl.seeds import POOL_SIZE
 
 from workers.collector import CollectorWorker
 from workers.learner import LearnerWorker
-from workers.loop import RETRY_S, gone_for_good
+from workers.loop import RETRY_S, ActorHealth
 
 STATE_FORMAT = "glucorl-group-state-1"
-COLLECT_FRAMES = 256      #: frames per run per collector call
 
 
 class RunStateError(ValueError):
@@ -84,14 +84,14 @@ class Run:
 
     patient: str
     restart: int
-    out: Path
+    folder: RunFolder
 
     @property
     def name(self) -> str:
         return f"{self.patient} r{self.restart}"
 
 
-def split(n: int, parts: int) -> list[int]:
+def share_rollouts(n: int, parts: int) -> list[int]:
     """``n`` rollouts over ``parts`` collectors, as evenly as possible."""
     return [n // parts + (k < n % parts) for k in range(parts)]
 
@@ -112,22 +112,52 @@ def load_state(path: Path) -> dict[str, Any]:
     return load_torch_file(path, STATE_FORMAT, RunStateError, "group state")
 
 
+@dataclasses.dataclass(frozen=True)
+class GroupProgress:
+    """A group's progress: frames collected per run, its runs, updates per run since this
+    launch started it, training seconds (all launches), whether training or everything is done."""
+
+    frames: int
+    runs: int
+    updates_here: int
+    training_s: float
+    training_done: bool
+    finished: bool
+    phase: str
+
+
 class GroupDriver:
     """Drives one group in the job's ``loop`` (workers.loop.Loop); ``pool`` is the evaluator
     pool; ``done(driver)`` is called once every epoch is trained and evaluated;
-    ``on_epoch(driver, k, record)`` once per run and epoch."""
+    ``on_epoch(driver, k, record)`` once per run and epoch.
 
-    def __init__(self, cfg: TrainConfig, runs: list[Run], out: Path, *, collectors: int,
+    The group's phases (:attr:`phase`) and the event handlers that move it on; every handler
+    runs in the job's loop, one at a time:
+
+        training   a collector answers (_collected): its transitions go to the learner, which
+                   is kept at utd (_learn, _learned); once the epoch's frames are in
+                   (_advance → _end_epoch), the learner is asked for a snapshot
+        snapshot   the snapshot answers (_snapshot): buffer shard, checkpoints, then state.pt;
+                   the epoch goes to the evaluator pool (_evaluate); back to training, or
+                   training is over (epochs, updates or minutes spent)
+        evaluating training is over; each epoch's evaluation that comes back (_evaluated)
+                   joins epochs.json; with none left (_advance → _finish) the group is
+        finished   and ``done`` is called
+        failed     the learner died more than ``max_recoveries`` times (_recover; before
+                   that, a death rebuilds the group from its last state.pt: ``start`` again)
+    """
+
+    def __init__(self, cfg: TrainConfig, runs: list[Run], folder: GroupFolder, *, collectors: int,
                  resources: Resources, pool, loop, done: Callable[["GroupDriver"], None],
                  source: dict | None = None,
                  on_epoch: Callable[["GroupDriver", int, dict], None] | None = None):
-        self.cfg, self.runs, self.out = cfg, runs, out
+        self.cfg, self.runs, self.folder = cfg, runs, folder
         self.K = len(runs)
         self.n_collectors = min(collectors, cfg.n_envs)
         self.resources, self.pool, self.loop, self.done_cb = resources, pool, loop, done
         self.watch = loop.watch
         self.source, self.on_epoch = source, on_epoch
-        self.name = out.name if self.K > 1 else runs[0].name
+        self.name = folder.path.name if self.K > 1 else runs[0].name
         self.records: list[list[dict[str, Any]]] = [[] for _ in runs]
         self.pending: dict[int, list[dict[str, Any]]] = {}  # epoch -> training records awaiting eval
         self.finished = False
@@ -139,6 +169,51 @@ class GroupDriver:
         self.gen = 0                      # the actors' generation: answers of older ones are dropped
         self.eval_submitted: set[int] = set()   # epochs whose evaluation is with the pool
         self.eval_runs = [(r.patient, seed_base(cfg, r.restart)) for r in runs]
+        # what ``start`` sets from the saved state (or afresh), and the epoch's counters
+        self.epoch = 0                    # next epoch to train
+        self.frames = 0                   # frames collected per run
+        self.elapsed0 = 0.0               # training seconds before this start
+        self.t0 = time.monotonic()        # this start
+        self.learn_from: int | None = None  # frame count at which learning started
+        self.n_shards = 0
+        self.shard_rows: dict[int, int] = {}   # kept buffer shards: rows of each
+        self.written = 0                  # learner rows already in shards
+        self.updates = 0                  # updates per run done (the learner's count)
+        self.updates0 = 0                 # ... at this start
+        self.collectors: list = []
+        self.learner = None
+        self.weights = None               # ObjectRef of the newest policy weights [K]
+        self.in_flight_updates = 0
+        self.learn_calls = 0
+        self.snapshot_due = False         # the epoch has ended; its snapshot is on its way
+        self.cut: dict[str, Any] = {}     # the ended epoch's figures, until its snapshot
+        self.cursors: list[list[int]] = []
+        self.steps: list[int] = []        # steps per collector call, per collector
+        self.frames_per_call: list[int] = []
+        self.health = ActorHealth(0, resources.max_restarts, f"collector of {self.name}")
+        self.parked: set[int] = set()     # collectors waiting for the learner to catch up
+        self.losses: list[dict[str, float]] = [{} for _ in runs]
+        self.compile_seconds: float | None = None
+        self._new_epoch()
+
+    @property
+    def phase(self) -> str:
+        """training | snapshot | evaluating | finished | failed (the class docstring)."""
+        if self.failed:
+            return "failed"
+        if self.finished:
+            return "finished"
+        if self.training_done:
+            return "evaluating"
+        return "snapshot" if self.snapshot_due else "training"
+
+    def progress(self) -> "GroupProgress":
+        """Where the group stands, for the job's progress line."""
+        now = time.monotonic()
+        return GroupProgress(frames=self.frames, runs=self.K, updates_here=self.updates - self.updates0,
+                             training_s=self.elapsed0 + now - self.t0,
+                             training_done=self.training_done, finished=self.finished,
+                             phase=self.phase)
 
     # ------------------------------------------------------------------ start / resume
     def start(self) -> None:
@@ -146,22 +221,21 @@ class GroupDriver:
         from ray.exceptions import RayActorError
 
         cfg, res = self.cfg, self.resources
-        (self.out / "state").mkdir(parents=True, exist_ok=True)
-        atomic_write_json(self.out / "group.json", {"runs": [[r.patient, r.restart] for r in self.runs],
+        self.folder.state_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(self.folder.runs, {"runs": [[r.patient, r.restart] for r in self.runs],
                                                     "config": cfg.to_dict()})
         for run in self.runs:
-            (run.out / "checkpoints").mkdir(parents=True, exist_ok=True)
-            if not (run.out / "config.json").exists():
-                atomic_write_json(run.out / "config.json", {
+            run.folder.checkpoints.mkdir(parents=True, exist_ok=True)
+            if not run.folder.config.exists():
+                atomic_write_json(run.folder.config, {
                     "config": cfg.to_dict(), "patient": run.patient, "restart": run.restart,
-                    "seed_base": seed_base(cfg, run.restart), "group": str(self.out)})
-        state_path = self.out / "state" / "state.pt"
+                    "seed_base": seed_base(cfg, run.restart), "group": str(self.folder.path)})
+        state_path = self.folder.state
         state = load_state(state_path) if state_path.exists() else None
         if state is not None and [tuple(x) for x in state["runs"]] != [(r.patient, r.restart) for r in self.runs]:
             raise RunStateError(f"{state_path} holds other runs than this group's")
         for k, run in enumerate(self.runs):
-            if (run.out / "epochs.json").exists():
-                self.records[k] = json.loads((run.out / "epochs.json").read_text())
+            self.records[k] = run.folder.records()
         self.epoch = state["epoch"] if state else 0            # next epoch to train
         self.frames = state["frames"] if state else 0           # per run
         # training seconds before now: after an in-job rebuild, the time since the state counts
@@ -182,7 +256,7 @@ class GroupDriver:
         self.collectors, self.learner = [], None
         if self.training_done:  # only evaluations were left
             self._evaluate_pending()
-            self._maybe_finish()
+            self._advance()
             return
 
         if state is not None:
@@ -209,7 +283,7 @@ class GroupDriver:
 
         # collectors: disjoint ranges of each run's training seed pool, continued on resume;
         # with another number of collectors, new ranges above every seed used so far
-        sizes = split(cfg.n_envs, self.n_collectors)
+        sizes = share_rollouts(cfg.n_envs, self.n_collectors)
         if cursors and len(cursors) == self.n_collectors:
             self.cursors = [list(c) for c in cursors]
         else:
@@ -227,14 +301,9 @@ class GroupDriver:
                            for c, n in enumerate(sizes)]
         self.steps = [max(1, cfg.collect_frames // n) for n in sizes]
         self.frames_per_call = [s * n for s, n in zip(self.steps, sizes)]
-        self.pids: dict[int, int] = {}
-        self.deaths: dict[int, int] = {}    # ActorDiedError answers per collector
-        self.alive = set(range(self.n_collectors))
+        self.health = ActorHealth(self.n_collectors, res.max_restarts, f"collector of {self.name}")
         self.parked: set[int] = set()
         self._new_epoch()
-        self.losses: list[dict[str, float]] = [{} for _ in self.runs]
-        self.compile_seconds = None
-
         self._evaluate_pending()
         for c in range(self.n_collectors):
             self._collect(c)
@@ -293,7 +362,7 @@ class GroupDriver:
             kept += self.shard_rows[i]
         wc = 0
         for i in reversed(shards):
-            td = load_torch_file(self.out / "state" / f"buffer_{i:04d}.pt", None, RunStateError,
+            td = load_torch_file(self.folder.shard(i), None, RunStateError,
                                  "replay-buffer shard")
             wc = ray.get(self.learner.add.remote(td))
         self.written = wc    # learner rows already in shards
@@ -306,30 +375,23 @@ class GroupDriver:
 
     def _collected(self, c: int, ref, data) -> None:
         import ray
-        from ray.exceptions import ActorDiedError, ObjectLostError, RayActorError
+        from ray.exceptions import ObjectLostError, RayActorError
 
         if not self.collectors:  # training is over; a late answer
             return
         try:
             out = ray.get(ref)
         except (RayActorError, ObjectLostError) as e:
-            # died: Ray restarts it; give it the call again. Or the weights it was given were
-            # lost with the learner's node: the learner's own calls fail too, the group is
-            # rebuilt (a new generation), and this retry is dropped or uses the new weights.
-            if isinstance(e, ActorDiedError):
-                self.deaths[c] = self.deaths.get(c, 0) + 1
-                if gone_for_good(self.deaths[c], self.resources.max_restarts):
-                    self.alive.discard(c)  # out of restarts: go on without it, unless none is left
-                    if not self.alive:
-                        raise RuntimeError(f"{self.name}: every collector died for good") from None
-                    return
-            g = self.gen
-            self.loop.later(RETRY_S, lambda: g == self.gen and self.collectors and self._collect(c))
+            # died: Ray restarts it; give it the call again (out of restarts: go on without
+            # it). Or the weights it was given were lost with the learner's node: the
+            # learner's own calls fail too, the group is rebuilt (a new generation), and this
+            # retry is dropped or uses the new weights.
+            if self.health.failed(c, e):
+                g = self.gen
+                self.loop.later(RETRY_S, lambda: g == self.gen and self.collectors and self._collect(c))
             return
         self.learner.add.remote(data)   # the transitions go from the collector to the learner
-        if c in self.pids and out["pid"] != self.pids[c]:
-            self.collector_restarts += 1
-        self.pids[c] = out["pid"]
+        self.collector_restarts += self.health.answered(c, out["pid"])
         self.cursors[c] = out["seed_cursors"]
         self.frames += out["frames"]
         self.epoch_frames += out["frames"]
@@ -346,7 +408,7 @@ class GroupDriver:
             self._collect(c)
         else:
             self.parked.add(c)
-        self._maybe_end_epoch()
+        self._advance()
 
     def _owed(self) -> float:
         """Updates owed for the frames collected so far: ``utd`` per frame since learning
@@ -398,15 +460,20 @@ class GroupDriver:
             if self._lag() <= self._lag_limit():
                 self.parked.discard(c)
                 self._collect(c)
-        self._maybe_end_epoch()
+        self._advance()
 
     # ------------------------------------------------------------------ epochs
-    def _maybe_end_epoch(self) -> None:
-        cfg = self.cfg
-        if self.snapshot_due or self.training_done:
-            return
-        if self.epoch_frames < cfg.epoch_frames:
-            return
+    def _advance(self) -> None:
+        """The phase changes that follow from the counters, in one place (every handler ends
+        here): training with the epoch's frames all in → snapshot; evaluating with every
+        evaluation back → finished. The snapshot's own answer moves snapshot → training or
+        evaluating (:meth:`_snapshot`), a dead learner any phase → a rebuild or failed."""
+        if self.phase == "training" and self.epoch_frames >= self.cfg.epoch_frames:
+            self._end_epoch()
+        elif self.phase == "evaluating" and not self.pending:
+            self._finish()
+
+    def _end_epoch(self) -> None:
         self.snapshot_due = True
         # this epoch's figures stop here; frames collected from now count towards the next
         self.cut = {"frames": self.frames, "reward": self.epoch_reward, "episodes": self.epoch_episodes,
@@ -441,7 +508,7 @@ class GroupDriver:
                     **self.losses[k]} for k in range(self.K)]
         # the transitions written since the last epoch, then the checkpoints, then the state
         if rows is not None:
-            atomic_torch_save(self.out / "state" / f"buffer_{self.n_shards:04d}.pt", rows)
+            atomic_torch_save(self.folder.shard(self.n_shards), rows)
             self.shard_rows[self.n_shards] = new
             self.n_shards += 1
         # shards wholly older than the newest buffer_size transitions are no longer needed
@@ -452,16 +519,16 @@ class GroupDriver:
             newer += self.shard_rows[i]
         self.written = wc
         sac = snap["sac"]
-        for run, ckpt in zip(self.runs, checkpoints.split(sac["params"], sac["stats"], cfg,
+        for run, ckpt in zip(self.runs, checkpoints.per_run(sac["params"], sac["stats"], cfg,
                                                           [r.patient for r in self.runs], records,
                                                           sac["log_alpha"])):
-            atomic_torch_save(run.out / "checkpoints" / f"epoch_{epoch:04d}.pt", ckpt)
+            atomic_torch_save(run.folder.checkpoint(epoch), ckpt)
         self.epoch += 1
         stop_minutes = cfg.minutes is not None and elapsed / 60 >= cfg.minutes
         stop_updates = cfg.updates is not None and snap["updates"] >= cfg.updates
         self.training_done = self.epoch >= cfg.epochs or stop_minutes or stop_updates
         self.pending[epoch] = records
-        atomic_torch_save(self.out / "state" / "state.pt", {
+        atomic_torch_save(self.folder.state, {
             "format": STATE_FORMAT, "runs": [[r.patient, r.restart] for r in self.runs],
             # the frames of the snapshot: exactly the transitions its shards hold
             "epoch": self.epoch, "frames": cut["frames"], "elapsed_s": elapsed,
@@ -471,21 +538,22 @@ class GroupDriver:
             "collector_restarts": self.collector_restarts, "recoveries": self.recoveries,
             "learner": {k: snap[k] for k in ("updates", "rng", "cuda_rng", "sac", "write_count")}})
         for i in stale:  # only once the state that no longer lists them is written
-            (self.out / "state" / f"buffer_{i:04d}.pt").unlink(missing_ok=True)
+            self.folder.shard(i).unlink(missing_ok=True)
             del self.shard_rows[i]
         self._evaluate(epoch, checkpoints.policy_weights(sac["params"], sac["stats"]))
         self.snapshot_due = False
         if self.training_done:
             self._stop_actors()
+        self._advance()
 
     def _checkpoint_weights(self, epoch: int):
-        states = [checkpoints.load(r.out / "checkpoints" / f"epoch_{epoch:04d}.pt") for r in self.runs]
+        states = [checkpoints.load(r.folder.checkpoint(epoch)) for r in self.runs]
         return checkpoints.stacked_weights(states, self.cfg)
 
     def _evaluate(self, epoch: int, weights) -> None:
         test = self.cfg.test_every > 0 and (epoch + 1) % self.cfg.test_every == 0
         self.eval_submitted.add(epoch)
-        self.pool.submit("checkpoint", (self.cfg, self.eval_runs, weights, test, epoch),
+        self.pool.submit("epoch", (self.cfg, self.eval_runs, weights, test, epoch),
                          lambda result, e=epoch: self._evaluated(e, result))
 
     def _evaluated(self, epoch: int, results: list[dict]) -> None:
@@ -497,18 +565,16 @@ class GroupDriver:
             record = trained[k] | {key: v for key, v in results[k].items() if key != "eval_pid"}
             self.records[k] = sorted([r for r in self.records[k] if r["epoch"] != epoch] + [record],
                                      key=lambda r: r["epoch"])
-            atomic_write_json(run.out / "epochs.json", self.records[k])
+            atomic_write_json(run.folder.epochs, self.records[k])
             if self.on_epoch is not None:
                 self.on_epoch(self, k, record)
-        self._maybe_finish()
+        self._advance()
 
-    def _maybe_finish(self) -> None:
-        if self.finished or not self.training_done or self.pending:
-            return
+    def _finish(self) -> None:
         self.finished = True
         for run, records in zip(self.runs, self.records):
             if records:
-                learning_curve(records, run.out / "learning_curve.png",
+                learning_curve(records, run.folder.learning_curve,
                                f"{self.cfg.method} {run.patient}, restart {run.restart}")
         self.done_cb(self)
 
@@ -516,10 +582,10 @@ class GroupDriver:
     def _stop_actors(self) -> None:
         import ray
 
-        for a in getattr(self, "collectors", []):
+        for a in self.collectors:
             ray.kill(a, no_restart=True)
         self.collectors = []
-        if getattr(self, "learner", None) is not None:
+        if self.learner is not None:
             ray.kill(self.learner, no_restart=True)
             self.learner = None
 

@@ -100,7 +100,7 @@ def check_source(state: dict[str, Any], cfg: TrainConfig) -> None:
                               f"map: {', '.join(other)}")
 
 
-def split(params: TensorDict, stats: TensorDict, cfg: TrainConfig, patients: list[str],
+def per_run(params: TensorDict, stats: TensorDict, cfg: TrainConfig, patients: list[str],
           records: list[dict[str, Any]], log_alpha: torch.Tensor) -> list[dict[str, Any]]:
     """K per-run checkpoints from stacked networks and temperatures ``log_alpha`` [K] (run k:
     ``patients[k]``, ``records[k]``)."""

@@ -24,6 +24,7 @@ from tensordict import TensorDict
 from glucorl import seeds as seed_pools
 from glucorl.agents.config import TrainConfig
 from glucorl.agents.sac import stacked_policy
+from glucorl.controllers import REFERENCES
 from glucorl.envs import ActionMap, observation, oracle_reference
 from glucorl.evaluation import (Protocol, Rollouts, baseline_factory, get_protocol, run_methods, run_rollouts,
                                 write_results)
@@ -31,7 +32,7 @@ from glucorl.io import atomic_save_figure
 from glucorl.simulation.simulator import Simulator
 
 #: a run to evaluate: (patient, seed base)
-Run = tuple[str, int]
+EvalRun = tuple[str, int]
 
 
 def protocol_of(cfg: TrainConfig) -> Protocol:
@@ -64,7 +65,7 @@ class StackedPolicyController:
         return self.actions(sim, a.reshape(-1, 1))
 
 
-def rollouts(weights: TensorDict, cfg: TrainConfig, runs: Sequence[Run], pool: str, n: int,
+def rollouts(weights: TensorDict, cfg: TrainConfig, runs: Sequence[EvalRun], pool: str, n: int,
              days: float, first: int = 0) -> Rollouts:
     """``n`` rollouts of ``days`` for each run (for each of its patients), on seeds
     ``first`` … ``first + n - 1`` of its ``pool`` (checked: a seed that would leave the pool
@@ -91,7 +92,7 @@ def validation_indices(cfg: TrainConfig, epoch: int) -> range:
     return range(first, first + cfg.val_rollouts)
 
 
-def validate(weights: TensorDict, cfg: TrainConfig, runs: Sequence[Run], epoch: int) -> list[dict[str, float]]:
+def validate(weights: TensorDict, cfg: TrainConfig, runs: Sequence[EvalRun], epoch: int) -> list[dict[str, float]]:
     """Validation figures of each run at epoch ``epoch`` (what model selection reads), on the
     epoch's :func:`validation_indices`: mean risk, min BG, any termination, mean % time 70-180
     over its rollouts (run full length), and, as the training env would have stopped them,
@@ -127,7 +128,7 @@ def test_metrics(m: dict[str, np.ndarray]) -> dict[str, float]:
 test_metrics.__test__ = False
 
 
-def test_figures(weights: TensorDict, cfg: TrainConfig, runs: Sequence[Run]) -> list[dict[str, float]]:
+def test_figures(weights: TensorDict, cfg: TrainConfig, runs: Sequence[EvalRun]) -> list[dict[str, float]]:
     """Test figures of each run on its test seeds."""
     m = rollouts(weights, cfg, runs, "test", cfg.test_rollouts, cfg.test_days).metrics()
     return [test_metrics(r) for r in _per_run(m, len(runs))]
@@ -136,7 +137,7 @@ def test_figures(weights: TensorDict, cfg: TrainConfig, runs: Sequence[Run]) -> 
 test_figures.__test__ = False
 
 
-def test_results(weights: TensorDict, cfg: TrainConfig, runs: Sequence[Run], baselines: tuple[str, ...] = ()
+def test_results(weights: TensorDict, cfg: TrainConfig, runs: Sequence[EvalRun], baselines: tuple[str, ...] = ()
                  ) -> list[dict[str, tuple[Rollouts, dict[str, np.ndarray]]]]:
     """K policies (weights [K], run k's row block) and ``baselines`` on each run's test seeds,
     one simulator batch per method: per run {method: (rollouts, metrics)}, the baselines from
@@ -200,7 +201,7 @@ def learning_curve(records: list[dict[str, Any]], path: Path, title: str) -> Non
 
 
 def test_evaluation(cfg: TrainConfig, patient: str, checkpoint: Path, out: Path,
-                    baselines: tuple[str, ...] = ("pid", "bb"), seed_base: int | None = None
+                    baselines: tuple[str, ...] = REFERENCES, seed_base: int | None = None
                     ) -> dict[str, Any]:
     """A checkpoint on the test seeds (base ``seed_base``, default the config's), with the
     baselines on the same seeds; writes the result files into ``out``."""

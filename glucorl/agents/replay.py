@@ -18,9 +18,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers.samplers import RandomSampler
-
-KEYS = ("observation", "action", "reward", "terminated")
-
+from torchrl.data.replay_buffers.writers import RoundRobinWriter
 
 def compact(obs: torch.Tensor, action: torch.Tensor, reward: torch.Tensor,
             terminated: torch.Tensor, next_obs: torch.Tensor, window: bool) -> TensorDict:
@@ -48,5 +46,11 @@ def expand(batch: TensorDict) -> TensorDict:
 
 def make_buffer(capacity: int, device: str | torch.device = "cpu") -> ReplayBuffer:
     """A TorchRL buffer of ``capacity`` elements (each [K]), uniform sampling with
-    replacement, storage on ``device``."""
-    return ReplayBuffer(storage=LazyTensorStorage(capacity, device=device), sampler=RandomSampler())
+    replacement, storage on ``device``.
+
+    The buffer lives in one process (the learner's), so its storage and writer keep their
+    counters as plain numbers (``compilable=True``) instead of ``multiprocessing.Value``s:
+    each of those holds a named semaphore, which the process's resource tracker then
+    unlinked a second time at exit (``KeyError: '/mp-…'`` tracebacks from a Ray worker)."""
+    return ReplayBuffer(storage=LazyTensorStorage(capacity, device=device, compilable=True),
+                        sampler=RandomSampler(), writer=RoundRobinWriter(compilable=True))

@@ -185,16 +185,6 @@ class StackedSAC:
         return out
 
     # ------------------------------------------------------------------ acting, state
-    def act(self, obs: torch.Tensor, noise: torch.Tensor | None = None) -> torch.Tensor:
-        """Actions [K, N, 1] for observations [K, N, ...]: tanh(μ + σ·ε) with ``noise`` ε,
-        else the deterministic tanh(μ); BatchNorm in eval mode (running statistics)."""
-        with torch.no_grad():
-            mu, log_std = S.actor(self.params["actor"], obs.to(self.device), self.net,
-                                  self.stats.get("actor"), training=False)
-            if noise is None:
-                return torch.tanh(mu)
-            return S.tanh_normal_sample(mu, log_std, noise.to(self.device))[0]
-
     def policy_weights(self) -> TensorDict:
         """The actors' parameters and statistics [K], on the CPU (what collectors load)."""
         return TensorDict({"params": self.params["actor"].detach(),

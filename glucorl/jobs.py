@@ -1,0 +1,409 @@
+"""A training job without Ray: what was asked (:class:`TrainRequest`), what it resolves to
+(:class:`JobSpec`: the config and the runs), where everything of it lives on disk
+(:class:`JobFolder`), the check that a resume asks for the same job, and the job's report.
+``workers.job.train`` runs one; ``glucorl.cli`` and the paper runner (``workers.paper``) build
+the request.
+
+Layout of a job folder (``--out``), spelled only here:
+
+    job.json                       what was asked (request, config); a resume must ask the same
+    groups/gNNN/                   group.json (its runs), state/ (state.pt, buffer shards)
+    PATIENT/restart_R/             one folder per run: config.json, checkpoints/epoch_EEEE.pt,
+                                   epochs.json, tensorboard/, learning_curve.png
+    PATIENT/                       selection.json, summary.json, rollouts.csv, table.md,
+                                   risk_by_patient.png, learning_curve.png (the selected run)
+    summary.json, report.md        every patient, the method beside PID and BB
+
+PATIENT is the patient's name without ``#`` (``adult001``); rl-pop's one run is
+``population/restart_R/``, its test patients ``PATIENT/``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Mapping
+
+import numpy as np
+
+from glucorl.io import atomic_write_json, atomic_write_text
+
+if TYPE_CHECKING:  # the config pulls in torch and TorchRL: a folder's paths need neither
+    from glucorl.agents.config import TrainConfig
+
+JOB_FORMAT = "glucorl-job-2"
+METHODS = ("rl-scratch", "rl-trans", "rl-ma", "oracle", "rl-pop")
+
+
+class JobError(RuntimeError):
+    """A job that cannot start or go on (bad request, unreachable cluster, resume mismatch)."""
+
+
+# ---------------------------------------------------------------------- the folder
+def slug(patient: str) -> str:
+    """A patient's folder name: ``adult#001`` → ``adult001``."""
+    return patient.replace("#", "")
+
+
+@dataclass(frozen=True)
+class RunFolder:
+    """One training run's folder (``PATIENT/restart_R``)."""
+
+    path: Path
+
+    @property
+    def epochs(self) -> Path:
+        """epochs.json: one record per evaluated epoch (validation, updates, wall minutes)."""
+        return self.path / "epochs.json"
+
+    @property
+    def config(self) -> Path:
+        return self.path / "config.json"
+
+    @property
+    def checkpoints(self) -> Path:
+        return self.path / "checkpoints"
+
+    @property
+    def tensorboard(self) -> Path:
+        return self.path / "tensorboard"
+
+    @property
+    def learning_curve(self) -> Path:
+        return self.path / "learning_curve.png"
+
+    def checkpoint(self, epoch: int) -> Path:
+        """The run's policy after ``epoch`` (glucorl-policy-1)."""
+        return self.checkpoints / f"epoch_{epoch:04d}.pt"
+
+    def records(self) -> list[dict[str, Any]]:
+        """The run's epoch records ([] before its first)."""
+        return json.loads(self.epochs.read_text()) if self.epochs.exists() else []
+
+
+@dataclass(frozen=True)
+class GroupFolder:
+    """One run group's folder (``groups/gNNN``): its runs and the stacked learner's state."""
+
+    path: Path
+
+    @property
+    def runs(self) -> Path:
+        """group.json: the group's (patient, restart) runs and config."""
+        return self.path / "group.json"
+
+    @property
+    def state_dir(self) -> Path:
+        """state/: state.pt and the buffer shards (``buffer_XXXX.pt``)."""
+        return self.path / "state"
+
+    @property
+    def state(self) -> Path:
+        """state.pt: the stacked learner, counters, seed cursors, pending records."""
+        return self.state_dir / "state.pt"
+
+    def shard(self, i: int) -> Path:
+        """Buffer shard i: the transitions [n, K] of one epoch."""
+        return self.state_dir / f"buffer_{i:04d}.pt"
+
+
+@dataclass(frozen=True)
+class JobFolder:
+    """A training job's folder: every path of it (see the module's layout)."""
+
+    path: Path
+
+    def __post_init__(self):
+        object.__setattr__(self, "path", Path(self.path))
+
+    @property
+    def job(self) -> Path:
+        """job.json: the request and the config."""
+        return self.path / "job.json"
+
+    @property
+    def summary(self) -> Path:
+        return self.path / "summary.json"
+
+    @property
+    def report(self) -> Path:
+        return self.path / "report.md"
+
+    def group(self, g: int) -> GroupFolder:
+        return GroupFolder(self.path / "groups" / f"g{g:03d}")
+
+    def run(self, patient: str, restart: int) -> RunFolder:
+        return RunFolder(self.path / slug(patient) / f"restart_{restart}")
+
+    def patient(self, patient: str) -> Path:
+        """A test patient's folder: selection.json, summary.json, rollouts.csv, ..."""
+        return self.path / slug(patient)
+
+    def selection(self, patient: str) -> Path:
+        """selection.json: the restart and epoch the rule picked for ``patient``."""
+        return self.patient(patient) / "selection.json"
+
+    def patient_summary(self, patient: str) -> Path:
+        """summary.json of ``patient``'s test (written last: the patient is done)."""
+        return self.patient(patient) / "summary.json"
+
+    def patient_summaries(self) -> list[Path]:
+        return sorted(self.path.glob("*/summary.json"))
+
+    def run_records(self) -> list[Path]:
+        """Every run's epochs.json."""
+        return sorted(self.path.glob("*/restart_*/epochs.json"))
+
+    def saved(self) -> dict[str, Any]:
+        """job.json's content (a ``--resume``)."""
+        if not self.job.exists():
+            raise JobError(f"--resume {str(self.path)!r}: no job.json there (not a glucorl training folder)")
+        try:
+            return json.loads(self.job.read_text())
+        except json.JSONDecodeError:
+            raise JobError(f"{self.job} is corrupt") from None
+
+
+# ---------------------------------------------------------------------- the request
+@dataclass(frozen=True)
+class TrainRequest:
+    """What a training job is asked to do: the fields of job.json's ``request`` (a resume must
+    ask the same). ``patients``: one run per patient and restart (rl-pop: its test patients,
+    and ``train_patients`` the patients its one policy trains on); ``settings``: config
+    overrides by dotted key (``utd``, ``env.reward_scale``, ...); ``epochs``/``minutes``:
+    budget overrides (minutes of wall time per run); ``collectors`` per group and
+    ``group_size`` (runs per stacked learner): None for the cluster's defaults."""
+
+    method: str
+    patients: tuple[str, ...]
+    preset: str = "laptop"
+    restarts: int = 1
+    epochs: int | None = None
+    minutes: float | None = None
+    settings: Mapping[str, Any] = field(default_factory=dict)
+    source_checkpoint: str | None = None
+    collectors: int | None = None
+    device: str = "cpu"
+    group_size: int | None = None
+    train_patients: tuple[str, ...] | None = None
+
+    def __post_init__(self):
+        from glucorl import patients as patient_table
+
+        if self.method not in METHODS:
+            raise JobError(f"unknown method {self.method!r}; valid: {', '.join(METHODS)}")
+        object.__setattr__(self, "patients", tuple(self.patients))
+        object.__setattr__(self, "settings", dict(self.settings))
+        if self.train_patients is not None:
+            object.__setattr__(self, "train_patients", tuple(self.train_patients))
+        if not self.patients:
+            raise JobError("a training job needs at least one patient")
+        for p in self.patients + (self.train_patients or ()):
+            patient_table.get(p)   # UnknownPatientError (a ValueError) names the valid ones
+        if self.method == "rl-pop" and not self.train_patients:
+            raise JobError("rl-pop trains one policy on train_patients: none given")
+        if self.method != "rl-pop" and self.train_patients:
+            raise JobError("train_patients: only rl-pop trains on one set of patients and tests on another")
+        for k in ("restarts", "epochs", "collectors", "group_size"):
+            v = getattr(self, k)
+            if v is not None and (not isinstance(v, int) or v < 1):
+                raise JobError(f"{k}: {v!r} is not an integer >= 1")
+        if self.minutes is not None and not self.minutes > 0:
+            raise JobError(f"minutes: {self.minutes!r} is not > 0")
+
+    def to_dict(self) -> dict[str, Any]:
+        """job.json's ``request`` (lists for tuples, as JSON has them)."""
+        d = dataclasses.asdict(self)
+        d["patients"] = list(self.patients)
+        d["train_patients"] = list(self.train_patients) if self.train_patients else None
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "TrainRequest":
+        """A saved request (job.json); an unknown key is refused."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise JobError(f"unknown request field(s) {', '.join(unknown)}; valid: {', '.join(sorted(names))}")
+        return cls(**d)
+
+    def config(self, source: dict | None = None) -> TrainConfig:
+        """The training config: the preset's for the method, the settings, the budget
+        overrides, rl-pop's training patients; fine-tuning a population policy (``source``
+        with an env context) reads the context too."""
+        from glucorl.agents.config import make_config
+
+        overrides = dict(self.settings)
+        overrides["device"] = self.device
+        for k in ("epochs", "minutes"):
+            if getattr(self, k) is not None:
+                overrides[k] = getattr(self, k)
+        if self.train_patients:
+            overrides["patients"] = tuple(self.train_patients)
+        if source is not None and "env.context" not in overrides and (source.get("env") or {}).get("context"):
+            overrides["env.context"] = True
+        return make_config(self.preset, self.method, **overrides)
+
+    def spec(self, source: dict | None = None) -> "JobSpec":
+        """The job this asks for (``source``: the loaded source checkpoint of rl-trans; the
+        settings are checked first, then that rl-trans, and only it, has a source)."""
+        cfg = self.config(source)
+        if self.method == "rl-trans" and not self.source_checkpoint:
+            raise JobError("rl-trans fine-tunes a trained model: give --source-checkpoint")
+        if self.source_checkpoint and self.method != "rl-trans":
+            raise JobError(f"--source-checkpoint: only rl-trans starts from a trained model "
+                           f"({self.method} trains from scratch)")
+        return JobSpec(cfg, list(self.patients), self.restarts, self.collectors,
+                       self.source_checkpoint, self.group_size)
+
+
+@dataclass
+class JobSpec:
+    """A request resolved: the config and the runs (patients × restarts), in groups."""
+
+    config: TrainConfig
+    patients: list[str]
+    restarts: int = 1
+    collectors: int | None = None
+    source_checkpoint: str | None = None
+    group_size: int | None = None      #: runs per group (None: every run in one group)
+
+    def run_name(self, patient: str) -> str:
+        """The run that a test patient's policy comes from: its own, or rl-pop's population."""
+        from glucorl.agents.config import POPULATION
+
+        return POPULATION if self.config.method == "rl-pop" else patient
+
+    def runs(self) -> list[tuple[str, int]]:
+        names = dict.fromkeys(self.run_name(p) for p in self.patients)
+        return [(p, r) for p in names for r in range(self.restarts)]
+
+    def groups(self) -> list[list[tuple[str, int]]]:
+        """The job's runs, in groups of ``group_size``."""
+        runs = self.runs()
+        size = self.group_size or len(runs)
+        return [runs[i:i + size] for i in range(0, len(runs), size)]
+
+
+# ---------------------------------------------------------------------- resume
+def _old_ma_map(env: dict[str, Any]) -> str:
+    """The RL-MA map of a saved env without ``ma_map``: RL-MA ran the legacy one; to other
+    variants the map means nothing (they count as the default)."""
+    from glucorl.envs import LEGACY_MA_MAP
+
+    return LEGACY_MA_MAP if env.get("variant") == "ma" else "authors"
+
+
+#: settings added since earlier job folders were made, with the value those jobs ran with (or a
+#: function of the saved settings beside it that gives it): a folder without them is the same
+#: job as one that asks for that value
+ADDED_SETTINGS = {"config.patients": (), "config.env.context": False, "request.train_patients": None,
+                  "config.env.ma_map": _old_ma_map, "config.learn_after": 0, "config.val_seeds": "fixed",
+                  "config.updates": None}
+
+
+def job_record(request: TrainRequest, config: TrainConfig) -> dict[str, Any]:
+    """job.json of a job."""
+    return {"format": JOB_FORMAT, "request": request.to_dict(), "config": config.to_dict()}
+
+
+def check_resume(saved: dict[str, Any], asked: dict[str, Any]) -> None:
+    """Refuse to resume a folder made by another job (any difference but the paths; a setting
+    added since the folder was made counts as its old value, :data:`ADDED_SETTINGS`)."""
+    if saved.get("format") != JOB_FORMAT:
+        raise JobError("not a glucorl job folder (job.json of another format)")
+    diffs = _diff(saved, asked)
+    if diffs:
+        raise JobError("the folder was made by another job; different: " + "; ".join(diffs[:6]))
+
+
+def _diff(a: Any, b: Any, path: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            sub = f"{path}.{k}" if path else k
+            old = ADDED_SETTINGS.get(sub)
+            out += _diff(a.get(k, old(a) if callable(old) else old), b.get(k), sub)
+        return out
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)) and len(a) == len(b):
+        return [d for i, (x, y) in enumerate(zip(a, b)) for d in _diff(x, y, f"{path}[{i}]")]
+    return [] if a == b else [f"{path}: {a!r} (saved) vs {b!r}"]
+
+
+# ---------------------------------------------------------------------- the job's report
+def write_report(out: Path) -> dict[str, Any]:
+    """summary.json and report.md of a job folder from its patients' summaries."""
+    folder = JobFolder(out)
+    rows, per_patient = [], {}
+    for s in folder.patient_summaries():
+        summ = json.loads(s.read_text())
+        patient = summ["settings"]["patient"]
+        methods = {m: {"risk_median": v["risk"]["median"], "risk_q25": v["risk"]["q25"],
+                       "risk_q75": v["risk"]["q75"], "eu_median": v["eu"]["median"],
+                       "fail_rate": v["fail_rate"]} for m, v in summ["methods"].items()}
+        per_patient[patient] = methods
+        rows.append((patient, methods))
+    if not rows:
+        return {}
+    names = list(rows[0][1])
+    lines = ["# Test results per patient", "", "Median risk (IQR) over the test rollouts; failure "
+             "= % of rollouts with BG < 5 mg/dL.", "",
+             "| patient | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for patient, methods in rows:
+        cells = [f"{methods[m]['risk_median']:.2f} ({methods[m]['risk_q25']:.2f}–{methods[m]['risk_q75']:.2f}), "
+                 f"{methods[m]['fail_rate']:.1f}%" if m in methods else "–" for m in names]
+        lines.append(f"| {patient} | " + " | ".join(cells) + " |")
+    runs = {}
+    for f in folder.run_records():
+        recs = json.loads(f.read_text())
+        if recs:
+            runs[f"{f.parent.parent.name} {f.parent.name}"] = {
+                "epochs": len(recs), "collector_restarts": recs[-1].get("collector_restarts", 0),
+                "recoveries": recs[-1].get("recoveries", 0)}
+    if runs:
+        lines += ["", "Per run: epochs, collector restarts by Ray, learner recoveries in the job.", "",
+                  "| run | epochs | collector restarts | recoveries |", "|---|---|---|---|"]
+        lines += [f"| {name} | {r['epochs']} | {r['collector_restarts']} | {r['recoveries']} |"
+                  for name, r in runs.items()]
+    summary = {"patients": per_patient, "runs": runs}
+    if len(rows) > 1:
+        summary |= _table_one(out, per_patient, lines)
+    atomic_write_json(folder.summary, summary)
+    atomic_write_text(folder.report, "\n".join(lines) + "\n")
+    return summary
+
+
+def _table_one(out: Path, per_patient: dict[str, dict], lines: list[str]) -> dict[str, Any]:
+    """The paper's Table-1 layout over the job's patients (rollouts pooled, each age group
+    apart, Mood and binomial tests against PID and BB on the same seeds), the median over
+    patients of each patient's median risk, and the per-patient figure; appended to ``lines``."""
+    from glucorl import patients as patient_table
+    from glucorl import report
+    from glucorl.evaluation import GROUP_TITLES, LABELS, risk_points_figure
+
+    methods = report.job_rows(out)
+    tables = report.table(methods)
+    rep = report.Report()
+    rep.h(1, "Table-1 layout")
+    rep.p("Rollouts of the patients above pooled: median (IQR), % failure, p-values against PID "
+          "and BB on the same test seeds.")
+    for g, block in tables.items():
+        rep.h(2, "All patients" if g == "all" else GROUP_TITLES[g])
+        rep.table(report.TABLE_HEAD, report.table_rows(block))
+    names = list(next(iter(per_patient.values())))
+    medians: dict[str, dict[str, float]] = {}
+    for g in ("all",) + patient_table.GROUPS:
+        ps = [p for p in per_patient if g == "all" or p.startswith(g + "#")]
+        if ps:
+            medians[g] = {m: float(np.median([per_patient[p][m]["risk_median"] for p in ps if m in per_patient[p]]))
+                          for m in names}
+            medians[g]["n_patients"] = len(ps)
+    rep.h(2, "Median over patients of each patient's median risk")
+    rep.table(["patients", "n", *(LABELS.get(m, m) for m in names)],
+              [[g, str(v["n_patients"]), *(f"{v[m]:.2f}" for m in names)] for g, v in medians.items()])
+    figure = out / "risk_by_patient.png"
+    risk_points_figure({m: (r.patient, r.cols["risk"]) for m, r in methods.items()}, figure)
+    rep.figure(figure, "Risk per patient: one point per test rollout, the median as a line")
+    lines += ["", rep.markdown(out).rstrip("\n")]
+    return {"table": tables, "median_of_patient_medians": medians}

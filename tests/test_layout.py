@@ -1,0 +1,53 @@
+"""The layering of the tree: ``glucorl/`` is the library (simulator, agents, protocol, the
+job's request and folder), ``workers/`` the Ray layer above it, and ``glucorl.cli`` the one
+module of the library that reaches up into ``workers`` (lazily, per command)."""
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _imports(path: Path) -> set[str]:
+    """Every module an ``import`` / ``from … import`` names anywhere in the file (also inside
+    functions: a lazy import is an edge of the graph too)."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            out.add(node.module)
+            out |= {f"{node.module}.{a.name}" for a in node.names}
+    return out
+
+
+def _modules(package: str) -> dict[str, set[str]]:
+    return {".".join(p.relative_to(ROOT).with_suffix("").parts): _imports(p)
+            for p in sorted((ROOT / package).rglob("*.py"))}
+
+
+def _under(names: set[str], top: str) -> list[str]:
+    return sorted(n for n in names if n == top or n.startswith(top + "."))
+
+
+def test_the_graph_holds_the_modules_it_checks():
+    lib, ray_layer = _modules("glucorl"), _modules("workers")
+    assert {"glucorl.cli", "glucorl.jobs", "glucorl.simulation.simulator"} <= set(lib)
+    assert {"workers.job", "workers.run", "workers.paper"} <= set(ray_layer)
+    assert "workers.job" in _under(lib["glucorl.cli"], "workers")   # the one edge up
+
+
+def test_workers_never_import_the_command_line():
+    bad = {m: _under(names, "glucorl.cli") for m, names in _modules("workers").items()}
+    assert {m: v for m, v in bad.items() if v} == {}
+
+
+def test_only_the_command_line_of_the_library_imports_workers():
+    up = {m: _under(names, "workers") for m, names in _modules("glucorl").items()}
+    assert {m: v for m, v in up.items() if v and m != "glucorl.cli"} == {}
+
+
+def test_the_job_request_and_folder_are_ray_free():
+    names = _modules("glucorl")["glucorl.jobs"]
+    assert _under(names, "ray") == [] and _under(names, "workers") == []
