@@ -20,10 +20,15 @@ PATIENT is the patient's name without ``#`` (``adult001``); rl-pop's one run is
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import json
+import os
+import socket
+import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Mapping
+from typing import TYPE_CHECKING, Any, Iterator, Mapping
 
 import numpy as np
 
@@ -163,6 +168,44 @@ class JobFolder:
             return json.loads(self.job.read_text())
         except json.JSONDecodeError:
             raise JobError(f"{self.job} is corrupt") from None
+
+
+#: the file of a job (or paper job) folder that its launcher holds locked while it runs
+LOCK_FILE = ".launcher.lock"
+
+
+@contextmanager
+def launcher_lock(folder: Path) -> Iterator[None]:
+    """One launcher per job folder: an advisory lock (``flock``) on ``FOLDER/.launcher.lock``,
+    held while the job runs. The kernel drops it when its holder ends, however it ends (a
+    kill, a lost machine's process gone), so a dead holder never blocks a ``--resume``. A
+    second launcher on the folder (another terminal, a second ``compose run``) is refused with
+    one line naming the holder: :class:`JobError`."""
+    folder = Path(folder)
+    created = not folder.exists()
+    folder.mkdir(parents=True, exist_ok=True)
+    f = open(folder / LOCK_FILE, "a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.seek(0)
+        holder = f.read().strip() or "a process that has not written its name yet"
+        f.close()
+        raise JobError(f"{folder} is in use by another launcher ({holder}): let it finish or stop "
+                       f"it (its state is kept), then --resume") from None
+    f.seek(0)
+    f.truncate()
+    f.write(f"pid {os.getpid()} on {socket.gethostname()}, since {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
+    f.flush()
+    try:
+        yield
+    finally:
+        f.truncate(0)
+        fcntl.flock(f, fcntl.LOCK_UN)
+        f.close()
+        if created and os.listdir(folder) == [LOCK_FILE]:   # the job never started: as it was
+            (folder / LOCK_FILE).unlink(missing_ok=True)
+            folder.rmdir()
 
 
 # ---------------------------------------------------------------------- the request

@@ -31,8 +31,8 @@ from glucorl.agents import checkpoints, selection
 from glucorl.agents.evaluate import learning_curve, write_test_results
 from glucorl.controllers import REFERENCES
 from glucorl.io import atomic_write_json
-from glucorl.jobs import (JobError, JobFolder, JobSpec, TrainRequest, check_resume, job_record, slug,
-                          write_report)
+from glucorl.jobs import (JobError, JobFolder, JobSpec, TrainRequest, check_resume, job_record,
+                          launcher_lock, slug, write_report)
 
 from workers.evaluator import EvaluatorPool
 from workers.loop import Loop
@@ -409,22 +409,24 @@ def train(request: TrainRequest, out: Path, *, resume: bool = False, address: st
     record = job_record(request, cfg)
     if saved is not None:
         check_resume({k: saved.get(k) for k in record}, record)
-    started_ray = not ray.is_initialized()
-    info = connect(address, dashboard=dashboard)
-    try:
-        p = plan_actors(info["cpus"], collectors=request.collectors, evaluators=evaluators,
-                 groups=len(spec.groups()), parallel_groups=parallel_groups,
-                 learner_threads=learner_threads,
-                 learner_gpus=gpus_per_group if cfg.device.startswith("cuda") else 0.0,
-                 max_recoveries=max_recoveries)
-        if saved is None:
-            folder.path.mkdir(parents=True, exist_ok=True)
-            atomic_write_json(folder.job, record)
-        print(describe(info, p), flush=True)
-        return Job(spec, folder.path, p, progress=progress, logger=logger).run()
-    finally:
-        if started_ray and ray.is_initialized():
-            ray.shutdown()
+    with launcher_lock(folder.path):
+        if saved is None and folder.job.exists():   # another launcher made it meanwhile
+            raise JobError(f"{out} already holds a training job: resume it with --resume {out}")
+        started_ray = not ray.is_initialized()
+        info = connect(address, dashboard=dashboard)
+        try:
+            p = plan_actors(info["cpus"], collectors=request.collectors, evaluators=evaluators,
+                            groups=len(spec.groups()), parallel_groups=parallel_groups,
+                            learner_threads=learner_threads,
+                            learner_gpus=gpus_per_group if cfg.device.startswith("cuda") else 0.0,
+                            max_recoveries=max_recoveries)
+            if saved is None:
+                atomic_write_json(folder.job, record)
+            print(describe(info, p), flush=True)
+            return Job(spec, folder.path, p, progress=progress, logger=logger).run()
+        finally:
+            if started_ray and ray.is_initialized():
+                ray.shutdown()
 
 
 def result_lines(result: JobResult) -> list[str]:

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 from glucorl import experiments as ex
 from glucorl.io import atomic_write_json
-from glucorl.jobs import JobFolder, TrainRequest
+from glucorl.jobs import JobFolder, TrainRequest, launcher_lock
 
 if TYPE_CHECKING:
     from glucorl.calibration import Calibration
@@ -133,11 +133,17 @@ class PaperJob:
 
     # ------------------------------------------------------------------ the job
     def run(self) -> int:
+        """Every stage not done yet, in order, under the folder's launcher lock (a second
+        launcher on the folder is refused: ``glucorl.jobs.JobError``)."""
+        self.state = self._load()  # a folder of another job is refused before anything starts
+        with launcher_lock(self.out):
+            return self._run()
+
+    def _run(self) -> int:
         from workers import job as jobs
 
         import ray
 
-        self.state = self._load()  # a folder of another job is refused before anything starts
         started = not ray.is_initialized()
         try:
             print(jobs.describe(jobs.connect(self.address, dashboard=self.dashboard),
