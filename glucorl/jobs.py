@@ -83,8 +83,18 @@ class RunFolder:
         return self.checkpoints / f"epoch_{epoch:04d}.pt"
 
     def records(self) -> list[dict[str, Any]]:
-        """The run's epoch records ([] before its first)."""
-        return json.loads(self.epochs.read_text()) if self.epochs.exists() else []
+        """The run's epoch records ([] before its first); :class:`JobError` naming the file if
+        it cannot be read (a truncated copy: refused, never read as a shorter run)."""
+        if not self.epochs.exists():
+            return []
+        try:
+            records = json.loads(self.epochs.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise JobError(f"{self.epochs} is unreadable ({type(exc).__name__}: truncated or not "
+                           f"JSON): restore it, the job cannot go on without its records") from None
+        if not isinstance(records, list) or not all(isinstance(r, dict) and "epoch" in r for r in records):
+            raise JobError(f"{self.epochs} is not a list of epoch records")
+        return records
 
 
 @dataclass(frozen=True)

@@ -238,16 +238,23 @@ def test_resume_after_training_is_done_trains_no_more(smoke_cli_job, tmp_path, c
     assert (out / "adult001" / "restart_0" / "epochs.json").read_bytes() == records
 
 
-def test_corrupt_run_state_is_refused_and_kept(smoke_cli_job, tmp_path, capsys):
+@pytest.mark.parametrize("name, message", [("groups/g000/state/state.pt", "is corrupt"),
+                                           ("adult001/restart_0/epochs.json", "is unreadable")])
+def test_a_truncated_file_on_resume_is_refused_in_one_line_and_kept(smoke_cli_job, tmp_path, capsys,
+                                                                   name, message):
+    """A truncated copy (power loss, a killed cp) of the group's state or a run's records:
+    one ``error:`` line naming the file, exit 2, the file as it was (never read as a shorter run)."""
     import shutil
 
     out = tmp_path / "copy"
     shutil.copytree(smoke_cli_job[0], out)
     (out / "adult001" / "summary.json").unlink()
-    state = out / "groups" / "g000" / "state" / "state.pt"
-    state.write_bytes(b"not a torch file")
+    f = out / name
+    half = f.read_bytes()[: f.stat().st_size // 2]
+    f.write_bytes(half)
     rc, err, _ = _cli(["train", "--resume", str(out)], capsys)
-    assert rc == 2 and "is corrupt" in err and state.read_bytes() == b"not a torch file"
+    assert rc == 2 and message in err and str(f) in err and f.read_bytes() == half
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
 
 
 @pytest.mark.parametrize("setting, message", [
