@@ -88,6 +88,10 @@ def connect(address: str | None, *, num_cpus: int | None = None, dashboard: bool
 
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     logging.getLogger("torchrl").setLevel(logging.WARNING)
+    # Ray's notice that a new local cluster turned token auth on: describe() says it in one
+    # line with what to do (its warning that auth is OFF is kept: that one is a risk)
+    logging.getLogger("ray._private.authentication.authentication_token_setup").addFilter(
+        lambda r: not r.getMessage().startswith("Token authentication is enabled"))
     env = {"PYTHONWARNINGS": "ignore::DeprecationWarning,ignore::UserWarning",
            "RL_LOGGING_LEVEL": "WARNING", **WORKER_ENV}
     try:
@@ -286,7 +290,8 @@ class Job:
         del self.epoch_records[key]
         risks = sorted(r["val_risk"] for r in recs)
         cfg = self.spec.config
-        epoch = f"{record['epoch'] + 1}" + (f"/{cfg.budget()[0]}" if cfg.minutes is None else "")
+        of = cfg.minutes is None or cfg.updates is not None   # a budget of epochs or updates
+        epoch = f"{record['epoch'] + 1}" + (f"/{cfg.budget()[0]}" if of else "")
         spread = f" ({risks[0]:.2f}–{risks[-1]:.2f})" if len(risks) > 1 else ""
         print(f"{d.name}: epoch {epoch}, validation risk {float(np.median(risks)):.2f}{spread}, "
               f"{record['updates']:,} updates per run, {record['updates_per_s'] * d.K:.0f} agent-updates/s, "
@@ -452,7 +457,9 @@ def describe(info: dict[str, Any], p: ActorPlan) -> str:
             f"learner: {p.resources.learner_threads} torch thread(s), {p.resources.learner_cpus:.3g} CPU; "
             f"{p.resources.collector_cpus:.2g} CPU per collector, {p.evaluator_cpus:.2g} per evaluator"]
     if dash:
-        text.append(f"Ray dashboard: {dash}" + (" (token auth: `ray get-auth-token` prints the token)"
-                                                if info.get("token_auth") else ""))
+        text.append(f"Ray dashboard: {dash}")
+    if info.get("token_auth"):
+        text.append("Ray token authentication is on: `ray get-auth-token` prints the token "
+                    "(the dashboard and `ray` commands ask for it)")
     return "\n".join(text)
 
