@@ -239,16 +239,23 @@ def test_resume_after_training_is_done_trains_no_more(smoke_cli_job, tmp_path, c
 
 
 @pytest.mark.parametrize("name, message", [("groups/g000/state/state.pt", "is corrupt"),
-                                           ("adult001/restart_0/epochs.json", "is unreadable")])
+                                           ("adult001/restart_0/epochs.json", "is unreadable"),
+                                           ("groups/g000/state/buffer_0000.pt", "is corrupt")])
 def test_a_truncated_file_on_resume_is_refused_in_one_line_and_kept(smoke_cli_job, tmp_path, capsys,
                                                                    name, message):
-    """A truncated copy (power loss, a killed cp) of the group's state or a run's records:
-    one ``error:`` line naming the file, exit 2, the file as it was (never read as a shorter run)."""
+    """A truncated copy (power loss, a killed cp) of the group's state, a run's records or a
+    buffer shard: one ``error:`` line naming the file, exit 2, the file as it was (never read
+    as a shorter run or a smaller buffer)."""
     import shutil
+
+    from glucorl.agents.checkpoints import atomic_torch_save
 
     out = tmp_path / "copy"
     shutil.copytree(smoke_cli_job[0], out)
     (out / "adult001" / "summary.json").unlink()
+    state = out / "groups" / "g000" / "state" / "state.pt"
+    # as if killed before its last epoch: training goes on, so the shards are read back
+    atomic_torch_save(state, load_state(state) | {"training_done": False, "epoch": 2})
     f = out / name
     half = f.read_bytes()[: f.stat().st_size // 2]
     f.write_bytes(half)
