@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import signal
 import sys
 from pathlib import Path
 from typing import Callable, Sequence
@@ -314,10 +313,6 @@ def _train_request(args: argparse.Namespace, saved: dict | None):
     return TrainRequest(**given)
 
 
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt
-
-
 def cmd_train(args: argparse.Namespace) -> int:
     """Train on Ray: collectors, replay buffer, learner per run; a shared evaluator pool
     (``workers.job.train``)."""
@@ -336,16 +331,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         # --meals and --warmup are shorthands of --set env.sim.meals=… and --set env.warmup=…
         args.settings += [(k, v) for k, v in (("env.sim.meals", args.meals), ("env.warmup", args.warmup)) if v]
         request = _train_request(args, saved)
-        previous = signal.signal(signal.SIGTERM, _interrupt)  # `docker stop`: as on Ctrl-C
-        try:
-            result = jobs.train(request, out, resume=saved is not None, address=args.address,
-                                dashboard=not args.no_dashboard, progress=not args.quiet,
-                                evaluators=args.evaluators, parallel_groups=args.parallel_groups,
-                                learner_threads=args.learner_threads, gpus_per_group=args.gpus_per_group,
-                                max_recoveries=args.max_recoveries, logger=args.logger)
-        finally:
-            signal.signal(signal.SIGTERM, previous)
-    except KeyboardInterrupt:
+        result = jobs.train(request, out, resume=saved is not None, address=args.address,
+                            dashboard=not args.no_dashboard, progress=not args.quiet,
+                            evaluators=args.evaluators, parallel_groups=args.parallel_groups,
+                            learner_threads=args.learner_threads, gpus_per_group=args.gpus_per_group,
+                            max_recoveries=args.max_recoveries, logger=args.logger)
+    except KeyboardInterrupt:   # Ctrl-C, or `docker stop` (SIGTERM: workers.job.sigterm_as_interrupt)
         print(f"interrupted: the run state is saved at every epoch; go on with "
               f"`python launch.py train --resume {out}`", file=sys.stderr)
         return 130
@@ -472,17 +463,14 @@ def cmd_paper(args: argparse.Namespace) -> int:
         return 0
     job = paper.PaperJob(scale, out, patients, restarts, address=args.address, quiet=args.quiet,
                          dashboard=not args.no_dashboard, logger=args.logger)
-    previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         return job.run()
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:   # Ctrl-C, or `docker stop` (SIGTERM: workers.job.sigterm_as_interrupt)
         print(f"interrupted: finished stages are kept; go on with `python launch.py paper --resume {out}`",
               file=sys.stderr)
         return 130
     except paper.PaperError as exc:
         raise CliError(str(exc)) from None
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def _insulin(text: str) -> str:

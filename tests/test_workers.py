@@ -487,9 +487,10 @@ def _wait_for_records(run: Path, n: int, proc: subprocess.Popen, timeout: float 
 
 def test_killed_launcher_resumes_with_the_same_epochs_and_no_lost_records(tmp_path):
     """SIGKILL the launcher and its embedded Ray, resume; Ctrl-C (SIGINT to the process
-    group) that run, resume again: the run ends with every epoch's record and checkpoint."""
+    group) that run, resume; ``docker stop`` (SIGTERM to the launcher alone, once its Ray
+    runs) that one, resume again: the run ends with every epoch's record and checkpoint."""
     out = tmp_path / "job"
-    epochs = 6
+    epochs = 8
     p = _launcher(out, "--method", "rl-scratch", "--patients", "adult#001", "--preset", "smoke",
                   "--epochs", str(epochs), "--set", "test_every=0", "--set", "buffer_size=200",
                   "--out", str(out))
@@ -505,6 +506,13 @@ def test_killed_launcher_resumes_with_the_same_epochs_and_no_lost_records(tmp_pa
     stdout, stderr = p.communicate(timeout=60)
     assert p.returncode == 130, stderr[-2000:]
     assert "--resume" in stderr
+
+    p = _launcher(out, "--resume", str(out))
+    _wait_for_records(run, 6, p)
+    p.send_signal(signal.SIGTERM)
+    stdout, stderr = p.communicate(timeout=60)
+    assert p.returncode == 130 and "interrupted" in stderr and "--resume" in stderr, stderr[-2000:]
+    assert "SIGTERM received" not in stderr   # Ray's own handler did not end it
 
     p = _launcher(out, "--resume", str(out))
     stdout, stderr = p.communicate(timeout=300)

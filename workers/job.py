@@ -15,13 +15,16 @@ are its test patients, each tested (``PATIENT/``) with the one selected checkpoi
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import sys
+import threading
 import time
 import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -428,10 +431,31 @@ def train(request: TrainRequest, out: Path, *, resume: bool = False, address: st
             if saved is None:
                 atomic_write_json(folder.job, record)
             print(describe(info, p), flush=True)
-            return Job(spec, folder.path, p, progress=progress, logger=logger).run()
+            with sigterm_as_interrupt():
+                return Job(spec, folder.path, p, progress=progress, logger=logger).run()
         finally:
             if started_ray and ray.is_initialized():
                 ray.shutdown()
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+@contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """SIGTERM (``docker stop``, a scheduler ending the job) as Ctrl-C: the job stops at once
+    and its launcher says how to resume. Installed once Ray runs, because Ray's core worker
+    puts its own SIGTERM handler in place when it starts (it ends the process at once, with a
+    stack dump and no word on resuming). In the main thread only (a signal's rule)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def result_lines(result: JobResult) -> list[str]:

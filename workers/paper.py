@@ -155,19 +155,21 @@ class PaperJob:
         self._save()
         ran = False
         try:
-            for stage in self.stages:
-                st = self.state["stages"].get(stage.name, {})
-                # the report is made again whenever a stage before it ran in this launch
-                if st.get("status") == "done" and not (stage.kind == "report" and ran):
-                    continue
-                ran = True
-                failed = [d for d in stage.deps if self.state["stages"].get(d, {}).get("status") != "done"]
-                if failed and stage.kind != "report":
-                    self.state["stages"][stage.name] = {"status": "skipped",
-                                                        "reason": f"depends on {', '.join(failed)}"}
-                    self._save()
-                    continue
-                self._run_stage(stage)
+            with jobs.sigterm_as_interrupt():   # `docker stop`: as Ctrl-C
+                for stage in self.stages:
+                    st = self.state["stages"].get(stage.name, {})
+                    # the report is made again whenever a stage before it ran in this launch
+                    if st.get("status") == "done" and not (stage.kind == "report" and ran):
+                        continue
+                    ran = True
+                    failed = [d for d in stage.deps
+                              if self.state["stages"].get(d, {}).get("status") != "done"]
+                    if failed and stage.kind != "report":
+                        self.state["stages"][stage.name] = {"status": "skipped",
+                                                            "reason": f"depends on {', '.join(failed)}"}
+                        self._save()
+                        continue
+                    self._run_stage(stage)
         finally:
             if started and ray.is_initialized():
                 ray.shutdown()
