@@ -71,14 +71,25 @@ def _positive(kind, zero: str | None = None):
     return parse
 
 
-def _meal_source(text: str) -> str:
+def _meal_source(text: str) -> dict[str, str]:
+    """The simulator settings of ``--meals``: a named source, or a meals file (a path ending
+    in .csv: its CSV text, checked; docs/patients.md)."""
+    from glucorl.simulation.meals import parse_meal_table
     from glucorl.simulation.simulator import parse_meals
 
     try:
+        if text.endswith(".csv"):
+            try:
+                table = Path(text).read_text()
+            except (OSError, UnicodeDecodeError) as exc:
+                raise ValueError(f"cannot read meals file {text!r}: "
+                                 f"{exc.strerror if isinstance(exc, OSError) else exc}") from None
+            parse_meal_table(table, text)
+            return {"meals": "file", "meal_table": table}
         parse_meals(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
-    return text
+    return {"meals": text}
 
 
 def _patient(text: str) -> str:
@@ -108,7 +119,8 @@ def _add_protocol_options(p: argparse.ArgumentParser) -> None:
     from glucorl.simulation.simulator import MEAL_SOURCES
 
     p.add_argument("--meals", type=_meal_source, metavar="SOURCE",
-                   help=f"meal schedule: {', '.join(MEAL_SOURCES)}; predictable:H is the paper's "
+                   help=f"meal schedule: {', '.join(MEAL_SOURCES[:-1])}, or a meals file FILE.csv "
+                        "(docs/patients.md); predictable:H is the paper's "
                         "predictable-meal experiment with a meal-time SD of H hours "
                         "(default: the preset's, paper)")
     p.add_argument("--warmup", choices=["stored", "simulated"],
@@ -132,7 +144,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         explicit = [[(m + warm, g) for m, g in _events(args.meals, "meal", "grams")]]
     boluses = _events(args.bolus or "", "bolus", "units")
     cfg = SimConfig(sensor=args.sensor, dbar_units=args.dbar_units, substeps=args.substeps,
-                    meals=args.schedule, dtype=args.dtype, device=args.device,
+                    **args.schedule, dtype=args.dtype, device=args.device,
                     control_minutes=res)
     sim = Simulator([args.patient], [args.seed], cfg, days=(warm + minutes) / 1440 + 1,
                     meals=explicit)
@@ -222,7 +234,8 @@ def cmd_baseline(args: argparse.Namespace) -> int:
     from glucorl.io import folder_as_a_set
 
     out = _results_dir(args.out)
-    sim_overrides = {k: v for k, v in (("substeps", args.substeps), ("meals", args.meals)) if v}
+    _pid_gains_for(args.pid_gains, args.method, args.patients)
+    sim_overrides = ({"substeps": args.substeps} if args.substeps else {}) | (args.meals or {})
     protocol = get_protocol(args.preset, args.warmup, **sim_overrides)
     seeds = test_seeds(args.seed_base, args.rollouts)
     rows_p = [p for p in args.patients for _ in seeds]
@@ -289,6 +302,31 @@ def _population_patients(given: dict, method: str | None) -> None:
     given.setdefault("train_patients", patient_table.all_names())
 
 
+def _disk_full_or(exc: OSError, command: str, out: Path) -> Exception:
+    """A full disk as one line saying what to do (the job's last complete state is on disk:
+    every file is written atomically); any other OSError as it is."""
+    from glucorl.io import disk_full
+
+    if not disk_full(exc):
+        return exc
+    where = exc.strerror if exc.strerror and exc.strerror.startswith("disk full") else f"disk full ({exc})"
+    return CliError(f"{where}; the job's last complete state is kept: free space, then go on with "
+                    f"`python launch.py {command} --resume {out}`")
+
+
+def _builtin(name: str) -> bool:
+    from glucorl import patients as patient_table
+
+    return patient_table.has_stored_start(name)
+
+
+def _cohort_of(names: Sequence[str]) -> str:
+    """The CSV text of the patients file in use if any of ``names`` is one of its patients."""
+    from glucorl import patients as patient_table
+
+    return patient_table.cohort_text() if any(not patient_table.has_stored_start(n) for n in names) else ""
+
+
 def _train_request(args: argparse.Namespace, saved: dict | None):
     """The :class:`~glucorl.jobs.TrainRequest` of the command line, or the saved one of a
     resume (which the options given must repeat)."""
@@ -310,7 +348,7 @@ def _train_request(args: argparse.Namespace, saved: dict | None):
         return TrainRequest.from_dict(req)
     if "method" not in given or "patients" not in given:
         raise CliError("train needs --method and --patients (or --resume DIR)")
-    return TrainRequest(**given)
+    return TrainRequest(**given, cohort=_cohort_of(given["patients"] + given.get("train_patients", [])))
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -328,8 +366,12 @@ def cmd_train(args: argparse.Namespace) -> int:
                 raise CliError("train needs --out DIR (or --resume DIR)")
             out = _output_dir(args.out)
             saved = None
+        if args.pid_gains or saved is None:   # the test compares with PID on the same seeds
+            names = list(args.patients or []) + list(args.train_patients or []) + list(args.test_patients or [])
+            _pid_gains_for(args.pid_gains, ["pid"], [n for n in names if not _builtin(n)])
         # --meals and --warmup are shorthands of --set env.sim.meals=… and --set env.warmup=…
-        args.settings += [(k, v) for k, v in (("env.sim.meals", args.meals), ("env.warmup", args.warmup)) if v]
+        args.settings += [(f"env.sim.{k}", v) for k, v in (args.meals or {}).items()]
+        args.settings += [("env.warmup", args.warmup)] if args.warmup else []
         request = _train_request(args, saved)
         result = jobs.train(request, out, resume=saved is not None, address=args.address,
                             dashboard=not args.no_dashboard, progress=not args.quiet,
@@ -342,6 +384,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         return 130
     except JobError as exc:
         raise CliError(str(exc)) from None
+    except OSError as exc:
+        raise _disk_full_or(exc, "train", out) from None
     print("\n".join(jobs.result_lines(result)))
     for line in result.failed:
         print(f"error: {line}", file=sys.stderr)
@@ -367,10 +411,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from glucorl.envs import EnvConfig
 
     env = EnvConfig.from_saved(state["env"])
+    if patient_table.cohort_text():      # --patients-file: the policy tested on its patients
+        env = dc.replace(env, sim=dc.replace(env.sim, cohort=patient_table.cohort_text()))
+    elif env.sim.cohort:                 # trained on a patients file: its patients are in it
+        patient_table.use_cohort(env.sim.cohort, f"{args.checkpoint}'s patients file")
     cfg = dc.replace(make_config("laptop", state["method"]), env=env, net=NetConfig(**state["net"]),
                      test_rollouts=args.rollouts, test_days=args.days, preset="checkpoint")
     patient = args.patient or state["patient"]
-    if patient not in patient_table.all_names():
+    if patient not in patient_table.known_names():
         raise CliError(f"the checkpoint is a population policy (trained on "
                        f"{len(state.get('train_patients') or [])} patients): give --patient")
     with folder_as_a_set(out) as tmp:
@@ -396,24 +444,53 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+#: the main job's patients: the paper's three source (and PID tuning) patients, one per age
+#: group (SPEC §6), stacked in one learner
+RUN_PATIENTS = ("child#001", "adolescent#004", "adult#001")
+#: the main job's budget per run: the laptop scale's for RL-Scratch (glucorl.experiments), so
+#: its figures are those the 30-patient laptop run gives these three
+RUN_UPDATES = 36_000
+
+
 def cmd_run(args: argparse.Namespace) -> int:
-    """The main job on a laptop: the baseline table, then a short RL-Scratch training."""
+    """The main job on a laptop: RL-Scratch on three patients (:data:`RUN_PATIENTS`) in one
+    stacked learner for :data:`RUN_UPDATES` updates each (``--minutes`` caps the training),
+    tested beside PID and BB on the same test seeds; then the table and where to look."""
+    import json
+
     out = _output_dir(args.out)
     quiet = ["--quiet"] if args.quiet else []
-    rc = main(["baseline", "--method", "all", "--patients", "all", "--rollouts", str(args.rollouts),
-               "--days", "10", "--out", str(out / "baselines"), *quiet])
-    if rc or args.minutes == 0:
+    job = ["--resume", str(out)] if (out / "job.json").exists() else [
+        "--method", "rl-scratch", "--patients", ",".join(args.patients), "--preset", "laptop",
+        "--minutes", str(args.minutes), "--set", f"updates={args.updates}",
+        "--set", f"test_rollouts={args.rollouts}", "--out", str(out)]
+    rc = main(["train", *job, "--logger", args.logger, *quiet])
+    summary = out / "summary.json"
+    if rc or not summary.exists():
         return rc
-    run_dir = out / "rl-scratch"
-    return main(["train", "--method", "rl-scratch", "--patients", args.patient, "--preset", "laptop",
-                 "--minutes", str(args.minutes), "--out", str(run_dir), *quiet])
+    medians = json.loads(summary.read_text()).get("median_of_patient_medians", {}).get("all", {})
+    records = [json.loads(f.read_text()) for f in sorted(out.glob("*/restart_*/epochs.json"))]
+    updates = min((r[-1].get("updates", 0) for r in records if r), default=0)
+    rl, pid, bb = (medians.get(m) for m in ("rl-scratch", "pid", "bb"))
+    print()
+    print(f"main job: RL-Scratch on {', '.join(args.patients)}, {updates:,} updates per run"
+          + (" (stopped by the --minutes cap)" if updates < args.updates else ""))
+    if rl is not None and pid is not None:
+        print(f"median over patients of the median test risk: RL-Scratch {rl:.2f}, PID {pid:.2f}, "
+              f"BB {bb:.2f}: RL {100 * (1 - rl / pid):+.0f} % below PID" if bb is not None else "")
+    print(f"report: {out / 'report.md'} (Table-1 layout, risk per patient: {out / 'risk_by_patient.png'});"
+          f" per run: {out}/PATIENT/restart_0/learning_curve.png")
+    print("next: python launch.py paper --dry-run   (the paper's experiments, with their cost); "
+          f"python launch.py evaluate --checkpoint {out}/adult001/selected.pt --out runs/eval  "
+          "(a policy on the test protocol); tensorboard --logdir " + str(out))
+    return 0
 
 
 def cmd_paper(args: argparse.Namespace) -> int:
     """The paper's experiments (SPEC §6-§7) as one resumable job; see workers/paper.py."""
     import json
 
-    from glucorl import experiments
+    from glucorl import experiments, patients as patient_table
     from workers import paper
 
     if args.resume:
@@ -430,9 +507,15 @@ def cmd_paper(args: argparse.Namespace) -> int:
             if given is not None and given != req[k]:
                 raise CliError(f"--{k} {given!r}: the folder's job has {req[k]!r}")
         scale, patients, restarts = experiments.SCALES[req["scale"]], req["patients"], req["restarts"]
+        cohort = req.get("cohort", "")
+        if cohort and patient_table.cohort_text() not in ("", cohort):
+            raise CliError("--patients-file: the folder's job ran on another patients file")
+        patient_table.use_cohort(cohort, "the paper job's patients file") if cohort else None
     else:
         scale = experiments.SCALES[args.scale or "laptop"]
         patients, restarts = args.patients, args.restarts
+        _pid_gains_for(args.pid_gains, ["pid", "pidma"], [n for n in patients or [] if not _builtin(n)])
+        cohort = _cohort_of(patients or [])
         if not args.out and not args.dry_run:
             raise CliError("paper needs --out DIR (or --resume DIR, or --dry-run)")
         out = _output_dir(args.out) if args.out else None
@@ -462,7 +545,7 @@ def cmd_paper(args: argparse.Namespace) -> int:
         print(paper.dry_run(scale, patients, restarts, cpus, args.updates_per_s, measured))
         return 0
     job = paper.PaperJob(scale, out, patients, restarts, address=args.address, quiet=args.quiet,
-                         dashboard=not args.no_dashboard, logger=args.logger)
+                         dashboard=not args.no_dashboard, logger=args.logger, cohort=cohort)
     try:
         return job.run()
     except KeyboardInterrupt:   # Ctrl-C, or `docker stop` (SIGTERM: workers.job.sigterm_as_interrupt)
@@ -471,6 +554,8 @@ def cmd_paper(args: argparse.Namespace) -> int:
         return 130
     except paper.PaperError as exc:
         raise CliError(str(exc)) from None
+    except OSError as exc:
+        raise _disk_full_or(exc, "paper", out) from None
 
 
 def _insulin(text: str) -> str:
@@ -486,6 +571,7 @@ def _insulin(text: str) -> str:
 
 
 def _simulate_options(p: argparse.ArgumentParser) -> None:
+    _add_patients_file(p)
     from glucorl.controllers import CONTROLLERS
     from glucorl.simulation.simulator import MEAL_SOURCES
 
@@ -494,9 +580,9 @@ def _simulate_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the CGM noise and meal schedule")
     meals = p.add_mutually_exclusive_group()
     meals.add_argument("--meals", help="MIN:GRAMS,... grams put on the plate at that minute")
-    meals.add_argument("--schedule", default="none", type=_meal_source, metavar="SOURCE",
-                       help=f"a meal schedule drawn from the seed: {', '.join(MEAL_SOURCES)} "
-                            "(default: none)")
+    meals.add_argument("--schedule", default={"meals": "none"}, type=_meal_source, metavar="SOURCE",
+                       help=f"a meal schedule drawn from the seed: {', '.join(MEAL_SOURCES[:-1])}, "
+                            "or a meals file FILE.csv (docs/patients.md) (default: none)")
     p.add_argument("--bolus", help="MIN:UNITS,... a bolus delivered over that minute")
     p.add_argument("--insulin", type=_insulin, default="basal",
                    help="'basal' (the patient's u2ss*BW/6000) or a rate in U/min")
@@ -511,6 +597,7 @@ def _simulate_options(p: argparse.ArgumentParser) -> None:
 
 
 def _baseline_options(p: argparse.ArgumentParser) -> None:
+    _add_patients_file(p)
     from glucorl import patients as patient_table
     from glucorl.controllers import BASELINES, CONTROLLERS
 
@@ -525,22 +612,31 @@ def _baseline_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed-base", type=int, default=0, choices=[0, 1, 2])
     p.add_argument("--batch", type=_positive(int), default=3000, help="rollouts per batch")
     p.add_argument("--substeps", type=_positive(int), default=None, help="RK4 steps per minute")
+    _add_pid_gains(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=cmd_baseline)
 
 
 def _run_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", default="runs/main")
-    p.add_argument("--rollouts", type=_positive(int), default=100)
-    p.add_argument("--patient", type=_patient, default="adult#001")
-    p.add_argument("--minutes", type=_positive(float, zero="0: baselines only"), default=12.0,
-                   help="training budget (0: baselines only)")
+    from glucorl.loggers import LOGGERS
+
+    p.add_argument("--out", default="runs/main", help="job folder (an unfinished one goes on)")
+    p.add_argument("--rollouts", type=_positive(int), default=100, help="test rollouts per patient")
+    p.add_argument("--patients", type=_patients, default=list(RUN_PATIENTS),
+                   help=f"default: {','.join(RUN_PATIENTS)} (the paper's source patients)")
+    p.add_argument("--updates", type=_positive(int), default=RUN_UPDATES,
+                   help=f"gradient updates per run (default {RUN_UPDATES:,}: the laptop scale's)")
+    p.add_argument("--minutes", type=_positive(float), default=12.0,
+                   help="cap on the training's wall time (minutes)")
+    p.add_argument("--logger", default="tensorboard", choices=LOGGERS)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_run)
 
 
 def _train_options(p: argparse.ArgumentParser) -> None:
+    _add_patients_file(p)
+    _add_pid_gains(p)
     from glucorl import patients as patient_table
     from glucorl.loggers import LOGGERS
 
@@ -592,6 +688,8 @@ def _train_options(p: argparse.ArgumentParser) -> None:
 
 
 def _paper_options(p: argparse.ArgumentParser) -> None:
+    _add_patients_file(p)
+    _add_pid_gains(p)
     from glucorl.loggers import LOGGERS
 
     p.add_argument("--scale", choices=["smoke", "laptop", "paper"], help="default: laptop")
@@ -619,6 +717,7 @@ def _paper_options(p: argparse.ArgumentParser) -> None:
 
 
 def _evaluate_options(p: argparse.ArgumentParser) -> None:
+    _add_patients_file(p)
     from glucorl.controllers import REFERENCES
 
     p.add_argument("--checkpoint", required=True)
@@ -636,6 +735,165 @@ def _report_options(p: argparse.ArgumentParser) -> None:
     p.set_defaults(func=cmd_report)
 
 
+def _pid_gains_for(path: str | None, methods: Sequence[str], patients: Sequence[str]) -> None:
+    """``--pid-gains``: check the gains file and merge it into the patients in use; then,
+    before any rollout, that every PID-law method has gains for every patient."""
+    from glucorl import patients as patient_table
+    from glucorl.controllers import MissingGainsError, patient_gains
+
+    if path:
+        patient_table.use_gains(path)  # one-line refusal naming the line and column
+    for method in methods:
+        kind = "pidma" if method.startswith("pidma") else "pid" if method.startswith("pid") else None
+        if kind:
+            try:
+                patient_gains(patients, kind)
+            except MissingGainsError as exc:
+                raise CliError(str(exc)) from None
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    """The authors' PID grid search (glucorl.tuning) on training seeds; writes a gains file."""
+    from tqdm import tqdm
+
+    from glucorl import tuning
+    from glucorl.evaluation import get_protocol
+
+    out = Path(args.out)
+    if out.is_dir():
+        raise CliError(f"--out {args.out!r} is a folder: give the gains file to write, e.g. gains.csv")
+    parent = out.absolute().parent
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise CliError(f"folder of --out {str(parent)!r} is not writable")
+    forms = list(tuning.FORMS) if args.form == "both" else ["pid" if args.form == "pid" else "pidma"]
+    grid = tuning.Grid(iterations=args.iterations, points=args.points)
+    sim_overrides = ({"substeps": args.substeps} if args.substeps else {}) | (args.meals or {})
+    protocol = get_protocol(args.preset, args.warmup, **sim_overrides)
+    seeds = tuning.training_seeds(args.seeds, args.first_seed)
+    total = tuning.steps_of(len(args.patients), len(forms), grid, args.days,
+                            protocol.sim.control_minutes, args.max_batch, len(seeds))
+    sizes = grid.sizes()
+    print(f"tuning {', '.join(tuning.FORM_LABEL[f] for f in forms)} gains of {len(args.patients)} "
+          f"patient(s): {len(sizes)} iteration(s) of {'/'.join(map(str, sizes))} candidates x "
+          f"{len(seeds)} training seeds x {args.days:g} days (rows per batch: "
+          f"{'/'.join(str(len(forms) * len(args.patients) * c * len(seeds)) for c in sizes)}), "
+          f"{args.law} form", file=sys.stderr)
+    with tqdm(total=total, unit="step", desc="tune", disable=args.quiet) as bar:
+        result = tuning.tune(args.patients, forms, seeds, args.days, protocol, args.law, grid,
+                             args.max_batch, progress=bar.update)
+    tuning.write_gains(out, result.gains)
+    print(tuning.table(result))
+    print(f"wrote {out}: gains of {len(result.gains)} patient(s) (risk: mean Magni risk over "
+          f"training seeds {seeds[0]}..{seeds[-1]}, {args.days:g} days, {args.law} form; "
+          f"{result.seconds:.0f} s)")
+    return 0
+
+
+def _tune_options(p: argparse.ArgumentParser) -> None:
+    _add_patients_file(p)
+    p.add_argument("controller", choices=["pid"], help="what to tune: pid (PID and PID-MA gains)")
+    p.add_argument("--patients", type=_patients, required=True,
+                   help="all (the patients file's, else the 30), a group, or NAME,NAME")
+    p.add_argument("--form", choices=["both", "pid", "pid-ma"], default="both",
+                   help="gains to tune: PID, PID-MA, or both in one batch (default)")
+    p.add_argument("--law", choices=["tuning", "paper"], default="tuning",
+                   help="PID law scored: the authors' tuning form, setpoint 120 without basal "
+                        "(default, SPEC §5), or the paper form that runs (setpoint 140 + basal)")
+    p.add_argument("--iterations", type=_positive(int), default=3,
+                   help="grid iterations (the authors': 3); the first is their 3x3x3 decade grid")
+    p.add_argument("--points", type=_positive(int), default=5,
+                   help="values per gain of each refined grid, at half the previous spacing "
+                        "(the authors': 5)")
+    p.add_argument("--seeds", type=_positive(int), default=3,
+                   help="training seeds per candidate (the authors': 3)")
+    p.add_argument("--first-seed", type=_count, default=0, help="first training seed")
+    p.add_argument("--days", type=_positive(float), default=10.0,
+                   help="days per rollout (default: the authors' 10, the test rollouts' length: "
+                        "the integral term makes gains depend on it)")
+    p.add_argument("--preset", default="paper", choices=["paper", "simglucose"])
+    _add_protocol_options(p)  # --meals, --warmup (a patients file's patients: simulated warm-up)
+    p.add_argument("--substeps", type=_positive(int), default=None, help="RK4 steps per minute")
+    p.add_argument("--max-batch", type=_positive(int),
+                   help="at most this many rows per simulator batch (default: one batch)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--out", required=True, help="the gains file to write (CSV)")
+    p.set_defaults(func=cmd_tune)
+
+
+def _csv_out(path: str) -> Path:
+    """--out of a CSV file: its folder must exist and be writable, and it must not be a folder."""
+    out = Path(path)
+    if out.is_dir():
+        raise CliError(f"--out {path!r} is a folder: give the CSV file to write")
+    parent = out.resolve().parent
+    if not parent.is_dir():
+        raise CliError(f"folder of --out does not exist: {parent}")
+    import tempfile
+
+    try:   # a probe file (access() says yes to root on a read-only file system)
+        with tempfile.TemporaryFile(dir=parent, prefix=f".{out.name}.", suffix=".probe"):
+            pass
+    except OSError as exc:
+        raise CliError(f"--out {path!r}: cannot write in {parent}: {exc.strerror}") from None
+    return out
+
+
+def cmd_cohort(args: argparse.Namespace) -> int:
+    """``cohort sample``: new virtual patients drawn from simglucose's 30; ``cohort steady``:
+    re-solve the steady state of a patients file's rows (glucorl.cohort, docs/patients.md)."""
+    import time
+
+    from glucorl import cohort
+    from glucorl.io import atomic_write_text
+
+    out = _csv_out(args.out)
+    if args.cohort_command == "sample":
+        start = time.monotonic()
+        s = cohort.sample(args.group, args.n, args.seed)
+        atomic_write_text(out, s.text)
+        kinds = ", ".join(f"{v} {k}" for k, v in s.reject_counts().items() if v)
+        print(f"wrote {out}: {args.n} {args.group} patients ({s.rows[0]['Name']} … "
+              f"{s.rows[-1]['Name']}) from {s.drawn} draws, {len(s.rejected)} rejected"
+              f"{f' ({kinds})' if kinds else ''}; seed {args.seed}, "
+              f"{time.monotonic() - start:.0f} s")
+        return 0
+    try:
+        text = Path(args.inp).read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CliError(f"cannot read --in {args.inp!r}: "
+                       f"{exc.strerror if isinstance(exc, OSError) else exc}") from None
+    r = cohort.resteady(text, args.inp, from_clearance=args.from_clearance)
+    atomic_write_text(out, r.text)
+    how = ("at the file's Gb and EGPb (kp1, Vm0 and the rest follow)" if r.mode == "targets"
+           else "keeping kp1 and Vm0 (no Gb and EGPb columns: fasting BG solved)")
+    for name, cols in r.changed.items():
+        print(f"{name}: {'changed ' + ', '.join(cols) if cols else 'already steady'}")
+    print(f"wrote {out}: the steady state of {len(r.changed)} patient(s), {how}")
+    return 0
+
+
+def _cohort_options(p: argparse.ArgumentParser) -> None:
+    from glucorl.patients import GROUPS
+
+    sub = p.add_subparsers(dest="cohort_command", required=True, parser_class=_Parser,
+                           metavar="{sample,steady}")
+    s = sub.add_parser("sample", help="draw new virtual patients of an age group into a "
+                                      "patients file")
+    s.add_argument("--group", required=True, choices=GROUPS, help="age group to draw from")
+    s.add_argument("--n", type=_positive(int), default=100, help="patients to write (default 100)")
+    s.add_argument("--seed", type=_count, default=0,
+                   help="seed (the same call writes the same file; default 0)")
+    s.add_argument("--out", required=True, help="the patients file to write (CSV)")
+    t = sub.add_parser("steady", help="re-solve x0 and the derived steady-state values of a "
+                                      "patients file")
+    t.add_argument("--in", dest="inp", required=True, metavar="CSV", help="the patients file")
+    t.add_argument("--from-clearance", action="store_true",
+                   help="also derive m2, m4, m30 from CL and HEb (Dalla Man 2007) instead of "
+                        "keeping them")
+    t.add_argument("--out", required=True, help="the patients file to write (CSV)")
+    p.set_defaults(func=cmd_cohort)
+
+
 #: name: (one-line help, what adds its options and its function)
 COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None]]] = {
     "simulate": ("simulate one patient and write a CSV trace", _simulate_options),
@@ -645,6 +903,9 @@ COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None]]] = {
     "paper": ("the paper's experiments: Table 1, Table 2, figures, analyses", _paper_options),
     "evaluate": ("test a checkpoint (with PID and BB on the same seeds)", _evaluate_options),
     "report": ("report.md and summary.json of a training job folder", _report_options),
+    "tune": ("tune PID / PID-MA gains of any patient (the authors' grid search)", _tune_options),
+    "cohort": ("new virtual patients (sample) and steady states of a patients file (steady)",
+               _cohort_options),
 }
 
 
@@ -661,9 +922,48 @@ def build_parser(commands: Sequence[str] | None = None) -> argparse.ArgumentPars
     return parser
 
 
+#: the commands that take the user's patients (--patients-file), docs/patients.md
+PATIENT_FILE_COMMANDS = ("simulate", "baseline", "train", "evaluate", "paper", "tune")
+
+
+def _add_patients_file(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--patients-file", metavar="CSV",
+                   help="the user's virtual patients (docs/patients.md): their names then work "
+                        "wherever patient names do, and `all` means the file's patients")
+
+
+def _add_pid_gains(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--pid-gains", metavar="CSV",
+                   help="PID / PID-MA gains of the patients file's patients (a gains file: "
+                        "patient,kp,ki,kd[,kp_ma,ki_ma,kd_ma], from `tune pid`)")
+
+
+def _use_patients_file(argv: list[str], command: str | None) -> None:
+    """Load ``--patients-file`` before the options are parsed, so its names check like the 30's."""
+    from glucorl import patients as patient_table
+
+    pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    pre.add_argument("--patients-file")
+    known, _ = pre.parse_known_args(argv)
+    if known.patients_file is None:
+        return
+    if command not in PATIENT_FILE_COMMANDS:
+        raise CliError(f"--patients-file: {command} does not take the user's patients "
+                       f"(commands that do: {', '.join(PATIENT_FILE_COMMANDS)})")
+    names = patient_table.use_file(known.patients_file)
+    print(f"patients file {known.patients_file}: {len(names)} patients ({', '.join(names[:5])}"
+          f"{', …' if len(names) > 5 else ''}); they start with a simulated warm-up day (the "
+          "authors' stored start exists for the 30 only)")
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     command = next((a for a in argv if not a.startswith("-")), None)  # the top level has -h only
+    try:
+        _use_patients_file(argv, command)
+    except (CliError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     args = build_parser([command] if command else []).parse_args(argv)
     try:
         if hasattr(args, "out") and args.out and Path(args.out).suffix == ".csv":

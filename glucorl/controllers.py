@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import csv
 from dataclasses import dataclass
+from functools import lru_cache
 from importlib import resources
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -65,10 +67,52 @@ PAPER_PID = PIDForm(140.0, True, True)      #: what ran for the paper's test tab
 TUNING_PID = PIDForm(120.0, False, False)   #: the tuning form, as glucorl ran it before the fix
 
 
+@lru_cache(maxsize=None)
 def _gains(file: str) -> dict[str, tuple[float, float, float]]:
     with resources.files("glucorl.data").joinpath(file).open(newline="") as fh:
         return {r["patient"]: (float(r["kp"]), float(r["ki"]), float(r["kd"]))
                 for r in csv.DictReader(fh)}
+
+
+#: where the PID law of each controller family finds a patient's gains (kp, ki, kd): the
+#: :class:`~glucorl.patients.Patient` field (a patients file's gain columns, or a gains file
+#: merged into the patients in use), else the packaged table of simglucose's 30
+GAIN_SOURCES = {"pid": ("pid", "pid_gains.csv", "PID"),
+                "pidma": ("pid_ma", "pid_ma_gains.csv", "PID-MA")}
+
+
+class MissingGainsError(ValueError):
+    """A patient of a patients file without PID (or PID-MA) gains."""
+
+
+def patient_gains(names: Sequence[str], kind: str = "pid") -> list[tuple[float, float, float]]:
+    """The (kp, ki, kd) of every name for the PID law of ``kind`` ("pid" or "pidma", see
+    :data:`GAIN_SOURCES`): the patient's own gains (``Patient.pid`` / ``Patient.pid_ma``)
+    when set, else the paper's (``data/pid_gains.csv`` / ``pid_ma_gains.csv``, the 30).
+    :class:`MissingGainsError` (one line, naming the patients and how to tune them) when a
+    patient has neither."""
+    if kind not in GAIN_SOURCES:
+        raise ValueError(f"unknown gains kind {kind!r}; valid: {', '.join(GAIN_SOURCES)}")
+    field, file, label = GAIN_SOURCES[kind]
+    table = _gains(file)
+    out: list[tuple[float, float, float]] = []
+    missing: dict[str, str] = {}  # name: its patients file
+    for name in names:
+        p = patient_table.get(name)
+        given = getattr(p, field)
+        gains = tuple(given) if given is not None else table.get(p.name)
+        if gains is None:
+            missing.setdefault(p.name, p.source)
+            continue
+        out.append(gains)
+    if missing:
+        shown = list(missing)
+        listed = ", ".join(shown[:5]) + (f" and {len(shown) - 5} more" if len(shown) > 5 else "")
+        source = next(iter(missing.values())) or "F"
+        raise MissingGainsError(
+            f"no {label} gains for {listed}: tune them with `glucorl tune pid --patients-file "
+            f"{source} --out gains.csv` and pass --pid-gains gains.csv")
+    return out
 
 
 def _splitmix(x: np.ndarray) -> np.ndarray:
@@ -192,11 +236,16 @@ class PIDController:
     (setpoint 120 mg/dL, no basal term; no derivative at the first step, as glucorl ran it
     before the protocol fix), method ``pid-tuning``."""
 
-    gains_file = "pid_gains.csv"
+    gains_kind = "pid"  #: which gains the law reads (:func:`patient_gains`)
 
-    def __init__(self, sim: Simulator, form: PIDForm = PAPER_PID):
-        table = _gains(self.gains_file)
-        g = torch.tensor([table[n] for n in sim.names], dtype=sim.dtype, device=sim.device)
+    def __init__(self, sim: Simulator, form: PIDForm = PAPER_PID, gains=None):
+        """``gains``: (kp, ki, kd) per row, [B, 3] (e.g. the candidates of a grid search);
+        default: each row's patient's gains (:func:`patient_gains`)."""
+        if gains is None:
+            gains = patient_gains(sim.names, self.gains_kind)
+        g = torch.as_tensor(gains, dtype=sim.dtype).to(sim.device).reshape(-1, 3)
+        if len(g) != len(sim):
+            raise ValueError(f"{len(g)} gain triples for {len(sim)} rows")
         self.kp, self.ki, self.kd = g.T
         self.form = form
         self.offset = sim.basal.clone() if form.add_basal else torch.zeros_like(sim.basal)
@@ -229,10 +278,11 @@ class PIDMAController(PIDController):
     total rate is floored at 0. ``pidma-tuning`` is the form before the protocol fix: the
     tuning PID form (floored at 0) plus the BB rule of :class:`BolusCalculator`."""
 
-    gains_file = "pid_ma_gains.csv"
+    gains_kind = "pidma"
 
-    def __init__(self, sim: Simulator, form: PIDForm = PAPER_PID, bolus_rule: str = "announced"):
-        super().__init__(sim, form)
+    def __init__(self, sim: Simulator, form: PIDForm = PAPER_PID, bolus_rule: str = "announced",
+                 gains=None):
+        super().__init__(sim, form, gains)
         if bolus_rule not in ("announced", "bb"):
             raise ValueError(f"unknown bolus rule {bolus_rule!r}; valid: announced, bb")
         self.bolus_rule = bolus_rule

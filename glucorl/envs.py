@@ -40,9 +40,11 @@ every reward and has no penalty. ``reward_scale`` multiplies the result (1 in th
 from __future__ import annotations
 
 import dataclasses
+import importlib
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Any, Sequence
+from pathlib import Path
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -71,7 +73,7 @@ class EnvConfig:
 
     sim: SimConfig = field(default_factory=lambda: SimConfig(dbar_units="paper"))
     variant: str = "scratch"            #: scratch (CGM+insulin), ma (+ announced bolus), oracle
-    reward: str = "paper"               #: paper, or transfer (+100, no termination penalty)
+    reward: str = "paper"               #: paper, transfer (+100, no termination penalty), or a user's module:function
     reward_scale: float = 1.0
     termination_penalty: float = 1e5
     episode_days: float = 20.0          #: training episode (truncated after it)
@@ -87,7 +89,7 @@ class EnvConfig:
         if self.variant not in VARIANTS:
             raise ValueError(f"unknown variant {self.variant!r}; valid: {', '.join(VARIANTS)}")
         if self.reward not in REWARDS:
-            raise ValueError(f"unknown reward {self.reward!r}; valid: {', '.join(REWARDS)}")
+            reward_function(self.reward)   # a user's module:function, importable here
         evaluation.check_warmup(self.warmup, self.warmup_days, self.warmup_controller)
         check(self, {**positive(self, "reward_scale", "episode_days", "action_scale"),
                      "termination_penalty": (is_number(self.termination_penalty, 0.0, open_low=False),
@@ -162,7 +164,7 @@ def observation_bounds(cfg: EnvConfig, patients: Sequence[str] | None = None
     channel unbounded. Oracle: [0, ∞) (the true states are floored at 0 and have no upper
     bound).
     """
-    patients = patient_table.all_names() if patients is None else list(patients)
+    patients = patient_table.known_names() if patients is None else list(patients)
     if not patients:
         raise ValueError("observation_bounds needs at least one patient")
     shape = cfg.obs_shape
@@ -180,10 +182,22 @@ def observation_bounds(cfg: EnvConfig, patients: Sequence[str] | None = None
     low[0], low[1] = cgm[0], ins[0]
     high[0], high[1] = cgm[1], ins[1]
     if cfg.context:
-        ctx = patient_table.context(patient_table.all_names())
+        ctx = patient_table.context(patient_table.known_names())
         low[2:] = ctx.min(0)[:, None]
         high[2:] = ctx.max(0)[:, None]
     return np.nextafter(low, np.float32(-np.inf)), np.nextafter(high, np.float32(np.inf))
+
+
+def with_patients_file(config: EnvConfig, patients_file: str | Path | None) -> EnvConfig:
+    """``config`` whose simulator carries the patients of ``patients_file`` (docs/patients.md),
+    or ``config`` itself for None; either way the patients its simulator carries are made
+    known by name in this process (a Ray worker's env, built from a pickled config)."""
+    if patients_file is None:
+        if config.sim.cohort:
+            patient_table.use_cohort(config.sim.cohort)
+        return config
+    patient_table.use_file(patients_file)
+    return dataclasses.replace(config, sim=dataclasses.replace(config.sim, cohort=patient_table.cohort_text()))
 
 
 def oracle_reference(sim: Simulator) -> Tensor:
@@ -222,10 +236,42 @@ class ActionMap:
         return ins
 
 
-def reward_and_termination(bg: Tensor, cfg: EnvConfig) -> tuple[Tensor, Tensor]:
-    """(reward [B], terminated [B] bool) of a step whose mean BG is ``bg`` (mg/dL)."""
+RewardFn = Callable[[Tensor], Tensor]
+
+
+@lru_cache(maxsize=None)
+def reward_function(spec: str) -> RewardFn:
+    """The user's reward ``module:function`` (``EnvConfig.reward``), imported: a function of
+    the per-step mean BG (a float64 tensor of any shape, mg/dL) returning the reward of each
+    element (same shape). It must be importable wherever the env runs (Ray workers too)."""
+    module, colon, name = spec.partition(":")
+    if not (colon and module and name):
+        raise ValueError(f"unknown reward {spec!r}; valid: {', '.join(REWARDS)}, or a function of "
+                         "the step's mean BG as module:function (e.g. mypkg.rewards:time_in_range)")
+    try:
+        fn = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as exc:
+        raise ValueError(f"reward {spec!r}: cannot import it ({exc})") from None
+    if not callable(fn):
+        raise ValueError(f"reward {spec!r} is not callable")
+    return fn
+
+
+def reward_and_termination(bg: Tensor, cfg: EnvConfig, fn: RewardFn | None = None
+                           ) -> tuple[Tensor, Tensor]:
+    """(reward [B], terminated [B] bool) of a step whose mean BG is ``bg`` (mg/dL): the
+    paper's −risk(BG) minus the termination penalty (``transfer``: +100, no penalty), or a
+    user's reward ``fn`` (else ``cfg.reward`` as module:function) in place of −risk(BG),
+    the penalty as the paper's; all times ``reward_scale``."""
     terminated = (bg < evaluation.TERMINATION_LOW) | (bg > evaluation.TERMINATION_HIGH)
-    r = -metrics.magni_risk(bg)
+    if fn is None and cfg.reward not in REWARDS:
+        fn = reward_function(cfg.reward)
+    if fn is not None:
+        r = torch.as_tensor(fn(bg), dtype=bg.dtype, device=bg.device)
+        if r.shape != bg.shape:
+            raise ValueError(f"the reward function gave shape {tuple(r.shape)} for BG of shape {tuple(bg.shape)}")
+    else:
+        r = -metrics.magni_risk(bg)
     if cfg.reward == "transfer":
         r = r + 100.0
     else:
@@ -233,14 +279,14 @@ def reward_and_termination(bg: Tensor, cfg: EnvConfig) -> tuple[Tensor, Tensor]:
     return r * cfg.reward_scale, terminated
 
 
-def episode_figures(bg: np.ndarray, cfg: EnvConfig) -> dict[str, np.ndarray]:
+def episode_figures(bg: np.ndarray, cfg: EnvConfig, fn: RewardFn | None = None) -> dict[str, np.ndarray]:
     """What this env would have returned for rollouts of per-step mean BG ``bg`` [R, T]
     (mg/dL; the evaluation harness runs every rollout its full length): ``steps`` [R], the
     control steps up to and including the one that terminates the episode (T if none does),
     and ``reward`` [R], the sum of the rewards of those steps, unscaled (``reward_scale``
     set aside: the reward of SPEC §3, penalty included)."""
     b = torch.as_tensor(np.asarray(bg, dtype=np.float64))
-    r, terminated = reward_and_termination(b, dataclasses.replace(cfg, reward_scale=1.0))
+    r, terminated = reward_and_termination(b, dataclasses.replace(cfg, reward_scale=1.0), fn)
     T = b.shape[1]
     last = torch.where(terminated.any(1), terminated.to(torch.int8).argmax(1),   # first terminating
                        torch.full((b.shape[0],), T - 1))
@@ -302,9 +348,12 @@ class Episodes:
 
     def __init__(self, names: Sequence[str], cfg: EnvConfig, *, pool: str = "train",
                  seed_base: int | Sequence[int] = 0, first_seed: int | Sequence[int] = 0,
-                 streams: Sequence[int] | None = None):
+                 streams: Sequence[int] | None = None, reward: RewardFn | None = None):
+        if cfg.sim.cohort:
+            patient_table.use_cohort(cfg.sim.cohort)
         self.names = list(names)
         self.cfg = cfg
+        self.reward = reward   #: the user's reward function (None: ``cfg.reward``)
         self.pool = pool
         self.streams = [0] * len(self.names) if streams is None else [int(k) for k in streams]
         if len(self.streams) != len(self.names):
@@ -357,7 +406,7 @@ class Episodes:
         means, and reward [B], terminated [B] and truncated [B] (bool)."""
         sim = self.sim
         res = sim.step(self.actions(sim, action))
-        reward, terminated = reward_and_termination(res.bg, self.cfg)
+        reward, terminated = reward_and_termination(res.bg, self.cfg, self.reward)
         truncated = (self.elapsed() >= self.cfg.episode_steps * sim.config.control_minutes) & ~terminated
         return res, reward, terminated, truncated
 
@@ -379,7 +428,9 @@ class GlucoseEnv(EnvBase):
     one run's share of the rows: ``streams`` gives each row's stream (default: one stream),
     and ``seed_base`` and ``first_seed`` (the index in the pool of the stream's first seed;
     collectors of one run get disjoint ranges) are an int or one per stream.
-    ``seed_cursors`` are the indices of each stream's next seed.
+    ``seed_cursors`` are the indices of each stream's next seed. ``patients_file``: the
+    user's patients (docs/patients.md); ``reward``: a function of the step's mean BG (mg/dL)
+    in place of the paper's −risk (:func:`reward_and_termination`).
     Keys: ``observation`` (float32), ``action`` [N, 1], ``reward`` [N, 1], ``done``,
     ``terminated``, ``truncated`` (after ``episode_days``), and ``bg``/``cgm``/``insulin``
     (the step's means, float32) for logging.
@@ -388,14 +439,15 @@ class GlucoseEnv(EnvBase):
     def __init__(self, patients: list[str], config: EnvConfig | None = None, *,
                  seed_base: int | Sequence[int] = 0, pool: str = "train",
                  first_seed: int | Sequence[int] = 0, streams: Sequence[int] | None = None,
-                 device: str | torch.device = "cpu"):
+                 device: str | torch.device = "cpu", patients_file: str | Path | None = None,
+                 reward: RewardFn | None = None):
         super().__init__(batch_size=torch.Size([len(patients)]), device=device)
-        self.cfg = config or EnvConfig()
+        self.cfg = with_patients_file(config or EnvConfig(), patients_file)
         self.names = list(patients)
         for n in self.names:
             patient_table.get(n)
         self.episodes = Episodes(self.names, self.cfg, pool=pool, seed_base=seed_base,
-                                 first_seed=first_seed, streams=streams)
+                                 first_seed=first_seed, streams=streams, reward=reward)
         N = len(patients)
         self.observation_spec = Composite(
             observation=Unbounded(shape=(N, *self.cfg.obs_shape), dtype=torch.float32, device=device),

@@ -128,11 +128,21 @@ def warmed_up(names: Sequence[str], seeds: Sequence[int], sim_config: SimConfig,
     the state and history at t = 1440."""
     check_warmup(warmup, warmup_days, warmup_controller)
     sim = Simulator(list(names), list(seeds), sim_config, days=warmup_days + days + 1)
+    warmup = start_of(names, warmup)
     if warmup == "stored":
         sim.start_stored()
     elif warmup_days:
         sim.warm_up(make_controller(warmup_controller, sim), warmup_days * 1440)
     return sim
+
+
+def start_of(names: Sequence[str], warmup: str) -> str:
+    """The start a batch of these patients gets: the stored start needs every row to be one of
+    simglucose's 30 (the authors' warm-up day exists for those only); a batch with a patient
+    of a patients file starts with the simulated warm-up day instead."""
+    if warmup == "stored" and not all(patient_table.has_stored_start(n) for n in names):
+        return "simulated"
+    return warmup
 
 
 class RowBlocks:
@@ -250,7 +260,7 @@ def summarize_methods(results: dict[str, tuple[Rollouts, dict[str, np.ndarray]]]
     for method, (r, m) in results.items():
         out["methods"][method] = metrics.summarize(m) | {
             "terminated_rate": 100.0 * float(np.mean(m["terminated"]))}
-        groups = np.array([p.split("#")[0] for p in r.patients])
+        groups = np.array([patient_table.group_of(p) for p in r.patients])
         out["by_group"][method] = {
             g: metrics.summarize({k: v[groups == g] for k, v in m.items()})
             for g in patient_table.GROUPS if (groups == g).any()}

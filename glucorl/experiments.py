@@ -141,7 +141,7 @@ def plan(scale: Scale, patients: Sequence[str] | None = None, restarts: int | No
     patients = tuple(patients or scale.patients)
     R = restarts or scale.restarts
     # the sources of the age groups that have patients here are trained from scratch too
-    groups = [g for g in patient_table.GROUPS if any(p.startswith(g + "#") for p in patients)]
+    groups = [g for g in patient_table.GROUPS if any(patient_table.group_of(p) == g for p in patients)]
     scratch = tuple(dict.fromkeys(patients + tuple(SOURCES[g] for g in groups)))
     stages = [Stage("baselines", "baselines", patients=tuple(patient_table.all_names()), restarts=R,
                     note="the clinical baselines on every patient (all 30), one test-seed base per restart")]
@@ -156,7 +156,7 @@ def plan(scale: Scale, patients: Sequence[str] | None = None, restarts: int | No
                    Stage(f"test-{m}", "test", deps=(f"train-{m}",), method=m, patients=ps, restarts=R,
                          study="selection" if m == "rl-scratch" and not restarts_stage else None)]
     for g in groups:
-        targets = tuple(p for p in patients if p.startswith(g + "#"))
+        targets = tuple(p for p in patients if patient_table.group_of(p) == g)
         over = dict(scale.trans) | {"test_every": scale.trans_test_every}
         stages += [Stage(f"train-rl-trans-{g}", "train", deps=("train-rl-scratch",), method="rl-trans",
                          patients=targets, restarts=R, overrides=over, source=SOURCES[g],

@@ -29,6 +29,7 @@ t = 1440 min (``EnvConfig.warmup="stored"``, the default) or simulates a warm-up
 """
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -38,12 +39,16 @@ from gymnasium import spaces
 
 from glucorl import patients as patient_table
 from glucorl import seeds as seed_pools
-from glucorl.envs import EnvConfig, Episodes, observation_bounds, termination_reason
+from glucorl.envs import (EnvConfig, Episodes, RewardFn, observation_bounds, termination_reason,
+                          with_patients_file)
 from glucorl.simulation.simulator import Simulator
 
 
-def check_env_args(config: EnvConfig | None, seed_pool: str, render_mode: str | None) -> None:
+def check_env_args(config: EnvConfig | None, seed_pool: str, render_mode: str | None,
+                   reward: RewardFn | None = None) -> None:
     """The constructor keywords the single and the vector env share, checked alike."""
+    if reward is not None and not callable(reward):
+        raise TypeError(f"reward must be a function of the step's mean BG (mg/dL), got {type(reward).__name__}")
     if render_mode is not None:
         raise ValueError(f"render_mode={render_mode!r} is not supported; valid: None")
     if seed_pool not in seed_pools.POOLS:
@@ -71,14 +76,16 @@ class GlucoseGymEnv(gym.Env):
     metadata: dict[str, Any] = {"render_modes": []}
 
     def __init__(self, patient: str = "adult#001", config: EnvConfig | None = None,
-                 seed_pool: str = "train", seed_base: int = 0, render_mode: str | None = None):
+                 seed_pool: str = "train", seed_base: int = 0, render_mode: str | None = None,
+                 patients_file: str | Path | None = None, reward: RewardFn | None = None):
         super().__init__()
-        check_env_args(config, seed_pool, render_mode)
+        check_env_args(config, seed_pool, render_mode, reward)
+        self.cfg = with_patients_file(config or EnvConfig(), patients_file)
         patient_table.get(patient)  # raises a clear error listing the valid names
         self.render_mode = render_mode
         self.patient = patient
-        self.cfg = config or EnvConfig()
-        self.episodes = Episodes([patient], self.cfg, pool=seed_pool, seed_base=int(seed_base))
+        self.episodes = Episodes([patient], self.cfg, pool=seed_pool, seed_base=int(seed_base),
+                                 reward=reward)
         self._done = False
         low, high = observation_bounds(self.cfg)
         self.observation_space = spaces.Box(low, high, dtype=np.float32)

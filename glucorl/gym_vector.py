@@ -32,6 +32,7 @@ means; ``seed`` (rollout seed), ``patient``, ``minute`` (since the start at t = 
 """
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
@@ -41,7 +42,8 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from glucorl import patients as patient_table
-from glucorl.envs import EnvConfig, Episodes, observation_bounds, termination_reason
+from glucorl.envs import (EnvConfig, Episodes, RewardFn, observation_bounds, termination_reason,
+                          with_patients_file)
 from glucorl.gym_env import check_env_args
 from glucorl.simulation.simulator import Simulator
 
@@ -60,17 +62,18 @@ class GlucoseVectorEnv(VectorEnv):
 
     def __init__(self, num_envs: int = 1, patients: str | Sequence[str] = "adult#001",
                  config: EnvConfig | None = None, seed_pool: str = "train", seed_base: int = 0,
-                 render_mode: str | None = None, patient: str | None = None):
+                 render_mode: str | None = None, patient: str | None = None,
+                 patients_file: str | Path | None = None, reward: RewardFn | None = None):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
-        check_env_args(config, seed_pool, render_mode)
+        check_env_args(config, seed_pool, render_mode, reward)
         self.num_envs = int(num_envs)
+        self.cfg = with_patients_file(config or EnvConfig(), patients_file)
         self.names = row_patients(patient if patient is not None else patients, self.num_envs)
-        self.cfg = config or EnvConfig()
         self.render_mode = None
         rows = list(range(self.num_envs))   # a seed stream per row, row i from pool index i
         self.episodes = Episodes(self.names, self.cfg, pool=seed_pool, seed_base=int(seed_base),
-                                 first_seed=rows, streams=rows)
+                                 first_seed=rows, streams=rows, reward=reward)
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
         self.single_observation_space = spaces.Box(*observation_bounds(self.cfg), dtype=np.float32)
         self.single_action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)

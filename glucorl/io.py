@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import csv
+import errno
 import io
 import json
 import os
@@ -12,10 +13,30 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator, Sequence
 
 
+#: errno values of a write that found no room: no space left, or over the disk quota
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
+class DiskFullError(OSError):
+    """A write that found the disk full; the file it was to replace is untouched and the
+    partial temporary file removed (every result file goes through :func:`atomic_write_bytes`)."""
+
+
+def disk_full(exc: BaseException) -> bool:
+    """Whether ``exc`` is a write that found the disk full (ours, or any OSError with ENOSPC)."""
+    return isinstance(exc, DiskFullError) or (isinstance(exc, OSError) and exc.errno in DISK_FULL)
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
+    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename.
+    A full disk raises :class:`DiskFullError` naming ``path``, the old file intact."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        if exc.errno in DISK_FULL:
+            raise DiskFullError(exc.errno, f"disk full at {path} (no room for a new file)") from None
+        raise
     try:
         os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; results are for sharing
         with os.fdopen(fd, "wb") as fh:
@@ -23,9 +44,12 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError) and exc.errno in DISK_FULL:
+            raise DiskFullError(exc.errno, f"disk full at {path} ({len(data):,} bytes to write; "
+                                           "the file before it is intact)") from None
         raise
     return path
 

@@ -226,7 +226,9 @@ class TrainRequest:
     and ``train_patients`` the patients its one policy trains on); ``settings``: config
     overrides by dotted key (``utd``, ``env.reward_scale``, ...); ``epochs``/``minutes``:
     budget overrides (minutes of wall time per run); ``collectors`` per group and
-    ``group_size`` (runs per stacked learner): None for the cluster's defaults."""
+    ``group_size`` (runs per stacked learner): None for the cluster's defaults; ``cohort``:
+    the CSV text of the patients file whose patients it names ("": simglucose's 30 only),
+    kept in job.json and every config so workers, resumes and checkpoints know them."""
 
     method: str
     patients: tuple[str, ...]
@@ -240,9 +242,13 @@ class TrainRequest:
     device: str = "cpu"
     group_size: int | None = None
     train_patients: tuple[str, ...] | None = None
+    cohort: str = ""
 
     def __post_init__(self):
         from glucorl import patients as patient_table
+
+        if self.cohort:
+            patient_table.use_cohort(self.cohort, "the job's patients file")
 
         if self.method not in METHODS:
             raise JobError(f"unknown method {self.method!r}; valid: {', '.join(METHODS)}")
@@ -270,6 +276,8 @@ class TrainRequest:
         d = dataclasses.asdict(self)
         d["patients"] = list(self.patients)
         d["train_patients"] = list(self.train_patients) if self.train_patients else None
+        if not self.cohort:
+            del d["cohort"]   # job.json as it was before patients files
         return d
 
     @classmethod
@@ -294,6 +302,8 @@ class TrainRequest:
                 overrides[k] = getattr(self, k)
         if self.train_patients:
             overrides["patients"] = tuple(self.train_patients)
+        if self.cohort:
+            overrides["env.sim.cohort"] = self.cohort
         if source is not None and "env.context" not in overrides and (source.get("env") or {}).get("context"):
             overrides["env.context"] = True
         return make_config(self.preset, self.method, **overrides)
@@ -447,7 +457,7 @@ def _table_one(out: Path, per_patient: dict[str, dict], lines: list[str]) -> dic
     names = list(next(iter(per_patient.values())))
     medians: dict[str, dict[str, float]] = {}
     for g in ("all",) + patient_table.GROUPS:
-        ps = [p for p in per_patient if g == "all" or p.startswith(g + "#")]
+        ps = [p for p in per_patient if g == "all" or patient_table.group_of(p) == g]
         if ps:
             medians[g] = {m: float(np.median([per_patient[p][m]["risk_median"] for p in ps if m in per_patient[p]]))
                           for m in names}

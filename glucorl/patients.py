@@ -17,9 +17,12 @@ Data (package data in ``glucorl/data``):
 from __future__ import annotations
 
 import csv
-from dataclasses import dataclass
+import io
+import math
+from dataclasses import dataclass, field
 from functools import lru_cache
 from importlib import resources
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -61,10 +64,16 @@ class Patient:
     cf: float    #: correction factor (mg/dL per U)
     age: float   #: real age (years), from the paper's table
     tdi: float   #: total daily insulin (U/day)
+    group: str = ""  #: child, adolescent or adult ("" : the name's prefix before ``#``)
+    source: str = ""  #: the patients file it came from ("": simglucose's table)
+    #: PID and PID-MA gains (kp, ki, kd) of a file patient (columns pid_kp, pid_ki, pid_kd and
+    #: pid_ma_kp, pid_ma_ki, pid_ma_kd, e.g. from ``glucorl tune pid``); None: not given (the 30's are in pid_gains.csv)
+    pid: tuple[float, float, float] | None = None
+    pid_ma: tuple[float, float, float] | None = None
 
-    @property
-    def group(self) -> str:
-        return self.name.split("#")[0]
+    def __post_init__(self) -> None:
+        if not self.group:
+            object.__setattr__(self, "group", self.name.split("#")[0])
 
     @property
     def bw(self) -> float:
@@ -78,50 +87,81 @@ class Patient:
 
 
 @lru_cache(maxsize=1)
-def _table() -> dict[str, Patient]:
+def _builtin() -> dict[str, Patient]:
+    """simglucose's 30 patients with the paper's clinical parameters."""
     clinical = {r["patient"]: r for r in _read_csv("bb_params.csv")}
     out: dict[str, Patient] = {}
     for row in _read_csv("vpatient_params.csv"):
         name = row["Name"]
         keys = [k for k in row if k not in ("Name", "patient_history")]
         params = {k.strip(): float(row[k]) for k in keys}
-        init = tuple(float(row[f"x0_{i:2d}"]) for i in range(1, N_STATES + 1))
+        init = tuple(float(row[c]) for c in X0_COLUMNS)
         c = clinical[name]
         out[name] = Patient(name, params, init, float(c["CR"]), float(c["CF"]),
                             float(c["age"]), float(c["TDI"]))
     return out
 
 
-def all_names() -> list[str]:
-    """All 30 names, grouped child, adolescent, adult, each #001..#010."""
-    t = _table()
+def _table() -> dict[str, Patient]:
+    """Every patient a name can refer to: the 30, and those of the patients file in use."""
+    return {**_builtin(), **_COHORT.patients} if _COHORT.patients else _builtin()
+
+
+def builtin_names() -> list[str]:
+    """simglucose's 30 names, grouped child, adolescent, adult, each #001..#010."""
+    t = _builtin()
     return [n for g in GROUPS for n in sorted(t) if n.startswith(g + "#")]
 
 
+def all_names() -> list[str]:
+    """What ``all`` means: the patients of the file in use (:func:`use_file`, in the file's
+    order), else simglucose's 30 (:func:`builtin_names`)."""
+    return list(_COHORT.patients) if _COHORT.patients else builtin_names()
+
+
+def known_names() -> list[str]:
+    """Every name a patient can be called by here: the 30, then the patients file's."""
+    return builtin_names() + list(_COHORT.patients)
+
+
 def get(name: str) -> Patient:
-    """The patient called ``name`` (e.g. ``adult#001``)."""
+    """The patient called ``name`` (e.g. ``adult#001``, or a name of the patients file in use)."""
     try:
         return _table()[name]
     except KeyError:
+        shown = all_names()
+        listed = ", ".join(shown) if len(shown) <= 40 else ", ".join(shown[:40]) + ", …"
         raise UnknownPatientError(
-            f"unknown patient {name!r}; valid: {', '.join(all_names())}, "
+            f"unknown patient {name!r}; valid: {listed}, "
             f"or a group: all, {', '.join(GROUPS + SPLITS)}") from None
 
 
+def group_of(name: str) -> str:
+    """The age group of a patient (child, adolescent, adult)."""
+    return get(name).group
+
+
+def has_stored_start(name: str) -> bool:
+    """Whether the authors' stored warm-up day exists for this patient (the 30 only)."""
+    return name in _builtin()
+
+
 def resolve(spec: str | list[str]) -> list[str]:
-    """Names from ``all``, a group (``child``), a split of the population study (``heldout``:
-    :data:`HELD_OUT`, ``heldin``: the other 21), a name, or a comma-separated mix of those."""
+    """Names from ``all`` (:func:`all_names`), a group (``child``: those of :func:`all_names`
+    in it), a split of the population study (``heldout``: :data:`HELD_OUT`, ``heldin``: the
+    other 21 of the 30), a name (of the 30 or of the patients file in use), or a
+    comma-separated mix of those."""
     items = spec.split(",") if isinstance(spec, str) else list(spec)
     names: list[str] = []
     for item in (s.strip() for s in items):
         if item == "all":
             found = all_names()
         elif item in GROUPS:
-            found = [n for n in all_names() if n.startswith(item + "#")]
+            found = [n for n in all_names() if get(n).group == item]
         elif item == "heldout":
             found = list(HELD_OUT)
         elif item == "heldin":
-            found = [n for n in all_names() if n not in HELD_OUT]
+            found = [n for n in builtin_names() if n not in HELD_OUT]
         else:
             found = [get(item).name]
         names.extend(n for n in found if n not in names)
@@ -130,12 +170,252 @@ def resolve(spec: str | list[str]) -> list[str]:
     return names
 
 
+# ---------------------------------------------------------------------------------------------
+# The user's patients: a patients file (docs/patients.md)
+
+#: PID gains (U/min per mg/dL, per mg/dL·min, per mg/dL) of PID and PID-MA: <= 0, as the 30's
+GAIN_COLUMNS = ("pid_kp", "pid_ki", "pid_kd", "pid_ma_kp", "pid_ma_ki", "pid_ma_kd")
+#: simglucose's spelling of the 13 initial-state columns
+X0_COLUMNS = tuple(f"x0_{i:2d}" for i in range(1, N_STATES + 1))
+#: columns a patients file must have: the name, the initial states, what the model reads and
+#: the basal rate's u2ss
+FILE_REQUIRED = ("Name", *X0_COLUMNS, *PARAM_NAMES, "u2ss")
+#: the other columns of simglucose's table (read and checked as numbers, not used by the model)
+#: and the clinical ones of the paper's table
+FILE_OPTIONAL = ("i", "EGPb", "Gb", "Ipb", "m5", "CL", "HEb", "Ilb", "Gpb", "Gtb", "Rdb", "PCRb",
+                 "dosekempt", "isc1ss", "isc2ss", "patient_history", "CR", "CF", "age", "TDI",
+                 "group", *GAIN_COLUMNS)
+_NOT_NUMBERS = ("Name", "group", "patient_history", "i")
+_OPTIONAL_NUMBERS = ("CR", "CF", "age", "TDI", *GAIN_COLUMNS)
+#: parameters that must lie in (0, 1): fractions of the gut model and bioavailability
+_FRACTIONS = ("b", "d", "f")
+#: steady-state tolerance: |dx_i/dt| at x0 under the basal rate <= this · max(|x0_i|, 1) per
+#: minute for every state (simglucose's own 30 rows hold to 5e-12; 1e-6 is 0.14 % a day)
+STEADY_TOLERANCE = 1e-6
+#: basal share of the total daily insulin for the CR/CF rule where a file gives neither CR/CF
+#: nor TDI (the 30: 0.21-0.78, mean 0.50)
+BASAL_SHARE = 0.5
+_STATE_NAMES = ("Qsto1", "Qsto2", "Qgut", "Gp", "Gt", "Ip", "X", "I'", "XL", "Il", "Isc1", "Isc2", "Gs")
+
+
+class PatientFileError(ValueError):
+    """A patients file that cannot be used; the message names the file, line and column."""
+
+
+def clinical_rule(basal: float, tdi: float | None = None) -> tuple[float, float, float]:
+    """(CR g/U, CF mg/dL/U, TDI U/day) where a file gives no CR/CF: the 500 and 1800 rules
+    of the paper's table (CR = 500/TDI, CF = 1800/TDI), with TDI = basal·1440/:data:`BASAL_SHARE`
+    when the file gives no TDI either (basal in U/min)."""
+    tdi = basal * 1440.0 / BASAL_SHARE if tdi is None else tdi
+    return 500.0 / tdi, 1800.0 / tdi, tdi
+
+
+def steady_state_residual(params: dict[str, float], x0: tuple[float, ...]) -> np.ndarray:
+    """|dx/dt| (per minute) of the 13 states at ``x0`` with no carbohydrate and the basal rate
+    u2ss·BW/6000 U/min, relative to max(|x0_i|, 1)."""
+    from glucorl.simulation import model
+
+    p = torch.tensor([[params[k]] for k in PARAM_NAMES], dtype=torch.float64)
+    x = torch.tensor([[v] for v in x0], dtype=torch.float64)
+    zero = torch.zeros(1, dtype=torch.float64)
+    basal = torch.tensor([params["u2ss"] * params["BW"] / 6000.0], dtype=torch.float64)
+    dx = torch.cat(model.derivatives(tuple(x), zero, basal, zero, tuple(p))).numpy()
+    return np.abs(dx) / np.maximum(np.abs(np.asarray(x0)), 1.0)
+
+
+def parse_patients(text: str, source: str = "patients file") -> dict[str, Patient]:
+    """The patients of a patients file's CSV ``text`` (docs/patients.md), checked: columns
+    (missing, unknown), every number finite, positive where the model needs it (x0 >= 0),
+    b, d, f in (0, 1), names unique, not one of the 30 nor a group word, a known age group,
+    and the steady state at x0 (:data:`STEADY_TOLERANCE`). Raises :class:`PatientFileError`
+    naming the line and column of the first problem."""
+    rows = list(csv.reader(io.StringIO(text)))
+    if not rows or not any(cell.strip() for cell in rows[0]):
+        raise PatientFileError(f"{source}: empty file (expected a header line with {FILE_REQUIRED[0]}, "
+                               f"{FILE_REQUIRED[1]!r}, …)")
+    header = rows[0]
+    if header[0] != "Name":
+        raise PatientFileError(f"{source}: line 1: the first column must be Name (found {header[0]!r})")
+    known = set(FILE_REQUIRED) | set(FILE_OPTIONAL)
+    for col in header:
+        if col not in known:
+            close = [k for k in known if k.replace(" ", "").lower() == col.replace(" ", "").lower()]
+            hint = f" (simglucose spells it {close[0]!r})" if close else ""
+            raise PatientFileError(f"{source}: line 1: unknown column {col!r}{hint}; the columns "
+                                   "are simglucose's vpatient_params.csv plus CR, CF, age, TDI, group "
+                                   "(docs/patients.md)")
+    if len(set(header)) != len(header):
+        dup = next(c for c in header if header.count(c) > 1)
+        raise PatientFileError(f"{source}: line 1: column {dup!r} appears twice")
+    missing = [c for c in FILE_REQUIRED if c not in header]
+    if missing:
+        raise PatientFileError(f"{source}: line 1: missing column(s) {', '.join(map(repr, missing))}")
+    builtin = _builtin()
+    out: dict[str, Patient] = {}
+    for line, cells in enumerate(rows[1:], start=2):
+        if not any(c.strip() for c in cells):
+            continue
+        if len(cells) != len(header):
+            raise PatientFileError(f"{source}: line {line}: {len(cells)} values for {len(header)} columns")
+        row = dict(zip(header, cells))
+        name = row["Name"].strip()
+
+        def bad(col: str, why: str) -> PatientFileError:
+            return PatientFileError(f"{source}: line {line} ({name or 'no name'}), column {col!r}: {why}")
+
+        if not name or "," in name or name != row["Name"]:
+            raise bad("Name", f"{row['Name']!r} is not a name (no commas, no surrounding spaces)")
+        if name in builtin:
+            raise bad("Name", f"{name!r} is one of simglucose's 30 patients; give it a new name")
+        if name in ("all", *GROUPS, *SPLITS):
+            raise bad("Name", f"{name!r} is a group word (all, {', '.join(GROUPS + SPLITS)})")
+        if name in out:
+            raise bad("Name", f"{name!r} appears twice in the file")
+        values: dict[str, float] = {}
+        for col in header:
+            if col in _NOT_NUMBERS or (col in _OPTIONAL_NUMBERS and not row[col].strip()):
+                continue
+            try:
+                v = float(row[col])
+            except ValueError:
+                raise bad(col, f"{row[col]!r} is not a number") from None
+            if not math.isfinite(v):
+                raise bad(col, f"{row[col]!r} is not finite")
+            values[col] = v
+        for col, v in values.items():
+            if col in X0_COLUMNS:
+                if v < 0:
+                    raise bad(col, f"{v} < 0: an initial state is an amount or concentration (>= 0)")
+            elif col in GAIN_COLUMNS:
+                if v > 0:
+                    raise bad(col, f"{v} > 0: PID gains act on e = setpoint - CGM and are <= 0")
+            elif col in _FRACTIONS:
+                if not 0 < v < 1:
+                    raise bad(col, f"{v} is not in (0, 1)")
+            elif v <= 0:
+                raise bad(col, f"{v} <= 0: the model needs it positive")
+        group = row.get("group", "").strip() or name.split("#")[0]
+        if group not in GROUPS:
+            raise bad("group" if "group" in row else "Name",
+                      f"age group {group!r} is not one of {', '.join(GROUPS)} (the meal model and "
+                      "the population context need it: add a group column)")
+        params = {k: v for k, v in values.items()
+                  if k not in X0_COLUMNS and k not in _OPTIONAL_NUMBERS}
+        init = tuple(values[c] for c in X0_COLUMNS)
+        basal = params["u2ss"] * params["BW"] / 6000.0
+        if ("CR" in values) != ("CF" in values):
+            raise bad("CR" if "CR" not in values else "CF", "give both CR and CF, or neither (the 500/1800 rule)")
+        cr, cf, tdi = clinical_rule(basal, values.get("TDI"))
+        cr, cf = values.get("CR", cr), values.get("CF", cf)
+        if "age" in values:
+            age = values["age"]
+        else:
+            from glucorl.simulation.meals import age_height
+            age = age_height(Patient(name, params, init, cr, cf, 0.0, tdi, group))[0]
+        residual = steady_state_residual(params, init)
+        worst = int(np.argmax(residual))
+        if not residual[worst] <= STEADY_TOLERANCE:
+            raise bad(X0_COLUMNS[worst],
+                      f"x0 is not a steady state under the basal rate u2ss·BW/6000 = {basal:.5g} U/min: "
+                      f"d{_STATE_NAMES[worst]}/dt = {residual[worst] * max(abs(init[worst]), 1.0):.3g} "
+                      f"per minute at x0 (tolerance {STEADY_TOLERANCE:g}·max(|x0|, 1)); "
+                      "`glucorl cohort steady` solves x0 for the other parameters")
+        def gains(cols: tuple[str, ...]) -> tuple[float, float, float] | None:
+            given = [c in values for c in cols]
+            if any(given) and not all(given):
+                raise bad(cols[given.index(False)], f"give all of {', '.join(cols)} or none")
+            return tuple(values[c] for c in cols) if all(given) else None
+
+        out[name] = Patient(name, params, init, cr, cf, age, tdi, group, source,
+                            gains(GAIN_COLUMNS[:3]), gains(GAIN_COLUMNS[3:]))
+    if not out:
+        raise PatientFileError(f"{source}: no patient rows under the header")
+    return out
+
+
+@dataclass
+class _Cohort:
+    text: str = ""
+    source: str = ""
+    patients: dict[str, Patient] = field(default_factory=dict)
+
+
+_COHORT = _Cohort()
+
+
+def use_cohort(text: str, source: str = "patients file") -> list[str]:
+    """Make the patients of a patients file's CSV ``text`` known by name in this process
+    (replacing those of an earlier file); "" forgets them. Returns their names. What a
+    config carries (``SimConfig.cohort``) so Ray workers and checkpoints know them too."""
+    if text == _COHORT.text:
+        return list(_COHORT.patients)
+    patients = parse_patients(text, source) if text else {}
+    _COHORT.text, _COHORT.source, _COHORT.patients = text, source, patients
+    _context_table.cache_clear()
+    return list(patients)
+
+
+def use_file(path: str | Path) -> list[str]:
+    """:func:`use_cohort` of the file at ``path``; :class:`PatientFileError` if unreadable."""
+    try:
+        text = Path(path).read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise PatientFileError(f"cannot read patients file {str(path)!r}: "
+                               f"{exc.strerror if isinstance(exc, OSError) else exc}") from None
+    if not text.strip():
+        raise PatientFileError(f"{path}: empty file (expected a header line with Name, 'x0_ 1', …)")
+    return use_cohort(text, str(path))
+
+
+def use_gains(path: str | Path) -> list[str]:
+    """Give the patients of the file in use the PID / PID-MA gains of a gains file (``glucorl
+    tune pid``'s, checked by :func:`glucorl.tuning.read_gains`): written into the file's text
+    (columns :data:`GAIN_COLUMNS`), so they travel wherever the patients do. Gains for one of
+    the 30 are refused (theirs are the paper's tables). Returns the names given gains."""
+    from glucorl.tuning import GainsFileError, read_gains
+
+    gains = read_gains(path)
+    builtin = [n for n in gains if n in _builtin()]
+    if builtin:
+        raise GainsFileError(f"{path}: gains for {', '.join(builtin)}: simglucose's 30 run with the "
+                             "paper's gains (data/pid_gains.csv, pid_ma_gains.csv); a gains file is "
+                             "for the patients of a patients file")
+    rows = list(csv.DictReader(io.StringIO(_COHORT.text)))
+    header = list(rows[0]) if rows else []
+    header += [c for c in GAIN_COLUMNS if c not in header]
+    for row in rows:
+        for kind, cols in (("pid", GAIN_COLUMNS[:3]), ("pid_ma", GAIN_COLUMNS[3:])):
+            triple = gains.get(row["Name"], {}).get(kind)
+            for col, v in zip(cols, triple or ()):
+                row[col] = repr(float(v))
+            for col in cols:
+                row.setdefault(col, "")
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, header, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    use_cohort(buf.getvalue(), _COHORT.source)
+    return list(gains)
+
+
+def cohort_text() -> str:
+    """The CSV text of the patients file in use ("" if none)."""
+    return _COHORT.text
+
+
+def cohort_source() -> str:
+    """Where the patients file in use came from ("" if none)."""
+    return _COHORT.source
+
+
 @lru_cache(maxsize=1)
 def _context_table() -> dict[str, np.ndarray]:
     t = _table()
-    names = all_names()
-    logs = np.log([[t[n].basal, t[n].bw, t[n].cr, t[n].cf] for n in names])
-    z = (logs - logs.mean(0)) / logs.std(0)   # standardized over the 30 patients of the table
+    def logs(names: list[str]) -> np.ndarray:
+        return np.log([[t[n].basal, t[n].bw, t[n].cr, t[n].cf] for n in names])
+    ref = logs(builtin_names())   # standardized over the 30 patients of the table, always
+    names = list(t)
+    z = (logs(names) - ref.mean(0)) / ref.std(0)
     onehot = np.array([[float(t[n].group == g) for g in GROUPS] for n in names])
     return {n: np.concatenate([z[i], onehot[i]]) for i, n in enumerate(names)}
 
@@ -182,8 +462,11 @@ def _stored_starts() -> dict[str, StoredStart]:
 
 
 def stored_start(name: str) -> StoredStart:
-    """The authors' stored start of patient ``name`` (SPEC §3)."""
+    """The authors' stored start of patient ``name`` (SPEC §3); the 30 only."""
     get(name)
+    if not has_stored_start(name):
+        raise ValueError(f"{name} (from {get(name).source}) has no stored start: the authors' "
+                         "warm-up day exists for simglucose's 30 only; use warmup=simulated")
     return _stored_starts()[name]
 
 

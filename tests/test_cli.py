@@ -301,23 +301,26 @@ def test_simulate_and_baseline_run_without_ray_torchrl_or_workers(tmp_path):
     assert _training_stack(modules) == []
 
 
-def test_run_command_writes_the_baseline_table_and_a_trained_agent(ray_local, tmp_path, capsys,
-                                                                    monkeypatch):
-    """`make run`'s job, shrunk: the baseline table of all patients, then a training whose
-    test evaluation has PID and BB beside it (smoke-sized through the preset override)."""
+def test_run_command_trains_the_three_sources_in_one_learner_and_prints_the_margin(
+        ray_local, tmp_path, capsys, monkeypatch):
+    """`make run`'s job, shrunk (smoke-sized through the preset override): RL-Scratch on the
+    three source patients as one stacked group, tested beside PID and BB, then the summary
+    with the median over patients and the margin over PID; run again, it goes on (done)."""
     import glucorl.agents.config as config
 
     real = config.make_config
     monkeypatch.setattr(config, "make_config", lambda preset, method, **kw: real("smoke", method))
     rc = main(["run", "--out", str(tmp_path), "--rollouts", "1", "--minutes", "0.05", "--quiet"])
+    out = capsys.readouterr().out
     assert rc == 0
-    summary = json.loads((tmp_path / "baselines" / "summary.json").read_text())
-    assert set(summary["methods"]) == {"bb", "pid", "pidma"}
-    assert summary["methods"]["pid"]["n_rollouts"] == 30
-    trained = json.loads((tmp_path / "rl-scratch" / "adult001" / "summary.json").read_text())
-    assert set(trained["methods"]) == {"rl-scratch", "pid", "bb"}
-    assert (tmp_path / "rl-scratch" / "adult001" / "learning_curve.png").exists()
-    assert "adult#001" in (tmp_path / "rl-scratch" / "report.md").read_text()
+    for patient in ("child001", "adolescent004", "adult001"):
+        trained = json.loads((tmp_path / patient / "summary.json").read_text())
+        assert set(trained["methods"]) == {"rl-scratch", "pid", "bb"}
+        assert (tmp_path / patient / "restart_0" / "learning_curve.png").exists()
+    assert len(list((tmp_path / "groups").iterdir())) == 1          # one stacked learner
+    assert "median over patients of the median test risk: RL-Scratch" in out
+    assert "% below PID" in out and "report: " in out and "next: " in out
+    assert main(["run", "--out", str(tmp_path), "--quiet"]) == 0     # finished: nothing to do
 
 
 def test_a_train_job_off_a_terminal_logs_every_scalar_to_csv_and_prints_no_traceback(tmp_path):
@@ -386,7 +389,7 @@ BAD_EVERYWHERE = {
                                                 "--days", "0.1", "--out", "{d}"], ["new or empty"]),
     "run: negative minutes": (["run", "--minutes", "-1", "--out", "{d}/r"], ["--minutes"]),
     "run: nan minutes": (["run", "--minutes", "nan", "--out", "{d}/r"], ["--minutes"]),
-    "run: unknown patient": (["run", "--patient", "adult#999", "--out", "{d}/r"], ["adult#999"]),
+    "run: unknown patient": (["run", "--patients", "adult#999", "--out", "{d}/r"], ["adult#999"]),
     "run: zero rollouts": (["run", "--rollouts", "0", "--out", "{d}/r"], ["--rollouts"]),
     "run: a file as the folder": (["run", "--out", "{d}/scratch.ckpt"], ["not a folder"]),
     "train: source of another method's action map": (TRAIN + ["--source-checkpoint", "{d}/ma.pt", "--out", "{d}/t"],

@@ -665,3 +665,47 @@ def test_evaluate_and_report_commands(smoke_cli_job, tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     rc, err, _ = _cli(["report", str(tmp_path / "empty")], capsys)
     assert rc == 2 and "no patient results" in err
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A real file system that fills: a 448 KiB tmpfs (root's ``mount``; skipped without it),
+    and a function that grows it (the user freeing space)."""
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=448k", "tmpfs", str(mnt)],
+                      capture_output=True).returncode:
+        pytest.skip("needs a tmpfs mount (root)")
+
+    def grow():
+        subprocess.run(["mount", "-o", "remount,size=8m", str(mnt)], check=True)
+
+    yield mnt, grow
+    subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+def test_a_full_disk_stops_the_job_in_one_line_and_resume_finishes_it_with_nothing_lost(
+        ray_local, small_disk, capsys):
+    """The disk fills mid-run (a checkpoint, a shard, the group's state or a log): one
+    ``error:`` line saying so and how to go on, exit 2, the last complete state intact; after
+    space is freed, ``--resume`` finishes every epoch, each recorded once."""
+    mnt, grow = small_disk
+    out = mnt / "job"
+    args = ["train", "--method", "rl-scratch", "--preset", "smoke", "--patients", "adult#001",
+            "--epochs", "6", "--logger", "csv", "--quiet", "--out", str(out)]
+    rc, err, _ = _cli(args, capsys)
+    lines = [line for line in err.strip().splitlines() if line.startswith("error:")]
+    assert rc == 2 and len(lines) == 1, err
+    assert "disk full" in lines[0] and f"--resume {out}" in lines[0], lines[0]
+    assert "Traceback" not in err
+    run = out / "adult001" / "restart_0"
+    before = json.loads((run / "epochs.json").read_text()) if (run / "epochs.json").exists() else []
+    assert len(before) < 6, "the disk did not fill"
+    assert not list(out.rglob(".*.tmp")), "a partial temporary file was left on the full disk"
+    grow()
+    rc, err, _ = _cli(["train", "--resume", str(out), "--quiet"], capsys)
+    assert rc == 0, err
+    records = json.loads((run / "epochs.json").read_text())
+    assert [r["epoch"] for r in records] == list(range(6))
+    assert records[: len(before)] == before                # what was written stays as it was
+    assert (out / "adult001" / "summary.json").exists()

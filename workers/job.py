@@ -99,9 +99,23 @@ def connect(address: str | None, *, num_cpus: int | None = None, dashboard: bool
            "RL_LOGGING_LEVEL": "WARNING", **WORKER_ENV}
     try:
         if address is None:
-            ctx = ray.init(address="local", num_cpus=num_cpus or os.cpu_count(),
-                           include_dashboard=dashboard, dashboard_host="127.0.0.1",
-                           runtime_env={"env_vars": env}, logging_level="WARNING")
+            for attempt in range(3):
+                try:
+                    ctx = ray.init(address="local", num_cpus=num_cpus or os.cpu_count(),
+                                   include_dashboard=dashboard, dashboard_host="127.0.0.1",
+                                   runtime_env={"env_vars": env}, logging_level="WARNING")
+                    break
+                except Exception as exc:  # noqa: BLE001 (Ray raises a bare Exception here)
+                    # on a loaded machine the raylet can give up waiting for its agents
+                    # ("timed out during startup"); a new start usually makes it
+                    if "timed out during startup" not in str(exc):
+                        raise
+                    ray.shutdown()
+                    if attempt == 2:
+                        raise JobError("the embedded Ray did not start: its node timed out during "
+                                       "start-up three times (a machine this busy slows Ray's agents "
+                                       "past its start-up timeout); try again when it is less busy") from None
+                    time.sleep(5.0)
         else:
             for attempt in range(3):
                 try:

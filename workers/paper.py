@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from glucorl import experiments as ex
-from glucorl.io import atomic_write_json
+from glucorl.io import atomic_write_json, disk_full
 from glucorl.jobs import JobFolder, TrainRequest, launcher_lock
 
 if TYPE_CHECKING:
@@ -98,14 +98,17 @@ def _evaluate(items: list[ex.Item], cfg, weights, rollouts: int, days: float):
 class PaperJob:
     def __init__(self, scale: ex.Scale, out: Path, patients: list[str] | None, restarts: int | None,
                  *, address: str | None = None, quiet: bool = False, dashboard: bool = True,
-                 logger: str = "tensorboard"):
+                 logger: str = "tensorboard", cohort: str = ""):
         self.scale, self.out, self.quiet, self.dashboard = scale, out, quiet, dashboard
+        self.cohort = cohort   #: the patients file's CSV text ("": the 30 only)
         self.logger = logger
         self.address = address
         self.patients = list(patients or scale.patients)
         self.restarts = restarts or scale.restarts
         self.stages = ex.plan(scale, self.patients, self.restarts)
         self.request = {"scale": scale.name, "patients": self.patients, "restarts": self.restarts}
+        if cohort:
+            self.request["cohort"] = cohort
 
     # ------------------------------------------------------------------ status file
     def _load(self) -> dict[str, Any]:
@@ -126,6 +129,14 @@ class PaperJob:
 
     def _save(self) -> None:
         atomic_write_json(self.out / "paper.json", self.state)
+
+    def _save_if_room(self) -> None:
+        """paper.json when the disk has room for it (else the last one written stays)."""
+        try:
+            self._save()
+        except OSError as exc:
+            if not disk_full(exc):
+                raise
 
     def _log(self, text: str) -> None:
         if not self.quiet:
@@ -199,6 +210,10 @@ class PaperJob:
                 self._save()
                 raise
             except Exception as exc:  # recorded, retried, then the job goes on without it
+                if disk_full(exc):    # no stage can go on: stop the job, its state kept
+                    st["status"] = "interrupted"
+                    self._save_if_room()
+                    raise
                 st["status"], st["error"] = "failed", f"{type(exc).__name__}: {exc}"
                 st["traceback"] = traceback.format_exc(limit=8)
                 self._log(f"   {stage.name} failed: {st['error']}")
@@ -222,7 +237,7 @@ class PaperJob:
             source = stage.source and str(selected_checkpoint(self.out / stage.source_stage, stage.source))
             request = TrainRequest(stage.method, stage.patients, preset=self.scale.preset,
                                    restarts=stage.restarts, settings=stage.overrides,
-                                   source_checkpoint=source or None)
+                                   source_checkpoint=source or None, cohort=self.cohort)
         result = train(request, folder.path, resume=folder.job.exists(), address=self.address,
                        dashboard=False, progress=not self.quiet, logger=self.logger)
         for line in result_lines(result):
@@ -231,11 +246,20 @@ class PaperJob:
             raise RuntimeError("; ".join(result.failed))
 
     def _stage_baselines(self, stage: ex.Stage) -> None:
-        self._evaluate_stage(stage, baseline_items(stage), ex.stage_config(stage, self.scale))
+        self._evaluate_stage(stage, baseline_items(stage), self._config(stage))
 
     def _stage_test(self, stage: ex.Stage) -> None:
-        cfg = ex.stage_config(stage, self.scale)
+        cfg = self._config(stage)
         self._evaluate_stage(stage, test_items(stage, self.out), cfg)
+
+    def _config(self, stage: ex.Stage):
+        """The stage's config (:func:`glucorl.experiments.stage_config`), its simulator carrying
+        the patients file of the job if it has one."""
+        cfg = ex.stage_config(stage, self.scale)
+        if not self.cohort:
+            return cfg
+        return dataclasses.replace(cfg, env=dataclasses.replace(
+            cfg.env, sim=dataclasses.replace(cfg.env.sim, cohort=self.cohort)))
 
     def _evaluate_stage(self, stage: ex.Stage, items: list[ex.Item], cfg) -> None:
         import ray

@@ -104,6 +104,8 @@ class TrainConfig:
             object.__setattr__(self, "patients", tuple(self.patients))
         else:
             raise ValueError(f"invalid patients={self.patients!r}: a list of patient names")
+        if self.env.sim.cohort:   # the user's patients (docs/patients.md) known here too
+            patient_table.use_cohort(self.env.sim.cohort)
         for name in self.patients:
             patient_table.get(name)
         if self.method == "rl-pop":

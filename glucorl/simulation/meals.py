@@ -8,6 +8,9 @@ simglucose's scenarios and user-given meals put the whole meal on the plate at i
 """
 from __future__ import annotations
 
+import csv
+import io
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -123,17 +126,102 @@ def draw_days(rng: np.random.RandomState, slots: list[Slot], days: int) -> list[
     meals: list[tuple[int, float]] = []
     for day in range(days):
         for s in slots:
-            if rng.rand() < s.prob:
-                if s.t_sd > 0:
-                    z = truncated_normal(rng, (s.t_lb - s.t_mean) / s.t_sd,
-                                         (s.t_ub - s.t_mean) / s.t_sd)
-                    t = s.t_mean + s.t_sd * z
-                else:
-                    t = s.t_mean
-                grams = max(round(rng.normal(s.g_mean, s.g_sd)), 0) if s.g_sd > 0 else round(s.g_mean)
-                if grams > 0:
-                    meals.append((day * 1440 + int(np.round(t)), float(grams)))
+            _draw(rng, s, day, meals)
     return sorted(meals, key=lambda m: m[0])
+
+
+def _draw(rng: np.random.RandomState, s: Slot, day: int, out: list[tuple[int, float]]) -> None:
+    """One slot of one day (simglucose's draws: occurrence, time, amount), appended to ``out``."""
+    if rng.rand() < s.prob:
+        if s.t_sd > 0:
+            z = truncated_normal(rng, (s.t_lb - s.t_mean) / s.t_sd, (s.t_ub - s.t_mean) / s.t_sd)
+            t = s.t_mean + s.t_sd * z
+        else:
+            t = s.t_mean
+        grams = max(round(rng.normal(s.g_mean, s.g_sd)), 0) if s.g_sd > 0 else round(s.g_mean)
+        if grams > 0:
+            out.append((day * 1440 + int(np.round(t)), float(grams)))
+
+
+# ---------------------------------------------------------------------------------------------
+# A meals file (docs/patients.md): the user's meal protocol, one row per meal
+
+#: columns of a meals file: ``minute`` and ``grams`` required; ``day`` (empty or absent: every
+#: day), ``probability`` (default 1), ``minute_sd`` and ``grams_sd`` (default 0) optional
+MEAL_FILE_COLUMNS = ("minute", "grams", "day", "probability", "minute_sd", "grams_sd")
+
+
+class MealFileError(ValueError):
+    """A meals file that cannot be used; the message names the line and column."""
+
+
+@dataclass(frozen=True)
+class TableMeal:
+    """One row of a meals file: a slot (time in minutes of the day, grams) on ``day`` only
+    (None: every day). Times are drawn within ±3 SD, inside the day."""
+
+    day: int | None
+    slot: Slot
+
+
+def parse_meal_table(text: str, source: str = "meals file") -> list[TableMeal]:
+    """The meals of a meals file's CSV ``text``, checked (columns, numbers, ranges); a
+    :class:`MealFileError` names the line and column of the first problem."""
+    rows = list(csv.reader(io.StringIO(text)))
+    if not rows or not any(c.strip() for c in rows[0]):
+        raise MealFileError(f"{source}: empty file (expected a header: minute,grams[,day,probability,minute_sd,grams_sd])")
+    header = [c.strip() for c in rows[0]]
+    for col in header:
+        if col not in MEAL_FILE_COLUMNS:
+            raise MealFileError(f"{source}: line 1: unknown column {col!r}; valid: {', '.join(MEAL_FILE_COLUMNS)}")
+    for col in ("minute", "grams"):
+        if col not in header:
+            raise MealFileError(f"{source}: line 1: missing column {col!r}")
+    out: list[TableMeal] = []
+    for line, cells in enumerate(rows[1:], start=2):
+        if not any(c.strip() for c in cells):
+            continue
+        if len(cells) != len(header):
+            raise MealFileError(f"{source}: line {line}: {len(cells)} values for {len(header)} columns")
+        row = dict(zip(header, (c.strip() for c in cells)))
+
+        def number(col: str, default: float | None, low: float, high: float = math.inf) -> float | None:
+            text = row.get(col, "")
+            if not text:
+                return default
+            try:
+                v = float(text)
+            except ValueError:
+                raise MealFileError(f"{source}: line {line}, column {col!r}: {text!r} is not a number") from None
+            if not (math.isfinite(v) and low <= v <= high):
+                raise MealFileError(f"{source}: line {line}, column {col!r}: {text} is not in [{low:g}, {high:g}]")
+            return v
+
+        day = number("day", None, 0)
+        if day is not None and day != int(day):
+            raise MealFileError(f"{source}: line {line}, column 'day': {row['day']} is not a whole day")
+        minute = number("minute", None, 0, 1439)
+        if minute is None:
+            raise MealFileError(f"{source}: line {line}, column 'minute': empty")
+        grams = number("grams", None, 0)
+        if grams is None:
+            raise MealFileError(f"{source}: line {line}, column 'grams': empty")
+        sd = number("minute_sd", 0.0, 0)
+        slot = Slot(number("probability", 1.0, 0, 1), minute, sd, max(minute - 3 * sd, 0.0),
+                    min(minute + 3 * sd, 1439.0), grams, number("grams_sd", 0.0, 0))
+        out.append(TableMeal(None if day is None else int(day), slot))
+    return out
+
+
+def table_days(rng: np.random.RandomState, meals: list[TableMeal], days: int) -> list[tuple[int, float]]:
+    """Meals (start minute since midnight of day 0, grams) for ``days`` days of a meals file:
+    per day, its rows in file order, drawn as simglucose draws a slot."""
+    out: list[tuple[int, float]] = []
+    for day in range(days):
+        for m in meals:
+            if m.day is None or m.day == day:
+                _draw(rng, m.slot, day, out)
+    return sorted(out, key=lambda m: m[0])
 
 
 def meal_rng(seed: int) -> np.random.RandomState:

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from contextlib import contextmanager
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from functools import lru_cache
 from typing import Callable, Iterator, NamedTuple, Protocol, Sequence
 
@@ -23,14 +23,14 @@ from torch import Tensor
 
 from glucorl import patients as patient_table
 from glucorl.simulation import kernel, model
-from glucorl.simulation.meals import (MealPlan, draw_days, meal_rng, paper_slots,
-                                      predictable_slots, simglucose_random_scenario)
+from glucorl.simulation.meals import (MealPlan, draw_days, meal_rng, paper_slots, parse_meal_table,
+                                      predictable_slots, simglucose_random_scenario, table_days)
 from glucorl.simulation.sensor import NoiseStream, get_pump, get_sensor
 from glucorl.validation import check, ints
 
 HISTORY_KEYS = ("bg", "cgm", "cho", "insulin", "meal")
 #: meal sources; ``predictable:H`` and ``predictable-kg:H`` take a meal-time SD of H hours
-MEAL_SOURCES = ("paper", "paper-real-age", "predictable:H", "predictable-kg:H", "simglucose", "none")
+MEAL_SOURCES = ("paper", "paper-real-age", "predictable:H", "predictable-kg:H", "simglucose", "none", "file")
 
 
 def parse_meals(source: str) -> tuple[str, float | None]:
@@ -47,7 +47,7 @@ def parse_meals(source: str) -> tuple[str, float | None]:
             raise ValueError(f"invalid meals={source!r}: the meal-time SD after ':' must be a "
                              f"number of hours >= 0, e.g. {kind}:0.1")
         return kind, value
-    if kind in ("paper", "paper-real-age", "simglucose", "none") and not colon:
+    if kind in ("paper", "paper-real-age", "simglucose", "none", "file") and not colon:
         return kind, None
     raise ValueError(f"invalid meals={source!r}; valid: {', '.join(MEAL_SOURCES)} "
                      f"(e.g. predictable:0.1, predictable:1, predictable:10)")
@@ -67,6 +67,11 @@ class SimConfig:
     backend: str = "auto"         #: "auto" (C kernel on CPU, torch elsewhere), "kernel", "torch"
     pump: str = "insulet"         #: pump limits (simglucose's table)
     history: int = 48             #: control steps of history kept per row
+    #: the CSV text of the user's patients file in use ("": simglucose's 30 only), carried so
+    #: Ray workers and checkpoints know its patients by name (docs/patients.md)
+    cohort: str = field(default="", repr=False)
+    #: the CSV text of the user's meals file when ``meals="file"`` (docs/patients.md)
+    meal_table: str = field(default="", repr=False)
 
     def __post_init__(self) -> None:
         check(self, {
@@ -76,6 +81,11 @@ class SimConfig:
             **ints(self, 1, "substeps", "control_minutes", "history"),
         })
         parse_meals(self.meals)
+        if (self.meals == "file") != bool(self.meal_table):
+            raise ValueError("meals='file' takes the meals file's CSV text in meal_table (and only it)"
+                             if self.meal_table else "meals='file' needs the meals file's text in meal_table")
+        if self.meal_table:
+            parse_meal_table(self.meal_table)
         get_sensor(self.sensor)
         get_pump(self.pump)
 
@@ -121,23 +131,26 @@ class Controller(Protocol):
 
 def meal_spread(source: str) -> int:
     """Minutes over which a meal of ``source`` goes on the plate: 5 in the paper's
-    environment, 1 for simglucose's scenario."""
+    environment (a meals file's too), 1 for simglucose's scenario."""
     return 1 if source in ("none", "simglucose") else 5
 
 
 def meal_lists(source: str, names: Sequence[str], seeds: Sequence[int],
-               days: int) -> list[list[tuple[int, float]]]:
-    """Meals (start minute, grams) of every row for ``days`` days from a named source, sorted
-    by minute. Rows of the same (patient, seed) share one list object, drawn once (lists are
-    never modified in place)."""
+               days: int, table: str = "") -> list[list[tuple[int, float]]]:
+    """Meals (start minute, grams) of every row for ``days`` days from a named source (``file``:
+    the meals file's CSV ``table``), sorted by minute. Rows of the same (patient, seed) share
+    one list object, drawn once (lists are never modified in place)."""
     if source == "none":
         return [[] for _ in names]
     kind, sd = parse_meals(source)
+    rows = parse_meal_table(table) if kind == "file" else []
     drawn: dict[tuple[str, int], list[tuple[int, float]]] = {}
 
     def draw(name: str, seed: int) -> list[tuple[int, float]]:
         if kind == "simglucose":
             return simglucose_random_scenario(seed, days)
+        if kind == "file":
+            return table_days(meal_rng(seed), rows, days)
         p = patient_table.get(name)
         if sd is not None:
             amounts = "per-kg" if kind == "predictable-kg" else "harris-benedict"
@@ -214,6 +227,8 @@ class Simulator:
         self.config = config or SimConfig()
         cfg = self.config
         self.names = list(patients)
+        if cfg.cohort:
+            patient_table.use_cohort(cfg.cohort)
         for n in self.names:
             patient_table.get(n)  # raises a clear error listing the valid names
         if len(seeds) != len(self.names):
@@ -253,7 +268,7 @@ class Simulator:
         self._hpos = 0
         self._explicit_meals = meals is not None
         self._meal_lists = ([sorted(row, key=lambda m: m[0]) for row in meals] if meals is not None
-                            else meal_lists(cfg.meals, self.names, self.seeds, math.ceil(days)))
+                            else meal_lists(cfg.meals, self.names, self.seeds, math.ceil(days), cfg.meal_table))
         self._spread = 1 if meals is not None else meal_spread(cfg.meals)
         #: per row: index of its next plate addition in the plan, and that addition's minute
         self._ptr = torch.zeros(B, dtype=torch.int64, device=self.device)
@@ -305,7 +320,7 @@ class Simulator:
         self.seeds[rows_np] = seeds
         self.noise.reset_rows(rows_np, seeds)
         new = meal_lists(self.config.meals, [self.names[i] for i in rows_np], seeds,
-                            math.ceil(self.days))
+                         math.ceil(self.days), self.config.meal_table)
         for i, m in zip(rows_np, new):
             self._meal_lists[i] = m
         self.plan = self.plan.with_rows(rows_t, new, self._spread)
