@@ -1,9 +1,12 @@
 """docker/: the files fit together (the compose file's services, commands, ports and auth
-mode; the launcher's command is a valid ``launch.py`` command line; the image installs what
+mode; token auth on by default, no port published but the dashboard's on the loopback, the
+token in neither the image nor the compose file; docker/ray-auth.sh writes a private token
+once, as Ray reads it; the launcher's command is a valid ``launch.py`` command line; the image installs what
 the Makefile installs; the build context lets in what the Dockerfile copies), and, where a
 Docker engine answers, the real thing: build the image, start a head, 2 workers and a
-launcher with compose, train a smoke job, find its results on the host and the cluster's
-nodes through the dashboard on the host's loopback.
+launcher with compose (token auth on, its default), train a smoke job, find its results on
+the host and the cluster's nodes through the dashboard on the host's loopback, which refuses
+a request without the cluster's token.
 
 The real thing is opt-in (it builds an image and starts four containers: minutes on a
 2-core machine): ``GLUCORL_DOCKER_TEST=1`` (``make test-docker``) runs it, after
@@ -19,6 +22,7 @@ import shutil
 import subprocess
 import time
 import tomllib
+import urllib.error
 import urllib.request
 from pathlib import Path
 
@@ -36,6 +40,20 @@ def compose() -> dict:
 
 def words(cmd) -> list[str]:
     return cmd if isinstance(cmd, list) else shlex.split(cmd)
+
+
+def resolve(value: str, env: dict[str, str] | None = None) -> str:
+    """A compose value as compose interpolates it: ``${VAR:-default}``, ``${VAR}``, ``$$``."""
+    env = env or {}
+
+    def one(m):
+        name, default = m.group(1), m.group(3)
+        return env.get(name) or (default if default is not None else "")
+    return re.sub(r"\$\{(\w+)(:?-([^}]*))?\}", one, value).replace("$$", "$")
+
+
+AUTH_SCRIPT = "/opt/glucorl/ray-auth.sh"
+TOKEN_PATH = "/ray-auth/token"
 
 
 def dockerfile_args() -> dict[str, str]:
@@ -58,11 +76,103 @@ def test_compose_services_fit_together():
     args = dockerfile_args()
     for name, svc in c["services"].items():
         assert svc["environment"]["RAY_AUTH_MODE"], name           # auth mode explicit everywhere
+        assert svc["entrypoint"][:2] == ["sh", AUTH_SCRIPT], name  # the token, then the command
         assert re.fullmatch(r"\d+(\.\d+)?[kmg]b", svc["shm_size"]), name   # /dev/shm for Ray
         assert svc["build"]["dockerfile"] == "docker/Dockerfile"
         assert set(svc["build"]["args"]) <= set(args), name         # build args the file declares
     assert c["services"]["launcher"]["depends_on"]["ray-head"]["condition"] == "service_healthy"
     assert c["services"]["launcher"]["user"] == "${GLUCORL_UID:-1000}:${GLUCORL_GID:-1000}"
+
+
+def test_compose_is_secure_by_default():
+    """Token auth on for every Ray node and the launcher unless RAY_AUTH_MODE=disabled is asked
+    for; the token written by the head into a named volume, read by all; no port published but
+    the dashboard, on 127.0.0.1; the token neither in the compose file nor in the image."""
+    c = compose()
+    services = c["services"]
+    assert set(services) == {"ray-head", "ray-worker", "launcher"}
+    for name, svc in services.items():
+        env = svc["environment"]
+        assert resolve(env["RAY_AUTH_MODE"]) == "token", name                 # on by default
+        assert resolve(env["RAY_AUTH_MODE"], {"RAY_AUTH_MODE": "disabled"}) == "disabled", name
+        assert env["RAY_AUTH_TOKEN_PATH"] == TOKEN_PATH, name                 # Ray reads the file
+        assert "RAY_AUTH_TOKEN" not in env, name                              # no token in the env
+        assert resolve(env["GLUCORL_TOKEN_OWNER"]) == "1000:1000"             # the launcher's user
+        assert env["GLUCORL_TOKEN_OWNER"] == services["launcher"]["user"]
+        mounts = {v.split(":")[1]: v for v in svc["volumes"]}
+        assert mounts[AUTH_SCRIPT] == f"./ray-auth.sh:{AUTH_SCRIPT}:ro", name   # not in the image
+        assert (DOCKER / mounts[AUTH_SCRIPT].split(":")[0]).is_file()
+        writable = name == "ray-head"                                          # it alone writes
+        assert mounts["/ray-auth"] == ("ray-auth:/ray-auth" if writable else "ray-auth:/ray-auth:ro"), name
+        assert svc["entrypoint"] == ["sh", AUTH_SCRIPT] + (["--create"] if writable else []), name
+        # nothing reaches a container from outside but the dashboard: no host network, no
+        # published port on any other service, and no -P (publish-all)
+        assert "network_mode" not in svc and "expose" not in svc, name
+        assert ("ports" in svc) == (name == "ray-head"), name
+    assert "ray-auth" in c["volumes"] and not (c["volumes"]["ray-auth"] or {}).get("driver_opts")
+    (published,) = services["ray-head"]["ports"]
+    host_ip, host_port, container_port = resolve(published).split(":")
+    assert (host_ip, host_port, container_port) == ("127.0.0.1", "8265", "8265")
+    # the workers and the launcher start once the head (which writes the token first) is healthy
+    for name in ("ray-worker", "launcher"):
+        assert services[name]["depends_on"]["ray-head"]["condition"] == "service_healthy"
+    # no token (nor a place to put one) in the compose file, the image or the build context
+    text = (DOCKER / "docker-compose.yml").read_text()
+    docker = (DOCKER / "Dockerfile").read_text()
+    for src in (text, docker):
+        assert not re.search(r"\b[0-9a-f]{32,}\b", src, re.I)                  # no secret-like hex
+        assert not re.search(r"RAY_AUTH_TOKEN\s*[:=]", src)
+    assert "RAY_AUTH" not in docker and "auth_token" not in docker and "ray-auth" not in docker
+    allowed = [ln[1:].strip() for ln in (ROOT / ".dockerignore").read_text().splitlines() if ln.startswith("!")]
+    assert "docker/ray-auth.sh" not in allowed and "docker" not in allowed
+
+
+def test_ray_auth_script_writes_a_private_token_once_as_ray_reads_it(tmp_path):
+    script = DOCKER / "ray-auth.sh"
+    token = tmp_path / "vol" / "token"
+    owner = (4242, 4242) if not os.getuid() else (os.getuid(), os.getgid())
+    env = {"PATH": os.environ["PATH"], "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(token),
+           "GLUCORL_TOKEN_OWNER": "%d:%d" % owner}
+
+    def sh(*args, **extra):
+        return subprocess.run(["sh", str(script), *args], env={**env, **extra}, capture_output=True,
+                              text=True, timeout=30)
+
+    # a worker or the launcher before the head made one: a clear refusal, not Ray's
+    r = sh("true")
+    assert r.returncode == 1 and "no token at" in r.stderr and "RAY_AUTH_MODE=disabled" in r.stderr
+    assert sh("echo", "open", RAY_AUTH_MODE="disabled").stdout == "open\n"   # an open cluster
+    # the head: a new token, 256 random bits in hex, 0600, the launcher's user's; then the command
+    r = sh("--create", "printf", "%s|", "a b", "c")
+    assert r.returncode == 0 and r.stdout == "a b|c|", r.stderr
+    first = token.read_text()
+    assert re.fullmatch(r"[0-9a-f]{64}", first) and "generated a new Ray token" in r.stderr
+    st = token.stat()
+    assert st.st_mode & 0o777 == 0o600 and (st.st_uid, st.st_gid) == owner
+    assert [p.name for p in token.parent.iterdir()] == ["token"]             # no temp file left
+    # a later start keeps it (and makes it private again); the readers pass
+    token.chmod(0o644)
+    r = sh("--create", "true")
+    assert r.returncode == 0 and "generated" not in r.stderr and token.read_text() == first
+    assert token.stat().st_mode & 0o777 == 0o600
+    assert sh("true").returncode == 0
+    # an empty file is no token: a new one
+    token.write_text("")
+    assert sh("--create", "true").returncode == 0 and re.fullmatch(r"[0-9a-f]{64}", token.read_text())
+    assert sh("--create").returncode == 2                                     # no command
+    # the token Ray 2.60's loader reads from RAY_AUTH_TOKEN_PATH is the file's
+    from ray._raylet import AuthenticationTokenLoader
+
+    loader = AuthenticationTokenLoader.instance()
+    saved = {k: os.environ.pop(k, None) for k in ("RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH")}
+    try:
+        os.environ["RAY_AUTH_TOKEN_PATH"] = str(token)
+        loader.reset_cache()
+        assert loader.get_raw_token(ignore_auth_mode=True) == token.read_text()
+    finally:
+        os.environ.pop("RAY_AUTH_TOKEN_PATH", None)
+        os.environ.update({k: v for k, v in saved.items() if v is not None})
+        loader.reset_cache()
 
 
 def test_launcher_command_is_a_valid_train_job_against_the_head():
@@ -159,8 +269,9 @@ def docker_image():
     return image
 
 
-def _get_json(url: str):
-    with urllib.request.urlopen(url, timeout=10) as r:
+def _get_json(url: str, token: str | None = None):
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    with urllib.request.urlopen(urllib.request.Request(url, headers=headers), timeout=10) as r:
         return json.loads(r.read())
 
 
@@ -174,7 +285,9 @@ def cluster(docker_image, tmp_path_factory):
     port = free_port()
     env = {**os.environ, "GLUCORL_IMAGE": docker_image, "GLUCORL_RUNS": str(runs),
            "GLUCORL_UID": str(uid), "GLUCORL_GID": str(gid), "GLUCORL_DASHBOARD_PORT": str(port),
-           "HEAD_CPUS": "1", "WORKER_CPUS": "1", "RAY_AUTH_MODE": "disabled"}
+           "HEAD_CPUS": "1", "WORKER_CPUS": "1"}
+    for name in ("RAY_AUTH_MODE", "RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH"):
+        env.pop(name, None)  # the compose file's default: token auth on
     project = f"glucorl-test-{os.getpid()}"
     base = _compose_cmd() + ["-f", str(DOCKER / "docker-compose.yml"), "-p", project]
 
@@ -195,12 +308,29 @@ def cluster(docker_image, tmp_path_factory):
 
 def test_compose_cluster_trains_a_smoke_job(cluster):
     dc, runs, port = cluster["dc"], cluster["runs"], cluster["port"]
+    # token auth on by default: the head wrote the token (0600, the launcher's user's) before
+    # Ray started; the dashboard refuses a request without it
+    st = dc("exec", "-T", "ray-head", "stat", "-c", "%a %u", "/ray-auth/token", timeout=60).stdout.split()
+    assert st == ["600", str(cluster["uid"])], st
+    token = dc("exec", "-T", "ray-head", "cat", "/ray-auth/token", timeout=60).stdout.strip()
+    assert re.fullmatch(r"[0-9a-f]{64}", token), token
+    url = f"http://127.0.0.1:{port}/api/v0/nodes"
+    deadline, refused = time.monotonic() + 120, None
+    while refused is None and time.monotonic() < deadline:
+        try:
+            _get_json(url)
+            refused = False
+        except urllib.error.HTTPError as exc:
+            refused = exc.code
+        except OSError:
+            time.sleep(2)
+    assert refused == 401, refused  # 401: no token; False: the dashboard answered without one
     # the head sees its 2 workers: the dashboard's REST API on the host's loopback, and
     # `ray status` in the head's container (the autoscaler's view lags by a few seconds)
     deadline, nodes, status = time.monotonic() + 120, [], ""
     while time.monotonic() < deadline:
         try:
-            data = _get_json(f"http://127.0.0.1:{port}/api/v0/nodes")["data"]["result"]["result"]
+            data = _get_json(url, token)["data"]["result"]["result"]
             nodes = [n for n in data if n["state"] == "ALIVE"]
         except (OSError, ValueError, KeyError):
             nodes = []

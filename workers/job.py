@@ -128,6 +128,10 @@ def connect(address: str | None, *, num_cpus: int | None = None, dashboard: bool
                             and str(exc).startswith("Initialization failure")):
                         raise
                     time.sleep(2.0)
+    except ray.exceptions.AuthenticationError as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise JobError(f"the Ray cluster at {address} refused this launcher's token ({first}); "
+                       "give its token: RAY_AUTH_MODE=token and RAY_AUTH_TOKEN_PATH (or RAY_AUTH_TOKEN)") from None
     except (ConnectionError, RuntimeError, ValueError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise JobError(f"cannot join the Ray cluster at {address}: {first}") from None
