@@ -457,6 +457,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     stacked learner for :data:`RUN_UPDATES` updates each (``--minutes`` caps the training),
     tested beside PID and BB on the same test seeds; then the table and where to look."""
     import json
+    import statistics
 
     out = _output_dir(args.out)
     quiet = ["--quiet"] if args.quiet else []
@@ -468,21 +469,27 @@ def cmd_run(args: argparse.Namespace) -> int:
     summary = out / "summary.json"
     if rc or not summary.exists():
         return rc
-    medians = json.loads(summary.read_text()).get("median_of_patient_medians", {}).get("all", {})
+    per_patient = json.loads(summary.read_text()).get("patients", {})
     records = [json.loads(f.read_text()) for f in sorted(out.glob("*/restart_*/epochs.json"))]
     updates = min((r[-1].get("updates", 0) for r in records if r), default=0)
-    rl, pid, bb = (medians.get(m) for m in ("rl-scratch", "pid", "bb"))
+    medians = {m: statistics.median(v[m]["risk_median"] for v in per_patient.values())
+               for m in ("rl-scratch", "pid", "bb") if all(m in v for v in per_patient.values())}
     print()
-    print(f"main job: RL-Scratch on {', '.join(args.patients)}, {updates:,} updates per run"
+    print(f"main job: RL-Scratch on {', '.join(per_patient)}, {updates:,} updates per run"
           + (" (stopped by the --minutes cap)" if updates < args.updates else ""))
-    if rl is not None and pid is not None:
+    if len(medians) == 3:
+        rl, pid, bb = medians["rl-scratch"], medians["pid"], medians["bb"]
+        fails = max(v["rl-scratch"]["fail_rate"] for v in per_patient.values())
         print(f"median over patients of the median test risk: RL-Scratch {rl:.2f}, PID {pid:.2f}, "
-              f"BB {bb:.2f}: RL {100 * (1 - rl / pid):+.0f} % below PID" if bb is not None else "")
-    print(f"report: {out / 'report.md'} (Table-1 layout, risk per patient: {out / 'risk_by_patient.png'});"
-          f" per run: {out}/PATIENT/restart_0/learning_curve.png")
-    print("next: python launch.py paper --dry-run   (the paper's experiments, with their cost); "
-          f"python launch.py evaluate --checkpoint {out}/adult001/selected.pt --out runs/eval  "
-          "(a policy on the test protocol); tensorboard --logdir " + str(out))
+              f"BB {bb:.2f}: RL {abs(100 * (1 - rl / pid)):.0f} % {'below' if rl < pid else 'above'} PID; RL failures: "
+              + ("none" if fails == 0 else f"up to {fails:.1f} % of a patient's rollouts"))
+    first = next(iter(per_patient), "").replace("#", "")
+    selected = json.loads((out / first / "selection.json").read_text())["checkpoint"] if first else "CKPT"
+    print(f"report: {out / 'report.md'} (risk per patient: {out / 'risk_by_patient.png'}; per "
+          f"patient: {out}/PATIENT/risk_by_patient.png, learning_curve.png, rollouts.csv)")
+    print("next: python launch.py paper --dry-run  (the paper's experiments and their cost) | "
+          f"python launch.py evaluate --checkpoint {selected} --out runs/eval  (a policy, "
+          f"tested again) | tensorboard --logdir {out}")
     return 0
 
 
