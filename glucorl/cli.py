@@ -947,13 +947,13 @@ def _add_pid_gains(p: argparse.ArgumentParser) -> None:
 
 def _use_patients_file(argv: list[str], command: str | None) -> None:
     """Load ``--patients-file`` before the options are parsed, so its names check like the 30's."""
-    from glucorl import patients as patient_table
-
     pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     pre.add_argument("--patients-file")
     known, _ = pre.parse_known_args(argv)
     if known.patients_file is None:
         return
+    from glucorl import patients as patient_table  # torch: only when a file is given
+
     if command not in PATIENT_FILE_COMMANDS:
         raise CliError(f"--patients-file: {command} does not take the user's patients "
                        f"(commands that do: {', '.join(PATIENT_FILE_COMMANDS)})")

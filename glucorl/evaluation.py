@@ -13,6 +13,7 @@ training environment would have ended it there).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -60,7 +61,14 @@ class Protocol:
         check_warmup(self.warmup, self.warmup_days, self.warmup_controller)
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """The settings as a result file records them: a patients file's or meals file's text
+        as its size and SHA-256 (the job's config keeps the text), absent when not used."""
+        d = dataclasses.asdict(self)
+        for key in ("cohort", "meal_table"):
+            text = d["sim"].pop(key, "")
+            if text:
+                d["sim"][key] = f"{len(text.splitlines()) - 1} rows, sha256 {hashlib.sha256(text.encode()).hexdigest()[:16]}"
+        return d
 
 
 PROTOCOLS: dict[str, Protocol] = {
