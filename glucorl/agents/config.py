@@ -104,8 +104,9 @@ class TrainConfig:
             object.__setattr__(self, "patients", tuple(self.patients))
         else:
             raise ValueError(f"invalid patients={self.patients!r}: a list of patient names")
-        if self.env.sim.cohort:   # the user's patients (docs/patients.md) known here too
-            patient_table.use_cohort(self.env.sim.cohort)
+        cohort = getattr(getattr(self.env, "sim", None), "cohort", "")   # (env checked below)
+        if cohort:   # the user's patients (docs/patients.md) known here too
+            patient_table.use_cohort(cohort)
         for name in self.patients:
             patient_table.get(name)
         if self.method == "rl-pop":
