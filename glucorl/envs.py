@@ -349,8 +349,6 @@ class Episodes:
     def __init__(self, names: Sequence[str], cfg: EnvConfig, *, pool: str = "train",
                  seed_base: int | Sequence[int] = 0, first_seed: int | Sequence[int] = 0,
                  streams: Sequence[int] | None = None, reward: RewardFn | None = None):
-        if cfg.sim.cohort:
-            patient_table.use_cohort(cfg.sim.cohort)
         self.names = list(names)
         self.cfg = cfg
         self.reward = reward   #: the user's reward function (None: ``cfg.reward``)

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import csv
 import io
-import math
 from dataclasses import dataclass, field
 from functools import lru_cache
 from importlib import resources
@@ -28,6 +27,7 @@ import numpy as np
 import torch
 
 from glucorl.simulation.model import N_STATES, PARAM_NAMES
+from glucorl.validation import finite_float
 
 GROUPS = ("child", "adolescent", "adult")
 #: the held-out split of the population study: the first three patients of each group are
@@ -276,12 +276,9 @@ def parse_patients(text: str, source: str = "patients file") -> dict[str, Patien
             if col in _NOT_NUMBERS or (col in _OPTIONAL_NUMBERS and not row[col].strip()):
                 continue
             try:
-                v = float(row[col])
-            except ValueError:
-                raise bad(col, f"{row[col]!r} is not a number") from None
-            if not math.isfinite(v):
-                raise bad(col, f"{row[col]!r} is not finite")
-            values[col] = v
+                values[col] = finite_float(row[col])
+            except ValueError as exc:
+                raise bad(col, str(exc)) from None
         for col, v in values.items():
             if col in X0_COLUMNS:
                 if v < 0:

@@ -54,6 +54,7 @@ from glucorl.controllers import PAPER_PID, PIDController, PIDForm, PIDMAControll
 from glucorl.evaluation import TERMINATION_HIGH, TERMINATION_LOW, Protocol, start_of, warmed_up
 from glucorl.io import atomic_write_csv
 from glucorl.simulation.simulator import RowView, Simulator
+from glucorl.validation import finite_float
 
 #: controller families tuned: PID and PID-MA (the PID law with the announced meal bolus)
 FORMS = ("pid", "pidma")
@@ -153,11 +154,9 @@ def parse_gains(text: str, source: str = "gains file") -> dict[str, dict[str, tu
             values = []
             for c in cols:
                 try:
-                    v = float(row[c])
-                except ValueError:
-                    raise bad(c, f"{row[c]!r} is not a number") from None
-                if not math.isfinite(v):
-                    raise bad(c, f"{row[c]!r} is not finite")
+                    v = finite_float(row[c])
+                except ValueError as exc:
+                    raise bad(c, str(exc)) from None
                 if v > 0:
                     raise bad(c, f"{v:g} > 0: PID gains act on e = setpoint - CGM and are <= 0")
                 values.append(v)

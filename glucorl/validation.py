@@ -36,3 +36,15 @@ def positive(obj: Any, *keys: str) -> dict[str, tuple[bool, str]]:
 
 def flags(obj: Any, *keys: str) -> dict[str, tuple[bool, str]]:
     return {k: (isinstance(getattr(obj, k), bool), "true or false") for k in keys}
+
+
+def finite_float(text: str) -> float:
+    """A CSV cell as a finite float; ValueError "'…' is not a number" / "'…' is not finite"
+    (the wording every file check of glucorl puts after its line and column)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise ValueError(f"{text!r} is not finite")
+    return value
