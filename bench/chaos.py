@@ -5,6 +5,15 @@ job undisturbed, in one run.
     python bench/chaos.py                          # laptop preset, 10 + 10 minutes, a kill / 30 s
     python bench/chaos.py --minutes 30 --every 45  # the long soak
     python bench/chaos.py --preset smoke --minutes 1 --every 5   # a quick look
+    python bench/chaos.py --head-loss 3 --every 40  # the cluster's head killed 3 times
+
+The head-loss mode runs ``launch.py train --address`` on a two-node loopback cluster (the
+tests' ``LoopbackCluster``: a head with no CPU, a worker with 2), the same job undisturbed
+and then with its head's whole process tree SIGKILLed every ``--every`` seconds (``ray
+start``, GCS, raylet), a new head and worker started on the same port 5 s later; the launcher
+(``workers.supervisor``) is expected to wait and resume by itself each time. Printed: head
+kills, resumes seen, lost or duplicated records, checkpoints that do not load, and the wall
+time lost against the undisturbed job.
 
 The victims are found the way an outside tool would find them: among this process's
 descendants (the embedded Ray's worker processes), by their process titles
@@ -125,6 +134,74 @@ def one_job(preset: str, minutes: float, out: Path, monkey: Monkey | None) -> di
     }
 
 
+def head_loss(args, out: Path) -> int:
+    """The head-loss mode (module docstring)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from test_cluster import LoopbackCluster, records_of, state_of
+
+    from glucorl.agents.checkpoints import CheckpointError
+    from glucorl.agents.checkpoints import load as load_checkpoint
+
+    epochs = args.epochs
+    job = ["--method", "rl-scratch", "--patients", "adult#001", "--preset", args.preset,
+           "--epochs", str(epochs), "--set", "test_every=0", "--collectors", "2", "--evaluators", "1"]
+    figures: dict = {"mode": "head-loss", "preset": args.preset, "epochs": epochs, "every_s": args.every,
+                     "head_kills": args.head_loss, "cpus": os.cpu_count()}
+    for name in ("undisturbed", "head-loss"):
+        c = LoopbackCluster()
+        try:
+            c.head()
+            c.worker(2)
+            c.wait_for_cpus(2)
+            folder = out / name
+            t0 = time.monotonic()
+            p = c.launcher("--address", c.address, *job, "--out", str(folder), "--reconnect-minutes", "10")
+            kills = 0
+            group = folder / "groups" / "g000"
+            while name == "head-loss" and kills < args.head_loss and p.poll() is None:
+                t_kill = time.monotonic() + args.every
+                while time.monotonic() < t_kill and p.poll() is None:
+                    time.sleep(0.5)
+                if p.poll() is not None or not state_of(group):
+                    continue
+                c.kill(c.nodes[-2])                 # the head (the newest head and worker last)
+                kills += 1
+                time.sleep(5.0)
+                c.head()
+                c.worker(2)
+            _, stderr = p.communicate(timeout=3600)
+            wall = time.monotonic() - t0
+        finally:
+            c.shutdown()
+        run = folder / "adult001" / "restart_0"
+        records = records_of(run)
+        got = [r["epoch"] for r in records]
+        bad = 0
+        for e in range(epochs):
+            try:
+                bad += load_checkpoint(run / "checkpoints" / f"epoch_{e:04d}.pt")["record"]["epoch"] != e
+            except (CheckpointError, FileNotFoundError):
+                bad += 1
+        figures[name] = {"exit_code": p.returncode, "wall_s": round(wall, 1), "head_kills": kills,
+                         "resumes": stderr.count("resuming the job"),
+                         "lost_records": len(set(range(epochs)) - set(got)),
+                         "duplicate_records": len(got) - len(set(got)), "bad_checkpoints": bad,
+                         "epochs": state_of(folder / "groups" / "g000").get("epoch", 0)}
+    h, u = figures["head-loss"], figures["undisturbed"]
+    figures["time_lost_s"] = round(h["wall_s"] - u["wall_s"], 1)
+    (out / "chaos.json").write_text(json.dumps(figures, indent=1) + "\n")
+    for name in ("undisturbed", "head-loss"):
+        f = figures[name]
+        print(f"{name:12s} exit {f['exit_code']}  epochs {f['epochs']}  wall {f['wall_s']} s  head kills "
+              f"{f['head_kills']}  resumes {f['resumes']}  lost {f['lost_records']}  dup "
+              f"{f['duplicate_records']}  bad ckpt {f['bad_checkpoints']}")
+    ok = h["exit_code"] == 0 and h["lost_records"] == h["duplicate_records"] == h["bad_checkpoints"] == 0
+    print(f"head loss, {args.preset}, {epochs} epochs: {h['head_kills']} head kills, {h['resumes']} "
+          f"resumes by the launcher, {h['lost_records']} lost records, {figures['time_lost_s']:+.0f} s "
+          f"against undisturbed ({'survived' if ok else 'NOT survived'})")
+    return 0 if ok else 1
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="laptop", choices=["laptop", "smoke", "paper"])
@@ -133,12 +210,17 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="runs/chaos")
     ap.add_argument("--no-baseline", action="store_true", help="only the disturbed job")
+    ap.add_argument("--head-loss", type=int, metavar="N",
+                    help="the head-loss mode: kill a loopback cluster's head N times (a kill every --every s)")
+    ap.add_argument("--epochs", type=int, default=120, help="head-loss mode: epochs of the job")
     args = ap.parse_args()
     out = Path(args.out)
     if out.exists() and any(out.iterdir()):
         print(f"error: {out} is not empty; choose a new folder", file=sys.stderr)
         return 2
     out.mkdir(parents=True, exist_ok=True)
+    if args.head_loss:
+        return head_loss(args, out)
     figures = {"preset": args.preset, "minutes": args.minutes, "every_s": args.every,
                "cpus": os.cpu_count()}
     if not args.no_baseline:

@@ -74,6 +74,9 @@ services:
 
   ray-worker:
     <<: *glucorl
+    # a worker's raylet ends 60 s after its head went away; restarted, it waits for and joins
+    # the next head (`kill ray-head` + `up -d ray-head`), and the launcher resumes the job
+    restart: unless-stopped
     command: >-
       ray start --address=ray-head:6379 --num-cpus=${WORKER_CPUS:-2}
       --object-store-memory=${OBJECT_STORE_BYTES:-1000000000} --block

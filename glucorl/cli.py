@@ -377,7 +377,9 @@ def cmd_train(args: argparse.Namespace) -> int:
                             dashboard=not args.no_dashboard, progress=not args.quiet,
                             evaluators=args.evaluators, parallel_groups=args.parallel_groups,
                             learner_threads=args.learner_threads, gpus_per_group=args.gpus_per_group,
-                            max_recoveries=args.max_recoveries, logger=args.logger)
+                            max_recoveries=args.max_recoveries, logger=args.logger,
+                            reconnect_minutes=args.reconnect_minutes, stall_s=args.stall_seconds,
+                            wait_s=args.wait_minutes * 60)
     except KeyboardInterrupt:   # Ctrl-C, or `docker stop` (SIGTERM: workers.job.sigterm_as_interrupt)
         print(f"interrupted: the run state is saved at every epoch; go on with "
               f"`python launch.py train --resume {out}`", file=sys.stderr)
@@ -552,7 +554,8 @@ def cmd_paper(args: argparse.Namespace) -> int:
         print(paper.dry_run(scale, patients, restarts, cpus, args.updates_per_s, measured))
         return 0
     job = paper.PaperJob(scale, out, patients, restarts, address=args.address, quiet=args.quiet,
-                         dashboard=not args.no_dashboard, logger=args.logger, cohort=cohort)
+                         dashboard=not args.no_dashboard, logger=args.logger, cohort=cohort,
+                         reconnect_minutes=args.reconnect_minutes)
     try:
         return job.run()
     except KeyboardInterrupt:   # Ctrl-C, or `docker stop` (SIGTERM: workers.job.sigterm_as_interrupt)
@@ -682,7 +685,14 @@ def _train_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-recoveries", type=_count, default=3,
                    help="rebuilds of a group's dead learner from its last epoch before the group "
                         "fails and the job goes on without it (default 3)")
+    p.add_argument("--stall-seconds", type=_positive(float), default=120.0, metavar="S",
+                   help="a group whose actors give no answer for S seconds (one waits for a CPU that "
+                        "went with a lost node) is rebuilt to fit the cluster left (default 120)")
+    p.add_argument("--wait-minutes", type=_positive(float), default=5.0, metavar="MIN",
+                   help="how long a rebuilt group waits for a node that can host its learner, even at "
+                        "the smallest plan, before the recovery fails (default 5)")
     p.add_argument("--address", help="join a Ray cluster: auto or HOST:PORT (default: embedded local Ray)")
+    _add_reconnect(p)
     p.add_argument("--resume", metavar="DIR", help="go on with the job in DIR from its last epoch")
     p.add_argument("--device", help="learner device: cpu (default) or cuda")
     p.add_argument("--no-dashboard", action="store_true", help="embedded Ray without its dashboard")
@@ -703,6 +713,7 @@ def _paper_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--patients", type=_patients, help="default: the scale's (laptop: the three sources)")
     p.add_argument("--restarts", type=_positive(int), help="default: the scale's (paper: 3)")
     p.add_argument("--address", help="join a Ray cluster: auto or HOST:PORT (default: embedded local Ray)")
+    _add_reconnect(p)
     p.add_argument("--resume", metavar="DIR", help="go on with the paper job in DIR")
     p.add_argument("--dry-run", action="store_true", help="print the plan and its estimated cost")
     p.add_argument("--updates-per-s", type=_positive(float),
@@ -939,6 +950,23 @@ def _add_patients_file(p: argparse.ArgumentParser) -> None:
                         "wherever patient names do, and `all` means the file's patients")
 
 
+def _add_reconnect(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--reconnect-minutes", type=_nonnegative_float, default=30.0, metavar="MIN",
+                   help="with --address HOST:PORT or ray://: when the cluster is lost (its head gone), "
+                        "wait up to MIN minutes for one at the same address and resume by itself "
+                        "(default 30; 0: end with the cluster, as a plain Ray driver does)")
+
+
+def _nonnegative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not value >= 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"{text!r}: give a number of minutes >= 0")
+    return value
+
+
 def _add_pid_gains(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pid-gains", metavar="CSV",
                    help="PID / PID-MA gains of the patients file's patients (a gains file: "
@@ -964,7 +992,46 @@ def _use_patients_file(argv: list[str], command: str | None) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    """``launch.py``: the command's exit code (0 done, 1 a job with failed parts, 2 bad input or
+    a job that cannot run, 130 interrupted). A launcher that outlives its cluster
+    (``workers.supervisor``) runs the job as its child; the child says how it ended."""
+    from glucorl.jobs import ClusterUnreachable
+
+    def lost(exc: BaseException | None) -> bool:   # the error, or one it was raised from
+        while exc is not None:
+            if isinstance(exc, (ClusterUnreachable, ConnectionError)):
+                return True
+            exc = exc.__cause__ or exc.__context__
+        return False
+
+    global LAST_ERROR
+    rc, error, LAST_ERROR = 1, None, None
+    try:
+        rc = _main(sys.argv[1:] if argv is None else argv)
+        return rc
+    except BaseException as exc:   # the status line below, then the exception as it was
+        error = exc
+        raise
+    finally:
+        if os.environ.get("GLUCORL_STATUS_FILE"):
+            from workers.supervisor import write_status
+
+            write_status(rc, lost(error or LAST_ERROR))
+
+
+#: the error the last command ended with (its ``error:`` line), for a supervised child's status
+LAST_ERROR: BaseException | None = None
+
+
+def _supervised(args: argparse.Namespace) -> bool:
+    """Whether this train/paper launch runs its job under a supervisor (``workers.supervisor``)."""
+    from workers.supervisor import supervises
+
+    return supervises(args.command, args.address, args.reconnect_minutes, getattr(args, "dry_run", False))
+
+
+def _main(argv: list[str]) -> int:
+    global LAST_ERROR
     command = next((a for a in argv if not a.startswith("-")), None)  # the top level has -h only
     try:
         _use_patients_file(argv, command)
@@ -977,8 +1044,17 @@ def main(argv: list[str] | None = None) -> int:
             parent = Path(args.out).resolve().parent
             if not parent.is_dir():
                 raise CliError(f"folder of --out does not exist: {parent}")
+        folder = getattr(args, "resume", None) or getattr(args, "out", None)
+        if command in ("train", "paper") and folder and _supervised(args):
+            from workers.supervisor import Supervisor
+
+            _output_dir(folder)
+            rest = list(argv)
+            rest.remove(command)
+            return Supervisor(command, rest, Path(folder), args.address, args.reconnect_minutes).run()
         return args.func(args)
     except (CliError, ValueError, OSError, RuntimeError) as exc:
+        LAST_ERROR = exc
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -45,6 +45,56 @@ class JobError(RuntimeError):
     """A job that cannot start or go on (bad request, unreachable cluster, resume mismatch)."""
 
 
+#: the environment variable that makes a launcher a supervised child (``workers.supervisor``):
+#: the resolved job folder whose lock its supervisor holds, so the child takes no lock of it
+SUPERVISED = "GLUCORL_SUPERVISED"
+
+
+class ClusterUnreachable(JobError):
+    """The Ray cluster of ``--address`` does not answer (never did, or went away): a launcher
+    that outlives its cluster (``workers.supervisor``) waits for it; others stop."""
+
+
+def cluster_endpoint(address: str | None) -> tuple[str, int] | None:
+    """The (host, port) a launcher reaches its cluster at: the GCS of ``HOST:PORT``, the Ray
+    Client server of ``ray://HOST:PORT``, the cluster ``auto`` finds (``RAY_ADDRESS``, else
+    the one ``ray start`` started on this machine); None for the embedded Ray and an ``auto``
+    that finds none (Ray then says why). Raises
+    :class:`JobError` on an address of neither form."""
+    if address is None:
+        return None
+    if address == "auto":   # as Ray finds it: RAY_ADDRESS, else the cluster started on this machine
+        address = os.environ.get("RAY_ADDRESS") or _current_cluster()
+        if not address or address == "auto":
+            return None
+    rest = address[len("ray://"):] if address.startswith("ray://") else address
+    host, _, port = rest.rpartition(":")
+    if not host or not port.isdigit():
+        raise JobError(f"--address {address!r}: expected auto or HOST:PORT (e.g. 10.0.0.5:6379)")
+    return host, int(port)
+
+
+def _current_cluster() -> str | None:
+    """The GCS address of the cluster ``ray start`` last started on this machine."""
+    try:
+        return Path("/tmp/ray/ray_current_cluster").read_text().split()[0]
+    except (OSError, IndexError):
+        return None
+
+
+def cluster_reachable(address: str | None, timeout_s: float = 3.0) -> bool:
+    """Whether the cluster's port accepts a TCP connection now (True where there is no port
+    to ask: the embedded Ray, ``auto``)."""
+    end = cluster_endpoint(address)
+    if end is None:
+        return True
+    try:
+        socket.create_connection(end, timeout=timeout_s).close()
+        return True
+    except OSError:
+        return False
+
+
 # ---------------------------------------------------------------------- the folder
 def slug(patient: str) -> str:
     """A patient's folder name: ``adult#001`` → ``adult001``."""
@@ -190,8 +240,12 @@ def launcher_lock(folder: Path) -> Iterator[None]:
     held while the job runs. The kernel drops it when its holder ends, however it ends (a
     kill, a lost machine's process gone), so a dead holder never blocks a ``--resume``. A
     second launcher on the folder (another terminal, a second ``compose run``) is refused with
-    one line naming the holder: :class:`JobError`."""
+    one line naming the holder: :class:`JobError`. A supervised launcher's child
+    (:data:`SUPERVISED`) runs under its supervisor's lock."""
     folder = Path(folder)
+    if os.environ.get(SUPERVISED) == str(folder.resolve()):   # the supervisor holds it for us
+        yield
+        return
     created = not folder.exists()
     folder.mkdir(parents=True, exist_ok=True)
     f = open(folder / LOCK_FILE, "a+")

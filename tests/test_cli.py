@@ -2,6 +2,7 @@
 bad input (one-line ``error: ...``, non-zero exit, no half-written output)."""
 import csv
 import json
+import re
 import os
 import subprocess
 import sys
@@ -319,7 +320,8 @@ def test_run_command_trains_the_three_sources_in_one_learner_and_prints_the_marg
         assert (tmp_path / patient / "restart_0" / "learning_curve.png").exists()
     assert len(list((tmp_path / "groups").iterdir())) == 1          # one stacked learner
     assert "median over patients of the median test risk: RL-Scratch" in out
-    assert "% below PID" in out and "report: " in out and "next: " in out
+    # the margin's sign is the smoke run's outcome (seconds of training on a busy machine)
+    assert re.search(r"RL \d+ % (below|above) PID", out) and "report: " in out and "next: " in out
     assert main(["run", "--out", str(tmp_path), "--quiet"]) == 0     # finished: nothing to do
 
 

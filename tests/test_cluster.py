@@ -1,9 +1,11 @@
 """A real multi-node Ray cluster on loopback (``ray start --head`` and ``ray start --address``,
 each node its own processes): a job that joins it with ``--address`` loses the worker node
 that runs every one of its actors (SIGKILL to the node's processes, by their ids), a
-replacement node joins, and the job heals itself; then its launcher is killed and
-``--resume`` finishes it. The head runs no work (``--num-cpus=0``, as on a production
-cluster), so the job's learner, collectors and evaluator are all on the node that dies."""
+replacement node joins, and the job heals itself; then the head goes (its whole process
+tree), a new head and worker start on the same port, and the launcher resumes the job by
+itself (``workers.supervisor``); then the launcher is killed and ``--resume`` finishes it.
+The head runs no work (``--num-cpus=0``, as on a production cluster), so the job's learner,
+collectors and evaluator are all on the node that dies."""
 from __future__ import annotations
 
 import json
@@ -27,7 +29,9 @@ RAY = str(Path(sys.executable).parent / "ray")
 #: (Ray's default health check takes about 15 s to declare a node dead)
 NODE_ENV = dict(os.environ, RAY_AUTH_MODE="disabled", RAY_health_check_period_ms="1000",
                 RAY_health_check_timeout_ms="1000", RAY_health_check_failure_threshold="3",
-                RAY_health_check_initial_delay_ms="1000", PYTHONWARNINGS="ignore")
+                RAY_health_check_initial_delay_ms="1000", PYTHONWARNINGS="ignore",
+                # a driver (and a raylet) whose GCS is gone ends after 3 s, not Ray's 60
+                RAY_gcs_rpc_server_reconnect_timeout_s="3")
 
 
 class LoopbackCluster:
@@ -51,8 +55,8 @@ class LoopbackCluster:
         self.nodes.append(proc)
         return proc
 
-    def head(self) -> subprocess.Popen:
-        proc = self._start("--head", f"--port={self.port}", "--num-cpus=0",
+    def head(self, cpus: int = 0) -> subprocess.Popen:
+        proc = self._start("--head", f"--port={self.port}", f"--num-cpus={cpus}",
                            "--include-dashboard=false", f"--ray-client-server-port={free_port()}")
         t0 = time.monotonic()
         while time.monotonic() - t0 < 60:
@@ -150,13 +154,13 @@ def wait_for(what: str, ready, proc: subprocess.Popen, timeout: float = 240):
     return got
 
 
-def test_a_job_survives_the_loss_of_its_worker_node_and_of_its_launcher(cluster, tmp_path):
-    out, epochs = tmp_path / "job", 8
+def test_a_job_survives_the_loss_of_its_worker_node_its_head_and_its_launcher(cluster, tmp_path):
+    out, epochs = tmp_path / "job", 24
     cluster.worker(3)
     cluster.wait_for_cpus(3)
     p = cluster.launcher("--address", cluster.address, "--method", "rl-scratch", "--patients", "adult#001",
                  "--preset", "smoke", "--epochs", str(epochs), "--set", "test_every=0",
-                 "--collectors", "2", "--evaluators", "1", "--out", str(out))
+                 "--collectors", "2", "--evaluators", "1", "--out", str(out), "--reconnect-minutes", "3")
     run, group = out / "adult001" / "restart_0", out / "groups" / "g000"
     lost_at = wait_for("two epochs trained", lambda: (e := state_of(group).get("epoch", 0)) >= 2 and e, p)
 
@@ -165,10 +169,23 @@ def test_a_job_survives_the_loss_of_its_worker_node_and_of_its_launcher(cluster,
     assert len(killed) >= 5                # ray start, raylet, agents, the job's actors
     time.sleep(3)                          # lost for a while; then a replacement joins
     cluster.worker(3)
-    wait_for("an epoch trained after the rebuild",
-             lambda: (st := state_of(group)).get("recoveries", 0) >= 1 and st["epoch"] >= lost_at + 2, p)
+    healed = wait_for("an epoch trained after the rebuild",
+                      lambda: (st := state_of(group)).get("recoveries", 0) >= 1 and st["epoch"] >= lost_at + 2
+                      and st["epoch"], p)
 
-    # the launcher dies (the head and the new node go on): --resume finishes the job
+    # the head goes, its whole process tree (GCS, its raylet); the worker node's raylet and
+    # the launcher's driver end when their GCS has been gone 3 s; a new head and a new worker
+    # on the same port, and the launcher goes on by itself
+    assert healed < epochs - 6, "the job ran too fast to lose its head mid-run"
+    cluster.kill(cluster.nodes[0])
+    time.sleep(8)
+    assert p.poll() is None                # the launcher waits for its cluster
+    cluster.head()
+    cluster.worker(3)
+    wait_for("two epochs trained after the new head",
+             lambda: len(records_of(run)) >= healed + 2 and state_of(group)["epoch"] >= healed + 2, p)
+
+    # the launcher dies (the cluster goes on): --resume finishes the job
     os.killpg(p.pid, signal.SIGKILL)
     p.wait(30)
     before = records_of(run)
@@ -192,3 +209,56 @@ def test_a_job_survives_the_loss_of_its_worker_node_and_of_its_launcher(cluster,
     summary = json.loads((out / "summary.json").read_text())
     assert summary["runs"]["adult001 restart_0"]["recoveries"] == recoveries
     assert (out / "adult001" / "summary.json").exists()            # tested after training
+
+
+def test_a_launcher_gives_up_on_a_cluster_that_does_not_come_back(cluster, tmp_path):
+    """The head goes and no cluster comes back within --reconnect-minutes: one line saying
+    how to go on, exit 1, the job's state kept (a resume would find it)."""
+    out = tmp_path / "job"
+    cluster.worker(2)
+    cluster.wait_for_cpus(2)
+    p = cluster.launcher("--address", cluster.address, "--method", "rl-scratch", "--patients", "adult#001",
+                 "--preset", "smoke", "--epochs", "200", "--set", "test_every=0", "--collectors", "1",
+                 "--evaluators", "1", "--out", str(out), "--reconnect-minutes", "0.2")
+    group = out / "groups" / "g000"
+    wait_for("an epoch trained", lambda: state_of(group).get("epoch", 0) >= 1, p)
+    cluster.kill(cluster.nodes[0])
+    stdout, stderr = p.communicate(timeout=120)
+    assert p.returncode == 1, stderr[-3000:]
+    assert "waiting up to 0.2 min for a Ray cluster" in stderr
+    last = stderr.strip().splitlines()[-1]
+    assert last.startswith("error: no Ray cluster at") and f"--resume {out}" in last
+    assert "Traceback" not in stderr
+    assert state_of(group)["epoch"] >= 1 and len(records_of(out / "adult001" / "restart_0")) >= 1
+    assert (out / "job.json").exists() and not (out / ".launcher.lock").read_text()   # lock released
+
+
+def test_a_job_that_loses_capacity_fits_itself_to_the_node_left(tmp_path):
+    """Head with 1 CPU and a worker with 1 CPU; the worker goes after the first checkpoint
+    and no node replaces it: the group is rebuilt on fractions of the head's one CPU
+    (whichever of its actors were on the worker: the learner's death, or collectors that
+    cannot restart, seen as a stall) and all 12 epochs finish there."""
+    c = LoopbackCluster()
+    try:
+        c.head(cpus=1)
+        c.worker(1)
+        c.wait_for_cpus(2)
+        out, epochs = tmp_path / "job", 12
+        p = c.launcher("--address", c.address, "--method", "rl-scratch", "--patients", "adult#001",
+                       "--preset", "smoke", "--epochs", str(epochs), "--set", "test_every=0",
+                       "--collectors", "2", "--evaluators", "1", "--out", str(out),
+                       "--stall-seconds", "20", "--wait-minutes", "2")
+        run, group = out / "adult001" / "restart_0", out / "groups" / "g000"
+        wait_for("the first checkpoint", lambda: state_of(group).get("epoch", 0) >= 1, p)
+        c.kill(c.nodes[1])
+        stdout, stderr = p.communicate(timeout=600)
+        assert p.returncode == 0, stderr[-3000:]
+        records = records_of(run)
+        assert [r["epoch"] for r in records] == list(range(epochs))
+        assert "re-planned to the cluster left" in stderr
+        last = records[-1]
+        assert last["replans"] >= 1 and last["learner_cpus"] < 1.0 and last["recoveries"] >= 1
+        assert state_of(group)["replans"] == last["replans"]
+        assert (out / "adult001" / "summary.json").exists()
+    finally:
+        c.shutdown()

@@ -14,6 +14,7 @@ are its test patients, each tested (``PATIENT/``) with the one selected checkpoi
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import socket
@@ -34,8 +35,8 @@ from glucorl.agents import checkpoints, selection
 from glucorl.agents.evaluate import learning_curve, write_test_results
 from glucorl.controllers import REFERENCES
 from glucorl.io import atomic_write_json
-from glucorl.jobs import (JobError, JobFolder, JobSpec, TrainRequest, check_resume, job_record,
-                          launcher_lock, slug, write_report)
+from glucorl.jobs import (ClusterUnreachable, JobError, JobFolder, JobSpec, TrainRequest, check_resume,
+                          cluster_endpoint, job_record, launcher_lock, slug, write_report)
 
 from workers.evaluator import EvaluatorPool
 from workers.loop import Loop
@@ -69,22 +70,21 @@ def training_seconds_left(budget_s: float, elapsed_s: list[float], queued: int, 
 
 
 def connect(address: str | None, *, num_cpus: int | None = None, dashboard: bool = True,
-            timeout_s: float = 5.0) -> dict[str, Any]:
+            timeout_s: float = 5.0, wait_for_cpus_s: float = 0.0) -> dict[str, Any]:
     """Start an embedded local Ray sized to this machine (``address`` None) or join a cluster
-    (``auto`` or ``HOST:PORT``). Fails within seconds with a clear message if unreachable."""
+    (``auto`` or ``HOST:PORT``). Fails within seconds with a clear message if unreachable
+    (:class:`~glucorl.jobs.ClusterUnreachable`). A joined cluster with no CPU yet (a head
+    with ``--num-cpus=0`` whose workers have not joined: a head that came back before them)
+    is waited for up to ``wait_for_cpus_s`` seconds, with a line saying so."""
     import ray
 
-    if address not in (None, "auto"):
-        host, _, port = address.rpartition(":")
-        if address.startswith("ray://"):
-            host, port = address[6:].rsplit(":", 1)
-        if not host or not port.isdigit():
-            raise JobError(f"--address {address!r}: expected auto or HOST:PORT (e.g. 10.0.0.5:6379)")
+    end = cluster_endpoint(address)
+    if end is not None:
         try:
-            socket.create_connection((host, int(port)), timeout=timeout_s).close()
+            socket.create_connection(end, timeout=timeout_s).close()
         except OSError as exc:
-            raise JobError(f"cannot reach a Ray cluster at {address} ({exc.strerror or exc}); "
-                           f"is `ray start --head` running there?") from None
+            raise ClusterUnreachable(f"cannot reach a Ray cluster at {address} ({exc.strerror or exc}); "
+                                     f"is `ray start --head` running there?") from None
     if ray.is_initialized():  # a caller (a test, a notebook) already set Ray up
         return _cluster_info()
     import logging
@@ -132,9 +132,14 @@ def connect(address: str | None, *, num_cpus: int | None = None, dashboard: bool
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise JobError(f"the Ray cluster at {address} refused this launcher's token ({first}); "
                        "give its token: RAY_AUTH_MODE=token and RAY_AUTH_TOKEN_PATH (or RAY_AUTH_TOKEN)") from None
-    except (ConnectionError, RuntimeError, ValueError) as exc:
+    except ConnectionError as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ClusterUnreachable(f"cannot join the Ray cluster at {address}: {first}") from None
+    except (RuntimeError, ValueError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise JobError(f"cannot join the Ray cluster at {address}: {first}") from None
+    if address is not None:
+        _wait_for_cpus(address, wait_for_cpus_s)
     info = _cluster_info()
     info["dashboard"] = getattr(ctx, "dashboard_url", None) or None
     mode = os.environ.get("RAY_AUTH_MODE")
@@ -146,8 +151,33 @@ def _cluster_info() -> dict[str, Any]:
     import ray
 
     res = ray.cluster_resources()
-    return {"cpus": float(res.get("CPU", 1)), "gpus": float(res.get("GPU", 0)), "dashboard": None,
-            "token_auth": False}
+    return {"cpus": float(res.get("CPU", 0)), "gpus": float(res.get("GPU", 0)), "dashboard": None,
+            "token_auth": False, "node_cpus": alive_cpus()[1]}
+
+
+def alive_cpus() -> tuple[float, float]:
+    """CPUs of the cluster's alive nodes now: in all, and of the largest node."""
+    import ray
+
+    cpus = [float(n["Resources"].get("CPU", 0)) for n in ray.nodes() if n.get("Alive")]
+    return sum(cpus), max(cpus, default=0.0)
+
+
+def _wait_for_cpus(address: str, seconds: float) -> None:
+    """Until the joined cluster offers a CPU, at most ``seconds``; then :class:`JobError`."""
+    import ray
+
+    t0 = time.monotonic()
+    said = False
+    while ray.cluster_resources().get("CPU", 0) <= 0:
+        if time.monotonic() - t0 >= seconds:
+            raise JobError(f"the Ray cluster at {address} has no CPU for the job's actors (no worker "
+                           f"node has joined{f' within {seconds / 60:.3g} min' if seconds else ''})")
+        if not said:
+            print(f"the Ray cluster at {address} has no CPU yet (its workers have not joined): "
+                  f"waiting up to {seconds / 60:.3g} min", file=sys.stderr, flush=True)
+            said = True
+        time.sleep(2.0)
 
 
 @dataclass(frozen=True)
@@ -171,15 +201,17 @@ MAX_LEARNER_THREADS = 8
 
 def plan_actors(cpus: float, *, collectors: int | None, evaluators: int | None, groups: int,
          parallel_groups: int | None = None, learner_gpus: float = 0.0, max_recoveries: int = 3,
-         learner_threads: int | None = None) -> ActorPlan:
+         learner_threads: int | None = None, node_cpus: float | None = None,
+         stall_s: float = 120.0, wait_s: float = 300.0) -> ActorPlan:
     """Defaults from the cluster's CPUs: 2 collectors per group (more on big machines), one
     evaluator per 4 CPUs; as many groups at once as fit.
 
     The learner is the one actor that is busy all the time, so it gets the cores: its torch
     threads are the cores of its share of the cluster that no evaluator holds whole
     (``learner_threads`` overrides; at most :data:`MAX_LEARNER_THREADS`), and its logical
-    CPUs what the collectors (:data:`COLLECTOR_CPUS` each) and evaluators leave. Evaluators
-    hold a core each where the cluster has one per actor; on a machine short of cores they
+    CPUs what the collectors (:data:`COLLECTOR_CPUS` each) and evaluators leave, at most the
+    largest node's (``node_cpus``: a learner asking more would never start; its threads too).
+    ``stall_s``, ``wait_s``: :class:`~workers.run.Resources`. Evaluators hold a core each where the cluster has one per actor; on a machine short of cores they
     are as light as the collectors (they run between epochs), and a 2-core laptop gives its
     learner 2 threads."""
     c = collectors or default_collectors(cpus)
@@ -192,9 +224,13 @@ def plan_actors(cpus: float, *, collectors: int | None, evaluators: int | None, 
     learner_cpus = max(collector_cpus, (cpus - e * evaluator_cpus - p * c * collector_cpus) / p)
     whole = e if share >= 1.0 else 0
     threads = learner_threads or max(1, min(MAX_LEARNER_THREADS, int((cpus - whole) // p)))
+    if node_cpus:
+        learner_cpus = min(learner_cpus, node_cpus)
+        threads = learner_threads or max(1, min(threads, int(node_cpus)))
     return ActorPlan(c, e, p, Resources(learner_cpus=learner_cpus, learner_threads=threads,
                                    learner_gpus=learner_gpus, collector_cpus=collector_cpus,
-                                   max_recoveries=max_recoveries), evaluator_cpus)
+                                   max_recoveries=max_recoveries, stall_s=stall_s, wait_s=wait_s),
+                     evaluator_cpus)
 
 
 # ---------------------------------------------------------------------- the job
@@ -214,8 +250,11 @@ class Job:
 
     def __init__(self, spec: JobSpec, out: Path, plan: ActorPlan, *, progress: bool = True,
                  logger: str = "tensorboard",
-                 on_epoch: Callable[[GroupDriver, int, dict], None] | None = None):
+                 on_epoch: Callable[[GroupDriver, int, dict], None] | None = None,
+                 cpus: float | None = None):
         self.spec, self.out, self.plan = spec, out, plan
+        #: the cluster's CPUs the plan was made for (fewer alive: groups are re-planned)
+        self.cpus_planned = cpus
         self.folder = JobFolder(out)
         loggers.check(logger)
         self.progress, self.logger, self.on_epoch = progress, logger, on_epoch
@@ -258,6 +297,7 @@ class Job:
             while not self.loop.idle or self.queue:
                 self.loop.step(timeout=1.0)
                 self._start_groups()
+                self._rebuild_stalled()
                 self._refresh()
         finally:
             self.bar.close()
@@ -280,10 +320,30 @@ class Job:
             runs = [Run(p, r, self.folder.run(p, r)) for p, r in self.groups[g]]
             d = GroupDriver(self.spec.config, runs, self.folder.group(g), collectors=self.plan.collectors,
                             resources=self.plan.resources, pool=self.pool, loop=self.loop,
-                            done=self._group_done, source=self.source, on_epoch=self._epoch)
+                            done=self._group_done, source=self.source, on_epoch=self._epoch,
+                            replan=self._replan)
             self.drivers.append(d)
             d.start()
             active += 1
+
+    def _replan(self) -> Resources:
+        """A group's resources for the cluster as it is now (after a lost node: fewer CPUs,
+        fractional shares, the learner on the largest node left); the job's own plan while the
+        cluster has what it was planned for."""
+        cpus, node = alive_cpus()
+        r = self.plan.resources
+        if self.cpus_planned is None or (cpus >= self.cpus_planned and node >= r.learner_cpus):
+            return r
+        p = plan_actors(cpus, collectors=self.plan.collectors, evaluators=self.plan.evaluators,
+                        groups=len(self.groups), parallel_groups=self.plan.parallel_groups,
+                        learner_gpus=r.learner_gpus, max_recoveries=r.max_recoveries,
+                        learner_threads=r.learner_threads, node_cpus=node, stall_s=r.stall_s, wait_s=r.wait_s)
+        return dataclasses.replace(p.resources, max_restarts=r.max_restarts)
+
+    def _rebuild_stalled(self) -> None:
+        for d in list(self.drivers):
+            if d.stalled():
+                d.rebuild_stalled()
 
     # -- per epoch
     def _epoch(self, d: GroupDriver, k: int, record: dict) -> None:
@@ -409,13 +469,15 @@ class _Final:
 def train(request: TrainRequest, out: Path, *, resume: bool = False, address: str | None = None,
           dashboard: bool = True, progress: bool = True, evaluators: int | None = None,
           parallel_groups: int | None = None, learner_threads: int | None = None,
-          gpus_per_group: float = 1.0, max_recoveries: int = 3, logger: str = "tensorboard") -> JobResult:
+          gpus_per_group: float = 1.0, max_recoveries: int = 3, logger: str = "tensorboard",
+          reconnect_minutes: float = 0.0, stall_s: float = 120.0, wait_s: float = 300.0) -> JobResult:
     """Run a training job: check the request (and, with ``resume``, that ``out`` holds the
     same job), start or join Ray (``address``: None for an embedded local Ray, ``auto`` or
     HOST:PORT), plan the actors, write job.json, train every group, select and test each
     patient, write the job's report. The one entry point of ``launch.py train`` and of the
     paper runner's training stages. Raises :class:`JobError` on a job that cannot start;
-    Ctrl-C (KeyboardInterrupt) leaves the state of the last epoch to resume from."""
+    Ctrl-C (KeyboardInterrupt) leaves the state of the last epoch to resume from. A joined
+    cluster with no CPU yet is waited for up to ``reconnect_minutes`` (``connect``)."""
     import ray
     import torch
 
@@ -439,18 +501,19 @@ def train(request: TrainRequest, out: Path, *, resume: bool = False, address: st
         if saved is None and folder.job.exists():   # another launcher made it meanwhile
             raise JobError(f"{out} already holds a training job: resume it with --resume {out}")
         started_ray = not ray.is_initialized()
-        info = connect(address, dashboard=dashboard)
+        info = connect(address, dashboard=dashboard, wait_for_cpus_s=reconnect_minutes * 60)
         try:
             p = plan_actors(info["cpus"], collectors=request.collectors, evaluators=evaluators,
                             groups=len(spec.groups()), parallel_groups=parallel_groups,
                             learner_threads=learner_threads,
                             learner_gpus=gpus_per_group if cfg.device.startswith("cuda") else 0.0,
-                            max_recoveries=max_recoveries)
+                            max_recoveries=max_recoveries, node_cpus=info.get("node_cpus"),
+                            stall_s=stall_s, wait_s=wait_s)
             if saved is None:
                 atomic_write_json(folder.job, record)
             print(describe(info, p), flush=True)
             with sigterm_as_interrupt():
-                return Job(spec, folder.path, p, progress=progress, logger=logger).run()
+                return Job(spec, folder.path, p, progress=progress, logger=logger, cpus=info["cpus"]).run()
         finally:
             if started_ray and ray.is_initialized():
                 ray.shutdown()

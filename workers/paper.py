@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 from glucorl import experiments as ex
 from glucorl.io import atomic_write_json, disk_full
-from glucorl.jobs import JobFolder, TrainRequest, launcher_lock
+from glucorl.jobs import ClusterUnreachable, JobFolder, TrainRequest, cluster_reachable, launcher_lock
 
 if TYPE_CHECKING:
     from glucorl.calibration import Calibration
@@ -98,11 +98,12 @@ def _evaluate(items: list[ex.Item], cfg, weights, rollouts: int, days: float):
 class PaperJob:
     def __init__(self, scale: ex.Scale, out: Path, patients: list[str] | None, restarts: int | None,
                  *, address: str | None = None, quiet: bool = False, dashboard: bool = True,
-                 logger: str = "tensorboard", cohort: str = ""):
+                 logger: str = "tensorboard", cohort: str = "", reconnect_minutes: float = 0.0):
         self.scale, self.out, self.quiet, self.dashboard = scale, out, quiet, dashboard
         self.cohort = cohort   #: the patients file's CSV text ("": the 30 only)
         self.logger = logger
         self.address = address
+        self.reconnect_minutes = reconnect_minutes   #: a joined cluster with no CPU: waited for
         self.patients = list(patients or scale.patients)
         self.restarts = restarts or scale.restarts
         self.stages = ex.plan(scale, self.patients, self.restarts)
@@ -157,7 +158,8 @@ class PaperJob:
 
         started = not ray.is_initialized()
         try:
-            print(jobs.describe(jobs.connect(self.address, dashboard=self.dashboard),
+            print(jobs.describe(jobs.connect(self.address, dashboard=self.dashboard,
+                                             wait_for_cpus_s=self.reconnect_minutes * 60),
                                 jobs.plan_actors(ray.cluster_resources()["CPU"], collectors=None,
                                           evaluators=None, groups=1)), flush=True)
         except jobs.JobError as exc:
@@ -214,6 +216,11 @@ class PaperJob:
                     st["status"] = "interrupted"
                     self._save_if_room()
                     raise
+                if not cluster_reachable(self.address):   # its cluster went away: no stage's fault
+                    st["status"] = "interrupted"
+                    self._save()
+                    raise ClusterUnreachable(f"lost the Ray cluster at {self.address} during "
+                                             f"{stage.name} ({type(exc).__name__}: {exc})") from exc
                 st["status"], st["error"] = "failed", f"{type(exc).__name__}: {exc}"
                 st["traceback"] = traceback.format_exc(limit=8)
                 self._log(f"   {stage.name} failed: {st['error']}")

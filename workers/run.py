@@ -76,6 +76,20 @@ class Resources:
     collector_cpus: float = 1.0
     max_restarts: int = 10        #: Ray restarts of a collector or evaluator before it is dropped
     max_recoveries: int = 3       #: in-job rebuilds of a group's learner before the group fails
+    #: seconds a training group may go without an answer from its actors (one of them waits
+    #: for a CPU the cluster no longer has) before it is rebuilt to fit the cluster left
+    stall_s: float = 120.0
+    #: seconds a rebuilt learner may wait for a node that can host it before the recovery
+    #: fails (the group stops; the job goes on)
+    wait_s: float = 300.0
+
+
+class Unplaceable(RuntimeError):
+    """No node of the cluster hosts the group's learner, even at the smallest plan."""
+
+
+class Stalled(RuntimeError):
+    """A training group's actors gave no answer for ``Resources.stall_s``."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -150,13 +164,18 @@ class GroupDriver:
     def __init__(self, cfg: TrainConfig, runs: list[Run], folder: GroupFolder, *, collectors: int,
                  resources: Resources, pool, loop, done: Callable[["GroupDriver"], None],
                  source: dict | None = None,
-                 on_epoch: Callable[["GroupDriver", int, dict], None] | None = None):
+                 on_epoch: Callable[["GroupDriver", int, dict], None] | None = None,
+                 replan: Callable[[], Resources] | None = None):
         self.cfg, self.runs, self.folder = cfg, runs, folder
         self.K = len(runs)
         self.n_collectors = min(collectors, cfg.n_envs)
         self.resources, self.pool, self.loop, self.done_cb = resources, pool, loop, done
         self.watch = loop.watch
         self.source, self.on_epoch = source, on_epoch
+        #: the resources of a group that fits the cluster as it is now (after a lost node)
+        self.replan = replan
+        self.replans = 0                  # rebuilds on fewer resources than planned, in this job
+        self.last_answer = time.monotonic()   # an actor's last answer (the stall watchdog's clock)
         self.name = folder.path.name if self.K > 1 else runs[0].name
         self.records: list[list[dict[str, Any]]] = [[] for _ in runs]
         self.pending: dict[int, list[dict[str, Any]]] = {}  # epoch -> training records awaiting eval
@@ -192,6 +211,8 @@ class GroupDriver:
         self.frames_per_call: list[int] = []
         self.health = ActorHealth(0, resources.max_restarts, f"collector of {self.name}")
         self.parked: set[int] = set()     # collectors waiting for the learner to catch up
+        self.answered: set[int] = set()   # collectors that answered since the last start (a
+        #                                   start under load is slow: no stall before they all did)
         self.losses: list[dict[str, float]] = [{} for _ in runs]
         self.compile_seconds: float | None = None
         self._new_epoch()
@@ -247,6 +268,7 @@ class GroupDriver:
         self.shard_rows: dict[int, int] = dict(state["shard_rows"]) if state else {}  # kept shards
         self.collector_restarts = max(self.collector_restarts, state.get("collector_restarts", 0) if state else 0)
         self.recoveries = max(self.recoveries, state.get("recoveries", 0) if state else 0)
+        self.replans = max(self.replans, state.get("replans", 0) if state else 0)
         done_epochs = set.intersection(*({r["epoch"] for r in rs} for rs in self.records))
         self.pending = {e: r for e, r in (state["pending"] if state else {}).items() if e not in done_epochs}
         cursors = state["seed_cursors"] if state else None
@@ -267,15 +289,27 @@ class GroupDriver:
             init = stacked.init_params(cfg.net, cfg.env.obs_shape,
                                        [run_seed(cfg, r.patient, r.restart) for r in self.runs])
         group_seed = zlib.crc32(json.dumps([[r.patient, r.restart] for r in self.runs]).encode())
-        self.learner = ray.remote(LearnerWorker).options(
-            num_cpus=res.learner_cpus, num_gpus=res.learner_gpus, max_restarts=0).remote(
-            cfg, init, seed=group_seed + 1000 * cfg.seed_base,
-            resume=state["learner"] if state else None, threads=res.learner_threads)
+
+        def new_learner(res: Resources):
+            return ray.remote(LearnerWorker).options(
+                num_cpus=res.learner_cpus, num_gpus=res.learner_gpus, max_restarts=0).remote(
+                cfg, init, seed=group_seed + 1000 * cfg.seed_base,
+                resume=state["learner"] if state else None, threads=res.learner_threads)
+
+        if self.recoveries and self.replan is not None:   # a rebuild: to the cluster as it is
+            self._fit(self.replan())
+        self.learner = new_learner(self.resources)
         try:
-            self._refill()  # waits for the learner: for a free CPU, after a lost node
+            self._place_learner(new_learner)
+            res = self.resources
+            self._refill()
         except RayActorError as exc:  # the new learner died while its buffer was refilled
             self._recover(exc)
             return
+        except Unplaceable as exc:    # no node for it within wait_s: a failed recovery
+            self._fail(str(exc))
+            return
+        self.last_answer = time.monotonic()
         self.weights = self.learner.weights.remote()
         self.in_flight_updates = 0
         self.learn_calls = 0
@@ -303,10 +337,70 @@ class GroupDriver:
         self.frames_per_call = [s * n for s, n in zip(self.steps, sizes)]
         self.health = ActorHealth(self.n_collectors, res.max_restarts, f"collector of {self.name}")
         self.parked: set[int] = set()
+        self.answered: set[int] = set()   # collectors that answered since this start
         self._new_epoch()
         self._evaluate_pending()
         for c in range(self.n_collectors):
             self._collect(c)
+
+    def _fit(self, res: Resources) -> None:
+        """Take the resources of a plan for the cluster left, saying so if they are fewer."""
+        if res == self.resources:
+            return
+        old = self.resources
+        self.resources = res
+        self.replans += 1
+        print(f"glucorl: {self.name}: re-planned to the cluster left: learner {old.learner_cpus:.3g} → "
+              f"{res.learner_cpus:.3g} CPU ({res.learner_threads} thread(s)), collectors "
+              f"{old.collector_cpus:.3g} → {res.collector_cpus:.3g} CPU each", file=sys.stderr, flush=True)
+
+    def _place_learner(self, new_learner) -> None:
+        """Until the learner runs: every 10 s without it, the plan is made again for the
+        cluster as it is now (a lost node is declared dead seconds after its death), and a
+        smaller learner asked for if the cluster has fewer CPUs. A line after a minute (no node
+        has its CPUs free, or a busy machine starts it slowly); a rebuild gives up after
+        ``wait_s`` (:class:`Unplaceable`), a first start waits as long as it takes."""
+        import ray
+        from ray.exceptions import GetTimeoutError
+
+        t0, said = time.monotonic(), False
+        while True:
+            try:
+                ray.get(self.learner.__ray_ready__.remote(), timeout=10.0)
+                return
+            except GetTimeoutError:
+                pass
+            waited = time.monotonic() - t0
+            if self.recoveries and waited >= self.resources.wait_s:
+                ray.kill(self.learner, no_restart=True)
+                self.learner = None
+                raise Unplaceable(f"no node of the cluster could host the learner within "
+                                  f"{self.resources.wait_s / 60:.3g} min (it asks "
+                                  f"{self.resources.learner_cpus:.3g} CPU; the cluster has "
+                                  f"{ray.available_resources().get('CPU', 0):.3g} CPU free)")
+            if self.replan is not None:
+                res = self.replan()
+                if res != self.resources:
+                    ray.kill(self.learner, no_restart=True)
+                    self._fit(res)
+                    self.learner = new_learner(res)
+                    continue
+            if waited >= 60 and not said:
+                limit = f"; gives up after {self.resources.wait_s / 60:.3g} min" if self.recoveries else ""
+                print(f"glucorl: {self.name}: the learner has not started after {waited:.0f} s (no node "
+                      f"has {self.resources.learner_cpus:.3g} CPU free, or a busy machine starts it "
+                      f"slowly){limit}", file=sys.stderr, flush=True)
+                said = True
+
+    def stalled(self) -> bool:
+        """A training group none of whose actors answered for ``stall_s`` (one waits for a CPU
+        that went with a lost node): the job rebuilds it (:meth:`rebuild_stalled`)."""
+        return (not self.finished and not self.failed and not self.training_done
+                and self.learner is not None and len(self.answered) == self.n_collectors
+                and time.monotonic() - self.last_answer > self.resources.stall_s)
+
+    def rebuild_stalled(self) -> None:
+        self._recover(Stalled(f"no answer from its actors for {self.resources.stall_s:.0f} s"))
 
     def _evaluate_pending(self) -> None:
         """Evaluations that had not come back (and are not with the pool already)."""
@@ -329,19 +423,23 @@ class GroupDriver:
         self.carried_s = self.elapsed0 + time.monotonic() - self.t0
         self._stop_actors()
         self.gen += 1
-        why = type(exc).__name__
+        what = f"stalled: {exc}" if isinstance(exc, Stalled) else f"the learner died ({type(exc).__name__})"
         if self.recoveries > self.resources.max_recoveries:
-            self.failed = (f"{self.name}: the learner died {self.recoveries} times ({why}), more "
-                           f"than max_recoveries={self.resources.max_recoveries}; stopped at epoch "
-                           f"{self.epoch} (go on with --resume)")
-            print(f"glucorl: {self.failed}", file=sys.stderr, flush=True)
-            self.finished = True
-            self.done_cb(self)
+            self._fail(f"{what}; {self.recoveries} rebuilds, more than max_recoveries="
+                       f"{self.resources.max_recoveries}")
             return
-        print(f"glucorl: {self.name}: the learner died ({why}); rebuilding it from the last epoch "
+        print(f"glucorl: {self.name}: {what}; rebuilding it from the last epoch "
               f"state (recovery {self.recoveries} of at most {self.resources.max_recoveries})",
               file=sys.stderr, flush=True)
         self.start()
+
+    def _fail(self, why: str) -> None:
+        """The group stops (the job goes on without it); ``--resume`` continues it."""
+        self.failed = f"{self.name}: {why}; stopped at epoch {self.epoch} (go on with --resume)"
+        print(f"glucorl: {self.failed}", file=sys.stderr, flush=True)
+        self._stop_actors()
+        self.finished = True
+        self.done_cb(self)
 
     def _new_epoch(self) -> None:
         self.epoch_frames = 0
@@ -390,6 +488,8 @@ class GroupDriver:
                 g = self.gen
                 self.loop.later(RETRY_S, lambda: g == self.gen and self.collectors and self._collect(c))
             return
+        self.last_answer = time.monotonic()
+        self.answered.add(c)
         self.learner.add.remote(data)   # the transitions go from the collector to the learner
         self.collector_restarts += self.health.answered(c, out["pid"])
         self.cursors[c] = out["seed_cursors"]
@@ -449,6 +549,7 @@ class GroupDriver:
         except RayActorError as exc:
             self._recover(exc)
             return
+        self.last_answer = time.monotonic()
         self.updates = out["updates"]
         self.compile_seconds = out["compile_seconds"]
         self.losses = [{key: v[k] for key, v in out["losses"].items()} for k in range(self.K)]
@@ -494,6 +595,7 @@ class GroupDriver:
         except RayActorError as exc:
             self._recover(exc)
             return
+        self.last_answer = time.monotonic()
         epoch = self.epoch
         now = time.monotonic()
         elapsed = self.elapsed0 + now - self.t0
@@ -504,6 +606,7 @@ class GroupDriver:
                     "group_size": self.K, "epoch_seconds": cut["seconds"],
                     "episodes": cut["episodes"][k], "terminated_episodes": cut["terminated"][k],
                     "collector_restarts": self.collector_restarts, "recoveries": self.recoveries,
+                    "replans": self.replans, "learner_cpus": self.resources.learner_cpus,
                     "wall_minutes": elapsed / 60,
                     **self.losses[k]} for k in range(self.K)]
         # the transitions written since the last epoch, then the checkpoints, then the state
@@ -536,6 +639,7 @@ class GroupDriver:
             "shards": self.n_shards, "shard_rows": {i: r for i, r in self.shard_rows.items() if i not in stale},
             "seed_cursors": self.cursors, "pending": self.pending,
             "collector_restarts": self.collector_restarts, "recoveries": self.recoveries,
+            "replans": self.replans,
             "learner": {k: snap[k] for k in ("updates", "rng", "cuda_rng", "sac", "write_count")}})
         for i in stale:  # only once the state that no longer lists them is written
             self.folder.shard(i).unlink(missing_ok=True)
