@@ -2,8 +2,8 @@
 bad input (one-line ``error: ...``, non-zero exit, no half-written output)."""
 import csv
 import json
-import re
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
