@@ -488,7 +488,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     first = next(iter(per_patient), "").replace("#", "")
     selected = json.loads((out / first / "selection.json").read_text())["checkpoint"] if first else "CKPT"
     print(f"report: {out / 'report.md'} (risk per patient: {out / 'risk_by_patient.png'}; per "
-          f"patient: {out}/PATIENT/risk_by_patient.png, learning_curve.png, rollouts.csv)")
+          f"patient: {out}/PATIENT/one_day.png (its first test day), risk_by_patient.png, "
+          f"learning_curve.png, rollouts.csv)")
     print("next: python launch.py paper --dry-run  (the paper's experiments and their cost) | "
           f"python launch.py evaluate --checkpoint {selected} --out runs/eval  (a policy, "
           f"tested again) | tensorboard --logdir {out}")

@@ -11,7 +11,7 @@ Layout of a job folder (``--out``), spelled only here:
     PATIENT/restart_R/             one folder per run: config.json, checkpoints/epoch_EEEE.pt,
                                    epochs.json, tensorboard/, learning_curve.png
     PATIENT/                       selection.json, summary.json, rollouts.csv, table.md,
-                                   risk_by_patient.png, learning_curve.png (the selected run)
+                                   risk_by_patient.png, one_day.png, learning_curve.png (the selected run)
     summary.json, report.md        every patient, the method beside PID and BB
 
 PATIENT is the patient's name without ``#`` (``adult001``); rl-pop's one run is

@@ -318,6 +318,7 @@ def test_run_command_trains_the_three_sources_in_one_learner_and_prints_the_marg
         trained = json.loads((tmp_path / patient / "summary.json").read_text())
         assert set(trained["methods"]) == {"rl-scratch", "pid", "bb"}
         assert (tmp_path / patient / "restart_0" / "learning_curve.png").exists()
+        assert (tmp_path / patient / "one_day.png").exists()        # its first test day
     assert len(list((tmp_path / "groups").iterdir())) == 1          # one stacked learner
     assert "median over patients of the median test risk: RL-Scratch" in out
     # the margin's sign is the smoke run's outcome (seconds of training on a busy machine)

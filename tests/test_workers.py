@@ -654,6 +654,7 @@ def test_evaluate_and_report_commands(smoke_cli_job, tmp_path, capsys):
     assert set(summary["methods"]) == {"rl-scratch", "pid", "bb"}
     assert summary["methods"]["rl-scratch"]["n_rollouts"] == 3
     assert summary["settings"]["patient"] == "adult#001"  # from the checkpoint
+    assert (tmp_path / "ev" / "one_day.png").read_bytes()[:4] == b"\x89PNG"   # the first test day
     assert not (tmp_path / ".ev.tmp").exists()            # written as a set, then renamed
     (tmp_path / "junk.pt").write_bytes(b"junk")
     rc, err, _ = _cli(["evaluate", "--checkpoint", str(tmp_path / "junk.pt"), "--out", str(tmp_path / "e2")],

@@ -171,7 +171,28 @@ def write_test_results(cfg: TrainConfig, patient: str, results, out: Path, check
     meta = {"train_config": cfg.to_dict(), "patient": patient, "checkpoint": str(checkpoint),
             "selected": record, "protocol": protocol_of(cfg).to_dict(), "seed_base": seed_base,
             "rollouts": cfg.test_rollouts, "days": cfg.test_days}
+    first_test_day(results, patient, out / "one_day.png")
     return write_results(out, results, meta, title=f"{cfg.method} on {patient} ({cfg.preset} preset)")
+
+
+def first_test_day(results, patient: str, path: Path) -> None:
+    """The first day of the first test rollout of every method (the same seed, meals and
+    sensor noise): BG and insulin, meals marked (``glucorl.report.one_day_figure``)."""
+    from types import SimpleNamespace
+
+    from glucorl.report import one_day_figure
+
+    traces = {}
+    for method, (r, _) in results.items():
+        rows = [i for i, p in enumerate(r.patients) if p == patient][:1]
+        if not rows:
+            return
+        i, n = rows[0], int(round(1440 / r.step_minutes))
+        traces[method] = SimpleNamespace(bg=r.bg[i:i + 1, :n], insulin=r.insulin[i:i + 1, :n],
+                                         cho=r.cho[i:i + 1, :n], step_minutes=r.step_minutes, seed=r.seeds[i])
+    seeds = {t.seed for t in traces.values()}
+    if len(seeds) == 1:   # the same seed for every method, or no figure
+        one_day_figure(traces, patient, seeds.pop(), path)
 
 
 def learning_curve(records: list[dict[str, Any]], path: Path, title: str) -> None:
