@@ -7,7 +7,9 @@ baselines from ``baselines/rollouts.csv``.
 
 Prints a markdown table: pooled median risk (IQR), % eu/hypo/hyper, % failure (BG < 5 mg/dL),
 the median over patients of each patient's median risk (all, child, adolescent, adult), and on
-how many patients the method's median is below PID's.
+how many patients the method's median is below PID's (RL-Trans: and below RL-Scratch's).
+RL-Trans's rows come from its three test stages (``test-rl-trans-GROUP``): the selected epoch
+of each target's fine-tuning, and the source policy on the same seeds before it.
 """
 from __future__ import annotations
 
@@ -18,7 +20,8 @@ from collections import defaultdict
 from pathlib import Path
 
 METHODS = {"bb": "BB", "pid": "PID", "pidma": "PID-MA", "rl-scratch": "RL-Scratch", "rl-ma": "RL-MA",
-           "oracle": "Oracle"}
+           "oracle": "Oracle", "rl-trans@0": "RL-Trans before fine-tuning (the source policy)",
+           "rl-trans": "RL-Trans"}
 GROUPS = ("child", "adolescent", "adult")
 
 
@@ -40,6 +43,9 @@ def rollouts(job: Path) -> dict[str, dict[str, list[dict[str, str]]]]:
         else:
             for f in sorted((job / f"train-{m}").glob("*/rollouts.csv")):
                 add(f, only=m)
+    for g in GROUPS:   # RL-Trans: its selected epoch ("rl-trans") and the source before ("rl-trans@0")
+        if (job / f"test-rl-trans-{g}" / "rollouts.csv").exists():
+            add(job / f"test-rl-trans-{g}" / "rollouts.csv")
     return out
 
 
@@ -60,6 +66,9 @@ def main() -> None:
         by_group = [st.median(meds.values())] + [
             st.median([v for p, v in meds.items() if p.startswith(g + "#")]) for g in GROUPS]
         below = "–" if m == "pid" else str(sum(meds[p] < pid[p] for p in meds))
+        if m.startswith("rl-trans") and "rl-scratch" in data:
+            scratch = {p: st.median(float(r["risk"]) for r in v) for p, v in data["rl-scratch"].items()}
+            below += f" (below RL-Scratch: {sum(meds[p] < scratch[p] for p in meds)})"
         pct = lambda k: st.median(float(r[k]) for r in rows)  # noqa: E731
         fail = 100 * sum(float(r["failure"]) for r in rows) / len(rows)
         print(f"| {label} | {st.median(risk):.2f} ({q[0]:.2f}–{q[2]:.2f}) | {pct('eu'):.1f} | {pct('hypo'):.1f} | "
