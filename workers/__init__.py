@@ -15,6 +15,8 @@
                   the paper's training stages): Ray start/connect, the actor plan, groups over
                   the cluster, progress, the experiment logger, the final tests and summaries.
     paper.py      PaperJob: launch.py paper, the plan's stages one after another.
+    supervisor.py the launcher of a cluster job (--address): runs the job as its child, waits
+                  for a lost cluster to come back (--reconnect-minutes) and resumes it.
 
 The job's request, folder layout and report are Ray-free, in ``glucorl.jobs``.
 """

@@ -211,7 +211,8 @@ def plan_actors(cpus: float, *, collectors: int | None, evaluators: int | None, 
     (``learner_threads`` overrides; at most :data:`MAX_LEARNER_THREADS`), and its logical
     CPUs what the collectors (:data:`COLLECTOR_CPUS` each) and evaluators leave, at most the
     largest node's (``node_cpus``: a learner asking more would never start; its threads too).
-    ``stall_s``, ``wait_s``: :class:`~workers.run.Resources`. Evaluators hold a core each where the cluster has one per actor; on a machine short of cores they
+    ``stall_s``, ``wait_s``: :class:`~workers.run.Resources`. Evaluators hold a core each
+    where the cluster has one per actor; on a machine short of cores they
     are as light as the collectors (they run between epochs), and a 2-core laptop gives its
     learner 2 threads."""
     c = collectors or default_collectors(cpus)
