@@ -82,11 +82,24 @@ class Monkey(threading.Thread):
             self.kills.append({"t_s": round(time.monotonic() - t0, 1), "kind": kind, "pid": pid})
 
 
+def bad_checkpoints(run, epochs: int) -> int:
+    """Checkpoints of epochs 0..epochs-1 of a run folder (``glucorl.jobs.RunFolder``) that are
+    missing, do not load, or hold another epoch."""
+    from glucorl.agents.checkpoints import CheckpointError
+    from glucorl.agents.checkpoints import load as load_checkpoint
+
+    bad = 0
+    for e in range(epochs):
+        try:
+            bad += load_checkpoint(run.checkpoint(e))["record"]["epoch"] != e
+        except CheckpointError:
+            bad += 1
+    return bad
+
+
 def one_job(preset: str, minutes: float, out: Path, monkey: Monkey | None) -> dict:
     import ray
 
-    from glucorl.agents.checkpoints import CheckpointError
-    from glucorl.agents.checkpoints import load as load_checkpoint
     from glucorl.agents.config import make_config
     from glucorl.jobs import JobFolder, JobSpec
     from workers import job as jobs
@@ -113,12 +126,7 @@ def one_job(preset: str, minutes: float, out: Path, monkey: Monkey | None) -> di
     records = run.records()
     trained = load_state(folder.group(0).state)["epoch"]
     epochs = [r["epoch"] for r in records]
-    bad_ckpts = 0
-    for e in range(trained):
-        try:
-            bad_ckpts += load_checkpoint(run.checkpoint(e))["record"]["epoch"] != e
-        except CheckpointError:
-            bad_ckpts += 1
+    bad_ckpts = bad_checkpoints(run, trained)
     train_min = records[-1]["wall_minutes"]
     kills = monkey.kills if monkey else []
     return {
@@ -139,8 +147,7 @@ def head_loss(args, out: Path) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
     from test_cluster import LoopbackCluster, records_of, state_of
 
-    from glucorl.agents.checkpoints import CheckpointError
-    from glucorl.agents.checkpoints import load as load_checkpoint
+    from glucorl.jobs import JobFolder
 
     epochs = args.epochs
     job = ["--method", "rl-scratch", "--patients", "adult#001", "--preset", args.preset,
@@ -173,15 +180,9 @@ def head_loss(args, out: Path) -> int:
             wall = time.monotonic() - t0
         finally:
             c.shutdown()
-        run = folder / "adult001" / "restart_0"
-        records = records_of(run)
+        records = records_of(folder / "adult001" / "restart_0")
         got = [r["epoch"] for r in records]
-        bad = 0
-        for e in range(epochs):
-            try:
-                bad += load_checkpoint(run / "checkpoints" / f"epoch_{e:04d}.pt")["record"]["epoch"] != e
-            except (CheckpointError, FileNotFoundError):
-                bad += 1
+        bad = bad_checkpoints(JobFolder(folder).run("adult#001", 0), epochs)
         figures[name] = {"exit_code": p.returncode, "wall_s": round(wall, 1), "head_kills": kills,
                          "resumes": stderr.count("resuming the job"),
                          "lost_records": len(set(range(epochs)) - set(got)),

@@ -952,20 +952,11 @@ def _add_patients_file(p: argparse.ArgumentParser) -> None:
 
 
 def _add_reconnect(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--reconnect-minutes", type=_nonnegative_float, default=30.0, metavar="MIN",
+    p.add_argument("--reconnect-minutes", type=_positive(float, zero="end with the cluster"),
+                   default=30.0, metavar="MIN",
                    help="with --address HOST:PORT or ray://: when the cluster is lost (its head gone), "
                         "wait up to MIN minutes for one at the same address and resume by itself "
                         "(default 30; 0: end with the cluster, as a plain Ray driver does)")
-
-
-def _nonnegative_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not value >= 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"{text!r}: give a number of minutes >= 0")
-    return value
 
 
 def _add_pid_gains(p: argparse.ArgumentParser) -> None:
