@@ -1,5 +1,5 @@
 # make run   - create .venv, install, run the main job on an embedded local Ray
-# make test  - create .venv, install, run the test suite
+# make test  - create .venv, install, run the test suite (two pytest-xdist workers)
 # make docker-engine - a Docker engine and compose tool (Debian's packages), dockerd started
 # make docker-image  - that, the stand-in base image and glucorl's image (docker/dev-engine.sh)
 # make test-docker   - build the image, run head + 2 workers + a smoke job with compose
@@ -25,7 +25,7 @@ run: venv
 	$(PY) launch.py run $(RUN_ARGS)
 
 test: venv
-	$(PY) -m pytest -q --durations=10
+	$(PY) -m pytest -q -n 2 --durations=15
 
 docker-engine:
 	docker/dev-engine.sh engine

@@ -79,6 +79,20 @@ def sliced_gru_layer(x, p, last_only):
 
 
 @contextmanager
+def per_tensor_adam():
+    """The optimiser as it was before the fused kernel (``torch.optim.Adam``'s per-tensor loop
+    on the CPU): the reference of ``adam_speedup``."""
+    from glucorl.agents import sac
+
+    saved = sac.adam
+    sac.adam = lambda leaves, lr, device, capturable: torch.optim.Adam(leaves, lr=lr, capturable=capturable)
+    try:
+        yield
+    finally:
+        sac.adam = saved
+
+
+@contextmanager
 def gru_layer(fn):
     saved = stacked.gru_layer
     stacked.gru_layer = fn
@@ -178,6 +192,18 @@ def cpu(args) -> str:
             line("cpu", f"  mlp K= 30 {'off':>10} {t} thread(s)", rate)
     torch.set_num_threads(threads)
     record("mlp_k30", per_threads[threads])
+    # the fused Adam against the per-tensor loop, interleaved: K = 3 is `launch.py run`'s group
+    adam = {}
+    for K in (3, 30):
+        for _ in range(2):
+            for impl in ("per-tensor", "fused"):
+                if impl == "fused":
+                    rate, _ = agent_updates_per_s("laptop", K, "cpu", "off", seconds)
+                else:
+                    with per_tensor_adam():
+                        rate, _ = agent_updates_per_s("laptop", K, "cpu", "off", seconds)
+                adam[K, impl] = max(adam.get((K, impl), 0.0), rate)
+                line("cpu", f"  mlp K={K:3d} Adam {impl:>10} {threads} thread(s)", rate)
     if not args.quick:
         ref = torchrl_reference(seconds)
         line("cpu", f"  TorchRL SACLoss, 1 laptop agent, {threads} thread(s)", ref)
@@ -210,7 +236,8 @@ def cpu(args) -> str:
         print(f"cpu    mlp K=30 against TorchRL's per-agent SACLoss: {best['mlp_k30'] / ref:.1f}x")
     head = " ".join(f"{k}={v:.1f}" for k, v in sorted(best.items(), key=lambda kv: (kv[0][:3] != "mlp", int(kv[0][5:]))))
     return (f"{head} threads={threads} mlp_k30_1t={per_threads[1]:.1f} "
-            f"gru_speedup={new / old:.2f}")
+            f"gru_speedup={new / old:.2f} adam_speedup_k3={adam[3, 'fused'] / adam[3, 'per-tensor']:.2f} "
+            f"adam_speedup_k30={adam[30, 'fused'] / adam[30, 'per-tensor']:.2f}")
 
 
 def cuda(args) -> str:

@@ -16,7 +16,6 @@ from typing import Any, Mapping, TypeVar, Union
 
 import numpy as np
 import torch
-from scipy import stats
 
 ArrayOrTensor = TypeVar("ArrayOrTensor", np.ndarray, torch.Tensor)
 ArrayLike = Union[np.ndarray, torch.Tensor, float, int, list]
@@ -272,6 +271,8 @@ def mood_median_test(a: ArrayLike, b: ArrayLike) -> float:
     if x.size == 0 or y.size == 0:
         raise ValueError("mood_median_test needs two non-empty samples")
     try:
+        from scipy import stats   # here: scipy.stats costs ~1 s of CPU per process to import
+
         return float(stats.median_test(x, y)[1])
     except ValueError:
         return 1.0
@@ -294,6 +295,8 @@ def binomial_failure_test(fail_a: ArrayLike, fail_b: ArrayLike) -> float:
     a, b = _as_1d(fail_a, bool), _as_1d(fail_b, bool)
     if a.size == 0 or b.size == 0:
         raise ValueError("binomial_failure_test needs two non-empty samples")
+    from scipy import stats
+
     ka, na, kb, nb = int(a.sum()), a.size, int(b.sum()), b.size
     if 0 < kb < nb:
         return float(stats.binomtest(ka, na, kb / nb, alternative="two-sided").pvalue)

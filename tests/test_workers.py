@@ -30,6 +30,9 @@ def smoke_job(tmp_path: Path, epochs: int, on_epoch=None, **plan_kw) -> jobs.Job
 
     cfg = make_config("smoke", "rl-scratch", epochs=epochs)
     spec = JobSpec(cfg, ["adult#001"], restarts=1)
+    # the fault tests hold answers back on purpose, and a loaded machine (make test runs two
+    # workers) restarts an actor slowly: the stall watchdog (its own test: test_cluster) stays out
+    plan_kw.setdefault("stall_s", 600.0)
     plan = jobs.plan_actors(ray.cluster_resources()["CPU"], collectors=2, evaluators=1, groups=1, **plan_kw)
     return jobs.Job(spec, tmp_path, plan, progress=False, on_epoch=on_epoch).run()
 
@@ -492,7 +495,7 @@ def test_killed_launcher_resumes_with_the_same_epochs_and_no_lost_records(tmp_pa
     group) that run, resume; ``docker stop`` (SIGTERM to the launcher alone, once its Ray
     runs) that one, resume again: the run ends with every epoch's record and checkpoint."""
     out = tmp_path / "job"
-    epochs = 8
+    epochs = 12   # records lag training by the evaluations: room for each signal to land mid-run
     p = _launcher(out, "--method", "rl-scratch", "--patients", "adult#001", "--preset", "smoke",
                   "--epochs", str(epochs), "--set", "test_every=0", "--set", "buffer_size=200",
                   "--out", str(out))

@@ -96,6 +96,16 @@ def compile_mode(mode: str, device: torch.device) -> str:
     return mode
 
 
+def adam(leaves: list[torch.Tensor], lr: float, device: torch.device, *, capturable: bool
+         ) -> torch.optim.Adam:
+    """One Adam over the stacked tensors: torch's fused kernel (all tensors in one pass) on the
+    CPU and CUDA, else the per-tensor loop. The math is the same; the fused kernel saves the
+    loop's small-op overhead, which dominates a small group's update (bench/learner_throughput.py
+    measures both side by side). A CUDA graph (``capturable``) keeps the per-tensor form."""
+    fused = device.type in ("cpu", "cuda") and not capturable
+    return torch.optim.Adam(leaves, lr=lr, capturable=capturable, fused=fused or None)
+
+
 class StackedSAC:
     """The networks, target V, temperatures and optimiser of K agents, on one device.
 
@@ -117,7 +127,7 @@ class StackedSAC:
         for t in leaves:
             t.requires_grad_(True)
         self.mode = compile_mode(cfg.compile, self.device)
-        self.optim = torch.optim.Adam(leaves, lr=cfg.lr, capturable=self.mode == "cudagraphs")
+        self.optim = adam(leaves, cfg.lr, self.device, capturable=self.mode == "cudagraphs")
         self.updates = 0
         self.compile_seconds: float | None = None
         self._step = self._update   # one TensorDict in (update_inputs), the losses out
