@@ -15,10 +15,11 @@ killed one goes on with ``--resume``):
   the authors' max(0, a·ω_b + bolus/5);
 * ``oracle``: BatchNorm on the 13 states (``net.batch_norm=true``) instead of no normalisation;
 * ``rl-trans-GROUP``: fine-tuning a source (the new run's selected RL-Scratch checkpoint of
-  that age group's source patient) on the source patient itself with 2,000 uniform-random
-  frames first, updates from then on (``random_frames=2000``, ``learn_after=0``) and the
-  source's own α (``sac.alpha_init`` = its checkpoint's), instead of a fresh α and one epoch of
-  the loaded policy's data before any update.
+  that age group's source patient) on the source patient itself with updates from the first
+  batch of the loaded policy's data on (``learn_after=0``) and the source's own α
+  (``sac.alpha_init`` = its checkpoint's), instead of a fresh α and one epoch of that data
+  before any update. The former 2,000 uniform-random frames cannot be put back: the config
+  refuses ``random_frames`` > 0 for RL-Trans (SPEC §6), so this revert is partial.
 
 Budgets: 36,000 updates per run (RL-Scratch, RL-MA, Oracle), 6,000 (RL-Trans), as the new run's
 stages; 100 test rollouts × 10 days on the test seeds of restart 0, which the new run's stages
@@ -50,9 +51,8 @@ CHANGES = {
               "(now: max(0, a·ω_b + bolus/5), no basal under the bolus)",
               ["--set", "env.ma_map=floored", "--set", "env.residual_basal=true"]),
     "oracle": ("BatchNorm on the 13 states (now: no normalisation)", ["--set", "net.batch_norm=true"]),
-    "rl-trans": ("2,000 random frames, updates from then on, the source's α (now: α restarts, "
-                 "one epoch of the loaded policy's data first)",
-                 ["--set", "random_frames=2000", "--set", "learn_after=0"]),
+    "rl-trans": ("updates from the first batch on, the source's α (now: α restarts, one epoch of "
+                 "the loaded policy's data first)", ["--set", "learn_after=0"]),
 }
 
 
