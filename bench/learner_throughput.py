@@ -11,6 +11,8 @@ moves both figures of a ratio alike:
 
 * the laptop MLP at K = 30 with 1 torch thread and with the learner's default thread count
   (``workers.job.plan`` on this machine's cores), interleaved (1, N, 1, N; best of each);
+* the laptop MLP at K = 3 (`launch.py run`'s group) and K = 30 with the fused Adam and with
+  torch's per-tensor Adam loop (what the update used before), interleaved;
 * the paper GRU at K = 1 with today's layer against the former one that sliced ``gi[:, :, t]``
   in its time loop (a backward ∝ T²: every slice's backward wrote a zero gradient the size of
   the whole input projection), same batch;
@@ -24,7 +26,8 @@ compiles for minutes, hence at K = 1 only unless ``--gru-compile-k``), K = 90, a
 and with CUDA graphs (``sac.compile=cudagraphs``).
 
 Last line (agent-updates/s; each figure the best of the modes run):
-``mlp_k1=… mlp_k30=… [mlp_k90=…] gru_k1=… [gru_k30=…] threads=N mlp_k30_1t=… gru_speedup=…``
+``mlp_k1=… mlp_k30=… [mlp_k90=…] gru_k1=… [gru_k30=…] threads=N mlp_k30_1t=… gru_speedup=…
+adam_speedup_k3=… adam_speedup_k30=…`` (the fused Adam against the per-tensor one, interleaved)
 where ``mlp_k30`` is at N threads. With ``--device cuda`` the keys are the GPU's and
 ``threads`` is omitted.
 """

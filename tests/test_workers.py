@@ -470,9 +470,12 @@ def test_a_collector_out_of_restarts_is_dropped_and_the_others_go_on(ray_local, 
 def _launcher(out: Path, *args: str) -> subprocess.Popen:
     """``launch.py train ARGS`` in its own process group (with its own embedded Ray)."""
     env = dict(os.environ, RAY_AUTH_MODE="disabled", PYTHONWARNINGS="ignore")
+    # SIGINT at its default, as for a launcher started from a terminal: a pytest-xdist worker
+    # ignores SIGINT, a child inherits that, and Python then installs no KeyboardInterrupt
     return subprocess.Popen([sys.executable, str(ROOT / "launch.py"), "train", *args,
                              "--no-dashboard", "--quiet"], cwd=ROOT, env=env, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 def _wait_for_records(run: Path, n: int, proc: subprocess.Popen, timeout: float = 240) -> None:
