@@ -498,7 +498,7 @@ def test_killed_launcher_resumes_with_the_same_epochs_and_no_lost_records(tmp_pa
     group) that run, resume; ``docker stop`` (SIGTERM to the launcher alone, once its Ray
     runs) that one, resume again: the run ends with every epoch's record and checkpoint."""
     out = tmp_path / "job"
-    epochs = 12   # records lag training by the evaluations: room for each signal to land mid-run
+    epochs = 12   # on a loaded machine records lag training by the evaluations: room for the signals
     p = _launcher(out, "--method", "rl-scratch", "--patients", "adult#001", "--preset", "smoke",
                   "--epochs", str(epochs), "--set", "test_every=0", "--set", "buffer_size=200",
                   "--out", str(out))
