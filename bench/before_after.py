@@ -56,21 +56,18 @@ CHANGES = {
 }
 
 
-def selected(new: Path, stage: str, patient: str) -> Path:
-    sel = json.loads((new / stage / patient.replace("#", "") / "selection.json").read_text())
-    return Path(sel["checkpoint"])
-
-
 def jobs(new: Path) -> dict[str, list[str]]:
     """name → ``launch.py train`` arguments of every reverted job."""
     import torch
+
+    from workers.paper import selected_checkpoint
 
     out = {}
     for method in ("rl-scratch", "rl-ma", "oracle"):
         out[method] = ["--method", method, "--patients", PATIENTS, "--preset", "laptop",
                        "--set", "updates=36000", "--minutes", "90", *CHANGES[method][1]]
     for group, patient in SOURCES.items():
-        ckpt = selected(new, "train-rl-scratch", patient)
+        ckpt = selected_checkpoint(new / "train-rl-scratch", patient)
         alpha = math.exp(torch.load(ckpt, map_location="cpu", weights_only=False)["log_alpha"])
         out[f"rl-trans-{group}"] = [
             "--method", "rl-trans", "--patients", patient, "--preset", "laptop",
