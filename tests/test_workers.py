@@ -20,7 +20,7 @@ from glucorl.agents.checkpoints import load as load_checkpoint
 from glucorl.agents.config import make_config
 from glucorl.jobs import JobError, JobSpec
 from workers import job as jobs
-from workers.run import load_state, share_rollouts
+from workers.run import collector_first_seeds, load_state, share_rollouts
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -140,7 +140,11 @@ def test_smoke_training_end_to_end(smoke_cli_job):
     assert torch.isfinite(data["reward"]).all() and "next_step" in data.keys()
     cursors = [c[0] for c in st["seed_cursors"]]
     assert all(seeds.pool_of(seeds.pool_seed("train", cfg.seed_base, c)) == "train" for c in cursors)
-    assert cursors[1] >= seeds.POOL_SIZE // 2  # the two collectors' ranges are disjoint
+    # the two collectors' ranges are disjoint: each cursor within its own range (on a loaded
+    # machine the second collector may start after the first has collected every epoch)
+    firsts = collector_first_seeds(0, cfg, 1, 2)
+    assert firsts[1] > seeds.POOL_SIZE // 3
+    assert firsts[0] <= cursors[0] < firsts[1] <= cursors[1]
     assert st["collector_restarts"] == 0
     assert json.loads((tmp_path / "job.json").read_text())["request"]["patients"] == ["adult#001"]
 

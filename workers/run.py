@@ -110,6 +110,14 @@ def share_rollouts(n: int, parts: int) -> list[int]:
     return [n // parts + (k < n % parts) for k in range(parts)]
 
 
+def collector_first_seeds(used: int, cfg: TrainConfig, n_runs: int, n_collectors: int) -> list[int]:
+    """Each collector's first index in its runs' training seed pools: ``n_collectors``
+    disjoint ranges above the ``used`` indices, each run's seed base plus index inside the pool.
+    A collector's cursor stays at its first index until its first answer."""
+    stride = (POOL_SIZE - used - cfg.seed_base - n_runs) // n_collectors
+    return [used + c * stride for c in range(n_collectors)]
+
+
 def seed_base(cfg: TrainConfig, restart: int) -> int:
     """The seed base of restart r (SPEC §3: bases 0, 1, 2, ...)."""
     return cfg.seed_base + restart
@@ -321,9 +329,9 @@ class GroupDriver:
         if cursors and len(cursors) == self.n_collectors:
             self.cursors = [list(c) for c in cursors]
         else:
-            base = max(max(c) for c in cursors) if cursors else 0
-            stride = (POOL_SIZE - base - cfg.seed_base - len(self.runs)) // self.n_collectors
-            self.cursors = [[base + c * stride] * self.K for c in range(self.n_collectors)]
+            used = max(max(c) for c in cursors) if cursors else 0
+            self.cursors = [[first] * self.K for first in
+                            collector_first_seeds(used, cfg, len(self.runs), self.n_collectors)]
         random_each = 0 if self.frames >= cfg.random_frames else cfg.random_frames // self.n_collectors
         remote = ray.remote(CollectorWorker).options(
             num_cpus=res.collector_cpus, max_restarts=res.max_restarts, max_task_retries=0)
