@@ -72,12 +72,16 @@ class Scale:
     #: patient: its patients get a stage of their own with this many (0: no such stage; a
     #: scale of several restarts studies them in its RL-Scratch stage)
     restarts_study: int = 0
+    #: collectors per run group of a training stage (None: from the cluster's CPUs). Smoke
+    #: asks one: its stages run for seconds, and a process start (~5 s CPU of imports) is
+    #: most of a smoke actor's cost
+    collectors: int | None = None
 
 
 SCALES = {
     "smoke": Scale("smoke", "smoke", 1, ("child#001", "adult#001"),
                    train={"epochs": 2}, trans={"epochs": 2}, study={"epochs": 2},
-                   trans_test_every=1, subsets_fall_back=True),
+                   trans_test_every=1, subsets_fall_back=True, collectors=1),
     # equal compute: 36,000 updates per run for RL-Scratch, RL-MA and Oracle, the studies
     # the same (RL-Scratch's, whose figures they are compared with), RL-Trans a sixth of it as
     # in the paper (50 epochs against 300; 4 epochs here, so its test figures come every

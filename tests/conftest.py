@@ -59,9 +59,12 @@ def ray_local():
 
     import ray
 
+    from workers.job import EMBEDDED_RAY_CONFIG
+
     os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
     warnings.filterwarnings("ignore", category=DeprecationWarning)
     ray.init(address="local", num_cpus=2, include_dashboard=False, logging_level="WARNING",
+             _system_config=EMBEDDED_RAY_CONFIG,
              runtime_env={"env_vars": {"PYTHONWARNINGS": "ignore::DeprecationWarning,ignore::UserWarning",
                                        "RL_LOGGING_LEVEL": "WARNING"}})
     yield ray

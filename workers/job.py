@@ -51,6 +51,14 @@ from workers.run import GroupDriver, Resources, Run, load_state, seed_base
 #: (laptop MLP, K = 30, 2-core machine, December 2026)
 WORKER_ENV = {"MALLOC_MMAP_THRESHOLD_": "268435456", "MALLOC_TRIM_THRESHOLD_": "1073741824",
               "OMP_WAIT_POLICY": "PASSIVE"}
+#: an embedded Ray's system config. A worker process that ran a task (a test stage's
+#: evaluation) stays alive this long while idle: at Ray's default (1 s) it is killed at once
+#: whenever more workers than CPUs exist (a training stage's actors), and the next stage's
+#: tasks pay torch's and glucorl's imports again in new processes (~4 s CPU each). A smoke
+#: paper job started 30 such workers (121 s of its 398 s CPU) and then 4, and its stages'
+#: wall time went from 222 s to 111 s (2-core machine, December 2026). Memory: the task
+#: workers are at most one per CPU (each task asks one), ~0.3 GB each, idle this long at most.
+EMBEDDED_RAY_CONFIG = {"idle_worker_killing_time_threshold_ms": 120_000}
 #: test rollouts (policy rows) of one evaluator job of final tests: 3,000 rows × 10 days hold
 #: ~140 MB of float32 traces per method (30 patients × 100 rollouts: one job)
 FINAL_ROWS = 3000
@@ -103,7 +111,8 @@ def connect(address: str | None, *, num_cpus: int | None = None, dashboard: bool
                 try:
                     ctx = ray.init(address="local", num_cpus=num_cpus or os.cpu_count(),
                                    include_dashboard=dashboard, dashboard_host="127.0.0.1",
-                                   runtime_env={"env_vars": env}, logging_level="WARNING")
+                                   runtime_env={"env_vars": env}, logging_level="WARNING",
+                                   _system_config=EMBEDDED_RAY_CONFIG)
                     break
                 except Exception as exc:  # noqa: BLE001 (Ray raises a bare Exception here)
                     # on a loaded machine the raylet can give up waiting for its agents

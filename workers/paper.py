@@ -244,7 +244,8 @@ class PaperJob:
             source = stage.source and str(selected_checkpoint(self.out / stage.source_stage, stage.source))
             request = TrainRequest(stage.method, stage.patients, preset=self.scale.preset,
                                    restarts=stage.restarts, settings=stage.overrides,
-                                   source_checkpoint=source or None, cohort=self.cohort)
+                                   source_checkpoint=source or None, cohort=self.cohort,
+                                   collectors=self.scale.collectors)
         result = train(request, folder.path, resume=folder.job.exists(), address=self.address,
                        dashboard=False, progress=not self.quiet, logger=self.logger)
         for line in result_lines(result):
