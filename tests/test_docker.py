@@ -297,7 +297,7 @@ def cluster(docker_image, tmp_path_factory):
 
     try:
         dc("up", "-d", "--no-build", "--scale", "ray-worker=2", "ray-head", "ray-worker")
-        yield {"dc": dc, "runs": runs, "port": port, "uid": uid}
+        yield {"dc": dc, "runs": runs, "port": port, "uid": uid, "base": base, "env": env}
     finally:
         logs = dc("logs", "--no-color", "--tail", "30", check=False).stdout
         dc("down", "--volumes", "--remove-orphans", "--timeout", "10", check=False)
@@ -361,3 +361,48 @@ def test_compose_cluster_trains_a_smoke_job(cluster):
     assert owners == {cluster["uid"]}, owners
     print(f"smoke job through compose: {seconds:.0f} s, test risk "
           f"{summary['patients']['adult#001']['rl-scratch']['risk_median']:.2f}")
+
+
+def test_a_compose_job_outlives_its_head(cluster):
+    """`docker compose kill ray-head` mid-run, `up -d ray-head` 5 s later: the launcher (a Ray
+    Client of the head) loses its cluster, keeps its state, waits for the head at the same
+    address, and resumes by itself once the workers (restart: unless-stopped) have rejoined;
+    every epoch's record once, the records written before the loss unchanged."""
+    import subprocess as sp
+
+    dc, runs = cluster["dc"], cluster["runs"]
+    out = runs / "headloss"
+    epochs = 8
+    launcher = sp.Popen(cluster["base"] + [
+        "run", "--rm", "-T", "launcher", "python", "launch.py", "train", "--address",
+        "ray://ray-head:10001", "--method", "rl-scratch", "--patients", "adult#001", "--preset",
+        "smoke", "--epochs", str(epochs), "--collectors", "1", "--evaluators", "1", "--quiet",
+        "--reconnect-minutes", "10", "--out", "/runs/headloss"],
+        env=cluster["env"], cwd=ROOT, stdout=sp.PIPE, stderr=sp.PIPE, text=True)
+    records = out / "adult001" / "restart_0" / "epochs.json"
+    try:
+        deadline = time.monotonic() + 600
+        before: list = []
+        while len(before) < 2:
+            assert launcher.poll() is None, launcher.communicate()
+            assert time.monotonic() < deadline, "no two epochs within 10 minutes"
+            time.sleep(1)
+            try:
+                before = json.loads(records.read_text())
+            except (FileNotFoundError, ValueError):
+                pass
+        t_kill = time.monotonic()
+        dc("kill", "ray-head", timeout=120)
+        time.sleep(5)
+        dc("up", "-d", "--no-build", "ray-head", timeout=300)
+        stdout, stderr = launcher.communicate(timeout=1200)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+    seconds = time.monotonic() - t_kill
+    assert launcher.returncode == 0, stdout[-3000:] + stderr[-3000:]
+    assert "lost its Ray cluster" in stderr or "ended without its result" in stderr, stderr[-3000:]
+    after = json.loads(records.read_text())
+    assert [r["epoch"] for r in after] == list(range(epochs))       # every epoch once
+    assert after[:len(before)] == before                             # none rewritten
+    print(f"compose head loss: the job finished {seconds:.0f} s after the head was killed")
