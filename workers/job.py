@@ -381,11 +381,14 @@ class Job:
         del self.epoch_records[key]
         risks = sorted(r["val_risk"] for r in recs)
         cfg = self.spec.config
-        of = cfg.minutes is None or cfg.updates is not None   # a budget of epochs or updates
-        epoch = f"{record['epoch'] + 1}" + (f"/{cfg.budget()[0]}" if of else "")
+        # a budget of updates ends when the learner has done them, an epoch or two after the
+        # epochs they would take at the update-to-data ratio (the learner lags the collectors):
+        # the line counts the updates against it; a budget of epochs counts the epochs
+        epoch = f"{record['epoch'] + 1}" + (f"/{cfg.epochs}" if cfg.minutes is None and cfg.updates is None else "")
+        updates = f"{record['updates']:,}" + (f"/{cfg.updates:,}" if cfg.updates is not None else "")
         spread = f" ({risks[0]:.2f}–{risks[-1]:.2f})" if len(risks) > 1 else ""
         print(f"{d.name}: epoch {epoch}, validation risk {float(np.median(risks)):.2f}{spread}, "
-              f"{record['updates']:,} updates per run, {record['updates_per_s'] * d.K:.0f} agent-updates/s, "
+              f"{updates} updates per run, {record['updates_per_s'] * d.K:.0f} agent-updates/s, "
               f"{record['wall_minutes']:.1f} min", file=sys.stderr, flush=True)
 
     def _refresh(self) -> None:
