@@ -47,18 +47,21 @@ def _logical_cpus(p: jobs.ActorPlan) -> float:
 
 
 def test_plan_fits_a_two_core_machine_and_scales():
-    """A 2-core laptop: the whole shape fits its 2 logical CPUs and the learner, the one actor
-    busy all the time, gets both cores' threads. A big cluster: groups side by side, a core
-    per evaluator, light collectors, the spare cores in the learners' threads (at most 8)."""
+    """A 2-core laptop: the whole shape fits its 2 logical CPUs, and the learner, the one actor
+    busy all the time, gets what the others leave (1.25 CPUs) but one thread: a second would
+    share a core with the collectors and the evaluator. A big cluster: groups side by side, a
+    core per evaluator, light collectors, the learners' whole cores as threads (at most 8)."""
     p = jobs.plan_actors(2, collectors=None, evaluators=None, groups=1)
     assert (p.collectors, p.evaluators, p.parallel_groups) == (2, 1, 1)
-    assert _logical_cpus(p) <= 2 + 1e-9 and p.resources.learner_threads == 2
+    assert _logical_cpus(p) <= 2 + 1e-9 and p.resources.learner_threads == 1
+    assert jobs.plan_actors(4, collectors=None, evaluators=None, groups=1).resources.learner_threads == 2
     assert p.resources.learner_cpus > p.resources.collector_cpus
-    assert jobs.plan_actors(2, collectors=None, evaluators=None, groups=1, learner_threads=1).resources.learner_threads == 1
+    assert jobs.plan_actors(2, collectors=None, evaluators=None, groups=1, learner_threads=2).resources.learner_threads == 2
     big = jobs.plan_actors(64, collectors=None, evaluators=None, groups=12)
     assert big.parallel_groups > 1 and big.evaluator_cpus == 1.0
     assert big.resources.collector_cpus == jobs.COLLECTOR_CPUS and _logical_cpus(big) <= 64 + 1e-9
-    assert big.resources.learner_threads == min(jobs.MAX_LEARNER_THREADS, (64 - big.evaluators) // big.parallel_groups)
+    assert big.resources.learner_threads == min(jobs.MAX_LEARNER_THREADS, int(big.resources.learner_cpus))
+    assert big.resources.learner_threads <= (64 - big.evaluators) // big.parallel_groups
     assert big.parallel_groups * (1 + big.collectors) + big.evaluators <= 64
     huge = jobs.plan_actors(256, collectors=None, evaluators=None, groups=1)
     assert huge.resources.learner_threads == jobs.MAX_LEARNER_THREADS

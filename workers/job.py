@@ -203,8 +203,7 @@ class ActorPlan:
 #: logical CPUs of a collector: it steps its rows' simulator and the policy's forward, about
 #: 3 % of a core at K = 30 and utd 0.5 (NOTES.md), so it never holds a whole core
 COLLECTOR_CPUS = 0.25
-#: torch threads of one learner at most (measured up to 2 on this project's 2-core machine:
-#: bench/learner_throughput.py; more threads help small matmuls less and less)
+#: torch threads of one learner at most (more threads help small matmuls less and less)
 MAX_LEARNER_THREADS = 8
 
 
@@ -215,15 +214,18 @@ def plan_actors(cpus: float, *, collectors: int | None, evaluators: int | None, 
     """Defaults from the cluster's CPUs: 2 collectors per group (more on big machines), one
     evaluator per 4 CPUs; as many groups at once as fit.
 
-    The learner is the one actor that is busy all the time, so it gets the cores: its torch
-    threads are the cores of its share of the cluster that no evaluator holds whole
-    (``learner_threads`` overrides; at most :data:`MAX_LEARNER_THREADS`), and its logical
-    CPUs what the collectors (:data:`COLLECTOR_CPUS` each) and evaluators leave, at most the
-    largest node's (``node_cpus``: a learner asking more would never start; its threads too).
+    The learner is the one actor that is busy all the time, so it gets the cores: its logical
+    CPUs are what the collectors (:data:`COLLECTOR_CPUS` each) and evaluators leave, at most
+    the largest node's (``node_cpus``: a learner asking more would never start), and its torch
+    threads the whole cores among them (``learner_threads`` overrides; at most
+    :data:`MAX_LEARNER_THREADS`). A thread more than that shares a core with a collector or an
+    evaluator, and every parallel region then waits for it: on this project's 2-core machine
+    the main job's learner (K = 3) did 260 agent-updates/s with 2 threads and 490 with 1 (its
+    1.25 CPUs), the same 3-minute job one after the other (December 2026).
     ``stall_s``, ``wait_s``: :class:`~workers.run.Resources`. Evaluators hold a core each
     where the cluster has one per actor; on a machine short of cores they
     are as light as the collectors (they run between epochs), and a 2-core laptop gives its
-    learner 2 threads."""
+    learner 1.25 CPUs and 1 thread."""
     c = collectors or default_collectors(cpus)
     e = evaluators or default_evaluators(cpus)
     per_group = 1 + c
@@ -232,8 +234,7 @@ def plan_actors(cpus: float, *, collectors: int | None, evaluators: int | None, 
     collector_cpus = min(COLLECTOR_CPUS, share)
     evaluator_cpus = share if share >= 1.0 else collector_cpus
     learner_cpus = max(collector_cpus, (cpus - e * evaluator_cpus - p * c * collector_cpus) / p)
-    whole = e if share >= 1.0 else 0
-    threads = learner_threads or max(1, min(MAX_LEARNER_THREADS, int((cpus - whole) // p)))
+    threads = learner_threads or max(1, min(MAX_LEARNER_THREADS, int(learner_cpus + 1e-9)))
     if node_cpus:
         learner_cpus = min(learner_cpus, node_cpus)
         threads = learner_threads or max(1, min(threads, int(node_cpus)))
