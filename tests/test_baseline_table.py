@@ -39,10 +39,33 @@ def test_small_baseline_table_is_byte_identical(written, fixtures, name):
     assert (out / name).read_bytes() == (fixtures / "baseline_table_small" / name).read_bytes()
 
 
+def _same(a, b, path="summary"):
+    """``a`` equals ``b`` key for key and string for string; floats to 1e-12 relative: the
+    last bit of a median over summed risks moves with the CPU's vector kernels and the numpy
+    build (9.881505020533316 on an AMD EPYC here against ...318 in the fixture), which the
+    rounded table.md and rollouts.csv above do not show."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        assert a.keys() == b.keys(), f"{path}: keys {sorted(a.keys() ^ b.keys())}"
+        for k in a:
+            _same(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list) and isinstance(b, list):
+        assert len(a) == len(b), f"{path}: {len(a)} items against {len(b)}"
+        for i, (x, y) in enumerate(zip(a, b)):
+            _same(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) or isinstance(b, float):
+        assert a == pytest.approx(b, rel=1e-12, abs=1e-12), f"{path}: {a!r} against {b!r}"
+    else:
+        assert a == b, f"{path}: {a!r} against {b!r}"
+
+
 def test_small_baseline_summary_is_identical(written, fixtures):
     _, summary = written
     ref = json.loads((fixtures / "baseline_table_small/summary.json").read_text())
-    assert json.loads(json.dumps(summary)) == ref
+    _same(json.loads(json.dumps(summary)), ref)
+    with pytest.raises(AssertionError, match="risk.median"):  # the comparison sees a real change
+        moved = json.loads(json.dumps(summary))
+        moved["methods"]["bb"]["risk"]["median"] *= 1 + 1e-9
+        _same(moved, ref)
 
 
 def test_a_method_sharing_the_batch_gets_its_rollouts_alone():
