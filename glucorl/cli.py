@@ -452,12 +452,19 @@ RUN_PATIENTS = ("child#001", "adolescent#004", "adult#001")
 #: the main job's budget per run: the laptop scale's for RL-Scratch (glucorl.experiments), so
 #: its figures are those the 30-patient laptop run gives these three
 RUN_UPDATES = 36_000
+#: the main job's training runs per patient (restarts, SPEC §3's seed bases), stacked in its
+#: one learner; the selection rule picks each patient's restart by validation. Two, not one:
+#: a single run's spread (up to 3.6 risk points, docs/results/paper-laptop-30) is larger than
+#: adult#001's margin over PID, and K = 6 stacked runs cost less than twice K = 3 (365 against
+#: 283 agent-updates/s here, 21 December 2026: README, first section)
+RUN_RESTARTS = 2
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    """The main job on a laptop: RL-Scratch on three patients (:data:`RUN_PATIENTS`) in one
-    stacked learner for :data:`RUN_UPDATES` updates each (``--minutes`` caps the training),
-    tested beside PID and BB on the same test seeds; then the table and where to look."""
+    """The main job on a laptop: RL-Scratch on three patients (:data:`RUN_PATIENTS`),
+    :data:`RUN_RESTARTS` runs each, in one stacked learner for :data:`RUN_UPDATES` updates per
+    run (``--minutes`` caps the training); each patient's run picked by validation (SPEC §6's
+    rule) and tested beside PID and BB on the same test seeds; then the table and where to look."""
     import json
     import statistics
 
@@ -465,7 +472,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     quiet = ["--quiet"] if args.quiet else []
     job = ["--resume", str(out)] if (out / "job.json").exists() else [
         "--method", "rl-scratch", "--patients", ",".join(args.patients), "--preset", "laptop",
-        "--minutes", str(args.minutes), "--set", f"updates={args.updates}",
+        "--restarts", str(args.restarts), "--minutes", str(args.minutes), "--set", f"updates={args.updates}",
         "--set", f"test_rollouts={args.rollouts}", "--out", str(out)]
     rc = main(["train", *job, "--logger", args.logger, *quiet])
     summary = out / "summary.json"
@@ -477,7 +484,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     medians = {m: statistics.median(v[m]["risk_median"] for v in per_patient.values())
                for m in ("rl-scratch", "pid", "bb") if all(m in v for v in per_patient.values())}
     print()
-    print(f"main job: RL-Scratch on {', '.join(per_patient)}, {updates:,} updates per run"
+    restarts = len(records) // max(1, len(per_patient))   # the job's own (a resumed one too)
+    print(f"main job: RL-Scratch on {', '.join(per_patient)}, "
+          + (f"{restarts} restarts each (the one with the best validation tested), " if restarts > 1 else "")
+          + f"{updates:,} updates per run"
           + (" (stopped by the --minutes cap)" if updates < args.updates else ""))
     if len(medians) == 3:
         rl, pid, bb = medians["rl-scratch"], medians["pid"], medians["bb"]
@@ -638,6 +648,9 @@ def _run_options(p: argparse.ArgumentParser) -> None:
                    help=f"default: {','.join(RUN_PATIENTS)} (the paper's source patients)")
     p.add_argument("--updates", type=_positive(int), default=RUN_UPDATES,
                    help=f"gradient updates per run (default {RUN_UPDATES:,}: the laptop scale's)")
+    p.add_argument("--restarts", type=_positive(int), default=RUN_RESTARTS,
+                   help=f"training runs per patient, one learner for all; each patient's best by "
+                        f"validation (SPEC §6's rule) is tested (default {RUN_RESTARTS})")
     p.add_argument("--minutes", type=_positive(float), default=12.0,
                    help="cap on the training's wall time (minutes)")
     p.add_argument("--logger", default="tensorboard", choices=LOGGERS)

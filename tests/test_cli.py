@@ -13,7 +13,7 @@ import pytest
 
 from glucorl import patients as patient_table
 from conftest import assert_one_line_error, run_main
-from glucorl.cli import main
+from glucorl.cli import RUN_RESTARTS, main
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -305,7 +305,8 @@ def test_simulate_and_baseline_run_without_ray_torchrl_or_workers(tmp_path):
 def test_run_command_trains_the_three_sources_in_one_learner_and_prints_the_margin(
         ray_local, tmp_path, capsys, monkeypatch):
     """`make run`'s job, shrunk (smoke-sized through the preset override): RL-Scratch on the
-    three source patients as one stacked group, tested beside PID and BB, then the summary
+    three source patients, RUN_RESTARTS runs each, as one stacked group; each patient's restart
+    selected by validation and tested beside PID and BB, then the summary
     with the median over patients and the margin over PID; run again, it goes on (done)."""
     import glucorl.agents.config as config
 
@@ -317,9 +318,12 @@ def test_run_command_trains_the_three_sources_in_one_learner_and_prints_the_marg
     for patient in ("child001", "adolescent004", "adult001"):
         trained = json.loads((tmp_path / patient / "summary.json").read_text())
         assert set(trained["methods"]) == {"rl-scratch", "pid", "bb"}
-        assert (tmp_path / patient / "restart_0" / "learning_curve.png").exists()
+        for restart in range(RUN_RESTARTS):                         # every restart trained
+            assert (tmp_path / patient / f"restart_{restart}" / "learning_curve.png").exists()
         assert (tmp_path / patient / "one_day.png").exists()        # its first test day
+        assert json.loads((tmp_path / patient / "selection.json").read_text())["restart"] in range(RUN_RESTARTS)
     assert len(list((tmp_path / "groups").iterdir())) == 1          # one stacked learner
+    assert f"{RUN_RESTARTS} restarts each (the one with the best validation tested)" in out
     assert "median over patients of the median test risk: RL-Scratch" in out
     # the margin's sign is the smoke run's outcome (seconds of training on a busy machine)
     assert re.search(r"RL \d+ % (below|above) PID", out) and "report: " in out and "next: " in out
