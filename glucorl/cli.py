@@ -930,7 +930,8 @@ def _cohort_options(p: argparse.ArgumentParser) -> None:
 COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None]]] = {
     "simulate": ("simulate one patient and write a CSV trace", _simulate_options),
     "baseline": ("evaluate the clinical baselines with the test protocol", _baseline_options),
-    "run": ("the main job: RL-Scratch on the three source patients (two runs each, one learner), tested beside PID and BB", _run_options),
+    "run": (f"the main job: RL-Scratch on the three source patients ({RUN_RESTARTS} runs each, one "
+            "learner), tested beside PID and BB", _run_options),
     "train": ("train RL agents on Ray (collectors, learner, evaluator pool)", _train_options),
     "paper": ("the paper's experiments: Table 1, Table 2, figures, analyses", _paper_options),
     "evaluate": ("test a checkpoint (with PID and BB on the same seeds)", _evaluate_options),
