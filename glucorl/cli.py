@@ -468,36 +468,42 @@ def cmd_run(args: argparse.Namespace) -> int:
     import json
     import statistics
 
+    from glucorl.jobs import JobError, JobFolder
+
     out = _output_dir(args.out)
+    folder = JobFolder(out)
     quiet = ["--quiet"] if args.quiet else []
-    job = ["--resume", str(out)] if (out / "job.json").exists() else [
+    job = ["--resume", str(out)] if folder.job.exists() else [
         "--method", "rl-scratch", "--patients", ",".join(args.patients), "--preset", "laptop",
         "--restarts", str(args.restarts), "--minutes", str(args.minutes), "--set", f"updates={args.updates}",
         "--set", f"test_rollouts={args.rollouts}", "--out", str(out)]
     rc = main(["train", *job, "--logger", args.logger, *quiet])
-    summary = out / "summary.json"
-    if rc or not summary.exists():
+    if rc or not folder.summary.exists():
         return rc
-    per_patient = json.loads(summary.read_text()).get("patients", {})
-    records = [json.loads(f.read_text()) for f in sorted(out.glob("*/restart_*/epochs.json"))]
+    try:  # the job's own request: a resumed job's restarts and budget, not this command line's
+        request = folder.saved()["request"]
+    except JobError as exc:
+        raise CliError(str(exc)) from None
+    per_patient = json.loads(folder.summary.read_text()).get("patients", {})
+    records = [json.loads(f.read_text()) for f in folder.run_records()]
     updates = min((r[-1].get("updates", 0) for r in records if r), default=0)
     medians = {m: statistics.median(v[m]["risk_median"] for v in per_patient.values())
                for m in ("rl-scratch", "pid", "bb") if all(m in v for v in per_patient.values())}
     print()
-    restarts = len(records) // max(1, len(per_patient))   # the job's own (a resumed one too)
+    restarts, budget = request["restarts"], request["settings"].get("updates", args.updates)
     print(f"main job: RL-Scratch on {', '.join(per_patient)}, "
           + (f"{restarts} restarts each (the one with the best validation tested), " if restarts > 1 else "")
           + f"{updates:,} updates per run"
-          + (" (stopped by the --minutes cap)" if updates < args.updates else ""))
+          + (" (stopped by the --minutes cap)" if updates < budget else ""))
     if len(medians) == 3:
         rl, pid, bb = medians["rl-scratch"], medians["pid"], medians["bb"]
         fails = max(v["rl-scratch"]["fail_rate"] for v in per_patient.values())
         print(f"median over patients of the median test risk: RL-Scratch {rl:.2f}, PID {pid:.2f}, "
               f"BB {bb:.2f}: RL {abs(100 * (1 - rl / pid)):.0f} % {'below' if rl < pid else 'above'} PID; RL failures: "
               + ("none" if fails == 0 else f"up to {fails:.1f} % of a patient's rollouts"))
-    first = next(iter(per_patient), "").replace("#", "")
-    selected = json.loads((out / first / "selection.json").read_text())["checkpoint"] if first else "CKPT"
-    print(f"report: {out / 'report.md'} (risk per patient: {out / 'risk_by_patient.png'}; per "
+    first = next(iter(per_patient), None)
+    selected = json.loads(folder.selection(first).read_text())["checkpoint"] if first else "CKPT"
+    print(f"report: {folder.report} (risk per patient: {out / 'risk_by_patient.png'}; per "
           f"patient: {out}/PATIENT/one_day.png (its first test day), risk_by_patient.png, "
           f"learning_curve.png, rollouts.csv)")
     print("next: python launch.py paper --dry-run  (the paper's experiments and their cost) | "
