@@ -19,7 +19,7 @@ killed one goes on with ``--resume``):
   batch of the loaded policy's data on (``learn_after=0``) and the source's own α
   (``sac.alpha_init`` = its checkpoint's), instead of a fresh α and one epoch of that data
   before any update. The former 2,000 uniform-random frames cannot be put back: the config
-  refuses ``random_frames`` > 0 for RL-Trans (SPEC §6), so this revert is partial.
+  refuses ``random_frames`` > 0 for RL-Trans (protocol §6), so this revert is partial.
 
 Budgets: 36,000 updates per run (RL-Scratch, RL-MA, Oracle), 6,000 (RL-Trans), as the new run's
 stages; 100 test rollouts × 10 days on the test seeds of restart 0, which the new run's stages

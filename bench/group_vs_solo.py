@@ -7,7 +7,7 @@ group and ``bench/learn_adult001.py``'s solo run) and compares one patient's run
 For the epochs both runs trained (the same epoch = the same frames and updates: both keep
 ``utd`` updates per transition), it prints the per-epoch test risk (100 × 10-day rollouts on
 the run's test seeds, recorded for every checkpoint) and the epoch the selection rule of
-SPEC §6 picks among those epochs, with its test figures.
+protocol §6 picks among those epochs, with its test figures.
 Last line: epochs=… updates=… group_selected_test_risk=… solo_selected_test_risk=…
 group_median_test_risk=… solo_median_test_risk=…
 """
@@ -44,7 +44,7 @@ def main() -> None:
         if a["epoch"] % max(1, n // 15) == 0 or a is g[-1]:
             print(f"{a['epoch']:5d}  {a['updates']:8d}/{b['updates']:<8d}  {a['test_risk']:15.2f}  {b['test_risk']:5.2f}")
     sg, ss = select_epoch(g) or g[-1], select_epoch(s) or s[-1]
-    print(f"selected (SPEC §6 rule among these epochs): group epoch {sg['epoch']} test risk "
+    print(f"selected (protocol §6 rule among these epochs): group epoch {sg['epoch']} test risk "
           f"{sg['test_risk']:.2f} ({sg['test_fail_rate']:.1f}% failures); solo epoch {ss['epoch']} "
           f"{ss['test_risk']:.2f} ({ss['test_fail_rate']:.1f}% failures)")
     half = slice(n // 2, n)   # the second half of training: where the runs have learned

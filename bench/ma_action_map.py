@@ -1,4 +1,4 @@
-"""How much room each RL-MA action map (``env.ma_map``, SPEC §5) leaves the agent: a constant
+"""How much room each RL-MA action map (``env.ma_map``, protocol §5) leaves the agent: a constant
 action a ∈ {−0.2, 0, +0.2} through :class:`glucorl.envs.ActionMap` on top of the announced
 bolus, on the three tuning patients, under the paper protocol (stored start, test seeds of
 base 0, BG metrics after the start), with PID-MA on the same seeds for reference.

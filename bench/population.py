@@ -195,7 +195,7 @@ def context_line(out: Path) -> dict[str, float]:
 
 def restarts_lines(out: Path) -> dict[str, float]:
     """The 3 restarts of context on and off: each restart's best validation risk on the 21
-    (SPEC §6's filter), the selected restart's test on the nine."""
+    (protocol §6's filter), the selected restart's test on the nine."""
     from glucorl import metrics, report
 
     from glucorl.agents.selection import select_epoch

@@ -1,4 +1,4 @@
-"""What each change of the protocol fix (SPEC §3-§5, December 2026) moved in the baseline
+"""What each change of the protocol fix (protocol §3-§5, December 2026) moved in the baseline
 table, measured by switching each change alone on the protocol before the fix.
 
 Before the fix: a warm-up day simulated per seed under the ideal BB; BB with carb errors and

@@ -4,9 +4,9 @@ epoch four selection rules pick, per run (a restart on its own):
 
     last epoch               the run's last checkpoint
     lowest validation risk   no filter
-    the rule, before         SPEC §6's rule on the former laptop validation (4 fixed two-day
+    the rule, before         protocol §6's rule on the former laptop validation (4 fixed two-day
                              rollouts, re-validated here: ``--old-validation``)
-    the rule                 SPEC §6: lowest validation risk among epochs without termination
+    the rule                 protocol §6: lowest validation risk among epochs without termination
                              and min validation BG >= 30 (the authors' fallback where none)
     the rule + screen        the rule's candidates in order, the first whose safety screen
                              passes (agents.selection.Screening; the job's screen size, or

@@ -2,7 +2,7 @@
 
 __version__ = "0.1.0"
 
-# Gymnasium id (SPEC §3 env, glucorl/gym_env.py): imports gymnasium only, never torch; skipped
+# Gymnasium id (protocol §3 env, glucorl/gym_env.py): imports gymnasium only, never torch; skipped
 # when already registered (re-import) or when gymnasium is absent.
 try:
     import gymnasium as _gym

@@ -594,12 +594,12 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 #: the main job's patients: the paper's three source (and PID tuning) patients, one per age
-#: group (SPEC §6), stacked in one learner
+#: group (protocol §6), stacked in one learner
 RUN_PATIENTS = ("child#001", "adolescent#004", "adult#001")
 #: the main job's budget per run: the laptop scale's for RL-Scratch (glucorl.experiments), so
 #: its figures are those the 30-patient laptop run gives these three
 RUN_UPDATES = 36_000
-#: the main job's training runs per patient (restarts, SPEC §3's seed bases), stacked in its
+#: the main job's training runs per patient (restarts, protocol §3's seed bases), stacked in its
 #: one learner; the selection rule picks each patient's restart by validation. Two, not one:
 #: a single run's spread (up to 3.6 risk points, docs/results/paper-laptop-30) is larger than
 #: adult#001's margin over PID, and K = 6 stacked runs cost less than twice K = 3 (365 against
@@ -610,7 +610,7 @@ RUN_RESTARTS = 2
 def cmd_run(args: argparse.Namespace) -> int:
     """The main job on a laptop: RL-Scratch on three patients (:data:`RUN_PATIENTS`),
     :data:`RUN_RESTARTS` runs each, in one stacked learner for :data:`RUN_UPDATES` updates per
-    run (``--minutes`` caps the training); each patient's run picked by validation (SPEC §6's
+    run (``--minutes`` caps the training); each patient's run picked by validation (protocol §6's
     rule) and tested beside PID and BB on the same test seeds; then the table and where to look."""
     import json
     import statistics
@@ -664,7 +664,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_paper(args: argparse.Namespace) -> int:
-    """The paper's experiments (SPEC §6-§7) as one resumable job; see workers/paper.py."""
+    """The paper's experiments (protocol §6-§7) as one resumable job; see workers/paper.py."""
     import json
 
     from glucorl import experiments, patients as patient_table
@@ -786,7 +786,7 @@ def _baseline_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rollouts", type=_positive(int), default=100, help="test rollouts per patient")
     p.add_argument("--days", type=_positive(float), default=10.0, help="days per rollout")
     p.add_argument("--preset", default="paper", choices=["paper", "simglucose"],
-                   help="the test protocol: paper (SPEC §3-§5: the authors' gut Dbar and sensor) or "
+                   help="the test protocol: paper (protocol §3-§5: the authors' gut Dbar and sensor) or "
                         "simglucose (simglucose 0.2.11's gut equation and sensor limits)")
     _add_protocol_options(p)
     p.add_argument("--seed-base", type=int, default=0, choices=range(seed_pools.BASES), metavar="0..9",
@@ -810,7 +810,7 @@ def _run_options(p: argparse.ArgumentParser) -> None:
                    help=f"gradient updates per run (default {RUN_UPDATES:,}: the laptop scale's)")
     p.add_argument("--restarts", type=_positive(int), default=RUN_RESTARTS,
                    help=f"training runs per patient, one learner for all; each patient's best by "
-                        f"validation (SPEC §6's rule) is tested (default {RUN_RESTARTS})")
+                        f"validation (protocol §6's rule) is tested (default {RUN_RESTARTS})")
     p.add_argument("--minutes", type=_positive(float), default=12.0,
                    help="cap on the training's wall time (minutes)")
     p.add_argument("--logger", default="tensorboard", choices=LOGGERS,
@@ -827,7 +827,7 @@ def _train_options(p: argparse.ArgumentParser) -> None:
 
     cpus = os.cpu_count() or 1
     p.add_argument("--method", choices=["rl-scratch", "rl-trans", "rl-ma", "oracle", "rl-pop"],
-                   help="required for a new job: what to train (SPEC §6; rl-pop: one policy for a "
+                   help="required for a new job: what to train (protocol §6; rl-pop: one policy for a "
                         "set of patients)")
     p.add_argument("--patients", "--patient", dest="patients", type=_patients,
                    help="all, a group (child/adolescent/adult), or NAME,NAME: one run per patient")
@@ -944,7 +944,7 @@ def _evaluate_options(p: argparse.ArgumentParser) -> None:
                         "on a low predicted 30 min ahead, < 80 mg/dL), cap (rate <= 4 x basal, insulin on "
                         "board above basal <= 3 U), or KEY=VALUE,... (docs/controllers.md; default: none)")
     p.add_argument("--preset", choices=["paper", "simglucose"],
-                   help="--controller: the test protocol (default: paper, SPEC §3-§5)")
+                   help="--controller: the test protocol (default: paper, protocol §3-§5)")
     p.add_argument("--warmup", choices=["stored", "simulated"],
                    help="--controller: start of every rollout: the authors' stored state at t = 1440 "
                         "min (stored, the paper preset's) or a warm-up day simulated per seed")
@@ -1025,7 +1025,7 @@ def _tune_options(p: argparse.ArgumentParser) -> None:
                    help="gains to tune: PID, PID-MA, or both in one batch (default)")
     p.add_argument("--law", choices=["tuning", "paper"], default="tuning",
                    help="PID law scored: the authors' tuning form, setpoint 120 without basal "
-                        "(default, SPEC §5), or the paper form that runs (setpoint 140 + basal)")
+                        "(default, protocol §5), or the paper form that runs (setpoint 140 + basal)")
     p.add_argument("--iterations", type=_positive(int), default=3,
                    help="grid iterations (the authors': 3); the first is their 3x3x3 decade grid")
     p.add_argument("--points", type=_positive(int), default=5,

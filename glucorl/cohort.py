@@ -1,7 +1,7 @@
 """New virtual patients: the cohort generator and the steady-state solver (docs/patients.md).
 
 The steady state (UVA/Padova 2008, Dalla Man et al. 2007, as simglucose's table holds it).
-At the basal state, with no meal, X = 0 and every derivative of SPEC §2 zero:
+At the basal state, with no meal, X = 0 and every derivative of protocol §2 zero:
 
     Gpb = Gb·Vg                          Ipb = Ib·Vi
     Et  = ke1·(Gpb − ke2) if Gpb > ke2 else 0   (0 for every row of the 30)

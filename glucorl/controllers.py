@@ -1,4 +1,4 @@
-"""Clinical baselines as batched controllers (SPEC §5).
+"""Clinical baselines as batched controllers (protocol §5).
 
 A controller decides for every row of a :class:`~glucorl.simulation.simulator.Simulator` at
 once: ``act(sim)`` returns insulin (U/min) of shape [B], held over the next control step.
@@ -30,7 +30,7 @@ from glucorl.simulation.simulator import Simulator
 TARGET = 140.0          # mg/dL, correction target of the bolus rules
 COOLDOWN = 180          # minutes between corrections
 BB_STREAM = 0x5EED_BB   # keys of the counter-based streams
-#: the paper's clinical baselines (SPEC §5), in the order of its tables
+#: the paper's clinical baselines (protocol §5), in the order of its tables
 BASELINES = ("bb", "pid", "pidma")
 #: the baselines a trained policy is tested beside, on its own test seeds
 REFERENCES = ("pid", "bb")
@@ -63,7 +63,7 @@ class PIDForm:
     prev_error_zero: bool
 
 
-PAPER_PID = PIDForm(140.0, True, True)      #: what ran for the paper's test table (SPEC §5)
+PAPER_PID = PIDForm(140.0, True, True)      #: what ran for the paper's test table (protocol §5)
 TUNING_PID = PIDForm(120.0, False, False)   #: the tuning form, as glucorl ran it before the fix
 
 
@@ -148,7 +148,7 @@ class _BolusRule:
 
 
 class BolusCalculator(_BolusRule):
-    """The BB bolus rule of SPEC §5 for a batch: carbs/CR plus a correction, +(CGM−140)/CF
+    """The BB bolus rule of protocol §5 for a batch: carbs/CR plus a correction, +(CGM−140)/CF
     above 140 mg/dL when no positive correction was given in the past 180 minutes (``last``:
     the last positive correction), and −(140−CGM)/CF below it. A bolus is never negative (a
     pump cannot take insulin back). (PID-MA and RL-MA use :class:`AnnouncedBolus`; PID-MA
@@ -166,7 +166,7 @@ class BolusCalculator(_BolusRule):
 
 
 class AnnouncedBolus(_BolusRule):
-    """The authors' announced-meal bolus of PID-MA and RL-MA (SPEC §5), for a batch:
+    """The authors' announced-meal bolus of PID-MA and RL-MA (protocol §5), for a batch:
     carbs/CR + (CGM − 140)/CF, the correction (either sign) only when more than 180 minutes
     have passed since the last meal bolus (``last``); every meal bolus restarts that timer and
     the first meal may correct. The bolus is not floored: a negative one lowers the total
@@ -198,7 +198,7 @@ class BasalController:
 
 
 class BBController:
-    """Basal-bolus (SPEC §5): basal plus, for the carbs reported in the previous step, the BB
+    """Basal-bolus (protocol §5): basal plus, for the carbs reported in the previous step, the BB
     bolus spread over the next step. ``carb_error_sd`` (relative, N(0, sd)) and
     ``miss_prob`` reproduce the authors' released script (0.2 and 0.05, method ``bb-noisy``);
     0 and 0 is the ideal BB of the paper's table (``bb``)."""
@@ -229,7 +229,7 @@ class BBController:
 
 
 class PIDController:
-    """PID on CGM (SPEC §5): u = basal + kp·e + ki·Σe + kd·(e_t − e_{t−1}), e = 140 − CGM
+    """PID on CGM (protocol §5): u = basal + kp·e + ki·Σe + kd·(e_t − e_{t−1}), e = 140 − CGM
     (mg/dL), the paper's per-patient (negative) gains, insulin = max(0, u) U/min. Σe is a
     sum over control steps; the previous error starts at 0 (the authors' reset), so the first
     step's derivative term is kd·e. ``form=TUNING_PID`` is the form the gains were tuned with
@@ -272,7 +272,7 @@ class PIDController:
 
 
 class PIDMAController(PIDController):
-    """PID-MA (SPEC §5): the PID law (gains of pid_ma_gains.csv) plus a meal announced 5
+    """PID-MA (protocol §5): the PID law (gains of pid_ma_gains.csv) plus a meal announced 5
     minutes ahead: in the step that ends at the meal's start (start rounded up to the step),
     :class:`AnnouncedBolus` for the whole meal is added at bolus/step-length U/min, and the
     total rate is floored at 0. ``pidma-tuning`` is the form before the protocol fix: the
@@ -307,7 +307,7 @@ class PIDMAController(PIDController):
 
 def make_controller(name: str, sim: Simulator, *, carb_error_sd: float = 0.2,
                     miss_prob: float = 0.05):
-    """A baseline by name (SPEC §5): basal; bb (ideal, the paper's table); bb-noisy (the
+    """A baseline by name (protocol §5): basal; bb (ideal, the paper's table); bb-noisy (the
     authors' released BB script: relative carb error N(0, ``carb_error_sd``) and a
     ``miss_prob`` chance of a missed bolus); pid and pidma (as run for the test table);
     pid-tuning and pidma-tuning (setpoint 120, no basal term: the form the gains were tuned

@@ -1,4 +1,4 @@
-"""RL environments over the batched simulator (SPEC §3): TorchRL ``GlucoseEnv`` with
+"""RL environments over the batched simulator (protocol §3): TorchRL ``GlucoseEnv`` with
 ``batch_size=[N]`` (N rollouts stepped together), and the pieces it shares with the policy
 adapter used in evaluation (observation, action → insulin, reward), so training and
 evaluation see exactly the same thing. :class:`Episodes` (seeds, start, partial reset,
@@ -18,7 +18,7 @@ group one-hot) as 7 constant channels after CGM and insulin, [9, 48].
 Action a ∈ (−1, 1) (a tanh output): insulin = max(0, a)·ω_b U/min, ω_b = 43.2·basal; with
 ``residual_basal`` (a documented departure, not in the paper preset) insulin =
 max(0, basal + a·ω_b) instead, so a = 0 is the basal rate and a < 0 lowers it.
-RL-MA adds PID-MA's announced bolus (SPEC §5, :class:`~glucorl.controllers.AnnouncedBolus`,
+RL-MA adds PID-MA's announced bolus (protocol §5, :class:`~glucorl.controllers.AnnouncedBolus`,
 U, spread over the 5-minute step as bolus/5 U/min) by one of two maps (``ma_map``):
 
 * ``"authors"`` (every preset; the authors' env): insulin = max(0, a·ω_b + bolus/5), floored
@@ -31,7 +31,7 @@ U, spread over the 5-minute step as bolus/5 U/min) by one of two maps (``ma_map`
   The agent cannot trim a positive bolus; with ``residual_basal`` the basal lies under it.
 
 Start: every episode starts from the authors' stored state at t = 1440 min
-(``warmup="stored"``, SPEC §3), or after a warm-up day simulated per seed (``"simulated"``).
+(``warmup="stored"``, protocol §3), or after a warm-up day simulated per seed (``"simulated"``).
 
 Reward: −Magni risk of the step's mean BG; BG < 10 or > 1000 mg/dL terminates the episode
 and that step's reward gets −1e5 (``termination_penalty``). The transfer variant adds +100 to
@@ -284,7 +284,7 @@ def episode_figures(bg: np.ndarray, cfg: EnvConfig, fn: RewardFn | None = None) 
     (mg/dL; the evaluation harness runs every rollout its full length): ``steps`` [R], the
     control steps up to and including the one that terminates the episode (T if none does),
     and ``reward`` [R], the sum of the rewards of those steps, unscaled (``reward_scale``
-    set aside: the reward of SPEC §3, penalty included)."""
+    set aside: the reward of protocol §3, penalty included)."""
     b = torch.as_tensor(np.asarray(bg, dtype=np.float64))
     r, terminated = reward_and_termination(b, dataclasses.replace(cfg, reward_scale=1.0), fn)
     T = b.shape[1]
@@ -330,7 +330,7 @@ class Episodes:
     Units: simulator minutes (an episode starts at t = 1440 min, after the stored or simulated
     warm-up day), BG and CGM in mg/dL, insulin in U/min.
 
-    Seeds (SPEC §3): row i takes its seeds from stream ``streams[i]`` (default: one stream for
+    Seeds (protocol §3): row i takes its seeds from stream ``streams[i]`` (default: one stream for
     all rows); stream k's seed is ``pool_seed(pool, seed_bases[k], cursors[k])`` and each reset
     of one of its rows advances ``cursors[k]`` by one (starting at ``first_seed[k]``). Every
     seed goes through :func:`glucorl.seeds.check_pool` before a cursor moves, so a training
@@ -421,7 +421,7 @@ class GlucoseEnv(EnvBase):
     :class:`Episodes`.
 
     patients: one name per row. Seeds come from ``pool`` (train by default): each reset of a
-    row takes the next seed of its stream (SPEC §3: indices 0, 1, 2, ... of the base's block), checked with
+    row takes the next seed of its stream (protocol §3: indices 0, 1, 2, ... of the base's block), checked with
     :func:`glucorl.seeds.check_pool`, so a training env can never see a test seed. A stream is
     one run's share of the rows: ``streams`` gives each row's stream (default: one stream),
     and ``seed_base`` and ``first_seed`` (the index in the pool of the stream's first seed;

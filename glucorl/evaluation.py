@@ -1,9 +1,9 @@
-"""The evaluation protocol (SPEC §7): many independent rollouts per patient, batched.
+"""The evaluation protocol (protocol §7): many independent rollouts per patient, batched.
 
 One harness serves the baseline table, validation during training and the evaluator pool:
 given a controller factory (``make(sim) -> controller``), patients and seeds, it simulates
 every (patient, seed) rollout as a row of one batch from the same start for every method:
-the authors' stored state at t = 1440 min (``warmup="stored"``, the paper preset, SPEC §3)
+the authors' stored state at t = 1440 min (``warmup="stored"``, the paper preset, protocol §3)
 or a warm-up day simulated per seed under a baseline (``warmup="simulated"``), then ``days``
 days under the controller, with metrics on true BG after the start. Several methods can
 share the batches (``run_methods``: each method drives its own block of rows). Rollouts run
@@ -26,7 +26,7 @@ from glucorl.controllers import make_controller
 from glucorl.io import atomic_save_figure, atomic_write_csv, atomic_write_json, atomic_write_text
 from glucorl.simulation.simulator import SimConfig, Simulator
 
-TERMINATION_LOW, TERMINATION_HIGH = 10.0, 1000.0  # mg/dL (SPEC §3)
+TERMINATION_LOW, TERMINATION_HIGH = 10.0, 1000.0  # mg/dL (protocol §3)
 WARMUPS = ("stored", "simulated")
 
 
@@ -72,7 +72,7 @@ class Protocol:
 
 
 PROTOCOLS: dict[str, Protocol] = {
-    # SPEC §3-§5 as the authors ran it
+    # protocol §3-§5 as the authors ran it
     "paper": Protocol("paper", SimConfig(sensor="dexcom", dbar_units="paper", meals="paper")),
     # simglucose 0.2.11's current gut equation and sensor limits; the rest as the paper
     "simglucose": Protocol("simglucose", SimConfig(sensor="dexcom-simglucose", dbar_units="mg",
@@ -91,7 +91,7 @@ def get_protocol(name: str, warmup: str | None = None, **sim_overrides: Any) -> 
 
 
 def test_seeds(base: int, rollouts: int) -> list[int]:
-    """The first ``rollouts`` seeds of base ``base``'s block of the test pool (SPEC §3, glucorl.seeds)."""
+    """The first ``rollouts`` seeds of base ``base``'s block of the test pool (protocol §3, glucorl.seeds)."""
     return [seed_pools.test_seed(base, k) for k in range(rollouts)]
 
 
@@ -129,7 +129,7 @@ def baseline_factory(method: str, protocol: Protocol) -> ControllerFactory:
 def warmed_up(names: Sequence[str], seeds: Sequence[int], sim_config: SimConfig, days: float,
               warmup: str = "stored", warmup_days: int = 1,
               warmup_controller: str = "bb") -> Simulator:
-    """A simulator of these rows where every rollout starts (SPEC §3), with meals drawn for
+    """A simulator of these rows where every rollout starts (protocol §3), with meals drawn for
     ``days`` after it: the authors' stored state at t = 1440 min (``warmup="stored"``), or
     ``warmup_days`` simulated under ``warmup_controller``. Either way the row's meals and
     CGM noise are those of its seed at the same minutes, so the two starts differ only in

@@ -1,4 +1,4 @@
-"""The paper's experiments (SPEC §6–§7) as a plan of stages, and what each evaluation stage
+"""The paper's experiments (protocol §6–§7) as a plan of stages, and what each evaluation stage
 computes. ``workers/paper.py`` runs the plan on Ray; ``glucorl/report.py`` writes the report.
 
 A plan is a list of :class:`Stage`, in order of dependency:
@@ -13,8 +13,8 @@ A plan is a list of :class:`Stage`, in order of dependency:
     test-rl-trans-GROUP        adolescent#004, adult#001; its selected checkpoint) on the
                                group's patients, with test figures every few epochs; the
                                source itself at epoch 0 on each patient's test seeds
-    train-termination / test-  RL-Scratch without the termination penalty (SPEC §6 subset)
-    train-action / test-       RL-Scratch with the other action space (SPEC §6 subset)
+    train-termination / test-  RL-Scratch without the termination penalty (protocol §6 subset)
+    train-action / test-       RL-Scratch with the other action space (protocol §6 subset)
     train-meals-SD / test-     adult#001 with predictable meals, meal-time SD 0.1, 1, 10 h,
                                with PID on the same seeds
     report                     report.md, report.html, figures, tables.json
@@ -38,15 +38,15 @@ from glucorl import patients as patient_table
 from glucorl import seeds as seed_pools
 from glucorl.controllers import BASELINES
 
-#: RL-Trans sources, one per age group (SPEC §6: the tuning patients)
+#: RL-Trans sources, one per age group (protocol §6: the tuning patients)
 SOURCES = {"child": "child#001", "adolescent": "adolescent#004", "adult": "adult#001"}
-#: SPEC §6's patient subsets
+#: protocol §6's patient subsets
 TERMINATION_STUDY = ("child#001", "child#003", "adolescent#002", "adolescent#008", "adult#008", "adult#009")
 ACTION_STUDY = ("child#006", "child#008", "adolescent#002", "adult#009")
 RESTARTS_STUDY = ("child#001", "child#006", "child#008", "adolescent#002", "adolescent#003",
                   "adult#001", "adult#009")
 MEALS_STUDY = ("adult#001",)
-MEAL_SDS = (0.1, 1.0, 10.0)         #: hours (SPEC §4's predictable meals)
+MEAL_SDS = (0.1, 1.0, 10.0)         #: hours (protocol §4's predictable meals)
 RL_METHODS = ("rl-scratch", "rl-ma", "oracle")
 
 
@@ -65,10 +65,10 @@ class Scale:
     trans: dict[str, Any] = field(default_factory=dict)
     study: dict[str, Any] = field(default_factory=dict)
     trans_test_every: int = 5
-    #: where a SPEC §6 subset has no patient of the run: use the run's first patient (smoke
+    #: where a protocol §6 subset has no patient of the run: use the run's first patient (smoke
     #: only, so that every stage runs) or skip the study
     subsets_fall_back: bool = False
-    #: restarts of the restarts study (SPEC §6) where the scale trains one restart per
+    #: restarts of the restarts study (protocol §6) where the scale trains one restart per
     #: patient: its patients get a stage of their own with this many (0: no such stage; a
     #: scale of several restarts studies them in its RL-Scratch stage)
     restarts_study: int = 0
@@ -133,7 +133,7 @@ def stage_config(stage: Stage, scale: Scale):
 
 
 def subset(study: Sequence[str], patients: Sequence[str], scale: Scale) -> tuple[str, ...]:
-    """The patients of a SPEC §6 subset that this run trains (or the fallback of the scale)."""
+    """The patients of a protocol §6 subset that this run trains (or the fallback of the scale)."""
     chosen = tuple(p for p in study if p in patients)
     if not chosen and scale.subsets_fall_back:
         return (patients[0],)
@@ -199,7 +199,7 @@ def plan(scale: Scale, patients: Sequence[str] | None = None, restarts: int | No
 
 
 def skipped_studies(scale: Scale, patients: Sequence[str]) -> list[str]:
-    """The SPEC §6 studies that have no patient in this run (and so no stage)."""
+    """The protocol §6 studies that have no patient in this run (and so no stage)."""
     out = []
     for name, study in (("termination", TERMINATION_STUDY), ("action", ACTION_STUDY),
                         ("meals", MEALS_STUDY)):

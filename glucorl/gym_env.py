@@ -1,4 +1,4 @@
-"""Gymnasium face of the paper's environment (SPEC §3), for people who use simglucose today.
+"""Gymnasium face of the paper's environment (protocol §3), for people who use simglucose today.
 
 ``GlucoseGymEnv`` is one rollout (a :class:`~glucorl.simulation.simulator.Simulator` with one
 row) built only from the pieces that the TorchRL ``GlucoseEnv`` and the evaluation harness
@@ -115,7 +115,7 @@ class GlucoseGymEnv(gym.Env):
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         """Start a rollout: with ``seed`` the pool's rollout of index ``seed``, else the next
-        index, from the configured start (SPEC §3). ``options`` is accepted and ignored."""
+        index, from the configured start (protocol §3). ``options`` is accepted and ignored."""
         if seed is not None:
             if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
                 raise ValueError(f"seed must be a non-negative int (a pool index), got {seed!r}")

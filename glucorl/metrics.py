@@ -1,8 +1,8 @@
-"""Reward and evaluation metrics (SPEC §3 reward, §7 evaluation).
+"""Reward and evaluation metrics (protocol §3 reward, §7 evaluation).
 
 Units: blood glucose (BG) and CGM in mg/dL; insulin rates in U/min; percentages in %
 (0-100). Every per-rollout metric is computed on the samples of one control step each
-(the per-step means of SPEC §3), batched over rollouts with vectorised numpy.
+(the per-step means of protocol §3), batched over rollouts with vectorised numpy.
 
 * :func:`magni_risk` -- the Magni risk, whose negative is the RL reward (numpy or torch).
 * :func:`rollout_metrics` -- per-rollout metrics of the paper's tables plus the consensus
@@ -173,7 +173,7 @@ def rollout_metrics(
     minutes_per_sample: float = 5.0,
     valid: ArrayLike | None = None,
 ) -> dict[str, np.ndarray]:
-    """Per-rollout evaluation metrics (SPEC §7), vectorised over rollouts.
+    """Per-rollout evaluation metrics (protocol §7), vectorised over rollouts.
 
     Args:
         bg: [R, T] true BG per control step (the per-step mean), mg/dL; the warm-up day
@@ -330,7 +330,7 @@ def paired_patient_test(a: Mapping[str, float], b: Mapping[str, float]) -> dict[
 
 def post_meal_insulin_share(insulin: ArrayLike, cho: ArrayLike, step_minutes: float = 5.0,
                             window_minutes: float = 60.0) -> np.ndarray:
-    """% of each rollout's insulin delivered in the hour after meal starts (SPEC §7's
+    """% of each rollout's insulin delivered in the hour after meal starts (protocol §7's
     analysis). ``insulin`` (U/min) and ``cho`` (g/min) are per-step traces [R, T]; a meal
     starts at a step with carbohydrate after a step without; the window is that step and
     the following ``window_minutes``. NaN for a rollout without insulin."""

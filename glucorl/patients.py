@@ -12,7 +12,7 @@ Data (package data in ``glucorl/data``):
                                 in mg/dL, CHO in g/min, insulin in U/min; minute 0 … 1440)
                                 Both are the numbers of the stored warm-up day that the
                                 authors' code (GitHub MLD3/RL4BG, ``bgp/simglucose/params/
-                                PATIENT_data.pkl``) loaded for every rollout (SPEC §3).
+                                PATIENT_data.pkl``) loaded for every rollout (protocol §3).
 """
 from __future__ import annotations
 
@@ -431,7 +431,7 @@ STORED_START_MINUTE = 1440  #: the stored start's time (min): the end of the war
 
 @dataclass(frozen=True)
 class StoredStart:
-    """The authors' stored start of one patient (SPEC §3): the model state at t = 1440 min
+    """The authors' stored start of one patient (protocol §3): the model state at t = 1440 min
     and the warm-up day's per-step history (oldest first, 289 steps of 5 min, minute 0 … 1440)."""
 
     state: tuple[float, ...]   #: 13 model states, units as in glucorl.simulation.model
@@ -459,7 +459,7 @@ def _stored_starts() -> dict[str, StoredStart]:
 
 
 def stored_start(name: str) -> StoredStart:
-    """The authors' stored start of patient ``name`` (SPEC §3); the 30 only."""
+    """The authors' stored start of patient ``name`` (protocol §3); the 30 only."""
     get(name)
     if not has_stored_start(name):
         raise ValueError(f"{name} (from {get(name).source}) has no stored start: the authors' "

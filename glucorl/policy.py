@@ -4,7 +4,7 @@ A :class:`Policy` is one run's actor network with the environment settings it wa
 with (observation, action map), read safely from its checkpoint
 (:func:`glucorl.agents.checkpoints.load`: ``torch.load(weights_only=True)``; an old or foreign
 file that needs the full pickle only with ``trust=True``). It acts deterministically, as in
-the paper's tests (SPEC §6: a = tanh(μ), BatchNorm in eval mode), in three places:
+the paper's tests (protocol §6: a = tanh(μ), BatchNorm in eval mode), in three places:
 
 * as a controller of the test protocol: ``policy(sim)`` (also ``policy.controller(sim)``) is
   a controller of the simulator's rows with ``act(sim)`` → insulin [B] (U/min) and

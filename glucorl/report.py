@@ -1,4 +1,4 @@
-"""The paper job's report: Table 1, Table 2, the figures and the analyses of SPEC §7, from the
+"""The paper job's report: Table 1, Table 2, the figures and the analyses of protocol §7, from the
 stages' ``rollouts.csv`` and the training folders (``workers/paper.py`` writes both).
 
 The report is a list of blocks (headings, paragraphs, tables, figures) rendered twice: as
@@ -461,7 +461,7 @@ def settings_text(scale: ex.Scale, stages: Sequence[ex.Stage], state: dict[str, 
                  "source patient itself that is a fine-tuning of its own model. The sources are trained "
                  "from scratch even when not asked for.")
     subs = [s.name for s in stages if s.study in ("termination", "action", "meals") and s.kind == "train"]
-    lines.append("Studies on SPEC §6's subsets, restricted to this run's patients"
+    lines.append("Studies on protocol §6's subsets, restricted to this run's patients"
                  + (" (smoke scale: the first patient where none is in the run)" if scale.subsets_fall_back else "")
                  + f": {', '.join(subs) or 'none'}.")
     lines += [f"Skipped: {s}." for s in ex.skipped_studies(scale, req["patients"])]
@@ -648,7 +648,7 @@ def _section_figures(rep: Report, numbers: dict[str, Any], ctx: _Context) -> Non
 
 
 def _section_analyses(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
-    """Analyses (SPEC §7): each of its subsections in order, each left out without its data
+    """Analyses (protocol §7): each of its subsections in order, each left out without its data
     (the heading of insulin after meals is always there)."""
     rep.h(2, "Analyses")
     for analysis in (_section_insulin_after_meals, _section_model_selection, _section_random_restarts,
@@ -710,7 +710,7 @@ def _section_random_restarts(rep: Report, numbers: dict[str, Any], ctx: _Context
     numbers["restarts"] = t
     rep.h(3, f"Random restarts ({restarts.note}; {len(restarts.patients)} patients)")
     rep.p("Test figures of each restart's selected epoch; the rule picks one restart per patient by "
-          "its validation records (SPEC §6: Table 2's choice).")
+          "its validation records (protocol §6: Table 2's choice).")
     rep.table(["Restarts", "Patients", "% failure", "Risk"],
               [[k, str(v["n_patients"]), f"{v['fail_rate']:.2f}", _iqr(v["risk"])] for k, v in t.items()])
 

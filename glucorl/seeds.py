@@ -1,4 +1,4 @@
-"""Seed pools (SPEC §3). Every rollout's seed belongs to exactly one pool and one
+"""Seed pools (protocol §3). Every rollout's seed belongs to exactly one pool and one
 seed base, and no two (pool, base) pairs share a seed, by construction:
 
     seed = pool · POOL_SIZE + base · BLOCK + i        0 <= base < BASES, 0 <= i < BLOCK

@@ -3,10 +3,10 @@ gains file.
 
 The paper's per-patient gains (``data/pid_gains.csv``, ``pid_ma_gains.csv``) exist for
 simglucose's 30 patients only. :func:`tune` finds gains for any patient (a patients file's
-too) the way the authors found theirs (SPEC §5 for the form, their released tuning script
+too) the way the authors found theirs (protocol §5 for the form, their released tuning script
 ``bgp/pid_tester.py`` of MLD3/RL4BG for the search):
 
-* the law tuned is the *tuning form* of SPEC §5: setpoint 120 mg/dL and no basal term (the
+* the law tuned is the *tuning form* of protocol §5: setpoint 120 mg/dL and no basal term (the
   gains then run in the paper form, setpoint 140 with the basal added, as the paper did);
   the previous error starts at 0, as in the authors' ``pid.py``. PID-MA is tuned with the
   announced bolus of the authors' tuning environment (``residual_bolus``: carbs/CR +
@@ -59,7 +59,7 @@ from glucorl.validation import finite_float
 
 #: controller families tuned: PID and PID-MA (the PID law with the announced meal bolus)
 FORMS = ("pid", "pidma")
-#: the law the gains are scored with: the authors' tuning form (SPEC §5) or the paper form
+#: the law the gains are scored with: the authors' tuning form (protocol §5) or the paper form
 LAWS = ("tuning", "paper")
 #: the tuning form as the authors' tuning script ran it: setpoint 120 mg/dL, no basal term,
 #: previous error 0 after a reset (their ``pid.PID(120, kp, ki, kd)``)
@@ -241,7 +241,7 @@ def to_gains(log10_abs: np.ndarray) -> np.ndarray:
 
 
 def training_seeds(n: int, first: int = 0) -> list[int]:
-    """``n`` training seeds from offset ``first`` of the training pool (SPEC §3)."""
+    """``n`` training seeds from offset ``first`` of the training pool (protocol §3)."""
     return [seed_pools.train_seed(0, first + i) for i in range(n)]
 
 

@@ -201,10 +201,10 @@ def evaluate_controller(controller: Any, *, patients: str | Sequence[str] = "all
                         progress: Callable[[int], None] | None = None,
                         description: str | None = None) -> ControllerEvaluation:
     """Test ``controller`` on the test protocol beside ``baselines`` (default PID and BB), on
-    the same test seeds (SPEC §3: indices 0 … ``rollouts`` − 1 of block ``seed_base`` of the
+    the same test seeds (protocol §3: indices 0 … ``rollouts`` − 1 of block ``seed_base`` of the
     test pool), from the same start, in the same simulator batches: ``rollouts`` rollouts of
     ``days`` days per patient (``patients``: a name, a list, a group, or ``all``; the paper:
-    all 30, 100 rollouts of 10 days), under the ``preset`` protocol (``paper``: SPEC §3-§5).
+    all 30, 100 rollouts of 10 days), under the ``preset`` protocol (``paper``: protocol §3-§5).
 
     ``controller``: a class ``Class(sim)`` with ``act(sim)`` → insulin [B] (U/min) and
     ``reset(sim, rows)``, or any function of the simulator that builds one (a

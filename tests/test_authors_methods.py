@@ -1,4 +1,4 @@
-"""The paper's RL methods as the authors ran them (SPEC §5-§6): RL-MA's action map, Oracle
+"""The paper's RL methods as the authors ran them (protocol §5-§6): RL-MA's action map, Oracle
 without normalisation, the temperature's start at the reward scale (kept in checkpoints, not
 carried by RL-Trans), no update before one epoch of a run's own transitions, budgets of
 updates, validation on a new seed every epoch, and the authors' fallback of model selection."""
@@ -245,7 +245,7 @@ def test_rl_trans_restarts_alpha_and_checkpoints_carry_it():
 
 # ------------------------------------------------------------------ warm start
 def test_no_update_before_one_epoch_as_the_authors_in_the_paper_preset_and_for_rl_trans():
-    """The authors' loop (SPEC §6): no uniform-random phase and no update before one epoch of
+    """The authors' loop (protocol §6): no uniform-random phase and no update before one epoch of
     the run's own transitions: every method of the paper preset, RL-Trans in every preset.
     The laptop and smoke presets keep their random frames for the methods from scratch."""
     for method in ("rl-scratch", "rl-trans", "rl-ma", "oracle"):
@@ -305,7 +305,7 @@ def test_job_folders_without_the_warm_start_budget_and_validation_settings_resum
 
 # ------------------------------------------------------------------ validation seeds
 def test_validation_takes_a_new_seed_every_epoch_or_the_same_ones(monkeypatch):
-    """``val_seeds=per-epoch`` (the paper preset's, SPEC §6): epoch e validates on validation
+    """``val_seeds=per-epoch`` (the paper preset's, protocol §6): epoch e validates on validation
     seeds e·n + i of the base's validation block, new ones every epoch (every preset's
     default); ``fixed`` on the same n every epoch. Never a seed of another pool: past the
     base's block it raises."""

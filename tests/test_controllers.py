@@ -1,4 +1,4 @@
-"""The clinical baselines of SPEC §5 on hand-made inputs.
+"""The clinical baselines of protocol §5 on hand-made inputs.
 
 Every test drives a real Simulator (noise-free sensor, explicit meals put on the plate in one
 minute) and, where a known CGM is needed, writes it as the newest entry of the CGM history

@@ -1,4 +1,4 @@
-"""Seed pools (SPEC §3) and the evaluation harness and its outputs (SPEC §7)."""
+"""Seed pools (protocol §3) and the evaluation harness and its outputs (protocol §7)."""
 import csv
 import json
 

@@ -1,4 +1,4 @@
-"""Tests of glucorl.metrics: reward anchors (SPEC §3) and evaluation statistics (SPEC §7)."""
+"""Tests of glucorl.metrics: reward anchors (protocol §3) and evaluation statistics (protocol §7)."""
 from __future__ import annotations
 
 import math

@@ -206,7 +206,7 @@ def test_smoke_paper_job_every_stage_killed_between_stages_resumed_and_a_failed_
     # what was done before the kill was not done again
     assert st["baselines"]["attempts"] == before["baselines"]["attempts"] == 1
     assert baselines_csv.stat().st_mtime_ns == mtime
-    # the test stage tested each restart's selected epoch (SPEC §6's rule)
+    # the test stage tested each restart's selected epoch (protocol §6's rule)
     items = json.loads((out / "test-rl-scratch" / "items.json").read_text())["items"]
     for it in (i for i in items if i["label"] == "rl-scratch"):
         recs = json.loads((out / "train-rl-scratch" / it["patient"].replace("#", "") / "restart_0" /
@@ -252,7 +252,7 @@ def test_smoke_paper_job_every_stage_killed_between_stages_resumed_and_a_failed_
 
 
 def test_laptop_scale_studies_restarts_in_a_stage_of_their_own_outside_table_1():
-    """One restart per patient at laptop scale, so SPEC §6's restarts study (3 restarts on its
+    """One restart per patient at laptop scale, so protocol §6's restarts study (3 restarts on its
     7 patients) is a stage of its own; its rows are not in Table 1 (every patient once), and
     model selection three ways is tested there, not in test-rl-scratch."""
     laptop = ex.SCALES["laptop"]

@@ -1,4 +1,4 @@
-"""The protocol as the authors ran it (SPEC §3-§5): the stored start, the named variants of
+"""The protocol as the authors ran it (protocol §3-§5): the stored start, the named variants of
 the baselines and the predictable-meal schedule."""
 import json
 

@@ -634,7 +634,7 @@ def test_a_patient_whose_every_candidate_fails_the_screen_is_marked_unsafe_end_t
 
 
 def test_rl_trans_starts_from_the_source_without_random_frames(smoke_cli_job, tmp_path, capsys):
-    """RL-Trans as the authors' warm start (SPEC §6): every run starts from the source's
+    """RL-Trans as the authors' warm start (protocol §6): every run starts from the source's
     networks, collects with them (random frames are refused) and makes no update before one
     epoch of its own transitions: epoch 0's checkpoint is the source and its record has 0
     updates; learning starts at that epoch's frames and goes on at utd per frame."""

@@ -49,7 +49,7 @@ def selected_checkpoint(stage_dir: Path, patient: str) -> Path:
 
 
 def restart_pick(cfg, run: RunFolder, patient: str, restart: int) -> tuple[dict, bool]:
-    """(epoch record, safe) a restart's run is tested with: SPEC §6's rule (the authors'
+    """(epoch record, safe) a restart's run is tested with: protocol §6's rule (the authors'
     fallback where no epoch passes it), through the safety screen where ``cfg`` has one
     (screened here, in this process, the figures kept in the run's screens.json)."""
     from glucorl.agents import selection

@@ -7,7 +7,7 @@ over one learner and a few collectors. A group of 1 is a run alone.
 
 Each run stays an independent agent: its own networks, target V, temperature, optimiser
 state, replay data, seed stream and checkpoints (``glucorl.agents.sac`` says why nothing
-couples them). Run k with restart r trains on the seeds of base ``seed_base + r`` (SPEC §3)
+couples them). Run k with restart r trains on the seeds of base ``seed_base + r`` (protocol §3)
 and starts from networks drawn with its own torch seed (:func:`run_seed`), so a run gets
 the same start in any group.
 
@@ -119,7 +119,7 @@ def collector_first_seeds(used: int, n_collectors: int) -> list[int]:
 
 
 def seed_base(cfg: TrainConfig, restart: int) -> int:
-    """The seed base of restart r (SPEC §3: bases 0, 1, 2, ...)."""
+    """The seed base of restart r (protocol §3: bases 0, 1, 2, ...)."""
     return cfg.seed_base + restart
 
 
@@ -291,7 +291,7 @@ class GroupDriver:
 
         if state is not None:
             init = (state["learner"]["sac"]["params"], state["learner"]["sac"]["stats"])
-        elif self.source is not None:   # RL-Trans: the source's networks, not its α (SPEC §6)
+        elif self.source is not None:   # RL-Trans: the source's networks, not its α (protocol §6)
             init = checkpoints.stacked_networks([self.source] * self.K, cfg)
         else:
             init = stacked.init_params(cfg.net, cfg.env.obs_shape,

@@ -229,7 +229,7 @@ def stacked_networks(states: list[dict[str, Any]], cfg: TrainConfig) -> tuple[Te
     """Stacked (params, stats) [K] of K checkpoints (or their state dicts), shape-checked.
 
     The networks only: a learner started from them (RL-Trans from its source) draws its own
-    target V, optimiser and temperature, log α = ln ``cfg.sac.alpha_init`` (SPEC §6: RL-Trans
+    target V, optimiser and temperature, log α = ln ``cfg.sac.alpha_init`` (protocol §6: RL-Trans
     does not carry α from the source), whatever the checkpoint's ``log_alpha``."""
     for s in states:
         if "format" in s:

@@ -1,6 +1,6 @@
 """Hyper-parameters of a training job in one typed config, with three presets.
 
-``paper``   SPEC §6 exactly: GRU 2×128 for π, Q and V, batch 256, replay 1e6, one update per
+``paper``   protocol §6 exactly: GRU 2×128 for π, Q and V, batch 256, replay 1e6, one update per
             transition, one 20-day episode per epoch, validation on one 10-day rollout on a
             new validation seed every epoch (``val_seeds="per-epoch"``), 300 epochs (50 for
             RL-Trans), paper reward, no reward scaling; as the authors' loop, no
@@ -17,7 +17,7 @@
             max(0, basal + a·ω_b) with ω_b = 5·basal (a = 0 is the basal rate; the
             paper's 43.2·basal puts "basal" at a = 0.023 and half the action space at "no
             insulin", the trap NOTES.md measured). RL-MA has no residual basal: the
-            authors' map max(0, a·ω_b + bolus/5) puts no basal under the bolus (SPEC §5;
+            authors' map max(0, a·ω_b + bolus/5) puts no basal under the bolus (protocol §5;
             ``env.ma_map``), with the same ω_b = 5·basal. Validation on 32 two-day rollouts
             on new validation seeds every epoch (as the authors', more of them: a policy
             that fails ~2 % of days passes 4 rollouts most of the time; 32 cost ~1 % of an
@@ -29,9 +29,9 @@
 In every preset: RL-MA uses the authors' action map (``env.ma_map="authors"``; the map glucorl
 ran before, ``"floored"``, is a setting away), Oracle's MLPs have no normalisation layer as in
 the authors' code (``net.batch_norm=true`` adds BatchNorm), and the temperature starts at the
-reward scale, α₀ = ``env.reward_scale`` (SPEC §6: α₀ = 1 with unscaled rewards; rewards × s
+reward scale, α₀ = ``env.reward_scale`` (protocol §6: α₀ = 1 with unscaled rewards; rewards × s
 need α₀ = s for the same balance of entropy and reward) unless ``sac.alpha_init`` is set, and
-RL-Trans warm-starts as the authors' (SPEC §6): no uniform-random frames (``random_frames`` must
+RL-Trans warm-starts as the authors' (protocol §6): no uniform-random frames (``random_frames`` must
 be 0: the loaded policy collects) and no update before one epoch of its own transitions
 (``learn_after`` = one epoch's frames, :attr:`TrainConfig.epoch_frames`).
 
@@ -89,7 +89,7 @@ class TrainConfig:
     val_days: float = 10.0
     #: validation seeds of epoch e: "per-epoch" indices e·val_rollouts + i (a new seed each
     #: epoch, the authors' +1 per reset), "fixed" indices i (the same ones every epoch);
-    #: i < val_rollouts, seeds of the validation pool (SPEC §3)
+    #: i < val_rollouts, seeds of the validation pool (protocol §3)
     val_seeds: str = "per-epoch"
     #: the safety screen of model selection (agents.selection, a departure from the authors'
     #: rule; 0: off): a candidate checkpoint is taken only if none of ``screen_rollouts``
@@ -162,7 +162,7 @@ class TrainConfig:
                              f"unseen, and a screen on them would select on them; valid: 0")
         if self.method == "rl-trans" and self.random_frames:
             raise ValueError(f"invalid random_frames={self.random_frames} for rl-trans: the loaded policy "
-                             f"collects from the start (SPEC §6); valid: 0")
+                             f"collects from the start (protocol §6); valid: 0")
 
     @property
     def epoch_frames(self) -> int:
@@ -266,10 +266,10 @@ def make_config(preset: str, method: str, **overrides: Any) -> TrainConfig:
         kw = dict(n_envs=2, epochs=2, batch_size=32, buffer_size=5000, utd=0.25, random_frames=32,
                   collect_frames=16, val_rollouts=1, val_days=0.1, screen_rollouts=2, screen_days=0.1,
                   test_rollouts=2, test_days=0.2)
-    if method == "rl-trans":  # the loaded policy collects from the start (SPEC §6)
+    if method == "rl-trans":  # the loaded policy collects from the start (protocol §6)
         kw["random_frames"] = 0
     cfg = _with(TrainConfig(preset, method, env, net, **(kw | pop_kw)), overrides)
-    if "sac.alpha_init" not in overrides:  # α₀ = the reward scale (SPEC §6), once it is known
+    if "sac.alpha_init" not in overrides:  # α₀ = the reward scale (protocol §6), once it is known
         cfg = _with(cfg, {"sac.alpha_init": cfg.env.reward_scale})
     if "learn_after" not in overrides and (preset == "paper" or method == "rl-trans"):
         cfg = _with(cfg, {"learn_after": cfg.epoch_frames})   # once the epoch's size is known

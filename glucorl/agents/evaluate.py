@@ -1,4 +1,4 @@
-"""Validation and test of trained policies with the evaluation harness (SPEC §6-§7).
+"""Validation and test of trained policies with the evaluation harness (protocol §6-§7).
 
 The policies of K runs are evaluated together: every (run, seed) rollout is a row of one
 simulator batch, and the stacked policy acts for all rows at once (deterministic tanh(μ),
@@ -85,7 +85,7 @@ def _per_run(m: dict[str, np.ndarray], K: int) -> list[dict[str, np.ndarray]]:
 
 def validation_indices(cfg: TrainConfig, epoch: int) -> range:
     """The validation seeds of epoch ``epoch`` (indices i in the seed base's validation block):
-    ``val_seeds="per-epoch"`` a new one per rollout and epoch, epoch·val_rollouts + 0 … (SPEC §6:
+    ``val_seeds="per-epoch"`` a new one per rollout and epoch, epoch·val_rollouts + 0 … (protocol §6:
     the authors' validation env took the next seed at every reset), ``"fixed"`` 0 … val_rollouts - 1
     every epoch."""
     first = epoch * cfg.val_rollouts if cfg.val_seeds == "per-epoch" else 0

@@ -1,4 +1,4 @@
-"""Networks of the SAC agents (SPEC §6) and their TorchRL wrappers.
+"""Networks of the SAC agents (protocol §6) and their TorchRL wrappers.
 
 GRU (paper): the observation [*, 2, 48] (scaled CGM and insulin windows, see glucorl.envs)
 is read as a sequence of 48 steps of 2 channels by a GRU (``layers`` × ``hidden``); the last
@@ -134,7 +134,7 @@ def make_modules(cfg: NetConfig, obs_shape: tuple[int, ...]):
 
 
 def deterministic_action(actor: ProbabilisticActor, obs: Tensor) -> Tensor:
-    """tanh(mu): the test-time action of SPEC §6, [*, 1]."""
+    """tanh(mu): the test-time action of protocol §6, [*, 1]."""
     net: ActorNet = actor.module[0].module
     was_training = net.training
     net.eval()

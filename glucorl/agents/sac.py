@@ -1,4 +1,4 @@
-"""Soft actor-critic in its first form (Haarnoja et al. 2018; SPEC §6) for K independent
+"""Soft actor-critic in its first form (Haarnoja et al. 2018; protocol §6) for K independent
 agents at once, with stacked parameters (:mod:`glucorl.agents.stacked`).
 
 Per agent k, on its own batch (s, a, r, s', terminated) of B transitions, with one sample
@@ -78,7 +78,7 @@ class SACConfig:
     tau: float = 0.005
     target_entropy: float = -1.0
     #: α₀, the temperature's start (log α₀ in the optimiser): 1 for the paper's unscaled
-    #: rewards; ``make_config`` sets it to ``env.reward_scale`` unless given (SPEC §6)
+    #: rewards; ``make_config`` sets it to ``env.reward_scale`` unless given (protocol §6)
     alpha_init: float = 1.0
     policy_reg: float = 1e-3
     grad_clip: float | None = None     #: per-agent gradient-norm clip (None: off)
@@ -154,7 +154,7 @@ class StackedSAC:
 
     # ------------------------------------------------------------------ the update
     def losses(self, batch: TensorDict, noise: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Per-agent losses [K] of SPEC §6 on ``batch`` [K, B] (see the module docstring)."""
+        """Per-agent losses [K] of protocol §6 on ``batch`` [K, B] (see the module docstring)."""
         net, cfg, p = self.net, self.cfg, self.params
         obs, act = batch["observation"], batch["action"]
         alpha = self.log_alpha.exp().detach()[:, None, None]

@@ -1,4 +1,4 @@
-"""Model selection (SPEC §6): which epoch of a run, and which restart of a patient, is tested.
+"""Model selection (protocol §6): which epoch of a run, and which restart of a patient, is tested.
 
 Drop epochs whose validation episode terminated early or had minimum BG < 30 mg/dL; among
 the rest, the lowest validation risk wins. Across restarts, the best restart by the same
@@ -191,7 +191,7 @@ class Screening:
 
 
 def comparison(records: list[dict[str, Any]]) -> dict[str, Any]:
-    """SPEC §7: the epoch three selection rules pick, with its test figures where measured."""
+    """protocol §7: the epoch three selection rules pick, with its test figures where measured."""
     if not records:
         return {}
     keys = ("epoch", "val_risk", "val_min_bg", "test_risk", "test_fail_rate")

@@ -1,6 +1,6 @@
 """K independent agents' networks as one set of stacked parameters, ``[K, ...]``.
 
-The networks are those of :mod:`glucorl.agents.networks` (SPEC §6): π, Q and V, each a GRU
+The networks are those of :mod:`glucorl.agents.networks` (protocol §6): π, Q and V, each a GRU
 over the 48-step window or an MLP (BatchNorm for Oracle) followed by a linear head. Here
 their parameters live in one :class:`~tensordict.TensorDict` with batch size ``[K]`` (agent
 k's tensors are row k), and the forward passes are plain functions of (params, inputs), the

@@ -1,4 +1,4 @@
-"""Meal schedules (SPEC §4), one per rollout, drawn from the rollout's seed.
+"""Meal schedules (protocol §4), one per rollout, drawn from the rollout's seed.
 
 A schedule is a list of meals (start minute since the rollout's midnight, grams). The
 simulator turns meals into *plate additions*: grams put on the patient's plate at a minute
@@ -21,7 +21,7 @@ from glucorl.patients import Patient
 
 MEAL_STREAM = 1  # seed-sequence key of the meal stream (the CGM noise uses RandomState(seed))
 
-# Slots: breakfast, snack, lunch, snack, dinner, snack (SPEC §4); times in hours.
+# Slots: breakfast, snack, lunch, snack, dinner, snack (protocol §4); times in hours.
 _PROB = (0.95, 0.3, 0.95, 0.3, 0.95, 0.3)
 _T_MEAN = (7.0, 9.5, 12.0, 15.0, 18.0, 21.5)
 _T_SD = (1.0, 0.5, 1.0, 0.5, 1.0, 0.5)
@@ -86,7 +86,7 @@ PREDICTABLE_AMOUNTS = ("harris-benedict", "per-kg")
 
 def predictable_slots(patient: Patient, time_sd_hours: float, amounts: str = "harris-benedict",
                       real_age: bool = False) -> list[Slot]:
-    """Paper §5.1.2 (SPEC §4): three meals a day, always eaten, at truncated-normal times
+    """Paper §5.1.2 (protocol §4): three meals a day, always eaten, at truncated-normal times
     (means 7.5, 13 and 19 h, bounds [5, 10], [10, 16], [16, 22] h, SD ``time_sd_hours``:
     0.1, 1 or 10 in the paper), constant amounts rounded to the gram: the Harris-Benedict
     means of breakfast, lunch and dinner, or (``amounts="per-kg"``) 0.7, 1.1 and 1.25 g per

@@ -3,7 +3,7 @@
 Everything here is a pure function of tensors whose leading dimension is the batch
 (rollouts). A row can be any patient with any seed: parameters are per row.
 
-State layout (13 values per row, SPEC §2):
+State layout (13 values per row, protocol §2):
     0 Qsto1, 1 Qsto2, 2 Qgut (mg); 3 Gp, 4 Gt (mg/kg); 5 Ip (pmol/kg);
     6 X, 7 I', 8 XL (pmol/L); 9 Il, 10 Isc1, 11 Isc2 (pmol/kg); 12 Gs (mg/kg).
 

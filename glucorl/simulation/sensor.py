@@ -1,4 +1,4 @@
-"""CGM sensor (SPEC §3) and insulin pump limits.
+"""CGM sensor (protocol §3) and insulin pump limits.
 
 Noise is simglucose's (``sensor/noise_gen.py``): e0 ~ N(0,1), then e <- PACF·(e + N(0,1))
 every 15 minutes, mapped through the Johnson SU transform xi + lambda·sinh((e - gamma)/delta),

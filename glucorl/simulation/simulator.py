@@ -104,7 +104,7 @@ class SimConfig:
 
     @property
     def dbar_scale(self) -> float:
-        """Factor of last_foodtaken (g) in Dbar (SPEC §2): 1000 (mg) or 1 (the paper's code)."""
+        """Factor of last_foodtaken (g) in Dbar (protocol §2): 1000 (mg) or 1 (the paper's code)."""
         return 1000.0 if self.dbar_units == "mg" else 1.0
 
 
@@ -328,7 +328,7 @@ class Simulator:
         self._init_rows(rows_t)
 
     def start_stored(self) -> None:
-        """Start every row from the authors' stored start (SPEC §3): the patient's model state
+        """Start every row from the authors' stored start (protocol §3): the patient's model state
         at t = 1440 min, the last ``config.history`` steps of the stored warm-up day as the
         history (so the first observation window is the table's last 48 steps), the eating
         model at its reset values (empty plate, last_Qsto of the patient's initial state,
@@ -576,7 +576,7 @@ class Simulator:
 
     # ----------------------------------------------------------------- loops
     def warm_up(self, controller: Controller, minutes: int = 1440) -> None:
-        """Simulate the history before a rollout (SPEC §3: one day) with ``controller``; the
+        """Simulate the history before a rollout (protocol §3: one day) with ``controller``; the
         rows must be at minute 0. Metrics start after it."""
         if bool((self.t != 0).any()):
             raise ValueError("warm_up needs every row at minute 0")
