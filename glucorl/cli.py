@@ -679,17 +679,21 @@ def cmd_paper(args: argparse.Namespace) -> int:
             req = json.loads(f.read_text())["request"]
         except (json.JSONDecodeError, KeyError):
             raise CliError(f"{f} is corrupt") from None
-        for k in ("scale", "patients", "restarts"):
+        for k in ("scale", "patients", "restarts", "updates"):
             given = getattr(args, k)
-            if given is not None and given != req[k]:
-                raise CliError(f"--{k} {given!r}: the folder's job has {req[k]!r}")
+            if given is not None and given != req.get(k):
+                raise CliError(f"--{k} {given!r}: the folder's job has {req.get(k)!r}")
         scale, patients, restarts = experiments.SCALES[req["scale"]], req["patients"], req["restarts"]
+        if req.get("updates"):
+            scale = scale.with_updates(req["updates"])
         cohort = req.get("cohort", "")
         if cohort and patient_table.cohort_text() not in ("", cohort):
             raise CliError("--patients-file: the folder's job ran on another patients file")
         patient_table.use_cohort(cohort, "the paper job's patients file") if cohort else None
     else:
         scale = experiments.SCALES[args.scale or "laptop"]
+        if args.updates:
+            scale = scale.with_updates(args.updates)
         patients, restarts = args.patients, args.restarts
         _pid_gains_for(args.pid_gains, ["pid", "pidma"], [n for n in patients or [] if not _builtin(n)])
         cohort = _cohort_of(patients or [])
@@ -721,7 +725,8 @@ def cmd_paper(args: argparse.Namespace) -> int:
                 raise CliError(str(exc)) from None
         print(paper.dry_run(scale, patients, restarts, cpus, args.updates_per_s, measured))
         return 0
-    job = paper.PaperJob(scale, out, patients, restarts, address=args.address, quiet=args.quiet,
+    job = paper.PaperJob(scale, out, patients, restarts, updates=req.get("updates") if args.resume else args.updates,
+                         address=args.address, quiet=args.quiet,
                          dashboard=not args.no_dashboard, logger=args.logger, cohort=cohort,
                          reconnect_minutes=args.reconnect_minutes)
     try:
@@ -891,6 +896,10 @@ def _paper_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scale", choices=["smoke", "laptop", "paper"], help="default: laptop")
     p.add_argument("--patients", type=_patients, help="default: the scale's (laptop: the three sources)")
     p.add_argument("--restarts", type=_positive(int), help="default: the scale's (paper: 3)")
+    p.add_argument("--updates", type=_positive(int), metavar="N",
+                   help="gradient updates per run of RL-Scratch, RL-MA, Oracle and the studies "
+                        "(RL-Trans: N/6), with no wall-minutes cap: the budget a learning curve "
+                        "chose (default: the scale's; laptop: 36,000 within minutes caps)")
     p.add_argument("--address", help="join a Ray cluster: auto or HOST:PORT (default: embedded local Ray)")
     _add_reconnect(p)
     p.add_argument("--resume", metavar="DIR", help="go on with the paper job in DIR")

@@ -77,6 +77,17 @@ class Scale:
     #: most of a smoke actor's cost
     collectors: int | None = None
 
+    def with_updates(self, updates: int) -> "Scale":
+        """This scale at a budget of ``updates`` per run: RL-Scratch, RL-MA, Oracle and the
+        studies train ``updates`` each, RL-Trans a sixth of it (the paper's 50 epochs against
+        300), and no stage has a wall-minutes cap, so that the budget, not the machine's
+        speed, decides what a run trains (a job that lasts several sittings)."""
+        if updates < 6:
+            raise ValueError(f"updates {updates}: a budget needs at least 6 updates per run")
+        return dataclasses.replace(self, train=self.train | {"updates": updates, "minutes": None},
+                                   trans=self.trans | {"updates": updates // 6, "minutes": None},
+                                   study=self.study | {"updates": updates, "minutes": None})
+
 
 SCALES = {
     "smoke": Scale("smoke", "smoke", 1, ("child#001", "adult#001"),
@@ -190,10 +201,12 @@ def plan(scale: Scale, patients: Sequence[str] | None = None, restarts: int | No
         ps = subset(study, patients, scale)
         if not ps:
             continue
-        stages += [Stage(f"train-{name}", "train", method="rl-scratch", patients=ps, restarts=1,
+        # the job's restarts (each on Table 1's seed base of the same restart): one run per
+        # setting cannot tell a setting from a lucky seed (the restarts study)
+        stages += [Stage(f"train-{name}", "train", method="rl-scratch", patients=ps, restarts=R,
                          overrides={"test_every": 0} | scale.study | over, study=name.split("-")[0], note=note),
                    Stage(f"test-{name}", "test", deps=(f"train-{name}",), method="rl-scratch", patients=ps,
-                         restarts=1, overrides=over, study=name.split("-")[0], note=note)]
+                         restarts=R, overrides=over, study=name.split("-")[0], note=note)]
     stages.append(Stage("report", "report", deps=tuple(s.name for s in stages)))
     return stages
 

@@ -108,6 +108,32 @@ def test_laptop_scale_gives_every_method_its_training_as_updates_per_run(capsys)
         assert f"{configs[s.name].updates:,} " in row, row
 
 
+def test_a_budget_in_updates_trains_every_stage_to_it_with_no_minutes_cap_and_studies_restarts(tmp_path, capsys):
+    """``paper --updates N`` (the budget a learning curve chose): RL-Scratch, RL-MA, Oracle and
+    the studies N updates per run, RL-Trans N/6, no wall cap (a job over several sittings must
+    not depend on the machine's speed); the studies train the job's restarts; the budget is
+    part of the folder's request, so a resume at another budget is refused."""
+    scale = ex.SCALES["laptop"].with_updates(60_000)
+    stages = ex.plan(scale, patient_table.all_names(), 3)
+    train = [s for s in stages if s.kind == "train"]
+    budgets = {s.name: ex.stage_config(s, scale).budget()[1] for s in train}
+    assert {b for n, b in budgets.items() if "rl-trans" not in n} == {60_000}
+    assert {b for n, b in budgets.items() if "rl-trans" in n} == {10_000}
+    assert all(ex.stage_config(s, scale).minutes is None for s in train)
+    assert {s.restarts for s in stages if s.study in ("termination", "action", "meals")} == {3}
+    assert ex.SCALES["laptop"].train["minutes"] == 90.0   # the scale itself unchanged
+    rc, out, err = run_main(["paper", "--scale", "laptop", "--patients", "adult#001", "--restarts", "3",
+                             "--updates", "60000", "--dry-run"], capsys)
+    assert rc == 0, err
+    assert re.search(r"^train-rl-scratch\s.*\s60,000\s", out, re.M) and re.search(r"^train-rl-trans-adult\s.*\s10,000\s", out, re.M)
+    # a folder's request holds its budget: another one on --resume is refused before anything runs
+    from workers.paper import PaperJob
+    job = PaperJob(scale, tmp_path, ["adult#001"], 3, updates=60_000)
+    (tmp_path / "paper.json").write_text(json.dumps(job._load()))
+    rc, _, err = run_main(["paper", "--resume", tmp_path, "--updates", "90000"], capsys)
+    assert rc == 2 and "--updates 90000" in err and "60000" in err
+
+
 def test_the_report_states_the_updates_per_run_of_every_training_stage(tmp_path):
     laptop = ex.SCALES["laptop"]
     stages = ex.plan(laptop)

@@ -131,7 +131,7 @@ def _evaluate(items: list[ex.Item], cfg, weights, rollouts: int, days: float):
 
 class PaperJob:
     def __init__(self, scale: ex.Scale, out: Path, patients: list[str] | None, restarts: int | None,
-                 *, address: str | None = None, quiet: bool = False, dashboard: bool = True,
+                 *, updates: int | None = None, address: str | None = None, quiet: bool = False, dashboard: bool = True,
                  logger: str = "tensorboard", cohort: str = "", reconnect_minutes: float = 0.0):
         self.scale, self.out, self.quiet, self.dashboard = scale, out, quiet, dashboard
         self.cohort = cohort   #: the patients file's CSV text ("": the 30 only)
@@ -142,6 +142,8 @@ class PaperJob:
         self.restarts = restarts or scale.restarts
         self.stages = ex.plan(scale, self.patients, self.restarts)
         self.request = {"scale": scale.name, "patients": self.patients, "restarts": self.restarts}
+        if updates:  # the budget of ``scale.with_updates`` (a folder without it: the scale's own)
+            self.request["updates"] = updates
         if cohort:
             self.request["cohort"] = cohort
 
