@@ -491,7 +491,8 @@ def _write(out: Path, tmp: Path, scale: ex.Scale, stages: Sequence[ex.Stage],
     numbers: dict[str, Any] = {}
     rep.h(1, TITLE)
     for section in (_section_settings, _section_training_compute, _section_table1, _section_table2,
-                    _section_baselines_all, _section_figures, _section_analyses):
+                    _section_baselines_all, _section_figures, _section_analyses, _section_claims,
+                    _section_stage_hours):
         section(rep, numbers, ctx)
     atomic_write_json(tmp / "tables.json", numbers)
     atomic_write_text(tmp / "report.md", rep.markdown(tmp))
@@ -566,6 +567,166 @@ def _section_training_compute(rep: Report, numbers: dict[str, Any], ctx: _Contex
                   _compute_rows(compute))
 
 
+def claim_results(ctx: _Context) -> list[dict[str, Any]]:
+    """Every claim of :data:`glucorl.claims.CLAIMS` with its figures and verdict on this job's
+    rows (glucorl.claims' rule): {"key", "text", "paper", "ours" (figures as text), "tests",
+    "verdict"}."""
+    from glucorl import claims as cl
+
+    m = ctx.methods
+    empty = Rows(np.array([], str), np.array([], int), {k: np.array([]) for k in ROLLOUT_COLUMNS})
+
+    def rows(x: Rows | None) -> Rows:
+        return empty if x is None else x
+
+    def versus(a: Rows | None, b: Rows | None, col: str = "risk", lower: bool = True) -> dict[str, Any]:
+        a, b = rows(a), rows(b)
+        b = b.on(a.pairs()) if len(a) else b
+        return cl.compare(a.cols[col], a.patient, b.cols[col], b.patient, lower=lower)
+
+    def variant(study: str) -> tuple[Rows | None, Rows | None]:
+        st = [s for s in ctx.stages if s.kind == "test" and s.study == study and s.name in ctx.data]
+        if not st or "rl-scratch" not in m:
+            return None, None
+        v = ctx.data[st[0].name].get("rl-scratch")
+        return (None, None) if v is None else (v, m["rl-scratch"].on(v.pairs()))
+
+    out: dict[str, dict[str, Any]] = {
+        "scratch_vs_pid": versus(m.get("rl-scratch"), m.get("pid")),
+        "scratch_vs_bb": versus(m.get("rl-scratch"), m.get("bb")),
+        "ma_vs_pidma": versus(m.get("rl-ma"), m.get("pidma")),
+        "oracle_bound": versus(m.get("oracle"), m.get("rl-scratch")),
+        "post_meal_insulin": versus(m.get("rl-scratch"), m.get("pid"), "post_meal_insulin", lower=False),
+    }
+    trans = versus(m.get("rl-trans"), m.get("rl-scratch"))   # "not worse": only a worse one refutes it
+    if trans["verdict"] == cl.NO_DIFFERENCE:
+        trans["verdict"] = cl.SUPPORTED
+    out["trans_vs_scratch"] = trans
+    curve = transfer_curve(ctx.out, ctx.stages, ctx.data, m.get("pid"))
+    if len(curve) > 1:
+        f, l_ = curve[0], curve[-1]
+        out["transfer_curve"] = cl.shares_grow((round(f["share_beating_pid"] * f["runs"] / 100), f["runs"]),
+                                               (round(l_["share_beating_pid"] * l_["runs"] / 100), l_["runs"]))
+        out["transfer_curve"]["epochs"] = l_["epochs"]
+    else:
+        out["transfer_curve"] = {"verdict": cl.NOT_TESTED}
+    out["rl_failures"] = cl.within_bound({k: v.cols["failure"] for k, v in m.items() if k not in ex.BASELINES})
+    sel = selection_rows(ctx)
+    rule = sel[1].get(SELECTION_RULE) if sel else None
+    for key, other in (("selection_vs_last", "last epoch"), ("selection_vs_lowest", "lowest validation risk")):
+        o = sel[1].get(other) if sel else None
+        out[key] = cl.compare_failures(rows(rule).cols["failure"], rows(o).cols["failure"])
+    t2 = table2_methods(ctx).get("rl-scratch") if ctx.R > 1 else None
+    out["restarts"] = versus(t2, m.get("rl-scratch")) if t2 is not None else {"verdict": cl.NOT_TESTED}
+    if t2 is not None:   # Table 2 is a subset of Table 1's rollouts: the pooled test only
+        out["restarts"]["paired"] = None
+    no_pen, with_pen = variant("termination")
+    out["termination"] = versus(no_pen, with_pen, lower=False)
+    act, base = variant("action")
+    a = versus(act, base)
+    if a["verdict"] == cl.NOT_SUPPORTED:   # the claim is two-sided: a difference either way
+        a["verdict"] = cl.SUPPORTED
+    out["action"] = a
+    meals = {s.name.split("-", 2)[2]: ctx.data[s.name] for s in ctx.stages
+             if s.kind == "test" and s.study == "meals" and s.name in ctx.data}
+    if {"0.1", "10"} <= set(meals) and all({"pid", "rl-scratch"} <= set(d) for d in meals.values()):
+        at = {sd: versus(meals[sd]["rl-scratch"], meals[sd]["pid"]) for sd in ("0.1", "10")}
+        margin = {sd: r["b"] - r["a"] for sd, r in at.items()}
+        verdict = (cl.SUPPORTED if at["0.1"]["verdict"] == cl.SUPPORTED and margin["0.1"] > margin["10"]
+                   else cl.NOT_SUPPORTED if margin["0.1"] <= margin["10"] and at["10"]["verdict"] == cl.SUPPORTED
+                   else cl.NO_DIFFERENCE)
+        out["meals"] = {"margins": margin, "at": at, "verdict": verdict}
+    else:
+        out["meals"] = {"verdict": cl.NOT_TESTED}
+    return [{"key": c.key, "text": c.text, "paper": c.paper, **_claim_cells(c.key, out[c.key]),
+             "verdict": out[c.key]["verdict"]} for c in cl.CLAIMS]
+
+
+def _claim_cells(key: str, r: dict[str, Any]) -> dict[str, str]:
+    """The claims table's "ours" and "tests" cells of one result."""
+    from glucorl import claims as cl
+
+    if r["verdict"] == cl.NOT_TESTED:
+        return {"ours": "-", "tests": "-"}
+    if key == "rl_failures":
+        return {"ours": ", ".join(f"{LABELS.get(k, k)} {v:.2f} %" for k, v in r["rates"].items()),
+                "tests": f"bound {r['bound']:.2f} %"}
+    if key == "meals":
+        return {"ours": f"PID − RL-Scratch: SD 0.1 h {r['margins']['0.1']:+.2f}, SD 10 h {r['margins']['10']:+.2f}",
+                "tests": f"RL vs PID Mood p: 0.1 h {_p(r['at']['0.1']['mood_p'])}, 10 h {_p(r['at']['10']['mood_p'])}"
+                         " (no test of the margins' difference)"}
+    if key == "transfer_curve":
+        return {"ours": f"{100 * r['b']:.1f} % of runs at 0 epochs, {100 * r['a']:.1f} % at {r['epochs']}",
+                "tests": f"Fisher p {_p(r['fisher_p'])}"}
+    if key.startswith("selection"):
+        return {"ours": f"{r['a']:.2f} % against {r['b']:.2f} % of rollouts failing",
+                "tests": f"binomial p {_p(r['binom_p'])}"}
+    unit = " %" if key == "post_meal_insulin" else ""
+    tests = f"Mood p {_p(r['mood_p'])}"
+    if r.get("paired"):
+        pr = r["paired"]
+        tests += f"; per patient {pr['better']}/{pr['worse']}/{pr['ties']} better/worse/tied, Wilcoxon p {_p(pr['wilcoxon_p'])}"
+    else:
+        tests += "; pooled only"
+    return {"ours": f"{r['a']:.2f}{unit} against {r['b']:.2f}{unit}", "tests": tests}
+
+
+def _section_claims(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
+    """The paper's claims, one line each: the paper's figure, ours, the tests and the verdict
+    (glucorl.claims: pooled and per-patient tests must agree)."""
+    from glucorl import claims as cl
+
+    results = claim_results(ctx)
+    numbers["claims"] = results
+    rep.h(2, "The paper's claims")
+    rep.p(f"Each claim on this job's test rollouts (same patients and seeds on both sides). Verdict: "
+          f"\"{cl.SUPPORTED}\" where Mood's median test over the rollouts and the Wilcoxon test over the "
+          f"patients' medians both show the claimed direction at p < {cl.RULE.alpha:g} (with fewer than "
+          f"{cl.RULE.min_patients} patients the pooled test alone), \"{cl.NOT_SUPPORTED}\" where both show "
+          f"the opposite, \"{cl.NO_DIFFERENCE}\" otherwise, \"{cl.NOT_TESTED}\" where the job has no rows "
+          f"for it (glucorl/claims.py).")
+    rep.table(["Claim", "Paper", "Ours", "Tests", "Verdict"],
+              [[r["text"], r["paper"] or "-", r["ours"], r["tests"], r["verdict"]] for r in results])
+
+
+def stage_hours(stages: Sequence[ex.Stage], state: dict[str, Any]) -> list[dict[str, Any]]:
+    """Per stage: the estimate paper.json kept when the job started (the dry run's, at the
+    reference rates on the cluster's CPUs) and the wall hours its attempts took (every launch,
+    failed and interrupted attempts included; a launch killed outright, SIGKILL or a lost
+    machine, loses its running attempt's time); None where either is unknown."""
+    est = state.get("estimate", {}).get("seconds", {})
+    rows = []
+    for s in stages:
+        st = state.get("stages", {}).get(s.name, {})
+        spent = st.get("wall_seconds", st.get("seconds"))
+        e = est.get(s.name)
+        rows.append({"stage": s.name, "status": st.get("status", "not run"),
+                     "estimate_hours": None if e is None else e / 3600,
+                     "hours": None if spent is None else spent / 3600,
+                     "ratio": spent / e if spent is not None and e else None})
+    return rows
+
+
+def _section_stage_hours(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
+    """Hours per stage: the plan's estimate beside what each stage took (:func:`stage_hours`)."""
+    rows = stage_hours(ctx.stages, ctx.state)
+    numbers["stage_hours"] = rows
+    if not any(r["hours"] is not None for r in rows):
+        return
+    cpus = ctx.state.get("estimate", {}).get("cpus")
+    rep.h(2, "Hours per stage")
+    rep.p("The estimate the job kept when it started (the dry run's, at the reference rates"
+          + (f" on {cpus:g} CPUs" if cpus else "") + ") beside the wall hours of the stage's attempts, "
+          "over every launch; actual / estimate > 1: slower than planned.")
+    h = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+    done = [r for r in rows if r["hours"] is not None and r["estimate_hours"] is not None]
+    total = [["total", "", h(sum(r["estimate_hours"] for r in done)), h(sum(r["hours"] for r in done)),
+              f"{sum(r['hours'] for r in done) / max(1e-9, sum(r['estimate_hours'] for r in done)):.2f}"]] if done else []
+    rep.table(["Stage", "Status", "Estimate (h)", "Actual (h)", "Actual / estimate"],
+              [[r["stage"], r["status"], h(r["estimate_hours"]), h(r["hours"]),
+                "-" if r["ratio"] is None else f"{r['ratio']:.2f}"] for r in rows] + total)
+
+
 def _section_table1(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
     """Table 1: every method over every restart, on all patients and per age group, with the
     tests against PID and BB."""
@@ -595,6 +756,19 @@ def _section_table2(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None
     """Table 2: the RL methods on the restart each patient's selection picks (RL-Trans: over
     its age groups' stages), the baselines on every restart; all patients only."""
     rep.h(2, "Table 2: the best restart per patient")
+    t2_methods = table2_methods(ctx)
+    t2 = table(t2_methods) if t2_methods else {}
+    numbers["table2"] = t2
+    rep.p(f"The restart each patient's selection picks (validation risk of its selected epoch); "
+          f"baselines over every restart's seeds. With {ctx.R} restart(s), Table 2 "
+          + ("equals Table 1." if ctx.R == 1 else "is a subset of Table 1."))
+    if "all" in t2:
+        rep.table(TABLE_HEAD, table_rows(t2["all"]))
+
+
+def table2_methods(ctx: _Context) -> dict[str, Rows]:
+    """Table 2's rows: the RL methods on the restart each patient's selection picks (RL-Trans:
+    over its age groups' stages), the baselines on every restart."""
     t2_methods = {k: v for k, v in ctx.methods.items() if k in ex.BASELINES}
     for m in RL_TABLE2:
         if m not in ctx.methods:
@@ -605,13 +779,7 @@ def _section_table2(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None
         else:
             chosen = best_restarts(ctx.out / f"train-{m}", ctx.patients, ctx.R)
         t2_methods[m] = ctx.methods[m].on(chosen)
-    t2 = table(t2_methods) if t2_methods else {}
-    numbers["table2"] = t2
-    rep.p(f"The restart each patient's selection picks (validation risk of its selected epoch); "
-          f"baselines over every restart's seeds. With {ctx.R} restart(s), Table 2 "
-          + ("equals Table 1." if ctx.R == 1 else "is a subset of Table 1."))
-    if "all" in t2:
-        rep.table(TABLE_HEAD, table_rows(t2["all"]))
+    return t2_methods
 
 
 def _section_baselines_all(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
@@ -673,26 +841,39 @@ def _section_model_selection(rep: Report, numbers: dict[str, Any], ctx: _Context
     """Model selection four ways: RL-Scratch's test figures at the last epoch, at the lowest
     validation risk, by the rule and by the rule with the safety screen, on the first selection
     or restarts test stage."""
+    got = selection_rows(ctx)
+    if got is None:
+        return
+    sel_stage, rows_ = got
+    rep.h(3, f"Model selection (RL-Scratch, restarts-study patients: {sel_stage.name})")
+    t = {k: entry(v, {}) for k, v in rows_.items()}
+    numbers["selection"] = t
+    rep.table(["Rule", "Patients", "% failure", "Risk"],
+              [[k, str(v["n_patients"]), f"{v['fail_rate']:.2f}", _iqr(v["risk"])] for k, v in t.items()])
+
+
+SELECTION_RULE = "lowest risk with min BG ≥ 30 (the rule)"
+
+
+def selection_rows(ctx: _Context) -> tuple[ex.Stage, dict[str, Rows]] | None:
+    """The model-selection study's rows by rule (last epoch, lowest validation risk, the rule,
+    the rule with the screen) from the first selection or restarts test stage; None without."""
     sel_stage = next((s for s in ctx.stages if s.kind == "test" and s.study in ("selection", "restarts")
                       and "rl-scratch@last" in ctx.data.get(s.name, {})), None)
     if sel_stage is None:
-        return
+        return None
     sel_rows = ctx.data[sel_stage.name]
     study = sel_rows["rl-scratch@last"].pairs()
-    rep.h(3, f"Model selection (RL-Scratch, restarts-study patients: {sel_stage.name})")
     rows_ = {"last epoch": sel_rows["rl-scratch@last"],
              "lowest validation risk": sel_rows["rl-scratch@lowest-risk"]}
-    rule, screened = "lowest risk with min BG ≥ 30 (the rule)", "the rule with the safety screen"
+    rule, screened = SELECTION_RULE, "the rule with the safety screen"
     if "rl-scratch@screened" in sel_rows:      # the stage tested the authors' rule
         rows_ |= {rule: sel_rows["rl-scratch"].on(study), screened: sel_rows["rl-scratch@screened"]}
     elif "rl-scratch@rule" in sel_rows:        # the stage tested the screened pick
         rows_ |= {rule: sel_rows["rl-scratch@rule"], screened: sel_rows["rl-scratch"].on(study)}
     else:                                      # a stage tested before the screen was built
         rows_[rule] = sel_rows["rl-scratch"].on(study)
-    t = {k: entry(v, {}) for k, v in rows_.items()}
-    numbers["selection"] = t
-    rep.table(["Rule", "Patients", "% failure", "Risk"],
-              [[k, str(v["n_patients"]), f"{v['fail_rate']:.2f}", _iqr(v["risk"])] for k, v in t.items()])
+    return sel_stage, rows_
 
 
 def _section_random_restarts(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:

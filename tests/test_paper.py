@@ -249,6 +249,21 @@ def test_smoke_paper_job_every_stage_killed_between_stages_resumed_and_a_failed_
     assert {"mood_p_vs_pid", "binom_p_vs_bb"} <= set(tables["table1"]["all"]["rl-scratch"])
     assert [c["epochs"] for c in tables["transfer"]] == [0, 1, 2]
     assert {"selection", "termination", "action", "meals", "post_meal_insulin"} <= set(tables)
+    # the dry run's estimate kept at the start beside every stage's hours (over both launches)
+    hours = {r["stage"]: r for r in tables["stage_hours"]}
+    assert set(hours) == set(st) and all(r["estimate_hours"] > 0 and r["hours"] > 0 for r in hours.values())
+    assert st["baselines"]["wall_seconds"] == before["baselines"]["wall_seconds"]   # not run again
+    assert "## Hours per stage" in (rep / "report.md").read_text()
+    # every claim of the paper has a line; the smoke job tests those of Table 1 and the studies
+    from glucorl import claims
+    verdicts = {c["key"]: c["verdict"] for c in tables["claims"]}
+    assert list(verdicts) == [c.key for c in claims.CLAIMS]
+    assert set(verdicts.values()) <= {claims.SUPPORTED, claims.NOT_SUPPORTED, claims.NO_DIFFERENCE, claims.NOT_TESTED}
+    tested = {k for k, v in verdicts.items() if v != claims.NOT_TESTED}
+    assert {"scratch_vs_pid", "scratch_vs_bb", "ma_vs_pidma", "oracle_bound", "rl_failures", "transfer_curve",
+            "selection_vs_last", "termination", "action", "meals"} <= tested
+    assert "restarts" not in tested   # one restart: Table 2 is Table 1
+    assert "## The paper's claims" in (rep / "report.md").read_text()
     figures = sorted((rep / "figures").glob("*.png"))
     names = {f.name for f in figures}
     assert {"risk_by_patient.png", "one_day.png", "transfer.png", "learning_train-rl-scratch.png"} <= names
@@ -295,3 +310,15 @@ def test_laptop_scale_studies_restarts_in_a_stage_of_their_own_outside_table_1()
     # (unscreened: the laptop stage screens) checkpoints
     e = ex.estimate(te, laptop, 2, ex.StageRates(sim=1e6))
     assert e["rollout_days"] == 4 * 21 * 100 * 10
+
+
+def test_hours_per_stage_put_the_kept_estimate_beside_the_attempts_hours():
+    stages = ex.plan(ex.SCALES["smoke"], ["adult#001"])
+    state = {"estimate": {"cpus": 2, "seconds": {"baselines": 360.0, "train-rl-scratch": 1800.0}},
+             "stages": {"baselines": {"status": "done", "wall_seconds": 720.0},
+                        "train-rl-scratch": {"status": "interrupted", "wall_seconds": 900.0},
+                        "test-rl-scratch": {"status": "done", "seconds": 36.0}}}   # a folder from before
+    rows = {r["stage"]: r for r in report.stage_hours(stages, state)}
+    assert rows["baselines"]["ratio"] == 2.0 and rows["train-rl-scratch"]["hours"] == 0.25
+    assert rows["test-rl-scratch"]["hours"] == 0.01 and rows["test-rl-scratch"]["ratio"] is None
+    assert rows["report"]["status"] == "not run" and rows["report"]["hours"] is None

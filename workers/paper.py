@@ -201,6 +201,11 @@ class PaperJob:
         except jobs.JobError as exc:
             raise PaperError(str(exc)) from None
         self.out.mkdir(parents=True, exist_ok=True)
+        if "estimate" not in self.state:   # the dry run's figures, kept beside the hours spent
+            cpus = float(ray.cluster_resources().get("CPU", 1))
+            self.state["estimate"] = {"cpus": cpus, "rates": "reference", "seconds": {
+                s.name: ex.estimate(s, self.scale, cpus, ex.reference_rates(s, self.scale))["seconds"]
+                for s in self.stages}}
         self._save()
         ran = False
         try:
@@ -242,7 +247,10 @@ class PaperJob:
             self._log(f"== {stage.name} ({stage.kind}; attempt {st['attempts']})")
             t0 = time.monotonic()
             try:
-                getattr(self, f"_stage_{stage.kind}")(stage)
+                try:
+                    getattr(self, f"_stage_{stage.kind}")(stage)
+                finally:   # every attempt's hours, interrupted and failed ones too (over launches)
+                    st["wall_seconds"] = st.get("wall_seconds", 0.0) + time.monotonic() - t0
             except KeyboardInterrupt:
                 st["status"] = "interrupted"
                 self._save()
