@@ -13,7 +13,7 @@ the actor kept its state (the same pid, the counter going on), the gap in answer
     python bench/gcs_ft.py                  # both, 20 s before the kill, 5 s outage
     python bench/gcs_ft.py --json out.json
 
-The figures and what they mean for a training job are in the README's survival table.
+The figures and what they mean for a training job are in docs/ray.md's survival table.
 """
 from __future__ import annotations
 
