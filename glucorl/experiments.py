@@ -210,26 +210,26 @@ def skipped_studies(scale: Scale, patients: Sequence[str]) -> list[str]:
 
 # ------------------------------------------------------------------------ cost estimate
 # Reference rates: each measured once, in December 2026, on this project's 2-core development
-# machine (whose speed varied ~2x by the hour: NOTES.md) by the bench named, and typed in
+# machine (whose speed varied ~2x by the hour: docs/agents.md) by the bench named, and typed in
 # here. They are not the speeds of the machine that reads them: ``launch.py paper --dry-run
 # --calibrate`` measures the same quantities there (glucorl/calibration.py).
 
 #: agent-updates/s of one stacked learner on one torch thread, eager (the CPU default: SAC's
 #: ``compile="auto"`` is eager there), batch 256 per agent, by network kind and group size K:
-#: bench/learner_throughput.py, the README's learner table, the laptop MLP 2x64 at K = 1, 30,
+#: bench/learner_throughput.py, docs/ray.md's learner table, the laptop MLP 2x64 at K = 1, 30,
 #: 90 and the paper GRU 2x128 at K = 1, 30 (the GRU with its former layer that sliced its
 #: input in the time loop). Other networks of a kind (Oracle's, with BatchNorm) get these.
 REFERENCE_UPDATE_RATES = {("mlp", 1): 272.5, ("mlp", 30): 634.1, ("mlp", 90): 672.0,
                           ("gru", 1): 0.5, ("gru", 30): 0.2}
 #: patient-minutes/s of one process running the baselines end to end (set-up, 5-minute steps,
 #: metrics; batches of 3,000 rollouts): bench/baseline_table.py ran BB, PID and PID-MA on
-#: 3 x 3,000 ten-day rollouts in 140 s (the README's baseline section), 0.93 M. On the same
+#: 3 x 3,000 ten-day rollouts in 140 s (docs/baselines.md), 0.93 M. On the same
 #: day bench/sim_throughput.py measured the simulator's steps alone at 2.4 M (batch 30,000).
 REFERENCE_BASELINE_RATE = 3 * 3000 * 10 * 1440 / 140.0
 #: patient-minutes/s of one process evaluating RL policies end to end: bench/distributed_throughput.py,
 #: one evaluator actor took a checkpoint of 30 laptop runs (MLP 2x64, the 30 policies stacked
 #: in one batch of 3,000 rows) to their validation (4 rollouts x 2 days) and test (100 x 10
-#: days) figures in 36.3 s (README): 30 x 1,008 rollout-days x 1,440 min / 36.3 s = 1.2 M.
+#: days) figures in 36.3 s (docs/ray.md): 30 x 1,008 rollout-days x 1,440 min / 36.3 s = 1.2 M.
 #: A test stage evaluates one checkpoint per task (100 rows), slower per patient-minute.
 REFERENCE_POLICY_RATE = 30 * (4 * 2 + 100 * 10) * 1440 / 36.3
 #: seconds of the report stage (a round figure: it reads the results and draws the figures)

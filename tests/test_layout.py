@@ -55,26 +55,36 @@ def test_the_job_request_and_folder_are_ray_free():
     assert _under(names, "ray") == [] and _under(names, "workers") == []
 
 
-def test_no_tracked_text_file_names_a_path_of_the_machine_it_was_made_on():
-    """A reader of the repository has none of the development machine's folders: a committed
-    text file says a path relative to the repo (or as a command), never the checkout's parent
-    folder."""
+def _tracked_texts():
+    """(name, text) of every tracked text file but this one (binary and data files left out)."""
     import subprocess
 
     files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True).stdout.split()
     if not files:
         pytest.skip("not a git checkout")
-    parent = ROOT.parent   # a folder of the machine, unless it is the root or a shared system folder
-    if len(parent.parts) < 2 or str(parent) in {"/tmp", "/home", "/root", "/usr", "/opt", "/var", "/srv"}:
-        pytest.skip(f"the checkout's parent {parent} is not a folder of one machine")
-    needles = {str(parent) + "/"}
-    bad = []
     for name in files:
         if name.endswith((".png", ".gz", ".pt", ".csv", ".jpg")) or name == "tests/test_layout.py":
             continue
         try:
-            text = (ROOT / name).read_text()
+            yield name, (ROOT / name).read_text()
         except (UnicodeDecodeError, FileNotFoundError):
             continue
-        bad += [f"{name}: {n}" for n in needles if n in text]
+
+
+def test_no_tracked_text_file_names_a_path_of_the_machine_it_was_made_on():
+    """A reader of the repository has none of the development machine's folders: a committed
+    text file says a path relative to the repo (or as a command), never the checkout's parent
+    folder."""
+    parent = ROOT.parent   # a folder of the machine, unless it is the root or a shared system folder
+    if len(parent.parts) < 2 or str(parent) in {"/tmp", "/home", "/root", "/usr", "/opt", "/var", "/srv"}:
+        pytest.skip(f"the checkout's parent {parent} is not a folder of one machine")
+    needle = str(parent) + "/"
+    assert [name for name, text in _tracked_texts() if needle in text] == []
+
+
+def test_the_repository_points_to_nothing_outside_itself():
+    """The protocol is docs/protocol.md: no tracked file names the notes it was written from
+    (a SPEC.md or NOTES.md beside the checkout) or a folder next to it (../shared)."""
+    needles = ("SPEC.md", "NOTES.md", "../shared")
+    bad = [f"{name}: {n}" for name, text in _tracked_texts() for n in needles if n in text]
     assert bad == []

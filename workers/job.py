@@ -201,7 +201,7 @@ class ActorPlan:
 
 
 #: logical CPUs of a collector: it steps its rows' simulator and the policy's forward, about
-#: 3 % of a core at K = 30 and utd 0.5 (NOTES.md), so it never holds a whole core
+#: 3 % of a core at K = 30 and utd 0.5 (docs/agents.md), so it never holds a whole core
 COLLECTOR_CPUS = 0.25
 #: torch threads of one learner at most (more threads help small matmuls less and less)
 MAX_LEARNER_THREADS = 8

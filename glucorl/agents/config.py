@@ -16,7 +16,7 @@
             of wall time), rewards × 0.01 (order-1 targets for the critics), and insulin =
             max(0, basal + a·ω_b) with ω_b = 5·basal (a = 0 is the basal rate; the
             paper's 43.2·basal puts "basal" at a = 0.023 and half the action space at "no
-            insulin", the trap NOTES.md measured). RL-MA has no residual basal: the
+            insulin", the trap measured in docs/agents.md). RL-MA has no residual basal: the
             authors' map max(0, a·ω_b + bolus/5) puts no basal under the bolus (protocol §5;
             ``env.ma_map``), with the same ω_b = 5·basal. Validation on 32 two-day rollouts
             on new validation seeds every epoch (as the authors', more of them: a policy

@@ -18,7 +18,7 @@ costs 5 network forwards: π(s), Q(s, a), Q(s, ã), V(s), V_target(s').
 
 Why not TorchRL's ``SACLoss`` (which takes this form when given ``value_network``): its
 parameters are one set per loss and its temperature one scalar, so K agents would be K loss
-objects stepped in a Python loop (the overhead NOTES.md measured: ~70% of an update's time
+objects stepped in a Python loop (the overhead measured in docs/agents.md: ~70% of an update's time
 at batch 256), and running it over stacked parameters would need ``vmap`` over the networks,
 which ``nn.GRU`` does not support. Here the loss is written on TensorDicts over [K, ...]
 tensors, and nothing couples the agents:
