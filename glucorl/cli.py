@@ -323,7 +323,7 @@ def _setting(text: str) -> tuple[str, object]:
 
 #: train options that define the job (a resume may repeat them, never change them): the
 #: fields of :class:`glucorl.jobs.TrainRequest` (rl-pop's --test-patients are its patients)
-JOB_OPTIONS = ("method", "patients", "preset", "restarts", "epochs", "minutes", "settings",
+JOB_OPTIONS = ("method", "patients", "preset", "restarts", "epochs", "minutes", "updates", "settings",
                "source_checkpoint", "collectors", "device", "group_size", "train_patients",
                "test_patients")
 
@@ -374,7 +374,7 @@ def _cohort_of(names: Sequence[str]) -> str:
 def _train_request(args: argparse.Namespace, saved: dict | None):
     """The :class:`~glucorl.jobs.TrainRequest` of the command line, or the saved one of a
     resume (which the options given must repeat)."""
-    from glucorl.jobs import TrainRequest
+    from glucorl.jobs import BUDGETS, TrainRequest
 
     given = {k: getattr(args, k) for k in JOB_OPTIONS if getattr(args, k, None) not in (None, [])}
     if "settings" in given:
@@ -385,8 +385,13 @@ def _train_request(args: argparse.Namespace, saved: dict | None):
         _population_patients(given, given.get("method"))
     if saved is not None:
         req = saved["request"]
-        changed = [f"--{k.replace('_', '-')} {v!r} (saved: {req.get(k)!r})" for k, v in given.items()
-                   if req.get(k) != v]
+
+        def saved_value(k: str):   # a budget of an older folder may be in its settings
+            v = req.get(k)
+            return req.get("settings", {}).get(k) if v is None and k in BUDGETS else v
+
+        changed = [f"--{k.replace('_', '-')} {v!r} (saved: {saved_value(k)!r})" for k, v in given.items()
+                   if saved_value(k) != v]
         if changed:
             raise CliError("the resume folder was made by another job: " + ", ".join(changed))
         return TrainRequest.from_dict(req)
@@ -398,11 +403,8 @@ def _train_request(args: argparse.Namespace, saved: dict | None):
 def cmd_train(args: argparse.Namespace) -> int:
     """Train on Ray: collectors, replay buffer, learner per run; a shared evaluator pool
     (``workers.job.train``)."""
-    import warnings
-
-    from glucorl.agents.checkpoints import TrustedCheckpointWarning
     from glucorl.jobs import JobError, JobFolder
-    from workers import job as jobs
+    from workers.job import RayOptions
 
     try:
         if args.resume:
@@ -423,15 +425,34 @@ def cmd_train(args: argparse.Namespace) -> int:
         args.settings += [(f"env.sim.{k}", v) for k, v in (args.meals or {}).items()]
         args.settings += [("env.warmup", args.warmup)] if args.warmup else []
         request = _train_request(args, saved)
-        with warnings.catch_warnings():   # a trusted source was said above, in one line
+    except JobError as exc:
+        raise CliError(str(exc)) from None
+    options = RayOptions(address=args.address, dashboard=not args.no_dashboard,
+                         reconnect_minutes=args.reconnect_minutes, evaluators=args.evaluators,
+                         parallel_groups=args.parallel_groups, learner_threads=args.learner_threads,
+                         gpus_per_group=args.gpus_per_group, max_recoveries=args.max_recoveries,
+                         stall_s=args.stall_seconds, wait_s=args.wait_minutes * 60)
+    return train_job(request, out, options, resume=saved is not None, progress=not args.quiet,
+                     logger=args.logger, trust_checkpoint=args.trust_checkpoint)
+
+
+def train_job(request, out: Path, options, *, resume: bool, progress: bool, logger: str,
+              trust_checkpoint: bool = False) -> int:
+    """Run the training job of ``request`` (a :class:`~glucorl.jobs.TrainRequest`) in ``out``
+    (``workers.job.train`` with the :class:`~workers.job.RayOptions` ``options``) and print
+    its result lines. Returns the exit code: 0 done, 1 a group failed, 130 interrupted;
+    raises :class:`CliError` for a job that cannot run."""
+    import warnings
+
+    from glucorl.agents.checkpoints import TrustedCheckpointWarning
+    from glucorl.jobs import JobError
+    from workers import job as jobs
+
+    try:
+        with warnings.catch_warnings():   # a trusted source was said before, in one line
             warnings.filterwarnings("ignore", category=TrustedCheckpointWarning)
-            result = jobs.train(request, out, resume=saved is not None, address=args.address,
-                                dashboard=not args.no_dashboard, progress=not args.quiet,
-                                evaluators=args.evaluators, parallel_groups=args.parallel_groups,
-                                learner_threads=args.learner_threads, gpus_per_group=args.gpus_per_group,
-                                max_recoveries=args.max_recoveries, logger=args.logger,
-                                reconnect_minutes=args.reconnect_minutes, stall_s=args.stall_seconds,
-                                wait_s=args.wait_minutes * 60, trust_checkpoint=args.trust_checkpoint)
+            result = jobs.train(request, out, options, resume=resume, progress=progress,
+                                logger=logger, trust_checkpoint=trust_checkpoint)
     except KeyboardInterrupt:   # Ctrl-C, or `docker stop` (SIGTERM: workers.job.sigterm_as_interrupt)
         print(f"interrupted: the run state is saved at every epoch; go on with "
               f"`python launch.py train --resume {out}`", file=sys.stderr)
@@ -615,22 +636,22 @@ def cmd_run(args: argparse.Namespace) -> int:
     import json
     import statistics
 
-    from glucorl.jobs import JobError, JobFolder
+    from glucorl.jobs import JobError, JobFolder, TrainRequest
+    from workers.job import RayOptions
 
     out = _output_dir(args.out)
     folder = JobFolder(out)
-    quiet = ["--quiet"] if args.quiet else []
-    job = ["--resume", str(out)] if folder.job.exists() else [
-        "--method", "rl-scratch", "--patients", ",".join(args.patients), "--preset", "laptop",
-        "--restarts", str(args.restarts), "--minutes", str(args.minutes), "--set", f"updates={args.updates}",
-        "--set", f"test_rollouts={args.rollouts}", "--out", str(out)]
-    rc = main(["train", *job, "--logger", args.logger, *quiet])
-    if rc or not folder.summary.exists():
-        return rc
-    try:  # the job's own request: a resumed job's restarts and budget, not this command line's
-        request = folder.saved()["request"]
+    resume = folder.job.exists()
+    try:  # a resumed job is the folder's own (its restarts and budget, not this command line's)
+        request = (TrainRequest.from_dict(folder.saved()["request"]) if resume else
+                   TrainRequest("rl-scratch", tuple(args.patients), preset="laptop", restarts=args.restarts,
+                                minutes=args.minutes, updates=args.updates,
+                                settings={"test_rollouts": args.rollouts}))
     except JobError as exc:
         raise CliError(str(exc)) from None
+    rc = train_job(request, out, RayOptions(), resume=resume, progress=not args.quiet, logger=args.logger)
+    if rc or not folder.summary.exists():
+        return rc
     summary = json.loads(folder.summary.read_text())
     per_patient, unsafe = summary.get("patients", {}), summary.get("unsafe", [])
     records = [json.loads(f.read_text()) for f in folder.run_records()]
@@ -638,11 +659,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     medians = {m: statistics.median(v[m]["risk_median"] for v in per_patient.values())
                for m in ("rl-scratch", "pid", "bb") if all(m in v for v in per_patient.values())}
     print()
-    restarts, budget = request["restarts"], request["settings"].get("updates", args.updates)
+    # the budget of updates: the request's own (a folder of an older glucorl: its settings')
+    restarts, budget = request.restarts, request.updates or request.settings.get("updates")
     print(f"main job: RL-Scratch on {', '.join(per_patient)}, "
           + (f"{restarts} restarts each (the one with the best validation tested), " if restarts > 1 else "")
           + f"{updates:,} updates per run"
-          + (" (stopped by the --minutes cap)" if updates < budget else ""))
+          + (" (stopped by the --minutes cap)" if budget and updates < budget else ""))
     if len(medians) == 3:
         rl, pid, bb = medians["rl-scratch"], medians["pid"], medians["bb"]
         fails = max(v["rl-scratch"]["fail_rate"] for v in per_patient.values())
@@ -840,6 +862,9 @@ def _train_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", choices=["paper", "laptop", "smoke"], help="default: laptop")
     p.add_argument("--restarts", type=_positive(int), help="random restarts per patient (default 1)")
     p.add_argument("--epochs", type=_positive(int), help="override the preset's epoch count")
+    p.add_argument("--updates", type=_positive(int),
+                   help="budget of gradient updates per run: training ends at the first epoch end "
+                        "where every run has done them (the same as --set updates=N)")
     p.add_argument("--minutes", type=_positive(float), help="wall-time budget of each run's training")
     p.add_argument("--set", dest="settings", action="append", type=_setting, default=[],
                    metavar="KEY=VALUE", help="any config field, e.g. utd=0.5, env.reward_scale=0.1")

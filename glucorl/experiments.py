@@ -240,8 +240,8 @@ REPORT_SECONDS = 30.0
 class StageRates:
     """The two speeds a stage's cost follows from (:func:`estimate`)."""
 
-    updates: float = 0.0   #: train: agent-updates/s of the stage's learner (its runs as one group)
-    sim: float = 0.0       #: patient-minutes/s of one process running the stage's evaluations
+    update_rate: float = 0.0   #: train: agent-updates/s of the stage's learner (its runs as one group)
+    sim: float = 0.0           #: patient-minutes/s of one process running the stage's evaluations
 
 
 def reference_update_rate(net_kind: str, K: int) -> float:
@@ -275,8 +275,8 @@ def _evaluation_seconds(days: float, rates: StageRates, cpus: float, tasks: int)
 
 def estimate(stage: Stage, scale: Scale, cpus: float, rates: StageRates) -> dict[str, float]:
     """Updates per run, rollout-days and wall seconds of a stage on ``cpus`` CPUs at ``rates``
-    (a pure function of them): a training stage's learner at ``rates.updates`` for the updates
-    its budget of epochs and updates gives (``TrainConfig.budget``; ``capped``: its
+    (a pure function of them): a training stage's learner at ``rates.update_rate`` for the updates
+    its budget of epochs and updates gives (``TrainConfig.budget``, ``Budget.planned``; ``capped``: its
     ``minutes`` end it sooner at these rates, and the updates are what the minutes allow) and,
     without a minutes cap, its validations in one process at ``rates.sim`` (rollout-days: the
     validation of every epoch); an evaluation stage's tasks (one per baseline, one per tested
@@ -301,13 +301,14 @@ def estimate(stage: Stage, scale: Scale, cpus: float, rates: StageRates) -> dict
             days, tasks = 2 * days, runs + 1
         return {"runs": runs, "updates_per_run": 0, "rollout_days": days,
                 "seconds": _evaluation_seconds(days, rates, cpus, tasks)}
-    epochs, updates = cfg.budget()
-    seconds = updates * runs / rates.updates
+    budget = cfg.budget
+    epochs, updates = budget.planned()
+    seconds = updates * runs / rates.update_rate
     capped = cfg.minutes is not None and seconds > 60.0 * cfg.minutes
     if capped:
         seconds = 60.0 * cfg.minutes
-        updates = rates.updates * seconds / runs
-        epochs = min(epochs, cfg.epochs_for(updates))
+        updates = rates.update_rate * seconds / runs
+        epochs = min(epochs, budget.epochs_for(updates))
     val_days = epochs * runs * cfg.val_rollouts * cfg.val_days
     if cfg.minutes is None:  # within a minutes cap the validations run beside the learner
         seconds += val_days * 1440 / rates.sim

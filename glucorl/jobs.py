@@ -38,6 +38,8 @@ if TYPE_CHECKING:  # the config pulls in torch and TorchRL: a folder's paths nee
     from glucorl.agents.config import TrainConfig
 
 JOB_FORMAT = "glucorl-job-2"
+#: the budgets of a run that a request gives as fields of its own (``TrainConfig`` fields too)
+BUDGETS = ("epochs", "updates", "minutes")
 METHODS = ("rl-scratch", "rl-trans", "rl-ma", "oracle", "rl-pop")
 
 
@@ -299,8 +301,10 @@ class TrainRequest:
     """What a training job is asked to do: the fields of job.json's ``request`` (a resume must
     ask the same). ``patients``: one run per patient and restart (rl-pop: its test patients,
     and ``train_patients`` the patients its one policy trains on); ``settings``: config
-    overrides by dotted key (``utd``, ``env.reward_scale``, ...); ``epochs``/``minutes``:
-    budget overrides (minutes of wall time per run); ``collectors`` per group and
+    overrides by dotted key (``utd``, ``env.reward_scale``, ...); ``epochs``/``updates``/
+    ``minutes``: budget overrides per run (updates: the learner's per run; minutes of wall
+    time; a budget given here and in ``settings`` too is refused), see
+    :class:`~glucorl.agents.budget.Budget`; ``collectors`` per group and
     ``group_size`` (runs per stacked learner): None for the cluster's defaults; ``cohort``:
     the CSV text of the patients file whose patients it names ("": simglucose's 30 only),
     kept in job.json and every config so workers, resumes and checkpoints know them."""
@@ -311,6 +315,7 @@ class TrainRequest:
     restarts: int = 1
     epochs: int | None = None
     minutes: float | None = None
+    updates: int | None = None
     settings: Mapping[str, Any] = field(default_factory=dict)
     source_checkpoint: str | None = None
     collectors: int | None = None
@@ -339,12 +344,16 @@ class TrainRequest:
             raise JobError("rl-pop trains one policy on train_patients: none given")
         if self.method != "rl-pop" and self.train_patients:
             raise JobError("train_patients: only rl-pop trains on one set of patients and tests on another")
-        for k in ("restarts", "epochs", "collectors", "group_size"):
+        for k in ("restarts", "epochs", "updates", "collectors", "group_size"):
             v = getattr(self, k)
             if v is not None and (not isinstance(v, int) or v < 1):
                 raise JobError(f"{k}: {v!r} is not an integer >= 1")
         if self.minutes is not None and not self.minutes > 0:
             raise JobError(f"minutes: {self.minutes!r} is not > 0")
+        twice = [k for k in BUDGETS if getattr(self, k) is not None and k in self.settings]
+        if twice:
+            raise JobError(f"{', '.join(twice)}: a budget given twice (as --{twice[0]} and in --set "
+                           f"{twice[0]}=...); give it once")
 
     def to_dict(self) -> dict[str, Any]:
         """job.json's ``request`` (lists for tuples, as JSON has them)."""
@@ -372,7 +381,7 @@ class TrainRequest:
 
         overrides = dict(self.settings)
         overrides["device"] = self.device
-        for k in ("epochs", "minutes"):
+        for k in BUDGETS:
             if getattr(self, k) is not None:
                 overrides[k] = getattr(self, k)
         if self.train_patients:
@@ -437,6 +446,7 @@ def _old_ma_map(env: dict[str, Any]) -> str:
 #: function of the saved settings beside it that gives it): a folder without them is the same
 #: job as one that asks for that value
 ADDED_SETTINGS = {"config.patients": (), "config.env.context": False, "request.train_patients": None,
+                  "request.updates": None,
                   "config.env.ma_map": _old_ma_map, "config.learn_after": 0, "config.val_seeds": "fixed",
                   "config.updates": None, "config.screen_rollouts": 0, "config.screen_days": 2.0}
 

@@ -251,7 +251,7 @@ def test_no_update_before_one_epoch_as_the_authors_in_the_paper_preset_and_for_r
     for method in ("rl-scratch", "rl-trans", "rl-ma", "oracle"):
         cfg = make_config("paper", method)
         assert cfg.random_frames == 0 and cfg.learn_after == cfg.epoch_frames == 5760 == cfg.learn_start
-        assert cfg.budget() == ((50, 49 * 5760) if method == "rl-trans" else (300, 299 * 5760))
+        assert cfg.budget.planned() == ((50, 49 * 5760) if method == "rl-trans" else (300, 299 * 5760))
     for preset in PRESETS:
         cfg = make_config(preset, "rl-trans")
         assert cfg.random_frames == 0 and cfg.learn_start == cfg.learn_after == cfg.epoch_frames
@@ -268,14 +268,31 @@ def test_no_update_before_one_epoch_as_the_authors_in_the_paper_preset_and_for_r
 def test_an_updates_budget_gives_its_epochs_and_needs_learning():
     cfg = make_config("laptop", "rl-scratch", updates=120_000)
     # 2,000 frames before learning, 2,304 updates per epoch: spent within epoch 52
-    assert cfg.budget() == (53, 120_000) and cfg.epochs_for(120_000) == 53
-    assert make_config("laptop", "rl-scratch", updates=120_000, epochs=10).budget() == (10, 0.5 * (10 * 4608 - 2000))
-    assert make_config("laptop", "rl-trans", updates=20_000).budget() == (10, 20_000)
+    assert cfg.budget.planned() == (53, 120_000) and cfg.budget.epochs_for(120_000) == 53
+    assert make_config("laptop", "rl-scratch", updates=120_000, epochs=10).budget.planned() == (10, 0.5 * (10 * 4608 - 2000))
+    assert make_config("laptop", "rl-trans", updates=20_000).budget.planned() == (10, 20_000)
     assert make_config("laptop", "rl-scratch", updates=1.2e5).updates == 120_000   # --set reads 1.2e5 as a float
     with pytest.raises(ValueError, match="invalid updates=0"):
         make_config("laptop", "rl-scratch", updates=0)
     with pytest.raises(ValueError, match="utd=0"):
         make_config("laptop", "rl-scratch", updates=10, utd=0)
+
+
+def test_the_budget_owns_the_updates_owed_and_when_training_is_done():
+    """One rule for the plan (``Budget.planned``) and the driver (``Budget.owed`` from the frame
+    count its learning started at, ``Budget.done`` at an epoch end)."""
+    b = make_config("laptop", "rl-scratch", updates=120_000, minutes=30.0).budget
+    assert (b.epochs, b.updates, b.minutes, b.utd, b.learn_start, b.epoch_frames) == (1000, 120_000, 30.0, 0.5,
+                                                                                      2000, 4608)
+    assert b.owed(1999) == 0.0 and b.owed(2000) == 0.0 and b.owed(3000) == 500.0
+    assert b.owed(3000, learn_from=2010) == 495.0                # a collector call overshot learn_start
+    assert b.owed(10**9) == 120_000                             # never past the budget
+    assert b.planned() == (53, b.owed(53 * 4608)) == (53, 120_000)
+    assert not b.done(52, 119_999, 29.9) and not b.counts_epochs
+    assert b.done(52, 120_000, 1.0) and b.done(1, 0, 30.0) and b.done(1000, 0, 0.0)
+    plain = make_config("laptop", "rl-scratch", minutes=None).budget
+    assert plain.counts_epochs and plain.owed(10**9) == 0.5 * (10**9 - 2000)
+    assert not plain.done(999, 10**9, 10**6) and plain.done(1000, 0, 0.0)
 
 
 def test_job_folders_without_the_warm_start_budget_and_validation_settings_resume_as_they_ran():

@@ -39,6 +39,40 @@ def test_a_request_round_trips_through_job_json_and_refuses_what_is_not_a_job():
         TrainRequest("rl-scratch", ["adult#001"], settings={"utd": "abc"}).config()
 
 
+def test_the_updates_budget_is_a_typed_field_of_the_request_as_epochs_and_minutes_are():
+    from glucorl.jobs import JOB_FORMAT, check_resume, job_record
+
+    r = TrainRequest("rl-scratch", ["adult#001"], preset="smoke", updates=20, minutes=5.0)
+    assert r.to_dict()["updates"] == 20 and TrainRequest.from_dict(r.to_dict()) == r
+    assert (r.config().updates, r.config().minutes) == (20, 5.0)
+    # a config field still: --set updates=N gives the same config
+    assert TrainRequest("rl-scratch", ["adult#001"], preset="smoke", minutes=5.0,
+                        settings={"updates": 20}).config() == r.config()
+    with pytest.raises(JobError, match="updates: a budget given twice"):
+        TrainRequest("rl-scratch", ["adult#001"], updates=20, settings={"updates": 30})
+    for bad in (0, 2.5, "20"):
+        with pytest.raises(JobError, match="updates"):
+            TrainRequest("rl-scratch", ["adult#001"], updates=bad)
+    # a folder made before the field (its budget in the settings) is the same job as it ran
+    old = TrainRequest("rl-scratch", ["adult#001"], preset="smoke", settings={"updates": 20})
+    saved = job_record(old, old.config())
+    del saved["request"]["updates"]
+    check_resume(saved, job_record(old, old.config()))
+    assert saved["format"] == JOB_FORMAT
+
+
+def test_a_resume_may_repeat_a_budget_its_folder_keeps_in_the_settings(tmp_path, capsys):
+    """``train --resume DIR --updates N`` of a folder whose request holds ``updates`` in its
+    settings (made with ``--set updates=N``, or before the field) asks for the same job; another
+    N is refused with one line naming the saved one."""
+    from glucorl.jobs import job_record
+
+    req = TrainRequest("rl-scratch", ["adult#001"], preset="smoke", settings={"updates": 20})
+    JobFolder(tmp_path).job.write_text(__import__("json").dumps(job_record(req, req.config())))
+    rc, _, err = run_main(["train", "--resume", tmp_path, "--updates", "30"], capsys)
+    assert_one_line_error(rc, err, "--updates 30 (saved: 20)")
+
+
 def test_the_job_folder_is_the_one_place_that_spells_the_layout(tmp_path):
     f = JobFolder(tmp_path)
     assert f.job == tmp_path / "job.json" and f.summary == tmp_path / "summary.json"

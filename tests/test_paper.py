@@ -66,7 +66,7 @@ def test_the_estimate_is_a_function_of_the_rates_given():
     # in the first epoch), plus 300 epochs × 90 runs of validation rollouts at 1 M patient-minutes/s
     cfg = ex.stage_config(by["train-rl-scratch"], paper)
     val_days = 300 * 90 * cfg.val_rollouts * cfg.val_days
-    e = ex.estimate(by["train-rl-scratch"], paper, 8, ex.StageRates(updates=1000.0, sim=1e6))
+    e = ex.estimate(by["train-rl-scratch"], paper, 8, ex.StageRates(update_rate=1000.0, sim=1e6))
     assert e["updates_per_run"] == 1_722_240 and e["rollout_days"] == val_days and not e["capped"]
     assert e["seconds"] == 1_722_240 * 90 / 1000 + val_days * 1440 / 1e6
     # the baselines: 3 tasks (one per baseline), so 3 processes of the 7 CPUs free
@@ -79,12 +79,12 @@ def test_the_estimate_is_a_function_of_the_rates_given():
     # rate decides the updates
     stage = {s.name: s for s in ex.plan(laptop)}["train-rl-scratch"]
     U, cap = laptop.train["updates"], laptop.train["minutes"]
-    epochs = ex.stage_config(stage, laptop).epochs_for(U)
-    e = ex.estimate(stage, laptop, 2, ex.StageRates(updates=600.0))
+    epochs = ex.stage_config(stage, laptop).budget.epochs_for(U)
+    e = ex.estimate(stage, laptop, 2, ex.StageRates(update_rate=600.0))
     assert e["updates_per_run"] == U and e["seconds"] == U * 3 / 600 and not e["capped"]
     lcfg = ex.stage_config(stage, laptop)
     assert e["rollout_days"] == epochs * 3 * lcfg.val_rollouts * lcfg.val_days   # its epochs' validations
-    e = ex.estimate(stage, laptop, 2, ex.StageRates(updates=10.0))
+    e = ex.estimate(stage, laptop, 2, ex.StageRates(update_rate=10.0))
     assert e["capped"] and e["seconds"] == cap * 60 and e["updates_per_run"] == 10.0 * cap * 60 / 3
     # the reference GRU rate is the eager one (the CPU default), interpolated in K
     assert ex.reference_update_rate("gru", 1) == 0.5 and ex.reference_update_rate("gru", 90) == 0.2
@@ -96,11 +96,11 @@ def test_laptop_scale_gives_every_method_its_training_as_updates_per_run(capsys)
     laptop = ex.SCALES["laptop"]
     stages = [s for s in ex.plan(laptop) if s.kind == "train"]
     configs = {s.name: ex.stage_config(s, laptop) for s in stages}
-    main = {configs[f"train-{m}"].budget() for m in ex.RL_METHODS}
+    main = {configs[f"train-{m}"].budget.planned() for m in ex.RL_METHODS}
     assert main == {(17, 36_000)}   # 16 epochs of 2,304 updates after the collection-only one
     assert all(c.updates is not None and c.minutes is not None for c in configs.values())
-    assert {c.budget()[1] for n, c in configs.items() if n.startswith("train-rl-trans-")} == {6_000}
-    assert {configs[s.name].budget()[1] for s in stages if s.study} == {36_000}   # the studies
+    assert {c.budget.planned()[1] for n, c in configs.items() if n.startswith("train-rl-trans-")} == {6_000}
+    assert {configs[s.name].budget.planned()[1] for s in stages if s.study} == {36_000}   # the studies
     rc, out, err = run_main(["paper", "--scale", "laptop", "--dry-run"], capsys)
     assert rc == 0, err
     for s in stages:

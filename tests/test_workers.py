@@ -672,13 +672,13 @@ def test_an_updates_budget_ends_training_at_the_first_epoch_end_past_it(ray_loca
     cfg = make_config("smoke", "rl-scratch", updates=20)
     rc, err, _ = _cli(["train", "--method", "rl-scratch", "--patients", "adult#001,child#001", "--preset", "smoke",
                        "--epochs", "50", "--collectors", "1", "--evaluators", "1", "--quiet",
-                       "--set", "updates=20", "--set", "val_seeds=per-epoch", "--set", "test_every=0",
+                       "--updates", "20", "--set", "val_seeds=per-epoch", "--set", "test_every=0",
                        "--out", str(tmp_path)], capsys)
     assert rc == 0, err
     for slug in ("adult001", "child001"):
         recs = json.loads((tmp_path / slug / "restart_0" / "epochs.json").read_text())
         assert recs[-1]["updates"] == cfg.updates and all(r["updates"] < cfg.updates for r in recs[:-1])
-        assert len(recs) <= cfg.budget()[0] + 1 < 50
+        assert len(recs) <= cfg.budget.planned()[0] + 1 < 50
     assert json.loads((tmp_path / "job.json").read_text())["config"]["val_seeds"] == "per-epoch"
 
 

@@ -300,7 +300,7 @@ class Job:
         self.queue = [g for g in range(len(self.groups)) if not self._group_complete(g)]
         self.patients_left = [p for p in spec.patients if not self.folder.patient_summary(p).exists()]
         todo = spec.runs()
-        total = len(todo) * cfg.budget()[0] if cfg.minutes is None else None
+        total = len(todo) * cfg.budget.planned()[0] if cfg.minutes is None else None
         # a resumed job starts the bar at the epochs already done (so its rate is this launch's)
         self.bar = tqdm(total=total, unit="epoch", desc=f"{cfg.method} ×{len(todo)} runs",
                         initial=sum(len(self._records(p, r)) for p, r in todo),
@@ -389,7 +389,7 @@ class Job:
         # a budget of updates ends when the learner has done them, an epoch or two after the
         # epochs they would take at the update-to-data ratio (the learner lags the collectors):
         # the line counts the updates against it; a budget of epochs counts the epochs
-        epoch = f"{record['epoch'] + 1}" + (f"/{cfg.epochs}" if cfg.minutes is None and cfg.updates is None else "")
+        epoch = f"{record['epoch'] + 1}" + (f"/{cfg.epochs}" if cfg.budget.counts_epochs else "")
         updates = f"{record['updates']:,}" + (f"/{cfg.updates:,}" if cfg.updates is not None else "")
         spread = f" ({risks[0]:.2f}–{risks[-1]:.2f})" if len(risks) > 1 else ""
         print(f"{d.name}: epoch {epoch}, validation risk {float(np.median(risks)):.2f}{spread}, "
@@ -545,21 +545,51 @@ class _Final:
     screen: dict | None = None    #: the safety screen (selection.Screening.to_dict), where run
 
 
-def train(request: TrainRequest, out: Path, *, resume: bool = False, address: str | None = None,
-          dashboard: bool = True, progress: bool = True, evaluators: int | None = None,
-          parallel_groups: int | None = None, learner_threads: int | None = None,
-          gpus_per_group: float = 1.0, max_recoveries: int = 3, logger: str = "tensorboard",
-          reconnect_minutes: float = 0.0, stall_s: float = 120.0, wait_s: float = 300.0,
+@dataclass(frozen=True)
+class RayOptions:
+    """How a training job runs on Ray: none of it defines the job (job.json does not keep it,
+    and a resume may change any of it).
+
+    Args:
+        address: None for an embedded local Ray, ``auto``, ``HOST:PORT`` or ``ray://HOST:PORT``
+            to join a cluster.
+        dashboard: the embedded Ray's dashboard.
+        reconnect_minutes: how long a joined cluster with no CPU yet is waited for (minutes;
+            :func:`connect`); a supervised launcher also waits this long for a lost cluster.
+        evaluators: evaluator actors (None: from the cluster's CPUs, :func:`plan_actors`).
+        parallel_groups: run groups at once (None: what fits).
+        learner_threads: torch threads of each group's learner (None: its whole cores).
+        gpus_per_group: the GPU share of each group's learner with a CUDA device.
+        max_recoveries: rebuilds of a group's dead learner before the group fails.
+        stall_s: seconds without an answer of a group's actors before it is rebuilt.
+        wait_s: seconds a rebuilt group waits for a node that can host its learner.
+    """
+
+    address: str | None = None
+    dashboard: bool = True
+    reconnect_minutes: float = 0.0
+    evaluators: int | None = None
+    parallel_groups: int | None = None
+    learner_threads: int | None = None
+    gpus_per_group: float = 1.0
+    max_recoveries: int = 3
+    stall_s: float = 120.0
+    wait_s: float = 300.0
+
+
+def train(request: TrainRequest, out: Path, ray_options: RayOptions | None = None, *,
+          resume: bool = False, progress: bool = True, logger: str = "tensorboard",
           trust_checkpoint: bool = False) -> JobResult:
     """Run a training job: check the request (and, with ``resume``, that ``out`` holds the
-    same job), start or join Ray (``address``: None for an embedded local Ray, ``auto`` or
-    HOST:PORT), plan the actors, write job.json, train every group, select and test each
-    patient, write the job's report. The one entry point of ``launch.py train`` and of the
-    paper runner's training stages. Raises :class:`JobError` on a job that cannot start;
-    Ctrl-C (KeyboardInterrupt) leaves the state of the last epoch to resume from. A joined
-    cluster with no CPU yet is waited for up to ``reconnect_minutes`` (``connect``).
-    ``trust_checkpoint``: read an RL-Trans source checkpoint that holds more than tensors and
-    plain data with the full pickle (:func:`glucorl.agents.checkpoints.load`'s ``trust``)."""
+    same job), start or join Ray (``ray_options``: :class:`RayOptions`, default: an embedded
+    local Ray with its defaults), plan the actors, write job.json, train every group, select
+    and test each patient, write the job's report. The one entry point of ``launch.py train`` and ``run`` and of the paper runner's training
+    stages. Raises :class:`JobError` on a job that cannot start; Ctrl-C (KeyboardInterrupt)
+    leaves the state of the last epoch to resume from. ``progress``: a progress bar (else one
+    line per epoch where the output is no terminal); ``logger``: every run's experiment logger
+    (glucorl.loggers); ``trust_checkpoint``: read an RL-Trans source checkpoint that holds
+    more than tensors and plain data with the full pickle
+    (:func:`glucorl.agents.checkpoints.load`'s ``trust``)."""
     import ray
     import torch
 
@@ -573,7 +603,8 @@ def train(request: TrainRequest, out: Path, *, resume: bool = False, address: st
               if request.source_checkpoint else None)
     spec = request.spec(source)
     cfg = spec.config
-    if cfg.device.startswith("cuda") and address is None:   # a cluster's GPUs are its own
+    opts = ray_options or RayOptions()
+    if cfg.device.startswith("cuda") and opts.address is None:   # a cluster's GPUs are its own
         if not torch.cuda.is_available():
             raise JobError(f"--device {cfg.device}: no CUDA device is available")
         if int(cfg.device.partition(":")[2] or 0) >= torch.cuda.device_count():
@@ -588,14 +619,14 @@ def train(request: TrainRequest, out: Path, *, resume: bool = False, address: st
         if saved is None and folder.job.exists():   # another launcher made it meanwhile
             raise JobError(f"{out} already holds a training job: resume it with --resume {out}")
         started_ray = not ray.is_initialized()
-        info = connect(address, dashboard=dashboard, wait_for_cpus_s=reconnect_minutes * 60)
+        info = connect(opts.address, dashboard=opts.dashboard, wait_for_cpus_s=opts.reconnect_minutes * 60)
         try:
-            p = plan_actors(info["cpus"], collectors=request.collectors, evaluators=evaluators,
-                            groups=len(spec.groups()), parallel_groups=parallel_groups,
-                            learner_threads=learner_threads,
-                            learner_gpus=gpus_per_group if cfg.device.startswith("cuda") else 0.0,
-                            max_recoveries=max_recoveries, node_cpus=info.get("node_cpus"),
-                            stall_s=stall_s, wait_s=wait_s)
+            p = plan_actors(info["cpus"], collectors=request.collectors, evaluators=opts.evaluators,
+                            groups=len(spec.groups()), parallel_groups=opts.parallel_groups,
+                            learner_threads=opts.learner_threads,
+                            learner_gpus=opts.gpus_per_group if cfg.device.startswith("cuda") else 0.0,
+                            max_recoveries=opts.max_recoveries, node_cpus=info.get("node_cpus"),
+                            stall_s=opts.stall_s, wait_s=opts.wait_s)
             if saved is None:
                 atomic_write_json(folder.job, record)
             print(describe(info, p), flush=True)

@@ -269,7 +269,7 @@ class PaperJob:
 
     # ------------------------------------------------------------------ stages
     def _stage_train(self, stage: ex.Stage) -> None:
-        from workers.job import result_lines, train
+        from workers.job import RayOptions, result_lines, train
 
         folder = JobFolder(self.out / stage.name)
         if folder.job.exists():
@@ -280,8 +280,8 @@ class PaperJob:
                                    restarts=stage.restarts, settings=stage.overrides,
                                    source_checkpoint=source or None, cohort=self.cohort,
                                    collectors=self.scale.collectors)
-        result = train(request, folder.path, resume=folder.job.exists(), address=self.address,
-                       dashboard=False, progress=not self.quiet, logger=self.logger)
+        result = train(request, folder.path, RayOptions(address=self.address, dashboard=False),
+                       resume=folder.job.exists(), progress=not self.quiet, logger=self.logger)
         for line in result_lines(result):
             self._log(line)
         if result.failed:
@@ -351,7 +351,7 @@ def dry_run(scale: ex.Scale, patients: list[str] | None, restarts: int | None, c
     source = ("reference rates: measured once, December 2026, on this project's 2-core development "
               "machine by the benches glucorl/experiments.py names; not this machine's")
     if rate:
-        reference = {n: dataclasses.replace(r, updates=rate) if r.updates else r
+        reference = {n: dataclasses.replace(r, update_rate=rate) if r.update_rate else r
                      for n, r in reference.items()}
         source += f"; every learner at {rate:g} agent-updates/s (--updates-per-s)"
     sets = [("reference rates", reference)]
@@ -379,7 +379,7 @@ def dry_run(scale: ex.Scale, patients: list[str] | None, restarts: int | None, c
             totals[i] += e["seconds"]
             capped |= bool(e.get("capped"))
             mark = "*" if e.get("capped") else " "
-            cells.append(f"{_cell(r.updates):>8} {_cell(r.sim, 1e6):>7} {e['updates_per_run']:>11,.0f}{mark} "
+            cells.append(f"{_cell(r.update_rate):>8} {_cell(r.sim, 1e6):>7} {e['updates_per_run']:>11,.0f}{mark} "
                          f"{e['seconds'] / 3600:>9,.2f}")
         lines.append(f"{s.name:<26} {s.kind:<9} {len(s.patients):>8} {e['runs']:>5} "  # rate-free
                      f"{e['rollout_days']:>12,.0f}  " + "  ".join(cells))

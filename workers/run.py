@@ -13,9 +13,9 @@ the same start in any group.
 
 The driver keeps the learner at ``cfg.utd`` updates per collected transition of each run
 after its first ``cfg.learn_start`` frames (the random frames, ``learn_after``, one batch),
-and at most ``cfg.updates`` in all: a collector is given its next call only while the learner
-is less than one call per collector behind, and the learner is kept two ``learn(chunk)`` calls
-ahead. An epoch ends when one training episode per rollout has been collected
+and at most ``cfg.updates`` in all (the rule of ``cfg.budget``, glucorl.agents.budget): a
+collector is given its next call only while the learner is less than one call per collector
+behind, and the learner is kept two ``learn(chunk)`` calls ahead. An epoch ends when one training episode per rollout has been collected
 (``cfg.epoch_frames`` frames per run); neither collection nor learning stops for it. Training
 ends at the first epoch end where ``epochs``, ``updates`` or ``minutes`` is spent.
 The learner's snapshot is queued behind its ``learn`` calls, so it is one consistent point.
@@ -175,6 +175,7 @@ class GroupDriver:
                  on_epoch: Callable[["GroupDriver", int, dict], None] | None = None,
                  replan: Callable[[], Resources] | None = None):
         self.cfg, self.runs, self.folder = cfg, runs, folder
+        self.budget = cfg.budget          # epochs, updates, minutes: the updates owed, when done
         self.K = len(runs)
         self.n_collectors = min(collectors, cfg.n_envs)
         self.resources, self.pool, self.loop, self.done_cb = resources, pool, loop, done
@@ -519,12 +520,12 @@ class GroupDriver:
         self._advance()
 
     def _owed(self) -> float:
-        """Updates owed for the frames collected so far: ``utd`` per frame since learning
-        started, at most the ``updates`` budget."""
+        """Updates owed for the frames collected so far (:meth:`Budget.owed
+        <glucorl.agents.budget.Budget.owed>`: ``utd`` per frame since learning started, at
+        most the ``updates`` budget)."""
         if self.learn_from is None:
             return 0.0
-        owed = self.cfg.utd * (self.frames - self.learn_from)
-        return owed if self.cfg.updates is None else min(owed, float(self.cfg.updates))
+        return self.budget.owed(self.frames, self.learn_from)
 
     def _lag(self) -> float:
         """Updates owed for the frames collected so far, minus those done or under way
@@ -635,9 +636,7 @@ class GroupDriver:
                                                           sac["log_alpha"])):
             atomic_torch_save(run.folder.checkpoint(epoch), ckpt)
         self.epoch += 1
-        stop_minutes = cfg.minutes is not None and elapsed / 60 >= cfg.minutes
-        stop_updates = cfg.updates is not None and snap["updates"] >= cfg.updates
-        self.training_done = self.epoch >= cfg.epochs or stop_minutes or stop_updates
+        self.training_done = self.budget.done(self.epoch, snap["updates"], elapsed / 60)
         self.pending[epoch] = records
         atomic_torch_save(self.folder.state, {
             "format": STATE_FORMAT, "runs": [[r.patient, r.restart] for r in self.runs],

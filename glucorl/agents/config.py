@@ -37,7 +37,7 @@ be 0: the loaded policy collects) and no update before one epoch of its own tran
 
 Budgets: ``epochs``, ``updates`` (per run; the paper runner's laptop scale gives every method
 its training as a number of updates) and ``minutes`` (wall time); training ends at the first
-epoch end where any of them is spent.
+epoch end where any of them is spent (:attr:`TrainConfig.budget`, glucorl.agents.budget).
 
 ``rl-pop`` (one policy for a set of patients, ``patients``) takes its preset's settings with
 one rollout row per training patient (``n_envs`` = the number of patients; a multiple gives
@@ -48,11 +48,11 @@ during training (its test is per test patient, after selection).
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field, fields
 from typing import Any
 
 from glucorl import patients as patient_table
+from glucorl.agents.budget import Budget
 from glucorl.agents.networks import NetConfig
 from glucorl.agents.sac import SACConfig
 from glucorl.envs import EnvConfig
@@ -175,19 +175,13 @@ class TrainConfig:
         and one batch, whichever is most; from then on ``utd`` updates per frame."""
         return max(self.learn_after, self.random_frames, self.batch_size)
 
-    def epochs_for(self, updates: float) -> int:
-        """Epochs of a run until it has done ``updates`` updates (utd > 0): epoch e ends once
-        (e + 1)·:attr:`epoch_frames` frames per run are collected (a collector call may
-        overshoot that by a few frames), and a run owes ``utd`` updates per frame after
-        :attr:`learn_start`."""
-        return max(1, math.ceil((updates / self.utd + self.learn_start) / self.epoch_frames))
-
-    def budget(self) -> tuple[int, float]:
-        """(epochs, updates per run) that ``epochs`` and ``updates`` give a run, ``minutes``
-        aside (:meth:`epochs_for`; at most ``updates``)."""
-        epochs = self.epochs if self.updates is None else min(self.epochs, self.epochs_for(self.updates))
-        owed = max(0.0, self.utd * (epochs * self.epoch_frames - self.learn_start))
-        return epochs, owed if self.updates is None else min(owed, float(self.updates))
+    @property
+    def budget(self) -> Budget:
+        """The run's budget (``epochs``, ``updates``, ``minutes``) and its update rule
+        (:class:`~glucorl.agents.budget.Budget`: updates owed, epochs and updates planned,
+        when training is done)."""
+        return Budget(epochs=self.epochs, updates=self.updates, minutes=self.minutes, utd=self.utd,
+                      learn_start=self.learn_start, epoch_frames=self.epoch_frames)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
