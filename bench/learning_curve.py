@@ -42,7 +42,7 @@ def plan_hours(updates: int, restarts: int, rate: float | None) -> float:
     total = 0.0
     for s in ex.plan(scale, patient_table.all_names(), restarts):
         r = ex.reference_rates(s, scale)
-        if rate and r.updates:
+        if rate and r.update_rate:
             r = ex.StageRates(rate, r.sim)
         total += ex.estimate(s, scale, 2, r)["seconds"]
     return total / 3600

@@ -116,7 +116,7 @@ def test_a_budget_in_updates_trains_every_stage_to_it_with_no_minutes_cap_and_st
     scale = ex.SCALES["laptop"].with_updates(60_000)
     stages = ex.plan(scale, patient_table.all_names(), 3)
     train = [s for s in stages if s.kind == "train"]
-    budgets = {s.name: ex.stage_config(s, scale).budget()[1] for s in train}
+    budgets = {s.name: ex.stage_config(s, scale).budget.planned()[1] for s in train}
     assert {b for n, b in budgets.items() if "rl-trans" not in n} == {60_000}
     assert {b for n, b in budgets.items() if "rl-trans" in n} == {10_000}
     assert all(ex.stage_config(s, scale).minutes is None for s in train)
