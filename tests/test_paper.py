@@ -251,7 +251,8 @@ def test_smoke_paper_job_every_stage_killed_between_stages_resumed_and_a_failed_
     assert {"selection", "termination", "action", "meals", "post_meal_insulin"} <= set(tables)
     # the dry run's estimate kept at the start beside every stage's hours (over both launches)
     hours = {r["stage"]: r for r in tables["stage_hours"]}
-    assert set(hours) == set(st) and all(r["estimate_hours"] > 0 and r["hours"] > 0 for r in hours.values())
+    assert set(hours) == set(st) and all(r["estimate_hours"] > 0 for r in hours.values())
+    assert all(r["hours"] > 0 for n, r in hours.items() if n != "report")   # the report: while it is written
     assert st["baselines"]["wall_seconds"] == before["baselines"]["wall_seconds"]   # not run again
     assert "## Hours per stage" in (rep / "report.md").read_text()
     # every claim of the paper has a line; the smoke job tests those of Table 1 and the studies

@@ -763,3 +763,40 @@ def test_a_full_disk_stops_the_job_in_one_line_and_resume_finishes_it_with_nothi
     assert [r["epoch"] for r in records] == list(range(6))
     assert records[: len(before)] == before                # what was written stays as it was
     assert (out / "adult001" / "summary.json").exists()
+
+
+def test_a_resume_without_its_replay_shards_is_refused_or_refills_the_buffer_by_collection(ray_local, tmp_path):
+    """A job folder moved to another machine without its replay shards (the bulk of it):
+    a resume names the missing shards and the way on; with ``refill_lost_buffer`` the runs
+    collect before they learn again (one epoch's frames: no update in the first epoch after),
+    then the updates go on at utd from where they stopped, and the records count the refill."""
+    import ray
+
+    from workers.run import RunStateError
+
+    cfg = make_config("smoke", "rl-scratch", epochs=2, test_every=0)
+    spec = JobSpec(cfg, ["adult#001"])
+    plan = jobs.plan_actors(ray.cluster_resources()["CPU"], collectors=1, evaluators=1, groups=1)
+    jobs.Job(spec, tmp_path, plan, progress=False, logger="none").run()
+    # the state of a run stopped after epoch 1 of 5 (what an interrupted job leaves), shards gone
+    state_file = tmp_path / "groups" / "g000" / "state" / "state.pt"
+    state = load_state(state_file)
+    state["training_done"] = False
+    torch.save(state, state_file)
+    shards = sorted(state_file.parent.glob("buffer_*.pt"))
+    assert shards
+    for f in shards:
+        f.unlink()
+    longer = JobSpec(make_config("smoke", "rl-scratch", epochs=5, test_every=0), ["adult#001"])
+    with pytest.raises(RunStateError, match=r"replay-buffer shards are missing .*--refill-lost-buffer"):
+        jobs.Job(longer, tmp_path, plan, progress=False, logger="none").run()
+    jobs.Job(longer, tmp_path, plan, progress=False, logger="none", refill_lost_buffer=True).run()
+    recs = json.loads((tmp_path / "adult001" / "restart_0" / "epochs.json").read_text())
+    assert [r["epoch"] for r in recs] == [0, 1, 2, 3, 4]
+    assert [r.get("buffer_refills", 0) for r in recs] == [0, 0, 1, 1, 1]
+    per_epoch = round(longer.config.utd * longer.config.epoch_frames)
+    u = [r["updates"] for r in recs]
+    # the epoch after the refill only collects (but for a collector call's overshoot)
+    assert u[2] - u[1] <= longer.config.utd * longer.config.collect_frames < per_epoch
+    assert u[4] - u[2] >= per_epoch              # then learning catches up at utd
+    assert load_state(state_file)["buffer_refills"] == 1

@@ -262,10 +262,14 @@ class Job:
     def __init__(self, spec: JobSpec, out: Path, plan: ActorPlan, *, progress: bool = True,
                  logger: str = "tensorboard",
                  on_epoch: Callable[[GroupDriver, int, dict], None] | None = None,
-                 cpus: float | None = None, source: dict[str, Any] | None = None):
+                 cpus: float | None = None, source: dict[str, Any] | None = None,
+                 refill_lost_buffer: bool = False):
         """``source``: RL-Trans's source checkpoint as :func:`train` read it (default: read
-        from ``spec.source_checkpoint`` here, with ``weights_only=True``)."""
+        from ``spec.source_checkpoint`` here, with ``weights_only=True``);
+        ``refill_lost_buffer``: a group whose replay shards are gone refills its buffer by
+        collection (workers.run.GroupDriver) instead of refusing to resume."""
         self.spec, self.out, self.plan = spec, out, plan
+        self.refill_lost_buffer = refill_lost_buffer
         #: the cluster's CPUs the plan was made for (fewer alive: groups are re-planned)
         self.cpus_planned = cpus
         self.folder = JobFolder(out)
@@ -336,7 +340,7 @@ class Job:
             d = GroupDriver(self.spec.config, runs, self.folder.group(g), collectors=self.plan.collectors,
                             resources=self.plan.resources, pool=self.pool, loop=self.loop,
                             done=self._group_done, source=self.source, on_epoch=self._epoch,
-                            replan=self._replan)
+                            replan=self._replan, refill_lost_buffer=self.refill_lost_buffer)
             self.drivers.append(d)
             d.start()
             active += 1
@@ -579,7 +583,7 @@ class RayOptions:
 
 def train(request: TrainRequest, out: Path, ray_options: RayOptions | None = None, *,
           resume: bool = False, progress: bool = True, logger: str = "tensorboard",
-          trust_checkpoint: bool = False) -> JobResult:
+          trust_checkpoint: bool = False, refill_lost_buffer: bool = False) -> JobResult:
     """Run a training job: check the request (and, with ``resume``, that ``out`` holds the
     same job), start or join Ray (``ray_options``: :class:`RayOptions`, default: an embedded
     local Ray with its defaults), plan the actors, write job.json, train every group, select
@@ -589,7 +593,9 @@ def train(request: TrainRequest, out: Path, ray_options: RayOptions | None = Non
     line per epoch where the output is no terminal); ``logger``: every run's experiment logger
     (glucorl.loggers); ``trust_checkpoint``: read an RL-Trans source checkpoint that holds
     more than tensors and plain data with the full pickle
-    (:func:`glucorl.agents.checkpoints.load`'s ``trust``)."""
+    (:func:`glucorl.agents.checkpoints.load`'s ``trust``); ``refill_lost_buffer``: resume a
+    folder whose replay-buffer shards are gone (moved to another machine without them) by
+    refilling the buffers by collection (:meth:`workers.run.GroupDriver._drop_lost_shards`)."""
     import ray
     import torch
 
@@ -632,7 +638,7 @@ def train(request: TrainRequest, out: Path, ray_options: RayOptions | None = Non
             print(describe(info, p), flush=True)
             with sigterm_as_interrupt():
                 return Job(spec, folder.path, p, progress=progress, logger=logger, cpus=info["cpus"],
-                           source=source).run()
+                           source=source, refill_lost_buffer=refill_lost_buffer).run()
         finally:
             if started_ray and ray.is_initialized():
                 ray.shutdown()

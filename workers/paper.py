@@ -131,10 +131,12 @@ def _evaluate(items: list[ex.Item], cfg, weights, rollouts: int, days: float):
 
 class PaperJob:
     def __init__(self, scale: ex.Scale, out: Path, patients: list[str] | None, restarts: int | None,
-                 *, updates: int | None = None, address: str | None = None, quiet: bool = False, dashboard: bool = True,
+                 *, updates: int | None = None, refill_lost_buffer: bool = False, address: str | None = None, quiet: bool = False, dashboard: bool = True,
                  logger: str = "tensorboard", cohort: str = "", reconnect_minutes: float = 0.0):
         self.scale, self.out, self.quiet, self.dashboard = scale, out, quiet, dashboard
         self.cohort = cohort   #: the patients file's CSV text ("": the 30 only)
+        #: a training stage whose replay shards are gone refills them by collection (workers.job.train)
+        self.refill_lost_buffer = refill_lost_buffer
         self.logger = logger
         self.address = address
         self.reconnect_minutes = reconnect_minutes   #: a joined cluster with no CPU: waited for
@@ -291,7 +293,8 @@ class PaperJob:
                                    source_checkpoint=source or None, cohort=self.cohort,
                                    collectors=self.scale.collectors)
         result = train(request, folder.path, RayOptions(address=self.address, dashboard=False),
-                       resume=folder.job.exists(), progress=not self.quiet, logger=self.logger)
+                       resume=folder.job.exists(), progress=not self.quiet, logger=self.logger,
+                       refill_lost_buffer=self.refill_lost_buffer)
         for line in result_lines(result):
             self._log(line)
         if result.failed:

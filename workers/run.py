@@ -173,8 +173,12 @@ class GroupDriver:
                  resources: Resources, pool, loop, done: Callable[["GroupDriver"], None],
                  source: dict | None = None,
                  on_epoch: Callable[["GroupDriver", int, dict], None] | None = None,
-                 replan: Callable[[], Resources] | None = None):
+                 replan: Callable[[], Resources] | None = None, refill_lost_buffer: bool = False):
         self.cfg, self.runs, self.folder = cfg, runs, folder
+        #: a resume whose replay shards are gone (a job moved without them): refill the buffer
+        #: by collection instead of refusing (:meth:`_drop_lost_shards`)
+        self.refill_lost_buffer = refill_lost_buffer
+        self.buffer_refills = 0           # resumes that refilled a lost buffer (over launches)
         self.budget = cfg.budget          # epochs, updates, minutes: the updates owed, when done
         self.K = len(runs)
         self.n_collectors = min(collectors, cfg.n_envs)
@@ -278,6 +282,9 @@ class GroupDriver:
         self.collector_restarts = max(self.collector_restarts, state.get("collector_restarts", 0) if state else 0)
         self.recoveries = max(self.recoveries, state.get("recoveries", 0) if state else 0)
         self.replans = max(self.replans, state.get("replans", 0) if state else 0)
+        self.buffer_refills = max(self.buffer_refills, state.get("buffer_refills", 0) if state else 0)
+        if state is not None and not state["training_done"]:
+            self._drop_lost_shards(state)
         done_epochs = set.intersection(*({r["epoch"] for r in rs} for rs in self.records))
         self.pending = {e: r for e, r in (state["pending"] if state else {}).items() if e not in done_epochs}
         cursors = state["seed_cursors"] if state else None
@@ -457,6 +464,35 @@ class GroupDriver:
         self.epoch_terminated = [0] * self.K
         self.t_epoch = time.monotonic()
 
+    def _drop_lost_shards(self, state: dict[str, Any]) -> None:
+        """A resume whose replay shards are missing: refused (RunStateError naming them and
+        the way on), or with ``refill_lost_buffer`` the lost ones are dropped and the runs
+        collect with their current policies before they learn again: learning pauses until
+        the buffer holds max(``learn_start``, one epoch's) frames per run, then the updates
+        owed go on at ``utd`` from where they stopped (``learn_from`` moved so that no update
+        is skipped or repeated). The buffer then holds only the newest policies' transitions,
+        not the older ones a run that kept its shards would still sample; the epoch records
+        say ``buffer_refills``."""
+        lost = sorted(i for i in self.shard_rows if not self.folder.shard(i).exists())
+        if not lost:
+            return
+        if not self.refill_lost_buffer:
+            raise RunStateError(
+                f"{self.folder.state_dir}: {len(lost)} of {len(self.shard_rows)} replay-buffer shards are "
+                f"missing ({self.folder.shard(lost[0]).name} …): restore them, or resume with "
+                f"--refill-lost-buffer to refill the buffer by collection (learning pauses meanwhile)")
+        for i in lost:
+            del self.shard_rows[i]
+        kept = sum(self.shard_rows.values())
+        need = max(0, max(self.cfg.learn_start, self.cfg.epoch_frames) - kept)
+        updates = state["learner"]["updates"]
+        if need and self.learn_from is not None:
+            self.learn_from = self.frames + need - updates / self.cfg.utd
+        self.buffer_refills += 1
+        print(f"glucorl: {self.name}: {len(lost)} replay shard(s) lost; {kept} transitions per run kept, "
+              f"collecting {need} frames per run before learning goes on (refill {self.buffer_refills})",
+              file=sys.stderr, flush=True)
+
     def _refill(self) -> None:
         """Put back the newest ``buffer_size`` transitions of the saved shards."""
         import ray
@@ -615,7 +651,8 @@ class GroupDriver:
                     "group_size": self.K, "epoch_seconds": cut["seconds"],
                     "episodes": cut["episodes"][k], "terminated_episodes": cut["terminated"][k],
                     "collector_restarts": self.collector_restarts, "recoveries": self.recoveries,
-                    "replans": self.replans, "learner_cpus": self.resources.learner_cpus,
+                    "replans": self.replans, "buffer_refills": self.buffer_refills,
+                    "learner_cpus": self.resources.learner_cpus,
                     "wall_minutes": elapsed / 60,
                     **self.losses[k]} for k in range(self.K)]
         # the transitions written since the last epoch, then the checkpoints, then the state
@@ -646,7 +683,7 @@ class GroupDriver:
             "shards": self.n_shards, "shard_rows": {i: r for i, r in self.shard_rows.items() if i not in stale},
             "seed_cursors": self.cursors, "pending": self.pending,
             "collector_restarts": self.collector_restarts, "recoveries": self.recoveries,
-            "replans": self.replans,
+            "replans": self.replans, "buffer_refills": self.buffer_refills,
             "learner": {k: snap[k] for k in ("updates", "rng", "cuda_rng", "sac", "write_count")}})
         for i in stale:  # only once the state that no longer lists them is written
             self.folder.shard(i).unlink(missing_ok=True)
