@@ -13,7 +13,8 @@ import pytest
 
 from glucorl import patients as patient_table
 from conftest import assert_one_line_error, run_main
-from glucorl.cli import RUN_RESTARTS, main
+from glucorl.cli import main
+from glucorl.cli.run import RUN_RESTARTS
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -460,9 +461,10 @@ def _commands():
 def test_every_option_has_help_and_help_shows_every_default():
     import argparse
 
-    from glucorl.cli import _HelpFormatter
+    from glucorl.cli.args import HelpFormatter
 
-    fmt = _HelpFormatter("launch.py")
+    fmt = HelpFormatter("launch.py")
+    by_hand = set()
     for command, parser in _commands().items():
         for a in parser._actions:
             if isinstance(a, (argparse._HelpAction, argparse._SubParsersAction)):
@@ -471,6 +473,18 @@ def test_every_option_has_help_and_help_shows_every_default():
             assert a.help, f"{command} {name} has no help"
             if a.option_strings and a.default not in (None, []) and a.nargs != 0:
                 assert "default" in fmt._get_help_string(a).lower(), f"{command} {name} hides its default"
+                if "default" in a.help.lower():
+                    by_hand.add(f"{command} {a.option_strings[0]}")
+    # the formatter shows a default; by hand only where the value would say less than words
+    # (a dict of simulator settings; the 30 patients' names for "all")
+    assert by_hand == {"simulate --schedule", "baseline --patients"}
+
+
+def test_version_is_the_installed_package_version():
+    from importlib.metadata import version
+
+    p = launch("--version")
+    assert p.returncode == 0 and p.stdout.strip() == f"launch.py (glucorl) {version('glucorl')}", p
 
 
 def test_help_shows_defaults_and_usage_lines_show_what_is_required(capsys):

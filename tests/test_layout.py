@@ -1,6 +1,7 @@
 """The layering of the tree: ``glucorl/`` is the library (simulator, agents, protocol, the
-job's request and folder), ``workers/`` the Ray layer above it, and ``glucorl.cli`` the one
-module of the library that reaches up into ``workers`` (lazily, per command)."""
+job's request and folder), ``workers/`` the Ray layer above it, and the ``glucorl.cli``
+package (every module of it) the one part of the library that reaches up into ``workers``
+(lazily, inside the commands that need it)."""
 from __future__ import annotations
 
 import ast
@@ -33,21 +34,50 @@ def _under(names: set[str], top: str) -> list[str]:
     return sorted(n for n in names if n == top or n.startswith(top + "."))
 
 
+def _in_cli(module: str) -> bool:
+    """Whether ``module`` is part of the command line (the ``glucorl.cli`` package)."""
+    return module == "glucorl.cli" or module.startswith("glucorl.cli.")
+
+
+def _top_level_imports(path: Path) -> set[str]:
+    """The modules a file imports when it is imported (its module-level statements, not the
+    bodies of its functions)."""
+    out = set()
+    for node in ast.parse(path.read_text(), str(path)).body:
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            out.add(node.module)
+            out |= {f"{node.module}.{a.name}" for a in node.names}
+    return out
+
+
 def test_the_graph_holds_the_modules_it_checks():
     lib, ray_layer = _modules("glucorl"), _modules("workers")
-    assert {"glucorl.cli", "glucorl.jobs", "glucorl.simulation.simulator"} <= set(lib)
+    commands = {f"glucorl.cli.{c}" for c in ("simulate", "baseline", "run", "train", "paper", "evaluate",
+                                            "report", "tune", "cohort")}
+    assert {"glucorl.cli.__init__", "glucorl.cli.args", "glucorl.jobs", "glucorl.simulation.simulator"} | commands <= set(lib)
     assert {"workers.job", "workers.run", "workers.paper"} <= set(ray_layer)
-    assert "workers.job" in _under(lib["glucorl.cli"], "workers")   # the one edge up
+    assert "workers.job" in _under(lib["glucorl.cli.train"], "workers")   # the one edge up
 
 
 def test_workers_never_import_the_command_line():
-    bad = {m: _under(names, "glucorl.cli") for m, names in _modules("workers").items()}
+    bad = {m: [n for n in names if _in_cli(n)] for m, names in _modules("workers").items()}
     assert {m: v for m, v in bad.items() if v} == {}
 
 
 def test_only_the_command_line_of_the_library_imports_workers():
     up = {m: _under(names, "workers") for m, names in _modules("glucorl").items()}
-    assert {m: v for m, v in up.items() if v and m != "glucorl.cli"} == {}
+    assert {m: v for m, v in up.items() if v and not _in_cli(m)} == {}
+
+
+def test_the_command_line_imports_workers_only_inside_its_commands():
+    """No module of ``glucorl.cli`` imports ``workers`` (nor Ray, TorchRL or torch) when it is
+    imported: ``--help``, ``simulate`` and ``baseline`` stay free of the training stack."""
+    heavy = ("workers", "ray", "torchrl", "torch")
+    eager = {p.stem: sorted(n for n in _top_level_imports(p) if n.split(".")[0] in heavy)
+             for p in sorted((ROOT / "glucorl" / "cli").glob("*.py"))}
+    assert len(eager) == 11 and {m: v for m, v in eager.items() if v} == {}
 
 
 def test_the_job_request_and_folder_are_ray_free():
