@@ -154,7 +154,7 @@ def test_sample_counts_a_rejected_draw(monkeypatch):
         calls.append(len(cands))
         return out
 
-    monkeypatch.setattr(cohort, "screen", first_rejected)
+    monkeypatch.setattr(cohort.sampling, "screen", first_rejected)   # the name the generator calls
     s = cohort.sample("adult", 1, seed=3)
     assert s.rejected[0] == "range: forced"
     assert s.drawn == 1 + len(s.rejected) and s.reject_counts()["range"] >= 1
