@@ -540,3 +540,12 @@ def test_cuda_on_a_cpu_only_torch_is_one_error_line(command, tmp_path, capsys):
     rc, _, err = run_main(argv, capsys)
     assert_one_line_error(rc, err, "--device cuda", "no CUDA device is available")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_refilling_a_lost_buffer_is_a_resumes_option(tmp_path, capsys):
+    for argv in (["train", "--method", "rl-scratch", "--patients", "adult#001", "--preset", "smoke",
+                  "--out", tmp_path / "t", "--refill-lost-buffer"],
+                 ["paper", "--scale", "smoke", "--out", tmp_path / "p", "--refill-lost-buffer"]):
+        rc, _, err = run_main(argv, capsys)
+        assert rc == 2 and "--refill-lost-buffer is a resume's" in err
+        assert not (tmp_path / "t").exists() and not (tmp_path / "p").exists()
