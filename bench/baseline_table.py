@@ -45,7 +45,7 @@ import torch
 
 import _common
 from glucorl import patients as patient_table
-from glucorl.evaluation import (Protocol, baseline_factory, get_protocol, run_methods, test_seeds,
+from glucorl.evaluation import (Protocol, baseline_factory, get_protocol, run_methods, seeds_for_test,
                                 write_results)
 from glucorl.simulation import kernel
 
@@ -57,7 +57,7 @@ def baseline_table(rollouts: int, days: float, out: Path) -> tuple[dict[str, Any
     paper preset, in one batch; writes the result files into ``out``. Returns the summary
     and the seconds spent on the rollouts and their metrics."""
     protocol = get_protocol("paper")
-    seeds = test_seeds(0, rollouts)
+    seeds = seeds_for_test(0, rollouts)
     rows_p = [p for p in patient_table.all_names() for _ in seeds]
     rows_s = [s for _ in patient_table.all_names() for s in seeds]
     t0 = time.perf_counter()

@@ -23,7 +23,7 @@ from glucorl import patients as patient_table
 from glucorl.agents import stacked
 from glucorl.agents.checkpoints import policy_weights
 from glucorl.agents.config import make_config
-from glucorl.agents.evaluate import test_results
+from glucorl.agents.evaluate import results_on_test_seeds
 from glucorl.controllers import REFERENCES
 
 
@@ -44,13 +44,13 @@ def main() -> None:
 
     t0 = time.perf_counter()
     for k in range(args.alone):
-        test_results(weights[k:k + 1], cfg, runs[k:k + 1], REFERENCES)
+        results_on_test_seeds(weights[k:k + 1], cfg, runs[k:k + 1], REFERENCES)
     alone = (time.perf_counter() - t0) / max(1, args.alone) * len(runs)
     print(f"one patient at a time: {alone / len(runs):.1f} s a patient "
           f"(measured on {args.alone}), {alone:.0f} s for {len(runs)}")
 
     t0 = time.perf_counter()
-    results = test_results(weights, cfg, runs, REFERENCES)
+    results = results_on_test_seeds(weights, cfg, runs, REFERENCES)
     seconds = time.perf_counter() - t0
     rows = len(runs) * args.rollouts * (1 + len(REFERENCES))
     print(f"one batch per method: {seconds:.1f} s for {len(results)} patients ({rows} rollouts)")

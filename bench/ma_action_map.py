@@ -30,7 +30,7 @@ from glucorl.agents.config import make_config
 from glucorl.agents.evaluate import protocol_of
 from glucorl.controllers import make_controller
 from glucorl.envs import ActionMap, EnvConfig
-from glucorl.evaluation import run_rollouts, test_seeds
+from glucorl.evaluation import run_rollouts, seeds_for_test
 from glucorl.simulation.simulator import Simulator
 
 PATIENTS = ("child#001", "adolescent#004", "adult#001")
@@ -70,7 +70,7 @@ def main() -> None:
     ap.add_argument("--rollouts", type=int, default=20, help="test rollouts per patient and action")
     ap.add_argument("--days", type=float, default=10.0, help="days per rollout (after the start)")
     args = ap.parse_args()
-    seeds = test_seeds(0, args.rollouts)
+    seeds = seeds_for_test(0, args.rollouts)
     t0 = time.perf_counter()
     lines = ["| preset (ω_b) | map | a | " + " | ".join(PATIENTS) + " |",
              "|---|---|---|" + "---|" * len(PATIENTS)]

@@ -22,7 +22,7 @@ import _common  # noqa: F401  (puts the repo on sys.path)
 from glucorl import patients as patient_table
 from glucorl.controllers import (PAPER_PID, TUNING_PID, BBController, PIDController, PIDForm,
                                  PIDMAController)
-from glucorl.evaluation import get_protocol, run_rollouts, test_seeds
+from glucorl.evaluation import get_protocol, run_rollouts, seeds_for_test
 
 OLD_PID = TUNING_PID
 
@@ -64,7 +64,7 @@ def main() -> None:
     ap.add_argument("--days", type=float, default=10.0)
     args = ap.parse_args()
     names = patient_table.all_names()
-    seeds = test_seeds(0, args.rollouts)
+    seeds = seeds_for_test(0, args.rollouts)
     rows_p = [p for p in names for _ in seeds]
     rows_s = [s for _ in names for s in seeds]
     make = controllers()

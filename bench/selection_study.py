@@ -67,7 +67,7 @@ def test_every_epoch(cfg, folder: JobFolder, patient: str, restart: int, base: i
         chunk = recs[i:i + per]
         w = checkpoints.stacked_weights([checkpoints.load(folder.run(patient, restart).checkpoint(r["epoch"]))
                                          for r in chunk], tcfg)
-        figs = evaluate.test_figures(w, tcfg, [(patient, base)] * len(chunk))
+        figs = evaluate.figures_on_test_seeds(w, tcfg, [(patient, base)] * len(chunk))
         for r, f in zip(chunk, figs):
             out[r["epoch"]] = {"test_risk": f["test_risk"], "test_fail_rate": f["test_fail_rate"], "rollouts": n}
     return out

@@ -90,12 +90,9 @@ def get_protocol(name: str, warmup: str | None = None, **sim_overrides: Any) -> 
     return dataclasses.replace(p, warmup=warmup) if warmup else p
 
 
-def test_seeds(base: int, rollouts: int) -> list[int]:
+def seeds_for_test(base: int, rollouts: int) -> list[int]:
     """The first ``rollouts`` seeds of base ``base``'s block of the test pool (protocol §3, glucorl.seeds)."""
-    return [seed_pools.test_seed(base, k) for k in range(rollouts)]
-
-
-test_seeds.__test__ = False
+    return [seed_pools.seed_for_test(base, k) for k in range(rollouts)]
 
 
 @dataclass

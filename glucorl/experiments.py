@@ -352,7 +352,7 @@ def evaluate_items(items: Sequence[Item], cfg, weights, rollouts: int, days: flo
     from glucorl.evaluation import baseline_factory, get_protocol, run_rollouts
 
     patients = [it.patient for it in items for _ in range(rollouts)]
-    seeds = [seed_pools.test_seed(it.base, k) for it in items for k in range(rollouts)]
+    seeds = [seed_pools.seed_for_test(it.base, k) for it in items for k in range(rollouts)]
     baseline = items[0].baseline
     if baseline is not None:
         make = baseline_factory(baseline, get_protocol("paper"))

@@ -779,7 +779,7 @@ def _one_day(out: Path, patients: Sequence[str], scale: ex.Scale, path: Path) ->
     ckpt = json.loads(sel.read_text())
     cfg = make_config(scale.preset, "rl-scratch", **scale.train)
     restart = ckpt["restart"]
-    seed = ex.seed_pools.test_seed(restart, 0)
+    seed = ex.seed_pools.seed_for_test(restart, 0)
     w = checkpoints.stacked_weights([checkpoints.load(ckpt["checkpoint"])], cfg)
     traces = {"rl-scratch": run_rollouts(lambda sim: StackedPolicyController(sim, cfg, w), [patient], [seed],
                                          protocol_of(cfg), 1.0)}

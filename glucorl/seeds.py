@@ -38,11 +38,8 @@ def validation_seed(base: int, i: int) -> int:
     return _seed(base, i, 1)
 
 
-def test_seed(base: int, k: int) -> int:
+def seed_for_test(base: int, k: int) -> int:
     return _seed(base, k, 2)
-
-
-test_seed.__test__ = False  # not a pytest test
 
 
 def screen_seed(base: int, i: int) -> int:

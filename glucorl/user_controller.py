@@ -221,7 +221,7 @@ def evaluate_controller(controller: Any, *, patients: str | Sequence[str] = "all
     controller that gives NaN or negative insulin raises :class:`ControllerError` then, and
     nothing is written."""
     from glucorl.evaluation import (baseline_factory, check_results_folder, get_protocol, markdown_table,
-                                    run_methods, summarize_methods, test_seeds, write_results)
+                                    run_methods, summarize_methods, seeds_for_test, write_results)
 
     label = _label(controller) if name is None else str(name)
     check_controller_class(controller, label)
@@ -249,7 +249,7 @@ def evaluate_controller(controller: Any, *, patients: str | Sequence[str] = "all
         descriptions[f"{label}+{layer.name}"] = (f"{label} behind the safety layer {layer.name}: "
                                                  f"{layer.describe()}")
     makes |= {b: baseline_factory(b, protocol) for b in baselines}
-    seeds = test_seeds(seed_base, rollouts)
+    seeds = seeds_for_test(seed_base, rollouts)
     rows_p = [p for p in names for _ in seeds]
     rows_s = [s for _ in names for s in seeds]
     ro = run_methods(makes, rows_p, rows_s, protocol, days, max_batch=max_batch, progress=progress)

@@ -418,15 +418,15 @@ def test_seed_streams_are_per_run_and_never_test_seeds():
 def test_final_tests_of_several_policies_in_one_batch_equal_each_alone():
     """The final test of K selected policies runs as one simulator batch per method (run k's
     rows a block); each run's policy and baseline rollouts are those it gets tested alone."""
-    from glucorl.agents.evaluate import test_results
+    from glucorl.agents.evaluate import results_on_test_seeds
 
     cfg = make_config("smoke", "rl-scratch", test_rollouts=2, test_days=0.2)
     runs = [("child#001", 0), ("adult#001", 1), ("adolescent#004", 0)]
     p, s = stacked.init_params(cfg.net, cfg.env.obs_shape, [5, 6, 7])
     weights = checkpoints.policy_weights(p, s)
-    together = test_results(weights, cfg, runs, ("pid", "bb"))
+    together = results_on_test_seeds(weights, cfg, runs, ("pid", "bb"))
     for k, run in enumerate(runs):
-        alone, = test_results(weights[k:k + 1], cfg, [run], ("pid", "bb"))
+        alone, = results_on_test_seeds(weights[k:k + 1], cfg, [run], ("pid", "bb"))
         assert set(together[k]) == set(alone) == {"rl-scratch", "pid", "bb"}
         for method, (r, m) in alone.items():
             r2, m2 = together[k][method]

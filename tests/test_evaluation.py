@@ -9,7 +9,7 @@ import torch
 from glucorl import patients as patient_table, seeds as pools
 from glucorl.controllers import DESCRIPTIONS, make_controller
 from glucorl.evaluation import (ROLLOUT_COLUMNS, Rollouts, baseline_factory, get_protocol,
-                                run_rollouts, test_seeds, write_results)
+                                run_rollouts, seeds_for_test, write_results)
 from glucorl.simulation.simulator import Simulator
 
 PATIENTS = ["adult#001", "child#001"]
@@ -22,11 +22,11 @@ def test_seed_pools_never_overlap():
     n = 20_000  # resets of a long training run
     train = {pools.train_seed(b, i) for b in (0, 1, 2) for i in range(n)}
     val = {pools.validation_seed(b, i) for b in (0, 1, 2) for i in range(n)}
-    test = {pools.test_seed(b, k) for b in (0, 1, 2) for k in range(100)}
+    test = {pools.seed_for_test(b, k) for b in (0, 1, 2) for k in range(100)}
     assert not (train & test) and not (val & test) and not (train & val)
     assert test == {2_000_000 + b * pools.BLOCK + k for b in (0, 1, 2) for k in range(100)}
     assert pools.validation_seed(2, 5) == 1_000_005 + 2 * pools.BLOCK and pools.train_seed(1, 3) == pools.BLOCK + 3
-    assert test_seeds(1, 3) == [2_000_000 + pools.BLOCK + k for k in range(3)]
+    assert seeds_for_test(1, 3) == [2_000_000 + pools.BLOCK + k for k in range(3)]
     assert {pools.pool_of(s) for s in train} == {"train"}
     assert {pools.pool_of(s) for s in val} == {"validation"}
     assert {pools.pool_of(s) for s in test} == {"test"}
@@ -35,7 +35,7 @@ def test_seed_pools_never_overlap():
 def test_check_pool_refuses_a_test_seed_in_training():
     pools.check_pool([0, 1, 999_999], "train")
     pools.check_pool([3_000_000], "screen")
-    pools.check_pool(test_seeds(0, 100), "test")
+    pools.check_pool(seeds_for_test(0, 100), "test")
     for bad in (2_000_000, 2_000_099 + 2, 1_000_000):
         with pytest.raises(pools.SeedPoolError, match="not train"):
             pools.check_pool([3, bad], "train")
@@ -61,7 +61,7 @@ def protocol():
 @pytest.fixture(scope="module")
 def small(protocol):
     """2 patients × 3 test seeds × 1 day for bb (random carb errors) and pid."""
-    seeds = test_seeds(0, 3)
+    seeds = seeds_for_test(0, 3)
     names = [p for p in PATIENTS for _ in seeds]
     rows_s = [s for _ in PATIENTS for s in seeds]
     out = {}
@@ -132,7 +132,7 @@ def test_warm_up_day_is_excluded(warmup):
         made.append(_Recorder(sim))
         return made[-1]
 
-    names, seeds = PATIENTS, test_seeds(0, 2)
+    names, seeds = PATIENTS, seeds_for_test(0, 2)
     r = run_rollouts(make, names, seeds, protocol, days=0.5)
     c, = made
     assert c.resets == 1
@@ -173,7 +173,7 @@ class _Overdose:
 
 
 def test_terminated_flags_rollouts_leaving_10_1000(protocol):
-    r = run_rollouts(_Overdose, ["adult#001", "child#001", "adult#003"], test_seeds(1, 3),
+    r = run_rollouts(_Overdose, ["adult#001", "child#001", "adult#003"], seeds_for_test(1, 3),
                      protocol, days=0.5)
     m = r.metrics()
     assert m["terminated"].tolist() == [True, False, True]

@@ -108,3 +108,17 @@ def test_no_tracked_text_file_names_a_path_of_the_machine_it_was_made_on():
             continue
         bad += [f"{name}: {n}" for n in needles if n in text]
     assert bad == []
+
+
+def test_no_library_function_is_named_like_a_test():
+    """pytest collects a ``test*`` function (or ``Test*`` class) that a test module imports:
+    no function or class of glucorl/ or workers/ is named so."""
+    bad = []
+    for package in ("glucorl", "workers"):
+        for path in sorted((ROOT / package).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text(), str(path))):
+                if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.name.startswith("test"):
+                    bad.append(f"{path.relative_to(ROOT)}: {node.name}")
+                elif isinstance(node, ast.ClassDef) and node.name.startswith("Test"):
+                    bad.append(f"{path.relative_to(ROOT)}: {node.name}")
+    assert bad == []

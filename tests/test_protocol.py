@@ -9,7 +9,7 @@ import torch
 from glucorl import patients as patient_table
 from glucorl.controllers import make_controller
 from glucorl.envs import EnvConfig, GlucoseEnv, observation
-from glucorl.evaluation import baseline_factory, get_protocol, run_rollouts, test_seeds
+from glucorl.evaluation import baseline_factory, get_protocol, run_rollouts, seeds_for_test
 from glucorl.simulation.meals import daily_carbs, predictable_slots
 from glucorl.simulation.simulator import SimConfig, Simulator, meal_lists
 
@@ -74,7 +74,7 @@ def test_stored_start_is_the_same_for_every_seed_and_method():
 
 
 def test_stored_start_first_observation_is_the_tables_last_48_steps():
-    look = _first_look("pid", PATIENTS, test_seeds(0, 2), get_protocol("paper"))
+    look = _first_look("pid", PATIENTS, seeds_for_test(0, 2), get_protocol("paper"))
     for i, name in enumerate(PATIENTS):
         _, hist = _table_rows(name)
         assert len(hist) == 289 and int(hist[-1]["minute"]) == 1440
@@ -101,7 +101,7 @@ def test_stored_start_eating_model_at_reset_and_day_zero_meals_skipped():
 
 def test_stored_and_simulated_starts_share_the_seeds_meals():
     """Switching the start changes the state at t = 1440 only: the same meals follow."""
-    seeds = test_seeds(0, 3)
+    seeds = seeds_for_test(0, 3)
     names = ["adult#001"] * 3
     served = {}
     for warmup in ("stored", "simulated"):
@@ -155,7 +155,7 @@ def test_warmup_settings_are_checked():
 
 def _risks(method, **protocol_args):
     protocol = get_protocol("paper", **protocol_args)
-    r = run_rollouts(baseline_factory(method, protocol), ["adult#001"] * 2, test_seeds(0, 2),
+    r = run_rollouts(baseline_factory(method, protocol), ["adult#001"] * 2, seeds_for_test(0, 2),
                      protocol, days=1)
     return r.metrics()["risk"], r
 

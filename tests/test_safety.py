@@ -11,7 +11,7 @@ import torch
 import glucorl
 from conftest import assert_one_line_error, run_main
 from glucorl import patients as patient_table, safety
-from glucorl.evaluation import get_protocol, run_rollouts, test_seeds
+from glucorl.evaluation import get_protocol, run_rollouts, seeds_for_test
 
 
 class Overdose:
@@ -31,7 +31,7 @@ class Overdose:
 
 def _traces(layer, days=1.0, n=4, make=Overdose):
     names = ["adult#001", "child#001"] * (n // 2)
-    seeds = test_seeds(0, n)
+    seeds = seeds_for_test(0, n)
     guarded = run_rollouts(safety.wrap_factory(make, layer), names, seeds, get_protocol("paper"), days)
     bare = run_rollouts(make, names, seeds, get_protocol("paper"), days)
     return guarded, bare

@@ -29,7 +29,7 @@ def _run_seeds(cfg, restart: int, collectors: int) -> dict[str, set[int]]:
     train = {seeds.train_seed(b, f + i) for f in firsts for i in range(per)}
     val = {seeds.validation_seed(b, i) for e in range(cfg.epochs) for i in evaluate.validation_indices(cfg, e)}
     screen = {seeds.screen_seed(b, i) for i in range(cfg.screen_rollouts)}
-    test = {seeds.test_seed(b, k) for k in range(cfg.test_rollouts)}
+    test = {seeds.seed_for_test(b, k) for k in range(cfg.test_rollouts)}
     return {"train": train, "validation": val, "screen": screen, "test": test}
 
 
@@ -61,13 +61,13 @@ def test_no_seed_is_in_two_pools_or_two_restarts_over_the_whole_plan(scale):
 
 
 def test_seed_layout_keeps_base_0_and_refuses_what_leaves_a_block():
-    assert seeds.test_seed(0, 57) == 2_000_057 and seeds.validation_seed(0, 3) == 1_000_003
-    assert seeds.test_seed(1, 0) == 2_000_000 + seeds.BLOCK
+    assert seeds.seed_for_test(0, 57) == 2_000_057 and seeds.validation_seed(0, 3) == 1_000_003
+    assert seeds.seed_for_test(1, 0) == 2_000_000 + seeds.BLOCK
     assert seeds.screen_seed(2, 4) == 3_000_000 + 2 * seeds.BLOCK + 4
     assert seeds.pool_of(seeds.screen_seed(0, 0)) == "screen"
     for bad in ((0, seeds.BLOCK), (seeds.BASES, 0), (-1, 0), (0, -1)):
         with pytest.raises(seeds.SeedPoolError, match="leaves its pool"):
-            seeds.test_seed(*bad)
+            seeds.seed_for_test(*bad)
     with pytest.raises(ValueError, match="leave the validation pool"):
         make_config("laptop", "rl-scratch", epochs=10_000)
 

@@ -169,7 +169,7 @@ def test_the_tuning_law_is_the_authors_and_pidma_gets_the_announced_bolus():
         tuning.make_tuned_controller("pid", "other", sim, [[-1e-4, -1e-6, -1e-3]])
 
 
-@pytest.mark.parametrize("seed", [seed_pools.test_seed(0, 0), seed_pools.test_seed(2, 99),
+@pytest.mark.parametrize("seed", [seed_pools.seed_for_test(0, 0), seed_pools.seed_for_test(2, 99),
                                   seed_pools.validation_seed(0, 0)])
 def test_test_and_validation_seeds_are_refused(seed, batches):
     with pytest.raises(seed_pools.SeedPoolError, match="not train"):

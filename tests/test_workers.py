@@ -588,7 +588,7 @@ def test_two_patients_with_two_restarts_in_groups(ray_local, tmp_path):
         summary = json.loads((tmp_path / slug / "summary.json").read_text())
         assert summary["settings"]["patient"] == patient
         assert summary["settings"]["seed_base"] == sel["restart"]
-        first = seeds.test_seed(sel["restart"], 0)   # the selected restart's test seeds, PID and BB on them too
+        first = seeds.seed_for_test(sel["restart"], 0)   # the selected restart's test seeds, PID and BB on them too
         rows = (tmp_path / slug / "rollouts.csv").read_text().splitlines()[1:]
         assert {int(r.split(",")[2]) for r in rows} == set(range(first, first + cfg.test_rollouts))
     report = (tmp_path / "report.md").read_text()

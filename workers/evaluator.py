@@ -22,7 +22,7 @@ import torch
 from tensordict import TensorDict
 
 from glucorl.agents.config import TrainConfig
-from glucorl.agents.evaluate import EvalRun, screen, test_figures, test_results, validate
+from glucorl.agents.evaluate import EvalRun, screen, figures_on_test_seeds, results_on_test_seeds, validate
 
 from workers.loop import RETRY_S, ActorHealth
 
@@ -36,7 +36,7 @@ class EvaluatorWorker:
         """Per run: its validation figures of epoch ``epoch`` (and test figures when ``test``)."""
         out = validate(weights, cfg, runs, epoch)
         if test:
-            out = [v | t for v, t in zip(out, test_figures(weights, cfg, runs))]
+            out = [v | t for v, t in zip(out, figures_on_test_seeds(weights, cfg, runs))]
         return [o | {"eval_pid": os.getpid()} for o in out]
 
     def screen(self, cfg: TrainConfig, runs: list[EvalRun], weights: TensorDict) -> list[dict[str, Any]]:
@@ -46,7 +46,7 @@ class EvaluatorWorker:
     def final(self, cfg: TrainConfig, runs: list[EvalRun], weights: TensorDict,
               baselines: tuple[str, ...]) -> list[dict]:
         """The test rollouts of K selected policies (weights [K]) and the baselines."""
-        return test_results(weights, cfg, runs, baselines)
+        return results_on_test_seeds(weights, cfg, runs, baselines)
 
 
 class EvaluatorPool:

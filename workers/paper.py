@@ -77,7 +77,7 @@ def screen_run(cfg, run: RunFolder, patient: str, base: int):
     return sc
 
 
-def test_items(stage: ex.Stage, out: Path, cfg) -> list[ex.Item]:
+def items_of_test_stage(stage: ex.Stage, out: Path, cfg) -> list[ex.Item]:
     """What a test stage evaluates: every restart's selected epoch (:func:`restart_pick`),
     plus the study's extra checkpoints."""
     from glucorl.agents import selection
@@ -292,7 +292,7 @@ class PaperJob:
 
     def _stage_test(self, stage: ex.Stage) -> None:
         cfg = self._config(stage)
-        self._evaluate_stage(stage, test_items(stage, self.out, cfg), cfg)
+        self._evaluate_stage(stage, items_of_test_stage(stage, self.out, cfg), cfg)
 
     def _config(self, stage: ex.Stage):
         """The stage's config (:func:`glucorl.experiments.stage_config`), its simulator carrying
@@ -320,7 +320,7 @@ class PaperJob:
         rows = []
         for group, ref in pending:
             for it, m in zip(group, ray.get(ref)):
-                rows += [[it.label, it.patient, it.restart, ex.seed_pools.test_seed(it.base, k),
+                rows += [[it.label, it.patient, it.restart, ex.seed_pools.seed_for_test(it.base, k),
                           "" if it.epoch is None else it.epoch, *metric_cells(m, k)] for k in range(n)]
         with folder_as_a_set(self.out / stage.name) as tmp:
             atomic_write_csv(tmp / "rollouts.csv", ["label", "patient", "restart", "seed", "epoch",

@@ -148,7 +148,7 @@ def screen_to_the_end(sc, cfg: TrainConfig, patient: str, bases: Sequence[int], 
         sc.add(screen(weights, cfg, [(patient, bases[k]) for k, _ in chunk]))
 
 
-def test_metrics(m: dict[str, np.ndarray]) -> dict[str, float]:
+def summarize_test(m: dict[str, np.ndarray]) -> dict[str, float]:
     """The test figures kept per checkpoint: median (IQR) risk, time in 70-180, failures."""
     q25, med, q75 = np.percentile(m["risk"], [25, 50, 75])
     return {"test_risk": float(med), "test_risk_q25": float(q25), "test_risk_q75": float(q75),
@@ -156,20 +156,16 @@ def test_metrics(m: dict[str, np.ndarray]) -> dict[str, float]:
             "test_terminated": float(100 * np.mean(m["terminated"]))}
 
 
-test_metrics.__test__ = False
-
-
-def test_figures(weights: TensorDict, cfg: TrainConfig, runs: Sequence[EvalRun]) -> list[dict[str, float]]:
+def figures_on_test_seeds(weights: TensorDict, cfg: TrainConfig,
+                          runs: Sequence[EvalRun]) -> list[dict[str, float]]:
     """Test figures of each run on its test seeds."""
     m = rollouts(weights, cfg, runs, "test", cfg.test_rollouts, cfg.test_days).metrics()
-    return [test_metrics(r) for r in _per_run(m, len(runs))]
+    return [summarize_test(r) for r in _per_run(m, len(runs))]
 
 
-test_figures.__test__ = False
-
-
-def test_results(weights: TensorDict, cfg: TrainConfig, runs: Sequence[EvalRun], baselines: tuple[str, ...] = (),
-                 safety=None) -> list[dict[str, tuple[Rollouts, dict[str, np.ndarray]]]]:
+def results_on_test_seeds(weights: TensorDict, cfg: TrainConfig, runs: Sequence[EvalRun],
+                          baselines: tuple[str, ...] = (),
+                          safety=None) -> list[dict[str, tuple[Rollouts, dict[str, np.ndarray]]]]:
     """K policies (weights [K], run k's row block) and ``baselines`` on each run's test seeds,
     one simulator batch per method: per run {method: (rollouts, metrics)}, the baselines from
     the same start as the policy. ``safety`` (a :class:`glucorl.safety.SafetyLayer`): also the
@@ -197,9 +193,6 @@ def _rows(r: Rollouts, rows: slice) -> Rollouts:
     """The rollouts ``rows`` of ``r``."""
     return dataclasses.replace(r, patients=r.patients[rows], seeds=r.seeds[rows], bg=r.bg[rows],
                                cgm=r.cgm[rows], insulin=r.insulin[rows], cho=r.cho[rows])
-
-
-test_results.__test__ = False
 
 
 def write_test_results(cfg: TrainConfig, patient: str, results, out: Path, checkpoint: Path | str,
@@ -267,9 +260,9 @@ def learning_curve(records: list[dict[str, Any]], path: Path, title: str) -> Non
 
 
 
-def test_evaluation(cfg: TrainConfig, patient: str, checkpoint: Path, out: Path,
-                    baselines: tuple[str, ...] = REFERENCES, seed_base: int | None = None,
-                    state: dict[str, Any] | None = None, safety=None) -> dict[str, Any]:
+def evaluate_on_test_seeds(cfg: TrainConfig, patient: str, checkpoint: Path, out: Path,
+                           baselines: tuple[str, ...] = REFERENCES, seed_base: int | None = None,
+                           state: dict[str, Any] | None = None, safety=None) -> dict[str, Any]:
     """A checkpoint on the test seeds (base ``seed_base``, default the config's), with the
     baselines on the same seeds; writes the result files into ``out``. ``state``: the
     checkpoint as already read (default: read here, ``weights_only=True``); ``safety``: also
@@ -279,8 +272,5 @@ def test_evaluation(cfg: TrainConfig, patient: str, checkpoint: Path, out: Path,
     state = checkpoints.load(checkpoint) if state is None else state
     weights = checkpoints.stacked_weights([state], cfg)
     base = cfg.seed_base if seed_base is None else seed_base
-    results, = test_results(weights, cfg, [(patient, base)], baselines, safety)
+    results, = results_on_test_seeds(weights, cfg, [(patient, base)], baselines, safety)
     return write_test_results(cfg, patient, results, out, checkpoint, state["record"], base, safety=safety)
-
-
-test_evaluation.__test__ = False

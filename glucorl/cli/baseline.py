@@ -44,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
         baseline_factory,
         get_protocol,
         run_rollouts,
-        test_seeds,
+        seeds_for_test,
         write_results,
     )
     from glucorl.io import folder_as_a_set
@@ -53,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     pid_gains_for(args.pid_gains, args.method, args.patients)
     sim_overrides = ({"substeps": args.substeps} if args.substeps else {}) | (args.meals or {})
     protocol = get_protocol(args.preset, args.warmup, **sim_overrides)
-    seeds = test_seeds(args.seed_base, args.rollouts)
+    seeds = seeds_for_test(args.seed_base, args.rollouts)
     rows_p = [p for p in args.patients for _ in seeds]
     rows_s = [s for _ in args.patients for s in seeds]
     steps = int(round(args.days * 1440 / protocol.sim.control_minutes))

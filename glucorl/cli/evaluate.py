@@ -41,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
 
     from glucorl import patients as patient_table
     from glucorl.agents.config import make_config
-    from glucorl.agents.evaluate import test_evaluation
+    from glucorl.agents.evaluate import evaluate_on_test_seeds
     from glucorl.io import folder_as_a_set
 
     out = results_dir(args.out)
@@ -61,8 +61,8 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"the checkpoint is a population policy (trained on "
                        f"{len(state.get('train_patients') or [])} patients): give --patient")
     with folder_as_a_set(out) as tmp:
-        summary = test_evaluation(cfg, patient, Path(args.checkpoint), tmp, baselines=tuple(args.baselines),
-                                  state=state, safety=args.safety)
+        summary = evaluate_on_test_seeds(cfg, patient, Path(args.checkpoint), tmp,
+                                         baselines=tuple(args.baselines), state=state, safety=args.safety)
     _print_methods(summary)
     print(f"wrote {out}")
     return 0
