@@ -1,5 +1,7 @@
 # make run   - create .venv, install, run the main job on an embedded local Ray
 # make test  - create .venv, install, run the test suite (two pytest-xdist workers)
+# make test-fast - the suite without the tests marked slow (pytest -m "not slow")
+# make lint  - ruff check over the code, the tests and the benches
 # make docker-engine - a Docker engine and compose tool (Debian's packages), dockerd started
 # make docker-image  - that, the stand-in base image and glucorl's image (docker/dev-engine.sh)
 # make test-docker   - build the image, run head + 2 workers + a smoke job with compose
@@ -8,7 +10,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 RUN_ARGS ?=
 
-.PHONY: venv run test bench clean docker-engine docker-image test-docker
+.PHONY: venv run test test-fast lint bench clean docker-engine docker-image test-docker
 
 venv: $(VENV)/.installed
 
@@ -26,6 +28,12 @@ run: venv
 
 test: venv
 	$(PY) -m pytest -q -n 2 --durations=15
+
+test-fast: venv
+	$(PY) -m pytest -q -n 2 -m "not slow" --durations=15
+
+lint: venv
+	$(VENV)/bin/ruff check glucorl workers tests bench launch.py
 
 docker-engine:
 	docker/dev-engine.sh engine

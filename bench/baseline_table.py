@@ -45,8 +45,14 @@ import torch
 
 import _common
 from glucorl import patients as patient_table
-from glucorl.evaluation import (Protocol, baseline_factory, get_protocol, run_methods, seeds_for_test,
-                                write_results)
+from glucorl.evaluation import (
+    Protocol,
+    baseline_factory,
+    get_protocol,
+    run_methods,
+    seeds_for_test,
+    write_results,
+)
 from glucorl.simulation import kernel
 
 METHODS = ("bb", "pid", "pidma")

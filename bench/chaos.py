@@ -145,9 +145,8 @@ def one_job(preset: str, minutes: float, out: Path, monkey: Monkey | None) -> di
 def head_loss(args, out: Path) -> int:
     """The head-loss mode (module docstring)."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from test_cluster import LoopbackCluster, records_of, state_of
-
     from glucorl.jobs import JobFolder
+    from test_cluster import LoopbackCluster, records_of, state_of
 
     epochs = args.epochs
     job = ["--method", "rl-scratch", "--patients", "adult#001", "--preset", args.preset,

@@ -20,7 +20,6 @@ from glucorl.agents import stacked
 from glucorl.agents.checkpoints import policy_weights
 from glucorl.agents.config import make_config
 from glucorl.envs import GlucoseEnv
-
 from workers.collector import CollectorWorker
 
 

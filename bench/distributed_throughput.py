@@ -23,10 +23,10 @@ import os
 import threading
 import time
 
-import _common  # noqa: F401  (puts the repo on sys.path)
 import ray
 import torch
 
+import _common  # noqa: F401  (puts the repo on sys.path)
 from glucorl.agents import stacked
 from glucorl.agents.checkpoints import policy_weights
 from glucorl.agents.config import make_config

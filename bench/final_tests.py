@@ -27,7 +27,6 @@ from glucorl.agents.evaluate import results_on_test_seeds
 from glucorl.controllers import REFERENCES
 
 
-
 def main() -> None:
     _common.worker_environment()
     ap = argparse.ArgumentParser()

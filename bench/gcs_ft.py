@@ -68,9 +68,8 @@ print(json.dumps({"end": True}), flush=True)
 
 
 def one(redis_port: int | None, before: float, outage: float, after: float) -> dict:
-    from test_cluster import NODE_ENV, LoopbackCluster
-
     import test_cluster
+    from test_cluster import NODE_ENV, LoopbackCluster
 
     env = dict(NODE_ENV, RAY_gcs_rpc_server_reconnect_timeout_s="60",
                RAY_external_storage_namespace="glucorl-gcs-ft")

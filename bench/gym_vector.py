@@ -14,11 +14,11 @@ from __future__ import annotations
 import argparse
 import time
 
-import _common  # noqa: F401  (puts the repo on sys.path)
 import gymnasium as gym
 import numpy as np
 import torch
 
+import _common  # noqa: F401  (puts the repo on sys.path)
 import glucorl  # noqa: F401  (registers glucorl/T1D-v0)
 
 

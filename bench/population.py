@@ -197,7 +197,6 @@ def restarts_lines(out: Path) -> dict[str, float]:
     """The 3 restarts of context on and off: each restart's best validation risk on the 21
     (protocol §6's filter), the selected restart's test on the nine."""
     from glucorl import metrics, report
-
     from glucorl.agents.selection import select_epoch
 
     print("\n## context on / off, 3 restarts each (held-out split): best validation risk per "

@@ -20,8 +20,7 @@ import numpy as np
 
 import _common  # noqa: F401  (puts the repo on sys.path)
 from glucorl import patients as patient_table
-from glucorl.controllers import (PAPER_PID, TUNING_PID, BBController, PIDController, PIDForm,
-                                 PIDMAController)
+from glucorl.controllers import PAPER_PID, TUNING_PID, BBController, PIDController, PIDForm, PIDMAController
 from glucorl.evaluation import get_protocol, run_rollouts, seeds_for_test
 
 OLD_PID = TUNING_PID

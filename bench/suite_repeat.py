@@ -136,7 +136,7 @@ def minutes(s: float | None) -> str:
 
 def table(runs: list[Run], args, command: str) -> str:
     """The markdown written to ``--out``."""
-    what = (f"`make test` in a fresh clone of this checkout's HEAD, each run" if not args.target else
+    what = ("`make test` in a fresh clone of this checkout's HEAD, each run" if not args.target else
             f"`pytest {' '.join(args.target)}` " + ("in a fresh clone each run (after `make venv`)"
                                                     if args.clone else "in this checkout"))
     green = sum(r.green for r in runs)

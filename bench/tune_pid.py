@@ -48,7 +48,8 @@ def worker(args) -> None:
     import numpy as np
     import torch
 
-    from glucorl import patients as patient_table, tuning
+    from glucorl import patients as patient_table
+    from glucorl import tuning
     from glucorl.evaluation import get_protocol
 
     _common.check_tree()

@@ -19,8 +19,9 @@ Measurements of the same shape are made once.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import torch
 from tensordict import TensorDict

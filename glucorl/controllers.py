@@ -15,10 +15,10 @@ its batch.
 from __future__ import annotations
 
 import csv
+from collections.abc import Sequence
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 from importlib import resources
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -67,7 +67,7 @@ PAPER_PID = PIDForm(140.0, True, True)      #: what ran for the paper's test tab
 TUNING_PID = PIDForm(120.0, False, False)   #: the tuning form, as glucorl ran it before the fix
 
 
-@lru_cache(maxsize=None)
+@cache
 def _gains(file: str) -> dict[str, tuple[float, float, float]]:
     with resources.files("glucorl.data").joinpath(file).open(newline="") as fh:
         return {r["patient"]: (float(r["kp"]), float(r["ki"]), float(r["kd"]))

@@ -41,20 +41,22 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache, lru_cache
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
-
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from glucorl import evaluation, metrics, patients as patient_table, seeds as seed_pools
+from glucorl import evaluation, metrics
+from glucorl import patients as patient_table
+from glucorl import seeds as seed_pools
 from glucorl.controllers import AnnouncedBolus
 from glucorl.simulation.simulator import SimConfig, Simulator, StepResult
 from glucorl.validation import check, flags, is_number, positive
@@ -107,7 +109,7 @@ class EnvConfig:
                              f"{self.sim.control_minutes}-minute control step")
 
     @classmethod
-    def from_saved(cls, values: dict[str, Any]) -> "EnvConfig":
+    def from_saved(cls, values: dict[str, Any]) -> EnvConfig:
         """The settings as ``dataclasses.asdict`` saved them (a checkpoint's ``env``); a setting
         saved before it existed takes the value those ran with (RL-MA: :data:`LEGACY_MA_MAP`)."""
         old = {"ma_map": LEGACY_MA_MAP} if values.get("variant") == "ma" else {}
@@ -239,7 +241,7 @@ class ActionMap:
 RewardFn = Callable[[Tensor], Tensor]
 
 
-@lru_cache(maxsize=None)
+@cache
 def reward_function(spec: str) -> RewardFn:
     """The user's reward ``module:function`` (``EnvConfig.reward``), imported: a function of
     the per-step mean BG (a float64 tensor of any shape, mg/dL) returning the reward of each

@@ -14,14 +14,17 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 
-from glucorl import metrics, patients as patient_table, seeds as seed_pools
+from glucorl import metrics
+from glucorl import patients as patient_table
+from glucorl import seeds as seed_pools
 from glucorl.controllers import make_controller
 from glucorl.io import atomic_save_figure, atomic_write_csv, atomic_write_json, atomic_write_text
 from glucorl.simulation.simulator import SimConfig, Simulator

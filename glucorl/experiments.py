@@ -29,8 +29,9 @@ with GPU learners).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -209,10 +210,10 @@ def skipped_studies(scale: Scale, patients: Sequence[str]) -> list[str]:
 
 
 # ------------------------------------------------------------------------ cost estimate
-# Reference rates: each measured once, in December 2026, on this project's 2-core development
-# machine (whose speed varied ~2x by the hour: NOTES.md) by the bench named, and typed in
-# here. They are not the speeds of the machine that reads them: ``launch.py paper --dry-run
-# --calibrate`` measures the same quantities there (glucorl/calibration.py).
+# Reference rates: each measured once on this project's 2-core development machine (whose
+# speed varied ~2x by the hour) by the bench named, and typed in here; run the bench again to
+# measure them anew. They are not the speeds of the machine that reads them: ``launch.py paper
+# --dry-run --calibrate`` measures the same quantities there (glucorl/calibration.py).
 
 #: agent-updates/s of one stacked learner on one torch thread, eager (the CPU default: SAC's
 #: ``compile="auto"`` is eager there), batch 256 per agent, by network kind and group size K:

@@ -40,8 +40,14 @@ from gymnasium import spaces
 
 from glucorl import patients as patient_table
 from glucorl import seeds as seed_pools
-from glucorl.envs import (EnvConfig, Episodes, RewardFn, observation_bounds, termination_reason,
-                          with_patients_file)
+from glucorl.envs import (
+    EnvConfig,
+    Episodes,
+    RewardFn,
+    observation_bounds,
+    termination_reason,
+    with_patients_file,
+)
 from glucorl.simulation.simulator import Simulator
 
 

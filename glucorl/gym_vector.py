@@ -32,8 +32,9 @@ means; ``seed`` (rollout seed), ``patient``, ``minute`` (since the start at t = 
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -42,8 +43,14 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from glucorl import patients as patient_table
-from glucorl.envs import (EnvConfig, Episodes, RewardFn, observation_bounds, termination_reason,
-                          with_patients_file)
+from glucorl.envs import (
+    EnvConfig,
+    Episodes,
+    RewardFn,
+    observation_bounds,
+    termination_reason,
+    with_patients_file,
+)
 from glucorl.gym_env import check_env_args
 from glucorl.simulation.simulator import Simulator
 

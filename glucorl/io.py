@@ -8,10 +8,10 @@ import json
 import os
 import shutil
 import tempfile
+from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Sequence
-
+from typing import Any
 
 #: errno values of a write that found no room: no space left, or over the disk quota
 DISK_FULL = (errno.ENOSPC, errno.EDQUOT)

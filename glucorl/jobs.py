@@ -25,10 +25,11 @@ import json
 import os
 import socket
 import time
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterator, Mapping
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -365,7 +366,7 @@ class TrainRequest:
         return d
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "TrainRequest":
+    def from_dict(cls, d: Mapping[str, Any]) -> TrainRequest:
         """A saved request (job.json); an unknown key is refused."""
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
@@ -392,7 +393,7 @@ class TrainRequest:
             overrides["env.context"] = True
         return make_config(self.preset, self.method, **overrides)
 
-    def spec(self, source: dict | None = None) -> "JobSpec":
+    def spec(self, source: dict | None = None) -> JobSpec:
         """The job this asks for (``source``: the loaded source checkpoint of rl-trans; the
         settings are checked first, then that rl-trans, and only it, has a source)."""
         cfg = self.config(source)

@@ -13,13 +13,14 @@ Units: blood glucose (BG) and CGM in mg/dL; insulin rates in U/min; percentages 
 """
 from __future__ import annotations
 
-from typing import Any, Mapping, TypeVar, Union
+from collections.abc import Mapping
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
 
 ArrayOrTensor = TypeVar("ArrayOrTensor", np.ndarray, torch.Tensor)
-ArrayLike = Union[np.ndarray, torch.Tensor, float, int, list]
+ArrayLike = np.ndarray | torch.Tensor | float | int | list
 
 EU_LOW, EU_HIGH = 70.0, 180.0  # euglycemic range, mg/dL, inclusive
 HYPO_L2, HYPER_L2 = 54.0, 250.0  # consensus level-2 thresholds, mg/dL
@@ -272,7 +273,7 @@ def mood_median_test(a: ArrayLike, b: ArrayLike) -> float:
     if x.size == 0 or y.size == 0:
         raise ValueError("mood_median_test needs two non-empty samples")
     try:
-        from scipy import stats   # here: scipy.stats costs ~1 s of CPU per process to import
+        from scipy import stats  # here: scipy.stats costs ~1 s of CPU per process to import
 
         return float(stats.median_test(x, y)[1])
     except ValueError:

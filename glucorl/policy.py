@@ -33,6 +33,7 @@ from glucorl.agents.networks import NetConfig
 from glucorl.agents.sac import stacked_policy
 from glucorl.envs import ActionMap, EnvConfig, observation, oracle_reference
 
+
 @dataclass(frozen=True)
 class Policy:
     """One run's trained policy (a checkpoint's actor) and the settings that shaped it.
@@ -63,7 +64,7 @@ class Policy:
         return self.env.obs_shape
 
     # -------------------------------------------------------------- the controller face
-    def controller(self, sim) -> "PolicyController":
+    def controller(self, sim) -> PolicyController:
         """A controller of ``sim``'s rows (a :class:`~glucorl.simulation.simulator.Simulator`
         or a view of some of its rows)."""
         return PolicyController(self, sim)

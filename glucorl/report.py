@@ -19,9 +19,10 @@ import re
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -49,13 +50,13 @@ class Rows:
     def __len__(self) -> int:
         return len(self.patient)
 
-    def where(self, mask: np.ndarray) -> "Rows":
+    def where(self, mask: np.ndarray) -> Rows:
         return Rows(self.patient[mask], self.restart[mask], {k: v[mask] for k, v in self.cols.items()})
 
     def pairs(self) -> set[tuple[str, int]]:
         return set(zip(self.patient.tolist(), self.restart.tolist()))
 
-    def on(self, pairs: set[tuple[str, int]]) -> "Rows":
+    def on(self, pairs: set[tuple[str, int]]) -> Rows:
         return self.where(np.array([(p, r) in pairs for p, r in zip(self.patient, self.restart)], bool))
 
     def metrics(self) -> dict[str, np.ndarray]:

@@ -25,8 +25,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -78,7 +79,7 @@ class SafetyLayer:
                          f"(exponential curve, peak {self.peak:g} min, DIA {self.dia:g} min)")
         return "; ".join(parts)
 
-    def wrap(self, controller: Any, sim) -> "SafeController":
+    def wrap(self, controller: Any, sim) -> SafeController:
         """``controller`` (of ``sim``'s rows) behind this layer."""
         return SafeController(controller, sim, self)
 

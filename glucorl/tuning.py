@@ -43,14 +43,16 @@ import csv
 import io
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 import torch
 
-from glucorl import metrics, patients as patient_table, seeds as seed_pools
+from glucorl import metrics
+from glucorl import patients as patient_table
+from glucorl import seeds as seed_pools
 from glucorl.controllers import PAPER_PID, PIDController, PIDForm, PIDMAController
 from glucorl.evaluation import TERMINATION_HIGH, TERMINATION_LOW, Protocol, start_of, warmed_up
 from glucorl.io import atomic_write_csv

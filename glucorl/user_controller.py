@@ -24,9 +24,10 @@ import importlib.util
 import inspect
 import os
 import sys
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -220,8 +221,16 @@ def evaluate_controller(controller: Any, *, patients: str | Sequence[str] = "all
     ``ValueError`` (:class:`ControllerError` for the controller) before any rollout; a
     controller that gives NaN or negative insulin raises :class:`ControllerError` then, and
     nothing is written."""
-    from glucorl.evaluation import (baseline_factory, check_results_folder, get_protocol, markdown_table,
-                                    run_methods, summarize_methods, seeds_for_test, write_results)
+    from glucorl.evaluation import (
+        baseline_factory,
+        check_results_folder,
+        get_protocol,
+        markdown_table,
+        run_methods,
+        seeds_for_test,
+        summarize_methods,
+        write_results,
+    )
 
     label = _label(controller) if name is None else str(name)
     check_controller_class(controller, label)

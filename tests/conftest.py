@@ -11,6 +11,21 @@ torch.set_num_threads(1)
 FIXTURES = Path(__file__).parent / "fixtures"
 
 
+#: fixtures whose tests are marked for them (pyproject's markers): a test on the session's Ray
+#: starts a cluster (``ray``); the smoke job of tests/test_workers.py trains for ~40 s before its
+#: first test (``slow``). Tests that start their own cluster, or take > ~30 s themselves
+#: (docs/results/test-suite: pytest's --durations), carry the marks by hand.
+MARKS_OF_FIXTURES = {"ray_local": ("ray",), "smoke_cli_job": ("slow",)}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        for fixture, marks in MARKS_OF_FIXTURES.items():
+            if fixture in getattr(item, "fixturenames", ()):
+                for mark in marks:
+                    item.add_marker(getattr(pytest.mark, mark))
+
+
 @pytest.fixture(autouse=True)
 def _no_patients_file_left():
     """A test that loads a patients file (glucorl.patients.use_file) leaves the 30 alone."""

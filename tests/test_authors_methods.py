@@ -19,8 +19,8 @@ from glucorl.agents.sac import SACConfig, StackedSAC
 from glucorl.agents.selection import FALLBACK, fallback_epoch, select
 from glucorl.controllers import AnnouncedBolus
 from glucorl.envs import ActionMap, EnvConfig, episode_figures
-from glucorl.simulation.simulator import SimConfig
 from glucorl.jobs import JOB_FORMAT, JobError, check_resume
+from glucorl.simulation.simulator import SimConfig
 
 PATIENTS = ["child#001", "adolescent#004", "adult#001"]
 

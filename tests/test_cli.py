@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from glucorl import patients as patient_table
 from conftest import assert_one_line_error, run_main
+from glucorl import patients as patient_table
 from glucorl.cli import main
 from glucorl.cli.run import RUN_RESTARTS
 
@@ -331,6 +331,8 @@ def test_run_command_trains_the_three_sources_in_one_learner_and_prints_the_marg
     assert main(["run", "--out", str(tmp_path), "--quiet"]) == 0     # finished: nothing to do
 
 
+@pytest.mark.ray
+@pytest.mark.slow
 def test_a_train_job_off_a_terminal_logs_every_scalar_to_csv_and_prints_no_traceback(tmp_path):
     """A smoke ``train`` in its own process (its own embedded Ray), its output to pipes as in
     a log file: TorchRL's CSV logger gets every epoch's scalars (the records' figures), the

@@ -22,9 +22,9 @@ import time
 from pathlib import Path
 
 import pytest
-from ports import ALLOCATOR, PortBlock, free_port, held
 
 from glucorl.agents.checkpoints import load as load_checkpoint
+from ports import ALLOCATOR, PortBlock, free_port, held
 from workers.run import RunStateError, load_state
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -357,6 +357,8 @@ def wait_for(what: str, ready, proc: subprocess.Popen, timeout: float = 240):
     return got
 
 
+@pytest.mark.ray
+@pytest.mark.slow
 def test_a_job_survives_the_loss_of_its_worker_node_its_head_and_its_launcher(cluster, tmp_path):
     out, epochs = tmp_path / "job", 24
     cluster.worker(3)
@@ -414,6 +416,8 @@ def test_a_job_survives_the_loss_of_its_worker_node_its_head_and_its_launcher(cl
     assert (out / "adult001" / "summary.json").exists()            # tested after training
 
 
+@pytest.mark.ray
+@pytest.mark.slow
 def test_a_launcher_gives_up_on_a_cluster_that_does_not_come_back(cluster, tmp_path):
     """The head goes and no cluster comes back within --reconnect-minutes: one line saying
     how to go on, exit 1, the job's state kept (a resume would find it)."""
@@ -436,6 +440,8 @@ def test_a_launcher_gives_up_on_a_cluster_that_does_not_come_back(cluster, tmp_p
     assert (out / "job.json").exists() and not (out / ".launcher.lock").read_text()   # lock released
 
 
+@pytest.mark.ray
+@pytest.mark.slow
 def test_a_job_that_loses_capacity_fits_itself_to_the_node_left(tmp_path):
     """Head with 1 CPU and a worker with 1 CPU; the worker goes after the first checkpoint
     and no node replaces it: the group is rebuilt on fractions of the head's one CPU

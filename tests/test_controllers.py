@@ -14,8 +14,7 @@ import pytest
 import torch
 
 import glucorl
-from glucorl.controllers import (BasalController, BBController, PIDController, PIDMAController,
-                                 make_controller)
+from glucorl.controllers import BasalController, BBController, PIDController, PIDMAController, make_controller
 from glucorl.simulation.simulator import SimConfig, Simulator
 
 DATA = Path(glucorl.__file__).parent / "data"

@@ -21,12 +21,13 @@ import shlex
 import shutil
 import subprocess
 import time
-import tomllib
 import urllib.error
 import urllib.request
 from pathlib import Path
 
 import pytest
+import tomllib
+
 from conftest import free_port
 
 yaml = pytest.importorskip("yaml")
@@ -132,7 +133,7 @@ def test_ray_auth_script_writes_a_private_token_once_as_ray_reads_it(tmp_path):
     token = tmp_path / "vol" / "token"
     owner = (4242, 4242) if not os.getuid() else (os.getuid(), os.getgid())
     env = {"PATH": os.environ["PATH"], "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(token),
-           "GLUCORL_TOKEN_OWNER": "%d:%d" % owner}
+           "GLUCORL_TOKEN_OWNER": f"{owner[0]}:{owner[1]}"}
 
     def sh(*args, **extra):
         return subprocess.run(["sh", str(script), *args], env={**env, **extra}, capture_output=True,
@@ -306,6 +307,8 @@ def cluster(docker_image, tmp_path_factory):
         assert not left, f"containers of {project} left behind\n{logs}"
 
 
+@pytest.mark.ray
+@pytest.mark.slow
 def test_compose_cluster_trains_a_smoke_job(cluster):
     dc, runs, port = cluster["dc"], cluster["runs"], cluster["port"]
     # token auth on by default: the head wrote the token (0600, the launcher's user's) before
@@ -363,6 +366,8 @@ def test_compose_cluster_trains_a_smoke_job(cluster):
           f"{summary['patients']['adult#001']['rl-scratch']['risk_median']:.2f}")
 
 
+@pytest.mark.ray
+@pytest.mark.slow
 def test_a_compose_job_outlives_its_head(cluster):
     """`docker compose kill ray-head` mid-run, `up -d ray-head` 5 s later: the launcher (a Ray
     Client of the head) loses its cluster, keeps its state, waits for the head at the same

@@ -6,10 +6,18 @@ import numpy as np
 import pytest
 import torch
 
-from glucorl import patients as patient_table, seeds as pools
+from glucorl import patients as patient_table
+from glucorl import seeds as pools
 from glucorl.controllers import DESCRIPTIONS, make_controller
-from glucorl.evaluation import (ROLLOUT_COLUMNS, Rollouts, baseline_factory, get_protocol,
-                                run_rollouts, seeds_for_test, write_results)
+from glucorl.evaluation import (
+    ROLLOUT_COLUMNS,
+    Rollouts,
+    baseline_factory,
+    get_protocol,
+    run_rollouts,
+    seeds_for_test,
+    write_results,
+)
 from glucorl.simulation.simulator import Simulator
 
 PATIENTS = ["adult#001", "child#001"]
@@ -204,7 +212,7 @@ def test_write_results_files(small, tmp_path):
     assert data["settings"] == json.loads(json.dumps(meta)) | {"methods": {
         "bb": DESCRIPTIONS["bb"], "pid": DESCRIPTIONS["pid"]}}
     assert set(data["methods"]) == {"bb", "pid"}
-    for method, (r, m) in small.items():
+    for method, (_, m) in small.items():
         s = data["methods"][method]
         for k in ("risk", "eu", "hypo", "hyper"):
             q25, med, q75 = np.percentile(m[k], [25, 50, 75])
@@ -234,7 +242,7 @@ def test_write_results_files(small, tmp_path):
     assert header[:3] == ["method", "patient", "seed"]
     assert metric_keys <= set(header) and set(ROLLOUT_COLUMNS) <= set(header)
     assert len(lines) == 2 * 6
-    assert [(l["method"], l["patient"], int(l["seed"])) for l in lines] == [
+    assert [(row["method"], row["patient"], int(row["seed"])) for row in lines] == [
         (meth, p, s) for meth in ("bb", "pid") for p, s in zip(small[meth][0].patients,
                                                              small[meth][0].seeds)]
     for i, line in enumerate(lines[:6]):

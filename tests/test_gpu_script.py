@@ -18,6 +18,8 @@ def _run(*args, timeout=600):
                           capture_output=True, text=True, timeout=timeout)
 
 
+@pytest.mark.ray
+@pytest.mark.slow
 def test_the_dry_run_runs_every_part(tmp_path):
     done = _run("--dry", "--out", tmp_path)
     assert done.returncode == 0, done.stdout + done.stderr

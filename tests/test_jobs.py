@@ -9,8 +9,8 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import assert_one_line_error, run_main
 
+from conftest import assert_one_line_error, run_main
 from glucorl.jobs import LOCK_FILE, JobError, JobFolder, TrainRequest, launcher_lock
 
 ROOT = Path(__file__).resolve().parents[1]

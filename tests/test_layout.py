@@ -5,9 +5,9 @@ package (every module of it) the one part of the library that reaches up into ``
 from __future__ import annotations
 
 import ast
+from pathlib import Path
 
 import pytest
-from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -11,8 +11,9 @@ import sys
 import time
 from pathlib import Path
 
-from conftest import run_main
+import pytest
 
+from conftest import run_main
 from glucorl import experiments as ex
 from glucorl import patients as patient_table
 from glucorl import report
@@ -183,6 +184,8 @@ def _status(out: Path) -> dict:
         return {}
 
 
+@pytest.mark.ray
+@pytest.mark.slow
 def test_smoke_paper_job_every_stage_killed_between_stages_resumed_and_a_failed_stage(tmp_path):
     out = tmp_path / "paper"
     p = _launch("--scale", "smoke", "--patients", "child#001,adult#001", "--out", out)

@@ -15,10 +15,10 @@ import glucorl
 from conftest import assert_one_line_error, run_main
 from glucorl import seeds as seed_pools
 from glucorl.agents import checkpoints, stacked
-from glucorl.agents.checkpoints import (CheckpointError, TrustedCheckpointWarning,
-                                        UntrustedCheckpointError)
+from glucorl.agents.checkpoints import CheckpointError, TrustedCheckpointWarning, UntrustedCheckpointError
 from glucorl.agents.config import make_config
-from glucorl.agents.evaluate import protocol_of, rollouts as policy_rollouts
+from glucorl.agents.evaluate import protocol_of
+from glucorl.agents.evaluate import rollouts as policy_rollouts
 from glucorl.envs import GlucoseEnv
 from glucorl.evaluation import run_rollouts
 

@@ -8,15 +8,14 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
+from conftest import assert_one_line_error, run_main
 from glucorl import patients as patient_table
 from glucorl.agents import checkpoints, replay
 from glucorl.agents.config import POPULATION, make_config
 from glucorl.envs import GlucoseEnv, observation, observation_bounds
-from workers.collector import CollectorWorker
 from glucorl.jobs import JOB_FORMAT, JobError, check_resume
+from workers.collector import CollectorWorker
 from workers.run import share_rollouts
-
-from conftest import assert_one_line_error, run_main
 
 TRAIN = ["child#004", "adolescent#006", "adult#009"]
 HELD_OUT = ["child#001", "adult#001"]

@@ -10,8 +10,18 @@ import sys
 from pathlib import Path
 
 import pytest
-from ports import (ALLOCATOR, BLOCK, RAY_RANGES, PortAllocator, PortsExhausted, bindable,
-                   ephemeral_range, free_port, pool)
+
+from ports import (
+    ALLOCATOR,
+    BLOCK,
+    RAY_RANGES,
+    PortAllocator,
+    PortsExhausted,
+    bindable,
+    ephemeral_range,
+    free_port,
+    pool,
+)
 
 HERE = Path(__file__).resolve().parent
 

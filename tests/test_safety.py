@@ -10,7 +10,8 @@ import torch
 
 import glucorl
 from conftest import assert_one_line_error, run_main
-from glucorl import patients as patient_table, safety
+from glucorl import patients as patient_table
+from glucorl import safety
 from glucorl.evaluation import get_protocol, run_rollouts, seeds_for_test
 
 

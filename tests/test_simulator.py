@@ -6,7 +6,8 @@ import json
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from glucorl import patients as patient_table
 from glucorl.simulation import kernel

@@ -11,8 +11,8 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import free_port
 
+from conftest import free_port
 from glucorl import experiments
 from glucorl.jobs import SUPERVISED, ClusterUnreachable, JobError, cluster_endpoint, launcher_lock
 from workers import supervisor

@@ -6,12 +6,18 @@ import numpy as np
 import pytest
 import torch
 
-from glucorl import evaluation, patients as patient_table, seeds as seed_pools, tuning
-from glucorl.controllers import (MissingGainsError, PIDController, PIDMAController, make_controller,
-                                 patient_gains)
-from glucorl.simulation.simulator import Simulator
-
 from conftest import assert_one_line_error, run_main
+from glucorl import evaluation, tuning
+from glucorl import patients as patient_table
+from glucorl import seeds as seed_pools
+from glucorl.controllers import (
+    MissingGainsError,
+    PIDController,
+    PIDMAController,
+    make_controller,
+    patient_gains,
+)
+from glucorl.simulation.simulator import Simulator
 
 PROTOCOL = evaluation.get_protocol("paper")
 #: 2 candidates, then 2 x 2 x 2 around the best: a tiny search

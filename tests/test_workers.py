@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import run_main
 
+from conftest import run_main
 from glucorl import seeds
 from glucorl.agents.checkpoints import load as load_checkpoint
 from glucorl.agents.config import make_config
@@ -402,6 +402,7 @@ def kill_the_rebuilt_learner_in_its_refill(monkeypatch) -> list[int]:
     return killed
 
 
+@pytest.mark.slow
 def test_killed_collector_evaluator_and_learner_come_back_and_training_goes_on(ray_local, tmp_path,
                                                                             monkeypatch):
     killed = kill_a_collector(monkeypatch, lambda d: d.collector_restarts > 0, restarts=True)
@@ -441,6 +442,7 @@ def test_killed_collector_evaluator_and_learner_come_back_and_training_goes_on(r
     assert (tmp_path / "adult001" / "summary.json").exists()
 
 
+@pytest.mark.slow
 def test_a_group_out_of_recoveries_fails_and_the_job_goes_on(ray_local, tmp_path, monkeypatch):
     import ray
 
@@ -500,6 +502,8 @@ def _wait_for_records(run: Path, n: int, proc: subprocess.Popen, timeout: float 
     raise AssertionError(f"no {n} records within {timeout} s")
 
 
+@pytest.mark.ray
+@pytest.mark.slow
 def test_killed_launcher_resumes_with_the_same_epochs_and_no_lost_records(tmp_path):
     """SIGKILL the launcher and its embedded Ray, resume; Ctrl-C (SIGINT to the process
     group) that run, resume; ``docker stop`` (SIGTERM to the launcher alone, once its Ray
@@ -605,9 +609,8 @@ def test_a_patient_whose_every_candidate_fails_the_screen_is_marked_unsafe_end_t
     candidate is the source, which a one-day screen sees below 30 mg/dL. It is tested anyway
     and marked unsafe in selection.json, the patient's and the job's summary, report.md and
     the printed table."""
-    from test_selection import crafted_weights
-
     from glucorl.agents import checkpoints, stacked
+    from test_selection import crafted_weights
 
     cfg = make_config("smoke", "rl-scratch")
     w = crafted_weights(cfg, [1.0])

@@ -16,14 +16,14 @@ from __future__ import annotations
 
 import os
 from collections import deque
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import torch
 from tensordict import TensorDict
 
 from glucorl.agents.config import TrainConfig
-from glucorl.agents.evaluate import EvalRun, screen, figures_on_test_seeds, results_on_test_seeds, validate
-
+from glucorl.agents.evaluate import EvalRun, figures_on_test_seeds, results_on_test_seeds, screen, validate
 from workers.loop import RETRY_S, ActorHealth
 
 

@@ -22,10 +22,11 @@ import sys
 import threading
 import time
 import warnings
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -35,29 +36,39 @@ from glucorl.agents import checkpoints, selection
 from glucorl.agents.evaluate import learning_curve, write_test_results
 from glucorl.controllers import REFERENCES
 from glucorl.io import atomic_write_json
-from glucorl.jobs import (ClusterUnreachable, JobError, JobFolder, JobSpec, TrainRequest, check_resume,
-                          cluster_endpoint, job_record, launcher_lock, slug, write_report)
-
+from glucorl.jobs import (
+    ClusterUnreachable,
+    JobError,
+    JobFolder,
+    JobSpec,
+    TrainRequest,
+    check_resume,
+    cluster_endpoint,
+    job_record,
+    launcher_lock,
+    slug,
+    write_report,
+)
 from workers.evaluator import EvaluatorPool
 from workers.loop import Loop
 from workers.run import GroupDriver, Resources, Run, load_state, seed_base
 
 #: the environment of every worker. glibc malloc: the learner's per-update tensors (MBs each)
-#: would otherwise be mmap-ed and page-faulted afresh at every allocation; keeping them in the
-#: heap made the stacked update 1.2-1.4x faster (bench/learner_throughput.py, 2-core machine).
-#: OpenMP threads that wait passively (sleep, not spin) at the end of a parallel region: a
-#: 2-thread learner beside one other busy process (an evaluator's validation) fell from ~300
-#: to ~60 agent-updates/s with spinning threads, and stayed at ~340-390 with passive ones
-#: (laptop MLP, K = 30, 2-core machine, December 2026)
+#: would otherwise be mmap-ed and page-faulted afresh at every allocation; kept in the heap,
+#: the stacked update is faster (bench/learner_throughput.py measures it, with and without).
+#: OpenMP threads that wait passively (sleep, not spin) at the end of a parallel region: with
+#: spinning threads a multi-thread learner beside one other busy process (an evaluator's
+#: validation) slowed several-fold on the 2-core development machine, with passive ones it
+#: kept its speed
 WORKER_ENV = {"MALLOC_MMAP_THRESHOLD_": "268435456", "MALLOC_TRIM_THRESHOLD_": "1073741824",
               "OMP_WAIT_POLICY": "PASSIVE"}
 #: an embedded Ray's system config. A worker process that ran a task (a test stage's
 #: evaluation) stays alive this long while idle: at Ray's default (1 s) it is killed at once
 #: whenever more workers than CPUs exist (a training stage's actors), and the next stage's
-#: tasks pay torch's and glucorl's imports again in new processes (~4 s CPU each). A smoke
-#: paper job started 30 such workers (121 s of its 398 s CPU) and then 4, and its stages'
-#: wall time went from 222 s to 111 s (2-core machine, December 2026). Memory: the task
-#: workers are at most one per CPU (each task asks one), ~0.3 GB each, idle this long at most.
+#: tasks pay torch's and glucorl's imports again in new processes (seconds of CPU each; the
+#: smoke paper job's CPU time and wall time before and after: docs/results/history.md). Memory:
+#: the task workers are at most one per CPU (each task asks one), ~0.3 GB each, idle this
+#: long at most.
 EMBEDDED_RAY_CONFIG = {"idle_worker_killing_time_threshold_ms": 120_000}
 #: test rollouts (policy rows) of one evaluator job of final tests: 3,000 rows × 10 days hold
 #: ~140 MB of float32 traces per method (30 patients × 100 rollouts: one job)
@@ -219,9 +230,9 @@ def plan_actors(cpus: float, *, collectors: int | None, evaluators: int | None, 
     the largest node's (``node_cpus``: a learner asking more would never start), and its torch
     threads the whole cores among them (``learner_threads`` overrides; at most
     :data:`MAX_LEARNER_THREADS`). A thread more than that shares a core with a collector or an
-    evaluator, and every parallel region then waits for it: on this project's 2-core machine
-    the main job's learner (K = 3) did 260 agent-updates/s with 2 threads and 490 with 1 (its
-    1.25 CPUs), the same 3-minute job one after the other (December 2026).
+    evaluator, and every parallel region then waits for it: on a 2-core machine the main job's
+    learner (K = 3) is faster on 1 thread than on 2 (its 1.25 CPUs; bench/learner_throughput.py
+    times a learner at 1 thread and at the job's).
     ``stall_s``, ``wait_s``: :class:`~workers.run.Resources`. Evaluators hold a core each
     where the cluster has one per actor; on a machine short of cores they
     are as light as the collectors (they run between epochs), and a 2-core laptop gives its
@@ -460,7 +471,7 @@ class Job:
         self._test(ready)
 
     def _pick(self, patient: str, records: list, restart: int, record: dict, rule: str,
-              screen: selection.Screening | None = None) -> "_Final":
+              screen: selection.Screening | None = None) -> _Final:
         ckpt = self.folder.run(self.spec.run_name(patient), restart).checkpoint(record["epoch"])
         return _Final(patient, restart, record, rule, ckpt, records, seed_base(self.spec.config, restart),
                       None if screen is None else screen.to_dict())
@@ -504,7 +515,7 @@ class Job:
 
         self.pool.submit("screen", (cfg, runs, weights), screened)
 
-    def _test(self, ready: list["_Final"]) -> None:
+    def _test(self, ready: list[_Final]) -> None:
         cfg = self.spec.config
         per_job = max(1, FINAL_ROWS // cfg.test_rollouts)
         for start in range(0, len(ready), per_job):
@@ -513,7 +524,7 @@ class Job:
             self.pool.submit("final", (cfg, [(f.patient, f.seed_base) for f in chunk], weights, REFERENCES),
                              lambda results, chunk=chunk: [self._final(f, r) for f, r in zip(chunk, results)])
 
-    def _final(self, f: "_Final", results) -> None:
+    def _final(self, f: _Final, results) -> None:
         cfg = self.spec.config
         pdir = self.folder.patient(f.patient)
         pdir.mkdir(parents=True, exist_ok=True)  # an rl-pop test patient has no run folder

@@ -27,7 +27,14 @@ from typing import TYPE_CHECKING, Any
 
 from glucorl import experiments as ex
 from glucorl.io import atomic_write_json, disk_full
-from glucorl.jobs import ClusterUnreachable, JobFolder, RunFolder, TrainRequest, cluster_reachable, launcher_lock
+from glucorl.jobs import (
+    ClusterUnreachable,
+    JobFolder,
+    RunFolder,
+    TrainRequest,
+    cluster_reachable,
+    launcher_lock,
+)
 
 if TYPE_CHECKING:
     from glucorl.calibration import Calibration
@@ -186,9 +193,9 @@ class PaperJob:
             return self._run()
 
     def _run(self) -> int:
-        from workers import job as jobs
-
         import ray
+
+        from workers import job as jobs
 
         started = not ray.is_initialized()
         try:

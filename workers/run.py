@@ -43,8 +43,9 @@ import json
 import sys
 import time
 import zlib
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from glucorl import patients as patient_table
 from glucorl.agents import checkpoints, stacked
@@ -54,7 +55,6 @@ from glucorl.agents.evaluate import learning_curve
 from glucorl.io import atomic_write_json
 from glucorl.jobs import GroupFolder, RunFolder
 from glucorl.seeds import BLOCK
-
 from workers.collector import CollectorWorker
 from workers.learner import LearnerWorker
 from workers.loop import RETRY_S, ActorHealth
@@ -170,9 +170,9 @@ class GroupDriver:
     """
 
     def __init__(self, cfg: TrainConfig, runs: list[Run], folder: GroupFolder, *, collectors: int,
-                 resources: Resources, pool, loop, done: Callable[["GroupDriver"], None],
+                 resources: Resources, pool, loop, done: Callable[[GroupDriver], None],
                  source: dict | None = None,
-                 on_epoch: Callable[["GroupDriver", int, dict], None] | None = None,
+                 on_epoch: Callable[[GroupDriver, int, dict], None] | None = None,
                  replan: Callable[[], Resources] | None = None):
         self.cfg, self.runs, self.folder = cfg, runs, folder
         self.budget = cfg.budget          # epochs, updates, minutes: the updates owed, when done
@@ -237,7 +237,7 @@ class GroupDriver:
             return "evaluating"
         return "snapshot" if self.snapshot_due else "training"
 
-    def progress(self) -> "GroupProgress":
+    def progress(self) -> GroupProgress:
         """Where the group stands, for the job's progress line."""
         now = time.monotonic()
         return GroupProgress(frames=self.frames, runs=self.K, updates_here=self.updates - self.updates0,

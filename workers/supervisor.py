@@ -23,10 +23,11 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 from glucorl.jobs import SUPERVISED, cluster_endpoint, cluster_reachable, launcher_lock
+
 #: where a supervised child writes how it ended: "RC" or "RC lost" (its cluster went away)
 STATUS = "GLUCORL_STATUS_FILE"
 #: a child that ends this many times in a row without writing anything new is not run again

@@ -9,9 +9,10 @@
             screen (``screen_rollouts=0``: the authors' rule picks; the model-selection
             study reports the screen beside it).
 ``laptop``  what learns something useful on 2 CPU cores in an hour. The paper's GRU 2×128
-            does about 1 update/s on this machine (bench/learner_throughput.py), so the
-            laptop preset uses an MLP 2×64 over the flattened 4-hour window (~270 updates/s alone,
-            ~630 agent-updates/s in a group of 30: bench/learner_throughput.py),
+            is a few hundred times slower per update than an MLP on a CPU
+            (bench/learner_throughput.py measures both; its figures on the development
+            machine: :data:`glucorl.experiments.REFERENCE_UPDATE_RATES`), so the laptop
+            preset uses an MLP 2×64 over the flattened 4-hour window,
             8 rollouts in parallel with 2-day episodes (more starts, more meals per minute
             of wall time), rewards × 0.01 (order-1 targets for the critics), and insulin =
             max(0, basal + a·ω_b) with ω_b = 5·basal (a = 0 is the basal rate; the

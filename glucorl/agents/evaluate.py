@@ -14,8 +14,9 @@ patient).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -26,8 +27,15 @@ from glucorl.agents.config import TrainConfig
 from glucorl.agents.sac import stacked_policy
 from glucorl.controllers import REFERENCES
 from glucorl.envs import ActionMap, observation, oracle_reference
-from glucorl.evaluation import (Protocol, Rollouts, baseline_factory, get_protocol, run_methods, run_rollouts,
-                                write_results)
+from glucorl.evaluation import (
+    Protocol,
+    Rollouts,
+    baseline_factory,
+    get_protocol,
+    run_methods,
+    run_rollouts,
+    write_results,
+)
 from glucorl.io import atomic_save_figure
 from glucorl.simulation.simulator import Simulator
 

@@ -20,6 +20,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers.samplers import RandomSampler
 from torchrl.data.replay_buffers.writers import RoundRobinWriter
 
+
 def compact(obs: torch.Tensor, action: torch.Tensor, reward: torch.Tensor,
             terminated: torch.Tensor, next_obs: torch.Tensor, window: bool) -> TensorDict:
     """Transitions (leading shape that of ``reward`` without its last dim) in the stored form;

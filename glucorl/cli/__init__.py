@@ -18,9 +18,9 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from types import ModuleType
-from typing import Sequence
 
 from glucorl.cli import baseline, cohort, evaluate, paper, report, run, simulate, train, tune
 from glucorl.cli.args import CliError, HelpFormatter, Parser, output_dir

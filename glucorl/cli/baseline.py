@@ -14,7 +14,6 @@ from glucorl.cli.args import (
     results_dir,
 )
 
-
 #: the command's one-line help
 SUMMARY = "evaluate the clinical baselines with the test protocol"
 

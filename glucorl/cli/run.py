@@ -16,8 +16,8 @@ RUN_UPDATES = 36_000
 #: the main job's training runs per patient (restarts, protocol §3's seed bases), stacked in its
 #: one learner; the selection rule picks each patient's restart by validation. Two, not one:
 #: a single run's spread (up to 3.6 risk points, docs/results/paper-laptop-30) is larger than
-#: adult#001's margin over PID, and K = 6 stacked runs cost less than twice K = 3 (365 against
-#: 283 agent-updates/s here, 21 December 2026: README, first section)
+#: adult#001's margin over PID, and K = 6 stacked runs cost less than twice K = 3 (the main
+#: job's timings: docs/results/history.md)
 RUN_RESTARTS = 2
 
 #: the command's one-line help

@@ -14,7 +14,6 @@ from glucorl.cli.args import (
     positive,
 )
 
-
 #: the command's one-line help
 SUMMARY = "simulate one patient and write a CSV trace"
 

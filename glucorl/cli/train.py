@@ -193,7 +193,7 @@ def add_options(p: argparse.ArgumentParser) -> None:
                         "21 of the held-out study)")
     p.add_argument("--test-patients", type=patient_names,
                    help="rl-pop: the patients it is tested on, each apart (default all; heldout: "
-                        "%s)" % ", ".join(patient_table.HELD_OUT))
+                        f"{', '.join(patient_table.HELD_OUT)})")
     p.add_argument("--preset", choices=["paper", "laptop", "smoke"], help="default: laptop")
     p.add_argument("--restarts", type=positive(int), help="random restarts per patient (default 1)")
     p.add_argument("--epochs", type=positive(int), help="override the preset's epoch count")
@@ -207,12 +207,11 @@ def add_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--source-checkpoint", help="RL-Trans: checkpoint of a trained source patient")
     add_trust(p, "--source-checkpoint")
     p.add_argument("--collectors", type=positive(int),
-                   help="collector actors per group (default from the CPUs: %d here)"
-                        % default_collectors(cpus))
+                   help=f"collector actors per group (default from the CPUs: {default_collectors(cpus)} here)")
     p.add_argument("--group-size", type=positive(int),
                    help="runs trained together by one stacked learner (default: all runs of the job)")
     p.add_argument("--evaluators", type=positive(int),
-                   help="evaluator actors (default from the CPUs: %d here)" % default_evaluators(cpus))
+                   help=f"evaluator actors (default from the CPUs: {default_evaluators(cpus)} here)")
     p.add_argument("--parallel-groups", type=positive(int), help="groups at once (default: what fits)")
     p.add_argument("--learner-threads", type=positive(int),
                    help="torch threads of each group's learner (default: the cores of its share of the "

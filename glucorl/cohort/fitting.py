@@ -16,7 +16,7 @@ the group's range of real ages in the paper's table (it is used only by the
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 
@@ -72,7 +72,7 @@ def shrunk_correlation(z: np.ndarray) -> tuple[np.ndarray, float]:
     return shrunk, lam
 
 
-@lru_cache(maxsize=None)
+@cache
 def fit(group: str) -> GroupFit:
     """The distribution of ``group`` fitted to its 10 patients of simglucose's table."""
     if group not in patient_table.GROUPS:

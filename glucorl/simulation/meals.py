@@ -259,12 +259,12 @@ class MealPlan:
 
     @staticmethod
     def from_lists(meals: list[list[tuple[int, float]]], spread: int,
-                   dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu") -> "MealPlan":
+                   dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu") -> MealPlan:
         """``meals[b]`` is row b's list of (start minute, grams); ``spread`` 1 or 5 minutes."""
         adds = [plate_additions(m, spread) for m in meals]
         return MealPlan(*_pad(meals, dtype, device), *_pad(adds, dtype, device))
 
-    def with_rows(self, rows: torch.Tensor, meals: list[list[tuple[int, float]]], spread: int) -> "MealPlan":
+    def with_rows(self, rows: torch.Tensor, meals: list[list[tuple[int, float]]], spread: int) -> MealPlan:
         """This plan with ``rows`` holding ``meals`` instead (the other rows untouched, the
         plan widened with padding where a new row needs more columns): what a batch's
         per-row reset needs, without rebuilding every row's plan."""

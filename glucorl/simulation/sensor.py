@@ -209,7 +209,7 @@ class NoiseStream:
         self._start[rows] = 0
         self._buf[:, rows] = self._blocks(rows, self._BLOCKS).T
 
-    def load_rows(self, rows: np.ndarray, other: "NoiseStream") -> None:
+    def load_rows(self, rows: np.ndarray, other: NoiseStream) -> None:
         """Continue ``other``'s streams (all its rows, in order) in ``rows`` of this one."""
         if not self.spec.noise:
             return

@@ -13,10 +13,11 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field, fields
 from functools import lru_cache
-from typing import Callable, Iterator, NamedTuple, Protocol, Sequence
+from typing import NamedTuple, Protocol
 
 import numpy as np
 import torch
@@ -24,8 +25,16 @@ from torch import Tensor
 
 from glucorl import patients as patient_table
 from glucorl.simulation import kernel, model
-from glucorl.simulation.meals import (MealPlan, draw_days, meal_rng, paper_slots, parse_meal_table,
-                                      predictable_slots, simglucose_random_scenario, table_days)
+from glucorl.simulation.meals import (
+    MealPlan,
+    draw_days,
+    meal_rng,
+    paper_slots,
+    parse_meal_table,
+    predictable_slots,
+    simglucose_random_scenario,
+    table_days,
+)
 from glucorl.simulation.sensor import NoiseStream, TiledNoise, get_pump, get_sensor
 from glucorl.validation import check, ints
 
@@ -91,7 +100,7 @@ class SimConfig:
         get_pump(self.pump)
 
     @classmethod
-    def from_dict(cls, values: dict) -> "SimConfig":
+    def from_dict(cls, values: dict) -> SimConfig:
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(values) - names)
         if unknown:
@@ -125,7 +134,7 @@ class StepResult(NamedTuple):
 class Controller(Protocol):
     """What the simulator's loop needs of a controller (glucorl.controllers implements it)."""
 
-    def act(self, sim: "Simulator") -> Tensor:
+    def act(self, sim: Simulator) -> Tensor:
         """Insulin (U/min) for every row, [B], held over the next control step."""
         ...
 
@@ -359,7 +368,7 @@ class Simulator:
             values = np.stack([getattr(s, column)[-H:] for s in starts])
             self._set_window(rows, key, torch.as_tensor(values, dtype=self.dtype, device=self.device))
 
-    def load_rows(self, rows: Sequence[int] | Tensor, other: "Simulator") -> None:
+    def load_rows(self, rows: Sequence[int] | Tensor, other: Simulator) -> None:
         """Copy every row of ``other`` (same patients, same config) into ``rows`` of this batch:
         how a row gets a warm-up day simulated apart while the others go on."""
         rows_t = torch.as_tensor(rows, dtype=torch.int64, device=self.device).reshape(-1)
@@ -379,7 +388,7 @@ class Simulator:
         self.plan = self.plan.with_rows(rows_t, other._meal_lists, self._spread)
         self._point(rows_t, other._ptr)
 
-    def tiled(self, copies: int, move: bool = False) -> "Simulator":
+    def tiled(self, copies: int, move: bool = False) -> Simulator:
         """A batch of ``copies`` copies of this one's rows: copy c is rows [c·B, (c+1)·B), each
         row in the state of this batch's row (model, clock, CGM reading, history, meals and
         CGM noise stream), as :meth:`load_rows` of this batch into every block of a new one
@@ -431,7 +440,7 @@ class Simulator:
         m = self.config.control_minutes if minutes is None else minutes
         return announced(self.plan.meal_minute, self.plan.meal_grams, self.t, m)
 
-    def rows(self, start: int, stop: int) -> "RowView":
+    def rows(self, start: int, stop: int) -> RowView:
         """Rows [start, stop) as a controller of their own sees them (:class:`RowView`)."""
         return RowView(self, start, stop)
 
@@ -583,7 +592,7 @@ class Simulator:
         self.run(controller, minutes // self.config.control_minutes)
 
     def run(self, controller: Controller, steps: int,
-            on_step: Callable[["Simulator", StepResult], None] | None = None) -> dict[str, Tensor]:
+            on_step: Callable[[Simulator, StepResult], None] | None = None) -> dict[str, Tensor]:
         """Run ``steps`` control steps with ``controller``; returns per-step means [B, steps]
         under keys bg, cgm, cho, insulin, meal (and calls ``on_step`` after each step)."""
         out: dict[str, list[Tensor]] = {k: [] for k in HISTORY_KEYS}
