@@ -45,8 +45,14 @@ import torch
 
 import _common
 from glucorl import patients as patient_table
-from glucorl.evaluation import (Protocol, baseline_factory, get_protocol, run_methods, test_seeds,
-                                write_results)
+from glucorl.evaluation import (
+    Protocol,
+    baseline_factory,
+    get_protocol,
+    run_methods,
+    seeds_for_test,
+    write_results,
+)
 from glucorl.simulation import kernel
 
 METHODS = ("bb", "pid", "pidma")
@@ -57,7 +63,7 @@ def baseline_table(rollouts: int, days: float, out: Path) -> tuple[dict[str, Any
     paper preset, in one batch; writes the result files into ``out``. Returns the summary
     and the seconds spent on the rollouts and their metrics."""
     protocol = get_protocol("paper")
-    seeds = test_seeds(0, rollouts)
+    seeds = seeds_for_test(0, rollouts)
     rows_p = [p for p in patient_table.all_names() for _ in seeds]
     rows_s = [s for _ in patient_table.all_names() for s in seeds]
     t0 = time.perf_counter()

@@ -18,8 +18,9 @@ Pure functions of the epoch records (``epochs.json`` of each run); no file is re
 """
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 

@@ -14,14 +14,17 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 
-from glucorl import metrics, patients as patient_table, seeds as seed_pools
+from glucorl import metrics
+from glucorl import patients as patient_table
+from glucorl import seeds as seed_pools
 from glucorl.controllers import make_controller
 from glucorl.io import atomic_save_figure, atomic_write_csv, atomic_write_json, atomic_write_text
 from glucorl.simulation.simulator import SimConfig, Simulator
@@ -90,12 +93,9 @@ def get_protocol(name: str, warmup: str | None = None, **sim_overrides: Any) -> 
     return dataclasses.replace(p, warmup=warmup) if warmup else p
 
 
-def test_seeds(base: int, rollouts: int) -> list[int]:
+def seeds_for_test(base: int, rollouts: int) -> list[int]:
     """The first ``rollouts`` seeds of base ``base``'s block of the test pool (protocol §3, glucorl.seeds)."""
-    return [seed_pools.test_seed(base, k) for k in range(rollouts)]
-
-
-test_seeds.__test__ = False
+    return [seed_pools.seed_for_test(base, k) for k in range(rollouts)]
 
 
 @dataclass

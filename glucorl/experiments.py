@@ -29,8 +29,9 @@ with GPU learners).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -77,7 +78,7 @@ class Scale:
     #: most of a smoke actor's cost
     collectors: int | None = None
 
-    def with_updates(self, updates: int) -> "Scale":
+    def with_updates(self, updates: int) -> Scale:
         """This scale at a budget of ``updates`` per run: RL-Scratch, RL-MA, Oracle and the
         studies train ``updates`` each, RL-Trans a sixth of it (the paper's 50 epochs against
         300), and no stage has a wall-minutes cap, so that the budget, not the machine's
@@ -222,10 +223,11 @@ def skipped_studies(scale: Scale, patients: Sequence[str]) -> list[str]:
 
 
 # ------------------------------------------------------------------------ cost estimate
-# Reference rates: each measured once, in December 2026, on this project's 2-core development
-# machine (whose speed varied ~2x by the hour: docs/agents.md) by the bench named, and typed in
-# here. They are not the speeds of the machine that reads them: ``launch.py paper --dry-run
-# --calibrate`` measures the same quantities there (glucorl/calibration.py).
+# Reference rates: each measured once on this project's 2-core development machine (whose
+# speed varied ~2x by the hour: docs/agents.md) by the bench named, and typed in here; run the
+# bench again to measure them anew. They are not the speeds of the machine that reads them:
+# ``launch.py paper --dry-run --calibrate`` measures the same quantities there
+# (glucorl/calibration.py).
 
 #: agent-updates/s of one stacked learner on one torch thread, eager (the CPU default: SAC's
 #: ``compile="auto"`` is eager there), batch 256 per agent, by network kind and group size K:
@@ -365,7 +367,7 @@ def evaluate_items(items: Sequence[Item], cfg, weights, rollouts: int, days: flo
     from glucorl.evaluation import baseline_factory, get_protocol, run_rollouts
 
     patients = [it.patient for it in items for _ in range(rollouts)]
-    seeds = [seed_pools.test_seed(it.base, k) for it in items for k in range(rollouts)]
+    seeds = [seed_pools.seed_for_test(it.base, k) for it in items for k in range(rollouts)]
     baseline = items[0].baseline
     if baseline is not None:
         make = baseline_factory(baseline, get_protocol("paper"))

@@ -19,9 +19,10 @@ import re
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -49,13 +50,13 @@ class Rows:
     def __len__(self) -> int:
         return len(self.patient)
 
-    def where(self, mask: np.ndarray) -> "Rows":
+    def where(self, mask: np.ndarray) -> Rows:
         return Rows(self.patient[mask], self.restart[mask], {k: v[mask] for k, v in self.cols.items()})
 
     def pairs(self) -> set[tuple[str, int]]:
         return set(zip(self.patient.tolist(), self.restart.tolist()))
 
-    def on(self, pairs: set[tuple[str, int]]) -> "Rows":
+    def on(self, pairs: set[tuple[str, int]]) -> Rows:
         return self.where(np.array([(p, r) in pairs for p, r in zip(self.patient, self.restart)], bool))
 
     def metrics(self) -> dict[str, np.ndarray]:
@@ -960,7 +961,7 @@ def _one_day(out: Path, patients: Sequence[str], scale: ex.Scale, path: Path) ->
     ckpt = json.loads(sel.read_text())
     cfg = make_config(scale.preset, "rl-scratch", **scale.train)
     restart = ckpt["restart"]
-    seed = ex.seed_pools.test_seed(restart, 0)
+    seed = ex.seed_pools.seed_for_test(restart, 0)
     w = checkpoints.stacked_weights([checkpoints.load(ckpt["checkpoint"])], cfg)
     traces = {"rl-scratch": run_rollouts(lambda sim: StackedPolicyController(sim, cfg, w), [patient], [seed],
                                          protocol_of(cfg), 1.0)}

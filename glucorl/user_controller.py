@@ -24,9 +24,10 @@ import importlib.util
 import inspect
 import os
 import sys
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -220,8 +221,16 @@ def evaluate_controller(controller: Any, *, patients: str | Sequence[str] = "all
     ``ValueError`` (:class:`ControllerError` for the controller) before any rollout; a
     controller that gives NaN or negative insulin raises :class:`ControllerError` then, and
     nothing is written."""
-    from glucorl.evaluation import (baseline_factory, check_results_folder, get_protocol, markdown_table,
-                                    run_methods, summarize_methods, test_seeds, write_results)
+    from glucorl.evaluation import (
+        baseline_factory,
+        check_results_folder,
+        get_protocol,
+        markdown_table,
+        run_methods,
+        seeds_for_test,
+        summarize_methods,
+        write_results,
+    )
 
     label = _label(controller) if name is None else str(name)
     check_controller_class(controller, label)
@@ -249,7 +258,7 @@ def evaluate_controller(controller: Any, *, patients: str | Sequence[str] = "all
         descriptions[f"{label}+{layer.name}"] = (f"{label} behind the safety layer {layer.name}: "
                                                  f"{layer.describe()}")
     makes |= {b: baseline_factory(b, protocol) for b in baselines}
-    seeds = test_seeds(seed_base, rollouts)
+    seeds = seeds_for_test(seed_base, rollouts)
     rows_p = [p for p in names for _ in seeds]
     rows_s = [s for _ in names for s in seeds]
     ro = run_methods(makes, rows_p, rows_s, protocol, days, max_batch=max_batch, progress=progress)

@@ -57,8 +57,9 @@ def test_failure_claims_use_the_binomial_test_and_the_bound():
 
 
 def test_every_claim_has_a_key_the_report_computes():
-    from glucorl import report
     import inspect
+
+    from glucorl import report
 
     src = inspect.getsource(report.claim_results)
     assert len({c.key for c in cl.CLAIMS}) == len(cl.CLAIMS)

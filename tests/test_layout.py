@@ -5,9 +5,9 @@ package (every module of it) the one part of the library that reaches up into ``
 from __future__ import annotations
 
 import ast
+from pathlib import Path
 
 import pytest
-from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -117,4 +117,18 @@ def test_the_repository_points_to_nothing_outside_itself():
     (a SPEC.md or NOTES.md beside the checkout) or a folder next to it (../shared)."""
     needles = ("SPEC.md", "NOTES.md", "../shared")
     bad = [f"{name}: {n}" for name, text in _tracked_texts() for n in needles if n in text]
+    assert bad == []
+
+
+def test_no_library_function_is_named_like_a_test():
+    """pytest collects a ``test*`` function (or ``Test*`` class) that a test module imports:
+    no function or class of glucorl/ or workers/ is named so."""
+    bad = []
+    for package in ("glucorl", "workers"):
+        for path in sorted((ROOT / package).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text(), str(path))):
+                if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.name.startswith("test"):
+                    bad.append(f"{path.relative_to(ROOT)}: {node.name}")
+                elif isinstance(node, ast.ClassDef) and node.name.startswith("Test"):
+                    bad.append(f"{path.relative_to(ROOT)}: {node.name}")
     assert bad == []

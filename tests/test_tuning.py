@@ -6,12 +6,18 @@ import numpy as np
 import pytest
 import torch
 
-from glucorl import evaluation, patients as patient_table, seeds as seed_pools, tuning
-from glucorl.controllers import (MissingGainsError, PIDController, PIDMAController, make_controller,
-                                 patient_gains)
-from glucorl.simulation.simulator import Simulator
-
 from conftest import assert_one_line_error, run_main
+from glucorl import evaluation, tuning
+from glucorl import patients as patient_table
+from glucorl import seeds as seed_pools
+from glucorl.controllers import (
+    MissingGainsError,
+    PIDController,
+    PIDMAController,
+    make_controller,
+    patient_gains,
+)
+from glucorl.simulation.simulator import Simulator
 
 PROTOCOL = evaluation.get_protocol("paper")
 #: 2 candidates, then 2 x 2 x 2 around the best: a tiny search
@@ -169,7 +175,7 @@ def test_the_tuning_law_is_the_authors_and_pidma_gets_the_announced_bolus():
         tuning.make_tuned_controller("pid", "other", sim, [[-1e-4, -1e-6, -1e-3]])
 
 
-@pytest.mark.parametrize("seed", [seed_pools.test_seed(0, 0), seed_pools.test_seed(2, 99),
+@pytest.mark.parametrize("seed", [seed_pools.seed_for_test(0, 0), seed_pools.seed_for_test(2, 99),
                                   seed_pools.validation_seed(0, 0)])
 def test_test_and_validation_seeds_are_refused(seed, batches):
     with pytest.raises(seed_pools.SeedPoolError, match="not train"):
