@@ -1,5 +1,6 @@
 """The cohort generator and the steady-state solver (glucorl.cohort, `glucorl cohort`)."""
 import csv
+import hashlib
 import io
 import os
 from importlib import resources
@@ -13,6 +14,9 @@ from glucorl import cohort, patients
 from glucorl.simulation.simulator import SimConfig, Simulator
 
 N = 3  # patients per sample in these tests (the sample's simulated screen is the slow part)
+#: sha256 of cohort.sample("child", N, 0, screen_rule="ideal-bb").text: the file the generator
+#: wrote before issue 37 (its one screen then), so the committed cohort's command reproduces
+IDEAL_BB_SHA256 = "37e407c9353c63128ae822c4310cff17c92d7790ee8bb4661371781432ffa0a8"
 
 
 def _fundamental(name):
@@ -28,6 +32,12 @@ def _table_rows():
 @pytest.fixture(scope="module")
 def drawn():
     return cohort.sample("child", N, seed=0)
+
+
+@pytest.fixture(scope="module")
+def drawn_bb():
+    """The same draws screened by the old rule (a day under ideal BB in 40-400 mg/dL)."""
+    return cohort.sample("child", N, seed=0, screen_rule="ideal-bb")
 
 
 @pytest.fixture(autouse=True)
@@ -108,20 +118,78 @@ def test_sampled_patients_hold_their_fasting_bg(drawn):
 
 
 def test_same_seed_same_file_other_seed_other_file(drawn, tmp_path, capsys):
-    """The CLI writes the file of cohort.sample, byte for byte; another seed another file."""
+    """The CLI writes the file of cohort.sample, byte for byte, and the record of its rejected
+    draws beside it; another seed another file."""
     out = tmp_path / "c.csv"
     rc, stdout, err = run_main(["cohort", "sample", "--group", "child", "--n", N, "--seed", 0,
                                 "--out", out], capsys)
     assert rc == 0, err
     assert out.read_bytes() == drawn.text.encode()
-    assert f"{N} child patients" in stdout and str(out) in stdout
-    assert [p.name for p in tmp_path.iterdir()] == ["c.csv"]   # no temporary file left
+    rejected = tmp_path / "c.rejected.csv"
+    assert rejected.read_bytes() == drawn.rejected_csv().encode()
+    assert next(csv.reader(io.StringIO(rejected.read_text()))) == list(cohort.REJECTED_COLUMNS)
+    assert f"{N} child patients" in stdout and str(out) in stdout and str(rejected) in stdout
+    assert f"{drawn.drawn} drawn, {N} kept, {len(drawn.rejected)} rejected" in stdout
+    assert len(stdout.splitlines()) == 1
+    # no temporary file left
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.csv", "c.rejected.csv"]
     other = cohort.sample("child", N, seed=1)
     assert other.text != drawn.text
     patients.parse_patients(other.text)
 
 
-def test_screen_rejects_out_of_range_and_unsafe_draws():
+def test_a_draw_bb_fails_is_kept(drawn, drawn_bb):
+    """The default screen uses no controller under test: a draw whose day under ideal BB
+    leaves 40-400 mg/dL (the old screen rejects it) is kept when it meets the ranges, the
+    steady state and its basal-only days. The same draws and seeds in both samples."""
+    bb_failed = {r.draw: r for r in drawn_bb.rejected if r.check == "ideal-BB day"}
+    assert bb_failed, drawn_bb.rejected
+    kept_anyway = sorted(set(bb_failed) & set(drawn.kept))
+    assert kept_anyway, (drawn.kept, bb_failed)
+    for k in kept_anyway:
+        f = bb_failed[k].failures[0]
+        assert f.quantity in ("BG min", "BG max")
+        assert f.value < 40.0 if f.quantity == "BG min" else f.value > 400.0
+    assert not [r for r in drawn.rejected if r.check == "ideal-BB day"]
+    # the old screen's file is the generator's output before issue 37, byte for byte
+    assert hashlib.sha256(drawn_bb.text.encode()).hexdigest() == IDEAL_BB_SHA256
+    patients.parse_patients(drawn_bb.text)
+
+
+def test_cli_writes_the_rejected_record(drawn_bb, tmp_path, capsys):
+    """--screen ideal-bb gives the old screen's file; the record has one line per rejected
+    draw (its number, seed, check, figure, bound) and with the kept draws numbers 1..drawn."""
+    out, rec = tmp_path / "c.csv", tmp_path / "why.csv"
+    rc, stdout, err = run_main(["cohort", "sample", "--group", "child", "--n", N, "--seed", 0,
+                                "--screen", "ideal-bb", "--rejected", rec, "--out", out], capsys)
+    assert rc == 0, err
+    assert out.read_bytes() == drawn_bb.text.encode()
+    lines = list(csv.DictReader(io.StringIO(rec.read_text())))
+    assert len(lines) == len(drawn_bb.rejected) >= 1
+    numbers = [int(line["draw"]) for line in lines]
+    assert sorted(numbers + drawn_bb.kept) == list(range(1, drawn_bb.drawn + 1))
+    for line in lines:
+        assert line["check"] == "ideal-BB day" and line["quantity"] in ("BG min", "BG max")
+        assert (float(line["value"]) < 40.0) == (line["quantity"] == "BG min")
+        assert line["bound"] in (">= 40 mg/dL", "<= 400 mg/dL") and "under BB" in line["reason"]
+        assert int(line["seed"]) >= 0
+    assert f"{len(lines)} rejected: {len(lines)} ideal-BB day (" in stdout
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.csv", "why.csv"]
+
+
+def test_the_30_pass_the_basal_screen():
+    """Every one of simglucose's 30 meets the default rule (its bounds are what a T1D patient
+    on basal insulin alone meets), among them child#008, whose day under ideal BB fails
+    for every seed."""
+    assert cohort.SCREENS["basal"] == cohort.ScreenBounds()
+    for group in patients.GROUPS:
+        names = [n for n in patients.builtin_names() if n.startswith(group + "#")]
+        assert cohort.screen([_fundamental(n) for n in names], group, [1] * len(names)) == [[]] * 10
+    bb = cohort.screen([_fundamental("child#008")], "child", [1], cohort.SCREENS["ideal-bb"])
+    assert bb[0] and bb[0][0].check == "ideal-BB day"
+
+
+def test_screen_rejects_out_of_range_draws_with_the_reason():
     ok = _fundamental("child#002")
     cases = [
         ok,
@@ -129,36 +197,76 @@ def test_screen_rejects_out_of_range_and_unsafe_draws():
         ok | {"BW": 80.0},                         # weight (and basal) out of range
         ok | {"EGPb": 0.9},                        # EGPb < Fsnc: no basal state
         ok | {"kmin": 0.1},                        # kmin > kmax
-        ok,                                        # boluses 20x too large under BB: hypo
     ]
-    clinical = [{}, {}, {}, {}, {}, {"CR": patients.get("child#002").cr / 20}]
-    reasons = cohort.screen(cases, "child", [5] * len(cases), clinical=clinical)
-    assert reasons[0] == ""
-    assert "Gb 200" in reasons[1]
-    assert "BW 80" in reasons[2]
-    assert reasons[3].startswith("no basal state")
-    assert "kmin" in reasons[4]
-    assert reasons[5].startswith("BG ") and "under BB" in reasons[5]
+    got = cohort.screen(cases, "child", [5] * len(cases))
+    assert got[0] == []
+    assert [(f.check, f.quantity) for f in got[1]] == [("range", "renal"), ("range", "Gb")]
+    gb = got[1][1]                                 # (at 200 mg/dL, Gpb = Gb·Vg > ke2 too)
+    assert gb.value == 200.0 and "Gb 200" in gb.text
+    lo, hi = cohort.limits("child")["Gb"]
+    assert gb.bound == f"[{lo:.4g}, {hi:.4g}] mg/dL"
+    assert {f.quantity for f in got[2]} >= {"BW"} and all(f.check == "range" for f in got[2])
+    assert [(f.check, f.quantity, f.value) for f in got[3]] == [("steady state", "EGPb", 0.9)]
+    assert got[3][0].text.startswith("no basal state")
+    assert [(f.check, f.quantity) for f in got[4]] == [("range", "kmin")]
+
+
+def test_screen_bg_floor_and_ceiling_under_basal():
+    """The basal-only day's bounds reject a draw (both named, with its figure), and a steady
+    state looser than the tolerance is a steady-state failure."""
+    ok = _fundamental("child#002")
+    gb = patients.get("child#002").params["Gb"]
+    tight = cohort.ScreenBounds(days=1, bg_floor=gb + 1.0, bg_ceiling=gb + 20.0)
+    (fails,) = cohort.screen([ok], "child", [5], tight)
+    assert [(f.check, f.quantity) for f in fails] == [("basal-only day", "BG min"),
+                                                      ("basal-only day", "BG max")]
+    assert fails[0].value == pytest.approx(gb, abs=1e-6)       # the fasting BG at midnight
+    assert fails[1].value > gb + 20.0 and "basal rate only" in fails[1].text
+    assert cohort.screen([ok], "child", [5], cohort.ScreenBounds(days=1)) == [[]]
+    assert cohort.steady_failures(ok)[1] == []
+
+
+def test_screen_rejects_an_x0_that_is_not_steady(monkeypatch):
+    """The steady-state check runs the model at x0: a solved state off the fixed point (here
+    x0's Gp moved by 1 %, as a wrong solver would give) is rejected with its residual."""
+    real = cohort.screening.complete
+
+    def off(c):
+        return real(c) | {"x0_ 4": real(c)["x0_ 4"] * 1.01}
+
+    monkeypatch.setattr(cohort.screening, "complete", off)
+    (fails,) = cohort.screen([_fundamental("child#002")], "child", [5])
+    assert [(f.check, f.quantity) for f in fails] == [("steady state", "residual")]
+    assert fails[0].value > cohort.ScreenBounds().steady_tolerance
+    from glucorl.evaluation import TERMINATION_HIGH
+    assert cohort.ScreenBounds().bg_ceiling == TERMINATION_HIGH
+    with pytest.raises(cohort.CohortError, match="checked_from"):
+        cohort.ScreenBounds(days=1, checked_from=1)
+    with pytest.raises(cohort.CohortError, match="screen day"):
+        cohort.ScreenBounds(day="pid")
 
 
 def test_sample_counts_a_rejected_draw(monkeypatch):
-    """Every draw of the generator goes through the screen; a rejected one is counted and
-    replaced by the next draw."""
+    """Every draw of the generator goes through the screen; a rejected one is recorded (its
+    number, seed, failure) and replaced by the next draw."""
     calls = []
     real = cohort.screen
+    forced = cohort.Failure("range", "Gb", 200.0, "[1, 2] mg/dL", "forced")
 
-    def first_rejected(cands, group, seeds, clinical=None):
-        out = real(cands, group, seeds, clinical)
+    def first_rejected(cands, group, seeds, bounds):
+        out = real(cands, group, seeds, bounds)
         if not calls:
-            out[0] = "range: forced"
-        calls.append(len(cands))
+            out[0] = [forced]
+            calls.append(int(seeds[0]))
         return out
 
     monkeypatch.setattr(cohort.sampling, "screen", first_rejected)   # the name the generator calls
     s = cohort.sample("adult", 1, seed=3)
-    assert s.rejected[0] == "range: forced"
-    assert s.drawn == 1 + len(s.rejected) and s.reject_counts()["range"] >= 1
-    assert len(s.rows) == 1
+    assert s.rejected[0] == cohort.Rejection(1, calls[0], (forced,))
+    assert s.drawn == 1 + len(s.rejected) and s.reject_counts()["range"]["Gb"] >= 1
+    assert len(s.rows) == 1 and s.kept == [s.drawn]
+    assert list(csv.reader(io.StringIO(s.rejected_csv())))[1] == [
+        "1", str(calls[0]), "range", "Gb", "200", "[1, 2] mg/dL", "forced"]
 
 
 def test_bad_sample_arguments():
@@ -166,6 +274,13 @@ def test_bad_sample_arguments():
         cohort.sample("elder", 3, 0)
     with pytest.raises(cohort.CohortError, match="n must be"):
         cohort.sample("adult", 0, 0)
+    with pytest.raises(cohort.CohortError, match="unknown screen"):
+        cohort.sample("adult", 3, 0, screen_rule="bb")
+
+
+def test_cli_screen_choices_are_the_named_rules(capsys):
+    rc, out, _ = run_main(["cohort", "sample", "--help"], capsys)
+    assert rc == 0 and "{" + ",".join(cohort.SCREENS) + "}" in out and "(default: basal)" in out
 
 
 def _user_file(tmp_path, rows, drop=()):
@@ -238,6 +353,9 @@ def test_steady_from_clearance(tmp_path, capsys):
     (["--group", "adult", "--n", "0"], ("--n",)),
     (["--group", "adult", "--out", "afile/x.csv"], ("does not exist",)),
     (["--group", "adult", "--out", "."], ("is a folder",)),
+    (["--group", "adult", "--screen", "bb"], ("--screen", "ideal-bb")),
+    (["--group", "adult", "--rejected", "."], ("is a folder",)),
+    (["--group", "adult", "--rejected", "c.csv"], ("--rejected", "is the --out file")),
 ])
 def test_cli_bad_input_one_line(argv, needles, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)

@@ -8,9 +8,10 @@ By job, one module each:
   (:func:`resteady`, ``glucorl cohort steady``);
 - glucorl.cohort.fitting: the distribution of an age group fitted to its 10 patients of
   simglucose's table, and draws from it (:func:`fit`, :func:`draw`, :func:`complete`);
-- glucorl.cohort.screening: why a draw is rejected (:func:`screen`, :func:`limits`);
-- glucorl.cohort.sampling: the generator, draws screened in rounds until ``n`` are accepted
-  (:func:`sample`, ``glucorl cohort sample``).
+- glucorl.cohort.screening: why a draw is rejected, by a rule written as data
+  (:class:`ScreenBounds`, :data:`SCREENS`; :func:`screen`, :func:`limits`);
+- glucorl.cohort.sampling: the generator, draws screened in rounds until ``n`` are accepted,
+  with the record of the rejected ones (:func:`sample`, ``glucorl cohort sample``).
 
 Every public name of them is a name of this package too (``cohort.sample``,
 ``cohort.steady_state``, ...).
@@ -27,22 +28,24 @@ from glucorl.cohort.fitting import (
                                     fit,
                                     shrunk_correlation,
 )
-from glucorl.cohort.sampling import Sample, sample
+from glucorl.cohort.sampling import REJECTED_COLUMNS, Rejection, Sample, sample
 from glucorl.cohort.screening import (
-                                    BG_HIGH,
-                                    BG_LOW,
-                                    GB_MARGIN,
-                                    RANGE_FACTOR,
-                                    SCREEN_DAYS,
+                                    DAY_CHECKS,
+                                    SCREENS,
+                                    Failure,
+                                    ScreenBounds,
                                     limits,
+                                    range_failures,
                                     range_reasons,
                                     screen,
-                                    simulate_screen,
+                                    simulate_days,
+                                    steady_failures,
 )
 from glucorl.cohort.steady import (
                                     BASAL_TARGETS,
                                     DERIVED,
                                     RATES,
+                                    NoSteadyState,
                                     Resolved,
                                     insulin_rates,
                                     resteady,
@@ -60,9 +63,11 @@ from glucorl.cohort.table import (
 )
 
 __all__ = [
-    "BASAL_TARGETS", "BG_HIGH", "BG_LOW", "DERIVED", "FRACTIONS", "FUNDAMENTAL", "GB_MARGIN",
-    "RANGE_FACTOR", "RATES", "SAMPLE_COLUMNS", "SCREEN_DAYS", "SIGNIFICANT", "SIMGLUCOSE_COLUMNS",
-    "X0", "CohortError", "GroupFit", "Resolved", "Sample", "basal_rate", "complete", "draw", "fit",
-    "insulin_rates", "limits", "patient_row", "patients_csv", "range_reasons", "resteady", "sample",
-    "screen", "shrunk_correlation", "simulate_screen", "steady_state", "steady_state_kept",
+    "BASAL_TARGETS", "DAY_CHECKS", "DERIVED", "FRACTIONS", "FUNDAMENTAL", "RATES",
+    "REJECTED_COLUMNS", "SAMPLE_COLUMNS", "SCREENS", "SIGNIFICANT", "SIMGLUCOSE_COLUMNS", "X0",
+    "CohortError", "Failure", "GroupFit", "NoSteadyState", "Rejection", "Resolved", "Sample",
+    "ScreenBounds", "basal_rate", "complete", "draw", "fit", "insulin_rates", "limits",
+    "patient_row", "patients_csv", "range_failures", "range_reasons", "resteady", "sample",
+    "screen", "shrunk_correlation", "simulate_days", "steady_failures", "steady_state",
+    "steady_state_kept",
 ]

@@ -45,6 +45,17 @@ RATES = ("m2", "m4", "m30")
 BASAL_TARGETS = ("Gb", "EGPb")
 
 
+class NoSteadyState(CohortError):
+    """A patient with no physiological basal steady state (:func:`steady_state`): the message,
+    and the quantity that failed, its figure and the bound it broke (the generator's record
+    of a rejected draw, glucorl.cohort.screening)."""
+
+    def __init__(self, message: str, quantity: str = "", value: float = math.nan,
+                 bound: str = "") -> None:
+        super().__init__(message)
+        self.quantity, self.value, self.bound = quantity, value, bound
+
+
 def insulin_rates(p: dict[str, float]) -> dict[str, float]:
     """m2, m4, m30 (1/min) from CL (L/min), HEb, Vi (L/kg), BW (kg) and m1 (Dalla Man 2007's
     basal constraints, as simglucose's table has them)."""
@@ -74,17 +85,20 @@ def _renal(p: dict[str, float], gp: float) -> float:
 def steady_state(p: dict[str, float]) -> dict[str, float]:
     """The derived values (:data:`DERIVED`) and x0 of the basal steady state at fasting BG Gb
     (mg/dL) and endogenous production EGPb (mg/kg/min), from the model's other parameters
-    (m2, m4, m30 as given; :func:`insulin_rates` derives them from CL and HEb). CohortError
-    where none is physiological (EGPb <= Fsnc + renal excretion, or Gtb <= 0)."""
+    (m2, m4, m30 as given; :func:`insulin_rates` derives them from CL and HEb).
+    :class:`NoSteadyState` where none is physiological (EGPb <= Fsnc + renal excretion, or
+    Gtb <= 0)."""
     gpb = p["Gb"] * p["Vg"]
     et = _renal(p, gpb)
     uid = p["EGPb"] - p["Fsnc"] - et
     gtb = (p["Fsnc"] + et - p["EGPb"] + p["k1"] * gpb) / p["k2"]
     if not uid > 0:
-        raise CohortError(f"no basal state: EGPb = {p['EGPb']:.6g} <= Fsnc + renal excretion = "
-                          f"{p['Fsnc'] + et:.6g} mg/kg/min (no insulin-dependent uptake left)")
+        raise NoSteadyState(f"no basal state: EGPb = {p['EGPb']:.6g} <= Fsnc + renal excretion = "
+                            f"{p['Fsnc'] + et:.6g} mg/kg/min (no insulin-dependent uptake left)",
+                            "EGPb", p["EGPb"], f"> Fsnc + Et {p['Fsnc'] + et:.6g} mg/kg/min")
     if not gtb > 0:
-        raise CohortError(f"no basal state: Gtb = (Fsnc − EGPb + k1·Gb·Vg)/k2 = {gtb:.6g} <= 0")
+        raise NoSteadyState(f"no basal state: Gtb = (Fsnc − EGPb + k1·Gb·Vg)/k2 = {gtb:.6g} <= 0",
+                            "Gtb", gtb, "> 0 mg/kg")
     d = {"Gpb": gpb, "Gtb": gtb, "Vm0": uid * (p["Km0"] + gtb) / gtb,
          "kp1": p["EGPb"] + p["kp2"] * gpb + p["kp3"] * p["Ib"],
          **_insulin_state(p), "Rdb": p["EGPb"], "PCRb": p["EGPb"] / p["Gb"]}
