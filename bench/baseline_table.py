@@ -48,6 +48,7 @@ from glucorl import patients as patient_table
 from glucorl.evaluation import (Protocol, baseline_factory, get_protocol, run_methods, test_seeds,
                                 write_results)
 from glucorl.simulation import kernel
+from glucorl.simulation.simulator import init_states, param_matrix
 
 METHODS = ("bb", "pid", "pidma")
 
@@ -58,8 +59,8 @@ def baseline_table(rollouts: int, days: float, out: Path) -> tuple[dict[str, Any
     and the seconds spent on the rollouts and their metrics."""
     protocol = get_protocol("paper")
     seeds = test_seeds(0, rollouts)
-    rows_p = [p for p in patient_table.all_names() for _ in seeds]
-    rows_s = [s for _ in patient_table.all_names() for s in seeds]
+    rows_p = [p for p in patient_table.table().all_names() for _ in seeds]
+    rows_s = [s for _ in patient_table.table().all_names() for s in seeds]
     t0 = time.perf_counter()
     runs = run_methods({m: baseline_factory(m, protocol) for m in METHODS}, rows_p, rows_s,
                        protocol, days, max_batch=len(METHODS) * len(rows_p))
@@ -79,13 +80,14 @@ def kernel_seconds(names: list[str], protocol: Protocol, steps: int) -> float:
     after a week, which makes the CPU's arithmetic several times slower."""
     cfg = protocol.sim
     dtype, M, B = cfg.torch_dtype, cfg.control_minutes, len(names)
-    starts = [patient_table.stored_start(n) for n in names]
+    starts = [patient_table.table().stored_start(n) for n in names]
     x = torch.tensor([s.state for s in starts], dtype=dtype).T.contiguous()
     eat = torch.zeros((4, B), dtype=dtype)
-    init = patient_table.init_states(names, dtype)
+    rows = patient_table.table().rows(names)
+    init = init_states(rows, dtype)
     eat[2] = init[0] + init[1]  # last_Qsto at the stored start, as Simulator.start_stored
-    params = patient_table.param_matrix(names, dtype)
-    basal = torch.tensor([patient_table.get(n).basal for n in names], dtype=dtype)
+    params = param_matrix(rows, dtype)
+    basal = torch.tensor([patient_table.table().get(n).basal for n in names], dtype=dtype)
     insulin = basal.expand(M, B).contiguous()
     day = torch.tensor(np.stack([s.cho[1:] for s in starts]), dtype=dtype).T  # [steps of a day, B]
     meal = torch.empty((M, B), dtype=dtype)
@@ -105,7 +107,7 @@ def measure(rollouts: int, days: float, out: Path) -> dict[str, Any]:
     with _common.time_in_kernel() as spent:
         summary, seconds = baseline_table(rollouts, days, out)
     protocol = get_protocol("paper")
-    rows = [p for p in patient_table.all_names() for _ in range(rollouts)] * len(METHODS)
+    rows = [p for p in patient_table.table().all_names() for _ in range(rollouts)] * len(METHODS)
     steps = int(round(days * 1440 / protocol.sim.control_minutes))
     simulated_days = len(rows) * (days + (protocol.warmup_days if protocol.warmup == "simulated" else 0))
     return {"seconds": seconds, "kernel_seconds": kernel_seconds(rows, protocol, steps),

@@ -38,7 +38,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)   # an evaluator actor's thread
     cfg = make_config("laptop", "rl-scratch", test_rollouts=args.rollouts, test_days=args.days)
-    names = patient_table.all_names()[:args.patients]
+    names = patient_table.table().all_names()[:args.patients]
     runs = [(p, 0) for p in names]
     weights = policy_weights(*stacked.init_params(cfg.net, cfg.env.obs_shape, list(range(len(runs)))))
 

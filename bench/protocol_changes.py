@@ -63,7 +63,7 @@ def main() -> None:
     ap.add_argument("--rollouts", type=int, default=100)
     ap.add_argument("--days", type=float, default=10.0)
     args = ap.parse_args()
-    names = patient_table.all_names()
+    names = patient_table.table().all_names()
     seeds = test_seeds(0, args.rollouts)
     rows_p = [p for p in names for _ in seeds]
     rows_s = [s for _ in names for s in seeds]

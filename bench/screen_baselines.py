@@ -28,7 +28,7 @@ def main() -> None:
     ap.add_argument("--rollouts", type=int, default=100, help="screening rollouts per patient")
     ap.add_argument("--patients", nargs="+", default=["all"], help="patient names, or all")
     args = ap.parse_args()
-    names = patient_table.all_names() if args.patients == ["all"] else args.patients
+    names = patient_table.table().all_names() if args.patients == ["all"] else args.patients
     protocol = get_protocol("paper")
     methods = {m: baseline_factory(m, protocol) for m in ("pid", "bb")}
     patients = [p for p in names for _ in range(args.rollouts)]

@@ -46,10 +46,10 @@ def measure(batch: int, dtype: str, seconds: float, device: str = "cpu",
     ``distinct`` rows the batch is copies of the first ``distinct`` (Simulator.tiled: the
     copies' CGM noise is drawn once; what a batch of a million rows on a GPU needs, where
     drawing a million meal plans and noise generators would take minutes)."""
-    names = patient_table.all_names()
+    names = patient_table.table().all_names()
     n = batch if distinct is None or batch <= distinct else distinct
     rows = [names[i % 30] for i in range(n)]
-    sim = Simulator(rows, list(range(n)), SimConfig(dtype=dtype, device=device), days=3)
+    sim = Simulator(patient_table.table().rows(rows), list(range(n)), SimConfig(dtype=dtype, device=device), days=3)
     if n < batch:
         if batch % n:
             raise SystemExit(f"error: batch {batch} is not a multiple of --distinct {n}")

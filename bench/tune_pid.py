@@ -54,12 +54,16 @@ def worker(args) -> None:
     _common.check_tree()
     if args.threads:
         torch.set_num_threads(args.threads)
-    names = patient_table.use_file(ROOT / args.patients_file)[: args.patients]
+    if hasattr(patient_table, "read_table"):   # the patients table handed on (issue 35)
+        table = patient_table.read_table(ROOT / args.patients_file)
+        names, given = table.all_names()[: args.patients], {"table": table}
+    else:                                        # a tree of before: the process's patients file
+        names, given = patient_table.use_file(ROOT / args.patients_file)[: args.patients], {}
     forms = ["pid", "pidma"] if args.form == "both" else [args.form]
     with _common.time_in_kernel() as spent:
         t0 = time.perf_counter()
         result = tuning.tune(names, forms, tuning.training_seeds(args.seeds), args.days,
-                             get_protocol("paper"), grid=tuning.Grid(iterations=args.iterations))
+                             get_protocol("paper"), grid=tuning.Grid(iterations=args.iterations), **given)
         seconds = time.perf_counter() - t0
     objectives = [{f"{f}|{p}": np.asarray(v).tolist() for (f, p), v in sc.objective.items()}
                   for sc in result.scores]

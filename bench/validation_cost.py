@@ -46,7 +46,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=5.0, help="timed part of the learner measurement")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    names = patient_table.all_names()
+    names = patient_table.table().all_names()
     last = []
     for K in args.k:
         cfg = make_config("laptop", "rl-scratch")

@@ -137,7 +137,7 @@ def _patient(text: str) -> str:
     from glucorl import patients as patient_table
 
     try:
-        return patient_table.get(text).name
+        return _table().get(text).name
     except patient_table.UnknownPatientError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
@@ -190,7 +190,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     cfg = SimConfig(sensor=args.sensor, dbar_units=args.dbar_units, substeps=args.substeps,
                     **args.schedule, dtype=args.dtype, device=args.device,
                     control_minutes=res)
-    sim = Simulator([args.patient], [args.seed], cfg, days=(warm + minutes) / 1440 + 1,
+    sim = Simulator(_table().rows([args.patient]), [args.seed], cfg, days=(warm + minutes) / 1440 + 1,
                     meals=explicit)
     base = sim.basal if args.insulin == "basal" else torch.full_like(sim.basal, float(args.insulin))
     total = warm + minutes
@@ -242,7 +242,7 @@ def _patients(text: str) -> list[str]:
     from glucorl import patients as patient_table
 
     try:
-        return patient_table.resolve(text)
+        return _table().resolve(text)
     except patient_table.UnknownPatientError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
@@ -291,7 +291,7 @@ def cmd_baseline(args: argparse.Namespace) -> int:
         for method in args.method:
             bar.set_postfix_str(method)
             r = run_rollouts(baseline_factory(method, protocol), rows_p, rows_s, protocol,
-                             args.days, max_batch=args.batch, progress=bar.update)
+                             args.days, max_batch=args.batch, progress=bar.update, table=_table())
             results[method] = (r, r.metrics())
     meta = {"preset": args.preset, "protocol": protocol.to_dict(), "rollouts": args.rollouts,
             "days": args.days, "seed_base": args.seed_base, "patients": args.patients,
@@ -331,8 +331,6 @@ JOB_OPTIONS = ("method", "patients", "preset", "restarts", "epochs", "minutes", 
 def _population_patients(given: dict, method: str | None) -> None:
     """rl-pop's --train-patients / --test-patients (default all 30 each) into the request's
     ``train_patients`` and ``patients`` (its test patients); refused for other methods."""
-    from glucorl import patients as patient_table
-
     if method != "rl-pop":
         for k in ("train_patients", "test_patients"):
             if k in given:
@@ -342,8 +340,8 @@ def _population_patients(given: dict, method: str | None) -> None:
     if "patients" in given:
         raise CliError("rl-pop trains one policy for a set of patients: give --train-patients and "
                        "--test-patients (default: all 30 each), not --patients")
-    given["patients"] = given.pop("test_patients", None) or patient_table.all_names()
-    given.setdefault("train_patients", patient_table.all_names())
+    given["patients"] = given.pop("test_patients", None) or _table().all_names()
+    given.setdefault("train_patients", _table().all_names())
 
 
 def _disk_full_or(exc: OSError, command: str, out: Path) -> Exception:
@@ -365,10 +363,10 @@ def _builtin(name: str) -> bool:
 
 
 def _cohort_of(names: Sequence[str]) -> str:
-    """The CSV text of the patients file in use if any of ``names`` is one of its patients."""
+    """The CSV text of the command line's patients file if any of ``names`` is one of its patients."""
     from glucorl import patients as patient_table
 
-    return patient_table.cohort_text() if any(not patient_table.has_stored_start(n) for n in names) else ""
+    return _table().text if any(not patient_table.has_stored_start(n) for n in names) else ""
 
 
 def _train_request(args: argparse.Namespace, saved: dict | None):
@@ -503,14 +501,15 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from glucorl.envs import EnvConfig
 
     env = EnvConfig.from_saved(state["env"])
-    if patient_table.cohort_text():      # --patients-file: the policy tested on its patients
-        env = dc.replace(env, sim=dc.replace(env.sim, cohort=patient_table.cohort_text()))
+    table = _table()
+    if table.text:                       # --patients-file: the policy tested on its patients
+        env = dc.replace(env, sim=dc.replace(env.sim, cohort=table.text))
     elif env.sim.cohort:                 # trained on a patients file: its patients are in it
-        patient_table.use_cohort(env.sim.cohort, f"{args.checkpoint}'s patients file")
+        table = patient_table.table(env.sim.cohort, f"{args.checkpoint}'s patients file")
     cfg = dc.replace(make_config("laptop", state["method"]), env=env, net=NetConfig(**state["net"]),
                      test_rollouts=args.rollouts, test_days=args.days, preset="checkpoint")
     patient = args.patients[0] if args.patients else state["patient"]
-    if patient not in patient_table.known_names():
+    if patient not in table.known_names():
         raise CliError(f"the checkpoint is a population policy (trained on "
                        f"{len(state.get('train_patients') or [])} patients): give --patient")
     with folder_as_a_set(out) as tmp:
@@ -532,7 +531,6 @@ def _evaluate_controller(args: argparse.Namespace) -> int:
     (``glucorl.evaluate_controller``), PID and BB beside it on the same seeds."""
     from tqdm import tqdm
 
-    from glucorl import patients as patient_table
     from glucorl.evaluation import get_protocol
     from glucorl.user_controller import evaluate_controller, load_controller
 
@@ -540,7 +538,7 @@ def _evaluate_controller(args: argparse.Namespace) -> int:
         raise CliError("--trust-checkpoint: only with --checkpoint")
     make = load_controller(args.controller)      # one line if it is not there or no controller
     out = _results_dir(args.out)
-    patients = args.patients or patient_table.all_names()
+    patients = args.patients or _table().all_names()
     _pid_gains_for(args.pid_gains, args.baselines, patients)
     preset = args.preset or "paper"
     protocol = get_protocol(preset, args.warmup)
@@ -553,7 +551,8 @@ def _evaluate_controller(args: argparse.Namespace) -> int:
         ev = evaluate_controller(make, patients=patients, rollouts=args.rollouts, days=args.days,
                                  baselines=tuple(args.baselines), name=args.name, preset=preset,
                                  warmup=args.warmup, seed_base=args.seed_base or 0, out=out,
-                                 max_batch=batch, safety=args.safety, progress=bar.update)
+                                 max_batch=batch, safety=args.safety, progress=bar.update,
+                                 table=_table())
     _print_methods(ev.summary)
     print(f"wrote {out}/rollouts.csv, summary.json, table.md, risk_by_patient.png, one_day.png")
     return 0
@@ -581,12 +580,12 @@ def _baselines(text: str) -> list[str]:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from glucorl.jobs import write_report
+    from glucorl.report import write_job_report
 
     folder = Path(args.folder)
     if not folder.is_dir():
         raise CliError(f"{args.folder!r} is not a folder")
-    summary = write_report(folder)
+    summary = write_job_report(folder)
     if not summary:
         raise CliError(f"no patient results (PATIENT/summary.json) under {args.folder!r}")
     print((folder / "report.md").read_text(), end="")
@@ -685,14 +684,15 @@ def cmd_paper(args: argparse.Namespace) -> int:
                 raise CliError(f"--{k} {given!r}: the folder's job has {req[k]!r}")
         scale, patients, restarts = experiments.SCALES[req["scale"]], req["patients"], req["restarts"]
         cohort = req.get("cohort", "")
-        if cohort and patient_table.cohort_text() not in ("", cohort):
+        if cohort and _table().text not in ("", cohort):
             raise CliError("--patients-file: the folder's job ran on another patients file")
-        patient_table.use_cohort(cohort, "the paper job's patients file") if cohort else None
+        table = patient_table.table(cohort, "the paper job's patients file")
     else:
         scale = experiments.SCALES[args.scale or "laptop"]
         patients, restarts = args.patients, args.restarts
         _pid_gains_for(args.pid_gains, ["pid", "pidma"], [n for n in patients or [] if not _builtin(n)])
         cohort = _cohort_of(patients or [])
+        table = _table()
         if not args.out and not args.dry_run:
             raise CliError("paper needs --out DIR (or --resume DIR, or --dry-run)")
         out = _output_dir(args.out) if args.out else None
@@ -713,13 +713,13 @@ def cmd_paper(args: argparse.Namespace) -> int:
             threads = jobs.plan_actors(cpus, collectors=None, evaluators=None, groups=1).resources.learner_threads
             print(f"calibrating the plan's learners and evaluations on this machine "
                   f"({args.calibrate:g} s each) ...", file=sys.stderr, flush=True)
-            measured = calibrate(experiments.plan(scale, patients, restarts), scale, args.calibrate, threads)
+            measured = calibrate(experiments.plan(scale, patients, restarts, table), scale, args.calibrate, threads)
         if args.address:
             try:
                 cpus = jobs.connect(args.address, dashboard=False)["cpus"]
             except jobs.JobError as exc:
                 raise CliError(str(exc)) from None
-        print(paper.dry_run(scale, patients, restarts, cpus, args.updates_per_s, measured))
+        print(paper.dry_run(scale, patients, restarts, cpus, args.updates_per_s, measured, table))
         return 0
     job = paper.PaperJob(scale, out, patients, restarts, address=args.address, quiet=args.quiet,
                          dashboard=not args.no_dashboard, logger=args.logger, cohort=cohort,
@@ -776,12 +776,11 @@ def _simulate_options(p: argparse.ArgumentParser) -> None:
 
 def _baseline_options(p: argparse.ArgumentParser) -> None:
     _add_patients_file(p)
-    from glucorl import patients as patient_table
     from glucorl.controllers import BASELINES, CONTROLLERS
 
     p.add_argument("--method", type=_methods, default=list(BASELINES),
                    help=f"{', '.join(CONTROLLERS)}, a comma list, or all (bb,pid,pidma)")
-    p.add_argument("--patients", type=_patients, default=patient_table.all_names(),
+    p.add_argument("--patients", type=_patients, default=_table().all_names(),
                    help="all, a group (child/adolescent/adult), or NAME,NAME (default: all)")
     p.add_argument("--rollouts", type=_positive(int), default=100, help="test rollouts per patient")
     p.add_argument("--days", type=_positive(float), default=10.0, help="days per rollout")
@@ -963,18 +962,19 @@ def _report_options(p: argparse.ArgumentParser) -> None:
 
 
 def _pid_gains_for(path: str | None, methods: Sequence[str], patients: Sequence[str]) -> None:
-    """``--pid-gains``: check the gains file and merge it into the patients in use; then,
-    before any rollout, that every PID-law method has gains for every patient."""
-    from glucorl import patients as patient_table
+    """``--pid-gains``: check the gains file and merge it into the command line's patients
+    (:data:`PATIENTS`); then, before any rollout, that every PID-law method has gains for every
+    patient."""
     from glucorl.controllers import MissingGainsError, patient_gains
 
+    global PATIENTS
     if path:
-        patient_table.use_gains(path)  # one-line refusal naming the line and column
+        PATIENTS = _table().with_gains(path)  # one-line refusal naming the line and column
     for method in methods:
         kind = "pidma" if method.startswith("pidma") else "pid" if method.startswith("pid") else None
         if kind:
             try:
-                patient_gains(patients, kind)
+                patient_gains(_table().rows(patients), kind)
             except MissingGainsError as exc:
                 raise CliError(str(exc)) from None
 
@@ -985,6 +985,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
     from glucorl import tuning
     from glucorl.evaluation import get_protocol
+    from glucorl.gains import write_gains
 
     out = Path(args.out)
     if out.is_dir():
@@ -1007,8 +1008,8 @@ def cmd_tune(args: argparse.Namespace) -> int:
           f"{args.law} form", file=sys.stderr)
     with tqdm(total=total, unit="step", desc="tune", disable=args.quiet) as bar:
         result = tuning.tune(args.patients, forms, seeds, args.days, protocol, args.law, grid,
-                             args.max_batch, progress=bar.update)
-    tuning.write_gains(out, result.gains)
+                             args.max_batch, progress=bar.update, table=_table())
+    write_gains(out, result.gains)
     print(tuning.table(result))
     print(f"wrote {out}: gains of {len(result.gains)} patient(s) (risk: mean Magni risk over "
           f"training seeds {seeds[0]}..{seeds[-1]}, {args.days:g} days, {args.law} form; "
@@ -1189,8 +1190,23 @@ def _add_pid_gains(p: argparse.ArgumentParser) -> None:
                         "patient,kp,ki,kd[,kp_ma,ki_ma,kd_ma], from `tune pid`)")
 
 
+#: the command line's patients: the :class:`~glucorl.patients.PatientTable` of its
+#: ``--patients-file`` (with ``--pid-gains``' gains), set by :func:`_main` before the options are
+#: parsed so its names check like the 30's; None: simglucose's 30. The library is handed it.
+PATIENTS = None
+
+
+def _table():
+    """The command line's patients (:data:`PATIENTS`, else simglucose's 30)."""
+    from glucorl import patients as patient_table
+
+    return PATIENTS or patient_table.table()
+
+
 def _use_patients_file(argv: list[str], command: str | None) -> None:
     """Load ``--patients-file`` before the options are parsed, so its names check like the 30's."""
+    global PATIENTS
+    PATIENTS = None
     pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     pre.add_argument("--patients-file")
     known, _ = pre.parse_known_args(argv)
@@ -1201,7 +1217,8 @@ def _use_patients_file(argv: list[str], command: str | None) -> None:
     if command not in PATIENT_FILE_COMMANDS:
         raise CliError(f"--patients-file: {command} does not take the user's patients "
                        f"(commands that do: {', '.join(PATIENT_FILE_COMMANDS)})")
-    names = patient_table.use_file(known.patients_file)
+    PATIENTS = patient_table.read_table(known.patients_file)
+    names = PATIENTS.all_names()
     print(f"patients file {known.patients_file}: {len(names)} patients ({', '.join(names[:5])}"
           f"{', …' if len(names) > 5 else ''}); they start with a simulated warm-up day (the "
           "authors' stored start exists for the 30 only)")

@@ -230,7 +230,7 @@ def fit(group: str) -> GroupFit:
     if group not in patient_table.GROUPS:
         raise CohortError(f"unknown group {group!r}; valid: {', '.join(patient_table.GROUPS)}")
     names = tuple(n for n in patient_table.builtin_names() if n.startswith(group + "#"))
-    pats = [patient_table.get(n) for n in names]
+    pats = patient_table.table().rows(names)
     values = {k: np.array([p.params[k] for p in pats]) for k in FUNDAMENTAL}
     values["age"] = np.array([p.age for p in pats])
     constants = {k: float(v[0]) for k, v in values.items() if np.all(v == v[0])}
@@ -343,30 +343,25 @@ def simulate_screen(rows: list[dict[str, object]], seeds: Sequence[int],
     """(min, max) of BG (Gsub, every minute, mg/dL) of each patient row (:func:`patient_row`
     cells) on each of ``days`` days [rows, days] under ideal BB from the steady state at
     midnight, protocol ``paper`` (its meals and sensor), one simulator batch, one BB
-    controller over the days (day 0 is what a simulated warm-up day is). The patients file in
-    use of the process is restored afterwards."""
+    controller over the days (day 0 is what a simulated warm-up day is)."""
     from glucorl.controllers import make_controller
     from glucorl.evaluation import PROTOCOLS
     from glucorl.simulation.simulator import Simulator
 
     text = patients_csv(rows)
-    before = (patient_table.cohort_text(), patient_table.cohort_source())
-    try:
-        cfg = dataclasses.replace(PROTOCOLS["paper"].sim, cohort=text)
-        names = [str(r["Name"]) for r in rows]
-        sim = Simulator(names, list(seeds), cfg, days=days + 1)
-        bb = make_controller("bb", sim)
-        bb.reset(sim)
-        lo = np.full((len(rows), days), np.inf)
-        hi = np.full((len(rows), days), -np.inf)
-        per_day = 1440 // cfg.control_minutes
-        for step in range(days * per_day):
-            bg = sim.step(bb.act(sim)).bg_minutes
-            day = step // per_day
-            lo[:, day] = np.minimum(lo[:, day], bg.min(1).values.cpu().numpy())
-            hi[:, day] = np.maximum(hi[:, day], bg.max(1).values.cpu().numpy())
-    finally:
-        patient_table.use_cohort(*before)
+    cfg = dataclasses.replace(PROTOCOLS["paper"].sim, cohort=text)
+    names = [str(r["Name"]) for r in rows]
+    sim = Simulator(patient_table.table(text).rows(names), list(seeds), cfg, days=days + 1)
+    bb = make_controller("bb", sim)
+    bb.reset(sim)
+    lo = np.full((len(rows), days), np.inf)
+    hi = np.full((len(rows), days), -np.inf)
+    per_day = 1440 // cfg.control_minutes
+    for step in range(days * per_day):
+        bg = sim.step(bb.act(sim)).bg_minutes
+        day = step // per_day
+        lo[:, day] = np.minimum(lo[:, day], bg.min(1).values.cpu().numpy())
+        hi[:, day] = np.maximum(hi[:, day], bg.max(1).values.cpu().numpy())
     return lo, hi
 
 

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from glucorl import patients as patient_table
+from glucorl.patients import Patient
 from glucorl.simulation.simulator import Simulator
 
 TARGET = 140.0          # mg/dL, correction target of the bolus rules
@@ -76,7 +76,7 @@ def _gains(file: str) -> dict[str, tuple[float, float, float]]:
 
 #: where the PID law of each controller family finds a patient's gains (kp, ki, kd): the
 #: :class:`~glucorl.patients.Patient` field (a patients file's gain columns, or a gains file
-#: merged into the patients in use), else the packaged table of simglucose's 30
+#: merged into the patients table of the command line), else the packaged table of simglucose's 30
 GAIN_SOURCES = {"pid": ("pid", "pid_gains.csv", "PID"),
                 "pidma": ("pid_ma", "pid_ma_gains.csv", "PID-MA")}
 
@@ -85,8 +85,8 @@ class MissingGainsError(ValueError):
     """A patient of a patients file without PID (or PID-MA) gains."""
 
 
-def patient_gains(names: Sequence[str], kind: str = "pid") -> list[tuple[float, float, float]]:
-    """The (kp, ki, kd) of every name for the PID law of ``kind`` ("pid" or "pidma", see
+def patient_gains(patients: Sequence[Patient], kind: str = "pid") -> list[tuple[float, float, float]]:
+    """The (kp, ki, kd) of every patient (a row of a :class:`~glucorl.patients.PatientTable`) for the PID law of ``kind`` ("pid" or "pidma", see
     :data:`GAIN_SOURCES`): the patient's own gains (``Patient.pid`` / ``Patient.pid_ma``)
     when set, else the paper's (``data/pid_gains.csv`` / ``pid_ma_gains.csv``, the 30).
     :class:`MissingGainsError` (one line, naming the patients and how to tune them) when a
@@ -97,8 +97,7 @@ def patient_gains(names: Sequence[str], kind: str = "pid") -> list[tuple[float, 
     table = _gains(file)
     out: list[tuple[float, float, float]] = []
     missing: dict[str, str] = {}  # name: its patients file
-    for name in names:
-        p = patient_table.get(name)
+    for p in patients:
         given = getattr(p, field)
         gains = tuple(given) if given is not None else table.get(p.name)
         if gains is None:
@@ -135,7 +134,7 @@ class _BolusRule:
     event their 180-minute cooldown counts from (``last``; far in the past after a reset)."""
 
     def __init__(self, sim: Simulator):
-        info = [patient_table.get(n) for n in sim.names]
+        info = sim.patients
         self.cr = torch.tensor([p.cr for p in info], dtype=sim.dtype, device=sim.device)
         self.cf = torch.tensor([p.cf for p in info], dtype=sim.dtype, device=sim.device)
         self.last = torch.full((len(sim),), -10**9, dtype=torch.int64, device=sim.device)
@@ -242,7 +241,7 @@ class PIDController:
         """``gains``: (kp, ki, kd) per row, [B, 3] (e.g. the candidates of a grid search);
         default: each row's patient's gains (:func:`patient_gains`)."""
         if gains is None:
-            gains = patient_gains(sim.names, self.gains_kind)
+            gains = patient_gains(sim.patients, self.gains_kind)
         g = torch.as_tensor(gains, dtype=sim.dtype).to(sim.device).reshape(-1, 3)
         if len(g) != len(sim):
             raise ValueError(f"{len(g)} gain triples for {len(sim)} rows")

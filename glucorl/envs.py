@@ -12,7 +12,7 @@ ln(1 + insulin / basal) (0 at no insulin, 0.69 at the basal rate, 3.79 at ω_b).
 for the empty gut).
 
 Patient context (``context``, for the population policy): the patient's
-:func:`glucorl.patients.context` (standardized ln basal, ln body weight, ln CR, ln CF, age
+:meth:`glucorl.patients.PatientTable.context` (standardized ln basal, ln body weight, ln CR, ln CF, age
 group one-hot) as 7 constant channels after CGM and insulin, [9, 48].
 
 Action a ∈ (−1, 1) (a tanh output): insulin = max(0, a)·ω_b U/min, ω_b = 43.2·basal; with
@@ -56,7 +56,7 @@ from torchrl.envs import EnvBase
 
 from glucorl import evaluation, metrics, patients as patient_table, seeds as seed_pools
 from glucorl.controllers import AnnouncedBolus
-from glucorl.simulation.simulator import SimConfig, Simulator, StepResult
+from glucorl.simulation.simulator import SimConfig, Simulator, StepResult, init_states
 from glucorl.validation import check, flags, is_number, positive
 
 VARIANTS = ("scratch", "ma", "oracle")
@@ -138,20 +138,22 @@ def observation(sim: Simulator, cfg: EnvConfig, ref: Tensor | None = None) -> Te
     cgm = torch.where(cgm > 0, cgm, torch.full_like(cgm, 140.0))
     obs = torch.stack([torch.log(cgm / 140.0), torch.log1p(ins / sim.basal[:, None])], dim=1).float()
     if cfg.context:
-        ctx = _context(tuple(sim.names)).to(obs.device)
+        ctx = _context(cfg.sim.cohort, tuple(sim.names)).to(obs.device)
         obs = torch.cat([obs, ctx[:, :, None].expand(-1, -1, obs.shape[-1])], dim=1)
     return obs
 
 
 @lru_cache(maxsize=32)
-def _context(names: tuple[str, ...]) -> Tensor:
-    """The rows' patient context [B, 7] (float32), cached: a batch keeps its patients."""
-    return torch.from_numpy(patient_table.context(list(names))).float()
+def _context(cohort: str, names: tuple[str, ...]) -> Tensor:
+    """The rows' patient context [B, 7] (float32) (``cohort``: the patients file's text the
+    config carries), cached: a batch keeps its patients."""
+    return torch.from_numpy(patient_table.table(cohort).context(list(names))).float()
 
 
 def observation_bounds(cfg: EnvConfig, patients: Sequence[str] | None = None
                        ) -> tuple[np.ndarray, np.ndarray]:
-    """The range of :func:`observation` over rollouts of ``patients`` (all 30 by default: the
+    """The range of :func:`observation` over rollouts of ``patients`` (by default every patient
+    of the config's table, ``cfg.sim.cohort``: the 30 and a patients file's; the
     Gymnasium envs use that, so every patient's env has the same space, as
     ``SyncVectorEnv`` requires), as float32 arrays of ``cfg.obs_shape``, each bound one
     float32 step outside the exact value.
@@ -164,7 +166,8 @@ def observation_bounds(cfg: EnvConfig, patients: Sequence[str] | None = None
     channel unbounded. Oracle: [0, ∞) (the true states are floored at 0 and have no upper
     bound).
     """
-    patients = patient_table.known_names() if patients is None else list(patients)
+    table = patient_table.table(cfg.sim.cohort)
+    patients = table.known_names() if patients is None else list(patients)
     if not patients:
         raise ValueError("observation_bounds needs at least one patient")
     shape = cfg.obs_shape
@@ -173,7 +176,7 @@ def observation_bounds(cfg: EnvConfig, patients: Sequence[str] | None = None
     from glucorl.simulation.sensor import get_pump, get_sensor
 
     sensor, pump = get_sensor(cfg.sim.sensor), get_pump(cfg.sim.pump)
-    basal = np.array([patient_table.get(p).basal for p in patients])
+    basal = np.array([table.get(p).basal for p in patients])
     with np.errstate(divide="ignore"):
         cgm = (min(np.log(sensor.min / 140.0), 0.0), max(np.log(sensor.max / 140.0), 0.0))
     ins = (np.log1p(pump.min_rate / basal.max()), np.log1p(pump.max_rate / basal.min()))
@@ -182,26 +185,24 @@ def observation_bounds(cfg: EnvConfig, patients: Sequence[str] | None = None
     low[0], low[1] = cgm[0], ins[0]
     high[0], high[1] = cgm[1], ins[1]
     if cfg.context:
-        ctx = patient_table.context(patient_table.known_names())
+        ctx = table.context(table.known_names())
         low[2:] = ctx.min(0)[:, None]
         high[2:] = ctx.max(0)[:, None]
     return np.nextafter(low, np.float32(-np.inf)), np.nextafter(high, np.float32(np.inf))
 
 
 def with_patients_file(config: EnvConfig, patients_file: str | Path | None) -> EnvConfig:
-    """``config`` whose simulator carries the patients of ``patients_file`` (docs/patients.md),
-    or ``config`` itself for None; either way the patients its simulator carries are made
-    known by name in this process (a Ray worker's env, built from a pickled config)."""
+    """``config`` whose simulator carries the patients of ``patients_file`` (docs/patients.md:
+    its CSV text in ``sim.cohort``, which is how a Ray worker's env, built from a pickled
+    config, knows them), or ``config`` itself for None."""
     if patients_file is None:
-        if config.sim.cohort:
-            patient_table.use_cohort(config.sim.cohort)
         return config
-    patient_table.use_file(patients_file)
-    return dataclasses.replace(config, sim=dataclasses.replace(config.sim, cohort=patient_table.cohort_text()))
+    text = patient_table.read_table(patients_file).text
+    return dataclasses.replace(config, sim=dataclasses.replace(config.sim, cohort=text))
 
 
 def oracle_reference(sim: Simulator) -> Tensor:
-    init = patient_table.init_states(sim.names, sim.dtype, sim.device).T
+    init = init_states(sim.patients, sim.dtype, sim.device).T
     return torch.where(init > 0, init, torch.full_like(init, 1000.0))
 
 
@@ -442,8 +443,7 @@ class GlucoseEnv(EnvBase):
         super().__init__(batch_size=torch.Size([len(patients)]), device=device)
         self.cfg = with_patients_file(config or EnvConfig(), patients_file)
         self.names = list(patients)
-        for n in self.names:
-            patient_table.get(n)
+        patient_table.table(self.cfg.sim.cohort).rows(self.names)  # UnknownPatientError names the valid ones
         self.episodes = Episodes(self.names, self.cfg, pool=pool, seed_base=seed_base,
                                  first_seed=first_seed, streams=streams, reward=reward)
         N = len(patients)

@@ -23,7 +23,9 @@ import torch
 
 from glucorl import metrics, patients as patient_table, seeds as seed_pools
 from glucorl.controllers import make_controller
-from glucorl.io import atomic_save_figure, atomic_write_csv, atomic_write_json, atomic_write_text
+from glucorl.figures import risk_points_figure
+from glucorl.patients import PatientTable
+from glucorl.io import atomic_write_csv, atomic_write_json, atomic_write_text
 from glucorl.simulation.simulator import SimConfig, Simulator
 
 TERMINATION_LOW, TERMINATION_HIGH = 10.0, 1000.0  # mg/dL (protocol §3)
@@ -109,6 +111,12 @@ class Rollouts:
     insulin: np.ndarray
     cho: np.ndarray
     step_minutes: float = 5.0    #: simulator minutes per trace step (the control step)
+    #: each row's age group (child, adolescent, adult); default: those of simglucose's 30
+    groups: list[str] = dataclasses.field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if not self.groups:
+            self.groups = [patient_table.table().group_of(p) for p in self.patients]
 
     def metrics(self) -> dict[str, np.ndarray]:
         m = metrics.rollout_metrics(self.bg, cgm=self.cgm, insulin=self.insulin)
@@ -128,17 +136,19 @@ def baseline_factory(method: str, protocol: Protocol) -> ControllerFactory:
 
 def warmed_up(names: Sequence[str], seeds: Sequence[int], sim_config: SimConfig, days: float,
               warmup: str = "stored", warmup_days: int = 1,
-              warmup_controller: str = "bb") -> Simulator:
+              warmup_controller: str = "bb", table: PatientTable | None = None) -> Simulator:
     """A simulator of these rows where every rollout starts (protocol §3), with meals drawn for
     ``days`` after it: the authors' stored state at t = 1440 min (``warmup="stored"``), or
     ``warmup_days`` simulated under ``warmup_controller``. Either way the row's meals and
     CGM noise are those of its seed at the same minutes, so the two starts differ only in
-    the state and history at t = 1440."""
+    the state and history at t = 1440. ``table``: the patients the names are of (default: the
+    patients file ``sim_config.cohort`` carries, else simglucose's 30)."""
     check_warmup(warmup, warmup_days, warmup_controller)
-    sim = Simulator(list(names), list(seeds), sim_config, days=warmup_days + days + 1)
+    table = table or patient_table.table(sim_config.cohort)
+    sim = Simulator(table.rows(names), list(seeds), sim_config, days=warmup_days + days + 1)
     warmup = start_of(names, warmup)
     if warmup == "stored":
-        sim.start_stored()
+        sim.start_stored([table.stored_start(n) for n in names])
     elif warmup_days:
         sim.warm_up(make_controller(warmup_controller, sim), warmup_days * 1440)
     return sim
@@ -185,7 +195,8 @@ TRACES = ("bg", "cgm", "insulin", "cho")  #: the per-step traces a rollout keeps
 
 def run_methods(makes: dict[str, ControllerFactory], patients: Sequence[str], seeds: Sequence[int],
                 protocol: Protocol, days: float, max_batch: int = 3000,
-                progress: Callable[[int], None] | None = None) -> dict[str, Rollouts]:
+                progress: Callable[[int], None] | None = None,
+                table: PatientTable | None = None) -> dict[str, Rollouts]:
     """Simulate one rollout per (patients[i], seeds[i]) row under every method of ``makes``
     ({method: controller factory}), all methods in the same simulator batches: a batch holds
     a chunk of max(1, max_batch // len(makes)) rows once per method, method by method, each
@@ -194,7 +205,8 @@ def run_methods(makes: dict[str, ControllerFactory], patients: Sequence[str], se
     the copies share their meal plans and CGM noise). A rollout does not depend on the rest
     of its batch, so each method gets the rollouts it would get alone; sharing the batch
     shares the per-step cost of the loop. ``progress(n)`` is called with the
-    number of control steps done in each batch."""
+    number of control steps done in each batch. ``table``: the patients the names are of
+    (default: the patients file ``protocol.sim.cohort`` carries, else simglucose's 30)."""
     if len(patients) != len(seeds):
         raise ValueError("one seed per rollout")
     if days <= 0:
@@ -202,6 +214,8 @@ def run_methods(makes: dict[str, ControllerFactory], patients: Sequence[str], se
     if not makes:
         raise ValueError("no method to run")
     cfg = protocol.sim
+    table = table or patient_table.table(cfg.cohort)
+    groups = [table.group_of(p) for p in patients]
     steps = int(round(days * 1440 / cfg.control_minutes))
     K = len(makes)
     chunk = max(1, max_batch // K)
@@ -209,7 +223,7 @@ def run_methods(makes: dict[str, ControllerFactory], patients: Sequence[str], se
     for start in range(0, len(patients), chunk):
         names = list(patients[start:start + chunk])
         sim = warmed_up(names, list(seeds[start:start + chunk]), cfg, days,
-                        protocol.warmup, protocol.warmup_days, protocol.warmup_controller)
+                        protocol.warmup, protocol.warmup_days, protocol.warmup_controller, table)
         if K > 1:   # one copy of the chunk per method, its meals and CGM noise drawn once
             sim = sim.tiled(K, move=True)
         controller = (next(iter(makes.values()))(sim) if K == 1
@@ -231,18 +245,19 @@ def run_methods(makes: dict[str, ControllerFactory], patients: Sequence[str], se
     for method, chunks in parts.items():
         cat = {k: torch.cat([c[k] for c in chunks], dim=1).T.contiguous().numpy() for k in TRACES}
         out[method] = Rollouts(list(patients), [int(s) for s in seeds], **cat,
-                               step_minutes=cfg.control_minutes)
+                               step_minutes=cfg.control_minutes, groups=groups)
     return out
 
 
 def run_rollouts(make: ControllerFactory, patients: Sequence[str], seeds: Sequence[int],
                  protocol: Protocol, days: float, max_batch: int = 3000,
-                 progress: Callable[[int], None] | None = None) -> Rollouts:
+                 progress: Callable[[int], None] | None = None,
+                 table: PatientTable | None = None) -> Rollouts:
     """Simulate one rollout per (patients[i], seeds[i]) row, in batches of ``max_batch``
     (:func:`run_methods` with one method). ``progress(n)`` is called with the number of
-    control steps done in each batch."""
+    control steps done in each batch; ``table`` as there."""
     return run_methods({"rollouts": make}, patients, seeds, protocol, days, max_batch,
-                       progress)["rollouts"]
+                       progress, table)["rollouts"]
 
 
 # ------------------------------------------------------------------------- outputs
@@ -272,7 +287,7 @@ def summarize_methods(results: dict[str, tuple[Rollouts, dict[str, np.ndarray]]]
     for method, (r, m) in results.items():
         out["methods"][method] = metrics.summarize(m) | {
             "terminated_rate": 100.0 * float(np.mean(m["terminated"]))}
-        groups = np.array([patient_table.group_of(p) for p in r.patients])
+        groups = np.array(r.groups)
         out["by_group"][method] = {
             g: metrics.summarize({k: v[groups == g] for k, v in m.items()})
             for g in patient_table.GROUPS if (groups == g).any()}
@@ -344,41 +359,8 @@ def markdown_table(summary: dict[str, Any], title: str) -> str:
 
 def risk_figure(results: dict[str, tuple[Rollouts, dict[str, np.ndarray]]], path: Path) -> None:
     """One point per rollout per patient, the median as a line, methods side by side."""
-    risk_points_figure({k: (r.patients, m["risk"]) for k, (r, m) in results.items()}, path)
-
-
-def risk_points_figure(series: dict[str, tuple[Sequence[str], np.ndarray]], path: Path) -> None:
-    """``series``: {method: (patient of each rollout, risk of each rollout)}; one point per
-    rollout per patient, the median as a line, methods side by side."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    patients = [p for p in patient_table.all_names()
-                if any(p in set(names) for names, _ in series.values())]
-    methods = list(series)
-    width = 0.8 / len(methods)
-    fig, ax = plt.subplots(figsize=(max(8, 0.55 * len(patients) * max(1, len(methods) / 2)), 4.5))
-    rng = np.random.default_rng(0)
-    for j, method in enumerate(methods):
-        names, risk = np.asarray(series[method][0]), np.asarray(series[method][1])
-        color = f"C{j}"
-        for i, p in enumerate(patients):
-            v = risk[names == p]
-            if not len(v):
-                continue
-            x = i + (j - (len(methods) - 1) / 2) * width
-            ax.scatter(x + rng.uniform(-width / 3, width / 3, len(v)), v, s=4, alpha=0.35,
-                       color=color, linewidths=0, label=LABELS.get(method, method) if i == 0 else None)
-            ax.hlines(np.median(v), x - width / 2, x + width / 2, color=color, lw=2)
-    ax.set_xticks(range(len(patients)))
-    ax.set_xticklabels(patients, rotation=70, fontsize=7)
-    ax.set_yscale("log")
-    ax.set_ylabel("mean Magni risk per rollout (log)")
-    ax.legend(markerscale=3, fontsize=8)
-    ax.set_title("Risk per patient: one point per test rollout, median as a line")
-    fig.tight_layout()
-    atomic_save_figure(fig, path, dpi=130)
+    risk_points_figure({k: (r.patients, m["risk"]) for k, (r, m) in results.items()}, path, LABELS,
+                       patient_table.builtin_names())
 
 
 #: the files of one result set (``write_results``)

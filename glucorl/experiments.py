@@ -93,7 +93,7 @@ SCALES = {
     "laptop": Scale("laptop", "laptop", 1, tuple(SOURCES.values()),
                     train={"updates": 36_000, "minutes": 90.0}, trans={"updates": 6_000, "minutes": 10.0},
                     study={"updates": 36_000, "minutes": 30.0}, trans_test_every=1, restarts_study=3),
-    "paper": Scale("paper", "paper", 3, tuple(patient_table.all_names())),
+    "paper": Scale("paper", "paper", 3, tuple(patient_table.builtin_names())),
 }
 
 
@@ -140,14 +140,18 @@ def subset(study: Sequence[str], patients: Sequence[str], scale: Scale) -> tuple
     return chosen
 
 
-def plan(scale: Scale, patients: Sequence[str] | None = None, restarts: int | None = None) -> list[Stage]:
-    """Every stage of the paper's experiments for these patients (default: the scale's)."""
+def plan(scale: Scale, patients: Sequence[str] | None = None, restarts: int | None = None,
+         table: patient_table.PatientTable | None = None) -> list[Stage]:
+    """Every stage of the paper's experiments for these patients (default: the scale's), of
+    ``table`` (default simglucose's 30; a patients file's: its patients, and the baselines'
+    stage on all of them)."""
+    table = table or patient_table.table()
     patients = tuple(patients or scale.patients)
     R = restarts or scale.restarts
     # the sources of the age groups that have patients here are trained from scratch too
-    groups = [g for g in patient_table.GROUPS if any(patient_table.group_of(p) == g for p in patients)]
+    groups = [g for g in patient_table.GROUPS if any(table.group_of(p) == g for p in patients)]
     scratch = tuple(dict.fromkeys(patients + tuple(SOURCES[g] for g in groups)))
-    stages = [Stage("baselines", "baselines", patients=tuple(patient_table.all_names()), restarts=R,
+    stages = [Stage("baselines", "baselines", patients=tuple(table.all_names()), restarts=R,
                     note="the clinical baselines on every patient (all 30), one test-seed base per restart")]
     # the test stages test the selected checkpoints: no test rollouts at every epoch
     # (except for RL-Trans, whose test figures every few epochs are the transfer analysis)
@@ -160,7 +164,7 @@ def plan(scale: Scale, patients: Sequence[str] | None = None, restarts: int | No
                    Stage(f"test-{m}", "test", deps=(f"train-{m}",), method=m, patients=ps, restarts=R,
                          study="selection" if m == "rl-scratch" and not restarts_stage else None)]
     for g in groups:
-        targets = tuple(p for p in patients if patient_table.group_of(p) == g)
+        targets = tuple(p for p in patients if table.group_of(p) == g)
         over = dict(scale.trans) | {"test_every": scale.trans_test_every}
         stages += [Stage(f"train-rl-trans-{g}", "train", deps=("train-rl-scratch",), method="rl-trans",
                          patients=targets, restarts=R, overrides=over, source=SOURCES[g],

@@ -82,7 +82,7 @@ class GlucoseGymEnv(gym.Env):
         super().__init__()
         check_env_args(config, seed_pool, render_mode, reward)
         self.cfg = with_patients_file(config or EnvConfig(), patients_file)
-        patient_table.get(patient)  # raises a clear error listing the valid names
+        patient_table.table(self.cfg.sim.cohort).get(patient)  # raises a clear error listing the valid names
         self.render_mode = render_mode
         self.patient = patient
         self.episodes = Episodes([patient], self.cfg, pool=seed_pool, seed_base=int(seed_base),

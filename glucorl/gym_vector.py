@@ -48,9 +48,10 @@ from glucorl.gym_env import check_env_args
 from glucorl.simulation.simulator import Simulator
 
 
-def row_patients(patients: str | Sequence[str], num_envs: int) -> list[str]:
-    """One patient name per row from a name, a group, or a list of those (taken in turn)."""
-    names = patient_table.resolve(patients)
+def row_patients(patients: str | Sequence[str], num_envs: int, cohort: str = "") -> list[str]:
+    """One patient name per row from a name, a group, or a list of those (taken in turn), of
+    the patients ``cohort`` (a patients file's text, "": simglucose's 30) adds to the 30."""
+    names = patient_table.table(cohort).resolve(patients)
     return [names[i % len(names)] for i in range(num_envs)]
 
 
@@ -69,7 +70,8 @@ class GlucoseVectorEnv(VectorEnv):
         check_env_args(config, seed_pool, render_mode, reward)
         self.num_envs = int(num_envs)
         self.cfg = with_patients_file(config or EnvConfig(), patients_file)
-        self.names = row_patients(patient if patient is not None else patients, self.num_envs)
+        self.names = row_patients(patient if patient is not None else patients, self.num_envs,
+                                  self.cfg.sim.cohort)
         self.render_mode = None
         rows = list(range(self.num_envs))   # a seed stream per row, row i from pool index i
         self.episodes = Episodes(self.names, self.cfg, pool=seed_pool, seed_base=int(seed_base),

@@ -1,8 +1,8 @@
 """A training job without Ray: what was asked (:class:`TrainRequest`), what it resolves to
 (:class:`JobSpec`: the config and the runs), where everything of it lives on disk
-(:class:`JobFolder`), the check that a resume asks for the same job, and the job's report.
+(:class:`JobFolder`), the check that a resume asks for the same job.
 ``workers.job.train`` runs one; ``glucorl.cli`` and the paper runner (``workers.paper``) build
-the request.
+the request; its report is :func:`glucorl.report.write_job_report`'s.
 
 Layout of a job folder (``--out``), spelled only here:
 
@@ -30,9 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterator, Mapping
 
-import numpy as np
-
-from glucorl.io import atomic_write_json, atomic_write_text
+from glucorl.io import atomic_write_json
 
 if TYPE_CHECKING:  # the config pulls in torch and TorchRL: a folder's paths need neither
     from glucorl.agents.config import TrainConfig
@@ -53,46 +51,6 @@ SUPERVISED = "GLUCORL_SUPERVISED"
 class ClusterUnreachable(JobError):
     """The Ray cluster of ``--address`` does not answer (never did, or went away): a launcher
     that outlives its cluster (``workers.supervisor``) waits for it; others stop."""
-
-
-def cluster_endpoint(address: str | None) -> tuple[str, int] | None:
-    """The (host, port) a launcher reaches its cluster at: the GCS of ``HOST:PORT``, the Ray
-    Client server of ``ray://HOST:PORT``, the cluster ``auto`` finds (``RAY_ADDRESS``, else
-    the one ``ray start`` started on this machine); None for the embedded Ray and an ``auto``
-    that finds none (Ray then says why). Raises
-    :class:`JobError` on an address of neither form."""
-    if address is None:
-        return None
-    if address == "auto":   # as Ray finds it: RAY_ADDRESS, else the cluster started on this machine
-        address = os.environ.get("RAY_ADDRESS") or _current_cluster()
-        if not address or address == "auto":
-            return None
-    rest = address[len("ray://"):] if address.startswith("ray://") else address
-    host, _, port = rest.rpartition(":")
-    if not host or not port.isdigit():
-        raise JobError(f"--address {address!r}: expected auto or HOST:PORT (e.g. 10.0.0.5:6379)")
-    return host, int(port)
-
-
-def _current_cluster() -> str | None:
-    """The GCS address of the cluster ``ray start`` last started on this machine."""
-    try:
-        return Path("/tmp/ray/ray_current_cluster").read_text().split()[0]
-    except (OSError, IndexError):
-        return None
-
-
-def cluster_reachable(address: str | None, timeout_s: float = 3.0) -> bool:
-    """Whether the cluster's port accepts a TCP connection now (True where there is no port
-    to ask: the embedded Ray, ``auto``)."""
-    end = cluster_endpoint(address)
-    if end is None:
-        return True
-    try:
-        socket.create_connection(end, timeout=timeout_s).close()
-        return True
-    except OSError:
-        return False
 
 
 # ---------------------------------------------------------------------- the folder
@@ -322,8 +280,6 @@ class TrainRequest:
     def __post_init__(self):
         from glucorl import patients as patient_table
 
-        if self.cohort:
-            patient_table.use_cohort(self.cohort, "the job's patients file")
 
         if self.method not in METHODS:
             raise JobError(f"unknown method {self.method!r}; valid: {', '.join(METHODS)}")
@@ -333,8 +289,8 @@ class TrainRequest:
             object.__setattr__(self, "train_patients", tuple(self.train_patients))
         if not self.patients:
             raise JobError("a training job needs at least one patient")
-        for p in self.patients + (self.train_patients or ()):
-            patient_table.get(p)   # UnknownPatientError (a ValueError) names the valid ones
+        # UnknownPatientError (a ValueError) names the valid ones
+        patient_table.table(self.cohort, "the job's patients file").rows(self.patients + (self.train_patients or ()))
         if self.method == "rl-pop" and not self.train_patients:
             raise JobError("rl-pop trains one policy on train_patients: none given")
         if self.method != "rl-pop" and self.train_patients:
@@ -467,90 +423,3 @@ def _diff(a: Any, b: Any, path: str = "") -> list[str]:
     if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)) and len(a) == len(b):
         return [d for i, (x, y) in enumerate(zip(a, b)) for d in _diff(x, y, f"{path}[{i}]")]
     return [] if a == b else [f"{path}: {a!r} (saved) vs {b!r}"]
-
-
-# ---------------------------------------------------------------------- the job's report
-def write_report(out: Path) -> dict[str, Any]:
-    """summary.json and report.md of a job folder from its patients' summaries."""
-    folder = JobFolder(out)
-    rows, per_patient, unsafe = [], {}, []
-    for s in folder.patient_summaries():
-        summ = json.loads(s.read_text())
-        patient = summ["settings"]["patient"]
-        if not summ["settings"].get("selection", {}).get("safe", True):
-            unsafe.append(patient)
-        methods = {m: {"risk_median": v["risk"]["median"], "risk_q25": v["risk"]["q25"],
-                       "risk_q75": v["risk"]["q75"], "eu_median": v["eu"]["median"],
-                       "fail_rate": v["fail_rate"]} for m, v in summ["methods"].items()}
-        per_patient[patient] = methods
-        rows.append((patient, methods))
-    if not rows:
-        return {}
-    names = list(rows[0][1])
-    lines = ["# Test results per patient", "", "Median risk (IQR) over the test rollouts; failure "
-             "= % of rollouts with BG < 5 mg/dL.", "",
-             "| patient | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
-    for patient, methods in rows:
-        cells = [f"{methods[m]['risk_median']:.2f} ({methods[m]['risk_q25']:.2f}–{methods[m]['risk_q75']:.2f}), "
-                 f"{methods[m]['fail_rate']:.1f}%" if m in methods else "–" for m in names]
-        lines.append(f"| {patient}{' (UNSAFE)' if patient in unsafe else ''} | " + " | ".join(cells) + " |")
-    if unsafe:
-        lines += ["", f"**UNSAFE**: no candidate checkpoint of {', '.join(unsafe)} passed the safety screen "
-                  "(selection.json → screen); the rule's first candidate was tested."]
-    runs = {}
-    for f in folder.run_records():
-        recs = json.loads(f.read_text())
-        if recs:
-            runs[f"{f.parent.parent.name} {f.parent.name}"] = {
-                "epochs": len(recs), "collector_restarts": recs[-1].get("collector_restarts", 0),
-                "recoveries": recs[-1].get("recoveries", 0)}
-    if runs:
-        lines += ["", "Per run: epochs, collector restarts by Ray, learner recoveries in the job.", "",
-                  "| run | epochs | collector restarts | recoveries |", "|---|---|---|---|"]
-        lines += [f"| {name} | {r['epochs']} | {r['collector_restarts']} | {r['recoveries']} |"
-                  for name, r in runs.items()]
-    summary = {"patients": per_patient, "unsafe": unsafe, "runs": runs}
-    if len(rows) > 1:
-        summary |= _table_one(out, per_patient, lines)
-    atomic_write_json(folder.summary, summary)
-    atomic_write_text(folder.report, "\n".join(lines) + "\n")
-    return summary
-
-
-def _table_one(out: Path, per_patient: dict[str, dict], lines: list[str]) -> dict[str, Any]:
-    """The paper's Table-1 layout over the job's patients (rollouts pooled, each age group
-    apart, Mood and binomial tests against PID and BB on the same seeds), the median over
-    patients of each patient's median risk, and the per-patient figure; appended to ``lines``."""
-    from glucorl import patients as patient_table
-    from glucorl import report
-    from glucorl.evaluation import GROUP_TITLES, LABELS, risk_points_figure
-
-    methods = report.job_rows(out)
-    tables = report.table(methods)
-    rep = report.Report()
-    rep.h(1, "Table-1 layout")
-    rep.p("Rollouts of the patients above pooled: median (IQR), % failure, p-values against PID "
-          "and BB on the same test seeds.")
-    for g, block in tables.items():
-        rep.h(2, "All patients" if g == "all" else GROUP_TITLES[g])
-        rep.table(report.TABLE_HEAD, report.table_rows(block))
-    names = list(next(iter(per_patient.values())))
-    medians: dict[str, dict[str, float]] = {}
-    for g in ("all",) + patient_table.GROUPS:
-        ps = [p for p in per_patient if g == "all" or patient_table.group_of(p) == g]
-        if ps:
-            medians[g] = {m: float(np.median([per_patient[p][m]["risk_median"] for p in ps if m in per_patient[p]]))
-                          for m in names}
-            medians[g]["n_patients"] = len(ps)
-    paired = report.paired_tests(methods)
-    rep.h(2, "Per patient: paired tests")
-    rep.p(report.PAIRED_TEXT)
-    rep.table(report.PAIRED_HEAD, report.paired_rows(paired))
-    rep.h(2, "Median over patients of each patient's median risk")
-    rep.table(["patients", "n", *(LABELS.get(m, m) for m in names)],
-              [[g, str(v["n_patients"]), *(f"{v[m]:.2f}" for m in names)] for g, v in medians.items()])
-    figure = out / "risk_by_patient.png"
-    risk_points_figure({m: (r.patient, r.cols["risk"]) for m, r in methods.items()}, figure)
-    rep.figure(figure, "Risk per patient: one point per test rollout, the median as a line")
-    lines += ["", rep.markdown(out).rstrip("\n")]
-    return {"table": tables, "paired": paired, "median_of_patient_medians": medians}

@@ -18,15 +18,18 @@ from __future__ import annotations
 
 import csv
 import io
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import torch
 
-from glucorl.simulation.model import N_STATES, PARAM_NAMES
+from glucorl.gains import GainsFileError, read_gains
+from glucorl.simulation.meals import age_height
+from glucorl.simulation.model import N_STATES, PARAM_NAMES, STORED_START_MINUTE, StoredStart, derivatives
 from glucorl.validation import finite_float
 
 GROUPS = ("child", "adolescent", "adult")
@@ -102,43 +105,10 @@ def _builtin() -> dict[str, Patient]:
     return out
 
 
-def _table() -> dict[str, Patient]:
-    """Every patient a name can refer to: the 30, and those of the patients file in use."""
-    return {**_builtin(), **_COHORT.patients} if _COHORT.patients else _builtin()
-
-
 def builtin_names() -> list[str]:
     """simglucose's 30 names, grouped child, adolescent, adult, each #001..#010."""
     t = _builtin()
     return [n for g in GROUPS for n in sorted(t) if n.startswith(g + "#")]
-
-
-def all_names() -> list[str]:
-    """What ``all`` means: the patients of the file in use (:func:`use_file`, in the file's
-    order), else simglucose's 30 (:func:`builtin_names`)."""
-    return list(_COHORT.patients) if _COHORT.patients else builtin_names()
-
-
-def known_names() -> list[str]:
-    """Every name a patient can be called by here: the 30, then the patients file's."""
-    return builtin_names() + list(_COHORT.patients)
-
-
-def get(name: str) -> Patient:
-    """The patient called ``name`` (e.g. ``adult#001``, or a name of the patients file in use)."""
-    try:
-        return _table()[name]
-    except KeyError:
-        shown = all_names()
-        listed = ", ".join(shown) if len(shown) <= 40 else ", ".join(shown[:40]) + ", …"
-        raise UnknownPatientError(
-            f"unknown patient {name!r}; valid: {listed}, "
-            f"or a group: all, {', '.join(GROUPS + SPLITS)}") from None
-
-
-def group_of(name: str) -> str:
-    """The age group of a patient (child, adolescent, adult)."""
-    return get(name).group
 
 
 def has_stored_start(name: str) -> bool:
@@ -146,28 +116,157 @@ def has_stored_start(name: str) -> bool:
     return name in _builtin()
 
 
-def resolve(spec: str | list[str]) -> list[str]:
-    """Names from ``all`` (:func:`all_names`), a group (``child``: those of :func:`all_names`
-    in it), a split of the population study (``heldout``: :data:`HELD_OUT`, ``heldin``: the
-    other 21 of the 30), a name (of the 30 or of the patients file in use), or a
-    comma-separated mix of those."""
-    items = spec.split(",") if isinstance(spec, str) else list(spec)
-    names: list[str] = []
-    for item in (s.strip() for s in items):
-        if item == "all":
-            found = all_names()
-        elif item in GROUPS:
-            found = [n for n in all_names() if get(n).group == item]
-        elif item == "heldout":
-            found = list(HELD_OUT)
-        elif item == "heldin":
-            found = [n for n in builtin_names() if n not in HELD_OUT]
-        else:
-            found = [get(item).name]
-        names.extend(n for n in found if n not in names)
-    if not names:
-        raise UnknownPatientError("no patient given")
-    return names
+class PatientTable:
+    """The patients a name can refer to: simglucose's 30, and those of a patients file
+    (docs/patients.md) when one is given. Immutable; what travels is its CSV text
+    (``SimConfig.cohort``, ``TrainRequest.cohort``, job.json, checkpoints), and
+    :func:`table` of that text gives it back anywhere (a Ray worker, a resume). The simulator
+    is handed the rows it gives (:meth:`rows`), never a name.
+
+    Args:
+        text: a patients file's CSV text ("": simglucose's 30 only).
+        source: where it came from (for messages).
+    """
+
+    def __init__(self, text: str = "", source: str = "patients file"):
+        self.text = text
+        self.source = source if text else ""
+        #: the patients file's patients, in the file's order (empty: none)
+        self.patients: dict[str, Patient] = parse_patients(text, source) if text else {}
+        self._context: dict[str, np.ndarray] | None = None
+
+    def __repr__(self) -> str:
+        return f"PatientTable({len(self.patients)} file patients from {self.source!r})" if self.text \
+            else "PatientTable(simglucose's 30)"
+
+    def _all(self) -> dict[str, Patient]:
+        return {**_builtin(), **self.patients} if self.patients else _builtin()
+
+    def all_names(self) -> list[str]:
+        """What ``all`` means: the patients file's patients (in the file's order), else
+        simglucose's 30 (:func:`builtin_names`)."""
+        return list(self.patients) if self.patients else builtin_names()
+
+    def known_names(self) -> list[str]:
+        """Every name a patient can be called by here: the 30, then the patients file's."""
+        return builtin_names() + list(self.patients)
+
+    def get(self, name: str) -> Patient:
+        """The patient called ``name`` (e.g. ``adult#001``, or a name of the patients file)."""
+        try:
+            return self._all()[name]
+        except KeyError:
+            shown = self.all_names()
+            listed = ", ".join(shown) if len(shown) <= 40 else ", ".join(shown[:40]) + ", …"
+            raise UnknownPatientError(
+                f"unknown patient {name!r}; valid: {listed}, "
+                f"or a group: all, {', '.join(GROUPS + SPLITS)}") from None
+
+    def rows(self, names: Sequence[str]) -> list[Patient]:
+        """The patients of ``names``, one row each (what :class:`~glucorl.simulation.simulator.Simulator`
+        is handed); :class:`UnknownPatientError` names the valid ones."""
+        return [self.get(n) for n in names]
+
+    def group_of(self, name: str) -> str:
+        """The age group of a patient (child, adolescent, adult)."""
+        return self.get(name).group
+
+    def resolve(self, spec: str | Sequence[str]) -> list[str]:
+        """Names from ``all`` (:meth:`all_names`), a group (``child``: those of :meth:`all_names`
+        in it), a split of the population study (``heldout``: :data:`HELD_OUT`, ``heldin``: the
+        other 21 of the 30), a name (of the 30 or of the patients file), or a comma-separated
+        mix of those."""
+        items = spec.split(",") if isinstance(spec, str) else list(spec)
+        names: list[str] = []
+        for item in (s.strip() for s in items):
+            if item == "all":
+                found = self.all_names()
+            elif item in GROUPS:
+                found = [n for n in self.all_names() if self.get(n).group == item]
+            elif item == "heldout":
+                found = list(HELD_OUT)
+            elif item == "heldin":
+                found = [n for n in builtin_names() if n not in HELD_OUT]
+            else:
+                found = [self.get(item).name]
+            names.extend(n for n in found if n not in names)
+        if not names:
+            raise UnknownPatientError("no patient given")
+        return names
+
+    def context(self, names: Sequence[str]) -> np.ndarray:
+        """The patient context of each name, [len(names), 7] float64 (:data:`CONTEXT_FEATURES`):
+        ln basal (U/min), ln body weight (kg), ln CR (g/U), ln CF (mg/dL/U), each standardized
+        by its mean and SD over the 30 patients (the table's constants, whatever the training
+        set), then the age group one-hot."""
+        if not names:
+            return np.zeros((0, len(CONTEXT_FEATURES)))
+        if self._context is None:
+            t = self._all()
+
+            def logs(names: list[str]) -> np.ndarray:
+                return np.log([[t[n].basal, t[n].bw, t[n].cr, t[n].cf] for n in names])
+            ref = logs(builtin_names())   # standardized over the 30 patients of the table, always
+            every = list(t)
+            z = (logs(every) - ref.mean(0)) / ref.std(0)
+            onehot = np.array([[float(t[n].group == g) for g in GROUPS] for n in every])
+            self._context = {n: np.concatenate([z[i], onehot[i]]) for i, n in enumerate(every)}
+        return np.stack([self._context[self.get(n).name] for n in names])
+
+    def stored_start(self, name: str) -> StoredStart:
+        """The authors' stored start of patient ``name`` (protocol §3); the 30 only."""
+        patient = self.get(name)
+        if not has_stored_start(name):
+            raise ValueError(f"{name} (from {patient.source}) has no stored start: the authors' "
+                             "warm-up day exists for simglucose's 30 only; use warmup=simulated")
+        return _stored_starts()[name]
+
+    def with_gains(self, path: str | Path) -> "PatientTable":
+        """This table with the PID / PID-MA gains of a gains file (``glucorl tune pid``'s,
+        checked by :func:`glucorl.gains.read_gains`) given to its file's patients: written
+        into the file's text (columns :data:`GAIN_COLUMNS`), so they travel wherever the
+        patients do. Gains for one of the 30 are refused (theirs are the paper's tables)."""
+        gains = read_gains(path, self.known_names(), self.all_names())
+        builtin = [n for n in gains if n in _builtin()]
+        if builtin:
+            raise GainsFileError(f"{path}: gains for {', '.join(builtin)}: simglucose's 30 run with the "
+                                 "paper's gains (data/pid_gains.csv, pid_ma_gains.csv); a gains file is "
+                                 "for the patients of a patients file")
+        rows = list(csv.DictReader(io.StringIO(self.text)))
+        header = list(rows[0]) if rows else []
+        header += [c for c in GAIN_COLUMNS if c not in header]
+        for row in rows:
+            for kind, cols in (("pid", GAIN_COLUMNS[:3]), ("pid_ma", GAIN_COLUMNS[3:])):
+                triple = gains.get(row["Name"], {}).get(kind)
+                for col, v in zip(cols, triple or ()):
+                    row[col] = repr(float(v))
+                for col in cols:
+                    row.setdefault(col, "")
+        buf = io.StringIO()
+        writer = csv.DictWriter(buf, header, lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(rows)
+        return table(buf.getvalue(), self.source)
+
+
+@lru_cache(maxsize=16)
+def table(text: str = "", source: str = "patients file") -> PatientTable:
+    """The :class:`PatientTable` of a patients file's CSV ``text`` ("": simglucose's 30 only),
+    parsed and checked once per text (:func:`parse_patients`)."""
+    return PatientTable(text, source)
+
+
+def read_table(path: str | Path) -> PatientTable:
+    """The :class:`PatientTable` of the patients file at ``path``; :class:`PatientFileError`
+    if unreadable or not a valid patients file."""
+    try:
+        text = Path(path).read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise PatientFileError(f"cannot read patients file {str(path)!r}: "
+                               f"{exc.strerror if isinstance(exc, OSError) else exc}") from None
+    if not text.strip():
+        raise PatientFileError(f"{path}: empty file (expected a header line with Name, 'x0_ 1', …)")
+    return table(text, str(path))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -213,13 +312,11 @@ def clinical_rule(basal: float, tdi: float | None = None) -> tuple[float, float,
 def steady_state_residual(params: dict[str, float], x0: tuple[float, ...]) -> np.ndarray:
     """|dx/dt| (per minute) of the 13 states at ``x0`` with no carbohydrate and the basal rate
     u2ss·BW/6000 U/min, relative to max(|x0_i|, 1)."""
-    from glucorl.simulation import model
-
     p = torch.tensor([[params[k]] for k in PARAM_NAMES], dtype=torch.float64)
     x = torch.tensor([[v] for v in x0], dtype=torch.float64)
     zero = torch.zeros(1, dtype=torch.float64)
     basal = torch.tensor([params["u2ss"] * params["BW"] / 6000.0], dtype=torch.float64)
-    dx = torch.cat(model.derivatives(tuple(x), zero, basal, zero, tuple(p))).numpy()
+    dx = torch.cat(derivatives(tuple(x), zero, basal, zero, tuple(p))).numpy()
     return np.abs(dx) / np.maximum(np.abs(np.asarray(x0)), 1.0)
 
 
@@ -307,7 +404,6 @@ def parse_patients(text: str, source: str = "patients file") -> dict[str, Patien
         if "age" in values:
             age = values["age"]
         else:
-            from glucorl.simulation.meals import age_height
             age = age_height(Patient(name, params, init, cr, cf, 0.0, tdi, group))[0]
         residual = steady_state_residual(params, init)
         worst = int(np.argmax(residual))
@@ -330,117 +426,6 @@ def parse_patients(text: str, source: str = "patients file") -> dict[str, Patien
     return out
 
 
-@dataclass
-class _Cohort:
-    text: str = ""
-    source: str = ""
-    patients: dict[str, Patient] = field(default_factory=dict)
-
-
-_COHORT = _Cohort()
-
-
-def use_cohort(text: str, source: str = "patients file") -> list[str]:
-    """Make the patients of a patients file's CSV ``text`` known by name in this process
-    (replacing those of an earlier file); "" forgets them. Returns their names. What a
-    config carries (``SimConfig.cohort``) so Ray workers and checkpoints know them too."""
-    if text == _COHORT.text:
-        return list(_COHORT.patients)
-    patients = parse_patients(text, source) if text else {}
-    _COHORT.text, _COHORT.source, _COHORT.patients = text, source, patients
-    _context_table.cache_clear()
-    return list(patients)
-
-
-def use_file(path: str | Path) -> list[str]:
-    """:func:`use_cohort` of the file at ``path``; :class:`PatientFileError` if unreadable."""
-    try:
-        text = Path(path).read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise PatientFileError(f"cannot read patients file {str(path)!r}: "
-                               f"{exc.strerror if isinstance(exc, OSError) else exc}") from None
-    if not text.strip():
-        raise PatientFileError(f"{path}: empty file (expected a header line with Name, 'x0_ 1', …)")
-    return use_cohort(text, str(path))
-
-
-def use_gains(path: str | Path) -> list[str]:
-    """Give the patients of the file in use the PID / PID-MA gains of a gains file (``glucorl
-    tune pid``'s, checked by :func:`glucorl.tuning.read_gains`): written into the file's text
-    (columns :data:`GAIN_COLUMNS`), so they travel wherever the patients do. Gains for one of
-    the 30 are refused (theirs are the paper's tables). Returns the names given gains."""
-    from glucorl.tuning import GainsFileError, read_gains
-
-    gains = read_gains(path)
-    builtin = [n for n in gains if n in _builtin()]
-    if builtin:
-        raise GainsFileError(f"{path}: gains for {', '.join(builtin)}: simglucose's 30 run with the "
-                             "paper's gains (data/pid_gains.csv, pid_ma_gains.csv); a gains file is "
-                             "for the patients of a patients file")
-    rows = list(csv.DictReader(io.StringIO(_COHORT.text)))
-    header = list(rows[0]) if rows else []
-    header += [c for c in GAIN_COLUMNS if c not in header]
-    for row in rows:
-        for kind, cols in (("pid", GAIN_COLUMNS[:3]), ("pid_ma", GAIN_COLUMNS[3:])):
-            triple = gains.get(row["Name"], {}).get(kind)
-            for col, v in zip(cols, triple or ()):
-                row[col] = repr(float(v))
-            for col in cols:
-                row.setdefault(col, "")
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, header, lineterminator="\n")
-    writer.writeheader()
-    writer.writerows(rows)
-    use_cohort(buf.getvalue(), _COHORT.source)
-    return list(gains)
-
-
-def cohort_text() -> str:
-    """The CSV text of the patients file in use ("" if none)."""
-    return _COHORT.text
-
-
-def cohort_source() -> str:
-    """Where the patients file in use came from ("" if none)."""
-    return _COHORT.source
-
-
-@lru_cache(maxsize=1)
-def _context_table() -> dict[str, np.ndarray]:
-    t = _table()
-    def logs(names: list[str]) -> np.ndarray:
-        return np.log([[t[n].basal, t[n].bw, t[n].cr, t[n].cf] for n in names])
-    ref = logs(builtin_names())   # standardized over the 30 patients of the table, always
-    names = list(t)
-    z = (logs(names) - ref.mean(0)) / ref.std(0)
-    onehot = np.array([[float(t[n].group == g) for g in GROUPS] for n in names])
-    return {n: np.concatenate([z[i], onehot[i]]) for i, n in enumerate(names)}
-
-
-def context(names: list[str]) -> np.ndarray:
-    """The patient context of each name, [len(names), 7] float64 (:data:`CONTEXT_FEATURES`):
-    ln basal (U/min), ln body weight (kg), ln CR (g/U), ln CF (mg/dL/U), each standardized
-    by its mean and SD over the 30 patients (the table's constants, whatever the training
-    set), then the age group one-hot."""
-    table = _context_table()
-    return np.stack([table[get(n).name] for n in names]) if names else np.zeros((0, len(CONTEXT_FEATURES)))
-
-
-STORED_START_MINUTE = 1440  #: the stored start's time (min): the end of the warm-up day
-
-
-@dataclass(frozen=True)
-class StoredStart:
-    """The authors' stored start of one patient (protocol §3): the model state at t = 1440 min
-    and the warm-up day's per-step history (oldest first, 289 steps of 5 min, minute 0 … 1440)."""
-
-    state: tuple[float, ...]   #: 13 model states, units as in glucorl.simulation.model
-    bg: np.ndarray             #: mg/dL
-    cgm: np.ndarray            #: mg/dL
-    cho: np.ndarray            #: g/min
-    insulin: np.ndarray        #: U/min
-
-
 @lru_cache(maxsize=1)
 def _stored_starts() -> dict[str, StoredStart]:
     states = {r["patient"]: tuple(float(r[f"x{i}"]) for i in range(N_STATES))
@@ -456,28 +441,3 @@ def _stored_starts() -> dict[str, StoredStart]:
         cols = {k: np.array([float(r[k]) for r in rows]) for k in ("bg", "cgm", "cho", "insulin")}
         out[name] = StoredStart(state, **cols)
     return out
-
-
-def stored_start(name: str) -> StoredStart:
-    """The authors' stored start of patient ``name`` (protocol §3); the 30 only."""
-    get(name)
-    if not has_stored_start(name):
-        raise ValueError(f"{name} (from {get(name).source}) has no stored start: the authors' "
-                         "warm-up day exists for simglucose's 30 only; use warmup=simulated")
-    return _stored_starts()[name]
-
-
-def param_matrix(names: list[str], dtype: torch.dtype = torch.float64,
-                 device: str | torch.device = "cpu") -> torch.Tensor:
-    """Model parameters of the rows, [len(PARAM_NAMES), batch], for the simulator kernels."""
-    t = _table()
-    rows = np.array([[t[n].params[k] for k in PARAM_NAMES] for n in names], dtype=np.float64)
-    return torch.as_tensor(rows.T.copy(), dtype=dtype, device=device)
-
-
-def init_states(names: list[str], dtype: torch.dtype = torch.float64,
-                device: str | torch.device = "cpu") -> torch.Tensor:
-    """Initial states of the rows, [13, batch]."""
-    t = _table()
-    rows = np.array([t[n].init_state for n in names], dtype=np.float64)
-    return torch.as_tensor(rows.T.copy(), dtype=dtype, device=device)

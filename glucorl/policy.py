@@ -137,9 +137,8 @@ def load_policy(path: str | Path, *, trust: bool = False) -> Policy:
     unless ``trust=True``, which reads it with the full pickle (its code runs) after a
     warning; a missing, corrupt or foreign file raises
     :class:`~glucorl.agents.checkpoints.CheckpointError`. A checkpoint trained on a patients
-    file (docs/patients.md) makes its patients known by name in this process."""
-    from glucorl import patients as patient_table
-
+    file (docs/patients.md) carries them (``env.sim.cohort``: ``glucorl.patients.table`` of it
+    knows their names)."""
     state = checkpoints.load(path, trust=trust)
     try:
         env = EnvConfig.from_saved(state["env"])
@@ -152,8 +151,6 @@ def load_policy(path: str | Path, *, trust: bool = False) -> Policy:
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise checkpoints.CheckpointError(f"checkpoint {str(path)!r} cannot be used as a policy: "
                                           f"{type(exc).__name__}: {exc}") from None
-    if env.sim.cohort and not patient_table.cohort_text():
-        patient_table.use_cohort(env.sim.cohort, f"{path}'s patients file")
     return Policy(method=str(state["method"]), patient=str(state["patient"]),
                   train_patients=tuple(state.get("train_patients") or [state["patient"]]),
                   env=env, net=net, weights=weights, record=dict(state.get("record") or {}),

@@ -29,8 +29,9 @@ from glucorl import experiments as ex
 from glucorl import metrics
 from glucorl import patients as patient_table
 from glucorl.controllers import REFERENCES
-from glucorl.evaluation import GROUP_TITLES, LABELS, ROLLOUT_COLUMNS, protocol_caption, risk_points_figure
-from glucorl.io import atomic_save_figure, atomic_write_json, atomic_write_text, folder_as_a_set
+from glucorl.evaluation import GROUP_TITLES, LABELS, ROLLOUT_COLUMNS, protocol_caption
+from glucorl.figures import learning_curves_figure, one_day_figure, risk_points_figure, transfer_figure
+from glucorl.io import atomic_write_json, atomic_write_text, folder_as_a_set
 from glucorl.jobs import JobFolder
 
 TABLE_METHODS = ("bb", "pid", "pidma", "rl-scratch", "rl-trans", "rl-ma", "oracle")
@@ -268,81 +269,92 @@ class Report:
         return "\n".join(out)
 
 
-# ---------------------------------------------------------------------- figures
-def _plt():
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
+# ---------------------------------------------------------------------- the job's report
+def write_job_report(out: Path) -> dict[str, Any]:
+    """summary.json and report.md of a training job's folder from its patients' summaries
+    (``launch.py report``, and a job's last step); {} when it has no patient's summary yet."""
+    folder = JobFolder(out)
+    rows, per_patient, unsafe = [], {}, []
+    for s in folder.patient_summaries():
+        summ = json.loads(s.read_text())
+        patient = summ["settings"]["patient"]
+        if not summ["settings"].get("selection", {}).get("safe", True):
+            unsafe.append(patient)
+        methods = {m: {"risk_median": v["risk"]["median"], "risk_q25": v["risk"]["q25"],
+                       "risk_q75": v["risk"]["q75"], "eu_median": v["eu"]["median"],
+                       "fail_rate": v["fail_rate"]} for m, v in summ["methods"].items()}
+        per_patient[patient] = methods
+        rows.append((patient, methods))
+    if not rows:
+        return {}
+    names = list(rows[0][1])
+    lines = ["# Test results per patient", "", "Median risk (IQR) over the test rollouts; failure "
+             "= % of rollouts with BG < 5 mg/dL.", "",
+             "| patient | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for patient, methods in rows:
+        cells = [f"{methods[m]['risk_median']:.2f} ({methods[m]['risk_q25']:.2f}–{methods[m]['risk_q75']:.2f}), "
+                 f"{methods[m]['fail_rate']:.1f}%" if m in methods else "–" for m in names]
+        lines.append(f"| {patient}{' (UNSAFE)' if patient in unsafe else ''} | " + " | ".join(cells) + " |")
+    if unsafe:
+        lines += ["", f"**UNSAFE**: no candidate checkpoint of {', '.join(unsafe)} passed the safety screen "
+                  "(selection.json → screen); the rule's first candidate was tested."]
+    runs = {}
+    for f in folder.run_records():
+        recs = json.loads(f.read_text())
+        if recs:
+            runs[f"{f.parent.parent.name} {f.parent.name}"] = {
+                "epochs": len(recs), "collector_restarts": recs[-1].get("collector_restarts", 0),
+                "recoveries": recs[-1].get("recoveries", 0)}
+    if runs:
+        lines += ["", "Per run: epochs, collector restarts by Ray, learner recoveries in the job.", "",
+                  "| run | epochs | collector restarts | recoveries |", "|---|---|---|---|"]
+        lines += [f"| {name} | {r['epochs']} | {r['collector_restarts']} | {r['recoveries']} |"
+                  for name, r in runs.items()]
+    summary = {"patients": per_patient, "unsafe": unsafe, "runs": runs}
+    if len(rows) > 1:
+        summary |= _table_one(out, per_patient, lines)
+    atomic_write_json(folder.summary, summary)
+    atomic_write_text(folder.report, "\n".join(lines) + "\n")
+    return summary
 
 
-def learning_curves_figure(train_dir: Path, patients: Sequence[str], restarts: int, path: Path,
-                           title: str) -> bool:
-    """Validation risk per epoch, one panel per patient, one line per restart."""
-    plt = _plt()
-    n = len(patients)
-    cols = min(5, n)
-    rows = -(-n // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.4 * rows), squeeze=False)
-    drawn = False
-    for ax, p in zip(axes.flat, patients):
-        for r in range(restarts):
-            if recs := JobFolder(train_dir).run(p, r).records():
-                ax.plot([x["epoch"] for x in recs], [x["val_risk"] for x in recs], lw=1, label=f"restart {r}")
-                drawn = True
-        ax.set_title(p, fontsize=9)
-        ax.set_yscale("log")
-    for ax in list(axes.flat)[n:]:
-        ax.axis("off")
-    fig.supxlabel("epoch")
-    fig.supylabel("validation risk")
-    fig.suptitle(title)
-    fig.tight_layout()
-    atomic_save_figure(fig, path, dpi=100)
-    return drawn
-
-
-def one_day_figure(traces: dict[str, Any], patient: str, seed: int, path: Path) -> None:
-    """BG and insulin over one test day for each method on the same seed; meals marked."""
-    plt = _plt()
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
-    for j, (label, r) in enumerate(traces.items()):
-        t = np.arange(r.bg.shape[1]) * r.step_minutes / 60
-        a1.plot(t, r.bg[0], lw=1.2, color=f"C{j}", label=LABELS.get(label, label))
-        a2.plot(t, r.insulin[0] * 60, lw=1, color=f"C{j}")
-    r0 = next(iter(traces.values()))
-    t = np.arange(r0.bg.shape[1]) * r0.step_minutes / 60
-    eating = r0.cho[0] > 0
-    starts = t[eating & ~np.concatenate([[False], eating[:-1]])]
-    for x in starts:
-        for a in (a1, a2):
-            a.axvline(x, color="k", lw=0.6, ls=":")
-    a1.axhspan(70, 180, color="g", alpha=0.08)
-    a1.set_ylabel("BG (mg/dL)")
-    a2.set_ylabel("insulin (U/h)")
-    a2.set_yscale("symlog", linthresh=1)
-    a2.set_ylim(bottom=0)
-    a2.set_xlabel("hours into the test rollout (dotted: meal starts)")
-    a1.legend(fontsize=8)
-    fig.suptitle(f"One test day of {patient}, seed {seed}")
-    fig.tight_layout()
-    atomic_save_figure(fig, path, dpi=110)
-
-
-def transfer_figure(curve: list[dict[str, Any]], path: Path) -> None:
-    plt = _plt()
-    fig, a1 = plt.subplots(figsize=(7, 3.6))
-    e = [c["epochs"] for c in curve]
-    a1.plot(e, [c["median_risk"] for c in curve], "o-", label="median test risk")
-    a1.set_xlabel("epochs of patient data")
-    a1.set_ylabel("median test risk (targets)")
-    a2 = a1.twinx()
-    a2.plot(e, [c["share_beating_pid"] for c in curve], "s--", color="C1", label="% runs beating PID")
-    a2.set_ylabel("% of runs beating PID", color="C1")
-    a2.set_ylim(0, 100)
-    fig.suptitle("RL-Trans: transfer with 0…N epochs of the target patient's data")
-    fig.tight_layout()
-    atomic_save_figure(fig, path, dpi=110)
+def _table_one(out: Path, per_patient: dict[str, dict], lines: list[str]) -> dict[str, Any]:
+    """The paper's Table-1 layout over the job's patients (rollouts pooled, each age group
+    apart, Mood and binomial tests against PID and BB on the same seeds), the median over
+    patients of each patient's median risk, and the per-patient figure; appended to ``lines``."""
+    folder = JobFolder(out)
+    cohort = (folder.saved().get("request") or {}).get("cohort", "") if folder.job.exists() else ""
+    patients = patient_table.table(cohort, "the job's patients file")
+    methods = job_rows(out)
+    tables = table(methods)
+    rep = Report()
+    rep.h(1, "Table-1 layout")
+    rep.p("Rollouts of the patients above pooled: median (IQR), % failure, p-values against PID "
+          "and BB on the same test seeds.")
+    for g, block in tables.items():
+        rep.h(2, "All patients" if g == "all" else GROUP_TITLES[g])
+        rep.table(TABLE_HEAD, table_rows(block))
+    names = list(next(iter(per_patient.values())))
+    medians: dict[str, dict[str, float]] = {}
+    for g in ("all",) + patient_table.GROUPS:
+        ps = [p for p in per_patient if g == "all" or patients.group_of(p) == g]
+        if ps:
+            medians[g] = {m: float(np.median([per_patient[p][m]["risk_median"] for p in ps if m in per_patient[p]]))
+                          for m in names}
+            medians[g]["n_patients"] = len(ps)
+    paired = paired_tests(methods)
+    rep.h(2, "Per patient: paired tests")
+    rep.p(PAIRED_TEXT)
+    rep.table(PAIRED_HEAD, paired_rows(paired))
+    rep.h(2, "Median over patients of each patient's median risk")
+    rep.table(["patients", "n", *(LABELS.get(m, m) for m in names)],
+              [[g, str(v["n_patients"]), *(f"{v[m]:.2f}" for m in names)] for g, v in medians.items()])
+    figure = out / "risk_by_patient.png"
+    risk_points_figure({m: (r.patient, r.cols["risk"]) for m, r in methods.items()}, figure, LABELS,
+                       patient_table.builtin_names() + patients.all_names())
+    rep.figure(figure, "Risk per patient: one point per test rollout, the median as a line")
+    lines += ["", rep.markdown(out).rstrip("\n")]
+    return {"table": tables, "paired": paired, "median_of_patient_medians": medians}
 
 
 # ---------------------------------------------------------------------- analyses
@@ -632,7 +644,8 @@ def _section_figures(rep: Report, numbers: dict[str, Any], ctx: _Context) -> Non
     if ctx.methods:
         f = ctx.figs / "risk_by_patient.png"
         risk_points_figure({LABELS.get(k, k): (v.patient.tolist(), v.cols["risk"])
-                            for k, v in ctx.methods.items()}, f)
+                            for k, v in ctx.methods.items()}, f, LABELS,
+                           patient_table.builtin_names() + list(ctx.patients))
         rep.figure(f, "Risk per patient and method: one point per test rollout (all restarts), "
                       "median as a line")
     day = _one_day(ctx.out, ctx.patients, ctx.scale, ctx.figs / "one_day.png")
@@ -641,8 +654,9 @@ def _section_figures(rep: Report, numbers: dict[str, Any], ctx: _Context) -> Non
     for s in ctx.stages:
         if s.kind == "train" and (ctx.out / s.name).exists():
             f = ctx.figs / f"learning_{s.name}.png"
-            if learning_curves_figure(ctx.out / s.name, s.patients, s.restarts, f,
-                                      f"{s.name}: validation risk"):
+            curves = {p: [JobFolder(ctx.out / s.name).run(p, r).records() for r in range(s.restarts)]
+                      for p in s.patients}
+            if learning_curves_figure(curves, f, f"{s.name}: validation risk"):
                 rep.figure(f, f"Learning curves of {s.name} (validation risk per epoch, "
                               "one line per restart)")
 
@@ -785,7 +799,7 @@ def _one_day(out: Path, patients: Sequence[str], scale: ex.Scale, path: Path) ->
                                          protocol_of(cfg), 1.0)}
     for b in ("pid", "bb", "pidma"):
         traces[b] = run_rollouts(baseline_factory(b, get_protocol("paper")), [patient], [seed], protocol_of(cfg), 1.0)
-    one_day_figure(traces, patient, seed, path)
+    one_day_figure(traces, patient, seed, path, LABELS)
     return (f"The first test day of {patient} (seed {seed}, test seeds of restart {restart}): BG and insulin "
             f"of RL-Scratch (selected model), PID, BB and PID-MA on the same meals and sensor noise")
 

@@ -35,16 +35,13 @@ batches of whole patients only when asked to.
 
 The gains file (``glucorl tune pid --out gains.csv``, read back with ``--pid-gains``) is a
 CSV ``patient,kp,ki,kd`` with optionally ``kp_ma,ki_ma,kd_ma`` (the PID-MA gains); see
-:func:`read_gains` and :func:`write_gains`.
+:func:`glucorl.gains.read_gains` and :func:`glucorl.gains.write_gains`.
 """
 from __future__ import annotations
 
-import csv
-import io
 import math
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
@@ -52,10 +49,9 @@ import torch
 
 from glucorl import metrics, patients as patient_table, seeds as seed_pools
 from glucorl.controllers import PAPER_PID, PIDController, PIDForm, PIDMAController
+from glucorl.patients import PatientTable
 from glucorl.evaluation import TERMINATION_HIGH, TERMINATION_LOW, Protocol, start_of, warmed_up
-from glucorl.io import atomic_write_csv
 from glucorl.simulation.simulator import RowView, Simulator, one_torch_thread
-from glucorl.validation import finite_float
 
 #: controller families tuned: PID and PID-MA (the PID law with the announced meal bolus)
 FORMS = ("pid", "pidma")
@@ -68,124 +64,9 @@ GAINS = ("kp", "ki", "kd")
 #: log10 |gain| of the authors' first grid (``pid_tester.py``): one decade apart
 START = ((-5.0, -4.0, -3.0), (-7.0, -6.0, -5.0), (-4.0, -3.0, -2.0))
 
-#: the gains file's columns: PID gains, then optionally PID-MA gains
-FILE_COLUMNS = ("patient", "kp", "ki", "kd", "kp_ma", "ki_ma", "kd_ma")
-#: gains-file column triples per Patient field (``Patient.pid``, ``Patient.pid_ma``)
-FILE_TRIPLES = {"pid": ("kp", "ki", "kd"), "pid_ma": ("kp_ma", "ki_ma", "kd_ma")}
 #: which Patient field each tuned form fills
 FORM_FIELD = {"pid": "pid", "pidma": "pid_ma"}
 FORM_LABEL = {"pid": "PID", "pidma": "PID-MA"}
-
-
-class GainsFileError(ValueError):
-    """A gains file that cannot be used; the message names the file, line and column."""
-
-
-# ------------------------------------------------------------------------------ gains file
-def read_gains(path: str | Path) -> dict[str, dict[str, tuple[float, float, float]]]:
-    """The gains of a gains file: ``{patient: {"pid": (kp, ki, kd), "pid_ma": (kp, ki, kd)}}``
-    (the keys are :class:`~glucorl.patients.Patient`'s fields; a triple the file leaves
-    empty for a patient is absent). The file is a CSV with the header ``patient,kp,ki,kd``
-    and optionally ``kp_ma,ki_ma,kd_ma`` (at least one whole triple); per row all three cells
-    of a triple or none. Checked: known columns, each once; the patient known (one of the 30
-    or of the patients file in use) and given once; every gain a finite number <= 0 (the
-    gains act on e = setpoint − CGM). :class:`GainsFileError` (a ValueError) names the line
-    and column of the first problem."""
-    try:
-        text = Path(path).read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise GainsFileError(f"cannot read gains file {str(path)!r}: "
-                             f"{exc.strerror if isinstance(exc, OSError) else exc}") from None
-    return parse_gains(text, str(path))
-
-
-def parse_gains(text: str, source: str = "gains file") -> dict[str, dict[str, tuple[float, float, float]]]:
-    """:func:`read_gains` of a gains file's CSV ``text``."""
-    rows = list(csv.reader(io.StringIO(text)))
-    if not rows or not any(c.strip() for c in rows[0]):
-        raise GainsFileError(f"{source}: empty file (expected the header patient,kp,ki,kd)")
-    header = [c.strip() for c in rows[0]]
-    if header[0] != "patient":
-        raise GainsFileError(f"{source}: line 1: the first column must be patient (found {header[0]!r})")
-    for col in header:
-        if col not in FILE_COLUMNS:
-            raise GainsFileError(f"{source}: line 1: unknown column {col!r}; the columns are "
-                                 f"{', '.join(FILE_COLUMNS)}")
-        if header.count(col) > 1:
-            raise GainsFileError(f"{source}: line 1: column {col!r} appears twice")
-    triples = {}
-    for key, cols in FILE_TRIPLES.items():
-        present = [c in header for c in cols]
-        if any(present) and not all(present):
-            raise GainsFileError(f"{source}: line 1: missing column {cols[present.index(False)]!r} "
-                                 f"(give all of {', '.join(cols)} or none)")
-        if all(present):
-            triples[key] = cols
-    if not triples:
-        raise GainsFileError(f"{source}: line 1: no gain columns (expected kp,ki,kd and/or "
-                             "kp_ma,ki_ma,kd_ma)")
-    out: dict[str, dict[str, tuple[float, float, float]]] = {}
-    for line, cells in enumerate(rows[1:], start=2):
-        if not any(c.strip() for c in cells):
-            continue
-        if len(cells) != len(header):
-            raise GainsFileError(f"{source}: line {line}: {len(cells)} values for {len(header)} columns")
-        row = dict(zip(header, (c.strip() for c in cells)))
-        name = row["patient"]
-
-        def bad(col: str, why: str) -> GainsFileError:
-            return GainsFileError(f"{source}: line {line} ({name or 'no name'}), column {col!r}: {why}")
-
-        try:
-            name = patient_table.get(name).name
-        except patient_table.UnknownPatientError:
-            known = patient_table.all_names()
-            shown = ", ".join(known[:8]) + (", …" if len(known) > 8 else "")
-            raise bad("patient", f"unknown patient {name!r} (known: {shown}; a patients file's "
-                                 "patients need --patients-file)") from None
-        if name in out:
-            raise bad("patient", f"{name!r} appears twice in the file")
-        entry: dict[str, tuple[float, float, float]] = {}
-        for key, cols in triples.items():
-            given = [bool(row[c]) for c in cols]
-            if not any(given):
-                continue
-            if not all(given):
-                raise bad(cols[given.index(False)], f"give all of {', '.join(cols)} or none")
-            values = []
-            for c in cols:
-                try:
-                    v = finite_float(row[c])
-                except ValueError as exc:
-                    raise bad(c, str(exc)) from None
-                if v > 0:
-                    raise bad(c, f"{v:g} > 0: PID gains act on e = setpoint - CGM and are <= 0")
-                values.append(v)
-            entry[key] = tuple(values)
-        if not entry:
-            raise bad(next(iter(triples.values()))[0], "no gains on this line")
-        out[name] = entry
-    if not out:
-        raise GainsFileError(f"{source}: no patient rows under the header")
-    return out
-
-
-def write_gains(path: str | Path, gains: dict[str, dict[str, Sequence[float]]]) -> Path:
-    """Write ``{patient: {"pid": (kp, ki, kd), "pid_ma": (kp, ki, kd)}}`` (either key may be
-    missing) as a gains file, atomically (:func:`glucorl.io.atomic_write_csv`). The PID-MA
-    columns are written when any patient has PID-MA gains; numbers are written exactly (the
-    file reads back to the same floats)."""
-    keys = [k for k in FILE_TRIPLES if any(k in g for g in gains.values())]
-    if not keys:
-        raise ValueError("no gains to write")
-    header = ["patient", *(c for k in keys for c in FILE_TRIPLES[k])]
-    rows = []
-    for name, g in gains.items():
-        cells = [name]
-        for k in keys:
-            cells += [repr(float(v)) for v in g[k]] if k in g else ["", "", ""]
-        rows.append(cells)
-    return atomic_write_csv(path, header, rows)
 
 
 # ------------------------------------------------------------------------------ search
@@ -295,13 +176,14 @@ class Scores:
 
 def score(candidates: dict[tuple[str, str], np.ndarray], seeds: Sequence[int], protocol: Protocol,
           days: float, law: str = "tuning", max_batch: int | None = None,
-          progress: Callable[[int], None] | None = None) -> Scores:
+          progress: Callable[[int], None] | None = None, table: PatientTable | None = None) -> Scores:
     """The objective of every candidate: ``candidates`` maps (form, patient), for every form
     and patient named (all pairs), to gains [C, 3] (the same C for all); one rollout per
     (form, patient, candidate, seed), all in ONE simulator batch (rows = form × candidate ×
     patient × seed), or, given ``max_batch``, in batches of whole patients of at most that
     many rows. Training seeds only (:class:`~glucorl.seeds.SeedPoolError` otherwise).
-    ``progress(n)``: called with the control steps done."""
+    ``progress(n)``: called with the control steps done. ``table``: the patients named
+    (default: the patients file ``protocol.sim.cohort`` carries, else simglucose's 30)."""
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("no seed to score on")
@@ -328,7 +210,7 @@ def score(candidates: dict[tuple[str, str], np.ndarray], seeds: Sequence[int], p
     out = Scores({}, {}, {}, {})
     for i in range(0, len(patients), chunk):
         part = patients[i:i + chunk]
-        res = _score_batch(forms, part, candidates, seeds, protocol, days, law, progress)
+        res = _score_batch(forms, part, candidates, seeds, protocol, days, law, progress, table)
         out.batches.append(len(part) * per_patient)
         for unit, (risk, low, term) in res.items():
             out.risk[unit], out.min_bg[unit], out.terminated[unit] = risk, low, term
@@ -337,12 +219,12 @@ def score(candidates: dict[tuple[str, str], np.ndarray], seeds: Sequence[int], p
 
 
 def warm_starts(patients: Sequence[str], seeds: Sequence[int], protocol: Protocol,
-                days: float) -> list[tuple[Simulator, list[tuple[str, int]]]]:
+                days: float, table: PatientTable | None = None) -> list[tuple[Simulator, list[tuple[str, int]]]]:
     """The start of every (patient, seed) rollout: one warmed-up simulator per start kind —
     the protocol's (the authors' stored state under ``warmup="stored"``) for the 30, a
     simulated warm-up day for a patients file's patients
     (:func:`~glucorl.evaluation.start_of`) — of one row per (patient, seed), with the
-    (patient, seed) of each row."""
+    (patient, seed) of each row (``table``: the patients named, as :func:`score`'s)."""
     groups: dict[str, list[str]] = {}
     for p in patients:
         groups.setdefault(start_of([p], protocol.warmup), []).append(p)
@@ -351,23 +233,24 @@ def warm_starts(patients: Sequence[str], seeds: Sequence[int], protocol: Protoco
         rows = [(p, int(s)) for p in names for s in seeds]
         wdays = protocol.warmup_days if kind == protocol.warmup else 1
         sim = warmed_up([p for p, _ in rows], [s for _, s in rows], protocol.sim, days, kind,
-                        wdays, protocol.warmup_controller)
+                        wdays, protocol.warmup_controller, table)
         out.append((sim, rows))
     return out
 
 
-def _score_batch(forms, patients, candidates, seeds, protocol, days, law, progress):
+def _score_batch(forms, patients, candidates, seeds, protocol, days, law, progress, table):
     """One simulator batch: rows form × candidate × (patient, seed), the (patient, seed) rows
     in the order of their warm start: the block of warm starts tiled once per (form,
     candidate) (:meth:`~glucorl.simulation.simulator.Simulator.tiled`), so every copy of a
     (patient, seed) shares its meals and CGM noise, drawn once."""
-    starts = warm_starts(patients, seeds, protocol, days)
+    starts = warm_starts(patients, seeds, protocol, days, table)
     order = [ps for _, rows in starts for ps in rows]          # (patient, seed) of a block
     C, n = len(next(iter(candidates.values()))), len(order)
     if len(starts) == 1:
         base = starts[0][0]
     else:   # the starts' rows side by side: one block of every (patient, seed)
-        base = Simulator([p for p, _ in order], [s for _, s in order], protocol.sim, days=starts[0][0].days)
+        base = Simulator([row for warm, _ in starts for row in warm.patients],
+                         [s for _, s in order], protocol.sim, days=starts[0][0].days)
         offset = 0
         for warm, rows in starts:
             base.load_rows(range(offset, offset + len(rows)), warm)
@@ -435,12 +318,13 @@ class TuneResult:
 def tune(patients: Sequence[str], forms: Sequence[str] = FORMS, seeds: Sequence[int] | None = None,
          days: float = 10.0, protocol: Protocol | None = None, law: str = "tuning",
          grid: Grid = Grid(), max_batch: int | None = None,
-         progress: Callable[[int], None] | None = None) -> TuneResult:
+         progress: Callable[[int], None] | None = None, table: PatientTable | None = None) -> TuneResult:
     """Grid-search the gains of ``forms`` ("pid", "pidma") for every patient (module
     docstring): ``grid.iterations`` iterations, each ONE batch of every form × patient ×
     candidate × seed (:func:`score`); seeds: training seeds (default
     :func:`training_seeds` (3)); protocol: default the paper preset (stored start for the 30,
-    simulated warm-up day for a patients file's patients)."""
+    simulated warm-up day for a patients file's patients); table: the patients named
+    (default: the patients file ``protocol.sim.cohort`` carries, else simglucose's 30)."""
     from glucorl.evaluation import get_protocol
 
     t0 = time.perf_counter()
@@ -452,7 +336,8 @@ def tune(patients: Sequence[str], forms: Sequence[str] = FORMS, seeds: Sequence[
     for f in forms:
         if f not in FORMS:
             raise ValueError(f"unknown form {f!r}; valid: {', '.join(FORMS)}")
-    names = [patient_table.get(p).name for p in patients]
+    table = table or patient_table.table(protocol.sim.cohort)
+    names = [table.get(p).name for p in patients]
     if not names or not forms:
         raise ValueError("no patient or no form to tune")
     units = [(f, p) for f in forms for p in names]
@@ -462,7 +347,7 @@ def tune(patients: Sequence[str], forms: Sequence[str] = FORMS, seeds: Sequence[
     for it in range(grid.iterations):
         logs = {u: grid.first() if it == 0 else grid.refined(best_log[u], it) for u in units}
         sc = score({u: to_gains(v) for u, v in logs.items()}, seeds, protocol, days, law,
-                   max_batch, progress)
+                   max_batch, progress, table)
         for u in units:
             obj = np.where(np.isfinite(sc.objective[u]), sc.objective[u], np.inf)
             k = int(np.argmin(obj))

@@ -11,7 +11,7 @@ held over the next 5-minute control step. It reads what a pump could know: ``sim
 (mg/dL, the last step's mean CGM), ``sim.history("cgm")`` / ``sim.history("insulin")`` (the last
 48 steps), ``sim.last("meal")`` (g/min put on the plate in the last step), ``sim.upcoming_meals()``
 (g announced for the next step), ``sim.basal`` (U/min), ``sim.names`` (patients; their CR and CF
-through :func:`glucorl.patients.get`) and ``sim.t`` (minutes).
+``sim.patients``, the rows' :class:`~glucorl.patients.Patient`) and ``sim.t`` (minutes).
 
 Every insulin rate it returns is checked (:class:`CheckedController`): NaN, infinite or
 negative insulin ends the evaluation with a one-line :class:`ControllerError` naming the
@@ -185,9 +185,9 @@ class ControllerEvaluation:
         return next(iter(self.results))
 
 
-def _patients(patients: str | Sequence[str]) -> list[str]:
+def _patients(patients: str | Sequence[str], table: patient_table.PatientTable) -> list[str]:
     try:
-        return patient_table.resolve(patients)
+        return table.resolve(patients)
     except patient_table.UnknownPatientError as exc:
         raise ValueError(str(exc)) from None
 
@@ -199,7 +199,8 @@ def evaluate_controller(controller: Any, *, patients: str | Sequence[str] = "all
                         out: str | Path | None = None, max_batch: int = 3000,
                         safety: str | Any | None = None,
                         progress: Callable[[int], None] | None = None,
-                        description: str | None = None) -> ControllerEvaluation:
+                        description: str | None = None,
+                        table: patient_table.PatientTable | None = None) -> ControllerEvaluation:
     """Test ``controller`` on the test protocol beside ``baselines`` (default PID and BB), on
     the same test seeds (protocol §3: indices 0 … ``rollouts`` − 1 of block ``seed_base`` of the
     test pool), from the same start, in the same simulator batches: ``rollouts`` rollouts of
@@ -225,7 +226,8 @@ def evaluate_controller(controller: Any, *, patients: str | Sequence[str] = "all
 
     label = _label(controller) if name is None else str(name)
     check_controller_class(controller, label)
-    names = _patients(patients)
+    table = table or patient_table.table()
+    names = _patients(patients, table)
     bad = [b for b in baselines if b not in CONTROLLERS]
     if bad:
         raise ValueError(f"unknown baseline {bad[0]!r}; valid: {', '.join(CONTROLLERS)}")
@@ -252,7 +254,8 @@ def evaluate_controller(controller: Any, *, patients: str | Sequence[str] = "all
     seeds = test_seeds(seed_base, rollouts)
     rows_p = [p for p in names for _ in seeds]
     rows_s = [s for _ in names for s in seeds]
-    ro = run_methods(makes, rows_p, rows_s, protocol, days, max_batch=max_batch, progress=progress)
+    ro = run_methods(makes, rows_p, rows_s, protocol, days, max_batch=max_batch, progress=progress,
+                     table=table)
     results = {m: (r, r.metrics()) for m, r in ro.items()}
     meta = {"preset": preset, "protocol": protocol.to_dict(), "rollouts": rollouts, "days": days,
             "seed_base": seed_base, "patients": names, "controller": label,

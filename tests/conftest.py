@@ -11,15 +11,6 @@ torch.set_num_threads(1)
 FIXTURES = Path(__file__).parent / "fixtures"
 
 
-@pytest.fixture(autouse=True)
-def _no_patients_file_left():
-    """A test that loads a patients file (glucorl.patients.use_file) leaves the 30 alone."""
-    yield
-    from glucorl import patients
-
-    patients.use_cohort("")
-
-
 @pytest.fixture(scope="session")
 def fixtures() -> Path:
     return FIXTURES

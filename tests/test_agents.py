@@ -7,6 +7,7 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs.utils import check_env_specs
 
+from glucorl import patients as patient_table
 from glucorl import seeds
 from glucorl.agents import checkpoints, replay, stacked
 from glucorl.agents.checkpoints import CheckpointError
@@ -386,7 +387,7 @@ def test_bad_config_is_refused():
 
 
 def test_nan_in_observation_is_refused():
-    sim = Simulator(["adult#001"], [0], SimConfig(), days=1)
+    sim = Simulator(patient_table.table().rows(["adult#001"]), [0], SimConfig(), days=1)
     sim._hist["cgm"][:] = float("nan")
     with pytest.raises(ValueError, match="non-finite observation"):
         observation(sim, EnvConfig())

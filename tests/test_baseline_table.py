@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from glucorl import patients as patient_table
 from glucorl.evaluation import RowBlocks, baseline_factory, get_protocol, run_methods, run_rollouts
 from glucorl.simulation.simulator import Simulator
 
@@ -103,7 +104,7 @@ class _Log:
 
 
 def test_row_blocks_give_each_controller_its_rows():
-    sim = Simulator(["adult#001", "child#002", "adult#003", "child#004"], [1, 2, 3, 4])
+    sim = Simulator(patient_table.table().rows(["adult#001", "child#002", "adult#003", "child#004"]), [1, 2, 3, 4])
     blocks = RowBlocks(sim, [_Log, _Log])
     (va, a), (vb, b) = blocks.blocks
     assert a.names == ["adult#001", "child#002"] and b.names == ["adult#003", "child#004"]

@@ -87,7 +87,7 @@ def test_simulate_writes_the_trace(tmp_path, capsys, res):
     assert cho.sum() * res == pytest.approx(50.0, abs=1e-3)   # the whole meal, g/min × min
     assert cho[: 60 // res].sum() == 0                        # nothing before minute 60
     ins = np.array([float(r["insulin"]) for r in rows])
-    np.testing.assert_allclose(ins, patient_table.get("adult#001").basal, rtol=1e-6)
+    np.testing.assert_allclose(ins, patient_table.table().get("adult#001").basal, rtol=1e-6)
     bg = np.array([float(r["bg"]) for r in rows])
     cgm = np.array([float(r["cgm"]) for r in rows])
     assert bg.max() > bg[0] + 30                              # the meal raises BG
@@ -113,7 +113,7 @@ def test_simulate_with_pid_controller(tmp_path, capsys):
     # pid_gains.csv for child#001, setpoint 140, basal added; the first step sees the
     # initial reading, and its derivative term is kd·e as the previous error starts at 0)
     kp, ki, kd = -3.49e-05, -1.00e-07, -1.00e-03
-    basal = patient_table.get("child#001").basal
+    basal = patient_table.table().get("child#001").basal
     assert ins[0] > 0
     e = np.concatenate([[(ins[0] - basal) / (kp + ki + kd)], 140.0 - cgm[:-1]])
     expect = np.maximum(0.0, basal + kp * e + ki * np.cumsum(e) + kd * np.diff(e, prepend=0.0))

@@ -16,7 +16,7 @@ N = 3  # patients per sample in these tests (the sample's simulated screen is th
 
 
 def _fundamental(name):
-    p = patients.get(name)
+    p = patients.table().get(name)
     return {k: p.params[k] for k in cohort.FUNDAMENTAL} | {"age": p.age}
 
 
@@ -30,17 +30,11 @@ def drawn():
     return cohort.sample("child", N, seed=0)
 
 
-@pytest.fixture(autouse=True)
-def _no_cohort_left():
-    yield
-    patients.use_cohort("")
-
-
 def test_solver_reproduces_the_30_rows():
     """x0 and every derived value of simglucose's 30 rows from their other parameters, both
     ways (at Gb and EGPb; keeping kp1 and Vm0)."""
     for name in patients.builtin_names():
-        p = patients.get(name)
+        p = patients.table().get(name)
         ref = p.params | dict(zip(cohort.X0, p.init_state))
         for solve in (cohort.steady_state, cohort.steady_state_kept):
             got = solve(p.params)
@@ -55,7 +49,7 @@ def test_insulin_rates_from_clearance():
     """m2, m4, m30 from CL and HEb: 29 rows to 1e-9; adult#004's table m2 and m4 are 5.4 %
     below what its BW of 63 kg gives (the documented exception)."""
     for name in patients.builtin_names():
-        p = patients.get(name).params
+        p = patients.table().get(name).params
         got = cohort.insulin_rates(p)
         assert got["m30"] == pytest.approx(p["m30"], rel=1e-9)
         ratio = p["m2"] / got["m2"], p["m4"] / got["m4"]
@@ -95,9 +89,10 @@ def test_sample_is_a_valid_steady_patients_file(drawn):
 
 def test_sampled_patients_hold_their_fasting_bg(drawn):
     """BG at the basal rate, no meals, drifts < 1 mg/dL from Gb over 2 simulated days."""
-    names = patients.use_cohort(drawn.text)
-    sim = Simulator(names, [0] * len(names), SimConfig(meals="none", cohort=drawn.text), days=3)
-    gb = torch.tensor([patients.get(n).params["Gb"] for n in names], dtype=torch.float64)
+    table = patients.table(drawn.text)
+    names = table.all_names()
+    sim = Simulator(table.rows(names), [0] * len(names), SimConfig(meals="none", cohort=drawn.text), days=3)
+    gb = torch.tensor([table.get(n).params["Gb"] for n in names], dtype=torch.float64)
     assert torch.allclose(sim.glucose, gb, rtol=1e-12)
     worst = torch.zeros(len(names), dtype=torch.float64)
     for _ in range(2 * 1440 // 5):
@@ -131,7 +126,7 @@ def test_screen_rejects_out_of_range_and_unsafe_draws():
         ok | {"kmin": 0.1},                        # kmin > kmax
         ok,                                        # boluses 20x too large under BB: hypo
     ]
-    clinical = [{}, {}, {}, {}, {}, {"CR": patients.get("child#002").cr / 20}]
+    clinical = [{}, {}, {}, {}, {}, {"CR": patients.table().get("child#002").cr / 20}]
     reasons = cohort.screen(cases, "child", [5] * len(cases), clinical=clinical)
     assert reasons[0] == ""
     assert "Gb 200" in reasons[1]
@@ -193,10 +188,10 @@ def test_steady_resolves_an_edited_file(tmp_path, capsys):
     got = patients.parse_patients(out.read_text())
     a, b = got["adult#u001"], got["adult#u002"]
     assert "adult#u001: already steady" in stdout
-    assert a.init_state == patients.get("adult#001").init_state      # cells kept as written
-    assert b.params["Gb"] == patients.get("adult#002").params["Gb"]
+    assert a.init_state == patients.table().get("adult#001").init_state      # cells kept as written
+    assert b.params["Gb"] == patients.table().get("adult#002").params["Gb"]
     assert b.params["Gpb"] == pytest.approx(b.params["Gb"] * 2.2, rel=1e-14)
-    assert b.params["u2ss"] == patients.get("adult#002").params["u2ss"]
+    assert b.params["u2ss"] == patients.table().get("adult#002").params["u2ss"]
     changed = stdout.splitlines()[1]
     assert changed.startswith("adult#u002: changed")
     for c in ("Gpb", "Gtb", "kp1", "Vm0", "x0_ 4", "x0_ 5", "x0_13"):
@@ -217,7 +212,7 @@ def test_steady_without_basal_targets_keeps_kp1_and_vm0(tmp_path, capsys):
     assert rc == 0, err
     p = patients.parse_patients(out.read_text())["mine"]
     assert p.params["kp1"] == float(rows[0]["kp1"])
-    assert p.params["Gpb"] / p.params["Vg"] > patients.get("adult#003").params["Gb"]  # more EGP
+    assert p.params["Gpb"] / p.params["Vg"] > patients.table().get("adult#003").params["Gb"]  # more EGP
 
 
 def test_steady_from_clearance(tmp_path, capsys):

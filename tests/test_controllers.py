@@ -14,6 +14,7 @@ import pytest
 import torch
 
 import glucorl
+from glucorl import patients as patient_table
 from glucorl.controllers import (BasalController, BBController, PIDController, PIDMAController,
                                  make_controller)
 from glucorl.simulation.simulator import SimConfig, Simulator
@@ -36,7 +37,7 @@ BASAL = {r["Name"]: float(r["u2ss"]) * float(r["BW"]) / 6000.0 for r in _csv("vp
 
 def make_sim(names, meals, seeds=None):
     seeds = list(range(len(names))) if seeds is None else seeds
-    return Simulator(names, seeds, SimConfig(sensor="none", meals="none"), days=1, meals=meals)
+    return Simulator(patient_table.table().rows(names), seeds, SimConfig(sensor="none", meals="none"), days=1, meals=meals)
 
 
 def set_cgm(sim, values):

@@ -142,14 +142,15 @@ def test_warm_up_day_is_excluded(warmup):
     # trace column i is the step (1440 + 5i, 1440 + 5i + 5]
     got = torch.stack(c.last_bg[1:], 1).numpy()
     np.testing.assert_allclose(r.bg[:, :-1], got, rtol=1e-6)
-    basal = np.array([[patient_table.get(n).basal] for n in names])
+    basal = np.array([[patient_table.table().get(n).basal] for n in names])
     np.testing.assert_allclose(r.insulin, np.broadcast_to(basal, r.insulin.shape), rtol=1e-6)
     # a fresh simulator started the same way (the stored state, or a warm-up day under the
     # ideal BB) reaches the state the first trace step started from
-    sim = Simulator(names, seeds, protocol.sim, days=protocol.warmup_days + 0.5 + 1)
+    sim = Simulator(patient_table.table().rows(names), seeds, protocol.sim, days=protocol.warmup_days + 0.5 + 1)
     if warmup == "stored":
-        sim.start_stored()
-        table = [patient_table.stored_start(n).bg[-1] for n in names]
+        starts = [patient_table.table().stored_start(n) for n in names]
+        sim.start_stored(starts)
+        table = [s.bg[-1] for s in starts]
         np.testing.assert_allclose(c.last_bg[0].numpy(), table, rtol=1e-12)
     else:
         sim.warm_up(make_controller("bb", sim), 1440)

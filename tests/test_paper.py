@@ -256,7 +256,7 @@ def test_laptop_scale_studies_restarts_in_a_stage_of_their_own_outside_table_1()
     7 patients) is a stage of its own; its rows are not in Table 1 (every patient once), and
     model selection three ways is tested there, not in test-rl-scratch."""
     laptop = ex.SCALES["laptop"]
-    by = {s.name: s for s in ex.plan(laptop, patient_table.all_names())}
+    by = {s.name: s for s in ex.plan(laptop, patient_table.table().all_names())}
     tr, te = by["train-restarts"], by["test-restarts"]
     assert tr.patients == ex.RESTARTS_STUDY and tr.restarts == te.restarts == 3 and tr.runs == 21
     assert tr.overrides == by["train-rl-scratch"].overrides   # RL-Scratch's budget

@@ -13,6 +13,7 @@ import torch
 
 import glucorl
 from conftest import assert_one_line_error, run_main
+from glucorl import patients as patient_table
 from glucorl import seeds as seed_pools
 from glucorl.agents import checkpoints, stacked
 from glucorl.agents.checkpoints import (CheckpointError, TrustedCheckpointWarning,
@@ -184,7 +185,7 @@ def test_a_policy_refuses_a_simulator_of_another_control_step(tmp_path):
     _checkpoint(tmp_path / "p.pt")
     pol = glucorl.load_policy(tmp_path / "p.pt")
     with pytest.raises(ValueError, match="every 5 minutes"):
-        pol(Simulator(["adult#001"], [0], SimConfig(control_minutes=1)))
+        pol(Simulator(patient_table.table().rows(["adult#001"]), [0], SimConfig(control_minutes=1)))
 
 
 def test_import_glucorl_stays_free_of_torch_until_load_policy_is_used():

@@ -24,8 +24,8 @@ HELD_OUT = ["child#001", "adult#001"]
 
 def _patients_of(obs: torch.Tensor) -> list[str]:
     """The patient of each observation [N, 9, 48], read from its context channels."""
-    names = patient_table.all_names()
-    table = torch.from_numpy(patient_table.context(names)).float()
+    names = patient_table.table().all_names()
+    table = torch.from_numpy(patient_table.table().context(names)).float()
     ctx = obs[:, 2:, -1]
     assert torch.equal(obs[:, 2:, :], ctx[:, :, None].expand_as(obs[:, 2:, :])), "context not constant"
     dist = (ctx[:, None] - table[None]).abs().amax(-1)
@@ -34,7 +34,7 @@ def _patients_of(obs: torch.Tensor) -> list[str]:
 
 
 def test_context_tells_every_patient_apart():
-    ctx = patient_table.context(patient_table.all_names())
+    ctx = patient_table.table().context(patient_table.table().all_names())
     assert ctx.shape == (30, len(patient_table.CONTEXT_FEATURES))
     d = np.linalg.norm(ctx[:, None] - ctx[None], axis=-1)
     assert d[~np.eye(30, dtype=bool)].min() > 1e-3   # so a test can tell patients from it
@@ -43,7 +43,7 @@ def test_context_tells_every_patient_apart():
 
 
 def test_held_out_split_is_three_of_each_group():
-    held, rest = patient_table.resolve("heldout"), patient_table.resolve("heldin")
+    held, rest = patient_table.table().resolve("heldout"), patient_table.table().resolve("heldin")
     assert len(held) == 9 and len(rest) == 21 and not set(held) & set(rest)
     for g in patient_table.GROUPS:
         assert sum(p.startswith(g + "#") for p in held) == 3
@@ -64,7 +64,7 @@ def test_rollout_rows_mix_patients_over_the_collectors():
         basal += w.env.sim.basal.tolist()
     assert sorted(names) == sorted(TRAIN * 2)
     assert len(set(names[:3])) == 3   # one collector's rows are not all one patient
-    np.testing.assert_allclose(basal, [patient_table.get(p).basal for p in names])
+    np.testing.assert_allclose(basal, [patient_table.table().get(p).basal for p in names])
 
 
 def test_mixed_env_specs_and_finite_inputs_for_every_patient():
@@ -72,7 +72,7 @@ def test_mixed_env_specs_and_finite_inputs_for_every_patient():
     stays finite and inside the observation bounds at the extreme actions."""
     cfg = make_config("smoke", "rl-pop")
     assert cfg.env.obs_shape == (9, 48)
-    names = patient_table.all_names()
+    names = patient_table.table().all_names()
     env = GlucoseEnv(names, cfg.env)
     check_env_specs(env)
     low, high = (torch.from_numpy(b) for b in observation_bounds(cfg.env))

@@ -81,16 +81,16 @@ def test_stored_start_first_observation_is_the_tables_last_48_steps():
         last = hist[-48:]
         cgm = np.array([float(r["cgm"]) for r in last])
         ins = np.array([float(r["insulin"]) for r in last])
-        basal = patient_table.get(name).basal
+        basal = patient_table.table().get(name).basal
         expect = np.stack([np.log(cgm / 140.0), np.log1p(ins / basal)]).astype(np.float32)
         np.testing.assert_allclose(look["obs"][i].numpy(), expect, rtol=1e-6, atol=1e-7)
 
 
 def test_stored_start_eating_model_at_reset_and_day_zero_meals_skipped():
-    sim = Simulator(PATIENTS, [5, 6], SimConfig(dbar_units="paper"), days=3)
+    sim = Simulator(patient_table.table().rows(PATIENTS), [5, 6], SimConfig(dbar_units="paper"), days=3)
     day0 = [[m for m in row if m[0] < 1440] for row in sim._meal_lists]
     assert all(day0)                                # the schedule has meals on day 0 ...
-    sim.start_stored()
+    sim.start_stored([patient_table.table().stored_start(n) for n in PATIENTS])
     assert torch.equal(sim.eat, torch.zeros_like(sim.eat))    # plate empty, last_Qsto 0
     res = sim.step(sim.basal)
     assert float(res.meal.sum()) == 0.0             # ... which are not served at 1440
@@ -179,11 +179,11 @@ def test_protocol_variants_differ_from_the_default(protocol_args):
 
 
 def test_predictable_meals_follow_spec_4():
-    p = patient_table.get("adult#003")
+    p = patient_table.table().get("adult#003")
     carbs = daily_carbs(p)
     bounds = [(300, 600), (600, 960), (960, 1320)]
     for sd, spread in ((0.1, 30), (10.0, None)):
-        days = meal_lists(f"predictable:{sd}", [p.name] * 40, list(range(40)), 3)
+        days = meal_lists(f"predictable:{sd}", [p] * 40, list(range(40)), 3)
         for row in days:
             assert len(row) == 9                          # 3 meals a day, always
             for i, (minute, grams) in enumerate(row):
@@ -196,7 +196,7 @@ def test_predictable_meals_follow_spec_4():
                     assert abs(minute % 1440 - (450, 780, 1140)[i % 3]) <= spread
     wide = [m % 1440 for row in days for m, _ in row[::3]]
     assert max(wide) - min(wide) > 200                    # SD 10 h: spread over the bounds
-    per_kg = meal_lists("predictable-kg:1", [p.name], [0], 1)[0]
+    per_kg = meal_lists("predictable-kg:1", [p], [0], 1)[0]
     assert [g for _, g in per_kg] == [round(p.bw * k) for k in (0.7, 1.1, 1.25)]
     with pytest.raises(ValueError, match="meals"):
         SimConfig(meals="predictable:-1")

@@ -66,7 +66,7 @@ def test_predictive_suspend_acts_on_the_trend_before_the_threshold():
 def test_insulin_on_board_above_basal_never_exceeds_the_cap():
     layer = safety.SafetyLayer("iob", max_iob=1.5)
     guarded, _ = _traces(layer, days=0.5)
-    basal = torch.tensor([patient_table.get(p).basal for p in guarded.patients], dtype=torch.float64)
+    basal = torch.tensor([patient_table.table().get(p).basal for p in guarded.patients], dtype=torch.float64)
     above = (torch.as_tensor(guarded.insulin, dtype=torch.float64) - basal[:, None]) * 5   # U per step
     T = above.shape[1]
     ages = (torch.arange(T, dtype=torch.float64)[:, None] - torch.arange(T)[None, :] + 0.5) * 5
@@ -138,5 +138,5 @@ def test_a_checkpoint_behind_the_safety_layer(tmp_path, capsys):
     ev = glucorl.evaluate_controller(glucorl.load_policy(tmp_path / "p.pt"), patients="adult#001", rollouts=1,
                                      days=0.25, baselines=[], safety=safety.SafetyLayer("mine", max_rate=1.0))
     r, _ = ev.results["rl-scratch+mine"]
-    assert r.insulin.max() <= patient_table.get("adult#001").basal * (1 + 1e-6)
+    assert r.insulin.max() <= patient_table.table().get("adult#001").basal * (1 + 1e-6)
     assert math.isfinite(ev.summary["methods"]["rl-scratch+mine"]["risk"]["median"])

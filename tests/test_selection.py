@@ -40,7 +40,7 @@ def test_no_seed_is_in_two_pools_or_two_restarts_over_the_whole_plan(scale):
     restart only: two restarts of a patient share no training, validation, screening or test
     seed; the methods of one restart share the test seeds (paired comparisons)."""
     sc = ex.SCALES[scale]
-    stages = [s for s in ex.plan(sc, patient_table.all_names()) if s.kind == "train"]
+    stages = [s for s in ex.plan(sc, patient_table.table().all_names()) if s.kind == "train"]
     assert stages and max(s.restarts for s in stages) >= 3
     by_pool: dict[str, dict[int, tuple]] = {p: {} for p in seeds.POOLS}
     for stage in stages:

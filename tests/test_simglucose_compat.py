@@ -60,6 +60,7 @@ import numpy as np
 import pytest
 import torch
 
+from glucorl import patients as patient_table
 from glucorl.metrics import kovatchev_risk
 from glucorl.simulation import kernel
 from glucorl.simulation.meals import simglucose_random_scenario
@@ -139,7 +140,7 @@ def _run_case(substeps: int = 3, shift_noise: bool = True, round_pump: bool = Tr
     """simglucose's result frame (rows 0..960) from glucorl."""
     cfg = SimConfig(sensor="dexcom-simglucose", meals="simglucose", control_minutes=STEP_MIN,
                     substeps=substeps)
-    sim = Simulator([PATIENT], [SEED], cfg, days=2)
+    sim = Simulator(patient_table.table().rows([PATIENT]), [SEED], cfg, days=2)
     bg0 = sim.glucose.clone()
     cgm_row0 = sim.reading.clone()         # BG0 + n0: simglucose's recorded row 0
     if shift_noise:
@@ -175,7 +176,7 @@ def test_inputs_are_simglucose_streams(fixtures):
     assert simglucose_random_scenario(SEED, 2) == [tuple(m) for m in scen["meals"]]
     with open(fixtures / "simglucose_dexcom_noise_seed1.csv", newline="") as fh:
         n_ref = np.array([float(r["noise"]) for r in csv.DictReader(fh)])
-    sim = Simulator([PATIENT], [SEED], SimConfig(sensor="dexcom-simglucose", meals="none"), days=1)
+    sim = Simulator(patient_table.table().rows([PATIENT]), [SEED], SimConfig(sensor="dexcom-simglucose", meals="none"), days=1)
     n = sim.noise.readings(np.arange(len(n_ref))[None])[0]
     assert np.abs(n - n_ref).max() <= 1e-13                         # measured 1.4e-14
     shifted = SimglucoseEnvNoise(sim.sensor, [SEED])

@@ -25,7 +25,7 @@ def _noise_free_reference(fixtures):
 
 
 def _plan_run(plan, names, config, minutes):
-    sim = Simulator(names, [0] * len(names), config, days=plan["days"],
+    sim = Simulator(patient_table.table().rows(names), [0] * len(names), config, days=plan["days"],
                     meals=[[tuple(m) for m in plan["meals"]]] * len(names))
     ins = sim.basal[:, None].repeat(1, minutes)
     for m, units in plan["boluses"]:
@@ -63,7 +63,7 @@ def test_torch_backend_equals_kernel():
     meals = [[(5, 60.0), (200, 20.0)]] * 3
     out = {}
     for backend in ("kernel", "torch"):
-        sim = Simulator(names, [1, 2, 3], SimConfig(backend=backend), days=1, meals=meals)
+        sim = Simulator(patient_table.table().rows(names), [1, 2, 3], SimConfig(backend=backend), days=1, meals=meals)
         ins = sim.basal[:, None].repeat(1, 300)
         ins[:, 5] += 4.0
         r = sim.step(ins, minutes=300)
@@ -74,10 +74,10 @@ def test_torch_backend_equals_kernel():
 
 @needs_kernel
 def test_float32_stays_close_to_float64():
-    names = patient_table.resolve("all")
+    names = patient_table.table().resolve("all")
     bgs = []
     for dtype in ("float64", "float32"):
-        sim = Simulator(names, list(range(30)), SimConfig(sensor="none", dtype=dtype), days=1)
+        sim = Simulator(patient_table.table().rows(names), list(range(30)), SimConfig(sensor="none", dtype=dtype), days=1)
         bgs.append(sim.step(sim.basal.double().to(sim.dtype), minutes=1440).bg_minutes.double())
     assert (bgs[0] - bgs[1]).abs().max() < 0.5
 
@@ -86,7 +86,7 @@ def test_eating_model_and_dbar_units():
     """A 50 g meal is eaten at 5 g/min over 10 minutes; Dbar's units change digestion."""
     bgs = {}
     for units in ("mg", "paper"):
-        sim = Simulator(["adult#001"], [0], SimConfig(sensor="none", dbar_units=units,
+        sim = Simulator(patient_table.table().rows(["adult#001"]), [0], SimConfig(sensor="none", dbar_units=units,
                                                        backend="torch"), days=1, meals=[[(3, 50.0)]])
         r = sim.step(sim.basal, minutes=20)
         cho = r.cho_minutes[0]
@@ -98,7 +98,7 @@ def test_eating_model_and_dbar_units():
 
 
 def test_paper_meals_are_spread_over_five_minutes():
-    sim = Simulator(["adult#001"], [0], SimConfig(sensor="none"), days=1)
+    sim = Simulator(patient_table.table().rows(["adult#001"]), [0], SimConfig(sensor="none"), days=1)
     start, grams = int(sim.plan.meal_minute[0, 0]), float(sim.plan.meal_grams[0, 0])
     minutes = sim.plan.add_minute[0, :5].tolist()
     assert minutes == list(range(start, start + 5))
@@ -106,21 +106,21 @@ def test_paper_meals_are_spread_over_five_minutes():
 
 
 def test_cgm_is_sampled_every_three_minutes_and_clipped():
-    sim = Simulator(["adult#001"], [7], SimConfig(sensor="dexcom"), days=1)
+    sim = Simulator(patient_table.table().rows(["adult#001"]), [7], SimConfig(sensor="dexcom"), days=1)
     r = sim.step(sim.basal, minutes=30)
     cgm = r.cgm_minutes[0]
     # minute k (1-based) shows the reading taken at the last multiple of 3 <= k
     for k in range(3, 31):
         assert cgm[k - 1] == cgm[(k // 3) * 3 - 1]
     assert len(torch.unique(cgm[2:])) == 10
-    hi = Simulator(["adult#001"], [7], SimConfig(sensor="dexcom"), days=1, meals=[[(0, 400.0)]])
+    hi = Simulator(patient_table.table().rows(["adult#001"]), [7], SimConfig(sensor="dexcom"), days=1, meals=[[(0, 400.0)]])
     r = hi.step(torch.zeros(1), minutes=1440)
     assert r.bg_minutes.max() > 400 and r.cgm_minutes.max() == 400.0 and r.cgm_minutes.min() >= 40.0
 
 
 def test_same_seed_same_rollout_and_seeds_differ():
-    a = Simulator(["adult#001", "adult#001"], [5, 6], SimConfig(), days=2)
-    b = Simulator(["adult#001"], [5], SimConfig(), days=2)
+    a = Simulator(patient_table.table().rows(["adult#001", "adult#001"]), [5, 6], SimConfig(), days=2)
+    b = Simulator(patient_table.table().rows(["adult#001"]), [5], SimConfig(), days=2)
     ra = a.step(a.basal.repeat(1440, 1).T, minutes=1440)
     rb = b.step(b.basal.repeat(1440, 1).T, minutes=1440)
     cgm_a, cgm_b = ra.cgm_minutes, rb.cgm_minutes
@@ -130,21 +130,21 @@ def test_same_seed_same_rollout_and_seeds_differ():
 
 
 def test_reset_row_restarts_it_alone():
-    sim = Simulator(["adult#001", "child#001"], [1, 2], SimConfig(), days=2)
+    sim = Simulator(patient_table.table().rows(["adult#001", "child#001"]), [1, 2], SimConfig(), days=2)
     for _ in range(100):
         sim.step(sim.basal)
     keep = sim.state[0].clone()
     sim.reset_rows([1], [9])
     assert sim.t.tolist() == [500, 0] and torch.equal(sim.state[0], keep)
-    fresh = Simulator(["child#001"], [9], SimConfig(), days=2)
+    fresh = Simulator(patient_table.table().rows(["child#001"]), [9], SimConfig(), days=2)
     got = torch.stack([sim.step(sim.basal).cgm[1] for _ in range(50)])
     want = torch.stack([fresh.step(fresh.basal).cgm[0] for _ in range(50)])
     torch.testing.assert_close(got, want, rtol=0, atol=1e-12)
 
 
 def test_load_rows_moves_a_warmed_up_row():
-    sim = Simulator(["adult#001", "child#001"], [1, 2], SimConfig(), days=3)
-    side = Simulator(["child#001"], [4], SimConfig(), days=3)
+    sim = Simulator(patient_table.table().rows(["adult#001", "child#001"]), [1, 2], SimConfig(), days=3)
+    side = Simulator(patient_table.table().rows(["child#001"]), [4], SimConfig(), days=3)
     side.run(type("B", (), {"act": lambda self, s: s.basal})(), 288)
     sim.load_rows([1], side)
     assert sim.t.tolist() == [0, 1440]
@@ -155,15 +155,15 @@ def test_load_rows_moves_a_warmed_up_row():
 
 def test_bad_input_is_refused():
     with pytest.raises(patient_table.UnknownPatientError, match="valid: child#001"):
-        Simulator(["adult#011"], [0])
-    sim = Simulator(["adult#001"], [0], SimConfig(), days=1)
+        Simulator(patient_table.table().rows(["adult#011"]), [0])
+    sim = Simulator(patient_table.table().rows(["adult#001"]), [0], SimConfig(), days=1)
     for bad in (float("nan"), float("inf"), -0.01):
         with pytest.raises(ValueError, match="insulin"):
             sim.step(torch.tensor([bad]))
     with pytest.raises(ValueError, match="shape"):
         sim.step(torch.zeros(3))
     with pytest.raises(ValueError, match="meal"):
-        Simulator(["adult#001"], [0], meals=[[(10, -5.0)]])
+        Simulator(patient_table.table().rows(["adult#001"]), [0], meals=[[(10, -5.0)]])
     with pytest.raises(ValueError, match="unknown simulator setting"):
         SimConfig.from_dict({"substep": 2})
     with pytest.raises(ValueError, match="dbar_units"):
@@ -173,7 +173,7 @@ def test_bad_input_is_refused():
 
 
 def test_pump_caps_the_rate():
-    sim = Simulator(["adult#001"], [0], SimConfig(sensor="none"), days=1)
+    sim = Simulator(patient_table.table().rows(["adult#001"]), [0], SimConfig(sensor="none"), days=1)
     assert float(sim.step(torch.tensor([100.0])).insulin[0]) == 30.0
 
 
@@ -184,7 +184,7 @@ def test_pump_caps_the_rate():
 def test_any_insulin_in_pump_range_keeps_states_finite(segments, dtype):
     """Piecewise-constant insulin anywhere in 0-30 U/min over 10 days, with paper meals, on all
     30 patients: every state stays finite (the guard keeps states >= 0 from going negative)."""
-    names = patient_table.resolve("all")
+    names = patient_table.table().resolve("all")
     T = 10 * 1440
     rates = np.zeros(T)
     pos = 0
@@ -192,7 +192,7 @@ def test_any_insulin_in_pump_range_keeps_states_finite(segments, dtype):
         for length, rate in segments:
             rates[pos:pos + length] = rate
             pos += length
-    sim = Simulator(names, list(range(30)), SimConfig(dtype=dtype), days=10)
+    sim = Simulator(patient_table.table().rows(names), list(range(30)), SimConfig(dtype=dtype), days=10)
     ins = torch.as_tensor(rates, dtype=sim.dtype)[None].expand(30, T).contiguous()
     for start in range(0, T, 1440):
         r = sim.step(ins[:, start:start + 1440], minutes=1440)

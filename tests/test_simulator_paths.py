@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from glucorl import patients as patient_table
 from glucorl.simulation import kernel
 from glucorl.simulation.sensor import NoiseStream, get_sensor, legacy_rng, noise
 from glucorl.simulation.simulator import SimConfig, Simulator
@@ -20,11 +21,11 @@ def test_rows_on_their_own_clocks_read_the_cgm_as_rows_on_one(minutes):
     """A row reset late (t = 0 beside a row at t = 2000: the per-row path) reads the CGM a
     fresh batch of that row reads (one clock), with the noise of a fresh stream."""
     cfg = SimConfig(sensor="dexcom", meals="paper")
-    sim = Simulator(["adult#001", "child#004"], [1, 2], cfg, days=3)
+    sim = Simulator(patient_table.table().rows(["adult#001", "child#004"]), [1, 2], cfg, days=3)
     for _ in range(400):  # past the first noise buffer (500 readings = 1,500 min)
         sim.step(sim.basal)
     sim.reset_rows([1], [9])
-    fresh = Simulator(["child#004"], [9], cfg, days=3)
+    fresh = Simulator(patient_table.table().rows(["child#004"]), [9], cfg, days=3)
     torch.testing.assert_close(_cgm(sim, 1, 400, minutes), _cgm(fresh, 0, 400, minutes),
                                rtol=0, atol=1e-9)
 
@@ -62,7 +63,7 @@ def test_kernel_results_do_not_depend_on_its_threads():
     names = ["adult#001", "child#002"] * 300  # 10 tiles: parallel
     runs = []
     for threads in (1, 2):
-        sim = Simulator(names, list(range(600)), SimConfig(), days=1)
+        sim = Simulator(patient_table.table().rows(names), list(range(600)), SimConfig(), days=1)
         x, eat = sim.x.clone(), sim.eat.clone()
         ins = sim.basal.expand(5, -1).contiguous()
         meal = torch.full((5, 600), 3.0, dtype=torch.float64)
@@ -74,9 +75,9 @@ def test_kernel_results_do_not_depend_on_its_threads():
 
 def test_meals_given_in_any_order_are_announced_and_eaten_in_time():
     meals = [(300, 20.0), (12, 30.0), (12, 5.0), (14, 10.0)]
-    a = Simulator(["adult#001"], [0], SimConfig(sensor="none"), days=1, meals=[meals])
+    a = Simulator(patient_table.table().rows(["adult#001"]), [0], SimConfig(sensor="none"), days=1, meals=[meals])
     in_order = sorted(meals, key=lambda m: m[0])
-    b = Simulator(["adult#001"], [0], SimConfig(sensor="none"), days=1, meals=[in_order])
+    b = Simulator(patient_table.table().rows(["adult#001"]), [0], SimConfig(sensor="none"), days=1, meals=[in_order])
     assert a.upcoming_meals(20).item() == 45.0 and a.upcoming_meals(300).item() == 65.0
     ra, rb = a.step(a.basal, minutes=400), b.step(b.basal, minutes=400)
     assert torch.equal(ra.cho_minutes, rb.cho_minutes) and ra.cho_minutes.sum().item() == 60.0

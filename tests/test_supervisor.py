@@ -14,8 +14,9 @@ import pytest
 from conftest import free_port
 
 from glucorl import experiments
-from glucorl.jobs import SUPERVISED, ClusterUnreachable, JobError, cluster_endpoint, launcher_lock
+from glucorl.jobs import SUPERVISED, ClusterUnreachable, JobError, launcher_lock
 from workers import supervisor
+from workers.cluster import cluster_endpoint
 from workers.supervisor import Supervisor, resume_argv
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,14 +30,14 @@ def test_a_relaunch_resumes_the_folder_with_the_same_options():
 
 
 def test_cluster_addresses_name_the_port_a_launcher_reaches(monkeypatch):
-    import glucorl.jobs
+    import workers.cluster
 
     assert cluster_endpoint("10.0.0.5:6379") == ("10.0.0.5", 6379)
     assert cluster_endpoint("ray://ray-head:10001") == ("ray-head", 10001)
     monkeypatch.setenv("RAY_ADDRESS", "10.0.0.7:6380")          # auto: as Ray finds it
     assert cluster_endpoint("auto") == ("10.0.0.7", 6380)
     monkeypatch.delenv("RAY_ADDRESS")
-    monkeypatch.setattr(glucorl.jobs, "_current_cluster", lambda: None)
+    monkeypatch.setattr(workers.cluster, "_current_cluster", lambda: None)
     assert cluster_endpoint(None) is None and cluster_endpoint("auto") is None
     with pytest.raises(JobError, match="expected auto or HOST:PORT"):
         cluster_endpoint("ray-head")

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from glucorl import evaluation, patients as patient_table, seeds as seed_pools, tuning
+from glucorl import evaluation, gains as gains_file, patients as patient_table, seeds as seed_pools, tuning
 from glucorl.controllers import (MissingGainsError, PIDController, PIDMAController, make_controller,
                                  patient_gains)
 from glucorl.simulation.simulator import Simulator
@@ -14,6 +14,7 @@ from glucorl.simulation.simulator import Simulator
 from conftest import assert_one_line_error, run_main
 
 PROTOCOL = evaluation.get_protocol("paper")
+THE_30 = patient_table.builtin_names()
 #: 2 candidates, then 2 x 2 x 2 around the best: a tiny search
 SMALL = tuning.Grid(iterations=2, points=2, start=((-5.0, -4.0), (-6.0,), (-3.0,)))
 DAYS = 0.1
@@ -33,12 +34,10 @@ def _patients_file_text(name: str = "adult#901", gains: str | None = None) -> st
 
 @pytest.fixture
 def file_patient(tmp_path):
-    """adult#901 of a patients file, in use for the test (forgotten afterwards)."""
+    """The patients file of adult#901 (its path)."""
     path = tmp_path / "mine.csv"
     path.write_text(_patients_file_text())
-    patient_table.use_file(path)
-    yield path
-    patient_table.use_cohort("")
+    return path
 
 
 @pytest.fixture
@@ -105,10 +104,9 @@ def test_the_search_finds_what_the_search_before_the_tiled_batch_found(tmp_path)
 
     path = tmp_path / "mine.csv"
     path.write_text(_patients_file_text())
-    patient_table.use_file(path)
     want = json.loads((FIXTURES / "tuning_small.json").read_text())
     r = tuning.tune(["adult#901", "child#003"], tuning.FORMS, tuning.training_seeds(2), 0.3, PROTOCOL,
-                    grid=tuning.Grid(iterations=2, points=2))
+                    grid=tuning.Grid(iterations=2, points=2), table=patient_table.read_table(path))
     assert {p: {k: list(v) for k, v in g.items()} for p, g in r.gains.items()} == want["gains"]
     assert len(r.scores) == len(want["scores"])
     for sc, ref in zip(r.scores, want["scores"]):
@@ -127,7 +125,7 @@ def test_a_tiled_batch_is_its_rows_loaded_into_every_block():
     warm = evaluation.warmed_up(["adult#001", "child#002"], tuning.training_seeds(2), PROTOCOL.sim, 1.2)
     copies = 3
     tiled = warm.tiled(copies)
-    loaded = Simulator(warm.names * copies, list(warm.seeds) * copies, PROTOCOL.sim, days=warm.days)
+    loaded = Simulator(patient_table.table().rows(warm.names * copies), list(warm.seeds) * copies, PROTOCOL.sim, days=warm.days)
     for c in range(copies):
         loaded.load_rows(range(2 * c, 2 * c + 2), warm)
     insulin = warm.basal.repeat(copies) * torch.tensor([0.0, 0.0, 1.0, 1.0, 2.5, 2.5], dtype=warm.dtype)
@@ -160,7 +158,7 @@ def test_the_grid_refines_around_the_best():
 
 
 def test_the_tuning_law_is_the_authors_and_pidma_gets_the_announced_bolus():
-    sim = Simulator(["adult#001"], [0], PROTOCOL.sim, days=1)
+    sim = Simulator(patient_table.table().rows(["adult#001"]), [0], PROTOCOL.sim, days=1)
     c = tuning.make_tuned_controller("pidma", "tuning", sim, [[-1e-4, -1e-6, -1e-3]])
     assert isinstance(c, PIDMAController) and c.bolus_rule == "announced"
     assert (c.form.setpoint, c.form.add_basal, c.form.prev_error_zero) == (120.0, False, True)
@@ -183,20 +181,21 @@ def test_test_and_validation_seeds_are_refused(seed, batches):
 def test_a_file_patient_is_tuned_from_a_simulated_warm_up(file_patient, batches):
     seeds = tuning.training_seeds(2)
     grid = tuning.Grid(iterations=1, start=((-4.0,), (-6.0,), (-3.0, -2.0)))
-    r = tuning.tune(["adult#901", "adult#001"], ["pid"], seeds, DAYS, PROTOCOL, grid=grid)
+    table = patient_table.read_table(file_patient)
+    r = tuning.tune(["adult#901", "adult#001"], ["pid"], seeds, DAYS, PROTOCOL, grid=grid, table=table)
     assert batches == [2 * 2 * 2]
     for name, warmup in (("adult#901", "simulated"), ("adult#001", "stored")):
         unit = ("pid", name)
         gains = np.repeat(tuning.to_gains(grid.first()), len(seeds), 0)
         ro = evaluation.run_rollouts(lambda sim: tuning.make_tuned_controller("pid", "tuning", sim, gains),
                                      [name] * len(gains), seeds * 2,
-                                     evaluation.get_protocol("paper", warmup), DAYS)
+                                     evaluation.get_protocol("paper", warmup), DAYS, table=table)
         assert ro.metrics()["risk"].reshape(2, 2) == pytest.approx(r.scores[0].risk[unit], rel=1e-6)
 
 
 # ----------------------------------------------------------------------------- gains lookup
 def test_a_file_patient_without_gains_gets_the_clear_error(file_patient):
-    sim = Simulator(["adult#901"], [0], PROTOCOL.sim, days=1)
+    sim = Simulator(patient_table.read_table(file_patient).rows(["adult#901"]), [0], PROTOCOL.sim, days=1)
     with pytest.raises(MissingGainsError) as exc:
         make_controller("pid", sim)
     msg = str(exc.value)
@@ -211,40 +210,37 @@ def test_a_file_patient_without_gains_gets_the_clear_error(file_patient):
 def test_a_patients_own_gains_come_before_the_table(tmp_path):
     path = tmp_path / "mine.csv"
     path.write_text(_patients_file_text(gains="-2e-4,-3e-7,-4e-3"))
-    patient_table.use_file(path)
-    try:
-        assert patient_gains(["adult#901", "adult#001"]) == [
-            (-2e-4, -3e-7, -4e-3), (-1.58e-4, -1e-7, -1e-2)]  # the second from pid_gains.csv
-        sim = Simulator(["adult#901"], [0], PROTOCOL.sim, days=1)
-        c = PIDController(sim)
-        assert (float(c.kp[0]), float(c.ki[0]), float(c.kd[0])) == (-2e-4, -3e-7, -4e-3)
-        with pytest.raises(MissingGainsError, match="no PID-MA gains for adult#901"):
-            PIDMAController(sim)
-    finally:
-        patient_table.use_cohort("")
+    table = patient_table.read_table(path)
+    assert patient_gains(table.rows(["adult#901", "adult#001"])) == [
+        (-2e-4, -3e-7, -4e-3), (-1.58e-4, -1e-7, -1e-2)]  # the second from pid_gains.csv
+    sim = Simulator(table.rows(["adult#901"]), [0], PROTOCOL.sim, days=1)
+    c = PIDController(sim)
+    assert (float(c.kp[0]), float(c.ki[0]), float(c.kd[0])) == (-2e-4, -3e-7, -4e-3)
+    with pytest.raises(MissingGainsError, match="no PID-MA gains for adult#901"):
+        PIDMAController(sim)
 
 
 # ----------------------------------------------------------------------------- gains file
 def test_the_gains_file_round_trips(tmp_path):
     gains = {"adult#001": {"pid": (-1.58e-4, -1e-7, -1e-2), "pid_ma": (-3.1623e-05, -1e-06, -0.0031623)},
              "child#001": {"pid": (-9.999999999999999e-06, -0.0, -1e-3)}}
-    path = tuning.write_gains(tmp_path / "gains.csv", gains)
+    path = gains_file.write_gains(tmp_path / "gains.csv", gains)
     assert path.read_text().splitlines()[0] == "patient,kp,ki,kd,kp_ma,ki_ma,kd_ma"
-    assert tuning.read_gains(path) == gains
+    assert gains_file.read_gains(path, THE_30) == gains
     only_pid = {"adult#001": {"pid": (-1e-4, -1e-6, -1e-3)}}
-    tuning.write_gains(tmp_path / "pid.csv", only_pid)
+    gains_file.write_gains(tmp_path / "pid.csv", only_pid)
     assert (tmp_path / "pid.csv").read_text().splitlines()[0] == "patient,kp,ki,kd"
-    assert tuning.read_gains(tmp_path / "pid.csv") == only_pid
+    assert gains_file.read_gains(tmp_path / "pid.csv", THE_30) == only_pid
     # the packaged tables are gains files
     packaged = resources.files("glucorl.data").joinpath("pid_gains.csv")
-    assert len(tuning.parse_gains(packaged.read_text())) == 30
+    assert len(gains_file.parse_gains(packaged.read_text(), THE_30)) == 30
 
 
 def test_tuned_gains_read_back_exactly(tmp_path):
     r = tuning.tune(["adult#001"], tuning.FORMS, tuning.training_seeds(1), 0.05, PROTOCOL,
                     grid=tuning.Grid(iterations=1, start=((-4.5,), (-6.0,), (-3.0,))))
-    tuning.write_gains(tmp_path / "g.csv", r.gains)
-    assert tuning.read_gains(tmp_path / "g.csv") == r.gains
+    gains_file.write_gains(tmp_path / "g.csv", r.gains)
+    assert gains_file.read_gains(tmp_path / "g.csv", THE_30) == r.gains
     assert r.gains["adult#001"]["pid"] == (-3.162e-05, -1e-06, -0.001)  # 4 significant digits
 
 
@@ -272,8 +268,8 @@ def test_bad_gains_files_are_refused_with_one_line(case, tmp_path):
     text, *needles = BAD_GAINS[case]
     path = tmp_path / "gains.csv"
     path.write_text(text)
-    with pytest.raises(tuning.GainsFileError) as exc:
-        tuning.read_gains(path)
+    with pytest.raises(gains_file.GainsFileError) as exc:
+        gains_file.read_gains(path, THE_30)
     msg = str(exc.value)
     assert "\n" not in msg and msg.startswith(str(path))
     for n in needles:
@@ -281,8 +277,8 @@ def test_bad_gains_files_are_refused_with_one_line(case, tmp_path):
 
 
 def test_an_unreadable_gains_file(tmp_path):
-    with pytest.raises(tuning.GainsFileError, match="cannot read gains file"):
-        tuning.read_gains(tmp_path / "absent.csv")
+    with pytest.raises(gains_file.GainsFileError, match="cannot read gains file"):
+        gains_file.read_gains(tmp_path / "absent.csv", THE_30)
 
 
 # ----------------------------------------------------------------------------- the command
@@ -293,7 +289,7 @@ def test_tune_writes_a_gains_file(tmp_path, capsys):
     out = tmp_path / "gains.csv"
     rc, stdout, err = run_main(TUNE + ["--patients", "adult#001", "--form", "pid", "--out", out], capsys)
     assert rc == 0, err
-    gains = tuning.read_gains(out)
+    gains = gains_file.read_gains(out, THE_30)
     assert set(gains) == {"adult#001"} and set(gains["adult#001"]) == {"pid"}
     assert "adult#001" in stdout and f"wrote {out}" in stdout
     assert "27 candidates x 1 training seeds" in err and "(rows per batch: 27)" in err
@@ -303,20 +299,17 @@ def test_tune_a_file_patient_then_use_the_file(tmp_path, capsys):
     mine = tmp_path / "mine.csv"
     mine.write_text(_patients_file_text())
     out = tmp_path / "gains.csv"
-    try:
-        rc, _, err = run_main(TUNE + ["--patients-file", mine, "--patients", "all", "--out", out], capsys)
-        assert rc == 0, err
-        gains = tuning.read_gains(out)
-        assert set(gains) == {"adult#901"} and set(gains["adult#901"]) == {"pid", "pid_ma"}
-        # without gains, the baseline refuses before any rollout, in one line
-        rc, _, err = run_main(["baseline", "--patients-file", mine, "--patients", "all", "--method", "pid",
-                               "--rollouts", 1, "--days", 0.05, "--out", tmp_path / "res"], capsys)
-        rest = [line for line in err.strip().splitlines() if not line.startswith("patients file")]
-        assert_one_line_error(rc, "\n".join(rest), "no PID gains for adult#901",
-                              f"glucorl tune pid --patients-file {mine}", "--pid-gains gains.csv")
-        assert rc == 2 and not (tmp_path / "res").exists()
-    finally:
-        patient_table.use_cohort("")
+    rc, _, err = run_main(TUNE + ["--patients-file", mine, "--patients", "all", "--out", out], capsys)
+    assert rc == 0, err
+    gains = gains_file.read_gains(out, patient_table.read_table(mine).known_names())
+    assert set(gains) == {"adult#901"} and set(gains["adult#901"]) == {"pid", "pid_ma"}
+    # without gains, the baseline refuses before any rollout, in one line
+    rc, _, err = run_main(["baseline", "--patients-file", mine, "--patients", "all", "--method", "pid",
+                           "--rollouts", 1, "--days", 0.05, "--out", tmp_path / "res"], capsys)
+    rest = [line for line in err.strip().splitlines() if not line.startswith("patients file")]
+    assert_one_line_error(rc, "\n".join(rest), "no PID gains for adult#901",
+                          f"glucorl tune pid --patients-file {mine}", "--pid-gains gains.csv")
+    assert rc == 2 and not (tmp_path / "res").exists()
 
 
 @pytest.mark.parametrize("argv,needle", [

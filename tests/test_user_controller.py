@@ -9,6 +9,7 @@ import pytest
 
 import glucorl
 from conftest import assert_one_line_error, run_main
+from glucorl import patients as patient_table
 from glucorl.evaluation import RESULT_EXTRAS, RESULT_FILES
 from glucorl.user_controller import ControllerError
 
@@ -158,7 +159,7 @@ def test_the_python_api_writes_nothing_without_out_and_takes_a_policy(tmp_path, 
 def _sim():
     from glucorl.simulation.simulator import Simulator
 
-    return Simulator(["adult#001"], [0])
+    return Simulator(patient_table.table().rows(["adult#001"]), [0])
 
 
 #: (what --controller names, what the one error line must say)

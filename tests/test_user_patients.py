@@ -53,10 +53,10 @@ def twins(tmp_path) -> Path:
     return path
 
 
-def _trace(name: str, seed: int, config: SimConfig | None = None) -> np.ndarray:
+def _trace(name: str, seed: int, table=None) -> np.ndarray:
     from glucorl.evaluation import warmed_up
 
-    sim = warmed_up([name], [seed], config or SimConfig(meals="paper"), 1.0, warmup="simulated")
+    sim = warmed_up([name], [seed], SimConfig(meals="paper"), 1.0, warmup="simulated", table=table)
     bg = []
     for _ in range(48):
         bg.append(float(sim.step(sim.basal).bg[0]))
@@ -64,37 +64,37 @@ def _trace(name: str, seed: int, config: SimConfig | None = None) -> np.ndarray:
 
 
 def test_a_renamed_row_of_the_30_simulates_exactly_as_that_patient(twins):
-    names = patients.use_file(twins)
+    table = patients.read_table(twins)
+    names = table.all_names()
     assert names == ["adult#t001", "kid-a"]
-    assert patients.all_names() == names and patients.resolve("all") == names
-    assert patients.resolve("child") == ["kid-a"] and patients.group_of("kid-a") == "child"
-    assert patients.get("adult#001").name == "adult#001"   # the 30 still answer by name
-    np.testing.assert_array_equal(_trace("adult#t001", 7), _trace("adult#001", 7))
-    np.testing.assert_array_equal(_trace("kid-a", 3), _trace("child#003", 3))
-    p, q = patients.get("kid-a"), patients.get("child#003")
+    assert table.resolve("all") == names
+    assert table.resolve("child") == ["kid-a"] and table.group_of("kid-a") == "child"
+    assert table.get("adult#001").name == "adult#001"   # the 30 still answer by name
+    np.testing.assert_array_equal(_trace("adult#t001", 7, table), _trace("adult#001", 7))
+    np.testing.assert_array_equal(_trace("kid-a", 3, table), _trace("child#003", 3))
+    p, q = table.get("kid-a"), table.get("child#003")
     assert (p.cr, p.cf, p.age, p.tdi, p.basal) == (q.cr, q.cf, q.age, q.tdi, q.basal)
-    np.testing.assert_allclose(patients.context(["kid-a"]), patients.context(["child#003"]))
+    np.testing.assert_allclose(table.context(["kid-a"]), table.context(["child#003"]))
+    assert patients.table().all_names() == patients.builtin_names()   # the 30's table is untouched
 
 
 def test_the_stored_start_is_for_the_30_and_a_file_batch_gets_the_simulated_day(twins):
     from glucorl.evaluation import start_of
 
-    patients.use_file(twins)
+    table = patients.read_table(twins)
     assert not patients.has_stored_start("kid-a") and patients.has_stored_start("child#003")
     assert start_of(["child#003"], "stored") == "stored"
     assert start_of(["child#003", "kid-a"], "stored") == "simulated"
     with pytest.raises(ValueError, match="warmup=simulated"):
-        patients.stored_start("kid-a")
+        table.stored_start("kid-a")
 
 
 def test_the_config_carries_the_file_to_a_process_that_never_read_it(twins):
-    patients.use_file(twins)
-    cfg = pickle.loads(pickle.dumps(SimConfig(cohort=patients.cohort_text())))
-    patients.use_cohort("")            # a Ray worker: only the 30 known
-    with pytest.raises(patients.UnknownPatientError):
-        patients.get("kid-a")
-    sim = Simulator(["kid-a"], [1], cfg, days=1)
-    assert sim.names == ["kid-a"] and patients.get("kid-a").group == "child"
+    cfg = pickle.loads(pickle.dumps(SimConfig(cohort=patients.read_table(twins).text)))
+    with pytest.raises(patients.UnknownPatientError):   # a Ray worker: the 30 known, and what it is handed
+        patients.table().get("kid-a")
+    sim = Simulator(patients.table(cfg.cohort).rows(["kid-a"]), [1], cfg, days=1)
+    assert sim.names == ["kid-a"] and sim.patients[0].group == "child"
     assert "cohort" not in repr(cfg)   # the text is carried, not printed
 
 
@@ -158,7 +158,7 @@ def test_a_bad_patients_file_is_refused_in_one_line_before_anything_runs(tmp_pat
                                 "--days", "1", "--out", out], capsys)
     assert_one_line_error(rc, err, str(path), *needles)
     assert not out.exists()
-    assert patients.all_names() == patients.builtin_names()   # nothing half-loaded
+    assert patients.table().all_names() == patients.builtin_names()   # nothing half-loaded
 
 
 def test_cli_names_of_the_file_work_where_names_do_and_unknown_ones_are_refused(twins, tmp_path, capsys):
@@ -233,8 +233,8 @@ def test_a_meals_file_in_the_paper_protocol_draws_the_same_meals_for_the_same_se
     from glucorl.simulation.simulator import meal_lists
 
     table = "minute,grams,minute_sd,grams_sd,probability\n420,50,30,5,1\n720,70,30,10,0.5\n"
-    a = meal_lists("file", ["adult#001"] * 2, [5, 6], 4, table)
-    b = meal_lists("file", ["adult#001"], [5], 4, table)
+    a = meal_lists("file", patients.table().rows(["adult#001"]) * 2, [5, 6], 4, table)
+    b = meal_lists("file", patients.table().rows(["adult#001"]), [5], 4, table)
     assert a[0] == b[0] and a[0] != a[1]
     assert all(0 <= m % 1440 < 1440 and g >= 0 for m, g in a[0])
     with pytest.raises(ValueError, match="needs the meals file"):
@@ -278,12 +278,10 @@ def test_a_custom_reward_and_a_file_patient_reach_the_learners_replay_batches(tw
     from glucorl.agents.config import make_config
     from workers.collector import CollectorWorker
 
-    patients.use_file(twins)
     cfg = make_config("smoke", "rl-scratch", **{"env.reward": "test_user_patients:in_range",
                                                  "env.reward_scale": 2.0,
-                                                 "env.sim.cohort": patients.cohort_text()})
-    cfg = pickle.loads(pickle.dumps(cfg))
-    patients.use_cohort("")                       # a fresh worker process knows the 30 only
+                                                 "env.sim.cohort": patients.read_table(twins).text})
+    cfg = pickle.loads(pickle.dumps(cfg))         # as a fresh worker process gets it
     worker = CollectorWorker(cfg, [("kid-a", 0)], rows=2, first_seeds=[0], random_frames=10**6, seed=0)
     counters, data = worker.collect(None, 24, [0])
     buffer = replay.make_buffer(1000)

@@ -32,12 +32,16 @@ import numpy as np
 from glucorl import loggers
 from glucorl.actor_counts import default_collectors, default_evaluators
 from glucorl.agents import checkpoints, selection
-from glucorl.agents.evaluate import learning_curve, write_test_results
+from glucorl.agents.evaluate import write_test_results
+from glucorl.agents.selection import MIN_BG_SELECT
 from glucorl.controllers import REFERENCES
+from glucorl.figures import learning_curve
 from glucorl.io import atomic_write_json
 from glucorl.jobs import (ClusterUnreachable, JobError, JobFolder, JobSpec, TrainRequest, check_resume,
-                          cluster_endpoint, job_record, launcher_lock, slug, write_report)
+                          job_record, launcher_lock, slug)
+from glucorl.report import write_job_report
 
+from workers.cluster import cluster_endpoint
 from workers.evaluator import EvaluatorPool
 from workers.loop import Loop
 from workers.run import GroupDriver, Resources, Run, load_state, seed_base
@@ -321,7 +325,7 @@ class Job:
             for d in self.drivers:
                 d.shutdown()
             self.pool.shutdown()
-        summary = write_report(self.out)
+        summary = write_job_report(self.out)
         return JobResult(self.out, summary, self.drivers,
                          sum(d.collector_restarts for d in self.drivers), self.pool.restarts,
                          sum(d.recoveries for d in self.drivers), [d.failed for d in self.drivers if d.failed])
@@ -519,7 +523,7 @@ class Job:
         pdir.mkdir(parents=True, exist_ok=True)  # an rl-pop test patient has no run folder
         run = "" if self.spec.run_name(f.patient) == f.patient else " (population policy)"
         learning_curve(f.records[f.restart], pdir / "learning_curve.png",
-                       f"{cfg.method} {f.patient}{run} (restart {f.restart})")
+                       f"{cfg.method} {f.patient}{run} (restart {f.restart})", MIN_BG_SELECT)
         chosen = {"restart": f.restart, "epoch": f.record["epoch"], "rule": f.rule,
                   "safe": f.screen is None or f.screen["safe"], "screen": f.screen}
         atomic_write_json(self.folder.selection(f.patient), chosen | {

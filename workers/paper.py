@@ -25,9 +25,11 @@ import traceback
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from glucorl import experiments as ex
+from glucorl import experiments as ex, patients as patient_table
 from glucorl.io import atomic_write_json, disk_full
-from glucorl.jobs import ClusterUnreachable, JobFolder, RunFolder, TrainRequest, cluster_reachable, launcher_lock
+from glucorl.jobs import ClusterUnreachable, JobFolder, RunFolder, TrainRequest, launcher_lock
+
+from workers.cluster import cluster_reachable
 
 if TYPE_CHECKING:
     from glucorl.calibration import Calibration
@@ -140,7 +142,7 @@ class PaperJob:
         self.reconnect_minutes = reconnect_minutes   #: a joined cluster with no CPU: waited for
         self.patients = list(patients or scale.patients)
         self.restarts = restarts or scale.restarts
-        self.stages = ex.plan(scale, self.patients, self.restarts)
+        self.stages = ex.plan(scale, self.patients, self.restarts, patient_table.table(cohort))
         self.request = {"scale": scale.name, "patients": self.patients, "restarts": self.restarts}
         if cohort:
             self.request["cohort"] = cohort
@@ -339,14 +341,16 @@ def _cell(value: float, scale: float = 1.0) -> str:
 
 
 def dry_run(scale: ex.Scale, patients: list[str] | None, restarts: int | None, cpus: float,
-            rate: float | None = None, measured: Calibration | None = None) -> str:
+            rate: float | None = None, measured: Calibration | None = None,
+            table: patient_table.PatientTable | None = None) -> str:
     """The plan as text: per stage its runs and rollout-days, and for each set of rates the
     learner's agent-updates/s, the evaluations' patient-minutes/s of one process, updates per
     run (its budget's, or with ``*`` what its wall-minutes cap allows) and wall time on
     ``cpus`` CPUs (glucorl.experiments.estimate). The rates: the
     reference ones (measured once on another machine), every learner at ``rate``
-    agent-updates/s where given; beside them the ones ``measured`` on this machine."""
-    stages = ex.plan(scale, patients, restarts)
+    agent-updates/s where given; beside them the ones ``measured`` on this machine. ``table``:
+    the patients named (default simglucose's 30)."""
+    stages = ex.plan(scale, patients, restarts, table)
     reference = {s.name: ex.reference_rates(s, scale) for s in stages}
     source = ("reference rates: measured once, December 2026, on this project's 2-core development "
               "machine by the benches glucorl/experiments.py names; not this machine's")

@@ -50,7 +50,8 @@ from glucorl import patients as patient_table
 from glucorl.agents import checkpoints, stacked
 from glucorl.agents.checkpoints import atomic_torch_save, load_torch_file
 from glucorl.agents.config import TrainConfig
-from glucorl.agents.evaluate import learning_curve
+from glucorl.agents.selection import MIN_BG_SELECT
+from glucorl.figures import learning_curve
 from glucorl.io import atomic_write_json
 from glucorl.jobs import GroupFolder, RunFolder
 from glucorl.seeds import BLOCK
@@ -126,7 +127,7 @@ def seed_base(cfg: TrainConfig, restart: int) -> int:
 def run_seed(cfg: TrainConfig, patient: str, restart: int) -> int:
     """The torch seed of a run's initial networks: its seed base and patient (an rl-pop run:
     30, after the 30 patients), nothing else."""
-    names = patient_table.all_names()
+    names = patient_table.table(cfg.env.sim.cohort).all_names()
     return 1000 * seed_base(cfg, restart) + (names.index(patient) if patient in names else len(names))
 
 
@@ -687,7 +688,7 @@ class GroupDriver:
         for run, records in zip(self.runs, self.records):
             if records:
                 learning_curve(records, run.folder.learning_curve,
-                               f"{self.cfg.method} {run.patient}, restart {run.restart}")
+                               f"{self.cfg.method} {run.patient}, restart {run.restart}", MIN_BG_SELECT)
         self.done_cb(self)
 
     # ------------------------------------------------------------------ shutdown

@@ -26,7 +26,10 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from glucorl.jobs import SUPERVISED, cluster_endpoint, cluster_reachable, launcher_lock
+from glucorl.jobs import SUPERVISED, launcher_lock
+
+from workers.cluster import cluster_endpoint, cluster_reachable
+
 #: where a supervised child writes how it ended: "RC" or "RC lost" (its cluster went away)
 STATUS = "GLUCORL_STATUS_FILE"
 #: a child that ends this many times in a row without writing anything new is not run again

@@ -116,10 +116,7 @@ class TrainConfig:
         else:
             raise ValueError(f"invalid patients={self.patients!r}: a list of patient names")
         cohort = getattr(getattr(self.env, "sim", None), "cohort", "")   # (env checked below)
-        if cohort:   # the user's patients (docs/patients.md) known here too
-            patient_table.use_cohort(cohort)
-        for name in self.patients:
-            patient_table.get(name)
+        patient_table.table(cohort).rows(self.patients)   # the 30 and the user's (docs/patients.md)
         if self.method == "rl-pop":
             if not self.patients:
                 raise ValueError("rl-pop needs its training patients (patients=...)")
@@ -239,7 +236,7 @@ def make_config(preset: str, method: str, **overrides: Any) -> TrainConfig:
     pop_kw: dict[str, Any] = {}
     if pop:  # one row per training patient to start with; overrides may give more
         names = overrides.pop("patients", None)
-        names = tuple(patient_table.all_names()) if names is None else names
+        names = tuple(patient_table.builtin_names()) if names is None else names
         pop_kw = {"patients": names, "n_envs": len(names) if isinstance(names, (list, tuple)) else 1,
                   "test_every": 0, "screen_rollouts": 0}
         for k, v in (("env.residual_basal", True), ("env.context", True)):

@@ -28,7 +28,6 @@ from glucorl.controllers import REFERENCES
 from glucorl.envs import ActionMap, observation, oracle_reference
 from glucorl.evaluation import (Protocol, Rollouts, baseline_factory, get_protocol, run_methods, run_rollouts,
                                 write_results)
-from glucorl.io import atomic_save_figure
 from glucorl.simulation.simulator import Simulator
 
 #: a run to evaluate: (patient, seed base)
@@ -196,7 +195,8 @@ def test_results(weights: TensorDict, cfg: TrainConfig, runs: Sequence[EvalRun],
 def _rows(r: Rollouts, rows: slice) -> Rollouts:
     """The rollouts ``rows`` of ``r``."""
     return dataclasses.replace(r, patients=r.patients[rows], seeds=r.seeds[rows], bg=r.bg[rows],
-                               cgm=r.cgm[rows], insulin=r.insulin[rows], cho=r.cho[rows])
+                               cgm=r.cgm[rows], insulin=r.insulin[rows], cho=r.cho[rows],
+                               groups=r.groups[rows])
 
 
 test_results.__test__ = False
@@ -223,10 +223,11 @@ def write_test_results(cfg: TrainConfig, patient: str, results, out: Path, check
 
 def first_test_day(results, patient: str, path: Path) -> None:
     """The first day of the first test rollout of every method (the same seed, meals and
-    sensor noise): BG and insulin, meals marked (``glucorl.report.one_day_figure``)."""
+    sensor noise): BG and insulin, meals marked (:func:`glucorl.figures.one_day_figure`)."""
     from types import SimpleNamespace
 
-    from glucorl.report import one_day_figure
+    from glucorl.evaluation import LABELS
+    from glucorl.figures import one_day_figure
 
     traces = {}
     for method, (r, _) in results.items():
@@ -238,33 +239,7 @@ def first_test_day(results, patient: str, path: Path) -> None:
                                          cho=r.cho[i:i + 1, :n], step_minutes=r.step_minutes, seed=r.seeds[i])
     seeds = {t.seed for t in traces.values()}
     if len(seeds) == 1:   # the same seed for every method, or no figure
-        one_day_figure(traces, patient, seeds.pop(), path)
-
-
-def learning_curve(records: list[dict[str, Any]], path: Path, title: str) -> None:
-    """Training return, validation risk and min validation BG per epoch."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from glucorl.agents.selection import MIN_BG_SELECT
-
-    ep = [r["epoch"] for r in records]
-    fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
-    axes[0].plot(ep, [r["train_return"] for r in records])
-    axes[0].set_ylabel("training return")
-    axes[1].plot(ep, [r["val_risk"] for r in records], color="C1")
-    axes[1].set_ylabel("validation risk")
-    axes[1].set_yscale("log")
-    axes[2].plot(ep, [r["val_min_bg"] for r in records], color="C2")
-    axes[2].axhline(MIN_BG_SELECT, color="k", lw=0.8, ls="--")
-    axes[2].set_ylabel("min validation BG (mg/dL)")
-    axes[2].set_xlabel("epoch")
-    fig.suptitle(title)
-    fig.tight_layout()
-    atomic_save_figure(fig, path, dpi=110)
-
-
+        one_day_figure(traces, patient, seeds.pop(), path, LABELS)
 
 
 def test_evaluation(cfg: TrainConfig, patient: str, checkpoint: Path, out: Path,

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from scipy.special import ndtr, ndtri
 
-from glucorl.patients import Patient
+from glucorl.simulation.model import PatientRow
 
 MEAL_STREAM = 1  # seed-sequence key of the meal stream (the CGM noise uses RandomState(seed))
 
@@ -48,7 +48,7 @@ class Slot:
     g_sd: float
 
 
-def age_height(patient: Patient, real_age: bool = False) -> tuple[float, float]:
+def age_height(patient: PatientRow, real_age: bool = False) -> tuple[float, float]:
     """(age in years, height in cm) as the authors' code looked them up from body weight, or
     with the patient's real age from the paper's table (``real_age=True``; height stays the
     weight-based estimate)."""
@@ -61,14 +61,14 @@ def age_height(patient: Patient, real_age: bool = False) -> tuple[float, float]:
     return (patient.age if real_age else age), height
 
 
-def daily_carbs(patient: Patient, real_age: bool = False) -> float:
+def daily_carbs(patient: PatientRow, real_age: bool = False) -> float:
     """Expected daily carbohydrate (g): 1.2·BMR·0.45/4, BMR by Harris-Benedict."""
     age, height = age_height(patient, real_age)
     bmr = 66.5 + 13.75 * patient.bw + 5.003 * height - 6.755 * age
     return 1.2 * bmr * 0.45 / 4.0
 
 
-def paper_slots(patient: Patient, real_age: bool = False) -> list[Slot]:
+def paper_slots(patient: PatientRow, real_age: bool = False) -> list[Slot]:
     """The six slots of the paper's Harris-Benedict schedule for ``patient``."""
     carbs = daily_carbs(patient, real_age)
     return [Slot(p, 60 * m, 60 * s, 60 * lb, 60 * ub, carbs * f / 4.4, 0.15 * carbs * f / 4.4)
@@ -84,7 +84,7 @@ _PRED_PER_KG = (0.7, 1.1, 1.25)        # g per kg of body weight (the variant)
 PREDICTABLE_AMOUNTS = ("harris-benedict", "per-kg")
 
 
-def predictable_slots(patient: Patient, time_sd_hours: float, amounts: str = "harris-benedict",
+def predictable_slots(patient: PatientRow, time_sd_hours: float, amounts: str = "harris-benedict",
                       real_age: bool = False) -> list[Slot]:
     """Paper §5.1.2 (protocol §4): three meals a day, always eaten, at truncated-normal times
     (means 7.5, 13 and 19 h, bounds [5, 10], [10, 16], [16, 22] h, SD ``time_sd_hours``:

@@ -15,8 +15,10 @@ The observation of the whole system is the subcutaneous glucose Gsub = Gs / Vg (
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from dataclasses import dataclass
+from typing import Mapping, NamedTuple, Protocol
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -29,6 +31,42 @@ PARAM_NAMES: tuple[str, ...] = (
     "p2u", "Ib", "ki", "ksc", "Vg",
 )
 P = {name: i for i, name in enumerate(PARAM_NAMES)}
+
+
+class PatientRow(Protocol):
+    """What the simulator is handed of one patient (a row of its batch): the model's
+    parameters and initial state, and what the meal schedules read. ``glucorl.patients.Patient``
+    is one; the simulator never looks a patient up by name."""
+
+    name: str                       #: the row's label (records, meal-list sharing)
+    params: Mapping[str, float]     #: at least :data:`PARAM_NAMES` and ``u2ss`` (pmol/kg/min)
+    init_state: tuple[float, ...]   #: the 13 initial states (units as above)
+    group: str                      #: child, adolescent or adult (the meal model's tables)
+    age: float                      #: real age (years): the ``paper-real-age`` meal schedule
+
+    @property
+    def bw(self) -> float:
+        """Body weight (kg)."""
+
+    @property
+    def basal(self) -> float:
+        """Steady-state basal rate u2ss·BW/6000 (U/min)."""
+
+
+STORED_START_MINUTE = 1440  #: a stored start's time (min): the end of the warm-up day
+
+
+@dataclass(frozen=True)
+class StoredStart:
+    """A stored start of one row (protocol §3): the model state at t = 1440 min and the warm-up
+    day's per-step history (oldest first, 289 steps of 5 min, minute 0 … 1440); the authors'
+    are read by ``glucorl.patients.stored_start``."""
+
+    state: tuple[float, ...]   #: 13 model states, units as above
+    bg: np.ndarray             #: mg/dL
+    cgm: np.ndarray            #: mg/dL
+    cho: np.ndarray            #: g/min
+    insulin: np.ndarray        #: U/min
 
 
 class EatState(NamedTuple):

@@ -22,10 +22,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from glucorl import patients as patient_table
 from glucorl.simulation import kernel, model
 from glucorl.simulation.meals import (MealPlan, draw_days, meal_rng, paper_slots, parse_meal_table,
                                       predictable_slots, simglucose_random_scenario, table_days)
+from glucorl.simulation.model import STORED_START_MINUTE, PARAM_NAMES, PatientRow, StoredStart
 from glucorl.simulation.sensor import NoiseStream, TiledNoise, get_pump, get_sensor
 from glucorl.validation import check, ints
 
@@ -68,8 +68,9 @@ class SimConfig:
     backend: str = "auto"         #: "auto" (C kernel on CPU, torch elsewhere), "kernel", "torch"
     pump: str = "insulet"         #: pump limits (simglucose's table)
     history: int = 48             #: control steps of history kept per row
-    #: the CSV text of the user's patients file in use ("": simglucose's 30 only), carried so
-    #: Ray workers and checkpoints know its patients by name (docs/patients.md)
+    #: the CSV text of the user's patients file ("": simglucose's 30 only), carried with the
+    #: settings so Ray workers and checkpoints know its patients (docs/patients.md); the
+    #: simulator itself is handed its patients' rows and never reads it
     cohort: str = field(default="", repr=False)
     #: the CSV text of the user's meals file when ``meals="file"`` (docs/patients.md)
     meal_table: str = field(default="", repr=False)
@@ -136,23 +137,23 @@ def meal_spread(source: str) -> int:
     return 1 if source in ("none", "simglucose") else 5
 
 
-def meal_lists(source: str, names: Sequence[str], seeds: Sequence[int],
+def meal_lists(source: str, patients: Sequence[PatientRow], seeds: Sequence[int],
                days: int, table: str = "") -> list[list[tuple[int, float]]]:
-    """Meals (start minute, grams) of every row for ``days`` days from a named source (``file``:
-    the meals file's CSV ``table``), sorted by minute. Rows of the same (patient, seed) share
-    one list object, drawn once (lists are never modified in place)."""
+    """Meals (start minute, grams) of every row (``patients``: one row each) for ``days`` days
+    from a named source (``file``: the meals file's CSV ``table``), sorted by minute. Rows of
+    the same (patient, seed) share one list object, drawn once (lists are never modified in
+    place)."""
     if source == "none":
-        return [[] for _ in names]
+        return [[] for _ in patients]
     kind, sd = parse_meals(source)
     rows = parse_meal_table(table) if kind == "file" else []
     drawn: dict[tuple[str, int], list[tuple[int, float]]] = {}
 
-    def draw(name: str, seed: int) -> list[tuple[int, float]]:
+    def draw(p: PatientRow, seed: int) -> list[tuple[int, float]]:
         if kind == "simglucose":
             return simglucose_random_scenario(seed, days)
         if kind == "file":
             return table_days(meal_rng(seed), rows, days)
-        p = patient_table.get(name)
         if sd is not None:
             amounts = "per-kg" if kind == "predictable-kg" else "harris-benedict"
             slots = predictable_slots(p, sd, amounts)
@@ -161,10 +162,10 @@ def meal_lists(source: str, names: Sequence[str], seeds: Sequence[int],
         return draw_days(meal_rng(seed), slots, days)
 
     out = []
-    for name, seed in zip(names, seeds):
-        key = (name, int(seed))
+    for p, seed in zip(patients, seeds):
+        key = (p.name, int(seed))
         if key not in drawn:
-            drawn[key] = draw(*key)
+            drawn[key] = draw(p, int(seed))
         out.append(drawn[key])
     return out
 
@@ -214,24 +215,40 @@ def _cgm_tables(sample_time: int, minutes: int, device: torch.device) -> tuple[T
     return at, slot
 
 
+def param_matrix(patients: Sequence[PatientRow], dtype: torch.dtype = torch.float64,
+                 device: str | torch.device = "cpu") -> Tensor:
+    """Model parameters of the rows, [len(PARAM_NAMES), batch], for the simulator kernels."""
+    rows = np.array([[p.params[k] for k in PARAM_NAMES] for p in patients], dtype=np.float64)
+    return torch.as_tensor(rows.T.copy(), dtype=dtype, device=device)
+
+
+def init_states(patients: Sequence[PatientRow], dtype: torch.dtype = torch.float64,
+                device: str | torch.device = "cpu") -> Tensor:
+    """Initial states of the rows, [13, batch]."""
+    rows = np.array([p.init_state for p in patients], dtype=np.float64)
+    return torch.as_tensor(rows.T.copy(), dtype=dtype, device=device)
+
+
 class Simulator:
     """A batch of rollouts of the UVA/Padova model.
 
-    patients: one name per row (``adult#001``); seeds: one int per row (CGM noise and meals);
+    patients: one row each, its patient's parameters (:class:`~glucorl.simulation.model.PatientRow`,
+    e.g. ``glucorl.patients.rows(["adult#001"])``); seeds: one int per row (CGM noise and meals);
     days: the horizon (days) for which meal schedules are drawn, counted from minute 0 =
     midnight of day 0; meals: explicit per-row (minute, grams) lists instead of ``config.meals``
     (grams put on the plate at that minute).
     """
 
-    def __init__(self, patients: Sequence[str], seeds: Sequence[int], config: SimConfig | None = None,
+    def __init__(self, patients: Sequence[PatientRow], seeds: Sequence[int], config: SimConfig | None = None,
                  days: float = 11, meals: list[list[tuple[int, float]]] | None = None):
         self.config = config or SimConfig()
         cfg = self.config
-        self.names = list(patients)
-        if cfg.cohort:
-            patient_table.use_cohort(cfg.cohort)
-        for n in self.names:
-            patient_table.get(n)  # raises a clear error listing the valid names
+        self.patients = list(patients)
+        for p in self.patients:
+            if isinstance(p, str):
+                raise TypeError(f"Simulator takes its patients' rows, not names ({p!r}): "
+                                "glucorl.patients.rows(names) gives them")
+        self.names = [p.name for p in self.patients]
         if len(seeds) != len(self.names):
             raise ValueError(f"{len(self.names)} patients but {len(seeds)} seeds")
         if meals is not None:
@@ -253,8 +270,8 @@ class Simulator:
             kernel.load()  # raises with the compiler's message
         self.use_kernel = cfg.backend != "torch" and self.device.type == "cpu" and kernel.available()
         B = len(self.names)
-        self.params = patient_table.param_matrix(self.names, self.dtype, self.device)
-        self.basal = torch.tensor([patient_table.get(n).basal for n in self.names],
+        self.params = param_matrix(self.patients, self.dtype, self.device)
+        self.basal = torch.tensor([p.basal for p in self.patients],
                                   dtype=self.dtype, device=self.device)  #: U/min per row
         self.x = torch.empty((model.N_STATES, B), dtype=self.dtype, device=self.device)
         self.eat = torch.zeros((4, B), dtype=self.dtype, device=self.device)
@@ -269,7 +286,7 @@ class Simulator:
         self._hpos = 0
         self._explicit_meals = meals is not None
         self._meal_lists = ([sorted(row, key=lambda m: m[0]) for row in meals] if meals is not None
-                            else meal_lists(cfg.meals, self.names, self.seeds, math.ceil(days), cfg.meal_table))
+                            else meal_lists(cfg.meals, self.patients, self.seeds, math.ceil(days), cfg.meal_table))
         self._spread = 1 if meals is not None else meal_spread(cfg.meals)
         #: per row: index of its next plate addition in the plan, and that addition's minute
         self._ptr = torch.zeros(B, dtype=torch.int64, device=self.device)
@@ -294,8 +311,7 @@ class Simulator:
         self.plan = plan
 
     def _init_rows(self, rows: Tensor) -> None:
-        names = [self.names[i] for i in rows.tolist()]
-        self.x[:, rows] = patient_table.init_states(names, self.dtype, self.device)
+        self.x[:, rows] = init_states([self.patients[i] for i in rows.tolist()], self.dtype, self.device)
         self.eat[:, rows] = 0.0
         self.eat[2, rows] = self.x[0, rows] + self.x[1, rows]
         self.t[rows] = 0
@@ -320,14 +336,14 @@ class Simulator:
             raise ValueError("rows with user-given meals cannot be re-seeded")
         self.seeds[rows_np] = seeds
         self.noise.reset_rows(rows_np, seeds)
-        new = meal_lists(self.config.meals, [self.names[i] for i in rows_np], seeds,
+        new = meal_lists(self.config.meals, [self.patients[i] for i in rows_np], seeds,
                          math.ceil(self.days), self.config.meal_table)
         for i, m in zip(rows_np, new):
             self._meal_lists[i] = m
         self.plan = self.plan.with_rows(rows_t, new, self._spread)
         self._init_rows(rows_t)
 
-    def start_stored(self) -> None:
+    def start_stored(self, starts: Sequence[StoredStart]) -> None:
         """Start every row from the authors' stored start (protocol §3): the patient's model state
         at t = 1440 min, the last ``config.history`` steps of the stored warm-up day as the
         history (so the first observation window is the table's last 48 steps), the eating
@@ -335,17 +351,19 @@ class Simulator:
         nothing eaten). The row's own meals and CGM noise go on from t = 1440: meals of the
         schedule's day 0 are skipped, and the reading shown at t = 1440 is the stored Gsub plus
         the row's noise of that minute. The table's CHO (what the scenario served) fills both
-        the ``meal`` and the ``cho`` history. Every row must be at minute 0."""
+        the ``meal`` and the ``cho`` history. ``starts``: one per row (the authors' for the 30:
+        ``glucorl.patients.stored_start``). Every row must be at minute 0."""
         if bool((self.t != 0).any()):
             raise ValueError("start_stored needs every row at minute 0")
-        t0 = patient_table.STORED_START_MINUTE
+        if len(starts) != len(self):
+            raise ValueError(f"{len(self)} rows but {len(starts)} stored starts")
+        t0 = STORED_START_MINUTE
         if t0 % self.config.control_minutes:
             raise ValueError(f"the stored start (minute {t0}) is not on a "
                              f"{self.config.control_minutes}-minute control step")
-        starts = [patient_table.stored_start(n) for n in self.names]
         rows = torch.arange(len(self), device=self.device)
         self.x[:] = torch.tensor([s.state for s in starts], dtype=self.dtype, device=self.device).T
-        init = patient_table.init_states(self.names, self.dtype, self.device)
+        init = init_states(self.patients, self.dtype, self.device)
         self.eat.zero_()
         self.eat[2] = init[0] + init[1]
         self.t.fill_(t0)
@@ -401,7 +419,7 @@ class Simulator:
         def rep(t: Tensor) -> Tensor:   # [..., B]: the rows along the last dimension
             return t.repeat(*([1] * (t.dim() - 1)), n)
 
-        out.names = self.names * n
+        out.patients, out.names = self.patients * n, self.names * n
         out.params, out.x, out.eat = rep(self.params), rep(self.x), rep(self.eat)
         out.basal, out.t, out.reading = rep(self.basal), rep(self.t), rep(self.reading)
         out._ptr, out._next_add = rep(self._ptr), rep(self._next_add)
@@ -607,7 +625,7 @@ class _Moved:
 
 class RowView:
     """Rows [start, stop) of a :class:`Simulator`, as a controller of their own reads them:
-    names, seeds, basal rates, clock, config, model state, per-step history and announced
+    patients (rows and names), seeds, basal rates, clock, config, model state, per-step history and announced
     meals, each a view into the batch at the time it is read. Several controllers can so
     drive blocks of one batch (``glucorl.evaluation.run_methods``); stepping stays with the
     batch."""
@@ -618,7 +636,7 @@ class RowView:
         self.sim, self.start, self.stop = sim, start, stop
         self.config, self.dtype, self.device = sim.config, sim.dtype, sim.device
         self.sensor, self.pump = sim.sensor, sim.pump
-        self.names = sim.names[start:stop]
+        self.patients, self.names = sim.patients[start:stop], sim.names[start:stop]
 
     def __len__(self) -> int:
         return self.stop - self.start
