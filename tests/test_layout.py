@@ -1,6 +1,8 @@
 """The layering of the tree: ``glucorl/`` is the library (simulator, agents, protocol, the
 job's request and folder), ``workers/`` the Ray layer above it, and ``glucorl.cli`` the one
-module of the library that reaches up into ``workers`` (lazily, per command)."""
+module of the library that reaches up into ``workers`` (lazily, per command). The import graph
+(modules as nodes, every import an edge, those inside functions too) has no cycle, and every
+edge goes down or sideways in :data:`LAYERS`."""
 from __future__ import annotations
 
 import ast
@@ -11,22 +13,107 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _is_module(name: str) -> bool:
+    """Whether ``name`` is a module or package of this tree (``glucorl.patients``)."""
+    path = ROOT.joinpath(*name.split("."))
+    return path.with_suffix(".py").is_file() or (path / "__init__.py").is_file()
+
+
 def _imports(path: Path) -> set[str]:
     """Every module an ``import`` / ``from … import`` names anywhere in the file (also inside
-    functions: a lazy import is an edge of the graph too)."""
+    functions: a lazy import is an edge of the graph too). ``from glucorl import patients``
+    names ``glucorl.patients`` (a module of the tree), not the package ``glucorl`` itself."""
     out = set()
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
         if isinstance(node, ast.Import):
             out |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            out.add(node.module)
-            out |= {f"{node.module}.{a.name}" for a in node.names}
+            names = {f"{node.module}.{a.name}" for a in node.names}
+            out |= names
+            if not all(_is_module(n) for n in names):
+                out.add(node.module)
     return out
 
 
+def _name(path: Path) -> str:
+    parts = path.relative_to(ROOT).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
 def _modules(package: str) -> dict[str, set[str]]:
-    return {".".join(p.relative_to(ROOT).with_suffix("").parts): _imports(p)
-            for p in sorted((ROOT / package).rglob("*.py"))}
+    return {_name(p): _imports(p) for p in sorted((ROOT / package).rglob("*.py"))}
+
+
+def _graph() -> dict[str, set[str]]:
+    """{module: the modules of the tree it imports} over ``glucorl`` and ``workers``: each
+    name an import gives stands for the longest module of the tree it starts with."""
+    mods = _modules("glucorl") | _modules("workers")
+
+    def node(name: str) -> str | None:
+        while name not in mods:
+            if "." not in name:
+                return None
+            name = name.rsplit(".", 1)[0]
+        return name
+
+    return {m: {t for n in names if (t := node(n)) and t != m} for m, names in mods.items()}
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    out: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+#: the layers, bottom first: a module imports only from its own layer or those below. A name
+#: stands for the module and everything under it; the most specific name decides.
+LAYERS: list[tuple[str, tuple[str, ...]]] = [
+    ("simulation and utilities", ("glucorl.simulation", "glucorl.validation", "glucorl.io", "glucorl.seeds",
+                                  "glucorl.metrics", "glucorl.loggers", "glucorl.actor_counts", "glucorl.data")),
+    ("patients, gains, figures", ("glucorl.patients", "glucorl.gains", "glucorl.figures")),
+    ("controllers, protocol, envs", ("glucorl.controllers", "glucorl.evaluation", "glucorl.safety",
+                                     "glucorl.envs", "glucorl.gym_env", "glucorl.gym_vector",
+                                     "glucorl.tuning", "glucorl.cohort")),
+    ("agents", ("glucorl.agents", "glucorl.policy", "glucorl.user_controller")),
+    ("experiments, jobs, report", ("glucorl.experiments", "glucorl.jobs", "glucorl.report",
+                                   "glucorl.calibration")),
+    ("workers (Ray)", ("workers",)),
+    ("command line and the package's API", ("glucorl.cli", "glucorl")),
+]
+
+
+def _layer(module: str) -> int:
+    best = max(((len(n), i) for i, (_, names) in enumerate(LAYERS) for n in names
+                if module == n or module.startswith(n + ".")), default=None)
+    if best is None:
+        raise AssertionError(f"{module} is in no layer of LAYERS (tests/test_layout.py): add it")
+    return best[1]
 
 
 def _under(names: set[str], top: str) -> list[str]:
@@ -38,6 +125,36 @@ def test_the_graph_holds_the_modules_it_checks():
     assert {"glucorl.cli", "glucorl.jobs", "glucorl.simulation.simulator"} <= set(lib)
     assert {"workers.job", "workers.run", "workers.paper"} <= set(ray_layer)
     assert "workers.job" in _under(lib["glucorl.cli"], "workers")   # the one edge up
+
+
+def test_the_import_graph_has_no_cycle():
+    """Modules as nodes, every import an edge (inside functions too): no circle, of any length."""
+    graph = _graph()
+    cycles = _cycles(graph)
+    shown = ["; ".join(f"{a} -> {b}" for a in c for b in sorted(graph[a]) if b in c) for c in cycles]
+    assert cycles == [], "import cycles: " + " | ".join(shown)
+
+
+def test_every_import_goes_down_or_sideways_in_the_layers():
+    up = sorted(f"{a} ({LAYERS[_layer(a)][0]}) imports {b} ({LAYERS[_layer(b)][0]})"
+                for a, names in _graph().items() for b in names if _layer(b) > _layer(a))
+    assert up == [], "imports up the layers: " + "; ".join(up)
+
+
+def test_the_layer_rule_sees_an_edge_up_and_a_cycle():
+    """The two checks fail where they should: on a graph with an edge up and a circle."""
+    bad = {"glucorl.simulation.simulator": {"glucorl.patients"}, "glucorl.patients": {"glucorl.simulation.simulator"}}
+    assert _cycles(bad) == [["glucorl.patients", "glucorl.simulation.simulator"]]
+    assert _layer("glucorl.patients") > _layer("glucorl.simulation.simulator")
+    assert _layer("glucorl.agents.sac") == _layer("glucorl.policy") < _layer("workers.job") < _layer("glucorl.cli")
+
+
+def test_the_simulator_imports_nothing_of_glucorl_above_it():
+    graph = _graph()
+    sim = {m: sorted(b for b in graph[m] if _layer(b) > 0 or not b.startswith(("glucorl.simulation",
+                                                                               "glucorl.validation")))
+           for m in graph if m.startswith("glucorl.simulation")}
+    assert {m: v for m, v in sim.items() if v} == {}
 
 
 def test_workers_never_import_the_command_line():
