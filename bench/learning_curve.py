@@ -40,7 +40,7 @@ def plan_hours(updates: int, restarts: int, rate: float | None) -> float:
     (reference rates, or every learner at ``rate``), on 2 CPUs."""
     scale = ex.SCALES["laptop"].with_updates(updates)
     total = 0.0
-    for s in ex.plan(scale, patient_table.all_names(), restarts):
+    for s in ex.plan(scale, patient_table.table().all_names(), restarts):
         r = ex.reference_rates(s, scale)
         if rate and r.update_rate:
             r = ex.StageRates(rate, r.sim)

@@ -26,15 +26,6 @@ def pytest_collection_modifyitems(config, items):
                     item.add_marker(getattr(pytest.mark, mark))
 
 
-@pytest.fixture(autouse=True)
-def _no_patients_file_left():
-    """A test that loads a patients file (glucorl.patients.use_file) leaves the 30 alone."""
-    yield
-    from glucorl import patients
-
-    patients.use_cohort("")
-
-
 @pytest.fixture(scope="session")
 def fixtures() -> Path:
     return FIXTURES

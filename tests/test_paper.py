@@ -115,7 +115,7 @@ def test_a_budget_in_updates_trains_every_stage_to_it_with_no_minutes_cap_and_st
     not depend on the machine's speed); the studies train the job's restarts; the budget is
     part of the folder's request, so a resume at another budget is refused."""
     scale = ex.SCALES["laptop"].with_updates(60_000)
-    stages = ex.plan(scale, patient_table.all_names(), 3)
+    stages = ex.plan(scale, patient_table.table().all_names(), 3)
     train = [s for s in stages if s.kind == "train"]
     budgets = {s.name: ex.stage_config(s, scale).budget.planned()[1] for s in train}
     assert {b for n, b in budgets.items() if "rl-trans" not in n} == {60_000}
@@ -301,7 +301,7 @@ def test_laptop_scale_studies_restarts_in_a_stage_of_their_own_outside_table_1()
     7 patients) is a stage of its own; its rows are not in Table 1 (every patient once), and
     model selection three ways is tested there, not in test-rl-scratch."""
     laptop = ex.SCALES["laptop"]
-    by = {s.name: s for s in ex.plan(laptop, patient_table.all_names())}
+    by = {s.name: s for s in ex.plan(laptop, patient_table.table().all_names())}
     tr, te = by["train-restarts"], by["test-restarts"]
     assert tr.patients == ex.RESTARTS_STUDY and tr.restarts == te.restarts == 3 and tr.runs == 21
     assert tr.overrides == by["train-rl-scratch"].overrides   # RL-Scratch's budget

@@ -26,7 +26,8 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from glucorl.jobs import SUPERVISED, cluster_endpoint, cluster_reachable, launcher_lock
+from glucorl.jobs import SUPERVISED, launcher_lock
+from workers.cluster import cluster_endpoint, cluster_reachable
 
 #: where a supervised child writes how it ended: "RC" or "RC lost" (its cluster went away)
 STATUS = "GLUCORL_STATUS_FILE"

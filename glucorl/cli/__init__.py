@@ -23,7 +23,7 @@ from pathlib import Path
 from types import ModuleType
 
 from glucorl.cli import baseline, cohort, evaluate, paper, report, run, simulate, train, tune
-from glucorl.cli.args import CliError, HelpFormatter, Parser, output_dir
+from glucorl.cli.args import CliError, HelpFormatter, Parser, output_dir, set_patients
 
 #: the commands, in the order ``--help`` lists them: name → its module
 COMMANDS: dict[str, ModuleType] = {
@@ -64,7 +64,9 @@ def build_parser(commands: Sequence[str] | None = None) -> argparse.ArgumentPars
 
 
 def _use_patients_file(argv: list[str], command: str | None) -> None:
-    """Load ``--patients-file`` before the options are parsed, so its names check like the 30's."""
+    """Load ``--patients-file`` before the options are parsed, so its names check like the 30's
+    (the command line's patients, ``args.PATIENTS``; simglucose's 30 without one)."""
+    set_patients(None)
     pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     pre.add_argument("--patients-file")
     known, _ = pre.parse_known_args(argv)
@@ -75,7 +77,9 @@ def _use_patients_file(argv: list[str], command: str | None) -> None:
     if command not in PATIENT_FILE_COMMANDS:
         raise CliError(f"--patients-file: {command} does not take the user's patients "
                        f"(commands that do: {', '.join(PATIENT_FILE_COMMANDS)})")
-    names = patient_table.use_file(known.patients_file)
+    table = patient_table.read_table(known.patients_file)
+    set_patients(table)
+    names = table.all_names()
     print(f"patients file {known.patients_file}: {len(names)} patients ({', '.join(names[:5])}"
           f"{', …' if len(names) > 5 else ''}); they start with a simulated warm-up day (the "
           "authors' stored start exists for the 30 only)")

@@ -129,11 +129,32 @@ def add_protocol_options(p: argparse.ArgumentParser) -> None:
                         "(stored, the paper preset) or a warm-up day simulated per seed")
 
 
+#: the command line's patients: the :class:`~glucorl.patients.PatientTable` of its
+#: ``--patients-file`` (with ``--pid-gains``' gains), set by ``glucorl.cli._run`` before the
+#: options are parsed so its names check like the 30's (the argument types read it); None:
+#: simglucose's 30. The library is handed it (``table=``), never reads it.
+PATIENTS = None
+
+
+def set_patients(table) -> None:
+    """Set the command line's patients (:data:`PATIENTS`; None: simglucose's 30)."""
+    global PATIENTS
+    PATIENTS = table
+
+
+def patients_table():
+    """The command line's patients (:data:`PATIENTS`, else simglucose's 30), a
+    :class:`~glucorl.patients.PatientTable`."""
+    from glucorl import patients as patient_table
+
+    return PATIENTS or patient_table.table()
+
+
 def patient_names(text: str) -> list[str]:
     from glucorl import patients as patient_table
 
     try:
-        return patient_table.resolve(text)
+        return patients_table().resolve(text)
     except patient_table.UnknownPatientError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
@@ -180,10 +201,10 @@ def builtin(name: str) -> bool:
 
 
 def cohort_of(names: Sequence[str]) -> str:
-    """The CSV text of the patients file in use if any of ``names`` is one of its patients."""
+    """The CSV text of the command line's patients file if any of ``names`` is one of its patients."""
     from glucorl import patients as patient_table
 
-    return patient_table.cohort_text() if any(not patient_table.has_stored_start(n) for n in names) else ""
+    return patients_table().text if any(not patient_table.has_stored_start(n) for n in names) else ""
 
 
 def read_checkpoint(path: str, trust: bool) -> dict:
@@ -220,18 +241,18 @@ def add_trust(p: argparse.ArgumentParser, what: str) -> None:
 
 
 def pid_gains_for(path: str | None, methods: Sequence[str], patients: Sequence[str]) -> None:
-    """``--pid-gains``: check the gains file and merge it into the patients in use; then,
-    before any rollout, that every PID-law method has gains for every patient."""
-    from glucorl import patients as patient_table
+    """``--pid-gains``: check the gains file and give its gains to the command line's patients
+    (:data:`PATIENTS`, :meth:`~glucorl.patients.PatientTable.with_gains`); then, before any
+    rollout, that every PID-law method has gains for every patient."""
     from glucorl.controllers import MissingGainsError, patient_gains
 
     if path:
-        patient_table.use_gains(path)  # one-line refusal naming the line and column
+        set_patients(patients_table().with_gains(path))  # one-line refusal naming the line and column
     for method in methods:
         kind = "pidma" if method.startswith("pidma") else "pid" if method.startswith("pid") else None
         if kind:
             try:
-                patient_gains(patients, kind)
+                patient_gains(patients_table().rows(patients), kind)
             except MissingGainsError as exc:
                 raise CliError(str(exc)) from None
 

@@ -9,6 +9,7 @@ from glucorl.cli.args import (
     add_pid_gains,
     add_protocol_options,
     patient_names,
+    patients_table,
     pid_gains_for,
     positive,
     results_dir,
@@ -62,7 +63,8 @@ def run(args: argparse.Namespace) -> int:
         for method in args.method:
             bar.set_postfix_str(method)
             r = run_rollouts(baseline_factory(method, protocol), rows_p, rows_s, protocol,
-                             args.days, max_batch=args.batch, progress=bar.update)
+                             args.days, max_batch=args.batch, progress=bar.update,
+                             table=patients_table())
             results[method] = (r, r.metrics())
     meta = {"preset": args.preset, "protocol": protocol.to_dict(), "rollouts": args.rollouts,
             "days": args.days, "seed_base": args.seed_base, "patients": args.patients,
@@ -80,12 +82,11 @@ def run(args: argparse.Namespace) -> int:
 
 def add_options(p: argparse.ArgumentParser) -> None:
     add_patients_file(p)
-    from glucorl import patients as patient_table
     from glucorl.controllers import BASELINES, CONTROLLERS
 
     p.add_argument("--method", type=_methods, default=list(BASELINES),
                    help=f"{', '.join(CONTROLLERS)}, a comma list, or all (bb,pid,pidma)")
-    p.add_argument("--patients", type=patient_names, default=patient_table.all_names(),
+    p.add_argument("--patients", type=patient_names, default=patients_table().all_names(),
                    help="all, a group (child/adolescent/adult), or NAME,NAME (default: all)")
     p.add_argument("--rollouts", type=positive(int), default=100, help="test rollouts per patient")
     p.add_argument("--days", type=positive(float), default=10.0, help="days per rollout")

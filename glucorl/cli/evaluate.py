@@ -12,6 +12,7 @@ from glucorl.cli.args import (
     add_pid_gains,
     add_trust,
     patient_names,
+    patients_table,
     pid_gains_for,
     positive,
     read_checkpoint,
@@ -50,14 +51,15 @@ def run(args: argparse.Namespace) -> int:
     from glucorl.envs import EnvConfig
 
     env = EnvConfig.from_saved(state["env"])
-    if patient_table.cohort_text():      # --patients-file: the policy tested on its patients
-        env = dc.replace(env, sim=dc.replace(env.sim, cohort=patient_table.cohort_text()))
+    table = patients_table()
+    if table.text:                       # --patients-file: the policy tested on its patients
+        env = dc.replace(env, sim=dc.replace(env.sim, cohort=table.text))
     elif env.sim.cohort:                 # trained on a patients file: its patients are in it
-        patient_table.use_cohort(env.sim.cohort, f"{args.checkpoint}'s patients file")
+        table = patient_table.table(env.sim.cohort, f"{args.checkpoint}'s patients file")
     cfg = dc.replace(make_config("laptop", state["method"]), env=env, net=NetConfig(**state["net"]),
                      test_rollouts=args.rollouts, test_days=args.days, preset="checkpoint")
     patient = args.patients[0] if args.patients else state["patient"]
-    if patient not in patient_table.known_names():
+    if patient not in table.known_names():
         raise CliError(f"the checkpoint is a population policy (trained on "
                        f"{len(state.get('train_patients') or [])} patients): give --patient")
     with folder_as_a_set(out) as tmp:
@@ -79,7 +81,6 @@ def _evaluate_controller(args: argparse.Namespace) -> int:
     (``glucorl.evaluate_controller``), PID and BB beside it on the same seeds."""
     from tqdm import tqdm
 
-    from glucorl import patients as patient_table
     from glucorl.evaluation import get_protocol
     from glucorl.user_controller import evaluate_controller, load_controller
 
@@ -87,7 +88,7 @@ def _evaluate_controller(args: argparse.Namespace) -> int:
         raise CliError("--trust-checkpoint: only with --checkpoint")
     make = load_controller(args.controller)      # one line if it is not there or no controller
     out = results_dir(args.out)
-    patients = args.patients or patient_table.all_names()
+    patients = args.patients or patients_table().all_names()
     pid_gains_for(args.pid_gains, args.baselines, patients)
     preset = args.preset or "paper"
     protocol = get_protocol(preset, args.warmup)
@@ -100,7 +101,8 @@ def _evaluate_controller(args: argparse.Namespace) -> int:
         ev = evaluate_controller(make, patients=patients, rollouts=args.rollouts, days=args.days,
                                  baselines=tuple(args.baselines), name=args.name, preset=preset,
                                  warmup=args.warmup, seed_base=args.seed_base or 0, out=out,
-                                 max_batch=batch, safety=args.safety, progress=bar.update)
+                                 max_batch=batch, safety=args.safety, progress=bar.update,
+                                 table=patients_table())
     _print_methods(ev.summary)
     print(f"wrote {out}/rollouts.csv, summary.json, table.md, risk_by_patient.png, one_day.png")
     return 0

@@ -17,6 +17,7 @@ from glucorl.cli.args import (
     disk_full_or,
     output_dir,
     patient_names,
+    patients_table,
     pid_gains_for,
     positive,
 )
@@ -55,9 +56,9 @@ def run(args: argparse.Namespace) -> int:
         if req.get("updates"):
             scale = scale.with_updates(req["updates"])
         cohort = req.get("cohort", "")
-        if cohort and patient_table.cohort_text() not in ("", cohort):
+        if cohort and patients_table().text not in ("", cohort):
             raise CliError("--patients-file: the folder's job ran on another patients file")
-        patient_table.use_cohort(cohort, "the paper job's patients file") if cohort else None
+        table = patient_table.table(cohort, "the paper job's patients file")
     else:
         scale = experiments.SCALES[args.scale or "laptop"]
         if args.updates:
@@ -65,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
         patients, restarts = args.patients, args.restarts
         pid_gains_for(args.pid_gains, ["pid", "pidma"], [n for n in patients or [] if not builtin(n)])
         cohort = cohort_of(patients or [])
+        table = patients_table()
         if not args.out and not args.dry_run:
             raise CliError("paper needs --out DIR (or --resume DIR, or --dry-run)")
         out = output_dir(args.out) if args.out else None
@@ -87,13 +89,13 @@ def run(args: argparse.Namespace) -> int:
             threads = jobs.plan_actors(cpus, collectors=None, evaluators=None, groups=1).resources.learner_threads
             print(f"calibrating the plan's learners and evaluations on this machine "
                   f"({args.calibrate:g} s each) ...", file=sys.stderr, flush=True)
-            measured = calibrate(experiments.plan(scale, patients, restarts), scale, args.calibrate, threads)
+            measured = calibrate(experiments.plan(scale, patients, restarts, table), scale, args.calibrate, threads)
         if args.address:
             try:
                 cpus = jobs.connect(args.address, dashboard=False)["cpus"]
             except jobs.JobError as exc:
                 raise CliError(str(exc)) from None
-        print(paper.dry_run(scale, patients, restarts, cpus, args.updates_per_s, measured))
+        print(paper.dry_run(scale, patients, restarts, cpus, args.updates_per_s, measured, table))
         return 0
     job = paper.PaperJob(scale, out, patients, restarts, updates=req.get("updates") if args.resume else args.updates,
                          refill_lost_buffer=args.refill_lost_buffer, address=args.address, quiet=args.quiet,

@@ -11,12 +11,12 @@ SUMMARY = "report.md and summary.json of a training job folder"
 
 
 def run(args: argparse.Namespace) -> int:
-    from glucorl.jobs import write_report
+    from glucorl.report import write_job_report
 
     folder = Path(args.folder)
     if not folder.is_dir():
         raise CliError(f"{args.folder!r} is not a folder")
-    summary = write_report(folder)
+    summary = write_job_report(folder)
     if not summary:
         raise CliError(f"no patient results (PATIENT/summary.json) under {args.folder!r}")
     print((folder / "report.md").read_text(), end="")

@@ -11,6 +11,7 @@ from glucorl.cli.args import (
     check_device,
     device_name,
     meal_source,
+    patients_table,
     positive,
 )
 
@@ -39,7 +40,7 @@ def _patient(text: str) -> str:
     from glucorl import patients as patient_table
 
     try:
-        return patient_table.get(text).name
+        return patients_table().get(text).name
     except patient_table.UnknownPatientError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
@@ -79,7 +80,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = SimConfig(sensor=args.sensor, dbar_units=args.dbar_units, substeps=args.substeps,
                     **args.schedule, dtype=args.dtype, device=args.device,
                     control_minutes=res)
-    sim = Simulator([args.patient], [args.seed], cfg, days=(warm + minutes) / 1440 + 1,
+    sim = Simulator(patients_table().rows([args.patient]), [args.seed], cfg,
+                    days=(warm + minutes) / 1440 + 1,
                     meals=explicit)
     base = sim.basal if args.insulin == "basal" else torch.full_like(sim.basal, float(args.insulin))
     total = warm + minutes

@@ -23,6 +23,7 @@ from glucorl.cli.args import (
     disk_full_or,
     output_dir,
     patient_names,
+    patients_table,
     pid_gains_for,
     positive,
     read_checkpoint,
@@ -65,8 +66,6 @@ JOB_OPTIONS = ("method", "patients", "preset", "restarts", "epochs", "minutes", 
 def _population_patients(given: dict, method: str | None) -> None:
     """rl-pop's --train-patients / --test-patients (default all 30 each) into the request's
     ``train_patients`` and ``patients`` (its test patients); refused for other methods."""
-    from glucorl import patients as patient_table
-
     if method != "rl-pop":
         for k in ("train_patients", "test_patients"):
             if k in given:
@@ -76,8 +75,8 @@ def _population_patients(given: dict, method: str | None) -> None:
     if "patients" in given:
         raise CliError("rl-pop trains one policy for a set of patients: give --train-patients and "
                        "--test-patients (default: all 30 each), not --patients")
-    given["patients"] = given.pop("test_patients", None) or patient_table.all_names()
-    given.setdefault("train_patients", patient_table.all_names())
+    given["patients"] = given.pop("test_patients", None) or patients_table().all_names()
+    given.setdefault("train_patients", patients_table().all_names())
 
 
 def _train_request(args: argparse.Namespace, saved: dict | None) -> TrainRequest:

@@ -12,6 +12,7 @@ from glucorl.cli.args import (
     add_protocol_options,
     count,
     patient_names,
+    patients_table,
     positive,
 )
 
@@ -25,6 +26,7 @@ def run(args: argparse.Namespace) -> int:
 
     from glucorl import tuning
     from glucorl.evaluation import get_protocol
+    from glucorl.gains import write_gains
 
     out = Path(args.out)
     if out.is_dir():
@@ -47,8 +49,8 @@ def run(args: argparse.Namespace) -> int:
           f"{args.law} form", file=sys.stderr)
     with tqdm(total=total, unit="step", desc="tune", disable=args.quiet) as bar:
         result = tuning.tune(args.patients, forms, seeds, args.days, protocol, args.law, grid,
-                             args.max_batch, progress=bar.update)
-    tuning.write_gains(out, result.gains)
+                             args.max_batch, progress=bar.update, table=patients_table())
+    write_gains(out, result.gains)
     print(tuning.table(result))
     print(f"wrote {out}: gains of {len(result.gains)} patient(s) (risk: mean Magni risk over "
           f"training seeds {seeds[0]}..{seeds[-1]}, {args.days:g} days, {args.law} form; "

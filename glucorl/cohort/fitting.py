@@ -78,7 +78,7 @@ def fit(group: str) -> GroupFit:
     if group not in patient_table.GROUPS:
         raise CohortError(f"unknown group {group!r}; valid: {', '.join(patient_table.GROUPS)}")
     names = tuple(n for n in patient_table.builtin_names() if n.startswith(group + "#"))
-    pats = [patient_table.get(n) for n in names]
+    pats = patient_table.table().rows(names)
     values = {k: np.array([p.params[k] for p in pats]) for k in FUNDAMENTAL}
     values["age"] = np.array([p.age for p in pats])
     constants = {k: float(v[0]) for k, v in values.items() if np.all(v == v[0])}

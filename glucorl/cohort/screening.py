@@ -170,35 +170,32 @@ def simulate_days(rows: list[dict[str, object]], seeds: Sequence[int], days: int
     cells) on each of ``days`` days [rows, days] from the steady state at midnight, protocol
     ``paper`` (its meals and sensor), one simulator batch, with ``day``'s insulin: "basal"
     (each row's own basal rate, no bolus) or "ideal-bb" (one ideal BB controller over the
-    days, with each row's CR and CF). The patients file in use of the process is restored
-    afterwards."""
+    days, with each row's CR and CF). The rows become the simulator's patient rows by a
+    :class:`~glucorl.patients.PatientTable` of their own (nothing process-wide is touched)."""
     from glucorl.evaluation import PROTOCOLS
     from glucorl.simulation.simulator import Simulator
 
     if day not in DAY_CHECKS:
         raise CohortError(f"screen day {day!r}: valid: {', '.join(DAY_CHECKS)}")
     text = patients_csv(rows)
-    before = (patient_table.cohort_text(), patient_table.cohort_source())
-    try:
-        cfg = dataclasses.replace(PROTOCOLS["paper"].sim, cohort=text)
-        names = [str(r["Name"]) for r in rows]
-        sim = Simulator(names, list(seeds), cfg, days=days + 1)
-        bb = None
-        if day == "ideal-bb":
-            from glucorl.controllers import make_controller
+    cfg = dataclasses.replace(PROTOCOLS["paper"].sim, cohort=text)
+    names = [str(r["Name"]) for r in rows]
+    table = patient_table.PatientTable(text, "the screen's candidates")
+    sim = Simulator(table.rows(names), list(seeds), cfg, days=days + 1)
+    bb = None
+    if day == "ideal-bb":
+        from glucorl.controllers import make_controller
 
-            bb = make_controller("bb", sim)
-            bb.reset(sim)
-        lo = np.full((len(rows), days), np.inf)
-        hi = np.full((len(rows), days), -np.inf)
-        per_day = 1440 // cfg.control_minutes
-        for step in range(days * per_day):
-            bg = sim.step(sim.basal if bb is None else bb.act(sim)).bg_minutes
-            d = step // per_day
-            lo[:, d] = np.minimum(lo[:, d], bg.min(1).values.cpu().numpy())
-            hi[:, d] = np.maximum(hi[:, d], bg.max(1).values.cpu().numpy())
-    finally:
-        patient_table.use_cohort(*before)
+        bb = make_controller("bb", sim)
+        bb.reset(sim)
+    lo = np.full((len(rows), days), np.inf)
+    hi = np.full((len(rows), days), -np.inf)
+    per_day = 1440 // cfg.control_minutes
+    for step in range(days * per_day):
+        bg = sim.step(sim.basal if bb is None else bb.act(sim)).bg_minutes
+        d = step // per_day
+        lo[:, d] = np.minimum(lo[:, d], bg.min(1).values.cpu().numpy())
+        hi[:, d] = np.maximum(hi[:, d], bg.max(1).values.cpu().numpy())
     return lo, hi
 
 
