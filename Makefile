@@ -1,7 +1,7 @@
 # make run   - create .venv, install, run the main job on an embedded local Ray
 # make test  - create .venv, install, run the test suite (two pytest-xdist workers)
 # make test-fast - the suite without the tests marked slow (pytest -m "not slow")
-# make lint  - ruff check over the code, the tests and the benches
+# make lint  - ruff check and ruff format --check over the code, the tests and the benches
 # make docker-engine - a Docker engine and compose tool (Debian's packages), dockerd started
 # make docker-image  - that, the stand-in base image and glucorl's image (docker/dev-engine.sh)
 # make test-docker   - build the image, run head + 2 workers + a smoke job with compose
@@ -34,6 +34,7 @@ test-fast: venv
 
 lint: venv
 	$(VENV)/bin/ruff check glucorl workers tests bench launch.py
+	$(VENV)/bin/ruff format --check glucorl workers tests bench launch.py
 
 docker-engine:
 	docker/dev-engine.sh engine

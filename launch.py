@@ -1,5 +1,6 @@
 #!/usr/bin/env python
 """The one entry point of glucorl: `python launch.py --help`."""
+
 import sys
 
 from glucorl.cli import main

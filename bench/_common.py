@@ -1,5 +1,6 @@
 """Shared helpers of the benchmarks: the simglucose reference, run side by side, and another
 revision of glucorl to time beside this one."""
+
 from __future__ import annotations
 
 import os
@@ -31,8 +32,9 @@ def exported(rev: str) -> Iterator[Path]:
     this checkout's)."""
     with tempfile.TemporaryDirectory() as tmp:
         tar = Path(tmp) / "tree.tar"
-        subprocess.run(["git", "-C", str(ROOT), "archive", "--format=tar", "-o", str(tar), rev, "glucorl"],
-                       check=True)
+        subprocess.run(
+            ["git", "-C", str(ROOT), "archive", "--format=tar", "-o", str(tar), rev, "glucorl"], check=True
+        )
         with tarfile.open(tar) as fh:
             fh.extractall(Path(tmp) / "tree", filter="data")
         yield Path(tmp) / "tree"
@@ -59,10 +61,22 @@ def simglucose_patient_minutes_per_s(minutes: int = 2000) -> float | None:
     """simglucose 0.2.11's own speed on this machine, in its throw-away virtualenv (created by
     tests/fixtures/simglucose_venv.sh if missing). None if it cannot be set up (offline)."""
     try:
-        py = subprocess.run(["bash", str(ROOT / "tests/fixtures/simglucose_venv.sh")],
-                            capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1]
-        out = subprocess.run([py, str(ROOT / "tests/fixtures/simglucose_speed.py"), str(minutes)],
-                             capture_output=True, text=True, check=True).stdout
+        py = (
+            subprocess.run(
+                ["bash", str(ROOT / "tests/fixtures/simglucose_venv.sh")],
+                capture_output=True,
+                text=True,
+                check=True,
+            )
+            .stdout.strip()
+            .splitlines()[-1]
+        )
+        out = subprocess.run(
+            [py, str(ROOT / "tests/fixtures/simglucose_speed.py"), str(minutes)],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
     except (subprocess.CalledProcessError, IndexError, OSError) as exc:
         print(f"simglucose reference unavailable: {exc}", file=sys.stderr)
         return None

@@ -28,6 +28,7 @@ Last line: seconds=... kernel_seconds=... overhead=...x in_run_overhead=...x rol
 patient_days_per_s=... and, with ``--against``, old_seconds=... old_overhead=...x
 old_in_run_overhead=...x speedup=...x same_summary=...
 """
+
 from __future__ import annotations
 
 import argparse
@@ -68,13 +69,28 @@ def baseline_table(rollouts: int, days: float, out: Path) -> tuple[dict[str, Any
     rows_p = [p for p in patient_table.table().all_names() for _ in seeds]
     rows_s = [s for _ in patient_table.table().all_names() for s in seeds]
     t0 = time.perf_counter()
-    runs = run_methods({m: baseline_factory(m, protocol) for m in METHODS}, rows_p, rows_s,
-                       protocol, days, max_batch=len(METHODS) * len(rows_p))
+    runs = run_methods(
+        {m: baseline_factory(m, protocol) for m in METHODS},
+        rows_p,
+        rows_s,
+        protocol,
+        days,
+        max_batch=len(METHODS) * len(rows_p),
+    )
     results = {m: (r, r.metrics()) for m, r in runs.items()}
     seconds = time.perf_counter() - t0
-    summary = write_results(out, results, {"preset": "paper", "bench": True,
-                                           "protocol": protocol.to_dict(), "rollouts": rollouts,
-                                           "days": days, "seed_base": 0})
+    summary = write_results(
+        out,
+        results,
+        {
+            "preset": "paper",
+            "bench": True,
+            "protocol": protocol.to_dict(),
+            "rollouts": rollouts,
+            "days": days,
+            "seed_base": 0,
+        },
+    )
     return summary, seconds
 
 
@@ -116,11 +132,16 @@ def measure(rollouts: int, days: float, out: Path) -> dict[str, Any]:
     rows = [p for p in patient_table.table().all_names() for _ in range(rollouts)] * len(METHODS)
     steps = int(round(days * 1440 / protocol.sim.control_minutes))
     simulated_days = len(rows) * (days + (protocol.warmup_days if protocol.warmup == "simulated" else 0))
-    return {"seconds": seconds, "kernel_seconds": kernel_seconds(rows, protocol, steps),
-            "in_run_kernel_seconds": spent[0],
-            "rollouts": len(rows), "kernel_threads": kernel.threads(len(rows)),
-            "torch_threads": torch.get_num_threads(), "simulated_days": simulated_days,
-            "summary": json.loads(json.dumps(summary))}
+    return {
+        "seconds": seconds,
+        "kernel_seconds": kernel_seconds(rows, protocol, steps),
+        "in_run_kernel_seconds": spent[0],
+        "rollouts": len(rows),
+        "kernel_threads": kernel.threads(len(rows)),
+        "torch_threads": torch.get_num_threads(),
+        "simulated_days": simulated_days,
+        "summary": json.loads(json.dumps(summary)),
+    }
 
 
 def child(tree: Path | None, args) -> dict[str, Any]:
@@ -157,32 +178,44 @@ def main() -> None:
             for _ in range(args.repeat):
                 for name, runs, where in (("old", old, tree), ("new", new, None)):
                     runs.append(child(where, args))
-                    print(f"{name}: {runs[-1]['seconds']:.1f} s, kernel alone {runs[-1]['kernel_seconds']:.1f} s",
-                          flush=True)
+                    print(
+                        f"{name}: {runs[-1]['seconds']:.1f} s, kernel alone {runs[-1]['kernel_seconds']:.1f} s",
+                        flush=True,
+                    )
         m = min(new, key=lambda r: r["seconds"])
     else:
         m = measure(args.rollouts, args.days, out)
     seconds, kernel_s, n = m["seconds"], m["kernel_seconds"], m["rollouts"]
-    print(f"{n} rollouts in one batch: {seconds:.1f} s with their metrics ({m['in_run_kernel_seconds']:.1f} s "
-          f"of it in the kernel); the kernel alone {kernel_s:.1f} s on {m['kernel_threads']} OpenMP threads "
-          f"(torch {m['torch_threads']} threads)")
+    print(
+        f"{n} rollouts in one batch: {seconds:.1f} s with their metrics ({m['in_run_kernel_seconds']:.1f} s "
+        f"of it in the kernel); the kernel alone {kernel_s:.1f} s on {m['kernel_threads']} OpenMP threads "
+        f"(torch {m['torch_threads']} threads)"
+    )
     for method, v in m["summary"]["methods"].items():
         r = v["risk"]
-        print(f"{method:>6}: median risk {r['median']:.2f} ({r['q25']:.2f}-{r['q75']:.2f}) "
-              f"failure {v['fail_rate']:.2f}%")
+        print(
+            f"{method:>6}: median risk {r['median']:.2f} ({r['q25']:.2f}-{r['q75']:.2f}) "
+            f"failure {v['fail_rate']:.2f}%"
+        )
     ref = None if args.against else _common.simglucose_patient_minutes_per_s()
     if ref:
         est = m["simulated_days"] * 1440 / ref
-        print(f"simglucose at {ref:,.0f} patient-minutes/s would need {est / 86400:,.1f} CPU-days "
-              f"for the same work: {est / seconds:,.0f}x this run")
-    line = (f"seconds={seconds:.1f} kernel_seconds={kernel_s:.1f} overhead={seconds / kernel_s:.2f}x "
-            f"in_run_overhead={seconds / m['in_run_kernel_seconds']:.2f}x "
-            f"rollouts={n} patient_days_per_s={m['simulated_days'] / seconds:.0f}")
+        print(
+            f"simglucose at {ref:,.0f} patient-minutes/s would need {est / 86400:,.1f} CPU-days "
+            f"for the same work: {est / seconds:,.0f}x this run"
+        )
+    line = (
+        f"seconds={seconds:.1f} kernel_seconds={kernel_s:.1f} overhead={seconds / kernel_s:.2f}x "
+        f"in_run_overhead={seconds / m['in_run_kernel_seconds']:.2f}x "
+        f"rollouts={n} patient_days_per_s={m['simulated_days'] / seconds:.0f}"
+    )
     if old:
         o = min(old, key=lambda r: r["seconds"])
-        line += (f" old_seconds={o['seconds']:.1f} old_overhead={o['seconds'] / o['kernel_seconds']:.2f}x "
-                 f"old_in_run_overhead={o['seconds'] / o['in_run_kernel_seconds']:.2f}x "
-                 f"speedup={o['seconds'] / seconds:.2f}x same_summary={o['summary'] == m['summary']}")
+        line += (
+            f" old_seconds={o['seconds']:.1f} old_overhead={o['seconds'] / o['kernel_seconds']:.2f}x "
+            f"old_in_run_overhead={o['seconds'] / o['in_run_kernel_seconds']:.2f}x "
+            f"speedup={o['seconds'] / seconds:.2f}x same_summary={o['summary'] == m['summary']}"
+        )
     print(line)
 
 

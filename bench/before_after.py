@@ -31,6 +31,7 @@ points between restarts of one patient, the noise any single cell carries.
 Prints a markdown table (patient, method, what was reverted, before and after: median test
 risk and % failure) and, last, ``changes=4 cells=N``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -47,12 +48,17 @@ SOURCES = {"child": "child#001", "adolescent": "adolescent#004", "adult": "adult
 PATIENTS = ",".join(SOURCES.values())
 CHANGES = {
     "rl-scratch": ("α starts at 1 instead of at the reward scale (0.01)", ["--set", "sac.alpha_init=1"]),
-    "rl-ma": ("the former map: agent's rate floored, then + bolus/5, residual basal under it "
-              "(now: max(0, a·ω_b + bolus/5), no basal under the bolus)",
-              ["--set", "env.ma_map=floored", "--set", "env.residual_basal=true"]),
+    "rl-ma": (
+        "the former map: agent's rate floored, then + bolus/5, residual basal under it "
+        "(now: max(0, a·ω_b + bolus/5), no basal under the bolus)",
+        ["--set", "env.ma_map=floored", "--set", "env.residual_basal=true"],
+    ),
     "oracle": ("BatchNorm on the 13 states (now: no normalisation)", ["--set", "net.batch_norm=true"]),
-    "rl-trans": ("updates from the first batch on, the source's α (now: α restarts, one epoch of "
-                 "the loaded policy's data first)", ["--set", "learn_after=0"]),
+    "rl-trans": (
+        "updates from the first batch on, the source's α (now: α restarts, one epoch of "
+        "the loaded policy's data first)",
+        ["--set", "learn_after=0"],
+    ),
 }
 
 
@@ -64,15 +70,39 @@ def jobs(new: Path) -> dict[str, list[str]]:
 
     out = {}
     for method in ("rl-scratch", "rl-ma", "oracle"):
-        out[method] = ["--method", method, "--patients", PATIENTS, "--preset", "laptop",
-                       "--set", "updates=36000", "--minutes", "90", *CHANGES[method][1]]
+        out[method] = [
+            "--method",
+            method,
+            "--patients",
+            PATIENTS,
+            "--preset",
+            "laptop",
+            "--set",
+            "updates=36000",
+            "--minutes",
+            "90",
+            *CHANGES[method][1],
+        ]
     for group, patient in SOURCES.items():
         ckpt = selected_checkpoint(new / "train-rl-scratch", patient)
         alpha = math.exp(torch.load(ckpt, map_location="cpu", weights_only=False)["log_alpha"])
         out[f"rl-trans-{group}"] = [
-            "--method", "rl-trans", "--patients", patient, "--preset", "laptop",
-            "--source-checkpoint", str(ckpt), "--set", "updates=6000", "--minutes", "10",
-            *CHANGES["rl-trans"][1], "--set", f"sac.alpha_init={alpha:.6g}"]
+            "--method",
+            "rl-trans",
+            "--patients",
+            patient,
+            "--preset",
+            "laptop",
+            "--source-checkpoint",
+            str(ckpt),
+            "--set",
+            "updates=6000",
+            "--minutes",
+            "10",
+            *CHANGES["rl-trans"][1],
+            "--set",
+            f"sac.alpha_init={alpha:.6g}",
+        ]
     return out
 
 
@@ -84,8 +114,10 @@ def run_jobs(new: Path, out: Path) -> None:
             continue
         cmd = ["--resume", str(folder)] if (folder / "job.json").exists() else [*args, "--out", str(folder)]
         print(f"{name}: launch.py train {' '.join(cmd)}", flush=True)
-        subprocess.run([sys.executable, str(ROOT / "launch.py"), "train", *cmd, "--no-dashboard",
-                        "--logger", "none"], check=True)
+        subprocess.run(
+            [sys.executable, str(ROOT / "launch.py"), "train", *cmd, "--no-dashboard", "--logger", "none"],
+            check=True,
+        )
 
 
 def figures(summary: Path, method: str) -> dict[str, tuple[float, float]]:
@@ -93,8 +125,7 @@ def figures(summary: Path, method: str) -> dict[str, tuple[float, float]]:
     if not summary.exists():
         return {}
     per = json.loads(summary.read_text())["patients"]
-    return {p: (v[method]["risk_median"], v[method]["fail_rate"]) for p, v in per.items()
-            if method in v}
+    return {p: (v[method]["risk_median"], v[method]["fail_rate"]) for p, v in per.items() if method in v}
 
 
 def main() -> None:
@@ -105,7 +136,9 @@ def main() -> None:
     args = ap.parse_args()
     if not args.table_only:
         run_jobs(args.new, args.out)
-    print("| patient | method | reverted | before (one change reverted): risk, % fail | after (today): risk, % fail |")
+    print(
+        "| patient | method | reverted | before (one change reverted): risk, % fail | after (today): risk, % fail |"
+    )
     print("|---|---|---|---|---|")
     cells = 0
     for group, patient in SOURCES.items():

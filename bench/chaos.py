@@ -23,6 +23,7 @@ recoveries, lost or duplicated epoch records (must be 0), checkpoints that do no
 be 0), and the slowdown in epochs per wall-clock minute against the undisturbed job.
 Figures land in ``OUT/chaos.json``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,8 +39,11 @@ from pathlib import Path
 
 import _common  # noqa: F401  (puts the repository on sys.path)
 
-KINDS = {"collector": "ray::CollectorWorker", "evaluator": "ray::EvaluatorWorker",
-         "learner": "ray::LearnerWorker"}
+KINDS = {
+    "collector": "ray::CollectorWorker",
+    "evaluator": "ray::EvaluatorWorker",
+    "learner": "ray::LearnerWorker",
+}
 
 
 def actor_pids() -> dict[str, list[int]]:
@@ -105,8 +109,9 @@ def one_job(preset: str, minutes: float, out: Path, monkey: Monkey | None) -> di
     from workers import job as jobs
     from workers.run import load_state
 
-    cfg = make_config(preset, "rl-scratch", minutes=minutes, epochs=100_000, test_every=0,
-                      test_rollouts=4, test_days=1.0)
+    cfg = make_config(
+        preset, "rl-scratch", minutes=minutes, epochs=100_000, test_every=0, test_rollouts=4, test_days=1.0
+    )
     spec = JobSpec(cfg, ["adult#001"], restarts=1)
     info = jobs.connect(None, dashboard=False)
     plan = jobs.plan_actors(info["cpus"], collectors=None, evaluators=None, groups=1, max_recoveries=10**6)
@@ -130,14 +135,20 @@ def one_job(preset: str, minutes: float, out: Path, monkey: Monkey | None) -> di
     train_min = records[-1]["wall_minutes"]
     kills = monkey.kills if monkey else []
     return {
-        "epochs": trained, "train_minutes": round(train_min, 2), "job_seconds": round(wall, 1),
-        "epochs_per_min": round(trained / train_min, 3), "updates": records[-1]["updates"],
+        "epochs": trained,
+        "train_minutes": round(train_min, 2),
+        "job_seconds": round(wall, 1),
+        "epochs_per_min": round(trained / train_min, 3),
+        "updates": records[-1]["updates"],
         "kills": {k: sum(1 for x in kills if x["kind"] == k) for k in KINDS},
-        "collector_restarts": res.collector_restarts, "evaluator_restarts": res.evaluator_restarts,
-        "recoveries": res.recoveries, "failed": res.failed,
+        "collector_restarts": res.collector_restarts,
+        "evaluator_restarts": res.evaluator_restarts,
+        "recoveries": res.recoveries,
+        "failed": res.failed,
         "lost_records": len(set(range(trained)) - set(epochs)),
         "duplicate_records": len(epochs) - len(set(epochs)),
-        "bad_checkpoints": bad_ckpts, "tested": folder.patient_summary("adult#001").exists(),
+        "bad_checkpoints": bad_ckpts,
+        "tested": folder.patient_summary("adult#001").exists(),
         "kill_log": kills,
     }
 
@@ -149,10 +160,30 @@ def head_loss(args, out: Path) -> int:
     from test_cluster import LoopbackCluster, records_of, state_of
 
     epochs = args.epochs
-    job = ["--method", "rl-scratch", "--patients", "adult#001", "--preset", args.preset,
-           "--epochs", str(epochs), "--set", "test_every=0", "--collectors", "2", "--evaluators", "1"]
-    figures: dict = {"mode": "head-loss", "preset": args.preset, "epochs": epochs, "every_s": args.every,
-                     "head_kills": args.head_loss, "cpus": os.cpu_count()}
+    job = [
+        "--method",
+        "rl-scratch",
+        "--patients",
+        "adult#001",
+        "--preset",
+        args.preset,
+        "--epochs",
+        str(epochs),
+        "--set",
+        "test_every=0",
+        "--collectors",
+        "2",
+        "--evaluators",
+        "1",
+    ]
+    figures: dict = {
+        "mode": "head-loss",
+        "preset": args.preset,
+        "epochs": epochs,
+        "every_s": args.every,
+        "head_kills": args.head_loss,
+        "cpus": os.cpu_count(),
+    }
     for name in ("undisturbed", "head-loss"):
         c = LoopbackCluster()
         try:
@@ -170,7 +201,7 @@ def head_loss(args, out: Path) -> int:
                     time.sleep(0.5)
                 if p.poll() is not None or not state_of(group):
                     continue
-                c.kill(c.nodes[-2])                 # the head (the newest head and worker last)
+                c.kill(c.nodes[-2])  # the head (the newest head and worker last)
                 kills += 1
                 time.sleep(5.0)
                 c.head()
@@ -182,23 +213,32 @@ def head_loss(args, out: Path) -> int:
         records = records_of(folder / "adult001" / "restart_0")
         got = [r["epoch"] for r in records]
         bad = bad_checkpoints(JobFolder(folder).run("adult#001", 0), epochs)
-        figures[name] = {"exit_code": p.returncode, "wall_s": round(wall, 1), "head_kills": kills,
-                         "resumes": stderr.count("resuming the job"),
-                         "lost_records": len(set(range(epochs)) - set(got)),
-                         "duplicate_records": len(got) - len(set(got)), "bad_checkpoints": bad,
-                         "epochs": state_of(folder / "groups" / "g000").get("epoch", 0)}
+        figures[name] = {
+            "exit_code": p.returncode,
+            "wall_s": round(wall, 1),
+            "head_kills": kills,
+            "resumes": stderr.count("resuming the job"),
+            "lost_records": len(set(range(epochs)) - set(got)),
+            "duplicate_records": len(got) - len(set(got)),
+            "bad_checkpoints": bad,
+            "epochs": state_of(folder / "groups" / "g000").get("epoch", 0),
+        }
     h, u = figures["head-loss"], figures["undisturbed"]
     figures["time_lost_s"] = round(h["wall_s"] - u["wall_s"], 1)
     (out / "chaos.json").write_text(json.dumps(figures, indent=1) + "\n")
     for name in ("undisturbed", "head-loss"):
         f = figures[name]
-        print(f"{name:12s} exit {f['exit_code']}  epochs {f['epochs']}  wall {f['wall_s']} s  head kills "
-              f"{f['head_kills']}  resumes {f['resumes']}  lost {f['lost_records']}  dup "
-              f"{f['duplicate_records']}  bad ckpt {f['bad_checkpoints']}")
+        print(
+            f"{name:12s} exit {f['exit_code']}  epochs {f['epochs']}  wall {f['wall_s']} s  head kills "
+            f"{f['head_kills']}  resumes {f['resumes']}  lost {f['lost_records']}  dup "
+            f"{f['duplicate_records']}  bad ckpt {f['bad_checkpoints']}"
+        )
     ok = h["exit_code"] == 0 and h["lost_records"] == h["duplicate_records"] == h["bad_checkpoints"] == 0
-    print(f"head loss, {args.preset}, {epochs} epochs: {h['head_kills']} head kills, {h['resumes']} "
-          f"resumes by the launcher, {h['lost_records']} lost records, {figures['time_lost_s']:+.0f} s "
-          f"against undisturbed ({'survived' if ok else 'NOT survived'})")
+    print(
+        f"head loss, {args.preset}, {epochs} epochs: {h['head_kills']} head kills, {h['resumes']} "
+        f"resumes by the launcher, {h['lost_records']} lost records, {figures['time_lost_s']:+.0f} s "
+        f"against undisturbed ({'survived' if ok else 'NOT survived'})"
+    )
     return 0 if ok else 1
 
 
@@ -210,8 +250,12 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="runs/chaos")
     ap.add_argument("--no-baseline", action="store_true", help="only the disturbed job")
-    ap.add_argument("--head-loss", type=int, metavar="N",
-                    help="the head-loss mode: kill a loopback cluster's head N times (a kill every --every s)")
+    ap.add_argument(
+        "--head-loss",
+        type=int,
+        metavar="N",
+        help="the head-loss mode: kill a loopback cluster's head N times (a kill every --every s)",
+    )
     ap.add_argument("--epochs", type=int, default=120, help="head-loss mode: epochs of the job")
     args = ap.parse_args()
     out = Path(args.out)
@@ -221,38 +265,68 @@ def main() -> int:
     out.mkdir(parents=True, exist_ok=True)
     if args.head_loss:
         return head_loss(args, out)
-    figures = {"preset": args.preset, "minutes": args.minutes, "every_s": args.every,
-               "cpus": os.cpu_count()}
+    figures = {"preset": args.preset, "minutes": args.minutes, "every_s": args.every, "cpus": os.cpu_count()}
     if not args.no_baseline:
         figures["undisturbed"] = one_job(args.preset, args.minutes, out / "undisturbed", None)
-    figures["chaos"] = one_job(args.preset, args.minutes, out / "chaos",
-                               Monkey(args.every, args.minutes * 60, args.seed))
+    figures["chaos"] = one_job(
+        args.preset, args.minutes, out / "chaos", Monkey(args.every, args.minutes * 60, args.seed)
+    )
     if "undisturbed" in figures:
-        figures["slowdown"] = round(figures["undisturbed"]["epochs_per_min"] /
-                                    figures["chaos"]["epochs_per_min"], 3)
+        figures["slowdown"] = round(
+            figures["undisturbed"]["epochs_per_min"] / figures["chaos"]["epochs_per_min"], 3
+        )
     (out / "chaos.json").write_text(json.dumps(figures, indent=1) + "\n")
 
-    rows = [("job", "epochs", "train min", "epochs/min", "kills c/e/l", "restarts c/e", "recoveries",
-             "lost", "dup", "bad ckpt")]
+    rows = [
+        (
+            "job",
+            "epochs",
+            "train min",
+            "epochs/min",
+            "kills c/e/l",
+            "restarts c/e",
+            "recoveries",
+            "lost",
+            "dup",
+            "bad ckpt",
+        )
+    ]
     for name in ("undisturbed", "chaos"):
         f = figures.get(name)
         if f:
             k = f["kills"]
-            rows.append((name, f["epochs"], f["train_minutes"], f["epochs_per_min"],
-                         f"{k['collector']}/{k['evaluator']}/{k['learner']}",
-                         f"{f['collector_restarts']}/{f['evaluator_restarts']}", f["recoveries"],
-                         f["lost_records"], f["duplicate_records"], f["bad_checkpoints"]))
+            rows.append(
+                (
+                    name,
+                    f["epochs"],
+                    f["train_minutes"],
+                    f["epochs_per_min"],
+                    f"{k['collector']}/{k['evaluator']}/{k['learner']}",
+                    f"{f['collector_restarts']}/{f['evaluator_restarts']}",
+                    f["recoveries"],
+                    f["lost_records"],
+                    f["duplicate_records"],
+                    f["bad_checkpoints"],
+                )
+            )
     widths = [max(len(str(r[i])) for r in rows) for i in range(len(rows[0]))]
     for r in rows:
         print("  ".join(str(v).rjust(w) for v, w in zip(r, widths)))
     c = figures["chaos"]
     kills = sum(c["kills"].values())
-    line = (f"{args.preset}, {args.minutes:g} min, a kill every {args.every:g} s: {kills} kills, "
-            f"{c['recoveries']} recoveries, {c['lost_records']} lost records")
+    line = (
+        f"{args.preset}, {args.minutes:g} min, a kill every {args.every:g} s: {kills} kills, "
+        f"{c['recoveries']} recoveries, {c['lost_records']} lost records"
+    )
     if "slowdown" in figures:
         line += f", {figures['slowdown']:.2f}x slower than undisturbed"
     print(line)
-    ok = c["lost_records"] == 0 and c["duplicate_records"] == 0 and c["bad_checkpoints"] == 0 and not c["failed"]
+    ok = (
+        c["lost_records"] == 0
+        and c["duplicate_records"] == 0
+        and c["bad_checkpoints"] == 0
+        and not c["failed"]
+    )
     return 0 if ok else 1
 
 

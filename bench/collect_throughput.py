@@ -8,6 +8,7 @@ environment and a per-run policy for K = 1 (the path this collector replaced).
 
 Last line: steps_per_s_k1=… steps_per_s_k30=…
 """
+
 from __future__ import annotations
 
 import argparse
@@ -58,8 +59,14 @@ def torchrl_collector_rate(seconds: float) -> float:
     cfg = make_config("laptop", "rl-scratch")
     env = GlucoseEnv(["adult#001"] * cfg.n_envs, cfg.env)
     actor = make_modules(cfg.net, cfg.env.obs_shape)[0]
-    col = Collector(env, actor, frames_per_batch=cfg.n_envs * 32, total_frames=-1,
-                    exploration_type=ExplorationType.RANDOM, auto_register_policy_transforms=False)
+    col = Collector(
+        env,
+        actor,
+        frames_per_batch=cfg.n_envs * 32,
+        total_frames=-1,
+        exploration_type=ExplorationType.RANDOM,
+        auto_register_policy_transforms=False,
+    )
     it = iter(col)
     next(it)
     steps, t0 = 0, time.perf_counter()
@@ -81,8 +88,10 @@ def main() -> None:
     for K in (1, 30):
         rates[K] = collector_rate(K, args.seconds)
         sim = simulator_rate(K, args.seconds)
-        print(f"collector, {K:2d} runs x 8 rollouts: {rates[K]:9,.0f} env steps/s "
-              f"(simulator alone on {8 * K} rows: {sim:9,.0f}; {rates[K] / sim:.0%} of it)")
+        print(
+            f"collector, {K:2d} runs x 8 rollouts: {rates[K]:9,.0f} env steps/s "
+            f"(simulator alone on {8 * K} rows: {sim:9,.0f}; {rates[K] / sim:.0%} of it)"
+        )
     print(f"K=1 against TorchRL's Collector: {rates[1] / ref:.1f}x")
     print(f"steps_per_s_k1={rates[1]:.0f} steps_per_s_k30={rates[30]:.0f}")
 

@@ -15,6 +15,7 @@ Each actor gets 0.5 logical CPU (the whole shape fits on 2 cores). Run it alone:
 2-core machine anything else running changes the figures.
 Last line: steps_per_s_1=... steps_per_s_2=... agent_updates_per_s=... eval_latency_s=...
 """
+
 from __future__ import annotations
 
 import argparse
@@ -41,14 +42,19 @@ NAMES = ["adult#001", "child#003", "adolescent#007"]
 
 def start_collectors(cfg, runs, n: int, weights):
     remote = ray.remote(CollectorWorker).options(num_cpus=0.5)
-    cs = [remote.remote(cfg, runs, rows=cfg.n_envs, first_seeds=[k * 100_000] * len(runs),
-                        random_frames=0, seed=k) for k in range(n)]
+    cs = [
+        remote.remote(
+            cfg, runs, rows=cfg.n_envs, first_seeds=[k * 100_000] * len(runs), random_frames=0, seed=k
+        )
+        for k in range(n)
+    ]
     ray.get([c.collect.options(num_returns=2).remote(weights, 1, [0] * len(runs))[0] for c in cs])
     return cs
 
 
 def collect_for(cs, weights, learner, K: int, seconds: float, steps: int = 32) -> float:
     """Environment steps per second of these collectors kept busy for ``seconds``."""
+
     def call(c):
         counters, data = c.collect.options(num_returns=2).remote(weights, steps, [0] * K)
         learner.add.remote(data)
@@ -82,9 +88,19 @@ def main() -> None:
     args = ap.parse_args()
     os.environ["RL_LOGGING_LEVEL"] = "WARNING"
     logging.getLogger("torchrl").setLevel(logging.WARNING)
-    ray.init(address="local", num_cpus=2, include_dashboard=False, logging_level="WARNING",
-             runtime_env={"env_vars": {"RL_LOGGING_LEVEL": "WARNING", **WORKER_ENV,
-                                       "PYTHONWARNINGS": "ignore::DeprecationWarning,ignore::UserWarning"}})
+    ray.init(
+        address="local",
+        num_cpus=2,
+        include_dashboard=False,
+        logging_level="WARNING",
+        runtime_env={
+            "env_vars": {
+                "RL_LOGGING_LEVEL": "WARNING",
+                **WORKER_ENV,
+                "PYTHONWARNINGS": "ignore::DeprecationWarning,ignore::UserWarning",
+            }
+        },
+    )
     cfg = make_config("laptop", "rl-scratch")
     torch.set_num_threads(1)
     K = args.runs
@@ -118,7 +134,9 @@ def main() -> None:
     t.start()
     busy = learn_for(learner, K, args.seconds)
     t.join()
-    print(f"learner while 2 collectors run: {busy:.1f} agent-updates/s ({busy / alone:.2f} x alone)", flush=True)
+    print(
+        f"learner while 2 collectors run: {busy:.1f} agent-updates/s ({busy / alone:.2f} x alone)", flush=True
+    )
     for c in cs:
         ray.kill(c)
     ray.kill(learner)
@@ -139,8 +157,10 @@ def main() -> None:
     print(f"group checkpoint -> {K} runs' validation (4 x 2 d) + test (100 x 10 d) figures: {latency:.1f} s")
     pool.shutdown()
     ray.shutdown()
-    print(f"steps_per_s_1={steps[1]:.0f} steps_per_s_2={steps[2]:.0f} agent_updates_per_s={busy:.1f} "
-          f"eval_latency_s={latency:.1f}")
+    print(
+        f"steps_per_s_1={steps[1]:.0f} steps_per_s_2={steps[2]:.0f} agent_updates_per_s={busy:.1f} "
+        f"eval_latency_s={latency:.1f}"
+    )
 
 
 if __name__ == "__main__":

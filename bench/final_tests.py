@@ -11,6 +11,7 @@ scaled to all of them (it takes ~30 s a patient).
 
 Last line: seconds=… alone_seconds_estimate=… speedup=… patients=… rows=…
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,26 +36,30 @@ def main() -> None:
     ap.add_argument("--rollouts", type=int, default=100)
     ap.add_argument("--days", type=float, default=10.0)
     args = ap.parse_args()
-    torch.set_num_threads(1)   # an evaluator actor's thread
+    torch.set_num_threads(1)  # an evaluator actor's thread
     cfg = make_config("laptop", "rl-scratch", test_rollouts=args.rollouts, test_days=args.days)
-    names = patient_table.table().all_names()[:args.patients]
+    names = patient_table.table().all_names()[: args.patients]
     runs = [(p, 0) for p in names]
     weights = policy_weights(*stacked.init_params(cfg.net, cfg.env.obs_shape, list(range(len(runs)))))
 
     t0 = time.perf_counter()
     for k in range(args.alone):
-        results_on_test_seeds(weights[k:k + 1], cfg, runs[k:k + 1], REFERENCES)
+        results_on_test_seeds(weights[k : k + 1], cfg, runs[k : k + 1], REFERENCES)
     alone = (time.perf_counter() - t0) / max(1, args.alone) * len(runs)
-    print(f"one patient at a time: {alone / len(runs):.1f} s a patient "
-          f"(measured on {args.alone}), {alone:.0f} s for {len(runs)}")
+    print(
+        f"one patient at a time: {alone / len(runs):.1f} s a patient "
+        f"(measured on {args.alone}), {alone:.0f} s for {len(runs)}"
+    )
 
     t0 = time.perf_counter()
     results = results_on_test_seeds(weights, cfg, runs, REFERENCES)
     seconds = time.perf_counter() - t0
     rows = len(runs) * args.rollouts * (1 + len(REFERENCES))
     print(f"one batch per method: {seconds:.1f} s for {len(results)} patients ({rows} rollouts)")
-    print(f"seconds={seconds:.1f} alone_seconds_estimate={alone:.0f} speedup={alone / seconds:.1f} "
-          f"patients={len(runs)} rows={rows}")
+    print(
+        f"seconds={seconds:.1f} alone_seconds_estimate={alone:.0f} speedup={alone / seconds:.1f} "
+        f"patients={len(runs)} rows={rows}"
+    )
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ the actor kept its state (the same pid, the counter going on), the gap in answer
 
 The figures and what they mean for a training job are in docs/ray.md's survival table.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -71,20 +72,25 @@ def one(redis_port: int | None, before: float, outage: float, after: float) -> d
     import test_cluster
     from test_cluster import NODE_ENV, LoopbackCluster
 
-    env = dict(NODE_ENV, RAY_gcs_rpc_server_reconnect_timeout_s="60",
-               RAY_external_storage_namespace="glucorl-gcs-ft")
+    env = dict(
+        NODE_ENV, RAY_gcs_rpc_server_reconnect_timeout_s="60", RAY_external_storage_namespace="glucorl-gcs-ft"
+    )
     if redis_port:
         env["RAY_REDIS_ADDRESS"] = f"127.0.0.1:{redis_port}"
-    test_cluster.NODE_ENV = env          # the helper's nodes start with it
+    test_cluster.NODE_ENV = env  # the helper's nodes start with it
     c = LoopbackCluster()
     lines: list[dict] = []
     try:
         head = c.head()
         c.worker(2, "--node-ip-address=127.0.0.2")
         c.wait_for_cpus(2)
-        drv = subprocess.Popen([sys.executable, "-c", DRIVER, c.address, str(before + outage + after)],
-                               env=env, stdout=subprocess.PIPE, text=True,
-                               stderr=open(Path(tempfile.gettempdir()) / f"gcs-ft-driver-redis-{bool(redis_port)}.err", "w"))
+        drv = subprocess.Popen(
+            [sys.executable, "-c", DRIVER, c.address, str(before + outage + after)],
+            env=env,
+            stdout=subprocess.PIPE,
+            text=True,
+            stderr=open(Path(tempfile.gettempdir()) / f"gcs-ft-driver-redis-{bool(redis_port)}.err", "w"),
+        )
         t0 = time.monotonic()
         time.sleep(before)
         c.kill(head)
@@ -94,7 +100,7 @@ def one(redis_port: int | None, before: float, outage: float, after: float) -> d
         # the new head in a temp dir of its own: `ray start --head` refuses a port that a
         # live raylet on this host names as its GCS (the worker node's, waiting for it); on
         # a real cluster the head is another host
-        back_t = time.monotonic() - t0     # the new head started (head() returns once it is up)
+        back_t = time.monotonic() - t0  # the new head started (head() returns once it is up)
         c.head(0, f"--temp-dir={tempfile.mkdtemp(prefix='gcs-ft-head-')}")
         out, _ = drv.communicate(timeout=before + outage + after + 120)
         lines = [json.loads(x) for x in out.splitlines() if x.startswith("{")]
@@ -107,17 +113,21 @@ def one(redis_port: int | None, before: float, outage: float, after: float) -> d
     t_first = post[0]["t"] if post else None
     return {
         "redis": bool(redis_port),
-        "head_killed_at_s": round(kill_t, 1), "new_head_at_s": round(back_t, 1),
+        "head_killed_at_s": round(kill_t, 1),
+        "new_head_at_s": round(back_t, 1),
         "driver_lived": any(x.get("end") for x in lines),
         "calls_answered_after_kill": len(post),
-        "actor_kept_state": bool(pre and post and post[0]["pid"] == pre[-1]["pid"]
-                                 and post[0]["n"] > pre[-1]["n"]),
+        "actor_kept_state": bool(
+            pre and post and post[0]["pid"] == pre[-1]["pid"] and post[0]["n"] > pre[-1]["n"]
+        ),
         "first_answer_after_kill_s": None if t_first is None else round(t_first - kill_t, 1),
         "errors": sorted({x["error"] for x in lines if "error" in x}),
         "last_answer_s": ok[-1]["t"] if ok else None,
         # a new actor (what an actor restart or a new evaluator needs: the GCS) once the new
         # head is up
-        "new_actors_after_new_head": [x["new_actor"] for x in lines if "new_actor" in x and x["t"] > back_t + 2],
+        "new_actors_after_new_head": [
+            x["new_actor"] for x in lines if "new_actor" in x and x["t"] > back_t + 2
+        ],
     }
 
 
@@ -135,21 +145,42 @@ def main() -> int:
 
     port = free_port()
     tmp = tempfile.mkdtemp(prefix="gcs-ft-redis-")
-    redis = subprocess.Popen(["redis-server", "--port", str(port), "--bind", "127.0.0.1", "--save", "",
-                              "--appendonly", "no", "--dir", tmp], stdout=subprocess.DEVNULL)
+    redis = subprocess.Popen(
+        [
+            "redis-server",
+            "--port",
+            str(port),
+            "--bind",
+            "127.0.0.1",
+            "--save",
+            "",
+            "--appendonly",
+            "no",
+            "--dir",
+            tmp,
+        ],
+        stdout=subprocess.DEVNULL,
+    )
     try:
         time.sleep(1.0)
-        rows = [one(None, args.before, args.outage, args.after),
-                one(port, args.before, args.outage, args.after)]
+        rows = [
+            one(None, args.before, args.outage, args.after),
+            one(port, args.before, args.outage, args.after),
+        ]
     finally:
         redis.terminate()
         redis.wait(10)
         shutil.rmtree(tmp, ignore_errors=True)
     for r in rows:
-        print(("with Redis   " if r["redis"] else "without Redis") + ": " + ", ".join(
-            f"{k}={v}" for k, v in r.items() if k != "redis"))
+        print(
+            ("with Redis   " if r["redis"] else "without Redis")
+            + ": "
+            + ", ".join(f"{k}={v}" for k, v in r.items() if k != "redis")
+        )
     if args.json:
-        args.json.write_text(json.dumps({"before_s": args.before, "outage_s": args.outage, "rows": rows}, indent=1))
+        args.json.write_text(
+            json.dumps({"before_s": args.before, "outage_s": args.outage, "rows": rows}, indent=1)
+        )
     return 0
 
 

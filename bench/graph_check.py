@@ -14,6 +14,7 @@ of lr 3e-4: where a gradient is near zero, Adam's normalisation turns rounding i
 Last line: ``mlp_equal=… mlp_max_loss_diff=… mlp_max_param_diff=… gru_equal=… …``; exits 1
 if any network differs.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,22 +33,32 @@ from glucorl.agents.sac import StackedSAC
 def batches(K: int, B: int, shape: tuple[int, ...], n: int, device: str):
     g = torch.Generator().manual_seed(0)
     for _ in range(n):
-        td = TensorDict({"observation": torch.randn(K, B, *shape, generator=g),
-                         "action": torch.rand(K, B, 1, generator=g) * 2 - 1,
-                         "reward": -torch.rand(K, B, 1, generator=g),
-                         "terminated": torch.rand(K, B, 1, generator=g) < 0.05,
-                         "next_observation": torch.randn(K, B, *shape, generator=g)}, [K, B])
+        td = TensorDict(
+            {
+                "observation": torch.randn(K, B, *shape, generator=g),
+                "action": torch.rand(K, B, 1, generator=g) * 2 - 1,
+                "reward": -torch.rand(K, B, 1, generator=g),
+                "terminated": torch.rand(K, B, 1, generator=g) < 0.05,
+                "next_observation": torch.randn(K, B, *shape, generator=g),
+            },
+            [K, B],
+        )
         yield td.to(device), torch.randn(K, B, 1, generator=g).to(device)
 
 
-def check(preset: str, mode: str, K: int, updates: int, device: str, small: bool = False
-          ) -> tuple[bool, float, float]:
+def check(
+    preset: str, mode: str, K: int, updates: int, device: str, small: bool = False
+) -> tuple[bool, float, float]:
     """(equal, largest relative loss difference, largest parameter difference); ``small``:
     hidden 8, batch 32 (the dry run's)."""
-    cfg = make_config(preset, "rl-scratch", device=device, **({"net.hidden": 8, "batch_size": 32} if small else {}))
+    cfg = make_config(
+        preset, "rl-scratch", device=device, **({"net.hidden": 8, "batch_size": 32} if small else {})
+    )
     params, stats = stacked.init_params(cfg.net, cfg.env.obs_shape, list(range(K)))
-    runs = {m: StackedSAC(params, stats, cfg.net, dataclasses.replace(cfg.sac, compile=m), device)
-            for m in ("off", mode)}
+    runs = {
+        m: StackedSAC(params, stats, cfg.net, dataclasses.replace(cfg.sac, compile=m), device)
+        for m in ("off", mode)
+    }
     losses = {m: [] for m in runs}
     for batch, noise in batches(K, cfg.batch_size, cfg.env.obs_shape, updates, device):
         for m, sac in runs.items():
@@ -73,10 +84,15 @@ def main() -> None:
     for kind in args.nets.split(","):
         preset = {"mlp": "laptop", "gru": "paper"}[kind]
         equal, loss_diff, param_diff = check(preset, args.mode, args.k, args.updates, args.device, args.small)
-        print(f"{kind}: {args.mode} against eager, K={args.k}, {args.updates} updates: "
-              f"{'equal' if equal else 'DIFFERENT'} (losses {loss_diff:.2g} relative, "
-              f"parameters {param_diff:.2g})", flush=True)
-        out.append(f"{kind}_equal={equal} {kind}_max_loss_diff={loss_diff:.2g} {kind}_max_param_diff={param_diff:.2g}")
+        print(
+            f"{kind}: {args.mode} against eager, K={args.k}, {args.updates} updates: "
+            f"{'equal' if equal else 'DIFFERENT'} (losses {loss_diff:.2g} relative, "
+            f"parameters {param_diff:.2g})",
+            flush=True,
+        )
+        out.append(
+            f"{kind}_equal={equal} {kind}_max_loss_diff={loss_diff:.2g} {kind}_max_param_diff={param_diff:.2g}"
+        )
         ok &= equal
     print(" ".join(out), flush=True)
     sys.exit(0 if ok else 1)

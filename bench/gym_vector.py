@@ -9,6 +9,7 @@ average: long episodes, the step itself).
 
 Last line: native_n1000=… sync_n1000=… ratio=…
 """
+
 from __future__ import annotations
 
 import argparse
@@ -42,13 +43,17 @@ def main() -> None:
     torch.set_num_threads(1)
     out = {}
     for n in (1, 100, 1000):
-        native = gym.make_vec("glucorl/T1D-v0", num_envs=n, vectorization_mode="vector_entry_point",
-                              patients="all")
+        native = gym.make_vec(
+            "glucorl/T1D-v0", num_envs=n, vectorization_mode="vector_entry_point", patients="all"
+        )
         names = native.unwrapped.names
         sync = gym.vector.SyncVectorEnv([lambda p=p: gym.make("glucorl/T1D-v0", patient=p) for p in names])
         out[n] = (steps_per_s(native, args.seconds, args.high), steps_per_s(sync, args.seconds, args.high))
-        print(f"N = {n:>4}: native {out[n][0]:>10,.0f} env steps/s   SyncVectorEnv {out[n][1]:>8,.0f}"
-              f"   ratio {out[n][0] / out[n][1]:.1f}×", flush=True)
+        print(
+            f"N = {n:>4}: native {out[n][0]:>10,.0f} env steps/s   SyncVectorEnv {out[n][1]:>8,.0f}"
+            f"   ratio {out[n][0] / out[n][1]:.1f}×",
+            flush=True,
+        )
     nat, syn = out[1000]
     print(f"native_n1000={nat:.0f} sync_n1000={syn:.0f} ratio={nat / syn:.1f}")
 

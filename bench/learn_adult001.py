@@ -8,6 +8,7 @@ the selected epoch with PID and BB on the same test seeds.
 Last line: rl_median_risk=... pid_median_risk=... bb_median_risk=... fail_rate=... updates=... minutes=...
 (minutes = whole wall time: training, validation and the test evaluation).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,8 +31,22 @@ def main() -> None:
     if out.exists():
         shutil.rmtree(out)
     t0 = time.monotonic()
-    rc = launch(["train", "--method", "rl-scratch", "--patients", "adult#001", "--preset", "laptop",
-                 "--minutes", str(args.minutes), "--no-dashboard", "--out", str(out)])
+    rc = launch(
+        [
+            "train",
+            "--method",
+            "rl-scratch",
+            "--patients",
+            "adult#001",
+            "--preset",
+            "laptop",
+            "--minutes",
+            str(args.minutes),
+            "--no-dashboard",
+            "--out",
+            str(out),
+        ]
+    )
     if rc:
         raise SystemExit(rc)
     folder = JobFolder(out)
@@ -39,10 +54,12 @@ def main() -> None:
     records = folder.run("adult#001", 0).records()
     m = summary["methods"]
     print(f"selected: {summary['settings']['selected']}")
-    print(f"rl_median_risk={m['rl-scratch']['risk']['median']:.3f} "
-          f"pid_median_risk={m['pid']['risk']['median']:.3f} bb_median_risk={m['bb']['risk']['median']:.3f} "
-          f"fail_rate={m['rl-scratch']['fail_rate']:.2f} updates={records[-1]['updates']} "
-          f"minutes={(time.monotonic() - t0) / 60:.1f}")
+    print(
+        f"rl_median_risk={m['rl-scratch']['risk']['median']:.3f} "
+        f"pid_median_risk={m['pid']['risk']['median']:.3f} bb_median_risk={m['bb']['risk']['median']:.3f} "
+        f"fail_rate={m['rl-scratch']['fail_rate']:.2f} updates={records[-1]['updates']} "
+        f"minutes={(time.monotonic() - t0) / 60:.1f}"
+    )
 
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ out. Both start by computing the same update: from the same networks,
 Last line: ``launches_k30=… launches_k90=…`` (with the profile) and, with ``--against``,
 ``speedup_k30=… speedup_k30_cpu=… speedup_k90=… speedup_k90_cpu=… max_param_diff=…``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -72,14 +73,20 @@ def profile_table(K: int, updates: int, overrides: dict) -> tuple[str, float]:
     lines = [f"| op (K = {K}) | calls per update | self ms per update | share |", "|---|---|---|---|"]
     shown = sorted(ops, key=lambda e: -e.self_cpu_time_total)
     for e in shown[:15]:
-        lines.append(f"| `{e.key}` | {e.count / updates:g} | {e.self_cpu_time_total / updates / 1e3:.2f} | "
-                     f"{e.self_cpu_time_total / total:.1%} |")
+        lines.append(
+            f"| `{e.key}` | {e.count / updates:g} | {e.self_cpu_time_total / updates / 1e3:.2f} | "
+            f"{e.self_cpu_time_total / total:.1%} |"
+        )
     rest = sum(e.self_cpu_time_total for e in shown[15:])
     other = total - sum(e.self_cpu_time_total for e in ops)
-    lines.append(f"| the other {len(shown) - 15} aten ops | {sum(e.count for e in shown[15:]) / updates:g} | "
-                 f"{rest / updates / 1e3:.2f} | {rest / total:.1%} |")
-    lines.append(f"| outside aten ops (autograd nodes, optimizer, Python) | | {other / updates / 1e3:.2f} | "
-                 f"{other / total:.1%} |")
+    lines.append(
+        f"| the other {len(shown) - 15} aten ops | {sum(e.count for e in shown[15:]) / updates:g} | "
+        f"{rest / updates / 1e3:.2f} | {rest / total:.1%} |"
+    )
+    lines.append(
+        f"| outside aten ops (autograd nodes, optimizer, Python) | | {other / updates / 1e3:.2f} | "
+        f"{other / total:.1%} |"
+    )
     lines.append(f"| **the update** | {launches:g} aten ops | {total / updates / 1e3:.2f} | |")
     return "\n".join(lines), launches
 
@@ -94,7 +101,7 @@ def worker(args) -> None:
     from tensordict import TensorDict
 
     _common.check_tree()
-    if args.cpus:   # both sides on the same cores: neither gets the less busy one
+    if args.cpus:  # both sides on the same cores: neither gets the less busy one
         os.sched_setaffinity(0, {int(c) for c in args.cpus.split(",")})
     torch.set_num_threads(args.threads)
     overrides = json.loads(args.set)
@@ -102,11 +109,16 @@ def worker(args) -> None:
     g = torch.Generator().manual_seed(0)
     obs_shape, B = tuple(batch["observation"].shape[2:]), batch.shape[1]
     for _ in range(20):
-        b = TensorDict({"observation": torch.randn(4, B, *obs_shape, generator=g),
-                        "action": torch.rand(4, B, 1, generator=g) * 2 - 1,
-                        "reward": -torch.rand(4, B, 1, generator=g),
-                        "terminated": torch.rand(4, B, 1, generator=g) < 0.05,
-                        "next_observation": torch.randn(4, B, *obs_shape, generator=g)}, [4, B])
+        b = TensorDict(
+            {
+                "observation": torch.randn(4, B, *obs_shape, generator=g),
+                "action": torch.rand(4, B, 1, generator=g) * 2 - 1,
+                "reward": -torch.rand(4, B, 1, generator=g),
+                "terminated": torch.rand(4, B, 1, generator=g) < 0.05,
+                "next_observation": torch.randn(4, B, *obs_shape, generator=g),
+            },
+            [4, B],
+        )
         sac.update(b, torch.randn(4, B, 1, generator=g))
     torch.save({k: v.detach().clone() for k, v in sac.params.flatten_keys().items()}, args.params)
     print("ready", flush=True)
@@ -131,10 +143,22 @@ class Child:
         env = {k: v for k, v in os.environ.items() if k != _common.TREE_VAR}
         if tree is not None:
             env[_common.TREE_VAR] = str(tree)
-        cmd = [sys.executable, __file__, "--worker", "--threads", str(args.threads), "--set", args.set,
-               "--params", str(params), "--cpus", args.cpus]
-        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
-                                     env=env, cwd=_common.ROOT)
+        cmd = [
+            sys.executable,
+            __file__,
+            "--worker",
+            "--threads",
+            str(args.threads),
+            "--set",
+            args.set,
+            "--params",
+            str(params),
+            "--cpus",
+            args.cpus,
+        ]
+        self.proc = subprocess.Popen(
+            cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env, cwd=_common.ROOT
+        )
         if self.proc.stdout.readline().strip() != "ready":
             raise SystemExit(f"error: the worker of {tree or 'this checkout'} failed")
 
@@ -151,20 +175,24 @@ class Child:
 
 
 def main() -> None:
-    _common.worker_environment()   # a Ray worker's malloc settings (its children inherit them)
+    _common.worker_environment()  # a Ray worker's malloc settings (its children inherit them)
     ap = argparse.ArgumentParser()
     ap.add_argument("--k", type=lambda s: [int(x) for x in s.split(",")], default=[30, 90])
     ap.add_argument("--updates", type=int, default=20, help="updates profiled per K")
     ap.add_argument("--seconds", type=float, default=1.0, help="seconds per timing window with --against")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1: the learner's)")
     ap.add_argument("--against", default=None, help="git revision of the old code to time beside")
-    ap.add_argument("--new", default=None, help="with --against: git revision of the new code "
-                                                "(default: this checkout)")
+    ap.add_argument(
+        "--new", default=None, help="with --against: git revision of the new code (default: this checkout)"
+    )
     ap.add_argument("--repeat", type=int, default=15, help="paired timing windows per K with --against")
     ap.add_argument("--no-profile", action="store_true", help="skip the table by op")
     ap.add_argument("--set", default="{}", help="config overrides as JSON (e.g. '{\"net.hidden\": 128}')")
-    ap.add_argument("--cpus", default="0", help="with --against: the cores both sides run on "
-                                                "(comma-separated; '' for no pinning)")
+    ap.add_argument(
+        "--cpus",
+        default="0",
+        help="with --against: the cores both sides run on (comma-separated; '' for no pinning)",
+    )
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--params", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -181,15 +209,18 @@ def main() -> None:
             print(table + "\n", flush=True)
             last.append(f"launches_k{K}={launches:g}")
     if args.against:
-        with _common.exported(args.against) as tree, tempfile.TemporaryDirectory() as tmp, \
-                (_common.exported(args.new) if args.new else contextlib.nullcontext()) as new_tree:
+        with (
+            _common.exported(args.against) as tree,
+            tempfile.TemporaryDirectory() as tmp,
+            _common.exported(args.new) if args.new else contextlib.nullcontext() as new_tree,
+        ):
             old = Child(tree, args, Path(tmp) / "old.pt")
             new = Child(new_tree, args, Path(tmp) / "new.pt")
             try:
                 for K in args.k:
-                    old.rate(K, 0.2), new.rate(K, 0.2)   # each builds its learner at K
+                    old.rate(K, 0.2), new.rate(K, 0.2)  # each builds its learner at K
                     ratios: dict[str, list[float]] = {"wall": [], "cpu": []}
-                    for i in range(args.repeat):   # paired windows, in turn old first and new first
+                    for i in range(args.repeat):  # paired windows, in turn old first and new first
                         if i % 2:
                             b, a = new.rate(K, args.seconds), old.rate(K, args.seconds)
                         else:
@@ -199,9 +230,11 @@ def main() -> None:
                     for clock, r in ratios.items():
                         r.sort()
                         med = r[len(r) // 2]
-                        print(f"K={K}: new/old agent-updates per {clock} second over {len(r)} paired "
-                              f"windows of {args.seconds:g} s: median {med:.3f} (from {r[0]:.3f} to {r[-1]:.3f})",
-                              flush=True)
+                        print(
+                            f"K={K}: new/old agent-updates per {clock} second over {len(r)} paired "
+                            f"windows of {args.seconds:g} s: median {med:.3f} (from {r[0]:.3f} to {r[-1]:.3f})",
+                            flush=True,
+                        )
                         last.append(f"speedup_k{K}{'' if clock == 'wall' else '_cpu'}={med:.3f}")
             finally:
                 old.close()

@@ -47,6 +47,7 @@ interleaved; the FLOP accounting above; ``sac.dtype=bfloat16`` against float32, 
 best of two each) where ``mlp_k30`` is at N threads. With ``--device cuda`` the keys are the GPU's (the best
 mode's, and every mode's as ``gru_k30_compile=…``) and ``threads`` is omitted.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -67,8 +68,9 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def agent_updates_per_s(preset: str, K: int, device: str, mode: str, seconds: float,
-                        dtype: str = "float32") -> tuple[float, float | None]:
+def agent_updates_per_s(
+    preset: str, K: int, device: str, mode: str, seconds: float, dtype: str = "float32"
+) -> tuple[float, float | None]:
     """(agent-updates/s, first-call seconds when compiling) of the preset's networks."""
     cfg = make_config(preset, "rl-scratch", device=device, **{"sac.compile": mode, "sac.dtype": dtype})
     return timed_updates(cfg, K, seconds)
@@ -125,9 +127,11 @@ def gru_layer(fn):
 def gru_flops_per_update(K: int, B: int = 256, H: int = 128, T: int = 48) -> float:
     """Multiply-adds ×2 of the paper's networks in one update: 5 forwards (π, Q, Q, V, V̄) of a
     2-layer GRU over 48 steps, backward ≈ 2× the forward of the 3 trained passes (π, Q, V)."""
-    def gru(inp):   # per row: 3 gates × (input + recurrent) projections, both layers
+
+    def gru(inp):  # per row: 3 gates × (input + recurrent) projections, both layers
         return T * 3 * H * ((inp + H) + (H + H)) * 2
-    fwd = B * (gru(2) * 4 + gru(3))   # Q reads the action as a third channel
+
+    fwd = B * (gru(2) * 4 + gru(3))  # Q reads the action as a third channel
     return K * (fwd + 2 * 3 / 5 * fwd)
 
 
@@ -162,7 +166,7 @@ def square_matmul_gflops(flops: float, device: str, seconds: float) -> tuple[flo
         torch.mm(a, b, out=out)
         count += 1
     _sync(device)
-    return 2 * n ** 3 * count / (time.perf_counter() - t0) / 1e9, n
+    return 2 * n**3 * count / (time.perf_counter() - t0) / 1e9, n
 
 
 def flop_accounting(K: int, seconds: float, reps: int = 2) -> dict[str, float]:
@@ -177,8 +181,14 @@ def flop_accounting(K: int, seconds: float, reps: int = 2) -> dict[str, float]:
         g, n = square_matmul_gflops(flops, "cpu", seconds)
         mm = max(mm, g)
     mlp = flops / K * rate / 1e9
-    return {"flops": flops / K, "rate": rate, "mlp_gflops": mlp, "matmul_gflops": mm,
-            "efficiency": mlp / mm, "n": n}
+    return {
+        "flops": flops / K,
+        "rate": rate,
+        "mlp_gflops": mlp,
+        "matmul_gflops": mm,
+        "efficiency": mlp / mm,
+        "n": n,
+    }
 
 
 def matmul_gflops(shape: tuple[int, int, int, int], device: str, seconds: float = 1.0) -> float:
@@ -203,17 +213,34 @@ def torchrl_reference(seconds: float) -> float:
 
     cfg = make_config("laptop", "rl-scratch")
     actor, q, v = make_modules(cfg.net, cfg.env.obs_shape)
-    loss = SACLoss(actor, q, value_network=v, num_qvalue_nets=1, loss_function="smooth_l1",
-                   fixed_alpha=False, target_entropy=-1.0, delay_actor=False, delay_qvalue=False,
-                   delay_value=True, deactivate_vmap=True)
+    loss = SACLoss(
+        actor,
+        q,
+        value_network=v,
+        num_qvalue_nets=1,
+        loss_function="smooth_l1",
+        fixed_alpha=False,
+        target_entropy=-1.0,
+        delay_actor=False,
+        delay_qvalue=False,
+        delay_value=True,
+        deactivate_vmap=True,
+    )
     loss.make_value_estimator(gamma=0.99)
     target = SoftUpdate(loss, tau=0.005)
     opt = torch.optim.Adam(loss.parameters(), lr=3e-4)
     B, shape = cfg.batch_size, cfg.env.obs_shape
-    td = TensorDict({"observation": torch.randn(B, *shape), "action": torch.rand(B, 1) * 2 - 1,
-                     ("next", "observation"): torch.randn(B, *shape), ("next", "reward"): -torch.rand(B, 1),
-                     ("next", "done"): torch.zeros(B, 1, dtype=torch.bool),
-                     ("next", "terminated"): torch.zeros(B, 1, dtype=torch.bool)}, [B])
+    td = TensorDict(
+        {
+            "observation": torch.randn(B, *shape),
+            "action": torch.rand(B, 1) * 2 - 1,
+            ("next", "observation"): torch.randn(B, *shape),
+            ("next", "reward"): -torch.rand(B, 1),
+            ("next", "done"): torch.zeros(B, 1, dtype=torch.bool),
+            ("next", "terminated"): torch.zeros(B, 1, dtype=torch.bool),
+        },
+        [B],
+    )
     n, t0 = -1, time.perf_counter()
     while time.perf_counter() - t0 < seconds or n < 3:
         if n == 0:
@@ -234,8 +261,9 @@ def default_threads() -> int:
 
     from workers.job import plan_actors
 
-    return plan_actors(float(os.cpu_count() or 1), collectors=None, evaluators=None, groups=1
-                ).resources.learner_threads
+    return plan_actors(
+        float(os.cpu_count() or 1), collectors=None, evaluators=None, groups=1
+    ).resources.learner_threads
 
 
 def line(device: str, what: str, rate: float, extra: str = "") -> None:
@@ -276,8 +304,9 @@ def cpu(args) -> str:
     if not args.quick:
         ref = torchrl_reference(seconds)
         line("cpu", f"  TorchRL SACLoss, 1 laptop agent, {threads} thread(s)", ref)
-    plan = [("laptop", "mlp", K) for K in ((1,) if args.quick else (1, 30, 90))] + \
-           [("paper", "gru", int(k)) for k in args.gru_k.split(",") if k]
+    plan = [("laptop", "mlp", K) for K in ((1,) if args.quick else (1, 30, 90))] + [
+        ("paper", "gru", int(k)) for k in args.gru_k.split(",") if k
+    ]
     gru_compile = {int(k) for k in args.gru_compile_k.split(",") if k}
     for preset, kind, K in plan:
         for mode in modes:
@@ -298,16 +327,19 @@ def cpu(args) -> str:
     record("gru_k1", new)
     big = matmul_gflops((1, 1024, 1024, 1024), "cpu")
     rec = matmul_gflops((30, 256, 128, 384), "cpu")
-    print(f"cpu    matmul {threads} thread(s): {big:.1f} GFLOP/s (1024³), {rec:.1f} GFLOP/s "
-          f"(the GRU's recurrent bmm, K = 30); the GRU at K = 1 reaches "
-          f"{gru_flops_per_update(1) * best['gru_k1'] / 1e9:.1f}")
+    print(
+        f"cpu    matmul {threads} thread(s): {big:.1f} GFLOP/s (1024³), {rec:.1f} GFLOP/s "
+        f"(the GRU's recurrent bmm, K = 30); the GRU at K = 1 reaches "
+        f"{gru_flops_per_update(1) * best['gru_k1'] / 1e9:.1f}"
+    )
     if not args.quick:
         print(f"cpu    mlp K=30 against TorchRL's per-agent SACLoss: {best['mlp_k30'] / ref:.1f}x")
     # bfloat16 (sac.dtype) against float32, interleaved: MLP at K = 30 and 90 (+ the GRU at
     # K = 1 in full mode)
     bf16 = {}
-    for kind, preset, K in [("mlp", "laptop", 30), ("mlp", "laptop", 90)] + \
-            ([] if args.quick else [("gru", "paper", 1)]):
+    for kind, preset, K in [("mlp", "laptop", 30), ("mlp", "laptop", 90)] + (
+        [] if args.quick else [("gru", "paper", 1)]
+    ):
         for _ in range(2):
             for dtype in ("float32", "bfloat16"):
                 rate, _ = agent_updates_per_s(preset, K, "cpu", "off", seconds, dtype)
@@ -316,18 +348,32 @@ def cpu(args) -> str:
     flops = {}
     for K in (30, 90):
         f = flops[K] = flop_accounting(K, seconds)
-        print(f"cpu    mlp K={K:3d} FLOPs: {f['flops'] / 1e6:.1f} MFLOP per agent-update "
-              f"(FlopCounterMode), {f['rate']:.1f} agent-updates/s = {f['mlp_gflops']:.1f} GFLOP/s; "
-              f"one {f['n']}x{f['n']} matmul of the same FLOPs as the update: "
-              f"{f['matmul_gflops']:.1f} GFLOP/s; efficiency {f['efficiency']:.2f}", flush=True)
-    head = " ".join(f"{k}={v:.1f}" for k, v in sorted(best.items(), key=lambda kv: (kv[0][:3] != "mlp", int(kv[0][5:]))))
-    return (f"{head} threads={threads} mlp_k30_1t={per_threads[1]:.1f} "
-            f"gru_speedup={new / old:.2f} adam_speedup_k3={adam[3, 'fused'] / adam[3, 'per-tensor']:.2f} "
-            f"adam_speedup_k30={adam[30, 'fused'] / adam[30, 'per-tensor']:.2f} "
-            + " ".join(f"mlp_gflops_k{K}={f['mlp_gflops']:.1f} matmul_gflops_k{K}={f['matmul_gflops']:.1f} "
-                       f"efficiency_k{K}={f['efficiency']:.2f}" for K, f in flops.items()) + " "
-            + " ".join(f"bf16_speedup_{kind}_k{K}={bf16[kind, K, 'bfloat16'] / bf16[kind, K, 'float32']:.2f}"
-                       for kind, K, dtype in bf16 if dtype == "float32"))
+        print(
+            f"cpu    mlp K={K:3d} FLOPs: {f['flops'] / 1e6:.1f} MFLOP per agent-update "
+            f"(FlopCounterMode), {f['rate']:.1f} agent-updates/s = {f['mlp_gflops']:.1f} GFLOP/s; "
+            f"one {f['n']}x{f['n']} matmul of the same FLOPs as the update: "
+            f"{f['matmul_gflops']:.1f} GFLOP/s; efficiency {f['efficiency']:.2f}",
+            flush=True,
+        )
+    head = " ".join(
+        f"{k}={v:.1f}" for k, v in sorted(best.items(), key=lambda kv: (kv[0][:3] != "mlp", int(kv[0][5:])))
+    )
+    return (
+        f"{head} threads={threads} mlp_k30_1t={per_threads[1]:.1f} "
+        f"gru_speedup={new / old:.2f} adam_speedup_k3={adam[3, 'fused'] / adam[3, 'per-tensor']:.2f} "
+        f"adam_speedup_k30={adam[30, 'fused'] / adam[30, 'per-tensor']:.2f} "
+        + " ".join(
+            f"mlp_gflops_k{K}={f['mlp_gflops']:.1f} matmul_gflops_k{K}={f['matmul_gflops']:.1f} "
+            f"efficiency_k{K}={f['efficiency']:.2f}"
+            for K, f in flops.items()
+        )
+        + " "
+        + " ".join(
+            f"bf16_speedup_{kind}_k{K}={bf16[kind, K, 'bfloat16'] / bf16[kind, K, 'float32']:.2f}"
+            for kind, K, dtype in bf16
+            if dtype == "float32"
+        )
+    )
 
 
 def parse_plan(text: str) -> list[tuple[str, str, int]]:
@@ -361,21 +407,34 @@ def planned(args) -> str:
 def main() -> None:
     _common.worker_environment()
     ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true",
-                    help="eager only, MLP at K = 1 and 30 (and 30, 90 for the FLOP accounting), "
-                         "the GRU at K = 1: a few minutes")
-    ap.add_argument("--seconds", type=float, default=None,
-                    help="seconds per figure (default 3 with --quick, else 10)")
-    ap.add_argument("--gru-k", default=None, help="K values for the GRU on the CPU (default 1,30; "
-                                                    "--quick: 1)")
-    ap.add_argument("--gru-compile-k", default="1",
-                    help="K values at which the GRU is also compiled on the CPU")
-    ap.add_argument("--threads", type=int, default=None,
-                    help="torch threads of the figures (default: the learner's default here)")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="eager only, MLP at K = 1 and 30 (and 30, 90 for the FLOP accounting), "
+        "the GRU at K = 1: a few minutes",
+    )
+    ap.add_argument(
+        "--seconds", type=float, default=None, help="seconds per figure (default 3 with --quick, else 10)"
+    )
+    ap.add_argument(
+        "--gru-k", default=None, help="K values for the GRU on the CPU (default 1,30; --quick: 1)"
+    )
+    ap.add_argument(
+        "--gru-compile-k", default="1", help="K values at which the GRU is also compiled on the CPU"
+    )
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads of the figures (default: the learner's default here)",
+    )
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    ap.add_argument("--plan", default=None,
-                    help="the networks and K values, e.g. 'gru:1,30,90 mlp:1,30,90' (default with "
-                         "--device cuda: 'gru:1,30,90 mlp:30,90'); on the CPU, these alone")
+    ap.add_argument(
+        "--plan",
+        default=None,
+        help="the networks and K values, e.g. 'gru:1,30,90 mlp:1,30,90' (default with "
+        "--device cuda: 'gru:1,30,90 mlp:30,90'); on the CPU, these alone",
+    )
     ap.add_argument("--modes", default="off,compile,cudagraphs", help="sac.compile modes of --plan")
     args = ap.parse_args()
     args.seconds = args.seconds or (3.0 if args.quick else 10.0)

@@ -15,6 +15,7 @@ at the flattened budget, and the largest budget (a whole number of epochs' updat
 lost. Writes OUT/curve.png, OUT/curve.csv, OUT/budget.json and OUT/README.md. Last line:
 ``runs=… epochs=… flat_updates=… flat=… afford_updates=… hours_at_flat=… val_lost=… test_lost=…``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -57,9 +58,17 @@ def affordable(hours: float, restarts: int, rate: float | None, step: int, top: 
     return lo * step
 
 
-def figure(val: curves.Curve, test: curves.Curve | None, names: list[str], budget: dict, afford: int,
-           pid: dict[str, float], path: Path) -> None:
+def figure(
+    val: curves.Curve,
+    test: curves.Curve | None,
+    names: list[str],
+    budget: dict,
+    afford: int,
+    pid: dict[str, float],
+    path: Path,
+) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -70,11 +79,22 @@ def figure(val: curves.Curve, test: curves.Curve | None, names: list[str], budge
         rows = [i for i, n in enumerate(names) if n.startswith(p + " ")]
         for i in rows:
             ax.plot(x, val.per_run[i], lw=0.6, alpha=0.45, label=names[i].split(" ", 1)[1])
-        ax.plot(x, curves.moving_median(np.nanmedian(val.per_run[rows], axis=0), budget["rule"]["window"]),
-                color="k", lw=1.8, label="median (moving)")
+        ax.plot(
+            x,
+            curves.moving_median(np.nanmedian(val.per_run[rows], axis=0), budget["rule"]["window"]),
+            color="k",
+            lw=1.8,
+            label="median (moving)",
+        )
         if test is not None:
-            ax.plot(test.updates / 1000, np.nanmedian(test.per_run[rows], axis=0), "o", color="tab:red",
-                    ms=3.5, label="test (median)")
+            ax.plot(
+                test.updates / 1000,
+                np.nanmedian(test.per_run[rows], axis=0),
+                "o",
+                color="tab:red",
+                ms=3.5,
+                label="test (median)",
+            )
         if p in pid:
             ax.axhline(pid[p], color="tab:green", ls="--", lw=1.2, label="PID (test)")
         ax.set_title(p)
@@ -105,17 +125,26 @@ def figure(val: curves.Curve, test: curves.Curve | None, names: list[str], budge
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     ap.add_argument("job", type=Path, help="the learning-curve training job's folder")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--window", type=int, default=curves.Flattening.window, help="moving median, epochs")
-    ap.add_argument("--share", type=float, default=curves.Flattening.share,
-                    help="improvement still allowed after the budget (share of the whole drop)")
+    ap.add_argument(
+        "--share",
+        type=float,
+        default=curves.Flattening.share,
+        help="improvement still allowed after the budget (share of the whole drop)",
+    )
     ap.add_argument("--hours", type=float, default=8.0, help="training time the table may take")
     ap.add_argument("--restarts", type=int, default=3, help="restarts per patient of the table")
-    ap.add_argument("--updates-per-s", type=float, default=None,
-                    help="every learner's agent-updates/s (default: the reference rates)")
+    ap.add_argument(
+        "--updates-per-s",
+        type=float,
+        default=None,
+        help="every learner's agent-updates/s (default: the reference rates)",
+    )
     ap.add_argument("--command", default="", help="the command that made the job (written in README)")
     args = ap.parse_args(argv)
 
@@ -131,8 +160,10 @@ def main(argv: list[str] | None = None) -> int:
     rule = curves.Flattening(window=args.window, share=args.share)
     val = curves.median_curve(records, rule.figure, rule.window, rule.skip)
     budget = curves.flattened_at(records, rule)
-    per_patient = {p: curves.flattened_at([rs for (q, _), rs in zip(runs, records) if q == p], rule)
-                   for p in dict.fromkeys(p for p, _ in runs)}
+    per_patient = {
+        p: curves.flattened_at([rs for (q, _), rs in zip(runs, records) if q == p], rule)
+        for p in dict.fromkeys(p for p, _ in runs)
+    }
     try:
         test = curves.median_curve(records, "test_risk", 1, rule.skip)
         fails = curves.median_curve(records, "test_fail_rate", 1, rule.skip)
@@ -147,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
                 pid[p] = m["pid"]["risk"]["median"]
 
     cfg = spec.config
-    step = int(round(cfg.utd * cfg.epoch_frames))   # one epoch's updates per run
+    step = int(round(cfg.utd * cfg.epoch_frames))  # one epoch's updates per run
     top = int(val.updates[-1])
     afford = affordable(args.hours, args.restarts, args.updates_per_s, step, top)
     h_flat = plan_hours(budget["updates"], args.restarts, args.updates_per_s)
@@ -159,59 +190,119 @@ def main(argv: list[str] | None = None) -> int:
     figure(val, test, names, budget, afford, pid, args.out / "curve.png")
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["epoch", "updates", "val_risk_median", "val_risk_moving_median", "runs",
-                "test_risk_median", "test_fail_rate_median"])
+    w.writerow(
+        [
+            "epoch",
+            "updates",
+            "val_risk_median",
+            "val_risk_moving_median",
+            "runs",
+            "test_risk_median",
+            "test_fail_rate_median",
+        ]
+    )
     tmed = {} if test is None else dict(zip(test.epochs.tolist(), test.median.tolist()))
     fmed = {} if fails is None else dict(zip(fails.epochs.tolist(), fails.median.tolist()))
     for i, e in enumerate(val.epochs.tolist()):
-        w.writerow([e, int(val.updates[i]), f"{val.median[i]:.4f}", f"{val.smooth[i]:.4f}", int(val.runs[i]),
-                    f"{tmed[e]:.4f}" if e in tmed else "", f"{fmed[e]:.4f}" if e in fmed else ""])
+        w.writerow(
+            [
+                e,
+                int(val.updates[i]),
+                f"{val.median[i]:.4f}",
+                f"{val.smooth[i]:.4f}",
+                int(val.runs[i]),
+                f"{tmed[e]:.4f}" if e in tmed else "",
+                f"{fmed[e]:.4f}" if e in fmed else "",
+            ]
+        )
     atomic_write_text(args.out / "curve.csv", buf.getvalue())
-    result = {"job": str(args.job), "runs": names, "rule": budget["rule"], "budget": budget,
-              "per_patient": per_patient, "pid_test_risk": pid, "table": {
-                  "restarts": args.restarts, "hours_limit": args.hours, "updates_per_s": args.updates_per_s,
-                  "hours_at_flat": h_flat, "affordable_updates": afford,
-                  "hours_at_affordable": plan_hours(afford, args.restarts, args.updates_per_s) if afford else 0.0,
-                  "val_lost": val_lost, "test_lost": test_lost}}
+    result = {
+        "job": str(args.job),
+        "runs": names,
+        "rule": budget["rule"],
+        "budget": budget,
+        "per_patient": per_patient,
+        "pid_test_risk": pid,
+        "table": {
+            "restarts": args.restarts,
+            "hours_limit": args.hours,
+            "updates_per_s": args.updates_per_s,
+            "hours_at_flat": h_flat,
+            "affordable_updates": afford,
+            "hours_at_affordable": plan_hours(afford, args.restarts, args.updates_per_s) if afford else 0.0,
+            "val_lost": val_lost,
+            "test_lost": test_lost,
+        },
+    }
     atomic_write_json(args.out / "budget.json", result)
 
-    lines = ["# Table 1's budget from a learning curve", "",
-             f"`{args.command}`" if args.command else "", "",
-             f"`.venv/bin/python bench/learning_curve.py {args.job} --out {args.out}`", "",
-             f"{len(runs)} runs ({', '.join(per_patient)} × {spec.restarts} restarts), "
-             f"{len(val.epochs)} epochs to {top:,} updates per run; validation "
-             f"{cfg.val_rollouts} × {cfg.val_days:g}-day rollouts every epoch (new seeds each epoch), "
-             f"test {cfg.test_rollouts} × {cfg.test_days:g} days every {cfg.test_every} epochs.", "",
-             "![learning curves](curve.png)", "",
-             f"**Rule** (glucorl/curves.py): the median validation risk over the runs, a centred moving median "
-             f"of {rule.window} epochs; the budget is the first epoch where it is within {rule.share:.0%} of the "
-             f"curve's whole drop of its minimum.", "",
-             "| runs | flattened at (updates) | epoch | moving median there | minimum (at updates) | drop | flat |",
-             "|---|---:|---:|---:|---:|---:|---|"]
+    lines = [
+        "# Table 1's budget from a learning curve",
+        "",
+        f"`{args.command}`" if args.command else "",
+        "",
+        f"`.venv/bin/python bench/learning_curve.py {args.job} --out {args.out}`",
+        "",
+        f"{len(runs)} runs ({', '.join(per_patient)} × {spec.restarts} restarts), "
+        f"{len(val.epochs)} epochs to {top:,} updates per run; validation "
+        f"{cfg.val_rollouts} × {cfg.val_days:g}-day rollouts every epoch (new seeds each epoch), "
+        f"test {cfg.test_rollouts} × {cfg.test_days:g} days every {cfg.test_every} epochs.",
+        "",
+        "![learning curves](curve.png)",
+        "",
+        f"**Rule** (glucorl/curves.py): the median validation risk over the runs, a centred moving median "
+        f"of {rule.window} epochs; the budget is the first epoch where it is within {rule.share:.0%} of the "
+        f"curve's whole drop of its minimum.",
+        "",
+        "| runs | flattened at (updates) | epoch | moving median there | minimum (at updates) | drop | flat |",
+        "|---|---:|---:|---:|---:|---:|---|",
+    ]
     for label, b in [("all", budget)] + list(per_patient.items()):
-        lines.append(f"| {label} | {b['updates']:,} | {b['epoch']} | {b['smooth']:.2f} | {b['best']:.2f} "
-                     f"({b['best_updates']:,}) | {b['drop']:.2f} | {'yes' if b['flat'] else 'no: a lower bound'} |")
+        lines.append(
+            f"| {label} | {b['updates']:,} | {b['epoch']} | {b['smooth']:.2f} | {b['best']:.2f} "
+            f"({b['best_updates']:,}) | {b['drop']:.2f} | {'yes' if b['flat'] else 'no: a lower bound'} |"
+        )
     if test is not None:
-        lines += ["", "Test risk (median over the runs, 100 × 10-day rollouts per run) at the test epochs:", "",
-                  "| updates | " + " | ".join(f"{int(u):,}" for u in test.updates) + " |",
-                  "|---|" + "---:|" * len(test.updates),
-                  "| test risk | " + " | ".join(f"{v:.2f}" for v in test.median) + " |"]
+        lines += [
+            "",
+            "Test risk (median over the runs, 100 × 10-day rollouts per run) at the test epochs:",
+            "",
+            "| updates | " + " | ".join(f"{int(u):,}" for u in test.updates) + " |",
+            "|---|" + "---:|" * len(test.updates),
+            "| test risk | " + " | ".join(f"{v:.2f}" for v in test.median) + " |",
+        ]
         if fails is not None:
-            lines.append("| failures (median %) | " + " | ".join(f"{100 * v:.1f}" for v in fails.median) + " |")
+            lines.append(
+                "| failures (median %) | " + " | ".join(f"{100 * v:.1f}" for v in fails.median) + " |"
+            )
     if pid:
-        lines += ["", "PID on the same test seeds: " + ", ".join(f"{p} {v:.2f}" for p, v in pid.items()) + "."]
-    rate = f"every learner at {args.updates_per_s:g} agent-updates/s" if args.updates_per_s else "the reference rates"
-    lines += ["", f"**The table's cost** (laptop scale, all 30 patients, {args.restarts} restarts, the paper job's "
-                  f"dry run at {rate}, 2 CPUs): {h_flat:.1f} hours at the flattened budget; within "
-                  f"{args.hours:g} hours it affords {afford:,} updates per run "
-                  f"({result['table']['hours_at_affordable']:.1f} h)."]
+        lines += [
+            "",
+            "PID on the same test seeds: " + ", ".join(f"{p} {v:.2f}" for p, v in pid.items()) + ".",
+        ]
+    rate = (
+        f"every learner at {args.updates_per_s:g} agent-updates/s"
+        if args.updates_per_s
+        else "the reference rates"
+    )
+    lines += [
+        "",
+        f"**The table's cost** (laptop scale, all 30 patients, {args.restarts} restarts, the paper job's "
+        f"dry run at {rate}, 2 CPUs): {h_flat:.1f} hours at the flattened budget; within "
+        f"{args.hours:g} hours it affords {afford:,} updates per run "
+        f"({result['table']['hours_at_affordable']:.1f} h).",
+    ]
     if afford < budget["updates"]:
-        lines.append(f"At {afford:,} the curve's moving median validation risk is {val_lost:+.2f} above the "
-                     f"flattened budget's, the test median {test_lost:+.2f}.")
+        lines.append(
+            f"At {afford:,} the curve's moving median validation risk is {val_lost:+.2f} above the "
+            f"flattened budget's, the test median {test_lost:+.2f}."
+        )
     atomic_write_text(args.out / "README.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
-    print(f"runs={len(runs)} epochs={len(val.epochs)} flat_updates={budget['updates']} flat={budget['flat']} "
-          f"afford_updates={afford} hours_at_flat={h_flat:.2f} val_lost={val_lost:.3f} test_lost={test_lost:.3f}")
+    print(
+        f"runs={len(runs)} epochs={len(val.epochs)} flat_updates={budget['updates']} flat={budget['flat']} "
+        f"afford_updates={afford} hours_at_flat={h_flat:.2f} val_lost={val_lost:.3f} test_lost={test_lost:.3f}"
+    )
     return 0
 
 

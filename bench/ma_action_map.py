@@ -17,6 +17,7 @@ Prints a markdown table (cells: median risk (IQR) / lowest BG of all rollouts mg
 % of rollouts with a failure, min BG < 5), then one summary line: the median risk over the
 three patients' rollouts and the failure rate per (preset, map, a).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,10 +37,12 @@ from glucorl.simulation.simulator import Simulator
 PATIENTS = ("child#001", "adolescent#004", "adult#001")
 ACTIONS = (-0.2, 0.0, 0.2)
 #: (preset, map) -> the settings beside make_config(preset, "rl-ma")
-MAPS = {("paper", "authors"): {},
-        ("paper", "floored"): {"env.ma_map": "floored"},
-        ("laptop", "authors"): {},
-        ("laptop", "floored"): {"env.ma_map": "floored", "env.residual_basal": True}}
+MAPS = {
+    ("paper", "authors"): {},
+    ("paper", "floored"): {"env.ma_map": "floored"},
+    ("laptop", "authors"): {},
+    ("laptop", "floored"): {"env.ma_map": "floored", "env.residual_basal": True},
+}
 
 
 class ConstantAction:
@@ -60,9 +63,8 @@ class ConstantAction:
 
 def cell(m: dict[str, np.ndarray], rows: np.ndarray) -> str:
     q25, med, q75 = np.percentile(m["risk"][rows], [25, 50, 75])
-    low = max(float(m["min_bg"][rows].min()), 0.0)   # an overdose ends a hair below 0 mg/dL
-    return (f"{med:.2f} ({q25:.2f}-{q75:.2f}) / {low:.0f} / "
-            f"{100 * m['failure'][rows].mean():.0f}")
+    low = max(float(m["min_bg"][rows].min()), 0.0)  # an overdose ends a hair below 0 mg/dL
+    return f"{med:.2f} ({q25:.2f}-{q75:.2f}) / {low:.0f} / {100 * m['failure'][rows].mean():.0f}"
 
 
 def main() -> None:
@@ -72,32 +74,48 @@ def main() -> None:
     args = ap.parse_args()
     seeds = seeds_for_test(0, args.rollouts)
     t0 = time.perf_counter()
-    lines = ["| preset (ω_b) | map | a | " + " | ".join(PATIENTS) + " |",
-             "|---|---|---|" + "---|" * len(PATIENTS)]
+    lines = [
+        "| preset (ω_b) | map | a | " + " | ".join(PATIENTS) + " |",
+        "|---|---|---|" + "---|" * len(PATIENTS),
+    ]
     summary = []
     for (preset, name), settings in MAPS.items():
         cfg = make_config(preset, "rl-ma", **settings)
         names = [p for _ in ACTIONS for p in PATIENTS for _ in seeds]
         acts = np.repeat(ACTIONS, len(PATIENTS) * len(seeds))
-        m = run_rollouts(lambda sim: ConstantAction(sim, cfg.env, acts), names,
-                         seeds * len(ACTIONS) * len(PATIENTS), protocol_of(cfg), args.days).metrics()
+        m = run_rollouts(
+            lambda sim: ConstantAction(sim, cfg.env, acts),
+            names,
+            seeds * len(ACTIONS) * len(PATIENTS),
+            protocol_of(cfg),
+            args.days,
+        ).metrics()
         for a in ACTIONS:
             mine = acts == a
             cells = [cell(m, mine & (np.array(names) == p)) for p in PATIENTS]
-            lines.append(f"| {preset} ({cfg.env.action_scale:g}·basal) | {name} | {a:+.1f} | "
-                         + " | ".join(cells) + " |")
-            summary.append(f"{preset}/{name}/a={a:+.1f}: risk={np.median(m['risk'][mine]):.2f} "
-                           f"fail={100 * m['failure'][mine].mean():.0f}%")
+            lines.append(
+                f"| {preset} ({cfg.env.action_scale:g}·basal) | {name} | {a:+.1f} | "
+                + " | ".join(cells)
+                + " |"
+            )
+            summary.append(
+                f"{preset}/{name}/a={a:+.1f}: risk={np.median(m['risk'][mine]):.2f} "
+                f"fail={100 * m['failure'][mine].mean():.0f}%"
+            )
     cfg = make_config("paper", "rl-ma")
     names = [p for p in PATIENTS for _ in seeds]
-    ref = run_rollouts(lambda sim: make_controller("pidma", sim), names, seeds * len(PATIENTS),
-                       protocol_of(cfg), args.days).metrics()
-    lines.append("| PID-MA (reference) | | | "
-                 + " | ".join(cell(ref, np.array(names) == p) for p in PATIENTS) + " |")
+    ref = run_rollouts(
+        lambda sim: make_controller("pidma", sim), names, seeds * len(PATIENTS), protocol_of(cfg), args.days
+    ).metrics()
+    lines.append(
+        "| PID-MA (reference) | | | " + " | ".join(cell(ref, np.array(names) == p) for p in PATIENTS) + " |"
+    )
     summary.append(f"pidma: risk={np.median(ref['risk']):.2f} fail={100 * ref['failure'].mean():.0f}%")
-    print(f"{args.rollouts} test rollouts x {args.days:g} days per patient and action, paper protocol; "
-          f"cells: median risk (IQR) / lowest BG (mg/dL) / % failure (min BG < 5); "
-          f"{time.perf_counter() - t0:.0f} s\n")
+    print(
+        f"{args.rollouts} test rollouts x {args.days:g} days per patient and action, paper protocol; "
+        f"cells: median risk (IQR) / lowest BG (mg/dL) / % failure (min BG < 5); "
+        f"{time.perf_counter() - t0:.0f} s\n"
+    )
     print("\n".join(lines))
     print()
     print("summary: " + "; ".join(summary))

@@ -13,6 +13,7 @@ agent-updates/s, each patient's RL / PID / BB median test risk and RL failures, 
 whether the goal held (RL below PID on every patient, no RL failure). Last line:
 ``runs=N goal=G below_pid_all=… no_failure=… unsafe=…``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,8 +32,9 @@ NOISE = re.compile(r"^WARNING: Location .* is ignored.*\n", re.M)
 def run_once(k: int, out: Path, keep: bool, timeout_s: float) -> dict:
     clone = Path(tempfile.mkdtemp(prefix="glucorl-make-run-"))
     subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True)
-    commit = subprocess.run(["git", "-C", str(clone), "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True, check=True).stdout.strip()
+    commit = subprocess.run(
+        ["git", "-C", str(clone), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
+    ).stdout.strip()
     t0 = time.monotonic()
     try:
         p = subprocess.run(["make", "run"], cwd=clone, capture_output=True, text=True, timeout=timeout_s)
@@ -57,10 +59,15 @@ def run_once(k: int, out: Path, keep: bool, timeout_s: float) -> dict:
                 shutil.copy(f, dest / slug / f"epochs_{f.parent.name}.json")
             screen = sel.get("screen") or {}
             row["patients"][patient] = {
-                "rl": methods["rl-scratch"]["risk_median"], "pid": methods["pid"]["risk_median"],
-                "bb": methods["bb"]["risk_median"], "rl_fail": methods["rl-scratch"]["fail_rate"],
-                "restart": sel["restart"], "epoch": sel["epoch"], "safe": sel.get("safe", True),
-                "screened": len(screen.get("candidates", []))}
+                "rl": methods["rl-scratch"]["risk_median"],
+                "pid": methods["pid"]["risk_median"],
+                "bb": methods["bb"]["risk_median"],
+                "rl_fail": methods["rl-scratch"]["fail_rate"],
+                "restart": sel["restart"],
+                "epoch": sel["epoch"],
+                "safe": sel.get("safe", True),
+                "screened": len(screen.get("candidates", [])),
+            }
         rate = re.findall(r"(\d+) agent-updates/s", text)
         row["agent_updates_per_s"] = int(rate[-1]) if rate else None
         ups = re.findall(r"([\d,]+) updates per run( \(stopped by the --minutes cap\))?", text)
@@ -76,24 +83,39 @@ def run_once(k: int, out: Path, keep: bool, timeout_s: float) -> dict:
 def goal(row: dict) -> tuple[bool, bool, bool]:
     """(RL below PID on every patient, no RL failure, every pick safe)."""
     ps = row["patients"].values()
-    return (bool(ps) and all(v["rl"] < v["pid"] for v in ps), bool(ps) and all(v["rl_fail"] == 0 for v in ps),
-            all(v["safe"] for v in ps))
+    return (
+        bool(ps) and all(v["rl"] < v["pid"] for v in ps),
+        bool(ps) and all(v["rl_fail"] == 0 for v in ps),
+        all(v["safe"] for v in ps),
+    )
 
 
 def write_table(rows: list[dict], out: Path, argv: str) -> None:
-    lines = ["# `make run` from fresh clones", "", f"`python3 bench/make_run_repeat.py {argv}`: each run a fresh "
-             "clone of the commit, `make run` there (install included), one after the other.", "",
-             "| run | commit | wall (min) | updates per run | agent-updates/s | patient: RL / PID / BB (RL % fail; "
-             "restart, epoch, screened, safe) | RL below PID on every patient | no RL failure |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "# `make run` from fresh clones",
+        "",
+        f"`python3 bench/make_run_repeat.py {argv}`: each run a fresh "
+        "clone of the commit, `make run` there (install included), one after the other.",
+        "",
+        "| run | commit | wall (min) | updates per run | agent-updates/s | patient: RL / PID / BB (RL % fail; "
+        "restart, epoch, screened, safe) | RL below PID on every patient | no RL failure |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
-        cells = "<br>".join(f"{p}: {v['rl']:.2f} / {v['pid']:.2f} / {v['bb']:.2f} ({v['rl_fail']:.0f} %; r{v['restart']}, "
-                            f"ep {v['epoch']}, {v['screened']} screened, {'safe' if v['safe'] else 'UNSAFE'})"
-                            for p, v in r["patients"].items()) or f"no result (exit {r['rc']})"
+        cells = (
+            "<br>".join(
+                f"{p}: {v['rl']:.2f} / {v['pid']:.2f} / {v['bb']:.2f} ({v['rl_fail']:.0f} %; r{v['restart']}, "
+                f"ep {v['epoch']}, {v['screened']} screened, {'safe' if v['safe'] else 'UNSAFE'})"
+                for p, v in r["patients"].items()
+            )
+            or f"no result (exit {r['rc']})"
+        )
         below, nofail, _ = goal(r)
         ups = f"{r['updates']:,}" + (" (cap)" if r.get("capped") else "") if r.get("updates") else "–"
-        lines.append(f"| {r['run']} | {r['commit']} | {r['wall_min']:.1f} | {ups} | {r.get('agent_updates_per_s') or '–'} | "
-                     f"{cells} | {'yes' if below else 'no'} | {'yes' if nofail else 'no'} |")
+        lines.append(
+            f"| {r['run']} | {r['commit']} | {r['wall_min']:.1f} | {ups} | {r.get('agent_updates_per_s') or '–'} | "
+            f"{cells} | {'yes' if below else 'no'} | {'yes' if nofail else 'no'} |"
+        )
     (out / "README.md").write_text("\n".join(lines) + "\n")
 
 
@@ -113,8 +135,10 @@ def main() -> None:
         write_table(rows, args.out, argv)
         print(f"run {k}: {rows[-1]['patients'] or rows[-1]['rc']}", flush=True)
     g = [goal(r) for r in rows]
-    print(f"runs={len(rows)} goal={sum(a and b for a, b, _ in g)} below_pid_all={sum(a for a, _, _ in g)} "
-          f"no_failure={sum(b for _, b, _ in g)} unsafe={sum(not c for _, _, c in g)}")
+    print(
+        f"runs={len(rows)} goal={sum(a and b for a, b, _ in g)} below_pid_all={sum(a for a, _, _ in g)} "
+        f"no_failure={sum(b for _, b, _ in g)} unsafe={sum(not c for _, _, c in g)}"
+    )
 
 
 if __name__ == "__main__":

@@ -32,6 +32,7 @@ without the context [2, 48], with it as the MLP reads it (103 inputs), and with 
 flattened whole (9 × 48 = 432 inputs: what reading it naively would cost).
 Last line: key=value figures.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -54,17 +55,53 @@ FT_JOBS = {"finetune": [], "finetune-paper-reward": ["--set", "env.reward=paper"
 def jobs(out: Path, minutes: float, ft_epochs: int, restart_minutes: float = 25.0) -> dict[str, list[str]]:
     base = ["train", "--method", "rl-pop", "--preset", "laptop", "--minutes", f"{minutes:g}", "--quiet"]
     held = ["--train-patients", "heldin", "--test-patients", "heldout"]
-    return {"all30": base + ["--out", str(out / "all30")],
-            "heldout": base + held + ["--out", str(out / "heldout")],
-            "heldout-nocontext": base + held + ["--set", "env.context=false", "--out", str(out / "heldout-nocontext")],
-            **{f"restarts-context-{v}": ["train", "--method", "rl-pop", "--preset", "laptop", "--minutes",
-                                         f"{restart_minutes:g}", "--restarts", "3", "--quiet", *held,
-                                         "--set", f"env.context={'true' if v == 'on' else 'false'}",
-                                         "--out", str(out / f"restarts-context-{v}")] for v in ("on", "off")},
-            **{name: ["train", "--method", "rl-trans", "--preset", "laptop", "--patients", ",".join(FINETUNE),
-                      "--epochs", str(ft_epochs), "--source-checkpoint", "SOURCE", "--quiet", *extra,
-                      "--out", str(out / name)]
-               for name, extra in FT_JOBS.items()}}
+    return {
+        "all30": base + ["--out", str(out / "all30")],
+        "heldout": base + held + ["--out", str(out / "heldout")],
+        "heldout-nocontext": base
+        + held
+        + ["--set", "env.context=false", "--out", str(out / "heldout-nocontext")],
+        **{
+            f"restarts-context-{v}": [
+                "train",
+                "--method",
+                "rl-pop",
+                "--preset",
+                "laptop",
+                "--minutes",
+                f"{restart_minutes:g}",
+                "--restarts",
+                "3",
+                "--quiet",
+                *held,
+                "--set",
+                f"env.context={'true' if v == 'on' else 'false'}",
+                "--out",
+                str(out / f"restarts-context-{v}"),
+            ]
+            for v in ("on", "off")
+        },
+        **{
+            name: [
+                "train",
+                "--method",
+                "rl-trans",
+                "--preset",
+                "laptop",
+                "--patients",
+                ",".join(FINETUNE),
+                "--epochs",
+                str(ft_epochs),
+                "--source-checkpoint",
+                "SOURCE",
+                "--quiet",
+                *extra,
+                "--out",
+                str(out / name),
+            ]
+            for name, extra in FT_JOBS.items()
+        },
+    }
 
 
 def _done(folder: Path) -> bool:
@@ -115,49 +152,74 @@ def per_patient(job: Path) -> dict[str, dict]:
 
 
 def _median(pp: dict[str, dict], method: str, patients=None) -> float:
-    return statistics.median(v[method]["risk_median"] for p, v in pp.items()
-                             if method in v and (patients is None or p in patients))
+    return statistics.median(
+        v[method]["risk_median"] for p, v in pp.items() if method in v and (patients is None or p in patients)
+    )
 
 
 def training(job: Path) -> dict:
     recs = JobFolder(job).run(POPULATION, 0).records()
     sel = _selection(job)
-    return {"epochs": len(recs), "updates": recs[-1]["updates"], "minutes": recs[-1]["wall_minutes"],
-            "selected_epoch": sel["epoch"], "rule": sel["rule"]}
+    return {
+        "epochs": len(recs),
+        "updates": recs[-1]["updates"],
+        "minutes": recs[-1]["wall_minutes"],
+        "selected_epoch": sel["epoch"],
+        "rule": sel["rule"],
+    }
 
 
 def describe(name: str, job: Path, scratch: dict[str, dict] | None) -> dict[str, float]:
-    summary = json.loads(JobFolder(job).summary.read_text())   # written by the job's report
+    summary = json.loads(JobFolder(job).summary.read_text())  # written by the job's report
     pp, table, medians = summary["patients"], summary["table"]["all"], summary["median_of_patient_medians"]
     t = training(job)
     patients = list(pp)
-    print(f"\n## {name}: {len(patients)} test patients; trained {t['minutes']:.1f} min, {t['epochs']} "
-          f"epochs, {t['updates']} updates; selected epoch {t['selected_epoch']} ({t['rule']})")
+    print(
+        f"\n## {name}: {len(patients)} test patients; trained {t['minutes']:.1f} min, {t['epochs']} "
+        f"epochs, {t['updates']} updates; selected epoch {t['selected_epoch']} ({t['rule']})"
+    )
     print("Table-1 layout (rollouts pooled): method, risk median (IQR), % failure, Mood p vs PID")
     for m, e in table.items():
         r = e["risk"]
-        print(f"  {m:>7}: {r['median']:.2f} ({r['q25']:.2f}-{r['q75']:.2f}), {e['fail_rate']:.2f}% failure, "
-              f"p vs PID {e.get('mood_p_vs_pid', float('nan')):.3g}")
-    print("median over patients of each patient's median risk: group  n  RL-Pop  PID  BB" +
-          ("  RL-Scratch" if scratch else ""))
+        print(
+            f"  {m:>7}: {r['median']:.2f} ({r['q25']:.2f}-{r['q75']:.2f}), {e['fail_rate']:.2f}% failure, "
+            f"p vs PID {e.get('mood_p_vs_pid', float('nan')):.3g}"
+        )
+    print(
+        "median over patients of each patient's median risk: group  n  RL-Pop  PID  BB"
+        + ("  RL-Scratch" if scratch else "")
+    )
     for g, v in medians.items():
         row = [v[m] for m in ("rl-pop", "pid", "bb")]
         if scratch:  # the per-patient job's medians over the same patients
-            row.append(_median(scratch, "rl-scratch", [p for p in patients if g == "all" or p.startswith(g + "#")]))
+            row.append(
+                _median(scratch, "rl-scratch", [p for p in patients if g == "all" or p.startswith(g + "#")])
+            )
         print(f"  {g:>10}  {v['n_patients']:2d}  " + "  ".join(f"{x:.2f}" for x in row))
     wins = sum(pp[p]["rl-pop"]["risk_median"] < pp[p]["pid"]["risk_median"] for p in patients)
     fails = {m: sum(pp[p][m]["fail_rate"] > 0 for p in patients) for m in ("rl-pop", "pid", "bb")}
-    print(f"RL-Pop's median risk is below PID's on {wins} of {len(patients)} patients; patients with "
-          f"any failure: RL-Pop {fails['rl-pop']}, PID {fails['pid']}, BB {fails['bb']}")
-    return {"median": medians["all"]["rl-pop"], "pid": medians["all"]["pid"], "wins": wins,
-            "n": len(patients), "fail": table["rl-pop"]["fail_rate"]}
+    print(
+        f"RL-Pop's median risk is below PID's on {wins} of {len(patients)} patients; patients with "
+        f"any failure: RL-Pop {fails['rl-pop']}, PID {fails['pid']}, BB {fails['bb']}"
+    )
+    return {
+        "median": medians["all"]["rl-pop"],
+        "pid": medians["all"]["pid"],
+        "wins": wins,
+        "n": len(patients),
+        "fail": table["rl-pop"]["fail_rate"],
+    }
 
 
-def finetune(out: Path, name: str, scratch: dict[str, dict] | None, solo: Path | None) -> dict[str, list[float]]:
+def finetune(
+    out: Path, name: str, scratch: dict[str, dict] | None, solo: Path | None
+) -> dict[str, list[float]]:
     held = per_patient(out / "heldout")
     sel = per_patient(out / name)
-    print(f"\n## {name}: from heldout's policy (epoch 0: the policy itself, never trained on the "
-          f"patient); median test risk after N epochs, and at the epoch its validation selects")
+    print(
+        f"\n## {name}: from heldout's policy (epoch 0: the policy itself, never trained on the "
+        f"patient); median test risk after N epochs, and at the epoch its validation selects"
+    )
     print("  patient     " + "  ".join(f"{n:>5}" for n in (0,) + AFTER) + "  selected    PID  RL-Scratch")
     res = {}
     for p in FINETUNE:
@@ -170,8 +232,12 @@ def finetune(out: Path, name: str, scratch: dict[str, dict] | None, solo: Path |
         if solo is not None and p == "adult#001" and (f := JobFolder(solo).patient_summary(p)).exists():
             s = json.loads(f.read_text())["methods"]["rl-scratch"]
             ref.append(f"{s['risk']['median']:.2f} (alone)")
-        print(f"  {p:<11} " + "  ".join(f"{v:5.2f}" for v in row) +
-              f"  {sel[p]['rl-trans']['risk_median']:8.2f}  {held[p]['pid']['risk_median']:5.2f}  " + ", ".join(ref))
+        print(
+            f"  {p:<11} "
+            + "  ".join(f"{v:5.2f}" for v in row)
+            + f"  {sel[p]['rl-trans']['risk_median']:8.2f}  {held[p]['pid']['risk_median']:5.2f}  "
+            + ", ".join(ref)
+        )
         res[p] = row + [sel[p]["rl-trans"]["risk_median"]]
     return res
 
@@ -184,12 +250,16 @@ def context_line(out: Path) -> dict[str, float]:
 
     on, off = (report.job_rows(out / n)["rl-pop"] for n in ("heldout", "heldout-nocontext"))
     p = metrics.mood_median_test(on.cols["risk"], off.cols["risk"])
-    best = {n: select_epoch(JobFolder(out / n).run(POPULATION, 0).records())["val_risk"]
-            for n in ("heldout", "heldout-nocontext")}
-    print(f"\n## context on / off (held-out nine, pooled): median risk "
-          f"{statistics.median(on.cols['risk']):.2f} / {statistics.median(off.cols['risk']):.2f}, "
-          f"Mood p = {p:.3g}; best validation risk on the 21: {best['heldout']:.2f} / "
-          f"{best['heldout-nocontext']:.2f}")
+    best = {
+        n: select_epoch(JobFolder(out / n).run(POPULATION, 0).records())["val_risk"]
+        for n in ("heldout", "heldout-nocontext")
+    }
+    print(
+        f"\n## context on / off (held-out nine, pooled): median risk "
+        f"{statistics.median(on.cols['risk']):.2f} / {statistics.median(off.cols['risk']):.2f}, "
+        f"Mood p = {p:.3g}; best validation risk on the 21: {best['heldout']:.2f} / "
+        f"{best['heldout-nocontext']:.2f}"
+    )
     return {"p": p}
 
 
@@ -199,8 +269,10 @@ def restarts_lines(out: Path) -> dict[str, float]:
     from glucorl import metrics, report
     from glucorl.agents.selection import select_epoch
 
-    print("\n## context on / off, 3 restarts each (held-out split): best validation risk per "
-          "restart; the selected restart on the nine unseen patients")
+    print(
+        "\n## context on / off, 3 restarts each (held-out split): best validation risk per "
+        "restart; the selected restart on the nine unseen patients"
+    )
     figs, rows = {}, {}
     for v in ("on", "off"):
         job = out / f"restarts-context-{v}"
@@ -214,11 +286,13 @@ def restarts_lines(out: Path) -> dict[str, float]:
         pp = per_patient(job)
         med = _median(pp, "rl-pop")
         shown = " / ".join("none passed the filter" if b != b else f"{b:.2f}" for b in best)
-        print(f"  context {v:>3}: validation {shown} ({t['epochs']} epochs, "
-              f"{t['updates']} updates per restart); test median of medians {med:.2f}, pooled "
-              f"{statistics.median(rows[v].cols['risk']):.2f}, below PID on "
-              f"{sum(pp[p]['rl-pop']['risk_median'] < pp[p]['pid']['risk_median'] for p in pp)} of {len(pp)}")
-        figs[f"{v}_val_mean"] = statistics.mean(b for b in best if b == b)   # over the restarts that passed
+        print(
+            f"  context {v:>3}: validation {shown} ({t['epochs']} epochs, "
+            f"{t['updates']} updates per restart); test median of medians {med:.2f}, pooled "
+            f"{statistics.median(rows[v].cols['risk']):.2f}, below PID on "
+            f"{sum(pp[p]['rl-pop']['risk_median'] < pp[p]['pid']['risk_median'] for p in pp)} of {len(pp)}"
+        )
+        figs[f"{v}_val_mean"] = statistics.mean(b for b in best if b == b)  # over the restarts that passed
         figs[f"{v}_test"] = med
     p = metrics.mood_median_test(rows["on"].cols["risk"], rows["off"].cols["risk"])
     print(f"  Mood p (selected policies, pooled test rollouts) = {p:.3g}")
@@ -243,15 +317,23 @@ def learner_rates(seconds: float) -> dict[str, float]:
         params, stats = stacked.init_params(cfg.net, shape, [0])
         sacs[name] = StackedSAC(params, stats, cfg.net, SACConfig(compile="off"), "cpu")
         obs = torch.randn(1, cfg.batch_size, *shape)
-        batches[name] = (TensorDict({"observation": obs, "action": torch.rand(1, cfg.batch_size, 1) * 2 - 1,
-                                     "reward": -torch.rand(1, cfg.batch_size, 1),
-                                     "terminated": torch.zeros(1, cfg.batch_size, 1, dtype=torch.bool),
-                                     "next_observation": torch.randn_like(obs)}, [1, cfg.batch_size]),
-                         torch.randn(1, cfg.batch_size, 1))
+        batches[name] = (
+            TensorDict(
+                {
+                    "observation": obs,
+                    "action": torch.rand(1, cfg.batch_size, 1) * 2 - 1,
+                    "reward": -torch.rand(1, cfg.batch_size, 1),
+                    "terminated": torch.zeros(1, cfg.batch_size, 1, dtype=torch.bool),
+                    "next_observation": torch.randn_like(obs),
+                },
+                [1, cfg.batch_size],
+            ),
+            torch.randn(1, cfg.batch_size, 1),
+        )
     counts = dict.fromkeys(shapes, 0)
     spent = dict.fromkeys(shapes, 0.0)
     t_end = time.perf_counter() + seconds * len(shapes)
-    while time.perf_counter() < t_end:   # interleaved, so that a noisy second hits all three
+    while time.perf_counter() < t_end:  # interleaved, so that a noisy second hits all three
         for name in shapes:
             t0 = time.perf_counter()
             for _ in range(20):
@@ -278,9 +360,11 @@ def main() -> None:
         r = learner_rates(args.seconds)
         for name, v in r.items():
             print(f"{name:>18}: {v:6.1f} updates/s")
-        print(" ".join(f"{k}={v:.1f}" for k, v in r.items()) +
-              f" context_over_no_context={r['context'] / r['no_context']:.2f}"
-              f" context_over_flattened={r['context'] / r['context_flattened']:.2f}")
+        print(
+            " ".join(f"{k}={v:.1f}" for k, v in r.items())
+            + f" context_over_no_context={r['context'] / r['no_context']:.2f}"
+            f" context_over_flattened={r['context'] / r['context_flattened']:.2f}"
+        )
         return
     if not args.report_only:
         run_missing(args.out, args.minutes, args.finetune_epochs, args.parallel, args.restart_minutes)
@@ -293,8 +377,12 @@ def main() -> None:
         figs["context"] = context_line(args.out)
     if all(_done(args.out / f"restarts-context-{v}") for v in ("on", "off")):
         figs["restarts"] = restarts_lines(args.out)
-    ft = {f"{name}_{p}": row for name in FT_JOBS if _done(args.out / name)
-          for p, row in finetune(args.out, name, scratch, args.solo).items()}
+    ft = {
+        f"{name}_{p}": row
+        for name in FT_JOBS
+        if _done(args.out / name)
+        for p, row in finetune(args.out, name, scratch, args.solo).items()
+    }
     line = []
     for name, f in figs.items():
         if name == "context":
@@ -303,8 +391,12 @@ def main() -> None:
         if name == "restarts":
             line += [f"restarts_{k}={v:.2f}" for k, v in f.items()]
             continue
-        line += [f"{name}_median={f['median']:.2f}", f"{name}_pid={f['pid']:.2f}",
-                 f"{name}_wins={f['wins']}/{f['n']}", f"{name}_fail={f['fail']:.2f}"]
+        line += [
+            f"{name}_median={f['median']:.2f}",
+            f"{name}_pid={f['pid']:.2f}",
+            f"{name}_wins={f['wins']}/{f['n']}",
+            f"{name}_fail={f['fail']:.2f}",
+        ]
     for p, row in ft.items():
         line += [f"{p}=" + "/".join(f"{v:.2f}" for v in row)]
     print("\n" + " ".join(line))

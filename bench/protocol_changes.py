@@ -11,6 +11,7 @@ of the methods it touches (30 patients x 100 test rollouts x 10 days, the same s
 
 Last line: old_bb=... old_pid=... old_pidma=... new_bb=... new_pid=... new_pidma=... (median risk)
 """
+
 from __future__ import annotations
 
 import argparse
@@ -45,12 +46,19 @@ def controllers():
 
 #: (change, warm-up, [(method, before, after)])
 CHANGES = [
-    ("start: stored state at t=1440 instead of a simulated BB day", None,
-     [("BB", "bb-noisy", "bb-noisy"), ("PID", "pid-old", "pid-old"), ("PID-MA", "pidma-old", "pidma-old")]),
+    (
+        "start: stored state at t=1440 instead of a simulated BB day",
+        None,
+        [("BB", "bb-noisy", "bb-noisy"), ("PID", "pid-old", "pid-old"), ("PID-MA", "pidma-old", "pidma-old")],
+    ),
     ("BB: ideal instead of carb errors + missed boluses", "simulated", [("BB", "bb-noisy", "bb")]),
     ("PID: setpoint 140 instead of 120", "simulated", [("PID", "pid-old", "pid-setpoint")]),
     ("PID: basal rate added", "simulated", [("PID", "pid-old", "pid-basal")]),
-    ("PID: previous error 0 at reset (kd*e at the first step)", "simulated", [("PID", "pid-old", "pid-prev0")]),
+    (
+        "PID: previous error 0 at reset (kd*e at the first step)",
+        "simulated",
+        [("PID", "pid-old", "pid-prev0")],
+    ),
     ("PID: all three (the paper's PID form)", "simulated", [("PID", "pid-old", "pid")]),
     ("PID-MA: the paper's PID form", "simulated", [("PID-MA", "pidma-old", "pidma-pidform")]),
     ("PID-MA: the authors' announced-bolus rule", "simulated", [("PID-MA", "pidma-old", "pidma-rule")]),
@@ -74,9 +82,12 @@ def main() -> None:
             t = time.perf_counter()
             protocol = get_protocol("paper", warmup=warmup)
             m = run_rollouts(make[method], rows_p, rows_s, protocol, args.days).metrics()
-            cache[method, warmup] = {"risk": float(np.median(m["risk"])), "eu": float(np.median(m["eu"])),
-                                     "hyper": float(np.median(m["hyper"])),
-                                     "fail": float(100 * np.mean(m["failure"]))}
+            cache[method, warmup] = {
+                "risk": float(np.median(m["risk"])),
+                "eu": float(np.median(m["eu"])),
+                "hyper": float(np.median(m["hyper"])),
+                "fail": float(100 * np.mean(m["failure"])),
+            }
             print(f"  ({method}, {warmup}: {time.perf_counter() - t:.0f} s)", flush=True)
         return cache[method, warmup]
 
@@ -86,18 +97,27 @@ def main() -> None:
         for label, before, after in pairs:
             a = figures(before, "simulated")
             b = figures(after, warmup or "stored")
-            lines.append(f"| {change} | {label} | {a['risk']:.2f} → {b['risk']:.2f} | "
-                         f"{a['eu']:.1f} → {b['eu']:.1f} | {a['hyper']:.1f} → {b['hyper']:.1f} | "
-                         f"{a['fail']:.2f} → {b['fail']:.2f} |")
-    print("\n| change (alone, on the protocol before the fix) | method | median risk | % eu 70-180 "
-          "| % hyper > 180 | % failure |\n|---|---|---|---|---|---|")
+            lines.append(
+                f"| {change} | {label} | {a['risk']:.2f} → {b['risk']:.2f} | "
+                f"{a['eu']:.1f} → {b['eu']:.1f} | {a['hyper']:.1f} → {b['hyper']:.1f} | "
+                f"{a['fail']:.2f} → {b['fail']:.2f} |"
+            )
+    print(
+        "\n| change (alone, on the protocol before the fix) | method | median risk | % eu 70-180 "
+        "| % hyper > 180 | % failure |\n|---|---|---|---|---|---|"
+    )
     print("\n".join(lines))
-    old = {k: figures(m, "simulated")["risk"] for k, m in (("bb", "bb-noisy"), ("pid", "pid-old"),
-                                                            ("pidma", "pidma-old"))}
+    old = {
+        k: figures(m, "simulated")["risk"]
+        for k, m in (("bb", "bb-noisy"), ("pid", "pid-old"), ("pidma", "pidma-old"))
+    }
     new = {k: figures(k, "stored")["risk"] for k in ("bb", "pid", "pidma")}
     print(f"\n{time.perf_counter() - t0:.0f} s in all")
-    print(" ".join(f"old_{k}={v:.2f}" for k, v in old.items()) + " "
-          + " ".join(f"new_{k}={v:.2f}" for k, v in new.items()))
+    print(
+        " ".join(f"old_{k}={v:.2f}" for k, v in old.items())
+        + " "
+        + " ".join(f"new_{k}={v:.2f}" for k, v in new.items())
+    )
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ browser from the file alone (self-contained, offline); writes a screenshot of th
 Needs a headless Chromium (``apt-get install chromium-headless-shell`` on Debian).
 Last line: figures_ok=… figures=… files=…
 """
+
 from __future__ import annotations
 
 import argparse

@@ -9,6 +9,7 @@ Prints a row per patient (lowest BG and failures of PID and BB for each length) 
 ``rollouts=100 pid_pass_2d=… bb_pass_2d=… pid_pass_10d=… bb_pass_10d=… seconds=…``
 (patients of the 30 on which the baseline would pass the screen).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -49,8 +50,11 @@ def main() -> None:
     seconds = time.perf_counter() - t0
     for p, cells in rows.items():
         print(f"{p:16s} " + " | ".join(cells))
-    print(f"rollouts={args.rollouts} " + " ".join(f"{k}={v}" for k, v in passes.items())
-          + f" patients={len(names)} seconds={seconds:.0f}")
+    print(
+        f"rollouts={args.rollouts} "
+        + " ".join(f"{k}={v}" for k, v in passes.items())
+        + f" patients={len(names)} seconds={seconds:.0f}"
+    )
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ Last line: patient_minutes_per_s=... ratio_vs_simglucose=... batch=... threads=.
 (the first dtype, float64 by default, best batch >= 3,000; threads: the kernel's OpenMP
 threads at that batch, 0 off the CPU).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,16 +33,27 @@ from glucorl.simulation.simulator import SimConfig, Simulator
 
 def bytes_per_row(sim: Simulator) -> float:
     """Memory the simulator holds per rollout (tensors and noise buffers), bytes."""
-    tensors = [sim.x, sim.eat, sim.params, sim.t, sim.reading, sim.basal, sim._ptr, sim._next_add,
-               *sim._hist.values(), *vars(sim.plan).values()]
+    tensors = [
+        sim.x,
+        sim.eat,
+        sim.params,
+        sim.t,
+        sim.reading,
+        sim.basal,
+        sim._ptr,
+        sim._next_add,
+        *sim._hist.values(),
+        *vars(sim.plan).values(),
+    ]
     total = sum(t.element_size() * t.nelement() for t in tensors)
-    noise = getattr(sim.noise, "base", sim.noise)   # a tiled batch's noise: its base rows'
+    noise = getattr(sim.noise, "base", sim.noise)  # a tiled batch's noise: its base rows'
     total += noise._buf.nbytes + 3 * 8 * len(noise._start)
     return total / len(sim)
 
 
-def measure(batch: int, dtype: str, seconds: float, device: str = "cpu",
-            distinct: int | None = None) -> tuple[float, float]:
+def measure(
+    batch: int, dtype: str, seconds: float, device: str = "cpu", distinct: int | None = None
+) -> tuple[float, float]:
     """(patient-minutes/s, bytes per row) of ``batch`` rows stepped for ``seconds``; beyond
     ``distinct`` rows the batch is copies of the first ``distinct`` (Simulator.tiled: the
     copies' CGM noise is drawn once; what a batch of a million rows on a GPU needs, where
@@ -49,7 +61,9 @@ def measure(batch: int, dtype: str, seconds: float, device: str = "cpu",
     names = patient_table.table().all_names()
     n = batch if distinct is None or batch <= distinct else distinct
     rows = [names[i % 30] for i in range(n)]
-    sim = Simulator(patient_table.table().rows(rows), list(range(n)), SimConfig(dtype=dtype, device=device), days=3)
+    sim = Simulator(
+        patient_table.table().rows(rows), list(range(n)), SimConfig(dtype=dtype, device=device), days=3
+    )
     if n < batch:
         if batch % n:
             raise SystemExit(f"error: batch {batch} is not a multiple of --distinct {n}")
@@ -75,27 +89,40 @@ def main() -> None:
     ap.add_argument("--device", default="cpu", help="cpu (the C kernel) or cuda (the torch backend)")
     ap.add_argument("--batches", default="30,3000,30000", help="batch sizes, comma-separated")
     ap.add_argument("--dtypes", default="float64,float32")
-    ap.add_argument("--distinct", type=int, default=None,
-                    help="rows of distinct (patient, seed); larger batches are copies of them")
+    ap.add_argument(
+        "--distinct",
+        type=int,
+        default=None,
+        help="rows of distinct (patient, seed); larger batches are copies of them",
+    )
     args = ap.parse_args()
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} intra-op threads; C kernel "
-          f"{'available' if kernel.available() else 'unavailable (torch backend)'}; device {args.device}")
+    print(
+        f"torch {torch.__version__}, {torch.get_num_threads()} intra-op threads; C kernel "
+        f"{'available' if kernel.available() else 'unavailable (torch backend)'}; device {args.device}"
+    )
     ref = None if args.no_simglucose else _common.simglucose_patient_minutes_per_s(args.simglucose_minutes)
-    print(f"simglucose 0.2.11 (dopri5, 1 patient): {ref:,.0f} patient-minutes/s" if ref else
-          "simglucose: not measured")
+    print(
+        f"simglucose 0.2.11 (dopri5, 1 patient): {ref:,.0f} patient-minutes/s"
+        if ref
+        else "simglucose: not measured"
+    )
     best = (0.0, 0, 0)
     for dtype in args.dtypes.split(","):
         for batch in (int(b) for b in args.batches.split(",")):
             pm, mem = measure(batch, dtype, args.seconds, args.device, args.distinct)
             threads = kernel.threads(batch) if kernel.available() and args.device == "cpu" else 0
             ratio = f"{pm / ref:,.0f}x simglucose" if ref else ""
-            print(f"{dtype} batch {batch:>6}: {pm:>13,.0f} patient-minutes/s  {ratio:>20}  "
-                  f"{mem / 1024:.1f} KiB per rollout  kernel on {threads} OpenMP thread(s)")
+            print(
+                f"{dtype} batch {batch:>6}: {pm:>13,.0f} patient-minutes/s  {ratio:>20}  "
+                f"{mem / 1024:.1f} KiB per rollout  kernel on {threads} OpenMP thread(s)"
+            )
             if dtype == args.dtypes.split(",")[0] and batch >= 3000 and pm > best[0]:
                 best = (pm, batch, threads)
     ratio = best[0] / ref if ref else float("nan")
-    print(f"patient_minutes_per_s={best[0]:.0f} ratio_vs_simglucose={ratio:.0f} batch={best[1]} "
-          f"threads={best[2]}")
+    print(
+        f"patient_minutes_per_s={best[0]:.0f} ratio_vs_simglucose={ratio:.0f} batch={best[1]} "
+        f"threads={best[2]}"
+    )
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ tests (pytest's ``--durations=15``). Each run's output is kept beside it
 (``<out stem>-run<k>.log``, pip's ``Location … is ignored`` noise left out, the clone's
 folder written ``<clone>``). Last line: ``runs=N green=G``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,14 +38,15 @@ DURATIONS = 15
 @dataclasses.dataclass
 class Run:
     """One run of the suite (or of a target)."""
+
     k: int
     commit: str
-    rc: int | None                 # None: killed at --timeout
+    rc: int | None  # None: killed at --timeout
     wall_s: float
     pytest_s: float | None
     counts: dict[str, int]
     failing: list[str]
-    slowest: list[tuple[float, str, str]]   # (seconds, phase, test)
+    slowest: list[tuple[float, str, str]]  # (seconds, phase, test)
     log: str
 
     @property
@@ -85,10 +87,16 @@ def clean(output: str, folder: Path) -> str:
 
 
 def commit_of(folder: Path) -> str:
-    sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=folder, capture_output=True,
-                         text=True, check=True).stdout.strip()
-    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=folder,
-                           capture_output=True, text=True, check=True).stdout.strip()
+    sha = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], cwd=folder, capture_output=True, text=True, check=True
+    ).stdout.strip()
+    dirty = subprocess.run(
+        ["git", "status", "--porcelain", "--untracked-files=no"],
+        cwd=folder,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
     return sha + ("+dirty" if dirty else "")
 
 
@@ -115,13 +123,22 @@ def one(k: int, args) -> Run:
         commit = commit_of(folder)
         print(f"run {k}: {commit}: {cmd.replace(str(ROOT), '.')}", file=sys.stderr, flush=True)
         try:
-            p = subprocess.run(["bash", "-c", cmd], cwd=folder, stdout=subprocess.PIPE,
-                               stderr=subprocess.STDOUT, text=True, timeout=args.timeout)
+            p = subprocess.run(
+                ["bash", "-c", cmd],
+                cwd=folder,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+                timeout=args.timeout,
+            )
             rc, output = p.returncode, p.stdout
         except subprocess.TimeoutExpired as exc:
             rc = None
-            output = (exc.stdout or b"").decode(errors="replace") if isinstance(exc.stdout, bytes) \
+            output = (
+                (exc.stdout or b"").decode(errors="replace")
+                if isinstance(exc.stdout, bytes)
                 else (exc.stdout or "")
+            )
         wall = time.monotonic() - t0
         text = clean(output, folder)
     counts, seconds, failing, slowest = parse(text)
@@ -136,24 +153,31 @@ def minutes(s: float | None) -> str:
 
 def table(runs: list[Run], args, command: str) -> str:
     """The markdown written to ``--out``."""
-    what = ("`make test` in a fresh clone of this checkout's HEAD, each run" if not args.target else
-            f"`pytest {' '.join(args.target)}` " + ("in a fresh clone each run (after `make venv`)"
-                                                    if args.clone else "in this checkout"))
+    what = (
+        "`make test` in a fresh clone of this checkout's HEAD, each run"
+        if not args.target
+        else f"`pytest {' '.join(args.target)}` "
+        + ("in a fresh clone each run (after `make venv`)" if args.clone else "in this checkout")
+    )
     green = sum(r.green for r in runs)
-    out = [f"# {what}: {green} of {len(runs)} green",
-           "",
-           f"{datetime.datetime.now(datetime.timezone.utc):%d %B %Y, %H:%M} UTC, {os.cpu_count()} CPUs, "
-           f"one run after the other. Command:",
-           "",
-           f"    {command}",
-           "",
-           "| run | commit | result | passed | failed | skipped | errors | wall | pytest's time | failing |",
-           "|---|---|---|---|---|---|---|---|---|---|"]
+    out = [
+        f"# {what}: {green} of {len(runs)} green",
+        "",
+        f"{datetime.datetime.now(datetime.timezone.utc):%d %B %Y, %H:%M} UTC, {os.cpu_count()} CPUs, "
+        f"one run after the other. Command:",
+        "",
+        f"    {command}",
+        "",
+        "| run | commit | result | passed | failed | skipped | errors | wall | pytest's time | failing |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in runs:
         c = r.counts
-        out.append(f"| {r.k} | {r.commit} | {r.result} | {c.get('passed', 0)} | {c.get('failed', 0)} | "
-                   f"{c.get('skipped', 0)} | {c.get('errors', 0)} | {minutes(r.wall_s)} | "
-                   f"{minutes(r.pytest_s)} | {'<br>'.join(r.failing) or '–'} |")
+        out.append(
+            f"| {r.k} | {r.commit} | {r.result} | {c.get('passed', 0)} | {c.get('failed', 0)} | "
+            f"{c.get('skipped', 0)} | {c.get('errors', 0)} | {minutes(r.wall_s)} | "
+            f"{minutes(r.pytest_s)} | {'<br>'.join(r.failing) or '–'} |"
+        )
     out += ["", f"Slowest {DURATIONS} (pytest's `--durations`), seconds per run:", ""]
     tests: dict[tuple[str, str], dict[int, float]] = {}
     for r in runs:
@@ -165,17 +189,26 @@ def table(runs: list[Run], args, command: str) -> str:
     for test, phase in order:
         cells = [f"{tests[(test, phase)][r.k]:.1f}" if r.k in tests[(test, phase)] else "–" for r in runs]
         out.append(f"| `{test}` | {phase} | " + " | ".join(cells) + " |")
-    out += ["", "(– : not among that run's slowest.) Each run's output: "
-            + ", ".join(f"`{Path(args.out).stem}-run{r.k}.log`" for r in runs) + "."]
+    out += [
+        "",
+        "(– : not among that run's slowest.) Each run's output: "
+        + ", ".join(f"`{Path(args.out).stem}-run{r.k}.log`" for r in runs)
+        + ".",
+    ]
     return "\n".join(out) + "\n"
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--count", type=int, default=3, help="runs, one after the other")
-    ap.add_argument("--target", nargs="+", help="pytest targets instead of `make test` (e.g. tests/test_cluster.py)")
-    ap.add_argument("--clone", action="store_true",
-                    help="with --target: in a fresh clone each run too (without --target always)")
+    ap.add_argument(
+        "--target", nargs="+", help="pytest targets instead of `make test` (e.g. tests/test_cluster.py)"
+    )
+    ap.add_argument(
+        "--clone",
+        action="store_true",
+        help="with --target: in a fresh clone each run too (without --target always)",
+    )
     ap.add_argument("--out", required=True, type=Path, help="the markdown table (its folder is created)")
     ap.add_argument("--timeout", type=float, default=3600, help="seconds a run may take (default 3600)")
     args = ap.parse_args()
@@ -186,9 +219,13 @@ def main() -> int:
         r = one(k, args)
         runs.append(r)
         (args.out.parent / f"{args.out.stem}-run{k}.log").write_text(r.log)
-        args.out.write_text(table(runs, args, command))      # written after each run
-        print(f"run {k}: {r.result}, {r.counts}, {minutes(r.wall_s)}"
-              + (f", failing: {'; '.join(r.failing)}" if r.failing else ""), file=sys.stderr, flush=True)
+        args.out.write_text(table(runs, args, command))  # written after each run
+        print(
+            f"run {k}: {r.result}, {r.counts}, {minutes(r.wall_s)}"
+            + (f", failing: {'; '.join(r.failing)}" if r.failing else ""),
+            file=sys.stderr,
+            flush=True,
+        )
     print(f"runs={len(runs)} green={sum(r.green for r in runs)}")
     return 0 if all(r.green for r in runs) else 1
 

@@ -27,6 +27,7 @@ Last line: ``seconds=… kernel_seconds=… ratio=…x rows=… patient_minutes=
 of every iteration's batches; patient-minutes: rows × days, the warm-up days aside) and, with
 ``--against``, ``old_seconds=… old_ratio=…x speedup=…x same_gains=… max_objective_diff=…``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -55,29 +56,61 @@ def worker(args) -> None:
     _common.check_tree()
     if args.threads:
         torch.set_num_threads(args.threads)
-    if hasattr(patient_table, "read_table"):   # the patients table handed on (issue 35)
+    if hasattr(patient_table, "read_table"):  # the patients table handed on (issue 35)
         table = patient_table.read_table(ROOT / args.patients_file)
         names, given = table.all_names()[: args.patients], {"table": table}
-    else:                                        # a tree of before: the process's patients file
+    else:  # a tree of before: the process's patients file
         names, given = patient_table.use_file(ROOT / args.patients_file)[: args.patients], {}
     forms = ["pid", "pidma"] if args.form == "both" else [args.form]
     with _common.time_in_kernel() as spent:
         t0 = time.perf_counter()
-        result = tuning.tune(names, forms, tuning.training_seeds(args.seeds), args.days,
-                             get_protocol("paper"), grid=tuning.Grid(iterations=args.iterations), **given)
+        result = tuning.tune(
+            names,
+            forms,
+            tuning.training_seeds(args.seeds),
+            args.days,
+            get_protocol("paper"),
+            grid=tuning.Grid(iterations=args.iterations),
+            **given,
+        )
         seconds = time.perf_counter() - t0
-    objectives = [{f"{f}|{p}": np.asarray(v).tolist() for (f, p), v in sc.objective.items()}
-                  for sc in result.scores]
-    print(json.dumps({"seconds": seconds, "kernel_seconds": spent[0], "rows": sum(result.batches),
-                      "threads": torch.get_num_threads(), "gains": result.gains,
-                      "objectives": objectives}), flush=True)
+    objectives = [
+        {f"{f}|{p}": np.asarray(v).tolist() for (f, p), v in sc.objective.items()} for sc in result.scores
+    ]
+    print(
+        json.dumps(
+            {
+                "seconds": seconds,
+                "kernel_seconds": spent[0],
+                "rows": sum(result.batches),
+                "threads": torch.get_num_threads(),
+                "gains": result.gains,
+                "objectives": objectives,
+            }
+        ),
+        flush=True,
+    )
 
 
 def run(tree, args) -> dict:
     """:func:`worker` in a child process, with glucorl from ``tree`` (None: this checkout)."""
-    cmd = [sys.executable, __file__, "--worker", "--patients", str(args.patients),
-           "--patients-file", args.patients_file, "--seeds", str(args.seeds), "--days",
-           str(args.days), "--form", args.form, "--iterations", str(args.iterations)]
+    cmd = [
+        sys.executable,
+        __file__,
+        "--worker",
+        "--patients",
+        str(args.patients),
+        "--patients-file",
+        args.patients_file,
+        "--seeds",
+        str(args.seeds),
+        "--days",
+        str(args.days),
+        "--form",
+        args.form,
+        "--iterations",
+        str(args.iterations),
+    ]
     if args.threads:
         cmd += ["--threads", str(args.threads)]
     env = {k: v for k, v in os.environ.items() if k != _common.TREE_VAR}
@@ -120,21 +153,27 @@ def main() -> None:
         for _ in range(args.repeat):
             if old_tree:
                 old.append(run(old_tree, args))
-                print(f"old ({args.against}): {old[-1]['seconds']:.1f} s, kernel {old[-1]['kernel_seconds']:.1f} s",
-                      flush=True)
+                print(
+                    f"old ({args.against}): {old[-1]['seconds']:.1f} s, kernel {old[-1]['kernel_seconds']:.1f} s",
+                    flush=True,
+                )
             new.append(run(None, args))
             print(f"new: {new[-1]['seconds']:.1f} s, kernel {new[-1]['kernel_seconds']:.1f} s", flush=True)
     best = min(new, key=lambda r: r["seconds"])
     minutes = best["rows"] * args.days * 1440
-    line = (f"seconds={best['seconds']:.1f} kernel_seconds={best['kernel_seconds']:.1f} "
-            f"ratio={best['seconds'] / best['kernel_seconds']:.2f}x rows={best['rows']} "
-            f"patient_minutes={minutes:.3g} threads={best['threads']}")
+    line = (
+        f"seconds={best['seconds']:.1f} kernel_seconds={best['kernel_seconds']:.1f} "
+        f"ratio={best['seconds'] / best['kernel_seconds']:.2f}x rows={best['rows']} "
+        f"patient_minutes={minutes:.3g} threads={best['threads']}"
+    )
     if old:
         ref = min(old, key=lambda r: r["seconds"])
         same, diff = compare(ref, best)
-        line += (f" old_seconds={ref['seconds']:.1f} old_ratio={ref['seconds'] / ref['kernel_seconds']:.2f}x "
-                 f"speedup={ref['seconds'] / best['seconds']:.2f}x same_gains={same} "
-                 f"max_objective_diff={diff:.3g}")
+        line += (
+            f" old_seconds={ref['seconds']:.1f} old_ratio={ref['seconds'] / ref['kernel_seconds']:.2f}x "
+            f"speedup={ref['seconds'] / best['seconds']:.2f}x same_gains={same} "
+            f"max_objective_diff={diff:.3g}"
+        )
     print(line, flush=True)
 
 

@@ -18,6 +18,7 @@ learner), so the share says how far behind the records fall, not what training l
 Last line: ``k=6 epoch_s=… val4_s=… val16_s=… val32_s=… val64_s=… screen2d_s=… screen10d_s=…``
 and the same for each K.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -57,14 +58,20 @@ def main() -> None:
         runs = [(names[k % len(names)], k // len(names)) for k in range(K)]
         fig = {"epoch_s": epoch_s}
         evaluate.validate(weights, dataclasses.replace(cfg, val_rollouts=1), runs[:1], 0)  # warm-up
-        print(f"K={K}: {rate:.0f} agent-updates/s, one epoch ({cfg.epoch_frames} frames × utd {cfg.utd} "
-              f"per run) {epoch_s:.1f} s of training", flush=True)
+        print(
+            f"K={K}: {rate:.0f} agent-updates/s, one epoch ({cfg.epoch_frames} frames × utd {cfg.utd} "
+            f"per run) {epoch_s:.1f} s of training",
+            flush=True,
+        )
         for n in (4, 16, 32, 64):
             c = dataclasses.replace(cfg, val_rollouts=n)
             s = timed(lambda: evaluate.validate(weights, c, runs, 1))
             fig[f"val{n}_s"] = s
-            print(f"  validation {n:>2} × {c.val_days:g} days per run: {s:6.2f} s ({100 * s / epoch_s:.1f} % of the "
-                  f"epoch)", flush=True)
+            print(
+                f"  validation {n:>2} × {c.val_days:g} days per run: {s:6.2f} s ({100 * s / epoch_s:.1f} % of the "
+                f"epoch)",
+                flush=True,
+            )
         one = weights[:1]
         for days in (2.0, 10.0):
             c = dataclasses.replace(cfg, screen_rollouts=100, screen_days=days)

@@ -9,8 +9,12 @@ try:
 except ImportError:  # pragma: no cover - gymnasium is a dependency
     _gym = None
 if _gym is not None and "glucorl/T1D-v0" not in _gym.registry:
-    _gym.register(id="glucorl/T1D-v0", entry_point="glucorl.gym_env:GlucoseGymEnv",
-                  vector_entry_point="glucorl.gym_vector:GlucoseVectorEnv", max_episode_steps=None)
+    _gym.register(
+        id="glucorl/T1D-v0",
+        entry_point="glucorl.gym_env:GlucoseGymEnv",
+        vector_entry_point="glucorl.gym_vector:GlucoseVectorEnv",
+        max_episode_steps=None,
+    )
 del _gym
 
 

@@ -1,6 +1,7 @@
 """How many Ray actors a training job starts by default on a machine of ``cpus`` CPUs:
 arithmetic only (no Ray, no torch), so that ``launch.py train --help`` can show the defaults
 without loading them. ``workers.job.plan`` sizes a job with these."""
+
 from __future__ import annotations
 
 

@@ -16,6 +16,7 @@ reference rates measured once on another machine.
 
 Measurements of the same shape are made once.
 """
+
 from __future__ import annotations
 
 import time
@@ -40,19 +41,27 @@ BASELINE_BATCH = 3000
 class Calibration:
     """Rates measured on this machine for every stage of a plan, and how."""
 
-    rates: dict[str, ex.StageRates]   #: stage name → its rates
-    seconds: float                    #: the time of each measurement's timed part
-    threads: int                      #: torch threads of the learner measurements
-    notes: tuple[str, ...] = ()       #: where a measurement departs from its stage
+    rates: dict[str, ex.StageRates]  #: stage name → its rates
+    seconds: float  #: the time of each measurement's timed part
+    threads: int  #: torch threads of the learner measurements
+    notes: tuple[str, ...] = ()  #: where a measurement departs from its stage
 
 
-def random_batch(K: int, B: int, obs_shape: tuple[int, ...], device: str | torch.device = "cpu"
-                 ) -> tuple[TensorDict, torch.Tensor]:
+def random_batch(
+    K: int, B: int, obs_shape: tuple[int, ...], device: str | torch.device = "cpu"
+) -> tuple[TensorDict, torch.Tensor]:
     """A replay batch [K, B] of random transitions shaped as the learner's (observations
     ``obs_shape``, actions in [-1, 1], rewards <= 0, none terminated) and its policy noise."""
-    td = TensorDict({"observation": torch.randn(K, B, *obs_shape), "action": torch.rand(K, B, 1) * 2 - 1,
-                     "reward": -torch.rand(K, B, 1), "terminated": torch.zeros(K, B, 1, dtype=torch.bool),
-                     "next_observation": torch.randn(K, B, *obs_shape)}, [K, B]).to(device)
+    td = TensorDict(
+        {
+            "observation": torch.randn(K, B, *obs_shape),
+            "action": torch.rand(K, B, 1) * 2 - 1,
+            "reward": -torch.rand(K, B, 1),
+            "terminated": torch.zeros(K, B, 1, dtype=torch.bool),
+            "next_observation": torch.randn(K, B, *obs_shape),
+        },
+        [K, B],
+    ).to(device)
     return td, torch.randn(K, B, 1, device=device)
 
 
@@ -88,14 +97,15 @@ class _Enough(Exception):
     """Stops an evaluation whose control steps have been timed for long enough."""
 
 
-def patient_minutes_per_s(evaluate: Callable[[Callable[[int], None]], Any], rows: int, steps: int,
-                          step_minutes: int, seconds: float) -> float:
+def patient_minutes_per_s(
+    evaluate: Callable[[Callable[[int], None]], Any], rows: int, steps: int, step_minutes: int, seconds: float
+) -> float:
     """Patient-minutes/s of ``evaluate(progress)``, an evaluation of ``rows`` rollouts of
     ``steps`` control steps of ``step_minutes`` that calls ``progress(n)`` as it does n
     more steps: timed whole if it ends within ``seconds`` of its first call, else stopped
     there and its set-up (to the first call, less those steps) plus all its steps at the
     speed timed between the calls."""
-    marks: list[tuple[float, int]] = []   # (time, steps done)
+    marks: list[tuple[float, int]] = []  # (time, steps done)
 
     def progress(n: int) -> None:
         marks.append((time.perf_counter(), (marks[-1][1] if marks else 0) + n))
@@ -112,13 +122,23 @@ def patient_minutes_per_s(evaluate: Callable[[Callable[[int], None]], Any], rows
         return rows * steps * step_minutes / (t1 - t0 - s1 * per_step + steps * per_step)
 
 
-def _evaluation_rate(items: list[ex.Item], cfg: TrainConfig, weights: TensorDict | None,
-                     rollouts: int, days: float, seconds: float) -> float:
+def _evaluation_rate(
+    items: list[ex.Item],
+    cfg: TrainConfig,
+    weights: TensorDict | None,
+    rollouts: int,
+    days: float,
+    seconds: float,
+) -> float:
     """:func:`patient_minutes_per_s` of ``evaluate_items(items, cfg, weights, rollouts, days)``."""
     step = cfg.env.sim.control_minutes
     return patient_minutes_per_s(
         lambda progress: ex.evaluate_items(items, cfg, weights, rollouts, days, progress=progress),
-        len(items) * rollouts, int(round(days * 1440 / step)), step, seconds)
+        len(items) * rollouts,
+        int(round(days * 1440 / step)),
+        step,
+        seconds,
+    )
 
 
 def _policies(cfg: TrainConfig, K: int) -> TensorDict:
@@ -126,8 +146,7 @@ def _policies(cfg: TrainConfig, K: int) -> TensorDict:
     return policy_weights(*stacked.init_params(cfg.net, cfg.env.obs_shape, list(range(K))))
 
 
-def calibrate(stages: Sequence[ex.Stage], scale: ex.Scale, seconds: float, threads: int = 1
-              ) -> Calibration:
+def calibrate(stages: Sequence[ex.Stage], scale: ex.Scale, seconds: float, threads: int = 1) -> Calibration:
     """Every stage's rates measured here (see the module docstring): ``seconds`` is the timed
     part of each measurement, ``threads`` the learner's torch threads (a job's learner's:
     ``workers.job.plan``)."""
@@ -146,8 +165,10 @@ def calibrate(stages: Sequence[ex.Stage], scale: ex.Scale, seconds: float, threa
         one = once(("learner", *shape, 1, 0.0), lambda: agent_updates_per_s(cfg, 1, 0.0))
         K = max(1, min(stage.runs, int(seconds * one)))
         if K < stage.runs:
-            notes.append(f"{stage.name}: learner measured at K={K}, not {stage.runs} (one update of "
-                         f"{stage.runs} agents would take ~{stage.runs / one:,.1f} s)")
+            notes.append(
+                f"{stage.name}: learner measured at K={K}, not {stage.runs} (one update of "
+                f"{stage.runs} agents would take ~{stage.runs / one:,.1f} s)"
+            )
         return once(("learner", *shape, K, seconds), lambda: agent_updates_per_s(cfg, K, seconds))
 
     def evaluation(kind: str, items: list[ex.Item], cfg: TrainConfig, rollouts: int, days: float) -> float:
@@ -167,8 +188,10 @@ def calibrate(stages: Sequence[ex.Stage], scale: ex.Scale, seconds: float, threa
             cfg = ex.stage_config(stage, scale)
             n = cfg.test_rollouts
             if stage.kind == "baselines":
-                items = [ex.Item("pid", p, 0, 0, baseline="pid")
-                         for p in stage.patients[:max(1, BASELINE_BATCH // n)]]
+                items = [
+                    ex.Item("pid", p, 0, 0, baseline="pid")
+                    for p in stage.patients[: max(1, BASELINE_BATCH // n)]
+                ]
                 rates[stage.name] = ex.StageRates(sim=evaluation("baselines", items, cfg, n, cfg.test_days))
             elif stage.kind == "test":
                 item = ex.Item(stage.method, stage.patients[0], 0, 0, checkpoint="calibration")
@@ -176,8 +199,11 @@ def calibrate(stages: Sequence[ex.Stage], scale: ex.Scale, seconds: float, threa
             else:
                 sim = 0.0
                 if cfg.minutes is None:  # its validation every epoch: the group's K policies
-                    items = [ex.Item(stage.method, p, r, r, checkpoint="calibration")
-                             for p in stage.patients for r in range(stage.restarts)]
+                    items = [
+                        ex.Item(stage.method, p, r, r, checkpoint="calibration")
+                        for p in stage.patients
+                        for r in range(stage.restarts)
+                    ]
                     sim = evaluation("validation", items, cfg, cfg.val_rollouts, cfg.val_days)
                 rates[stage.name] = ex.StageRates(learner(stage, cfg), sim)
     finally:

@@ -19,6 +19,7 @@ show the opposite direction; ``no difference shown``: neither (or they disagree)
 Pure functions of per-rollout arrays and patient labels; the report (glucorl.report) hands
 them its rows.
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
@@ -30,14 +31,18 @@ import numpy as np
 from glucorl import metrics
 
 SUPPORTED, NOT_SUPPORTED, NO_DIFFERENCE, NOT_TESTED = (
-    "supported", "not supported", "no difference shown", "not tested at this budget")
+    "supported",
+    "not supported",
+    "no difference shown",
+    "not tested at this budget",
+)
 
 
 @dataclass(frozen=True)
 class Rule:
-    alpha: float = 0.05        #: both tests' level
-    min_patients: int = 6      #: fewer patients: the pooled test alone (a sign/Wilcoxon test of
-                               #: 5 patients cannot reach 0.05 two-sided)
+    alpha: float = 0.05  #: both tests' level
+    min_patients: int = 6  #: fewer patients: the pooled test alone (a sign/Wilcoxon test of
+    #: 5 patients cannot reach 0.05 two-sided)
 
 
 RULE = Rule()
@@ -57,28 +62,51 @@ class Claim:
 CLAIMS: tuple[Claim, ...] = (
     Claim("scratch_vs_pid", "RL-Scratch has a lower risk than PID", "Table 1: RL-Scratch 6.50 against PID"),
     Claim("scratch_vs_bb", "RL-Scratch has a lower risk than BB", "Table 1"),
-    Claim("trans_vs_scratch", "RL-Trans, with a sixth of RL-Scratch's updates, is not worse than RL-Scratch",
-          "Table 1"),
-    Claim("transfer_curve", "more epochs of the patient's own data help RL-Trans: the share of rollouts "
-          "beating PID grows from 0 epochs to the most", "0 epochs: 40 % of rollouts beat PID; 10 epochs: 59.6 %"),
+    Claim(
+        "trans_vs_scratch",
+        "RL-Trans, with a sixth of RL-Scratch's updates, is not worse than RL-Scratch",
+        "Table 1",
+    ),
+    Claim(
+        "transfer_curve",
+        "more epochs of the patient's own data help RL-Trans: the share of rollouts "
+        "beating PID grows from 0 epochs to the most",
+        "0 epochs: 40 % of rollouts beat PID; 10 epochs: 59.6 %",
+    ),
     Claim("ma_vs_pidma", "RL-MA has a lower risk than PID-MA", "Table 1"),
     Claim("oracle_bound", "Oracle (the true state) has a lower risk than RL-Scratch", "Table 1"),
-    Claim("post_meal_insulin", "RL-Scratch gives a larger share of its daily insulin in the hour after "
-          "meals than PID", "54.7 % against PID's 27.5 %"),
+    Claim(
+        "post_meal_insulin",
+        "RL-Scratch gives a larger share of its daily insulin in the hour after meals than PID",
+        "54.7 % against PID's 27.5 %",
+    ),
     Claim("rl_failures", "RL's catastrophic failures are rare", "0.00–0.22 % of test rollouts per RL method"),
-    Claim("selection_vs_last", "model selection by the rule fails less often than the last epoch",
-          "last epoch ≈ 50 % of rollouts fail, the rule 0.07 %"),
-    Claim("selection_vs_lowest", "model selection by the rule fails less often than the lowest "
-          "validation risk", "lowest risk ≈ 20 %, the rule 0.07 %"),
-    Claim("restarts", "picking the restart by validation (Table 2) lowers the risk against every restart "
-          "(Table 1)", "Table 2 against Table 1"),
+    Claim(
+        "selection_vs_last",
+        "model selection by the rule fails less often than the last epoch",
+        "last epoch ≈ 50 % of rollouts fail, the rule 0.07 %",
+    ),
+    Claim(
+        "selection_vs_lowest",
+        "model selection by the rule fails less often than the lowest validation risk",
+        "lowest risk ≈ 20 %, the rule 0.07 %",
+    ),
+    Claim(
+        "restarts",
+        "picking the restart by validation (Table 2) lowers the risk against every restart (Table 1)",
+        "Table 2 against Table 1",
+    ),
     Claim("termination", "the termination penalty helps: without it the risk is higher", ""),
     Claim("action", "the action space changes the result (the paper's map against the other)", ""),
-    Claim("meals", "predictable meals help RL more than PID: RL's margin over PID is larger with a "
-          "meal-time SD of 0.1 h than of 10 h", ""),
+    Claim(
+        "meals",
+        "predictable meals help RL more than PID: RL's margin over PID is larger with a "
+        "meal-time SD of 0.1 h than of 10 h",
+        "",
+    ),
 )
 
-PAPER_FAILURE_BOUND = 0.22   #: % of rollouts: the paper's highest RL failure rate
+PAPER_FAILURE_BOUND = 0.22  #: % of rollouts: the paper's highest RL failure rate
 
 
 def patient_medians(values: np.ndarray, patients: np.ndarray) -> dict[str, float]:
@@ -86,8 +114,14 @@ def patient_medians(values: np.ndarray, patients: np.ndarray) -> dict[str, float
     return {p: float(np.median(values[patients == p])) for p in dict.fromkeys(patients.tolist())}
 
 
-def compare(a: np.ndarray, a_patients: np.ndarray, b: np.ndarray, b_patients: np.ndarray,
-            lower: bool = True, rule: Rule = RULE) -> dict[str, Any]:
+def compare(
+    a: np.ndarray,
+    a_patients: np.ndarray,
+    b: np.ndarray,
+    b_patients: np.ndarray,
+    lower: bool = True,
+    rule: Rule = RULE,
+) -> dict[str, Any]:
     """Claim "a is lower than b" (``lower=False``: higher) on one figure per rollout.
 
     Args:
@@ -127,8 +161,11 @@ def within_bound(failures: Mapping[str, np.ndarray], bound: float = PAPER_FAILUR
     rates = {m: metrics.fail_rate(f) for m, f in failures.items() if len(f)}
     if not rates:
         return {"verdict": NOT_TESTED}
-    return {"rates": rates, "bound": bound,
-            "verdict": SUPPORTED if all(r <= bound for r in rates.values()) else NOT_SUPPORTED}
+    return {
+        "rates": rates,
+        "bound": bound,
+        "verdict": SUPPORTED if all(r <= bound for r in rates.values()) else NOT_SUPPORTED,
+    }
 
 
 def shares_grow(first: tuple[int, int], last: tuple[int, int], rule: Rule = RULE) -> dict[str, Any]:
@@ -140,8 +177,13 @@ def shares_grow(first: tuple[int, int], last: tuple[int, int], rule: Rule = RULE
     if not n0 or not n1:
         return {"verdict": NOT_TESTED}
     p = float(stats.fisher_exact([[s1, n1 - s1], [s0, n0 - s0]]).pvalue)
-    return {"a": s1 / n1, "b": s0 / n0, "fisher_p": p, "paired": None,
-            "verdict": _direction(s0 / n0 - s1 / n1, p, rule.alpha)}
+    return {
+        "a": s1 / n1,
+        "b": s0 / n0,
+        "fisher_p": p,
+        "paired": None,
+        "verdict": _direction(s0 / n0 - s1 / n1, p, rule.alpha),
+    }
 
 
 def _direction(diff: float, p: float, alpha: float) -> str:

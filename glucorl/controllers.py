@@ -12,6 +12,7 @@ Random parts (the paper's carb-count errors and missed boluses) come from a coun
 generator keyed by (rollout seed, minute), so a row's result never depends on the rest of
 its batch.
 """
+
 from __future__ import annotations
 
 import csv
@@ -27,9 +28,9 @@ from torch import Tensor
 from glucorl.patients import Patient
 from glucorl.simulation.simulator import Simulator
 
-TARGET = 140.0          # mg/dL, correction target of the bolus rules
-COOLDOWN = 180          # minutes between corrections
-BB_STREAM = 0x5EED_BB   # keys of the counter-based streams
+TARGET = 140.0  # mg/dL, correction target of the bolus rules
+COOLDOWN = 180  # minutes between corrections
+BB_STREAM = 0x5EED_BB  # keys of the counter-based streams
 #: the paper's clinical baselines (protocol §5), in the order of its tables
 BASELINES = ("bb", "pid", "pidma")
 #: the baselines a trained policy is tested beside, on its own test seeds
@@ -39,16 +40,16 @@ CONTROLLERS = ("basal", "bb", "bb-noisy", "pid", "pid-tuning", "pidma", "pidma-t
 DESCRIPTIONS = {
     "basal": "constant basal rate u2ss·BW/6000",
     "bb": "ideal basal-bolus: basal + (carbs/CR + correction)/5 for the previous step's carbs; "
-          "positive correction at most once per 180 min, bolus floored at 0",
+    "positive correction at most once per 180 min, bolus floored at 0",
     "bb-noisy": "basal-bolus as the authors' released script: relative carb error N(0, 0.2), "
-                "5% missed boluses",
+    "5% missed boluses",
     "pid": "PID on CGM, setpoint 140 mg/dL, basal added, appendix gains, floored at 0",
     "pid-tuning": "PID on CGM, setpoint 120 mg/dL, no basal term (the gains' tuning form)",
     "pidma": "PID (setpoint 140, basal added, PID-MA gains) + bolus announced 5 min ahead: "
-             "carbs/CR + (CGM-140)/CF, correction only >180 min after the last meal bolus, "
-             "total floored at 0",
+    "carbs/CR + (CGM-140)/CF, correction only >180 min after the last meal bolus, "
+    "total floored at 0",
     "pidma-tuning": "PID (setpoint 120, no basal, PID-MA gains) + the BB bolus rule for the "
-                    "announced meal (PID-MA before the protocol fix)",
+    "announced meal (PID-MA before the protocol fix)",
 }
 
 
@@ -63,22 +64,20 @@ class PIDForm:
     prev_error_zero: bool
 
 
-PAPER_PID = PIDForm(140.0, True, True)      #: what ran for the paper's test table (protocol §5)
-TUNING_PID = PIDForm(120.0, False, False)   #: the tuning form, as glucorl ran it before the fix
+PAPER_PID = PIDForm(140.0, True, True)  #: what ran for the paper's test table (protocol §5)
+TUNING_PID = PIDForm(120.0, False, False)  #: the tuning form, as glucorl ran it before the fix
 
 
 @cache
 def _gains(file: str) -> dict[str, tuple[float, float, float]]:
     with resources.files("glucorl.data").joinpath(file).open(newline="") as fh:
-        return {r["patient"]: (float(r["kp"]), float(r["ki"]), float(r["kd"]))
-                for r in csv.DictReader(fh)}
+        return {r["patient"]: (float(r["kp"]), float(r["ki"]), float(r["kd"])) for r in csv.DictReader(fh)}
 
 
 #: where the PID law of each controller family finds a patient's gains (kp, ki, kd): the
 #: :class:`~glucorl.patients.Patient` field (a patients file's gain columns, or a gains file
 #: merged into the patients table of the command line), else the packaged table of simglucose's 30
-GAIN_SOURCES = {"pid": ("pid", "pid_gains.csv", "PID"),
-                "pidma": ("pid_ma", "pid_ma_gains.csv", "PID-MA")}
+GAIN_SOURCES = {"pid": ("pid", "pid_gains.csv", "PID"), "pidma": ("pid_ma", "pid_ma_gains.csv", "PID-MA")}
 
 
 class MissingGainsError(ValueError):
@@ -110,7 +109,8 @@ def patient_gains(patients: Sequence[Patient], kind: str = "pid") -> list[tuple[
         source = next(iter(missing.values())) or "F"
         raise MissingGainsError(
             f"no {label} gains for {listed}: tune them with `glucorl tune pid --patients-file "
-            f"{source} --out gains.csv` and pass --pid-gains gains.csv")
+            f"{source} --out gains.csv` and pass --pid-gains gains.csv"
+        )
     return out
 
 
@@ -137,13 +137,13 @@ class _BolusRule:
         info = sim.patients
         self.cr = torch.tensor([p.cr for p in info], dtype=sim.dtype, device=sim.device)
         self.cf = torch.tensor([p.cf for p in info], dtype=sim.dtype, device=sim.device)
-        self.last = torch.full((len(sim),), -10**9, dtype=torch.int64, device=sim.device)
+        self.last = torch.full((len(sim),), -(10**9), dtype=torch.int64, device=sim.device)
 
     def reset(self, rows: Tensor | None = None) -> None:
         if rows is None:
-            self.last.fill_(-10**9)
+            self.last.fill_(-(10**9))
         else:
-            self.last[rows] = -10**9
+            self.last[rows] = -(10**9)
 
 
 class BolusCalculator(_BolusRule):
@@ -157,8 +157,11 @@ class BolusCalculator(_BolusRule):
         """Bolus (U) for ``carbs`` (g) at CGM (mg/dL) and time ``t`` (min), for rows where
         ``give`` (bool) is set; zero elsewhere. Records positive corrections."""
         high = (cgm > TARGET) & (t - self.last >= COOLDOWN)
-        corr = torch.where(high, (cgm - TARGET) / self.cf,
-                           torch.where(cgm < TARGET, -(TARGET - cgm) / self.cf, torch.zeros_like(cgm)))
+        corr = torch.where(
+            high,
+            (cgm - TARGET) / self.cf,
+            torch.where(cgm < TARGET, -(TARGET - cgm) / self.cf, torch.zeros_like(cgm)),
+        )
         bolus = torch.clamp(carbs / self.cr + corr, min=0.0)
         self.last = torch.where(give & high, t, self.last)
         return torch.where(give, bolus, torch.zeros_like(bolus))
@@ -249,8 +252,9 @@ class PIDController:
         self.form = form
         self.offset = sim.basal.clone() if form.add_basal else torch.zeros_like(sim.basal)
         self.integral = torch.zeros(len(sim), dtype=sim.dtype, device=sim.device)
-        self.prev = torch.full((len(sim),), 0.0 if form.prev_error_zero else float("nan"),
-                               dtype=sim.dtype, device=sim.device)
+        self.prev = torch.full(
+            (len(sim),), 0.0 if form.prev_error_zero else float("nan"), dtype=sim.dtype, device=sim.device
+        )
         self.name = "pid" if form == PAPER_PID else "pid-tuning" if form == TUNING_PID else "pid-custom"
 
     def reset(self, sim: Simulator, rows: Tensor | None = None) -> None:
@@ -279,8 +283,7 @@ class PIDMAController(PIDController):
 
     gains_kind = "pidma"
 
-    def __init__(self, sim: Simulator, form: PIDForm = PAPER_PID, bolus_rule: str = "announced",
-                 gains=None):
+    def __init__(self, sim: Simulator, form: PIDForm = PAPER_PID, bolus_rule: str = "announced", gains=None):
         super().__init__(sim, form, gains)
         if bolus_rule not in ("announced", "bb"):
             raise ValueError(f"unknown bolus rule {bolus_rule!r}; valid: announced, bb")
@@ -304,8 +307,7 @@ class PIDMAController(PIDController):
         return torch.clamp(self.pid(sim), min=0.0) + bolus / M
 
 
-def make_controller(name: str, sim: Simulator, *, carb_error_sd: float = 0.2,
-                    miss_prob: float = 0.05):
+def make_controller(name: str, sim: Simulator, *, carb_error_sd: float = 0.2, miss_prob: float = 0.05):
     """A baseline by name (protocol §5): basal; bb (ideal, the paper's table); bb-noisy (the
     authors' released BB script: relative carb error N(0, ``carb_error_sd``) and a
     ``miss_prob`` chance of a missed bolus); pid and pidma (as run for the test table);

@@ -16,6 +16,7 @@ The rule (:func:`flattened_at`), written as data in :class:`Flattening`:
 
 Pure functions of the epoch records (``epochs.json`` of each run); no file is read here.
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
@@ -29,10 +30,10 @@ import numpy as np
 class Flattening:
     """The flattening rule's parameters."""
 
-    figure: str = "val_risk"   #: the epoch record's figure (lower is better)
-    window: int = 9            #: epochs of the centred moving median (odd)
-    share: float = 0.05        #: improvement still allowed after the budget (of the whole drop)
-    skip: int = 1              #: first epochs left out (epoch 0 only collects: a random policy's figure)
+    figure: str = "val_risk"  #: the epoch record's figure (lower is better)
+    window: int = 9  #: epochs of the centred moving median (odd)
+    share: float = 0.05  #: improvement still allowed after the budget (of the whole drop)
+    skip: int = 1  #: first epochs left out (epoch 0 only collects: a random policy's figure)
 
 
 @dataclass(frozen=True)
@@ -57,11 +58,12 @@ def moving_median(x: np.ndarray, window: int) -> np.ndarray:
     if window < 1 or window % 2 == 0:
         raise ValueError(f"window {window}: an odd number of epochs ≥ 1")
     h = window // 2
-    return np.array([np.nanmedian(x[max(0, i - h):i + h + 1]) for i in range(len(x))])
+    return np.array([np.nanmedian(x[max(0, i - h) : i + h + 1]) for i in range(len(x))])
 
 
-def median_curve(records: Sequence[Sequence[Mapping[str, Any]]], figure: str = "val_risk",
-                 window: int = 9, skip: int = 0) -> Curve:
+def median_curve(
+    records: Sequence[Sequence[Mapping[str, Any]]], figure: str = "val_risk", window: int = 9, skip: int = 0
+) -> Curve:
     """The median of ``figure`` over the runs' records at every epoch that has it.
 
     Args:
@@ -73,8 +75,14 @@ def median_curve(records: Sequence[Sequence[Mapping[str, Any]]], figure: str = "
         skip: epochs below this are left out.
     Returns:
         :class:`Curve`; ValueError if no run has the figure."""
-    epochs = sorted({int(r["epoch"]) for rs in records for r in rs
-                     if figure in r and r[figure] is not None and int(r["epoch"]) >= skip})
+    epochs = sorted(
+        {
+            int(r["epoch"])
+            for rs in records
+            for r in rs
+            if figure in r and r[figure] is not None and int(r["epoch"]) >= skip
+        }
+    )
     if not epochs:
         raise ValueError(f"no record has {figure!r}")
     col = {e: i for i, e in enumerate(epochs)}
@@ -91,7 +99,9 @@ def median_curve(records: Sequence[Sequence[Mapping[str, Any]]], figure: str = "
     return Curve(figure, np.array(epochs), updates, med, moving_median(med, window), runs, per_run)
 
 
-def flattened_at(records: Sequence[Sequence[Mapping[str, Any]]], rule: Flattening = Flattening()) -> dict[str, Any]:
+def flattened_at(
+    records: Sequence[Sequence[Mapping[str, Any]]], rule: Flattening = Flattening()
+) -> dict[str, Any]:
     """The budget where the runs' median ``rule.figure`` has flattened (the module's rule).
 
     Returns:
@@ -105,11 +115,19 @@ def flattened_at(records: Sequence[Sequence[Mapping[str, Any]]], rule: Flattenin
     drop = float(s[0] - s[best_i])
     bar = s[best_i] + rule.share * max(drop, 0.0)
     i = int(np.argmax(s <= bar))
-    return {"epoch": int(c.epochs[i]), "updates": int(c.updates[i]), "smooth": float(s[i]),
-            "best": float(s[best_i]), "best_epoch": int(c.epochs[best_i]),
-            "best_updates": int(c.updates[best_i]), "first": float(s[0]), "drop": drop,
-            "left": float(s[i] - s[best_i]), "flat": i <= 0.75 * (len(s) - 1),
-            "rule": {"figure": rule.figure, "window": rule.window, "share": rule.share, "skip": rule.skip}}
+    return {
+        "epoch": int(c.epochs[i]),
+        "updates": int(c.updates[i]),
+        "smooth": float(s[i]),
+        "best": float(s[best_i]),
+        "best_epoch": int(c.epochs[best_i]),
+        "best_updates": int(c.updates[best_i]),
+        "first": float(s[0]),
+        "drop": drop,
+        "left": float(s[i] - s[best_i]),
+        "flat": i <= 0.75 * (len(s) - 1),
+        "rule": {"figure": rule.figure, "window": rule.window, "share": rule.share, "skip": rule.skip},
+    }
 
 
 def value_at(curve: Curve, updates: float, smooth: bool = True) -> float:

@@ -37,6 +37,7 @@ Reward: −Magni risk of the step's mean BG; BG < 10 or > 1000 mg/dL terminates 
 and that step's reward gets −1e5 (``termination_penalty``). The transfer variant adds +100 to
 every reward and has no penalty. ``reward_scale`` multiplies the result (1 in the paper).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -74,39 +75,52 @@ class EnvConfig:
     """Settings of the RL environment (units: days, mg/dL, U/min)."""
 
     sim: SimConfig = field(default_factory=lambda: SimConfig(dbar_units="paper"))
-    variant: str = "scratch"            #: scratch (CGM+insulin), ma (+ announced bolus), oracle
-    reward: str = "paper"               #: paper, transfer (+100, no termination penalty), or a user's module:function
+    variant: str = "scratch"  #: scratch (CGM+insulin), ma (+ announced bolus), oracle
+    reward: str = "paper"  #: paper, transfer (+100, no termination penalty), or a user's module:function
     reward_scale: float = 1.0
     termination_penalty: float = 1e5
-    episode_days: float = 20.0          #: training episode (truncated after it)
-    warmup: str = "stored"              #: stored (the authors' state at t = 1440) or simulated
+    episode_days: float = 20.0  #: training episode (truncated after it)
+    warmup: str = "stored"  #: stored (the authors' state at t = 1440) or simulated
     warmup_days: int = 1
-    warmup_controller: str = "bb"       #: controller of a simulated warm-up
-    action_scale: float = 43.2          #: ω_b / basal
+    warmup_controller: str = "bb"  #: controller of a simulated warm-up
+    action_scale: float = 43.2  #: ω_b / basal
     residual_basal: bool = False
-    ma_map: str = "authors"             #: RL-MA's bolus + action: authors (one floor) or floored
-    context: bool = False               #: the patient context as extra constant channels
+    ma_map: str = "authors"  #: RL-MA's bolus + action: authors (one floor) or floored
+    context: bool = False  #: the patient context as extra constant channels
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"unknown variant {self.variant!r}; valid: {', '.join(VARIANTS)}")
         if self.reward not in REWARDS:
-            reward_function(self.reward)   # a user's module:function, importable here
+            reward_function(self.reward)  # a user's module:function, importable here
         evaluation.check_warmup(self.warmup, self.warmup_days, self.warmup_controller)
-        check(self, {**positive(self, "reward_scale", "episode_days", "action_scale"),
-                     "termination_penalty": (is_number(self.termination_penalty, 0.0, open_low=False),
-                                             "a number >= 0"),
-                     "ma_map": (self.ma_map in MA_MAPS, ", ".join(MA_MAPS)),
-                     **flags(self, "residual_basal", "context")})
+        check(
+            self,
+            {
+                **positive(self, "reward_scale", "episode_days", "action_scale"),
+                "termination_penalty": (
+                    is_number(self.termination_penalty, 0.0, open_low=False),
+                    "a number >= 0",
+                ),
+                "ma_map": (self.ma_map in MA_MAPS, ", ".join(MA_MAPS)),
+                **flags(self, "residual_basal", "context"),
+            },
+        )
         if self.variant == "ma" and self.ma_map == "authors" and self.residual_basal:
-            raise ValueError("invalid residual_basal=True: the authors' RL-MA map (ma_map=authors) "
-                             "has no basal under the bolus; residual basal needs ma_map=floored")
+            raise ValueError(
+                "invalid residual_basal=True: the authors' RL-MA map (ma_map=authors) "
+                "has no basal under the bolus; residual basal needs ma_map=floored"
+            )
         if self.context and self.variant == "oracle":
-            raise ValueError("invalid context=True: the patient context extends the CGM/insulin "
-                             "window; Oracle observes the true states")
+            raise ValueError(
+                "invalid context=True: the patient context extends the CGM/insulin "
+                "window; Oracle observes the true states"
+            )
         if self.episode_steps < 1:
-            raise ValueError(f"invalid episode_days={self.episode_days!r}: shorter than one "
-                             f"{self.sim.control_minutes}-minute control step")
+            raise ValueError(
+                f"invalid episode_days={self.episode_days!r}: shorter than one "
+                f"{self.sim.control_minutes}-minute control step"
+            )
 
     @classmethod
     def from_saved(cls, values: dict[str, Any]) -> EnvConfig:
@@ -152,8 +166,9 @@ def _context(cohort: str, names: tuple[str, ...]) -> Tensor:
     return torch.from_numpy(patient_table.table(cohort).context(list(names))).float()
 
 
-def observation_bounds(cfg: EnvConfig, patients: Sequence[str] | None = None
-                       ) -> tuple[np.ndarray, np.ndarray]:
+def observation_bounds(
+    cfg: EnvConfig, patients: Sequence[str] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """The range of :func:`observation` over rollouts of ``patients`` (by default every patient
     of the config's table, ``cfg.sim.cohort``: the 30 and a patients file's; the
     Gymnasium envs use that, so every patient's env has the same space, as
@@ -226,7 +241,7 @@ class ActionMap:
         if not torch.isfinite(a).all():
             raise ValueError("non-finite action")
         if self.bolus is not None:
-            bolus = self.bolus(sim.upcoming_meals(), sim.last("cgm"), sim.t)   # U, any sign
+            bolus = self.bolus(sim.upcoming_meals(), sim.last("cgm"), sim.t)  # U, any sign
             bolus_rate = bolus / sim.config.control_minutes
             if self.cfg.ma_map == "authors":  # one floor: a < 0 trims the bolus
                 return torch.clamp(a * self.omega + bolus_rate, min=0.0)
@@ -234,7 +249,7 @@ class ActionMap:
             ins = torch.clamp(sim.basal + a * self.omega, min=0.0)
         else:
             ins = torch.clamp(a, min=0.0) * self.omega
-        if self.bolus is not None:   # "floored": the agent's part floored, then the sum
+        if self.bolus is not None:  # "floored": the agent's part floored, then the sum
             ins = torch.clamp(ins + bolus_rate, min=0.0)
         return ins
 
@@ -249,8 +264,10 @@ def reward_function(spec: str) -> RewardFn:
     element (same shape). It must be importable wherever the env runs (Ray workers too)."""
     module, colon, name = spec.partition(":")
     if not (colon and module and name):
-        raise ValueError(f"unknown reward {spec!r}; valid: {', '.join(REWARDS)}, or a function of "
-                         "the step's mean BG as module:function (e.g. mypkg.rewards:time_in_range)")
+        raise ValueError(
+            f"unknown reward {spec!r}; valid: {', '.join(REWARDS)}, or a function of "
+            "the step's mean BG as module:function (e.g. mypkg.rewards:time_in_range)"
+        )
     try:
         fn = getattr(importlib.import_module(module), name)
     except (ImportError, AttributeError) as exc:
@@ -260,8 +277,7 @@ def reward_function(spec: str) -> RewardFn:
     return fn
 
 
-def reward_and_termination(bg: Tensor, cfg: EnvConfig, fn: RewardFn | None = None
-                           ) -> tuple[Tensor, Tensor]:
+def reward_and_termination(bg: Tensor, cfg: EnvConfig, fn: RewardFn | None = None) -> tuple[Tensor, Tensor]:
     """(reward [B], terminated [B] bool) of a step whose mean BG is ``bg`` (mg/dL): the
     paper's −risk(BG) minus the termination penalty (``transfer``: +100, no penalty), or a
     user's reward ``fn`` (else ``cfg.reward`` as module:function) in place of −risk(BG),
@@ -272,7 +288,9 @@ def reward_and_termination(bg: Tensor, cfg: EnvConfig, fn: RewardFn | None = Non
     if fn is not None:
         r = torch.as_tensor(fn(bg), dtype=bg.dtype, device=bg.device)
         if r.shape != bg.shape:
-            raise ValueError(f"the reward function gave shape {tuple(r.shape)} for BG of shape {tuple(bg.shape)}")
+            raise ValueError(
+                f"the reward function gave shape {tuple(r.shape)} for BG of shape {tuple(bg.shape)}"
+            )
     else:
         r = -metrics.magni_risk(bg)
     if cfg.reward == "transfer":
@@ -291,8 +309,11 @@ def episode_figures(bg: np.ndarray, cfg: EnvConfig, fn: RewardFn | None = None) 
     b = torch.as_tensor(np.asarray(bg, dtype=np.float64))
     r, terminated = reward_and_termination(b, dataclasses.replace(cfg, reward_scale=1.0), fn)
     T = b.shape[1]
-    last = torch.where(terminated.any(1), terminated.to(torch.int8).argmax(1),   # first terminating
-                       torch.full((b.shape[0],), T - 1))
+    last = torch.where(
+        terminated.any(1),
+        terminated.to(torch.int8).argmax(1),  # first terminating
+        torch.full((b.shape[0],), T - 1),
+    )
     alive = torch.arange(T)[None, :] <= last[:, None]
     return {"steps": (last + 1).numpy(), "reward": (r * alive).sum(1).numpy()}
 
@@ -315,8 +336,9 @@ def termination_reason(bg: Tensor, terminated: Any, truncated: Any) -> np.ndarra
 def warmed_up(names: list[str], seeds: list[int], cfg: EnvConfig, days: float) -> Simulator:
     """A fresh simulator for these rows at the start of an episode (the evaluation harness's
     start, with this env's settings)."""
-    return evaluation.warmed_up(names, seeds, cfg.sim, days, cfg.warmup, cfg.warmup_days,
-                                cfg.warmup_controller)
+    return evaluation.warmed_up(
+        names, seeds, cfg.sim, days, cfg.warmup, cfg.warmup_days, cfg.warmup_controller
+    )
 
 
 def _per_stream(value: int | Sequence[int], n: int, what: str) -> list[int]:
@@ -349,12 +371,20 @@ class Episodes:
       episode's start.
     """
 
-    def __init__(self, names: Sequence[str], cfg: EnvConfig, *, pool: str = "train",
-                 seed_base: int | Sequence[int] = 0, first_seed: int | Sequence[int] = 0,
-                 streams: Sequence[int] | None = None, reward: RewardFn | None = None):
+    def __init__(
+        self,
+        names: Sequence[str],
+        cfg: EnvConfig,
+        *,
+        pool: str = "train",
+        seed_base: int | Sequence[int] = 0,
+        first_seed: int | Sequence[int] = 0,
+        streams: Sequence[int] | None = None,
+        reward: RewardFn | None = None,
+    ):
         self.names = list(names)
         self.cfg = cfg
-        self.reward = reward   #: the user's reward function (None: ``cfg.reward``)
+        self.reward = reward  #: the user's reward function (None: ``cfg.reward``)
         self.pool = pool
         self.streams = [0] * len(self.names) if streams is None else [int(k) for k in streams]
         if len(self.streams) != len(self.names):
@@ -362,10 +392,10 @@ class Episodes:
         n_streams = max(self.streams, default=0) + 1
         self.seed_bases = _per_stream(seed_base, n_streams, "seed_base")
         self.cursors = _per_stream(first_seed, n_streams, "first_seed")  #: per stream: next pool index
-        self.seeds = np.full(len(self.names), -1, dtype=np.int64)    #: each row's rollout seed (-1: none)
+        self.seeds = np.full(len(self.names), -1, dtype=np.int64)  #: each row's rollout seed (-1: none)
         self.sim: Simulator | None = None
         self.actions: ActionMap | None = None
-        self.ref: Tensor | None = None    #: Oracle's reference states (None for the other variants)
+        self.ref: Tensor | None = None  #: Oracle's reference states (None for the other variants)
         self.start: Tensor | None = None  #: [B] each row's episode start (simulator minute)
 
     def _take_seeds(self, rows: list[int]) -> list[int]:
@@ -437,29 +467,51 @@ class GlucoseEnv(EnvBase):
     (the step's means, float32) for logging.
     """
 
-    def __init__(self, patients: list[str], config: EnvConfig | None = None, *,
-                 seed_base: int | Sequence[int] = 0, pool: str = "train",
-                 first_seed: int | Sequence[int] = 0, streams: Sequence[int] | None = None,
-                 device: str | torch.device = "cpu", patients_file: str | Path | None = None,
-                 reward: RewardFn | None = None):
+    def __init__(
+        self,
+        patients: list[str],
+        config: EnvConfig | None = None,
+        *,
+        seed_base: int | Sequence[int] = 0,
+        pool: str = "train",
+        first_seed: int | Sequence[int] = 0,
+        streams: Sequence[int] | None = None,
+        device: str | torch.device = "cpu",
+        patients_file: str | Path | None = None,
+        reward: RewardFn | None = None,
+    ):
         super().__init__(batch_size=torch.Size([len(patients)]), device=device)
         self.cfg = with_patients_file(config or EnvConfig(), patients_file)
         self.names = list(patients)
         patient_table.table(self.cfg.sim.cohort).rows(self.names)  # UnknownPatientError names the valid ones
-        self.episodes = Episodes(self.names, self.cfg, pool=pool, seed_base=seed_base,
-                                 first_seed=first_seed, streams=streams, reward=reward)
+        self.episodes = Episodes(
+            self.names,
+            self.cfg,
+            pool=pool,
+            seed_base=seed_base,
+            first_seed=first_seed,
+            streams=streams,
+            reward=reward,
+        )
         N = len(patients)
         self.observation_spec = Composite(
             observation=Unbounded(shape=(N, *self.cfg.obs_shape), dtype=torch.float32, device=device),
             bg=Unbounded(shape=(N, 1), dtype=torch.float32, device=device),
             cgm=Unbounded(shape=(N, 1), dtype=torch.float32, device=device),
             insulin=Unbounded(shape=(N, 1), dtype=torch.float32, device=device),
-            shape=(N,), device=device)
+            shape=(N,),
+            device=device,
+        )
         self.action_spec = Bounded(low=-1.0, high=1.0, shape=(N, 1), dtype=torch.float32, device=device)
         self.reward_spec = Unbounded(shape=(N, 1), dtype=torch.float32, device=device)
         self.done_spec = Composite(
-            {k: Binary(n=1, shape=(N, 1), dtype=torch.bool, device=device)
-             for k in ("done", "terminated", "truncated")}, shape=(N,), device=device)
+            {
+                k: Binary(n=1, shape=(N, 1), dtype=torch.bool, device=device)
+                for k in ("done", "terminated", "truncated")
+            },
+            shape=(N,),
+            device=device,
+        )
 
     @property
     def sim(self) -> Simulator | None:
@@ -483,10 +535,12 @@ class GlucoseEnv(EnvBase):
     # -- TorchRL API
     def _obs_td(self, extra: dict[str, Tensor] | None = None) -> TensorDict:
         sim = self.sim
-        td = {"observation": self.episodes.observe().to(self.device),
-              "bg": sim.last("bg").float()[:, None].to(self.device),
-              "cgm": sim.last("cgm").float()[:, None].to(self.device),
-              "insulin": sim.last("insulin").float()[:, None].to(self.device)}
+        td = {
+            "observation": self.episodes.observe().to(self.device),
+            "bg": sim.last("bg").float()[:, None].to(self.device),
+            "cgm": sim.last("cgm").float()[:, None].to(self.device),
+            "insulin": sim.last("insulin").float()[:, None].to(self.device),
+        }
         if extra:
             td.update(extra)
         return TensorDict(td, batch_size=self.batch_size, device=self.device)
@@ -502,6 +556,11 @@ class GlucoseEnv(EnvBase):
         _, reward, terminated, truncated = self.episodes.step(tensordict.get("action").cpu())
         terminated = terminated[:, None].to(self.device)
         truncated = truncated[:, None].to(self.device)
-        return self._obs_td({"reward": reward.float()[:, None].to(self.device),
-                             "terminated": terminated, "truncated": truncated,
-                             "done": terminated | truncated})
+        return self._obs_td(
+            {
+                "reward": reward.float()[:, None].to(self.device),
+                "terminated": terminated,
+                "truncated": truncated,
+                "done": terminated | truncated,
+            }
+        )

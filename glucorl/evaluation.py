@@ -10,6 +10,7 @@ share the batches (``run_methods``: each method drives its own block of rows). R
 their full length; a rollout whose BG left [10, 1000] mg/dL is flagged ``terminated`` (the
 training environment would have ended it there).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -46,8 +47,7 @@ def check_warmup(warmup: str, warmup_days: int, warmup_controller: str) -> None:
     if not (isinstance(warmup_days, int) and warmup_days >= 0):
         raise ValueError(f"invalid warmup_days={warmup_days!r}; valid: an integer >= 0")
     if warmup_controller not in CONTROLLERS:
-        raise ValueError(f"invalid warmup_controller={warmup_controller!r}; "
-                         f"valid: {', '.join(CONTROLLERS)}")
+        raise ValueError(f"invalid warmup_controller={warmup_controller!r}; valid: {', '.join(CONTROLLERS)}")
 
 
 @dataclass(frozen=True)
@@ -56,11 +56,11 @@ class Protocol:
 
     name: str
     sim: SimConfig
-    bb_carb_error_sd: float = 0.2     #: relative carb-count error of ``bb-noisy``
-    bb_miss_prob: float = 0.05        #: chance of a missed bolus of ``bb-noisy``
-    warmup: str = "stored"            #: "stored" (the authors' state at t = 1440) or "simulated"
-    warmup_days: int = 1              #: days before the rollout (1 for the stored start)
-    warmup_controller: str = "bb"     #: controller of a simulated warm-up
+    bb_carb_error_sd: float = 0.2  #: relative carb-count error of ``bb-noisy``
+    bb_miss_prob: float = 0.05  #: chance of a missed bolus of ``bb-noisy``
+    warmup: str = "stored"  #: "stored" (the authors' state at t = 1440) or "simulated"
+    warmup_days: int = 1  #: days before the rollout (1 for the stored start)
+    warmup_controller: str = "bb"  #: controller of a simulated warm-up
 
     def __post_init__(self) -> None:
         check_warmup(self.warmup, self.warmup_days, self.warmup_controller)
@@ -72,7 +72,9 @@ class Protocol:
         for key in ("cohort", "meal_table"):
             text = d["sim"].pop(key, "")
             if text:
-                d["sim"][key] = f"{len(text.splitlines()) - 1} rows, sha256 {hashlib.sha256(text.encode()).hexdigest()[:16]}"
+                d["sim"][key] = (
+                    f"{len(text.splitlines()) - 1} rows, sha256 {hashlib.sha256(text.encode()).hexdigest()[:16]}"
+                )
         return d
 
 
@@ -80,8 +82,9 @@ PROTOCOLS: dict[str, Protocol] = {
     # protocol §3-§5 as the authors ran it
     "paper": Protocol("paper", SimConfig(sensor="dexcom", dbar_units="paper", meals="paper")),
     # simglucose 0.2.11's current gut equation and sensor limits; the rest as the paper
-    "simglucose": Protocol("simglucose", SimConfig(sensor="dexcom-simglucose", dbar_units="mg",
-                                                   meals="paper")),
+    "simglucose": Protocol(
+        "simglucose", SimConfig(sensor="dexcom-simglucose", dbar_units="mg", meals="paper")
+    ),
 }
 
 
@@ -110,7 +113,7 @@ class Rollouts:
     cgm: np.ndarray
     insulin: np.ndarray
     cho: np.ndarray
-    step_minutes: float = 5.0    #: simulator minutes per trace step (the control step)
+    step_minutes: float = 5.0  #: simulator minutes per trace step (the control step)
     #: each row's age group (child, adolescent, adult); default: those of simglucose's 30
     groups: list[str] = dataclasses.field(default_factory=list)
 
@@ -121,8 +124,7 @@ class Rollouts:
     def metrics(self) -> dict[str, np.ndarray]:
         m = metrics.rollout_metrics(self.bg, cgm=self.cgm, insulin=self.insulin)
         m["terminated"] = ((self.bg < TERMINATION_LOW) | (self.bg > TERMINATION_HIGH)).any(1)
-        m["post_meal_insulin"] = metrics.post_meal_insulin_share(self.insulin, self.cho,
-                                                                 self.step_minutes)
+        m["post_meal_insulin"] = metrics.post_meal_insulin_share(self.insulin, self.cho, self.step_minutes)
         return m
 
 
@@ -130,13 +132,21 @@ ControllerFactory = Callable[[Simulator], Any]
 
 
 def baseline_factory(method: str, protocol: Protocol) -> ControllerFactory:
-    return lambda sim: make_controller(method, sim, carb_error_sd=protocol.bb_carb_error_sd,
-                                       miss_prob=protocol.bb_miss_prob)
+    return lambda sim: make_controller(
+        method, sim, carb_error_sd=protocol.bb_carb_error_sd, miss_prob=protocol.bb_miss_prob
+    )
 
 
-def warmed_up(names: Sequence[str], seeds: Sequence[int], sim_config: SimConfig, days: float,
-              warmup: str = "stored", warmup_days: int = 1,
-              warmup_controller: str = "bb", table: PatientTable | None = None) -> Simulator:
+def warmed_up(
+    names: Sequence[str],
+    seeds: Sequence[int],
+    sim_config: SimConfig,
+    days: float,
+    warmup: str = "stored",
+    warmup_days: int = 1,
+    warmup_controller: str = "bb",
+    table: PatientTable | None = None,
+) -> Simulator:
     """A simulator of these rows where every rollout starts (protocol §3), with meals drawn for
     ``days`` after it: the authors' stored state at t = 1440 min (``warmup="stored"``), or
     ``warmup_days`` simulated under ``warmup_controller``. Either way the row's meals and
@@ -193,10 +203,16 @@ class RowBlocks:
 TRACES = ("bg", "cgm", "insulin", "cho")  #: the per-step traces a rollout keeps
 
 
-def run_methods(makes: dict[str, ControllerFactory], patients: Sequence[str], seeds: Sequence[int],
-                protocol: Protocol, days: float, max_batch: int = 3000,
-                progress: Callable[[int], None] | None = None,
-                table: PatientTable | None = None) -> dict[str, Rollouts]:
+def run_methods(
+    makes: dict[str, ControllerFactory],
+    patients: Sequence[str],
+    seeds: Sequence[int],
+    protocol: Protocol,
+    days: float,
+    max_batch: int = 3000,
+    progress: Callable[[int], None] | None = None,
+    table: PatientTable | None = None,
+) -> dict[str, Rollouts]:
     """Simulate one rollout per (patients[i], seeds[i]) row under every method of ``makes``
     ({method: controller factory}), all methods in the same simulator batches: a batch holds
     a chunk of max(1, max_batch // len(makes)) rows once per method, method by method, each
@@ -221,13 +237,20 @@ def run_methods(makes: dict[str, ControllerFactory], patients: Sequence[str], se
     chunk = max(1, max_batch // K)
     parts: dict[str, list[dict[str, torch.Tensor]]] = {m: [] for m in makes}
     for start in range(0, len(patients), chunk):
-        names = list(patients[start:start + chunk])
-        sim = warmed_up(names, list(seeds[start:start + chunk]), cfg, days,
-                        protocol.warmup, protocol.warmup_days, protocol.warmup_controller, table)
-        if K > 1:   # one copy of the chunk per method, its meals and CGM noise drawn once
+        names = list(patients[start : start + chunk])
+        sim = warmed_up(
+            names,
+            list(seeds[start : start + chunk]),
+            cfg,
+            days,
+            protocol.warmup,
+            protocol.warmup_days,
+            protocol.warmup_controller,
+            table,
+        )
+        if K > 1:  # one copy of the chunk per method, its meals and CGM noise drawn once
             sim = sim.tiled(K, move=True)
-        controller = (next(iter(makes.values()))(sim) if K == 1
-                      else RowBlocks(sim, list(makes.values())))
+        controller = next(iter(makes.values()))(sim) if K == 1 else RowBlocks(sim, list(makes.values()))
         controller.reset(sim)
         rec = {k: torch.empty((steps, len(sim)), dtype=torch.float32) for k in TRACES}
         for i in range(steps):
@@ -240,30 +263,50 @@ def run_methods(makes: dict[str, ControllerFactory], patients: Sequence[str], se
             progress(steps % 32)
         n = len(names)
         for j, method in enumerate(makes):
-            parts[method].append({k: v[:, j * n:(j + 1) * n] for k, v in rec.items()})
+            parts[method].append({k: v[:, j * n : (j + 1) * n] for k, v in rec.items()})
     out = {}
     for method, chunks in parts.items():
         cat = {k: torch.cat([c[k] for c in chunks], dim=1).T.contiguous().numpy() for k in TRACES}
-        out[method] = Rollouts(list(patients), [int(s) for s in seeds], **cat,
-                               step_minutes=cfg.control_minutes, groups=groups)
+        out[method] = Rollouts(
+            list(patients), [int(s) for s in seeds], **cat, step_minutes=cfg.control_minutes, groups=groups
+        )
     return out
 
 
-def run_rollouts(make: ControllerFactory, patients: Sequence[str], seeds: Sequence[int],
-                 protocol: Protocol, days: float, max_batch: int = 3000,
-                 progress: Callable[[int], None] | None = None,
-                 table: PatientTable | None = None) -> Rollouts:
+def run_rollouts(
+    make: ControllerFactory,
+    patients: Sequence[str],
+    seeds: Sequence[int],
+    protocol: Protocol,
+    days: float,
+    max_batch: int = 3000,
+    progress: Callable[[int], None] | None = None,
+    table: PatientTable | None = None,
+) -> Rollouts:
     """Simulate one rollout per (patients[i], seeds[i]) row, in batches of ``max_batch``
     (:func:`run_methods` with one method). ``progress(n)`` is called with the number of
     control steps done in each batch; ``table`` as there."""
-    return run_methods({"rollouts": make}, patients, seeds, protocol, days, max_batch,
-                       progress, table)["rollouts"]
+    return run_methods({"rollouts": make}, patients, seeds, protocol, days, max_batch, progress, table)[
+        "rollouts"
+    ]
 
 
 # ------------------------------------------------------------------------- outputs
-ROLLOUT_COLUMNS = ("risk", "eu", "hypo", "hyper", "failure", "terminated", "min_bg", "max_bg",
-                   "mean_bg", *metrics.CONSENSUS, "insulin_per_day", "post_meal_insulin",
-                   *(f"cgm_{k}" for k in metrics.CONSENSUS))
+ROLLOUT_COLUMNS = (
+    "risk",
+    "eu",
+    "hypo",
+    "hyper",
+    "failure",
+    "terminated",
+    "min_bg",
+    "max_bg",
+    "mean_bg",
+    *metrics.CONSENSUS,
+    "insulin_per_day",
+    "post_meal_insulin",
+    *(f"cgm_{k}" for k in metrics.CONSENSUS),
+)
 
 
 def rollout_rows(method: str, r: Rollouts, m: dict[str, np.ndarray]) -> list[list[Any]]:
@@ -286,14 +329,17 @@ def summarize_methods(results: dict[str, tuple[Rollouts, dict[str, np.ndarray]]]
     out: dict[str, Any] = {"methods": {}, "by_group": {}, "comparisons": {}}
     for method, (r, m) in results.items():
         out["methods"][method] = metrics.summarize(m) | {
-            "terminated_rate": 100.0 * float(np.mean(m["terminated"]))}
+            "terminated_rate": 100.0 * float(np.mean(m["terminated"]))
+        }
         groups = np.array(r.groups)
         out["by_group"][method] = {
             g: metrics.summarize({k: v[groups == g] for k, v in m.items()})
-            for g in patient_table.GROUPS if (groups == g).any()}
+            for g in patient_table.GROUPS
+            if (groups == g).any()
+        }
     names = list(results)
     for i, a in enumerate(names):
-        for b in names[i + 1:]:
+        for b in names[i + 1 :]:
             ma, mb = results[a][1], results[b][1]
             out["comparisons"][f"{a}_vs_{b}"] = {
                 "risk_mood_p": metrics.mood_median_test(ma["risk"], mb["risk"]),
@@ -303,10 +349,20 @@ def summarize_methods(results: dict[str, tuple[Rollouts, dict[str, np.ndarray]]]
 
 
 GROUP_TITLES = {"child": "Children", "adolescent": "Adolescents", "adult": "Adults"}
-LABELS = {"bb": "BB", "bb-noisy": "BB (carb errors, missed boluses)", "pid": "PID",
-          "pid-tuning": "PID (tuning form)", "pidma": "PID-MA",
-          "pidma-tuning": "PID-MA (tuning form)", "basal": "Basal", "rl-scratch": "RL-Scratch", "rl-trans": "RL-Trans",
-          "rl-ma": "RL-MA", "oracle": "Oracle", "rl-pop": "RL-Pop"}
+LABELS = {
+    "bb": "BB",
+    "bb-noisy": "BB (carb errors, missed boluses)",
+    "pid": "PID",
+    "pid-tuning": "PID (tuning form)",
+    "pidma": "PID-MA",
+    "pidma-tuning": "PID-MA (tuning form)",
+    "basal": "Basal",
+    "rl-scratch": "RL-Scratch",
+    "rl-trans": "RL-Trans",
+    "rl-ma": "RL-MA",
+    "oracle": "Oracle",
+    "rl-pop": "RL-Pop",
+}
 
 
 def protocol_caption(settings: dict[str, Any]) -> str:
@@ -317,38 +373,57 @@ def protocol_caption(settings: dict[str, Any]) -> str:
     sim = proto.get("sim") or {}
     parts = []
     if proto:
-        start = ("the authors' stored state at t = 1440 min (observation window from their "
-                 "warm-up day)" if proto.get("warmup") == "stored" else
-                 f"{proto.get('warmup_days')} simulated warm-up day(s) under "
-                 f"{proto.get('warmup_controller')}, per seed")
-        parts.append(f"Protocol `{proto.get('name')}`: start from {start}; meals `{sim.get('meals')}`; "
-                     f"sensor `{sim.get('sensor')}`; gut Dbar `{sim.get('dbar_units')}`; "
-                     f"RK4 {sim.get('substeps')} steps/min, {sim.get('control_minutes')}-min control.")
+        start = (
+            "the authors' stored state at t = 1440 min (observation window from their warm-up day)"
+            if proto.get("warmup") == "stored"
+            else f"{proto.get('warmup_days')} simulated warm-up day(s) under "
+            f"{proto.get('warmup_controller')}, per seed"
+        )
+        parts.append(
+            f"Protocol `{proto.get('name')}`: start from {start}; meals `{sim.get('meals')}`; "
+            f"sensor `{sim.get('sensor')}`; gut Dbar `{sim.get('dbar_units')}`; "
+            f"RK4 {sim.get('substeps')} steps/min, {sim.get('control_minutes')}-min control."
+        )
     methods = settings.get("methods") or {}
     if methods:
-        parts.append("Methods: " + "; ".join(f"{LABELS.get(k, k)} = {DESCRIPTIONS.get(k, v)}"
-                                             for k, v in methods.items()) + ".")
+        parts.append(
+            "Methods: "
+            + "; ".join(f"{LABELS.get(k, k)} = {DESCRIPTIONS.get(k, v)}" for k, v in methods.items())
+            + "."
+        )
     if "rollouts" in settings:
-        parts.append(f"{settings['rollouts']} test rollouts × {settings.get('days')} days per patient "
-                     f"(test seeds base {settings.get('seed_base')}).")
+        parts.append(
+            f"{settings['rollouts']} test rollouts × {settings.get('days')} days per patient "
+            f"(test seeds base {settings.get('seed_base')})."
+        )
     return " ".join(parts)
 
 
 def markdown_table(summary: dict[str, Any], title: str) -> str:
     """The paper's table layout: median (IQR) of risk and % time eu/hypo/hyper, % failure,
     captioned with the protocol that produced it."""
+
     def cell(d):
         return f"{d['median']:.2f} ({d['q25']:.2f}–{d['q75']:.2f})"
 
-    head = ("| Method | Risk | % Time Euglycemia | % Time Hypoglycemia | % Time Hyperglycemia "
-            "| % Catastrophic Failure |\n|---|---|---|---|---|---|\n")
+    head = (
+        "| Method | Risk | % Time Euglycemia | % Time Hypoglycemia | % Time Hyperglycemia "
+        "| % Catastrophic Failure |\n|---|---|---|---|---|---|\n"
+    )
+
     def rows(block):
-        return "".join(f"| {LABELS.get(k, k)} | {cell(v['risk'])} | {cell(v['eu'])} | "
-                       f"{cell(v['hypo'])} | {cell(v['hyper'])} | {v['fail_rate']:.2f} |\n"
-                       for k, v in block.items())
+        return "".join(
+            f"| {LABELS.get(k, k)} | {cell(v['risk'])} | {cell(v['eu'])} | "
+            f"{cell(v['hypo'])} | {cell(v['hyper'])} | {v['fail_rate']:.2f} |\n"
+            for k, v in block.items()
+        )
+
     caption = protocol_caption(summary.get("settings") or {})
-    text = (f"# {title}\n\nMedian (inter-quartile range) over rollouts."
-            + (f" {caption}" if caption else "") + "\n\n## All patients\n\n")
+    text = (
+        f"# {title}\n\nMedian (inter-quartile range) over rollouts."
+        + (f" {caption}" if caption else "")
+        + "\n\n## All patients\n\n"
+    )
     text += head + rows(summary["methods"])
     for g in patient_table.GROUPS:
         block = {k: v[g] for k, v in summary["by_group"].items() if g in v}
@@ -359,8 +434,12 @@ def markdown_table(summary: dict[str, Any], title: str) -> str:
 
 def risk_figure(results: dict[str, tuple[Rollouts, dict[str, np.ndarray]]], path: Path) -> None:
     """One point per rollout per patient, the median as a line, methods side by side."""
-    risk_points_figure({k: (r.patients, m["risk"]) for k, (r, m) in results.items()}, path, LABELS,
-                       patient_table.builtin_names())
+    risk_points_figure(
+        {k: (r.patients, m["risk"]) for k, (r, m) in results.items()},
+        path,
+        LABELS,
+        patient_table.builtin_names(),
+    )
 
 
 #: the files of one result set (``write_results``)
@@ -378,13 +457,19 @@ def check_results_folder(out: Path) -> None:
     other = sorted(p.name for p in out.iterdir() if p.name not in RESULT_FILES + RESULT_EXTRAS)
     if other:
         shown = ", ".join(other[:5]) + (", ..." if len(other) > 5 else "")
-        raise ValueError(f"{out} holds files that are not a result set ({shown}): the results "
-                         "replace the folder as a whole; choose a new or empty folder")
+        raise ValueError(
+            f"{out} holds files that are not a result set ({shown}): the results "
+            "replace the folder as a whole; choose a new or empty folder"
+        )
 
 
-def write_results(out: Path, results: dict[str, tuple[Rollouts, dict[str, np.ndarray]]],
-                  meta: dict[str, Any], title: str = "Test evaluation",
-                  descriptions: dict[str, str] | None = None) -> dict[str, Any]:
+def write_results(
+    out: Path,
+    results: dict[str, tuple[Rollouts, dict[str, np.ndarray]]],
+    meta: dict[str, Any],
+    title: str = "Test evaluation",
+    descriptions: dict[str, str] | None = None,
+) -> dict[str, Any]:
     """rollouts.csv, summary.json, table.md and risk_by_patient.png, each written atomically.
     ``descriptions``: one line per method that is no baseline (a user's controller), for the
     settings and the table's caption."""

@@ -26,6 +26,7 @@ paper preset exactly: 300 epochs, 50 for transfer, 3 restarts, i.e. 299 and 49 e
 5,760 updates per run for every method after the first epoch's collection; a cluster job
 with GPU learners).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -44,10 +45,17 @@ SOURCES = {"child": "child#001", "adolescent": "adolescent#004", "adult": "adult
 #: protocol §6's patient subsets
 TERMINATION_STUDY = ("child#001", "child#003", "adolescent#002", "adolescent#008", "adult#008", "adult#009")
 ACTION_STUDY = ("child#006", "child#008", "adolescent#002", "adult#009")
-RESTARTS_STUDY = ("child#001", "child#006", "child#008", "adolescent#002", "adolescent#003",
-                  "adult#001", "adult#009")
+RESTARTS_STUDY = (
+    "child#001",
+    "child#006",
+    "child#008",
+    "adolescent#002",
+    "adolescent#003",
+    "adult#001",
+    "adult#009",
+)
 MEALS_STUDY = ("adult#001",)
-MEAL_SDS = (0.1, 1.0, 10.0)         #: hours (protocol §4's predictable meals)
+MEAL_SDS = (0.1, 1.0, 10.0)  #: hours (protocol §4's predictable meals)
 RL_METHODS = ("rl-scratch", "rl-ma", "oracle")
 
 
@@ -85,15 +93,27 @@ class Scale:
         speed, decides what a run trains (a job that lasts several sittings)."""
         if updates < 6:
             raise ValueError(f"updates {updates}: a budget needs at least 6 updates per run")
-        return dataclasses.replace(self, train=self.train | {"updates": updates, "minutes": None},
-                                   trans=self.trans | {"updates": updates // 6, "minutes": None},
-                                   study=self.study | {"updates": updates, "minutes": None})
+        return dataclasses.replace(
+            self,
+            train=self.train | {"updates": updates, "minutes": None},
+            trans=self.trans | {"updates": updates // 6, "minutes": None},
+            study=self.study | {"updates": updates, "minutes": None},
+        )
 
 
 SCALES = {
-    "smoke": Scale("smoke", "smoke", 1, ("child#001", "adult#001"),
-                   train={"epochs": 2}, trans={"epochs": 2}, study={"epochs": 2},
-                   trans_test_every=1, subsets_fall_back=True, collectors=1),
+    "smoke": Scale(
+        "smoke",
+        "smoke",
+        1,
+        ("child#001", "adult#001"),
+        train={"epochs": 2},
+        trans={"epochs": 2},
+        study={"epochs": 2},
+        trans_test_every=1,
+        subsets_fall_back=True,
+        collectors=1,
+    ),
     # equal compute: 36,000 updates per run for RL-Scratch, RL-MA and Oracle, the studies
     # the same (RL-Scratch's, whose figures they are compared with), RL-Trans a sixth of it as
     # in the paper (50 epochs against 300; 4 epochs here, so its test figures come every
@@ -102,9 +122,17 @@ SCALES = {
     # 2,304 updates per epoch (8 × 2-day rollouts, utd 0.5) it is 16 epochs of updates after
     # the collection-only first one. The minutes are caps, about twice the time at the
     # reference rates of the largest group (44 runs: RL-Scratch with the restarts study).
-    "laptop": Scale("laptop", "laptop", 1, tuple(SOURCES.values()),
-                    train={"updates": 36_000, "minutes": 90.0}, trans={"updates": 6_000, "minutes": 10.0},
-                    study={"updates": 36_000, "minutes": 30.0}, trans_test_every=1, restarts_study=3),
+    "laptop": Scale(
+        "laptop",
+        "laptop",
+        1,
+        tuple(SOURCES.values()),
+        train={"updates": 36_000, "minutes": 90.0},
+        trans={"updates": 6_000, "minutes": 10.0},
+        study={"updates": 36_000, "minutes": 30.0},
+        trans_test_every=1,
+        restarts_study=3,
+    ),
     "paper": Scale("paper", "paper", 3, tuple(patient_table.builtin_names())),
 }
 
@@ -122,9 +150,9 @@ class Stage:
     patients: tuple[str, ...] = ()
     restarts: int = 1
     overrides: dict[str, Any] = field(default_factory=dict)
-    source: str | None = None           #: RL-Trans: source patient
-    source_stage: str | None = None     #: RL-Trans: the stage that trained the source
-    study: str | None = None            #: which analysis reads the stage
+    source: str | None = None  #: RL-Trans: source patient
+    source_stage: str | None = None  #: RL-Trans: the stage that trained the source
+    study: str | None = None  #: which analysis reads the stage
     note: str = ""
 
     @property
@@ -152,8 +180,12 @@ def subset(study: Sequence[str], patients: Sequence[str], scale: Scale) -> tuple
     return chosen
 
 
-def plan(scale: Scale, patients: Sequence[str] | None = None, restarts: int | None = None,
-         table: patient_table.PatientTable | None = None) -> list[Stage]:
+def plan(
+    scale: Scale,
+    patients: Sequence[str] | None = None,
+    restarts: int | None = None,
+    table: patient_table.PatientTable | None = None,
+) -> list[Stage]:
     """Every stage of the paper's experiments for these patients (default: the scale's), of
     ``table`` (default simglucose's 30; a patients file's: its patients, and the baselines'
     stage on all of them)."""
@@ -163,8 +195,15 @@ def plan(scale: Scale, patients: Sequence[str] | None = None, restarts: int | No
     # the sources of the age groups that have patients here are trained from scratch too
     groups = [g for g in patient_table.GROUPS if any(table.group_of(p) == g for p in patients)]
     scratch = tuple(dict.fromkeys(patients + tuple(SOURCES[g] for g in groups)))
-    stages = [Stage("baselines", "baselines", patients=tuple(table.all_names()), restarts=R,
-                    note="the clinical baselines on every patient (all 30), one test-seed base per restart")]
+    stages = [
+        Stage(
+            "baselines",
+            "baselines",
+            patients=tuple(table.all_names()),
+            restarts=R,
+            note="the clinical baselines on every patient (all 30), one test-seed base per restart",
+        )
+    ]
     # the test stages test the selected checkpoints: no test rollouts at every epoch
     # (except for RL-Trans, whose test figures every few epochs are the transfer analysis)
     train = {"test_every": 0} | scale.train
@@ -172,46 +211,134 @@ def plan(scale: Scale, patients: Sequence[str] | None = None, restarts: int | No
     restarts_stage = R == 1 and scale.restarts_study > 1 and subset(RESTARTS_STUDY, patients, scale)
     for m in RL_METHODS:
         ps = scratch if m == "rl-scratch" else patients
-        stages += [Stage(f"train-{m}", "train", method=m, patients=ps, restarts=R, overrides=dict(train)),
-                   Stage(f"test-{m}", "test", deps=(f"train-{m}",), method=m, patients=ps, restarts=R,
-                         study="selection" if m == "rl-scratch" and not restarts_stage else None)]
+        stages += [
+            Stage(f"train-{m}", "train", method=m, patients=ps, restarts=R, overrides=dict(train)),
+            Stage(
+                f"test-{m}",
+                "test",
+                deps=(f"train-{m}",),
+                method=m,
+                patients=ps,
+                restarts=R,
+                study="selection" if m == "rl-scratch" and not restarts_stage else None,
+            ),
+        ]
     for g in groups:
         targets = tuple(p for p in patients if table.group_of(p) == g)
         over = dict(scale.trans) | {"test_every": scale.trans_test_every}
-        stages += [Stage(f"train-rl-trans-{g}", "train", deps=("train-rl-scratch",), method="rl-trans",
-                         patients=targets, restarts=R, overrides=over, source=SOURCES[g],
-                         source_stage="train-rl-scratch"),
-                   Stage(f"test-rl-trans-{g}", "test", deps=(f"train-rl-trans-{g}",), method="rl-trans",
-                         patients=targets, restarts=R, source=SOURCES[g], source_stage="train-rl-scratch",
-                         study="transfer")]
-    studies = [("termination", TERMINATION_STUDY, {"env.termination_penalty": 0.0},
-                "RL-Scratch without the termination penalty")]
+        stages += [
+            Stage(
+                f"train-rl-trans-{g}",
+                "train",
+                deps=("train-rl-scratch",),
+                method="rl-trans",
+                patients=targets,
+                restarts=R,
+                overrides=over,
+                source=SOURCES[g],
+                source_stage="train-rl-scratch",
+            ),
+            Stage(
+                f"test-rl-trans-{g}",
+                "test",
+                deps=(f"train-rl-trans-{g}",),
+                method="rl-trans",
+                patients=targets,
+                restarts=R,
+                source=SOURCES[g],
+                source_stage="train-rl-scratch",
+                study="transfer",
+            ),
+        ]
+    studies = [
+        (
+            "termination",
+            TERMINATION_STUDY,
+            {"env.termination_penalty": 0.0},
+            "RL-Scratch without the termination penalty",
+        )
+    ]
     if scale.preset == "paper":
-        studies.append(("action", ACTION_STUDY, {"env.residual_basal": True, "env.action_scale": 5.0},
-                        "RL-Scratch with the residual-basal action (insulin = max(0, basal + 5·basal·a))"))
+        studies.append(
+            (
+                "action",
+                ACTION_STUDY,
+                {"env.residual_basal": True, "env.action_scale": 5.0},
+                "RL-Scratch with the residual-basal action (insulin = max(0, basal + 5·basal·a))",
+            )
+        )
     else:
-        studies.append(("action", ACTION_STUDY, {"env.residual_basal": False, "env.action_scale": 43.2},
-                        "RL-Scratch with the paper's action (insulin = max(0, a)·43.2·basal)"))
+        studies.append(
+            (
+                "action",
+                ACTION_STUDY,
+                {"env.residual_basal": False, "env.action_scale": 43.2},
+                "RL-Scratch with the paper's action (insulin = max(0, a)·43.2·basal)",
+            )
+        )
     for sd in MEAL_SDS:
-        studies.append((f"meals-{sd:g}", MEALS_STUDY, {"env.sim.meals": f"predictable:{sd:g}"},
-                        f"RL-Scratch and PID with predictable meals, meal-time SD {sd:g} h"))
+        studies.append(
+            (
+                f"meals-{sd:g}",
+                MEALS_STUDY,
+                {"env.sim.meals": f"predictable:{sd:g}"},
+                f"RL-Scratch and PID with predictable meals, meal-time SD {sd:g} h",
+            )
+        )
     if restarts_stage:
         ps, n = restarts_stage, scale.restarts_study
         note = f"RL-Scratch with {n} restarts (restart r on seed base r), model selection three ways"
-        stages += [Stage("train-restarts", "train", method="rl-scratch", patients=ps, restarts=n,
-                         overrides=dict(train), study="restarts", note=note),
-                   Stage("test-restarts", "test", deps=("train-restarts",), method="rl-scratch",
-                         patients=ps, restarts=n, study="restarts", note=note)]
+        stages += [
+            Stage(
+                "train-restarts",
+                "train",
+                method="rl-scratch",
+                patients=ps,
+                restarts=n,
+                overrides=dict(train),
+                study="restarts",
+                note=note,
+            ),
+            Stage(
+                "test-restarts",
+                "test",
+                deps=("train-restarts",),
+                method="rl-scratch",
+                patients=ps,
+                restarts=n,
+                study="restarts",
+                note=note,
+            ),
+        ]
     for name, study, over, note in studies:
         ps = subset(study, patients, scale)
         if not ps:
             continue
         # the job's restarts (each on Table 1's seed base of the same restart): one run per
         # setting cannot tell a setting from a lucky seed (the restarts study)
-        stages += [Stage(f"train-{name}", "train", method="rl-scratch", patients=ps, restarts=R,
-                         overrides={"test_every": 0} | scale.study | over, study=name.split("-")[0], note=note),
-                   Stage(f"test-{name}", "test", deps=(f"train-{name}",), method="rl-scratch", patients=ps,
-                         restarts=R, overrides=over, study=name.split("-")[0], note=note)]
+        stages += [
+            Stage(
+                f"train-{name}",
+                "train",
+                method="rl-scratch",
+                patients=ps,
+                restarts=R,
+                overrides={"test_every": 0} | scale.study | over,
+                study=name.split("-")[0],
+                note=note,
+            ),
+            Stage(
+                f"test-{name}",
+                "test",
+                deps=(f"train-{name}",),
+                method="rl-scratch",
+                patients=ps,
+                restarts=R,
+                overrides=over,
+                study=name.split("-")[0],
+                note=note,
+            ),
+        ]
     stages.append(Stage("report", "report", deps=tuple(s.name for s in stages)))
     return stages
 
@@ -219,8 +346,7 @@ def plan(scale: Scale, patients: Sequence[str] | None = None, restarts: int | No
 def skipped_studies(scale: Scale, patients: Sequence[str]) -> list[str]:
     """The protocol §6 studies that have no patient in this run (and so no stage)."""
     out = []
-    for name, study in (("termination", TERMINATION_STUDY), ("action", ACTION_STUDY),
-                        ("meals", MEALS_STUDY)):
+    for name, study in (("termination", TERMINATION_STUDY), ("action", ACTION_STUDY), ("meals", MEALS_STUDY)):
         if not subset(study, tuple(patients), scale):
             out.append(f"{name} study: none of {', '.join(study)} is in this run")
     return out
@@ -238,8 +364,13 @@ def skipped_studies(scale: Scale, patients: Sequence[str]) -> list[str]:
 #: bench/learner_throughput.py, docs/ray.md's learner table, the laptop MLP 2x64 at K = 1, 30,
 #: 90 and the paper GRU 2x128 at K = 1, 30 (the GRU with its former layer that sliced its
 #: input in the time loop). Other networks of a kind (Oracle's, with BatchNorm) get these.
-REFERENCE_UPDATE_RATES = {("mlp", 1): 272.5, ("mlp", 30): 634.1, ("mlp", 90): 672.0,
-                          ("gru", 1): 0.5, ("gru", 30): 0.2}
+REFERENCE_UPDATE_RATES = {
+    ("mlp", 1): 272.5,
+    ("mlp", 30): 634.1,
+    ("mlp", 90): 672.0,
+    ("gru", 1): 0.5,
+    ("gru", 30): 0.2,
+}
 #: patient-minutes/s of one process running the baselines end to end (set-up, 5-minute steps,
 #: metrics; batches of 3,000 rollouts): bench/baseline_table.py ran BB, PID and PID-MA on
 #: 3 x 3,000 ten-day rollouts in 140 s (docs/baselines.md), 0.93 M. On the same
@@ -259,8 +390,8 @@ REPORT_SECONDS = 30.0
 class StageRates:
     """The two speeds a stage's cost follows from (:func:`estimate`)."""
 
-    update_rate: float = 0.0   #: train: agent-updates/s of the stage's learner (its runs as one group)
-    sim: float = 0.0           #: patient-minutes/s of one process running the stage's evaluations
+    update_rate: float = 0.0  #: train: agent-updates/s of the stage's learner (its runs as one group)
+    sim: float = 0.0  #: patient-minutes/s of one process running the stage's evaluations
 
 
 def reference_update_rate(net_kind: str, K: int) -> float:
@@ -282,8 +413,9 @@ def reference_rates(stage: Stage, scale: Scale) -> StageRates:
     if stage.kind == "test":
         return StageRates(sim=REFERENCE_POLICY_RATE)
     cfg = stage_config(stage, scale)
-    return StageRates(reference_update_rate(cfg.net.kind, stage.runs),
-                      REFERENCE_POLICY_RATE if cfg.minutes is None else 0.0)
+    return StageRates(
+        reference_update_rate(cfg.net.kind, stage.runs), REFERENCE_POLICY_RATE if cfg.minutes is None else 0.0
+    )
 
 
 def _evaluation_seconds(days: float, rates: StageRates, cpus: float, tasks: int) -> float:
@@ -306,8 +438,12 @@ def estimate(stage: Stage, scale: Scale, cpus: float, rates: StageRates) -> dict
     runs = stage.runs
     if stage.kind == "baselines":
         days = runs * cfg.test_rollouts * cfg.test_days * len(BASELINES)
-        return {"runs": 0, "updates_per_run": 0, "rollout_days": days,
-                "seconds": _evaluation_seconds(days, rates, cpus, len(BASELINES))}
+        return {
+            "runs": 0,
+            "updates_per_run": 0,
+            "rollout_days": days,
+            "seconds": _evaluation_seconds(days, rates, cpus, len(BASELINES)),
+        }
     if stage.kind == "test":
         extra, tasks = 0, runs  # one task per tested checkpoint
         if stage.study in ("selection", "restarts"):  # three more checkpoints of the restarts-study patients
@@ -318,8 +454,12 @@ def estimate(stage: Stage, scale: Scale, cpus: float, rates: StageRates) -> dict
         days = (runs + extra) * cfg.test_rollouts * cfg.test_days
         if stage.study == "meals":  # PID on the same seeds: one task
             days, tasks = 2 * days, runs + 1
-        return {"runs": runs, "updates_per_run": 0, "rollout_days": days,
-                "seconds": _evaluation_seconds(days, rates, cpus, tasks)}
+        return {
+            "runs": runs,
+            "updates_per_run": 0,
+            "rollout_days": days,
+            "seconds": _evaluation_seconds(days, rates, cpus, tasks),
+        }
     budget = cfg.budget
     epochs, updates = budget.planned()
     seconds = updates * runs / rates.update_rate
@@ -331,8 +471,13 @@ def estimate(stage: Stage, scale: Scale, cpus: float, rates: StageRates) -> dict
     val_days = epochs * runs * cfg.val_rollouts * cfg.val_days
     if cfg.minutes is None:  # within a minutes cap the validations run beside the learner
         seconds += val_days * 1440 / rates.sim
-    return {"runs": runs, "updates_per_run": updates, "rollout_days": val_days, "seconds": seconds,
-            "capped": capped}
+    return {
+        "runs": runs,
+        "updates_per_run": updates,
+        "rollout_days": val_days,
+        "seconds": seconds,
+        "capped": capped,
+    }
 
 
 # ------------------------------------------------------------------------ evaluation items
@@ -361,8 +506,14 @@ def group_items(items: Sequence[Item]) -> list[list[Item]]:
     return list(groups.values())
 
 
-def evaluate_items(items: Sequence[Item], cfg, weights, rollouts: int, days: float,
-                   progress: Callable[[int], None] | None = None) -> list[dict[str, np.ndarray]]:
+def evaluate_items(
+    items: Sequence[Item],
+    cfg,
+    weights,
+    rollouts: int,
+    days: float,
+    progress: Callable[[int], None] | None = None,
+) -> list[dict[str, np.ndarray]]:
     """Per-rollout metrics of each item (one group of :func:`group_items`, one batch);
     ``cfg`` is the training config whose protocol (simulator, meals, start) the rollouts
     use; ``weights`` the stacked policy [1] of a checkpoint group, or one policy per item
@@ -377,7 +528,14 @@ def evaluate_items(items: Sequence[Item], cfg, weights, rollouts: int, days: flo
         make = baseline_factory(baseline, get_protocol("paper"))
         r = run_rollouts(make, patients, seeds, protocol_of(cfg), days, progress=progress)
     else:
-        r = run_rollouts(lambda sim: StackedPolicyController(sim, cfg, weights), patients, seeds,
-                         protocol_of(cfg), days, max_batch=len(patients), progress=progress)
+        r = run_rollouts(
+            lambda sim: StackedPolicyController(sim, cfg, weights),
+            patients,
+            seeds,
+            protocol_of(cfg),
+            days,
+            max_batch=len(patients),
+            progress=progress,
+        )
     m = r.metrics()
-    return [{k: v[i * rollouts:(i + 1) * rollouts] for k, v in m.items()} for i in range(len(items))]
+    return [{k: v[i * rollouts : (i + 1) * rollouts] for k, v in m.items()} for i in range(len(items))]

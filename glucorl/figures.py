@@ -2,6 +2,7 @@
 learning curves, one test day, the transfer curve. Each is a function of the numbers it
 draws and the PNG path it writes (atomically); none reads a job folder or a patients table.
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
@@ -15,13 +16,16 @@ from glucorl.io import atomic_save_figure
 
 def _plt():
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     return plt
 
 
-def learning_curves_figure(curves: Mapping[str, Sequence[Sequence[dict[str, Any]]]], path: Path,
-                           title: str) -> bool:
+def learning_curves_figure(
+    curves: Mapping[str, Sequence[Sequence[dict[str, Any]]]], path: Path, title: str
+) -> bool:
     """Validation risk per epoch, one panel per patient, one line per restart.
 
     Args:
@@ -55,8 +59,9 @@ def learning_curves_figure(curves: Mapping[str, Sequence[Sequence[dict[str, Any]
     return drawn
 
 
-def one_day_figure(traces: Mapping[str, Any], patient: str, seed: int, path: Path,
-                   labels: Mapping[str, str]) -> None:
+def one_day_figure(
+    traces: Mapping[str, Any], patient: str, seed: int, path: Path, labels: Mapping[str, str]
+) -> None:
     """BG (mg/dL) and insulin (U/h) over one test day for each method on the same seed; meals
     marked. ``traces``: {method: its ``glucorl.evaluation.Rollouts`` of one row}; ``labels``:
     the methods' names as shown."""
@@ -103,8 +108,12 @@ def transfer_figure(curve: list[dict[str, Any]], path: Path) -> None:
     atomic_save_figure(fig, path, dpi=110)
 
 
-def risk_points_figure(series: Mapping[str, tuple[Sequence[str], np.ndarray]], path: Path,
-                       labels: Mapping[str, str], order: Sequence[str]) -> None:
+def risk_points_figure(
+    series: Mapping[str, tuple[Sequence[str], np.ndarray]],
+    path: Path,
+    labels: Mapping[str, str],
+    order: Sequence[str],
+) -> None:
     """One point per rollout per patient, the median as a line, methods side by side.
 
     Args:
@@ -129,8 +138,15 @@ def risk_points_figure(series: Mapping[str, tuple[Sequence[str], np.ndarray]], p
             if not len(v):
                 continue
             x = i + (j - (len(methods) - 1) / 2) * width
-            ax.scatter(x + rng.uniform(-width / 3, width / 3, len(v)), v, s=4, alpha=0.35,
-                       color=color, linewidths=0, label=labels.get(method, method) if i == 0 else None)
+            ax.scatter(
+                x + rng.uniform(-width / 3, width / 3, len(v)),
+                v,
+                s=4,
+                alpha=0.35,
+                color=color,
+                linewidths=0,
+                label=labels.get(method, method) if i == 0 else None,
+            )
             ax.hlines(np.median(v), x - width / 2, x + width / 2, color=color, lw=2)
     ax.set_xticks(range(len(patients)))
     ax.set_xticklabels(patients, rotation=70, fontsize=7)

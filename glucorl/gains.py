@@ -4,6 +4,7 @@ back with ``--pid-gains``), a CSV ``patient,kp,ki,kd`` with optionally ``kp_ma,k
 :class:`~glucorl.patients.PatientTable`'s), so it sits below the patients table and the tuner
 (:mod:`glucorl.tuning`) that writes it.
 """
+
 from __future__ import annotations
 
 import csv
@@ -25,8 +26,9 @@ class GainsFileError(ValueError):
 
 
 # ------------------------------------------------------------------------------ gains file
-def read_gains(path: str | Path, known: Collection[str], listed: Sequence[str] = ()
-               ) -> dict[str, dict[str, tuple[float, float, float]]]:
+def read_gains(
+    path: str | Path, known: Collection[str], listed: Sequence[str] = ()
+) -> dict[str, dict[str, tuple[float, float, float]]]:
     """The gains of a gains file: ``{patient: {"pid": (kp, ki, kd), "pid_ma": (kp, ki, kd)}}``
     (the keys are :class:`~glucorl.patients.Patient`'s fields; a triple the file leaves
     empty for a patient is absent). The file is a CSV with the header ``patient,kp,ki,kd``
@@ -39,13 +41,15 @@ def read_gains(path: str | Path, known: Collection[str], listed: Sequence[str] =
     try:
         text = Path(path).read_text()
     except (OSError, UnicodeDecodeError) as exc:
-        raise GainsFileError(f"cannot read gains file {str(path)!r}: "
-                             f"{exc.strerror if isinstance(exc, OSError) else exc}") from None
+        raise GainsFileError(
+            f"cannot read gains file {str(path)!r}: {exc.strerror if isinstance(exc, OSError) else exc}"
+        ) from None
     return parse_gains(text, known, listed, str(path))
 
 
-def parse_gains(text: str, known: Collection[str], listed: Sequence[str] = (), source: str = "gains file"
-                ) -> dict[str, dict[str, tuple[float, float, float]]]:
+def parse_gains(
+    text: str, known: Collection[str], listed: Sequence[str] = (), source: str = "gains file"
+) -> dict[str, dict[str, tuple[float, float, float]]]:
     """:func:`read_gains` of a gains file's CSV ``text``."""
     rows = list(csv.reader(io.StringIO(text)))
     if not rows or not any(c.strip() for c in rows[0]):
@@ -55,21 +59,25 @@ def parse_gains(text: str, known: Collection[str], listed: Sequence[str] = (), s
         raise GainsFileError(f"{source}: line 1: the first column must be patient (found {header[0]!r})")
     for col in header:
         if col not in FILE_COLUMNS:
-            raise GainsFileError(f"{source}: line 1: unknown column {col!r}; the columns are "
-                                 f"{', '.join(FILE_COLUMNS)}")
+            raise GainsFileError(
+                f"{source}: line 1: unknown column {col!r}; the columns are {', '.join(FILE_COLUMNS)}"
+            )
         if header.count(col) > 1:
             raise GainsFileError(f"{source}: line 1: column {col!r} appears twice")
     triples = {}
     for key, cols in FILE_TRIPLES.items():
         present = [c in header for c in cols]
         if any(present) and not all(present):
-            raise GainsFileError(f"{source}: line 1: missing column {cols[present.index(False)]!r} "
-                                 f"(give all of {', '.join(cols)} or none)")
+            raise GainsFileError(
+                f"{source}: line 1: missing column {cols[present.index(False)]!r} "
+                f"(give all of {', '.join(cols)} or none)"
+            )
         if all(present):
             triples[key] = cols
     if not triples:
-        raise GainsFileError(f"{source}: line 1: no gain columns (expected kp,ki,kd and/or "
-                             "kp_ma,ki_ma,kd_ma)")
+        raise GainsFileError(
+            f"{source}: line 1: no gain columns (expected kp,ki,kd and/or kp_ma,ki_ma,kd_ma)"
+        )
     out: dict[str, dict[str, tuple[float, float, float]]] = {}
     for line, cells in enumerate(rows[1:], start=2):
         if not any(c.strip() for c in cells):
@@ -85,8 +93,10 @@ def parse_gains(text: str, known: Collection[str], listed: Sequence[str] = (), s
         if name not in known:
             shown = list(listed or known)
             shown = ", ".join(shown[:8]) + (", …" if len(shown) > 8 else "")
-            raise bad("patient", f"unknown patient {name!r} (known: {shown}; a patients file's "
-                                 "patients need --patients-file)") from None
+            raise bad(
+                "patient",
+                f"unknown patient {name!r} (known: {shown}; a patients file's patients need --patients-file)",
+            ) from None
         if name in out:
             raise bad("patient", f"{name!r} appears twice in the file")
         entry: dict[str, tuple[float, float, float]] = {}

@@ -28,6 +28,7 @@ sees a test seed (``SeedPoolError``). Each reset starts from the authors' stored
 t = 1440 min (``EnvConfig.warmup="stored"``, the default) or simulates a warm-up day first
 (``"simulated"``).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -51,11 +52,14 @@ from glucorl.envs import (
 from glucorl.simulation.simulator import Simulator
 
 
-def check_env_args(config: EnvConfig | None, seed_pool: str, render_mode: str | None,
-                   reward: RewardFn | None = None) -> None:
+def check_env_args(
+    config: EnvConfig | None, seed_pool: str, render_mode: str | None, reward: RewardFn | None = None
+) -> None:
     """The constructor keywords the single and the vector env share, checked alike."""
     if reward is not None and not callable(reward):
-        raise TypeError(f"reward must be a function of the step's mean BG (mg/dL), got {type(reward).__name__}")
+        raise TypeError(
+            f"reward must be a function of the step's mean BG (mg/dL), got {type(reward).__name__}"
+        )
     if render_mode is not None:
         raise ValueError(f"render_mode={render_mode!r} is not supported; valid: None")
     if seed_pool not in seed_pools.POOLS:
@@ -82,17 +86,23 @@ class GlucoseGymEnv(gym.Env):
 
     metadata: dict[str, Any] = {"render_modes": []}
 
-    def __init__(self, patient: str = "adult#001", config: EnvConfig | None = None,
-                 seed_pool: str = "train", seed_base: int = 0, render_mode: str | None = None,
-                 patients_file: str | Path | None = None, reward: RewardFn | None = None):
+    def __init__(
+        self,
+        patient: str = "adult#001",
+        config: EnvConfig | None = None,
+        seed_pool: str = "train",
+        seed_base: int = 0,
+        render_mode: str | None = None,
+        patients_file: str | Path | None = None,
+        reward: RewardFn | None = None,
+    ):
         super().__init__()
         check_env_args(config, seed_pool, render_mode, reward)
         self.cfg = with_patients_file(config or EnvConfig(), patients_file)
         patient_table.table(self.cfg.sim.cohort).get(patient)  # raises a clear error listing the valid names
         self.render_mode = render_mode
         self.patient = patient
-        self.episodes = Episodes([patient], self.cfg, pool=seed_pool, seed_base=int(seed_base),
-                                 reward=reward)
+        self.episodes = Episodes([patient], self.cfg, pool=seed_pool, seed_base=int(seed_base), reward=reward)
         self._done = False
         low, high = observation_bounds(self.cfg)
         self.observation_space = spaces.Box(low, high, dtype=np.float32)
@@ -113,13 +123,21 @@ class GlucoseGymEnv(gym.Env):
         return self.episodes.observe()[0].numpy().copy()
 
     def _info(self, bg: float, cgm: float, insulin: float, cho: float, reason: str = "") -> dict[str, Any]:
-        return {"bg": bg, "cgm": cgm, "insulin": insulin, "cho": cho,
-                "seed": self.rollout_seed, "patient": self.patient,
-                "minute": int(self.episodes.elapsed()[0]), "reason": reason}
+        return {
+            "bg": bg,
+            "cgm": cgm,
+            "insulin": insulin,
+            "cho": cho,
+            "seed": self.rollout_seed,
+            "patient": self.patient,
+            "minute": int(self.episodes.elapsed()[0]),
+            "reason": reason,
+        }
 
     # ----------------------------------------------------------------- Gymnasium API
-    def reset(self, *, seed: int | None = None,
-              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         """Start a rollout: with ``seed`` the pool's rollout of index ``seed``, else the next
         index, from the configured start (protocol §3). ``options`` is accepted and ignored."""
         if seed is not None:
@@ -130,8 +148,12 @@ class GlucoseGymEnv(gym.Env):
         self.episodes.reset()
         self._done = False
         sim = self.sim
-        info = self._info(float(sim.last("bg")[0]), float(sim.last("cgm")[0]),
-                          float(sim.last("insulin")[0]), float(sim.last("cho")[0]))
+        info = self._info(
+            float(sim.last("bg")[0]),
+            float(sim.last("cgm")[0]),
+            float(sim.last("insulin")[0]),
+            float(sim.last("cho")[0]),
+        )
         return self._obs(), info
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -144,14 +166,21 @@ class GlucoseGymEnv(gym.Env):
         if a.size != 1:
             raise ValueError(f"action must have shape (1,), got shape {a.shape}")
         if not np.isfinite(a).all():
-            raise ValueError(f"action must be finite, got {a.reshape(-1)[0]!r} "
-                             "(NaN or infinity; check the policy's output)")
+            raise ValueError(
+                f"action must be finite, got {a.reshape(-1)[0]!r} "
+                "(NaN or infinity; check the policy's output)"
+            )
         a = np.clip(a.reshape(1), -1.0, 1.0)
         res, reward, terminated, truncated = self.episodes.step(torch.as_tensor(a))
         terminated, truncated = bool(terminated[0]), bool(truncated[0])
         self._done = terminated or truncated
-        info = self._info(float(res.bg[0]), float(res.cgm[0]), float(res.insulin[0]),
-                          float(res.cho[0]), termination_reason(res.bg, terminated, truncated)[0])
+        info = self._info(
+            float(res.bg[0]),
+            float(res.cgm[0]),
+            float(res.insulin[0]),
+            float(res.cho[0]),
+            termination_reason(res.bg, terminated, truncated)[0],
+        )
         return self._obs(), float(reward[0]), terminated, truncated, info
 
     def render(self) -> None:

@@ -30,6 +30,7 @@ info (dict of arrays of N, each with its ``_key`` mask as Gymnasium's vector env
 means; ``seed`` (rollout seed), ``patient``, ``minute`` (since the start at t = 1440),
 ``reason`` ("" while running, "bg<10", "bg>1000" or "time limit").
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -68,21 +69,37 @@ class GlucoseVectorEnv(VectorEnv):
 
     metadata: dict[str, Any] = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
-    def __init__(self, num_envs: int = 1, patients: str | Sequence[str] = "adult#001",
-                 config: EnvConfig | None = None, seed_pool: str = "train", seed_base: int = 0,
-                 render_mode: str | None = None, patient: str | None = None,
-                 patients_file: str | Path | None = None, reward: RewardFn | None = None):
+    def __init__(
+        self,
+        num_envs: int = 1,
+        patients: str | Sequence[str] = "adult#001",
+        config: EnvConfig | None = None,
+        seed_pool: str = "train",
+        seed_base: int = 0,
+        render_mode: str | None = None,
+        patient: str | None = None,
+        patients_file: str | Path | None = None,
+        reward: RewardFn | None = None,
+    ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
         check_env_args(config, seed_pool, render_mode, reward)
         self.num_envs = int(num_envs)
         self.cfg = with_patients_file(config or EnvConfig(), patients_file)
-        self.names = row_patients(patient if patient is not None else patients, self.num_envs,
-                                  self.cfg.sim.cohort)
+        self.names = row_patients(
+            patient if patient is not None else patients, self.num_envs, self.cfg.sim.cohort
+        )
         self.render_mode = None
-        rows = list(range(self.num_envs))   # a seed stream per row, row i from pool index i
-        self.episodes = Episodes(self.names, self.cfg, pool=seed_pool, seed_base=int(seed_base),
-                                 first_seed=rows, streams=rows, reward=reward)
+        rows = list(range(self.num_envs))  # a seed stream per row, row i from pool index i
+        self.episodes = Episodes(
+            self.names,
+            self.cfg,
+            pool=seed_pool,
+            seed_base=int(seed_base),
+            first_seed=rows,
+            streams=rows,
+            reward=reward,
+        )
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
         self.single_observation_space = spaces.Box(*observation_bounds(self.cfg), dtype=np.float32)
         self.single_action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
@@ -104,8 +121,13 @@ class GlucoseVectorEnv(VectorEnv):
 
     def _info(self, values: dict[str, np.ndarray], reason: np.ndarray) -> dict[str, Any]:
         minute = self.episodes.elapsed().numpy().astype(np.int64)
-        info = {**values, "seed": self.rollout_seeds.copy(), "patient": np.array(self.names, dtype=object),
-                "minute": minute, "reason": reason}
+        info = {
+            **values,
+            "seed": self.rollout_seeds.copy(),
+            "patient": np.array(self.names, dtype=object),
+            "minute": minute,
+            "reason": reason,
+        }
         mask = np.ones(self.num_envs, dtype=bool)
         return info | {f"_{k}": mask for k in info}
 
@@ -113,14 +135,19 @@ class GlucoseVectorEnv(VectorEnv):
         return {k: self.sim.last(k).numpy().astype(np.float64) for k in ("bg", "cgm", "insulin", "cho")}
 
     # ----------------------------------------------------------------- Gymnasium API
-    def reset(self, *, seed: int | Sequence[int] | None = None,
-              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | Sequence[int] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         """Start every row's episode: with ``seed`` row i at pool index seed + i (or seed[i])."""
         if seed is not None:
-            seeds = [seed + i for i in range(self.num_envs)] if isinstance(seed, (int, np.integer)) \
-                and not isinstance(seed, bool) else list(seed)
-            if len(seeds) != self.num_envs or any(isinstance(s, bool) or not isinstance(s, (int, np.integer))
-                                                  or s < 0 for s in seeds):
+            seeds = (
+                [seed + i for i in range(self.num_envs)]
+                if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool)
+                else list(seed)
+            )
+            if len(seeds) != self.num_envs or any(
+                isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0 for s in seeds
+            ):
                 raise ValueError(f"seed must be a non-negative int or {self.num_envs} of them (pool indices)")
             self.episodes.cursors = [int(s) for s in seeds]
         self.episodes.reset()

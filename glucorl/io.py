@@ -1,4 +1,5 @@
 """Atomic file output: a result file is either absent, the old one, or complete."""
+
 from __future__ import annotations
 
 import csv
@@ -48,8 +49,9 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
         if os.path.exists(tmp):
             os.unlink(tmp)
         if isinstance(exc, OSError) and exc.errno in DISK_FULL:
-            raise DiskFullError(exc.errno, f"disk full at {path} ({len(data):,} bytes to write; "
-                                           "the file before it is intact)") from None
+            raise DiskFullError(
+                exc.errno, f"disk full at {path} ({len(data):,} bytes to write; the file before it is intact)"
+            ) from None
         raise
     return path
 
@@ -78,8 +80,7 @@ def atomic_save_figure(fig: Any, path: str | os.PathLike, **savefig_kwargs: Any)
     return atomic_write_bytes(path, buf.getvalue())
 
 
-def atomic_write_csv(path: str | os.PathLike, header: Sequence[str],
-                     rows: Iterable[Sequence[Any]]) -> Path:
+def atomic_write_csv(path: str | os.PathLike, header: Sequence[str], rows: Iterable[Sequence[Any]]) -> Path:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(header)

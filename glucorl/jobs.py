@@ -17,6 +17,7 @@ Layout of a job folder (``--out``), spelled only here:
 PATIENT is the patient's name without ``#`` (``adult001``); rl-pop's one run is
 ``population/restart_R/``, its test patients ``PATIENT/``.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -111,8 +112,10 @@ class RunFolder:
     def add_screened(self, rollouts: int, days: float, figures: dict[int, dict[str, Any]]) -> None:
         """Keep the screen's figures of more epochs (screens.json, written atomically)."""
         known = self.screened(rollouts, days) | figures
-        atomic_write_json(self.screens, {"rollouts": rollouts, "days": days,
-                                         "epochs": {str(e): f for e, f in sorted(known.items())}})
+        atomic_write_json(
+            self.screens,
+            {"rollouts": rollouts, "days": days, "epochs": {str(e): f for e, f in sorted(known.items())}},
+        )
 
     def records(self) -> list[dict[str, Any]]:
         """The run's epoch records ([] before its first); :class:`JobError` naming the file if
@@ -122,8 +125,10 @@ class RunFolder:
         try:
             records = json.loads(self.epochs.read_text())
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise JobError(f"{self.epochs} is unreadable ({type(exc).__name__}: truncated or not "
-                           f"JSON): restore it, the job cannot go on without its records") from None
+            raise JobError(
+                f"{self.epochs} is unreadable ({type(exc).__name__}: truncated or not "
+                f"JSON): restore it, the job cannot go on without its records"
+            ) from None
         if not isinstance(records, list) or not all(isinstance(r, dict) and "epoch" in r for r in records):
             raise JobError(f"{self.epochs} is not a list of epoch records")
         return records
@@ -225,7 +230,7 @@ def launcher_lock(folder: Path) -> Iterator[None]:
     one line naming the holder: :class:`JobError`. A supervised launcher's child
     (:data:`SUPERVISED`) runs under its supervisor's lock."""
     folder = Path(folder)
-    if os.environ.get(SUPERVISED) == str(folder.resolve()):   # the supervisor holds it for us
+    if os.environ.get(SUPERVISED) == str(folder.resolve()):  # the supervisor holds it for us
         yield
         return
     created = not folder.exists()
@@ -237,8 +242,10 @@ def launcher_lock(folder: Path) -> Iterator[None]:
         f.seek(0)
         holder = f.read().strip() or "a process that has not written its name yet"
         f.close()
-        raise JobError(f"{folder} is in use by another launcher ({holder}): let it finish or stop "
-                       f"it (its state is kept), then --resume") from None
+        raise JobError(
+            f"{folder} is in use by another launcher ({holder}): let it finish or stop "
+            f"it (its state is kept), then --resume"
+        ) from None
     f.seek(0)
     f.truncate()
     f.write(f"pid {os.getpid()} on {socket.gethostname()}, since {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
@@ -249,7 +256,7 @@ def launcher_lock(folder: Path) -> Iterator[None]:
         f.truncate(0)
         fcntl.flock(f, fcntl.LOCK_UN)
         f.close()
-        if created and os.listdir(folder) == [LOCK_FILE]:   # the job never started: as it was
+        if created and os.listdir(folder) == [LOCK_FILE]:  # the job never started: as it was
             (folder / LOCK_FILE).unlink(missing_ok=True)
             folder.rmdir()
 
@@ -286,7 +293,6 @@ class TrainRequest:
     def __post_init__(self):
         from glucorl import patients as patient_table
 
-
         if self.method not in METHODS:
             raise JobError(f"unknown method {self.method!r}; valid: {', '.join(METHODS)}")
         object.__setattr__(self, "patients", tuple(self.patients))
@@ -296,7 +302,9 @@ class TrainRequest:
         if not self.patients:
             raise JobError("a training job needs at least one patient")
         # UnknownPatientError (a ValueError) names the valid ones
-        patient_table.table(self.cohort, "the job's patients file").rows(self.patients + (self.train_patients or ()))
+        patient_table.table(self.cohort, "the job's patients file").rows(
+            self.patients + (self.train_patients or ())
+        )
         if self.method == "rl-pop" and not self.train_patients:
             raise JobError("rl-pop trains one policy on train_patients: none given")
         if self.method != "rl-pop" and self.train_patients:
@@ -309,8 +317,10 @@ class TrainRequest:
             raise JobError(f"minutes: {self.minutes!r} is not > 0")
         twice = [k for k in BUDGETS if getattr(self, k) is not None and k in self.settings]
         if twice:
-            raise JobError(f"{', '.join(twice)}: a budget given twice (as --{twice[0]} and in --set "
-                           f"{twice[0]}=...); give it once")
+            raise JobError(
+                f"{', '.join(twice)}: a budget given twice (as --{twice[0]} and in --set "
+                f"{twice[0]}=...); give it once"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         """job.json's ``request`` (lists for tuples, as JSON has them)."""
@@ -318,7 +328,7 @@ class TrainRequest:
         d["patients"] = list(self.patients)
         d["train_patients"] = list(self.train_patients) if self.train_patients else None
         if not self.cohort:
-            del d["cohort"]   # job.json as it was before patients files
+            del d["cohort"]  # job.json as it was before patients files
         return d
 
     @classmethod
@@ -327,7 +337,9 @@ class TrainRequest:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - names)
         if unknown:
-            raise JobError(f"unknown request field(s) {', '.join(unknown)}; valid: {', '.join(sorted(names))}")
+            raise JobError(
+                f"unknown request field(s) {', '.join(unknown)}; valid: {', '.join(sorted(names))}"
+            )
         return cls(**d)
 
     def config(self, source: dict | None = None) -> TrainConfig:
@@ -356,10 +368,13 @@ class TrainRequest:
         if self.method == "rl-trans" and not self.source_checkpoint:
             raise JobError("rl-trans fine-tunes a trained model: give --source-checkpoint")
         if self.source_checkpoint and self.method != "rl-trans":
-            raise JobError(f"--source-checkpoint: only rl-trans starts from a trained model "
-                           f"({self.method} trains from scratch)")
-        return JobSpec(cfg, list(self.patients), self.restarts, self.collectors,
-                       self.source_checkpoint, self.group_size)
+            raise JobError(
+                f"--source-checkpoint: only rl-trans starts from a trained model "
+                f"({self.method} trains from scratch)"
+            )
+        return JobSpec(
+            cfg, list(self.patients), self.restarts, self.collectors, self.source_checkpoint, self.group_size
+        )
 
 
 @dataclass
@@ -371,7 +386,7 @@ class JobSpec:
     restarts: int = 1
     collectors: int | None = None
     source_checkpoint: str | None = None
-    group_size: int | None = None      #: runs per group (None: every run in one group)
+    group_size: int | None = None  #: runs per group (None: every run in one group)
 
     def run_name(self, patient: str) -> str:
         """The run that a test patient's policy comes from: its own, or rl-pop's population."""
@@ -387,7 +402,7 @@ class JobSpec:
         """The job's runs, in groups of ``group_size``."""
         runs = self.runs()
         size = self.group_size or len(runs)
-        return [runs[i:i + size] for i in range(0, len(runs), size)]
+        return [runs[i : i + size] for i in range(0, len(runs), size)]
 
 
 # ---------------------------------------------------------------------- resume
@@ -402,10 +417,18 @@ def _old_ma_map(env: dict[str, Any]) -> str:
 #: settings added since earlier job folders were made, with the value those jobs ran with (or a
 #: function of the saved settings beside it that gives it): a folder without them is the same
 #: job as one that asks for that value
-ADDED_SETTINGS = {"config.patients": (), "config.env.context": False, "request.train_patients": None,
-                  "request.updates": None,
-                  "config.env.ma_map": _old_ma_map, "config.learn_after": 0, "config.val_seeds": "fixed",
-                  "config.updates": None, "config.screen_rollouts": 0, "config.screen_days": 2.0}
+ADDED_SETTINGS = {
+    "config.patients": (),
+    "config.env.context": False,
+    "request.train_patients": None,
+    "request.updates": None,
+    "config.env.ma_map": _old_ma_map,
+    "config.learn_after": 0,
+    "config.val_seeds": "fixed",
+    "config.updates": None,
+    "config.screen_rollouts": 0,
+    "config.screen_days": 2.0,
+}
 
 
 def job_record(request: TrainRequest, config: TrainConfig) -> dict[str, Any]:

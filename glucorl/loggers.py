@@ -10,6 +10,7 @@ one per run, each given the same scalars of every epoch record (validation figur
                                             without an account)
     none          no logger (the records are in epochs.json either way)
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -19,8 +20,13 @@ from typing import Any
 
 LOGGERS = ("tensorboard", "csv", "mlflow", "wandb", "none")
 #: the Python package each logger needs, and the extra that installs it
-NEEDS = {"tensorboard": ("tensorboard", None), "csv": (None, None), "mlflow": ("mlflow", "mlflow"),
-         "wandb": ("wandb", "wandb"), "none": (None, None)}
+NEEDS = {
+    "tensorboard": ("tensorboard", None),
+    "csv": (None, None),
+    "mlflow": ("mlflow", "mlflow"),
+    "wandb": ("wandb", "wandb"),
+    "none": (None, None),
+}
 
 
 def check(kind: str) -> None:
@@ -44,8 +50,7 @@ def open_logger(kind: str, job: Path, run: Path, name: str):
         return get_logger(kind, str(run), kind)
     if kind == "mlflow":
         return get_logger(kind, str(job / "mlruns"), name)
-    return get_logger(kind, str(job / "wandb"), name,
-                      wandb_kwargs={"project": "glucorl", "group": job.name})
+    return get_logger(kind, str(job / "wandb"), name, wandb_kwargs={"project": "glucorl", "group": job.name})
 
 
 def scalars(record: dict[str, Any]) -> dict[str, float]:
@@ -57,8 +62,11 @@ def scalars(record: dict[str, Any]) -> dict[str, float]:
             flat.update({f"{key}/{sub}": x for sub, x in v.items()})
         else:
             flat[key] = v
-    return {k: float(v) for k, v in flat.items()
-            if k != "epoch" and isinstance(v, (int, float)) and math.isfinite(float(v))}
+    return {
+        k: float(v)
+        for k, v in flat.items()
+        if k != "epoch" and isinstance(v, (int, float)) and math.isfinite(float(v))
+    }
 
 
 def log_record(logger, record: dict[str, Any]) -> None:
@@ -66,7 +74,7 @@ def log_record(logger, record: dict[str, Any]) -> None:
     for key, value in scalars(record).items():
         logger.log_scalar(key, value, step=record["epoch"])
     experiment = getattr(logger, "experiment", None)
-    if hasattr(experiment, "flush"):   # TensorBoard: on disk at every epoch
+    if hasattr(experiment, "flush"):  # TensorBoard: on disk at every epoch
         experiment.flush()
 
 
@@ -75,5 +83,5 @@ def close(logger) -> None:
     experiment = getattr(logger, "experiment", None)
     if hasattr(experiment, "close"):
         experiment.close()
-    for f in getattr(experiment, "files", {}).values():   # the CSV experiment's open files
+    for f in getattr(experiment, "files", {}).values():  # the CSV experiment's open files
         f.close()

@@ -11,6 +11,7 @@ Units: blood glucose (BG) and CGM in mg/dL; insulin rates in U/min; percentages 
   :func:`binomial_failure_test`, :func:`summarize` -- the tables' statistics;
   :func:`paired_patient_test` -- a method against another over patients (sign, Wilcoxon).
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -161,9 +162,7 @@ def _chunk_metrics(
         c.pop("_mean")
         out.update({f"cgm_{k}": v for k, v in c.items()})
     if insulin is not None:
-        out["insulin_per_day"] = _masked_mean(
-            np.where(valid, insulin, 0.0), valid, n
-        ) * MINUTES_PER_DAY
+        out["insulin_per_day"] = _masked_mean(np.where(valid, insulin, 0.0), valid, n) * MINUTES_PER_DAY
     return out
 
 
@@ -319,8 +318,13 @@ def paired_patient_test(a: Mapping[str, float], b: Mapping[str, float]) -> dict[
     common = [p for p in a if p in b]
     d = np.array([a[p] - b[p] for p in common], dtype=float)
     better, worse = int(np.sum(d < 0)), int(np.sum(d > 0))
-    out: dict[str, Any] = {"n": len(common), "better": better, "worse": worse, "ties": len(common) - better - worse,
-                           "median_diff": float(np.median(d)) if d.size else float("nan")}
+    out: dict[str, Any] = {
+        "n": len(common),
+        "better": better,
+        "worse": worse,
+        "ties": len(common) - better - worse,
+        "median_diff": float(np.median(d)) if d.size else float("nan"),
+    }
     from scipy import stats
 
     nz = d[d != 0]
@@ -329,8 +333,9 @@ def paired_patient_test(a: Mapping[str, float], b: Mapping[str, float]) -> dict[
     return out
 
 
-def post_meal_insulin_share(insulin: ArrayLike, cho: ArrayLike, step_minutes: float = 5.0,
-                            window_minutes: float = 60.0) -> np.ndarray:
+def post_meal_insulin_share(
+    insulin: ArrayLike, cho: ArrayLike, step_minutes: float = 5.0, window_minutes: float = 60.0
+) -> np.ndarray:
     """% of each rollout's insulin delivered in the hour after meal starts (protocol §7's
     analysis). ``insulin`` (U/min) and ``cho`` (g/min) are per-step traces [R, T]; a meal
     starts at a step with carbohydrate after a step without; the window is that step and
@@ -358,9 +363,5 @@ def summarize(metrics: Mapping[str, ArrayLike]) -> dict[str, Any]:
     out: dict[str, Any] = {k: median_iqr(metrics[k]) for k in HEADLINE}
     out["fail_rate"] = fail_rate(metrics["failure"])
     out["n_rollouts"] = n
-    out["all"] = {
-        k: median_iqr(v)
-        for k, v in metrics.items()
-        if k not in HEADLINE and k != "failure"
-    }
+    out["all"] = {k: median_iqr(v) for k, v in metrics.items() if k not in HEADLINE and k != "failure"}
     return out

@@ -14,6 +14,7 @@ Data (package data in ``glucorl/data``):
                                 authors' code (GitHub MLD3/RL4BG, ``bgp/simglucose/params/
                                 PATIENT_data.pkl``) loaded for every rollout (protocol §3).
 """
+
 from __future__ import annotations
 
 import csv
@@ -63,10 +64,10 @@ class Patient:
     name: str
     params: dict[str, float]
     init_state: tuple[float, ...]
-    cr: float    #: carbohydrate ratio (g/U)
-    cf: float    #: correction factor (mg/dL per U)
-    age: float   #: real age (years), from the paper's table
-    tdi: float   #: total daily insulin (U/day)
+    cr: float  #: carbohydrate ratio (g/U)
+    cf: float  #: correction factor (mg/dL per U)
+    age: float  #: real age (years), from the paper's table
+    tdi: float  #: total daily insulin (U/day)
     group: str = ""  #: child, adolescent or adult ("" : the name's prefix before ``#``)
     source: str = ""  #: the patients file it came from ("": simglucose's table)
     #: PID and PID-MA gains (kp, ki, kd) of a file patient (columns pid_kp, pid_ki, pid_kd and
@@ -100,8 +101,9 @@ def _builtin() -> dict[str, Patient]:
         params = {k.strip(): float(row[k]) for k in keys}
         init = tuple(float(row[c]) for c in X0_COLUMNS)
         c = clinical[name]
-        out[name] = Patient(name, params, init, float(c["CR"]), float(c["CF"]),
-                            float(c["age"]), float(c["TDI"]))
+        out[name] = Patient(
+            name, params, init, float(c["CR"]), float(c["CF"]), float(c["age"]), float(c["TDI"])
+        )
     return out
 
 
@@ -136,8 +138,11 @@ class PatientTable:
         self._context: dict[str, np.ndarray] | None = None
 
     def __repr__(self) -> str:
-        return f"PatientTable({len(self.patients)} file patients from {self.source!r})" if self.text \
+        return (
+            f"PatientTable({len(self.patients)} file patients from {self.source!r})"
+            if self.text
             else "PatientTable(simglucose's 30)"
+        )
 
     def _all(self) -> dict[str, Patient]:
         return {**_builtin(), **self.patients} if self.patients else _builtin()
@@ -159,8 +164,8 @@ class PatientTable:
             shown = self.all_names()
             listed = ", ".join(shown) if len(shown) <= 40 else ", ".join(shown[:40]) + ", …"
             raise UnknownPatientError(
-                f"unknown patient {name!r}; valid: {listed}, "
-                f"or a group: all, {', '.join(GROUPS + SPLITS)}") from None
+                f"unknown patient {name!r}; valid: {listed}, or a group: all, {', '.join(GROUPS + SPLITS)}"
+            ) from None
 
     def rows(self, names: Sequence[str]) -> list[Patient]:
         """The patients of ``names``, one row each (what :class:`~glucorl.simulation.simulator.Simulator`
@@ -206,7 +211,8 @@ class PatientTable:
 
             def logs(names: list[str]) -> np.ndarray:
                 return np.log([[t[n].basal, t[n].bw, t[n].cr, t[n].cf] for n in names])
-            ref = logs(builtin_names())   # standardized over the 30 patients of the table, always
+
+            ref = logs(builtin_names())  # standardized over the 30 patients of the table, always
             every = list(t)
             z = (logs(every) - ref.mean(0)) / ref.std(0)
             onehot = np.array([[float(t[n].group == g) for g in GROUPS] for n in every])
@@ -217,8 +223,10 @@ class PatientTable:
         """The authors' stored start of patient ``name`` (protocol §3); the 30 only."""
         patient = self.get(name)
         if not has_stored_start(name):
-            raise ValueError(f"{name} (from {patient.source}) has no stored start: the authors' "
-                             "warm-up day exists for simglucose's 30 only; use warmup=simulated")
+            raise ValueError(
+                f"{name} (from {patient.source}) has no stored start: the authors' "
+                "warm-up day exists for simglucose's 30 only; use warmup=simulated"
+            )
         return _stored_starts()[name]
 
     def with_gains(self, path: str | Path) -> PatientTable:
@@ -229,9 +237,11 @@ class PatientTable:
         gains = read_gains(path, self.known_names(), self.all_names())
         builtin = [n for n in gains if n in _builtin()]
         if builtin:
-            raise GainsFileError(f"{path}: gains for {', '.join(builtin)}: simglucose's 30 run with the "
-                                 "paper's gains (data/pid_gains.csv, pid_ma_gains.csv); a gains file is "
-                                 "for the patients of a patients file")
+            raise GainsFileError(
+                f"{path}: gains for {', '.join(builtin)}: simglucose's 30 run with the "
+                "paper's gains (data/pid_gains.csv, pid_ma_gains.csv); a gains file is "
+                "for the patients of a patients file"
+            )
         rows = list(csv.DictReader(io.StringIO(self.text)))
         header = list(rows[0]) if rows else []
         header += [c for c in GAIN_COLUMNS if c not in header]
@@ -262,8 +272,9 @@ def read_table(path: str | Path) -> PatientTable:
     try:
         text = Path(path).read_text()
     except (OSError, UnicodeDecodeError) as exc:
-        raise PatientFileError(f"cannot read patients file {str(path)!r}: "
-                               f"{exc.strerror if isinstance(exc, OSError) else exc}") from None
+        raise PatientFileError(
+            f"cannot read patients file {str(path)!r}: {exc.strerror if isinstance(exc, OSError) else exc}"
+        ) from None
     if not text.strip():
         raise PatientFileError(f"{path}: empty file (expected a header line with Name, 'x0_ 1', …)")
     return table(text, str(path))
@@ -281,9 +292,30 @@ X0_COLUMNS = tuple(f"x0_{i:2d}" for i in range(1, N_STATES + 1))
 FILE_REQUIRED = ("Name", *X0_COLUMNS, *PARAM_NAMES, "u2ss")
 #: the other columns of simglucose's table (read and checked as numbers, not used by the model)
 #: and the clinical ones of the paper's table
-FILE_OPTIONAL = ("i", "EGPb", "Gb", "Ipb", "m5", "CL", "HEb", "Ilb", "Gpb", "Gtb", "Rdb", "PCRb",
-                 "dosekempt", "isc1ss", "isc2ss", "patient_history", "CR", "CF", "age", "TDI",
-                 "group", *GAIN_COLUMNS)
+FILE_OPTIONAL = (
+    "i",
+    "EGPb",
+    "Gb",
+    "Ipb",
+    "m5",
+    "CL",
+    "HEb",
+    "Ilb",
+    "Gpb",
+    "Gtb",
+    "Rdb",
+    "PCRb",
+    "dosekempt",
+    "isc1ss",
+    "isc2ss",
+    "patient_history",
+    "CR",
+    "CF",
+    "age",
+    "TDI",
+    "group",
+    *GAIN_COLUMNS,
+)
 _NOT_NUMBERS = ("Name", "group", "patient_history", "i")
 _OPTIONAL_NUMBERS = ("CR", "CF", "age", "TDI", *GAIN_COLUMNS)
 #: parameters that must lie in (0, 1): fractions of the gut model and bioavailability
@@ -328,8 +360,9 @@ def parse_patients(text: str, source: str = "patients file") -> dict[str, Patien
     naming the line and column of the first problem."""
     rows = list(csv.reader(io.StringIO(text)))
     if not rows or not any(cell.strip() for cell in rows[0]):
-        raise PatientFileError(f"{source}: empty file (expected a header line with {FILE_REQUIRED[0]}, "
-                               f"{FILE_REQUIRED[1]!r}, …)")
+        raise PatientFileError(
+            f"{source}: empty file (expected a header line with {FILE_REQUIRED[0]}, {FILE_REQUIRED[1]!r}, …)"
+        )
     header = rows[0]
     if header[0] != "Name":
         raise PatientFileError(f"{source}: line 1: the first column must be Name (found {header[0]!r})")
@@ -338,9 +371,11 @@ def parse_patients(text: str, source: str = "patients file") -> dict[str, Patien
         if col not in known:
             close = [k for k in known if k.replace(" ", "").lower() == col.replace(" ", "").lower()]
             hint = f" (simglucose spells it {close[0]!r})" if close else ""
-            raise PatientFileError(f"{source}: line 1: unknown column {col!r}{hint}; the columns "
-                                   "are simglucose's vpatient_params.csv plus CR, CF, age, TDI, group "
-                                   "(docs/patients.md)")
+            raise PatientFileError(
+                f"{source}: line 1: unknown column {col!r}{hint}; the columns "
+                "are simglucose's vpatient_params.csv plus CR, CF, age, TDI, group "
+                "(docs/patients.md)"
+            )
     if len(set(header)) != len(header):
         dup = next(c for c in header if header.count(c) > 1)
         raise PatientFileError(f"{source}: line 1: column {dup!r} appears twice")
@@ -390,15 +425,18 @@ def parse_patients(text: str, source: str = "patients file") -> dict[str, Patien
                 raise bad(col, f"{v} <= 0: the model needs it positive")
         group = row.get("group", "").strip() or name.split("#")[0]
         if group not in GROUPS:
-            raise bad("group" if "group" in row else "Name",
-                      f"age group {group!r} is not one of {', '.join(GROUPS)} (the meal model and "
-                      "the population context need it: add a group column)")
-        params = {k: v for k, v in values.items()
-                  if k not in X0_COLUMNS and k not in _OPTIONAL_NUMBERS}
+            raise bad(
+                "group" if "group" in row else "Name",
+                f"age group {group!r} is not one of {', '.join(GROUPS)} (the meal model and "
+                "the population context need it: add a group column)",
+            )
+        params = {k: v for k, v in values.items() if k not in X0_COLUMNS and k not in _OPTIONAL_NUMBERS}
         init = tuple(values[c] for c in X0_COLUMNS)
         basal = params["u2ss"] * params["BW"] / 6000.0
         if ("CR" in values) != ("CF" in values):
-            raise bad("CR" if "CR" not in values else "CF", "give both CR and CF, or neither (the 500/1800 rule)")
+            raise bad(
+                "CR" if "CR" not in values else "CF", "give both CR and CF, or neither (the 500/1800 rule)"
+            )
         cr, cf, tdi = clinical_rule(basal, values.get("TDI"))
         cr, cf = values.get("CR", cr), values.get("CF", cf)
         if "age" in values:
@@ -408,19 +446,33 @@ def parse_patients(text: str, source: str = "patients file") -> dict[str, Patien
         residual = steady_state_residual(params, init)
         worst = int(np.argmax(residual))
         if not residual[worst] <= STEADY_TOLERANCE:
-            raise bad(X0_COLUMNS[worst],
-                      f"x0 is not a steady state under the basal rate u2ss·BW/6000 = {basal:.5g} U/min: "
-                      f"d{_STATE_NAMES[worst]}/dt = {residual[worst] * max(abs(init[worst]), 1.0):.3g} "
-                      f"per minute at x0 (tolerance {STEADY_TOLERANCE:g}·max(|x0|, 1)); "
-                      "`glucorl cohort steady` solves x0 for the other parameters")
+            raise bad(
+                X0_COLUMNS[worst],
+                f"x0 is not a steady state under the basal rate u2ss·BW/6000 = {basal:.5g} U/min: "
+                f"d{_STATE_NAMES[worst]}/dt = {residual[worst] * max(abs(init[worst]), 1.0):.3g} "
+                f"per minute at x0 (tolerance {STEADY_TOLERANCE:g}·max(|x0|, 1)); "
+                "`glucorl cohort steady` solves x0 for the other parameters",
+            )
+
         def gains(cols: tuple[str, ...]) -> tuple[float, float, float] | None:
             given = [c in values for c in cols]
             if any(given) and not all(given):
                 raise bad(cols[given.index(False)], f"give all of {', '.join(cols)} or none")
             return tuple(values[c] for c in cols) if all(given) else None
 
-        out[name] = Patient(name, params, init, cr, cf, age, tdi, group, source,
-                            gains(GAIN_COLUMNS[:3]), gains(GAIN_COLUMNS[3:]))
+        out[name] = Patient(
+            name,
+            params,
+            init,
+            cr,
+            cf,
+            age,
+            tdi,
+            group,
+            source,
+            gains(GAIN_COLUMNS[:3]),
+            gains(GAIN_COLUMNS[3:]),
+        )
     if not out:
         raise PatientFileError(f"{source}: no patient rows under the header")
     return out
@@ -428,8 +480,10 @@ def parse_patients(text: str, source: str = "patients file") -> dict[str, Patien
 
 @lru_cache(maxsize=1)
 def _stored_starts() -> dict[str, StoredStart]:
-    states = {r["patient"]: tuple(float(r[f"x{i}"]) for i in range(N_STATES))
-              for r in _read_csv("authors_warmup_state.csv")}
+    states = {
+        r["patient"]: tuple(float(r[f"x{i}"]) for i in range(N_STATES))
+        for r in _read_csv("authors_warmup_state.csv")
+    }
     hist: dict[str, list[dict[str, str]]] = {}
     for r in _read_csv("authors_warmup_history.csv"):
         hist.setdefault(r["patient"], []).append(r)

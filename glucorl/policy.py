@@ -17,6 +17,7 @@ the paper's tests (protocol §6: a = tanh(μ), BatchNorm in eval mode), in three
 * in the TorchRL env: ``GlucoseEnv(patients, policy.env).rollout(steps, policy.module())``,
   a ``TensorDictModule`` that reads ``observation`` and writes ``action``.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -80,10 +81,12 @@ class Policy:
         x = torch.as_tensor(np.asarray(obs) if is_numpy else obs, dtype=torch.float32)
         single = tuple(x.shape) == self.obs_shape
         if not single and tuple(x.shape[1:]) != self.obs_shape:
-            raise ValueError(f"observation of shape {tuple(x.shape)}: this policy reads "
-                             f"{self.obs_shape} or [N, *{self.obs_shape}]")
+            raise ValueError(
+                f"observation of shape {tuple(x.shape)}: this policy reads "
+                f"{self.obs_shape} or [N, *{self.obs_shape}]"
+            )
         x = x[None] if single else x
-        a = stacked_policy(self.weights.to(x.device), self.net, x[None])[0]   # [N, 1]
+        a = stacked_policy(self.weights.to(x.device), self.net, x[None])[0]  # [N, 1]
         a = a[0] if single else a
         return a.cpu().numpy() if is_numpy else a
 
@@ -114,8 +117,10 @@ class PolicyController:
     def __init__(self, policy: Policy, sim):
         minutes = policy.env.sim.control_minutes
         if sim.config.control_minutes != minutes:
-            raise ValueError(f"the policy acts every {minutes} minutes; the simulator's control "
-                             f"step is {sim.config.control_minutes}")
+            raise ValueError(
+                f"the policy acts every {minutes} minutes; the simulator's control "
+                f"step is {sim.config.control_minutes}"
+            )
         self.policy, self.name = policy, policy.name
         self.weights = policy.weights.to(sim.device)
         self.actions = ActionMap(sim, policy.env)
@@ -145,17 +150,24 @@ def load_policy(path: str | Path, *, trust: bool = False) -> Policy:
         env = EnvConfig.from_saved(state["env"])
         net = NetConfig(**state["net"])
         if tuple(state["obs_shape"]) != env.obs_shape:
-            raise ValueError(f"observation {state['obs_shape']} does not match its settings' "
-                             f"{list(env.obs_shape)}")
-        weights = checkpoints.policy_weights(
-            *stacked.load_states([state], net, env.obs_shape))
+            raise ValueError(
+                f"observation {state['obs_shape']} does not match its settings' {list(env.obs_shape)}"
+            )
+        weights = checkpoints.policy_weights(*stacked.load_states([state], net, env.obs_shape))
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-        raise checkpoints.CheckpointError(f"checkpoint {str(path)!r} cannot be used as a policy: "
-                                          f"{type(exc).__name__}: {exc}") from None
-    return Policy(method=str(state["method"]), patient=str(state["patient"]),
-                  train_patients=tuple(state.get("train_patients") or [state["patient"]]),
-                  env=env, net=net, weights=weights, record=dict(state.get("record") or {}),
-                  path=str(path))
+        raise checkpoints.CheckpointError(
+            f"checkpoint {str(path)!r} cannot be used as a policy: {type(exc).__name__}: {exc}"
+        ) from None
+    return Policy(
+        method=str(state["method"]),
+        patient=str(state["patient"]),
+        train_patients=tuple(state.get("train_patients") or [state["patient"]]),
+        env=env,
+        net=net,
+        weights=weights,
+        record=dict(state.get("record") or {}),
+        path=str(path),
+    )
 
 
 __all__ = ["Policy", "PolicyController", "load_policy"]

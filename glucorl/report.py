@@ -9,6 +9,7 @@ Comparisons (Mood's median test on risk, binomial test on failures, scipy) are a
 on the same rollouts: a method's rows against the baseline's rows of the same patients and
 seed bases (test seeds are shared by every method of a patient and restart).
 """
+
 from __future__ import annotations
 
 import base64
@@ -75,8 +76,9 @@ def read_rows(path: Path, key: str = "label") -> dict[str, Rows]:
         cols = {k: np.array([float(r[k]) for r in sel]) for k in ROLLOUT_COLUMNS}
         cols["failure"] = cols["failure"].astype(bool)
         cols["terminated"] = cols["terminated"].astype(bool)
-        out[label] = Rows(np.array([r["patient"] for r in sel]),
-                          np.array([int(r.get("restart", 0)) for r in sel]), cols)
+        out[label] = Rows(
+            np.array([r["patient"] for r in sel]), np.array([int(r.get("restart", 0)) for r in sel]), cols
+        )
     return out
 
 
@@ -90,8 +92,11 @@ def job_rows(out: Path) -> dict[str, Rows]:
 
 
 def _concat(parts: Sequence[Rows]) -> Rows:
-    return Rows(np.concatenate([p.patient for p in parts]), np.concatenate([p.restart for p in parts]),
-                {k: np.concatenate([p.cols[k] for p in parts]) for k in parts[0].cols})
+    return Rows(
+        np.concatenate([p.patient for p in parts]),
+        np.concatenate([p.restart for p in parts]),
+        {k: np.concatenate([p.cols[k] for p in parts]) for k in parts[0].cols},
+    )
 
 
 def collect(out: Path, stages: Sequence[ex.Stage]) -> dict[str, dict[str, Rows]]:
@@ -116,10 +121,17 @@ def entry(rows: Rows, refs: dict[str, Rows], name: str | None = None) -> dict[st
     against each other reference on the same patients and seed bases."""
     m = rows.metrics()
     e = metrics.summarize(m)
-    out = {"n_rollouts": len(rows), "n_patients": len(set(rows.patient.tolist())),
-           "risk": e["risk"], "eu": e["eu"], "hypo": e["hypo"], "hyper": e["hyper"],
-           "fail_rate": e["fail_rate"], "post_meal_insulin": e["all"]["post_meal_insulin"],
-           "insulin_per_day": e["all"]["insulin_per_day"]}
+    out = {
+        "n_rollouts": len(rows),
+        "n_patients": len(set(rows.patient.tolist())),
+        "risk": e["risk"],
+        "eu": e["eu"],
+        "hypo": e["hypo"],
+        "hyper": e["hyper"],
+        "fail_rate": e["fail_rate"],
+        "post_meal_insulin": e["all"]["post_meal_insulin"],
+        "insulin_per_day": e["all"]["insulin_per_day"],
+    }
     for ref_name, ref in refs.items():
         same = ref.on(rows.pairs())
         if len(same) and ref_name != name:
@@ -138,8 +150,11 @@ def table(methods: dict[str, Rows]) -> dict[str, Any]:
             mask = np.char.startswith(v.patient.astype(str), g + "#")
             if mask.any():
                 sub = v.where(mask)
-                block[k] = entry(sub, {n: r.where(np.char.startswith(r.patient.astype(str), g + "#"))
-                                       for n, r in refs.items()}, k)
+                block[k] = entry(
+                    sub,
+                    {n: r.where(np.char.startswith(r.patient.astype(str), g + "#")) for n, r in refs.items()},
+                    k,
+                )
         if block:
             out[g] = block
     return out
@@ -159,34 +174,54 @@ def paired_tests(methods: dict[str, Rows]) -> dict[str, dict[str, Any]]:
     for name, rows in methods.items():
         for ref_name, ref in refs.items():
             if ref_name != name and len(same := ref.on(rows.pairs())):
-                out[f"{name} vs {ref_name}"] = metrics.paired_patient_test(patient_medians(rows),
-                                                                           patient_medians(same))
+                out[f"{name} vs {ref_name}"] = metrics.paired_patient_test(
+                    patient_medians(rows), patient_medians(same)
+                )
     return out
 
 
 def paired_rows(tests: dict[str, dict[str, Any]]) -> list[list[str]]:
-    return [[k, str(v["n"]), f"{v['better']} / {v['worse']} / {v['ties']}",
-             f"{v['median_diff']:+.2f}", _p(v["sign_p"]), _p(v["wilcoxon_p"])] for k, v in tests.items()]
+    return [
+        [
+            k,
+            str(v["n"]),
+            f"{v['better']} / {v['worse']} / {v['ties']}",
+            f"{v['median_diff']:+.2f}",
+            _p(v["sign_p"]),
+            _p(v["wilcoxon_p"]),
+        ]
+        for k, v in tests.items()
+    ]
 
 
-PAIRED_HEAD = ["comparison", "patients", "better / worse / tied", "median difference", "sign test p",
-               "Wilcoxon p"]
-PAIRED_TEXT = ("Patients as the units: each patient's median test risk under the method against the "
-               "reference's on the same seeds; \"better\" = the method's median lower. Mood's test above "
-               "pools rollouts as independent; a claim that a method beats another needs both.")
+PAIRED_HEAD = [
+    "comparison",
+    "patients",
+    "better / worse / tied",
+    "median difference",
+    "sign test p",
+    "Wilcoxon p",
+]
+PAIRED_TEXT = (
+    "Patients as the units: each patient's median test risk under the method against the "
+    "reference's on the same seeds; \"better\" = the method's median lower. Mood's test above "
+    "pools rollouts as independent; a claim that a method beats another needs both."
+)
 
 
 def unsafe_runs(out: Path, stages: Sequence[ex.Stage]) -> list[str]:
-    """"METHOD PATIENT restart R" of every run tested for the tables (not a study's extra
+    """ "METHOD PATIENT restart R" of every run tested for the tables (not a study's extra
     checkpoint, ``METHOD@...``) none of whose candidates passed the safety screen (the test
     stages' items.json)."""
     found = []
     for s in stages:
         f = out / s.name / "items.json"
         if s.kind == "test" and f.exists():
-            found += [f"{it['label']} {it['patient']} restart {it['restart']}"
-                      for it in json.loads(f.read_text())["items"]
-                      if not it.get("safe", True) and "@" not in it["label"]]
+            found += [
+                f"{it['label']} {it['patient']} restart {it['restart']}"
+                for it in json.loads(f.read_text())["items"]
+                if not it.get("safe", True) and "@" not in it["label"]
+            ]
     return found
 
 
@@ -203,14 +238,37 @@ def _iqr(d: dict[str, float], digits: int = 2) -> str:
 
 
 def table_rows(block: dict[str, Any]) -> list[list[str]]:
-    return [[LABELS.get(k, k), str(v["n_patients"]), _iqr(v["risk"]), _iqr(v["eu"], 1), _iqr(v["hypo"], 1),
-             _iqr(v["hyper"], 1), f"{v['fail_rate']:.2f}",
-             _p(v.get("mood_p_vs_pid")), _p(v.get("mood_p_vs_bb")),
-             _p(v.get("binom_p_vs_pid")), _p(v.get("binom_p_vs_bb"))] for k, v in block.items()]
+    return [
+        [
+            LABELS.get(k, k),
+            str(v["n_patients"]),
+            _iqr(v["risk"]),
+            _iqr(v["eu"], 1),
+            _iqr(v["hypo"], 1),
+            _iqr(v["hyper"], 1),
+            f"{v['fail_rate']:.2f}",
+            _p(v.get("mood_p_vs_pid")),
+            _p(v.get("mood_p_vs_bb")),
+            _p(v.get("binom_p_vs_pid")),
+            _p(v.get("binom_p_vs_bb")),
+        ]
+        for k, v in block.items()
+    ]
 
 
-TABLE_HEAD = ["Method", "Patients", "Risk", "% eu (70–180)", "% hypo (<70)", "% hyper (>180)",
-              "% failure", "Mood p vs PID", "Mood p vs BB", "binom. p vs PID", "binom. p vs BB"]
+TABLE_HEAD = [
+    "Method",
+    "Patients",
+    "Risk",
+    "% eu (70–180)",
+    "% hypo (<70)",
+    "% hyper (>180)",
+    "% failure",
+    "Mood p vs PID",
+    "Mood p vs BB",
+    "binom. p vs PID",
+    "binom. p vs BB",
+]
 
 
 # ---------------------------------------------------------------------- report blocks
@@ -239,19 +297,25 @@ class Report:
                 out.append(v)
             elif kind == "table":
                 head, rows = v
-                out.append("\n".join(["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-                                     + ["| " + " | ".join(r) + " |" for r in rows]))
+                out.append(
+                    "\n".join(
+                        ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+                        + ["| " + " | ".join(r) + " |" for r in rows]
+                    )
+                )
             else:
                 out.append(f"![{v[1]}]({v[0].relative_to(root).as_posix()})\n\n*{v[1]}*")
         return "\n\n".join(out) + "\n"
 
     def html(self, title: str) -> str:
-        out = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-               "<style>body{font-family:sans-serif;max-width:1200px;margin:2em auto;line-height:1.4}"
-               "table{border-collapse:collapse;margin:1em 0;font-size:90%}"
-               "td,th{border:1px solid #bbb;padding:3px 7px;text-align:right}"
-               "td:first-child,th:first-child{text-align:left}img{max-width:100%}"
-               "figcaption{font-style:italic;color:#444}</style></head><body>"]
+        out = [
+            f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+            "<style>body{font-family:sans-serif;max-width:1200px;margin:2em auto;line-height:1.4}"
+            "table{border-collapse:collapse;margin:1em 0;font-size:90%}"
+            "td,th{border:1px solid #bbb;padding:3px 7px;text-align:right}"
+            "td:first-child,th:first-child{text-align:left}img{max-width:100%}"
+            "figcaption{font-style:italic;color:#444}</style></head><body>"
+        ]
         for kind, v in self.blocks:
             if kind == "h":
                 out.append(f"<h{v[0]}>{html.escape(v[1])}</h{v[0]}>")
@@ -259,13 +323,21 @@ class Report:
                 out.append("<p>" + re.sub(r"`([^`]+)`", r"<code>\1</code>", html.escape(v)) + "</p>")
             elif kind == "table":
                 head, rows = v
-                out.append("<table><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in head) + "</tr>"
-                           + "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>"
-                                     for r in rows) + "</table>")
+                out.append(
+                    "<table><tr>"
+                    + "".join(f"<th>{html.escape(c)}</th>" for c in head)
+                    + "</tr>"
+                    + "".join(
+                        "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows
+                    )
+                    + "</table>"
+                )
             else:
                 data = base64.b64encode(Path(v[0]).read_bytes()).decode()
-                out.append(f"<figure><img alt='{html.escape(v[1])}' src='data:image/png;base64,{data}'>"
-                           f"<figcaption>{html.escape(v[1])}</figcaption></figure>")
+                out.append(
+                    f"<figure><img alt='{html.escape(v[1])}' src='data:image/png;base64,{data}'>"
+                    f"<figcaption>{html.escape(v[1])}</figcaption></figure>"
+                )
         out.append("</body></html>")
         return "\n".join(out)
 
@@ -281,36 +353,65 @@ def write_job_report(out: Path) -> dict[str, Any]:
         patient = summ["settings"]["patient"]
         if not summ["settings"].get("selection", {}).get("safe", True):
             unsafe.append(patient)
-        methods = {m: {"risk_median": v["risk"]["median"], "risk_q25": v["risk"]["q25"],
-                       "risk_q75": v["risk"]["q75"], "eu_median": v["eu"]["median"],
-                       "fail_rate": v["fail_rate"]} for m, v in summ["methods"].items()}
+        methods = {
+            m: {
+                "risk_median": v["risk"]["median"],
+                "risk_q25": v["risk"]["q25"],
+                "risk_q75": v["risk"]["q75"],
+                "eu_median": v["eu"]["median"],
+                "fail_rate": v["fail_rate"],
+            }
+            for m, v in summ["methods"].items()
+        }
         per_patient[patient] = methods
         rows.append((patient, methods))
     if not rows:
         return {}
     names = list(rows[0][1])
-    lines = ["# Test results per patient", "", "Median risk (IQR) over the test rollouts; failure "
-             "= % of rollouts with BG < 5 mg/dL.", "",
-             "| patient | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    lines = [
+        "# Test results per patient",
+        "",
+        "Median risk (IQR) over the test rollouts; failure = % of rollouts with BG < 5 mg/dL.",
+        "",
+        "| patient | " + " | ".join(names) + " |",
+        "|---|" + "---|" * len(names),
+    ]
     for patient, methods in rows:
-        cells = [f"{methods[m]['risk_median']:.2f} ({methods[m]['risk_q25']:.2f}–{methods[m]['risk_q75']:.2f}), "
-                 f"{methods[m]['fail_rate']:.1f}%" if m in methods else "–" for m in names]
+        cells = [
+            f"{methods[m]['risk_median']:.2f} ({methods[m]['risk_q25']:.2f}–{methods[m]['risk_q75']:.2f}), "
+            f"{methods[m]['fail_rate']:.1f}%"
+            if m in methods
+            else "–"
+            for m in names
+        ]
         lines.append(f"| {patient}{' (UNSAFE)' if patient in unsafe else ''} | " + " | ".join(cells) + " |")
     if unsafe:
-        lines += ["", f"**UNSAFE**: no candidate checkpoint of {', '.join(unsafe)} passed the safety screen "
-                  "(selection.json → screen); the rule's first candidate was tested."]
+        lines += [
+            "",
+            f"**UNSAFE**: no candidate checkpoint of {', '.join(unsafe)} passed the safety screen "
+            "(selection.json → screen); the rule's first candidate was tested.",
+        ]
     runs = {}
     for f in folder.run_records():
         recs = json.loads(f.read_text())
         if recs:
             runs[f"{f.parent.parent.name} {f.parent.name}"] = {
-                "epochs": len(recs), "collector_restarts": recs[-1].get("collector_restarts", 0),
-                "recoveries": recs[-1].get("recoveries", 0)}
+                "epochs": len(recs),
+                "collector_restarts": recs[-1].get("collector_restarts", 0),
+                "recoveries": recs[-1].get("recoveries", 0),
+            }
     if runs:
-        lines += ["", "Per run: epochs, collector restarts by Ray, learner recoveries in the job.", "",
-                  "| run | epochs | collector restarts | recoveries |", "|---|---|---|---|"]
-        lines += [f"| {name} | {r['epochs']} | {r['collector_restarts']} | {r['recoveries']} |"
-                  for name, r in runs.items()]
+        lines += [
+            "",
+            "Per run: epochs, collector restarts by Ray, learner recoveries in the job.",
+            "",
+            "| run | epochs | collector restarts | recoveries |",
+            "|---|---|---|---|",
+        ]
+        lines += [
+            f"| {name} | {r['epochs']} | {r['collector_restarts']} | {r['recoveries']} |"
+            for name, r in runs.items()
+        ]
     summary = {"patients": per_patient, "unsafe": unsafe, "runs": runs}
     if len(rows) > 1:
         summary |= _table_one(out, per_patient, lines)
@@ -330,8 +431,10 @@ def _table_one(out: Path, per_patient: dict[str, dict], lines: list[str]) -> dic
     tables = table(methods)
     rep = Report()
     rep.h(1, "Table-1 layout")
-    rep.p("Rollouts of the patients above pooled: median (IQR), % failure, p-values against PID "
-          "and BB on the same test seeds.")
+    rep.p(
+        "Rollouts of the patients above pooled: median (IQR), % failure, p-values against PID "
+        "and BB on the same test seeds."
+    )
     for g, block in tables.items():
         rep.h(2, "All patients" if g == "all" else GROUP_TITLES[g])
         rep.table(TABLE_HEAD, table_rows(block))
@@ -340,33 +443,44 @@ def _table_one(out: Path, per_patient: dict[str, dict], lines: list[str]) -> dic
     for g in ("all",) + patient_table.GROUPS:
         ps = [p for p in per_patient if g == "all" or patients.group_of(p) == g]
         if ps:
-            medians[g] = {m: float(np.median([per_patient[p][m]["risk_median"] for p in ps if m in per_patient[p]]))
-                          for m in names}
+            medians[g] = {
+                m: float(np.median([per_patient[p][m]["risk_median"] for p in ps if m in per_patient[p]]))
+                for m in names
+            }
             medians[g]["n_patients"] = len(ps)
     paired = paired_tests(methods)
     rep.h(2, "Per patient: paired tests")
     rep.p(PAIRED_TEXT)
     rep.table(PAIRED_HEAD, paired_rows(paired))
     rep.h(2, "Median over patients of each patient's median risk")
-    rep.table(["patients", "n", *(LABELS.get(m, m) for m in names)],
-              [[g, str(v["n_patients"]), *(f"{v[m]:.2f}" for m in names)] for g, v in medians.items()])
+    rep.table(
+        ["patients", "n", *(LABELS.get(m, m) for m in names)],
+        [[g, str(v["n_patients"]), *(f"{v[m]:.2f}" for m in names)] for g, v in medians.items()],
+    )
     figure = out / "risk_by_patient.png"
-    risk_points_figure({m: (r.patient, r.cols["risk"]) for m, r in methods.items()}, figure, LABELS,
-                       patient_table.builtin_names() + patients.all_names())
+    risk_points_figure(
+        {m: (r.patient, r.cols["risk"]) for m, r in methods.items()},
+        figure,
+        LABELS,
+        patient_table.builtin_names() + patients.all_names(),
+    )
     rep.figure(figure, "Risk per patient: one point per test rollout, the median as a line")
     lines += ["", rep.markdown(out).rstrip("\n")]
     return {"table": tables, "paired": paired, "median_of_patient_medians": medians}
 
 
 # ---------------------------------------------------------------------- analyses
-def transfer_curve(out: Path, stages: Sequence[ex.Stage], data: dict[str, dict[str, Rows]],
-                   pid: Rows | None) -> list[dict[str, Any]]:
+def transfer_curve(
+    out: Path, stages: Sequence[ex.Stage], data: dict[str, dict[str, Rows]], pid: Rows | None
+) -> list[dict[str, Any]]:
     """Median test risk over the target runs after 0 (the source) and every tested epoch,
     and the % of runs whose median risk is below PID's on the same seeds."""
     if pid is None:
         return []
-    pid_med = {(p, r): float(np.median(pid.cols["risk"][(pid.patient == p) & (pid.restart == r)]))
-               for p, r in pid.pairs()}
+    pid_med = {
+        (p, r): float(np.median(pid.cols["risk"][(pid.patient == p) & (pid.restart == r)]))
+        for p, r in pid.pairs()
+    }
     by_epochs: dict[int, list[tuple[float, float]]] = {}
     for s in stages:
         if s.study != "transfer" or s.name not in data or "rl-trans@0" not in data[s.name]:
@@ -377,12 +491,20 @@ def transfer_curve(out: Path, stages: Sequence[ex.Stage], data: dict[str, dict[s
             by_epochs.setdefault(0, []).append((v, pid_med.get((p, r), np.nan)))
             for rec in JobFolder(out / s.name.replace("test-", "train-", 1)).run(p, r).records():
                 if "test_risk" in rec:
-                    by_epochs.setdefault(rec["epoch"] + 1, []).append((rec["test_risk"], pid_med.get((p, r), np.nan)))
+                    by_epochs.setdefault(rec["epoch"] + 1, []).append(
+                        (rec["test_risk"], pid_med.get((p, r), np.nan))
+                    )
     curve = []
     for e in sorted(by_epochs):
         v = np.array(by_epochs[e])
-        curve.append({"epochs": e, "runs": len(v), "median_risk": float(np.median(v[:, 0])),
-                      "share_beating_pid": float(100 * np.mean(v[:, 0] < v[:, 1]))})
+        curve.append(
+            {
+                "epochs": e,
+                "runs": len(v),
+                "median_risk": float(np.median(v[:, 0])),
+                "share_beating_pid": float(100 * np.mean(v[:, 0] < v[:, 1])),
+            }
+        )
     return curve
 
 
@@ -406,16 +528,29 @@ def training_compute(out: Path, stages: Sequence[ex.Stage], scale: ex.Scale) -> 
     for s in stages:
         if s.kind != "train":
             continue
-        last = [recs[-1] for p in s.patients for r in range(s.restarts)
-                if (recs := JobFolder(out / s.name).run(p, r).records())]
+        last = [
+            recs[-1]
+            for p in s.patients
+            for r in range(s.restarts)
+            if (recs := JobFolder(out / s.name).run(p, r).records())
+        ]
         if not last:
             continue
         cfg = ex.stage_config(s, scale)
-        rows.append({"stage": s.name, "method": s.method, "runs": len(last),
-                     "budget_updates": cfg.updates, "budget_epochs": cfg.epochs, "cap_minutes": cfg.minutes,
-                     "updates_min": min(r["updates"] for r in last), "updates_max": max(r["updates"] for r in last),
-                     "epochs": max(r["epoch"] for r in last) + 1,
-                     "wall_minutes": max(r["wall_minutes"] for r in last)})
+        rows.append(
+            {
+                "stage": s.name,
+                "method": s.method,
+                "runs": len(last),
+                "budget_updates": cfg.updates,
+                "budget_epochs": cfg.epochs,
+                "cap_minutes": cfg.minutes,
+                "updates_min": min(r["updates"] for r in last),
+                "updates_max": max(r["updates"] for r in last),
+                "epochs": max(r["epoch"] for r in last) + 1,
+                "wall_minutes": max(r["wall_minutes"] for r in last),
+            }
+        )
     return rows
 
 
@@ -423,13 +558,27 @@ def _compute_rows(rows: list[dict[str, Any]]) -> list[list[str]]:
     """The cells of :func:`training_compute`'s table."""
     out = []
     for r in rows:
-        budget = (f"{r['budget_updates']:,} updates" if r["budget_updates"] is not None
-                  else f"{r['budget_epochs']} epochs")
+        budget = (
+            f"{r['budget_updates']:,} updates"
+            if r["budget_updates"] is not None
+            else f"{r['budget_epochs']} epochs"
+        )
         if r["cap_minutes"] is not None:
             budget += f", ≤ {r['cap_minutes']:g} min"
-        done = f"{r['updates_min']:,}" + (f"–{r['updates_max']:,}" if r["updates_max"] != r["updates_min"] else "")
-        out.append([r["stage"], LABELS.get(r["method"], r["method"]), str(r["runs"]), budget, done,
-                    str(r["epochs"]), f"{r['wall_minutes']:.1f}"])
+        done = f"{r['updates_min']:,}" + (
+            f"–{r['updates_max']:,}" if r["updates_max"] != r["updates_min"] else ""
+        )
+        out.append(
+            [
+                r["stage"],
+                LABELS.get(r["method"], r["method"]),
+                str(r["runs"]),
+                budget,
+                done,
+                str(r["epochs"]),
+                f"{r['wall_minutes']:.1f}",
+            ]
+        )
     return out
 
 
@@ -437,9 +586,21 @@ def _study_block(rep: Report, title: str, rows: dict[str, Rows]) -> dict[str, An
     t = {k: entry(v, {}) for k, v in rows.items() if v is not None and len(v)}
     if t:
         rep.h(3, title)
-        rep.table(["Variant", "Patients", "Risk", "% eu", "% hypo", "% hyper", "% failure"],
-                  [[k, str(v["n_patients"]), _iqr(v["risk"]), _iqr(v["eu"], 1), _iqr(v["hypo"], 1),
-                    _iqr(v["hyper"], 1), f"{v['fail_rate']:.2f}"] for k, v in t.items()])
+        rep.table(
+            ["Variant", "Patients", "Risk", "% eu", "% hypo", "% hyper", "% failure"],
+            [
+                [
+                    k,
+                    str(v["n_patients"]),
+                    _iqr(v["risk"]),
+                    _iqr(v["eu"], 1),
+                    _iqr(v["hypo"], 1),
+                    _iqr(v["hyper"], 1),
+                    f"{v['fail_rate']:.2f}",
+                ]
+                for k, v in t.items()
+            ],
+        )
     return t
 
 
@@ -450,33 +611,47 @@ def settings_text(scale: ex.Scale, stages: Sequence[ex.Stage], state: dict[str, 
 
     cfg = make_config(scale.preset, "rl-scratch", **scale.train)
     req = state["request"]
-    lines = [f"Scale `{scale.name}` (training preset `{scale.preset}`), patients: {', '.join(req['patients'])}; "
-             f"{req['restarts']} restart(s) per patient (restart r trains and tests on seed base r); "
-             f"{cfg.test_rollouts} test rollouts × {cfg.test_days:g} days per patient and restart.",
-             protocol_caption({"protocol": protocol_of(cfg).to_dict(),
-                               "methods": {b: DESCRIPTIONS.get(b, b) for b in ex.BASELINES}})]
+    lines = [
+        f"Scale `{scale.name}` (training preset `{scale.preset}`), patients: {', '.join(req['patients'])}; "
+        f"{req['restarts']} restart(s) per patient (restart r trains and tests on seed base r); "
+        f"{cfg.test_rollouts} test rollouts × {cfg.test_days:g} days per patient and restart.",
+        protocol_caption(
+            {
+                "protocol": protocol_of(cfg).to_dict(),
+                "methods": {b: DESCRIPTIONS.get(b, b) for b in ex.BASELINES},
+            }
+        ),
+    ]
     if scale.train or scale.trans or scale.study:
-        lines.append(f"Training budgets (config overrides): RL-Scratch/RL-MA/Oracle {scale.train}, "
-                     f"RL-Trans {scale.trans}, studies {scale.study}; RL-Trans test figures every "
-                     f"{scale.trans_test_every} epoch(s).")
+        lines.append(
+            f"Training budgets (config overrides): RL-Scratch/RL-MA/Oracle {scale.train}, "
+            f"RL-Trans {scale.trans}, studies {scale.study}; RL-Trans test figures every "
+            f"{scale.trans_test_every} epoch(s)."
+        )
     if scale.preset != "paper":
-        lines.append(f"Departures of the `{scale.preset}` preset from the paper (glucorl/agents/config.py): "
-                     f"{cfg.net.kind.upper()} {cfg.net.layers}×{cfg.net.hidden} networks instead of the GRU "
-                     f"2×128, {cfg.env.episode_days:g}-day episodes × {cfg.n_envs} rollouts per epoch, "
-                     f"rewards × {cfg.env.reward_scale:g}, residual-basal action "
-                     f"(ω_b = {cfg.env.action_scale:g}·basal), utd {cfg.utd:g}, replay {cfg.buffer_size:,}, "
-                     f"validation on {cfg.val_rollouts} × {cfg.val_days:g}-day rollouts "
-                     f"({'the same seeds every epoch' if cfg.val_seeds == 'fixed' else 'new seeds every epoch'}), "
-                     f"{cfg.random_frames:,} uniform-random frames per run before learning starts "
-                     f"(RL-Trans: none, and no update before one epoch of its own transitions).")
-    lines.append("RL-Trans fine-tunes each age group's RL-Scratch source (child#001, adolescent#004, "
-                 "adult#001; its selected restart and epoch) on every patient of the group here; on the "
-                 "source patient itself that is a fine-tuning of its own model. The sources are trained "
-                 "from scratch even when not asked for.")
+        lines.append(
+            f"Departures of the `{scale.preset}` preset from the paper (glucorl/agents/config.py): "
+            f"{cfg.net.kind.upper()} {cfg.net.layers}×{cfg.net.hidden} networks instead of the GRU "
+            f"2×128, {cfg.env.episode_days:g}-day episodes × {cfg.n_envs} rollouts per epoch, "
+            f"rewards × {cfg.env.reward_scale:g}, residual-basal action "
+            f"(ω_b = {cfg.env.action_scale:g}·basal), utd {cfg.utd:g}, replay {cfg.buffer_size:,}, "
+            f"validation on {cfg.val_rollouts} × {cfg.val_days:g}-day rollouts "
+            f"({'the same seeds every epoch' if cfg.val_seeds == 'fixed' else 'new seeds every epoch'}), "
+            f"{cfg.random_frames:,} uniform-random frames per run before learning starts "
+            f"(RL-Trans: none, and no update before one epoch of its own transitions)."
+        )
+    lines.append(
+        "RL-Trans fine-tunes each age group's RL-Scratch source (child#001, adolescent#004, "
+        "adult#001; its selected restart and epoch) on every patient of the group here; on the "
+        "source patient itself that is a fine-tuning of its own model. The sources are trained "
+        "from scratch even when not asked for."
+    )
     subs = [s.name for s in stages if s.study in ("termination", "action", "meals") and s.kind == "train"]
-    lines.append("Studies on protocol §6's subsets, restricted to this run's patients"
-                 + (" (smoke scale: the first patient where none is in the run)" if scale.subsets_fall_back else "")
-                 + f": {', '.join(subs) or 'none'}.")
+    lines.append(
+        "Studies on protocol §6's subsets, restricted to this run's patients"
+        + (" (smoke scale: the first patient where none is in the run)" if scale.subsets_fall_back else "")
+        + f": {', '.join(subs) or 'none'}."
+    )
     lines += [f"Skipped: {s}." for s in ex.skipped_studies(scale, req["patients"])]
     bad = {n: s for n, s in state["stages"].items() if s.get("status") not in ("done", "running")}
     for n, s in bad.items():
@@ -493,8 +668,9 @@ def write(out: Path, scale: ex.Scale, stages: Sequence[ex.Stage], state: dict[st
 TITLE = "glucorl: the paper's experiments"
 
 
-def _write(out: Path, tmp: Path, scale: ex.Scale, stages: Sequence[ex.Stage],
-           state: dict[str, Any]) -> dict[str, Any]:
+def _write(
+    out: Path, tmp: Path, scale: ex.Scale, stages: Sequence[ex.Stage], state: dict[str, Any]
+) -> dict[str, Any]:
     """Every section in order into ``tmp`` (report.md, report.html, tables.json, figures/);
     returns the numbers of tables.json."""
     figs = tmp / "figures"
@@ -503,9 +679,17 @@ def _write(out: Path, tmp: Path, scale: ex.Scale, stages: Sequence[ex.Stage],
     rep = Report()
     numbers: dict[str, Any] = {}
     rep.h(1, TITLE)
-    for section in (_section_settings, _section_training_compute, _section_table1, _section_table2,
-                    _section_baselines_all, _section_figures, _section_analyses, _section_claims,
-                    _section_stage_hours):
+    for section in (
+        _section_settings,
+        _section_training_compute,
+        _section_table1,
+        _section_table2,
+        _section_baselines_all,
+        _section_figures,
+        _section_analyses,
+        _section_claims,
+        _section_stage_hours,
+    ):
         section(rep, numbers, ctx)
     atomic_write_json(tmp / "tables.json", numbers)
     atomic_write_text(tmp / "report.md", rep.markdown(tmp))
@@ -530,18 +714,29 @@ class _Context:
     figs: Path
 
 
-def _context(out: Path, figs: Path, scale: ex.Scale, stages: Sequence[ex.Stage],
-             state: dict[str, Any]) -> _Context:
+def _context(
+    out: Path, figs: Path, scale: ex.Scale, stages: Sequence[ex.Stage], state: dict[str, Any]
+) -> _Context:
     """The sections' shared context of the job folder ``out``, its figures going to ``figs``."""
     data = collect(out, stages)
     req = state["request"]
     patients = req["patients"]
-    return _Context(out, stages, scale, state, data, _table1_methods(data, stages, patients), patients,
-                    req["restarts"], figs)
+    return _Context(
+        out,
+        stages,
+        scale,
+        state,
+        data,
+        _table1_methods(data, stages, patients),
+        patients,
+        req["restarts"],
+        figs,
+    )
 
 
-def _table1_methods(data: dict[str, dict[str, Rows]], stages: Sequence[ex.Stage],
-                    patients: Sequence[str]) -> dict[str, Rows]:
+def _table1_methods(
+    data: dict[str, dict[str, Rows]], stages: Sequence[ex.Stage], patients: Sequence[str]
+) -> dict[str, Rows]:
     """Table 1's rows per method, in TABLE_METHODS order: the baselines and the RL methods'
     test stages (with selection and transfer, without the other studies) on the run's patients."""
     base = data.get("baselines", {})
@@ -550,8 +745,11 @@ def _table1_methods(data: dict[str, dict[str, Rows]], stages: Sequence[ex.Stage]
         if b in base:
             methods[b] = base[b].where(np.isin(base[b].patient, patients))
     for m in ("rl-scratch", "rl-trans", "rl-ma", "oracle"):
-        names = [s.name for s in stages
-                 if s.kind == "test" and s.method == m and s.study in (None, "selection", "transfer")]
+        names = [
+            s.name
+            for s in stages
+            if s.kind == "test" and s.method == m and s.study in (None, "selection", "transfer")
+        ]
         rows = method_rows(data, m, names)
         if rows is not None:
             methods[m] = rows.where(np.isin(rows.patient, patients))
@@ -573,11 +771,15 @@ def _section_training_compute(rep: Report, numbers: dict[str, Any], ctx: _Contex
     numbers["training_compute"] = compute
     if compute:
         rep.h(2, "Training compute")
-        rep.p("Updates per run of every training stage at its last epoch (one update: one gradient "
-              "step of each network of a run on a batch), beside its budget; a stage whose updates "
-              "fall short of its budget was ended by its wall-minutes cap.")
-        rep.table(["Stage", "Method", "Runs", "Budget", "Updates per run", "Epochs", "Wall minutes"],
-                  _compute_rows(compute))
+        rep.p(
+            "Updates per run of every training stage at its last epoch (one update: one gradient "
+            "step of each network of a run on a batch), beside its budget; a stage whose updates "
+            "fall short of its budget was ended by its wall-minutes cap."
+        )
+        rep.table(
+            ["Stage", "Method", "Runs", "Budget", "Updates per run", "Epochs", "Wall minutes"],
+            _compute_rows(compute),
+        )
 
 
 def claim_results(ctx: _Context) -> list[dict[str, Any]]:
@@ -611,48 +813,70 @@ def claim_results(ctx: _Context) -> list[dict[str, Any]]:
         "oracle_bound": versus(m.get("oracle"), m.get("rl-scratch")),
         "post_meal_insulin": versus(m.get("rl-scratch"), m.get("pid"), "post_meal_insulin", lower=False),
     }
-    trans = versus(m.get("rl-trans"), m.get("rl-scratch"))   # "not worse": only a worse one refutes it
+    trans = versus(m.get("rl-trans"), m.get("rl-scratch"))  # "not worse": only a worse one refutes it
     if trans["verdict"] == cl.NO_DIFFERENCE:
         trans["verdict"] = cl.SUPPORTED
     out["trans_vs_scratch"] = trans
     curve = transfer_curve(ctx.out, ctx.stages, ctx.data, m.get("pid"))
     if len(curve) > 1:
         f, l_ = curve[0], curve[-1]
-        out["transfer_curve"] = cl.shares_grow((round(f["share_beating_pid"] * f["runs"] / 100), f["runs"]),
-                                               (round(l_["share_beating_pid"] * l_["runs"] / 100), l_["runs"]))
+        out["transfer_curve"] = cl.shares_grow(
+            (round(f["share_beating_pid"] * f["runs"] / 100), f["runs"]),
+            (round(l_["share_beating_pid"] * l_["runs"] / 100), l_["runs"]),
+        )
         out["transfer_curve"]["epochs"] = l_["epochs"]
     else:
         out["transfer_curve"] = {"verdict": cl.NOT_TESTED}
-    out["rl_failures"] = cl.within_bound({k: v.cols["failure"] for k, v in m.items() if k not in ex.BASELINES})
+    out["rl_failures"] = cl.within_bound(
+        {k: v.cols["failure"] for k, v in m.items() if k not in ex.BASELINES}
+    )
     sel = selection_rows(ctx)
     rule = sel[1].get(SELECTION_RULE) if sel else None
-    for key, other in (("selection_vs_last", "last epoch"), ("selection_vs_lowest", "lowest validation risk")):
+    for key, other in (
+        ("selection_vs_last", "last epoch"),
+        ("selection_vs_lowest", "lowest validation risk"),
+    ):
         o = sel[1].get(other) if sel else None
         out[key] = cl.compare_failures(rows(rule).cols["failure"], rows(o).cols["failure"])
     t2 = table2_methods(ctx).get("rl-scratch") if ctx.R > 1 else None
     out["restarts"] = versus(t2, m.get("rl-scratch")) if t2 is not None else {"verdict": cl.NOT_TESTED}
-    if t2 is not None:   # Table 2 is a subset of Table 1's rollouts: the pooled test only
+    if t2 is not None:  # Table 2 is a subset of Table 1's rollouts: the pooled test only
         out["restarts"]["paired"] = None
     no_pen, with_pen = variant("termination")
     out["termination"] = versus(no_pen, with_pen, lower=False)
     act, base = variant("action")
     a = versus(act, base)
-    if a["verdict"] == cl.NOT_SUPPORTED:   # the claim is two-sided: a difference either way
+    if a["verdict"] == cl.NOT_SUPPORTED:  # the claim is two-sided: a difference either way
         a["verdict"] = cl.SUPPORTED
     out["action"] = a
-    meals = {s.name.split("-", 2)[2]: ctx.data[s.name] for s in ctx.stages
-             if s.kind == "test" and s.study == "meals" and s.name in ctx.data}
+    meals = {
+        s.name.split("-", 2)[2]: ctx.data[s.name]
+        for s in ctx.stages
+        if s.kind == "test" and s.study == "meals" and s.name in ctx.data
+    }
     if {"0.1", "10"} <= set(meals) and all({"pid", "rl-scratch"} <= set(d) for d in meals.values()):
         at = {sd: versus(meals[sd]["rl-scratch"], meals[sd]["pid"]) for sd in ("0.1", "10")}
         margin = {sd: r["b"] - r["a"] for sd, r in at.items()}
-        verdict = (cl.SUPPORTED if at["0.1"]["verdict"] == cl.SUPPORTED and margin["0.1"] > margin["10"]
-                   else cl.NOT_SUPPORTED if margin["0.1"] <= margin["10"] and at["10"]["verdict"] == cl.SUPPORTED
-                   else cl.NO_DIFFERENCE)
+        verdict = (
+            cl.SUPPORTED
+            if at["0.1"]["verdict"] == cl.SUPPORTED and margin["0.1"] > margin["10"]
+            else cl.NOT_SUPPORTED
+            if margin["0.1"] <= margin["10"] and at["10"]["verdict"] == cl.SUPPORTED
+            else cl.NO_DIFFERENCE
+        )
         out["meals"] = {"margins": margin, "at": at, "verdict": verdict}
     else:
         out["meals"] = {"verdict": cl.NOT_TESTED}
-    return [{"key": c.key, "text": c.text, "paper": c.paper, **_claim_cells(c.key, out[c.key]),
-             "verdict": out[c.key]["verdict"]} for c in cl.CLAIMS]
+    return [
+        {
+            "key": c.key,
+            "text": c.text,
+            "paper": c.paper,
+            **_claim_cells(c.key, out[c.key]),
+            "verdict": out[c.key]["verdict"],
+        }
+        for c in cl.CLAIMS
+    ]
 
 
 def _claim_cells(key: str, r: dict[str, Any]) -> dict[str, str]:
@@ -662,18 +886,26 @@ def _claim_cells(key: str, r: dict[str, Any]) -> dict[str, str]:
     if r["verdict"] == cl.NOT_TESTED:
         return {"ours": "-", "tests": "-"}
     if key == "rl_failures":
-        return {"ours": ", ".join(f"{LABELS.get(k, k)} {v:.2f} %" for k, v in r["rates"].items()),
-                "tests": f"bound {r['bound']:.2f} %"}
+        return {
+            "ours": ", ".join(f"{LABELS.get(k, k)} {v:.2f} %" for k, v in r["rates"].items()),
+            "tests": f"bound {r['bound']:.2f} %",
+        }
     if key == "meals":
-        return {"ours": f"PID − RL-Scratch: SD 0.1 h {r['margins']['0.1']:+.2f}, SD 10 h {r['margins']['10']:+.2f}",
-                "tests": f"RL vs PID Mood p: 0.1 h {_p(r['at']['0.1']['mood_p'])}, 10 h {_p(r['at']['10']['mood_p'])}"
-                         " (no test of the margins' difference)"}
+        return {
+            "ours": f"PID − RL-Scratch: SD 0.1 h {r['margins']['0.1']:+.2f}, SD 10 h {r['margins']['10']:+.2f}",
+            "tests": f"RL vs PID Mood p: 0.1 h {_p(r['at']['0.1']['mood_p'])}, 10 h {_p(r['at']['10']['mood_p'])}"
+            " (no test of the margins' difference)",
+        }
     if key == "transfer_curve":
-        return {"ours": f"{100 * r['b']:.1f} % of runs at 0 epochs, {100 * r['a']:.1f} % at {r['epochs']}",
-                "tests": f"Fisher p {_p(r['fisher_p'])}"}
+        return {
+            "ours": f"{100 * r['b']:.1f} % of runs at 0 epochs, {100 * r['a']:.1f} % at {r['epochs']}",
+            "tests": f"Fisher p {_p(r['fisher_p'])}",
+        }
     if key.startswith("selection"):
-        return {"ours": f"{r['a']:.2f} % against {r['b']:.2f} % of rollouts failing",
-                "tests": f"binomial p {_p(r['binom_p'])}"}
+        return {
+            "ours": f"{r['a']:.2f} % against {r['b']:.2f} % of rollouts failing",
+            "tests": f"binomial p {_p(r['binom_p'])}",
+        }
     unit = " %" if key == "post_meal_insulin" else ""
     tests = f"Mood p {_p(r['mood_p'])}"
     if r.get("paired"):
@@ -692,14 +924,18 @@ def _section_claims(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None
     results = claim_results(ctx)
     numbers["claims"] = results
     rep.h(2, "The paper's claims")
-    rep.p(f"Each claim on this job's test rollouts (same patients and seeds on both sides). Verdict: "
-          f"\"{cl.SUPPORTED}\" where Mood's median test over the rollouts and the Wilcoxon test over the "
-          f"patients' medians both show the claimed direction at p < {cl.RULE.alpha:g} (with fewer than "
-          f"{cl.RULE.min_patients} patients the pooled test alone), \"{cl.NOT_SUPPORTED}\" where both show "
-          f"the opposite, \"{cl.NO_DIFFERENCE}\" otherwise, \"{cl.NOT_TESTED}\" where the job has no rows "
-          f"for it (glucorl/claims.py).")
-    rep.table(["Claim", "Paper", "Ours", "Tests", "Verdict"],
-              [[r["text"], r["paper"] or "-", r["ours"], r["tests"], r["verdict"]] for r in results])
+    rep.p(
+        f"Each claim on this job's test rollouts (same patients and seeds on both sides). Verdict: "
+        f'"{cl.SUPPORTED}" where Mood\'s median test over the rollouts and the Wilcoxon test over the '
+        f"patients' medians both show the claimed direction at p < {cl.RULE.alpha:g} (with fewer than "
+        f'{cl.RULE.min_patients} patients the pooled test alone), "{cl.NOT_SUPPORTED}" where both show '
+        f'the opposite, "{cl.NO_DIFFERENCE}" otherwise, "{cl.NOT_TESTED}" where the job has no rows '
+        f"for it (glucorl/claims.py)."
+    )
+    rep.table(
+        ["Claim", "Paper", "Ours", "Tests", "Verdict"],
+        [[r["text"], r["paper"] or "-", r["ours"], r["tests"], r["verdict"]] for r in results],
+    )
 
 
 def stage_hours(stages: Sequence[ex.Stage], state: dict[str, Any]) -> list[dict[str, Any]]:
@@ -713,10 +949,15 @@ def stage_hours(stages: Sequence[ex.Stage], state: dict[str, Any]) -> list[dict[
         st = state.get("stages", {}).get(s.name, {})
         spent = st.get("wall_seconds", st.get("seconds"))
         e = est.get(s.name)
-        rows.append({"stage": s.name, "status": st.get("status", "not run"),
-                     "estimate_hours": None if e is None else e / 3600,
-                     "hours": None if spent is None else spent / 3600,
-                     "ratio": spent / e if spent is not None and e else None})
+        rows.append(
+            {
+                "stage": s.name,
+                "status": st.get("status", "not run"),
+                "estimate_hours": None if e is None else e / 3600,
+                "hours": None if spent is None else spent / 3600,
+                "ratio": spent / e if spent is not None and e else None,
+            }
+        )
     return rows
 
 
@@ -728,25 +969,52 @@ def _section_stage_hours(rep: Report, numbers: dict[str, Any], ctx: _Context) ->
         return
     cpus = ctx.state.get("estimate", {}).get("cpus")
     rep.h(2, "Hours per stage")
-    rep.p("The estimate the job kept when it started (the dry run's, at the reference rates"
-          + (f" on {cpus:g} CPUs" if cpus else "") + ") beside the wall hours of the stage's attempts, "
-          "over every launch; actual / estimate > 1: slower than planned.")
+    rep.p(
+        "The estimate the job kept when it started (the dry run's, at the reference rates"
+        + (f" on {cpus:g} CPUs" if cpus else "")
+        + ") beside the wall hours of the stage's attempts, "
+        "over every launch; actual / estimate > 1: slower than planned."
+    )
     h = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
     done = [r for r in rows if r["hours"] is not None and r["estimate_hours"] is not None]
-    total = [["total", "", h(sum(r["estimate_hours"] for r in done)), h(sum(r["hours"] for r in done)),
-              f"{sum(r['hours'] for r in done) / max(1e-9, sum(r['estimate_hours'] for r in done)):.2f}"]] if done else []
-    rep.table(["Stage", "Status", "Estimate (h)", "Actual (h)", "Actual / estimate"],
-              [[r["stage"], r["status"], h(r["estimate_hours"]), h(r["hours"]),
-                "-" if r["ratio"] is None else f"{r['ratio']:.2f}"] for r in rows] + total)
+    total = (
+        [
+            [
+                "total",
+                "",
+                h(sum(r["estimate_hours"] for r in done)),
+                h(sum(r["hours"] for r in done)),
+                f"{sum(r['hours'] for r in done) / max(1e-9, sum(r['estimate_hours'] for r in done)):.2f}",
+            ]
+        ]
+        if done
+        else []
+    )
+    rep.table(
+        ["Stage", "Status", "Estimate (h)", "Actual (h)", "Actual / estimate"],
+        [
+            [
+                r["stage"],
+                r["status"],
+                h(r["estimate_hours"]),
+                h(r["hours"]),
+                "-" if r["ratio"] is None else f"{r['ratio']:.2f}",
+            ]
+            for r in rows
+        ]
+        + total,
+    )
 
 
 def _section_table1(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
     """Table 1: every method over every restart, on all patients and per age group, with the
     tests against PID and BB."""
     rep.h(2, "Table 1: every restart")
-    rep.p("Median (IQR) over patients × restarts × test rollouts; % failure = rollouts with BG < 5 mg/dL. "
-          "Tests against PID and BB on the same patients and test seeds (Mood's median test on risk, "
-          "binomial test on failures).")
+    rep.p(
+        "Median (IQR) over patients × restarts × test rollouts; % failure = rollouts with BG < 5 mg/dL. "
+        "Tests against PID and BB on the same patients and test seeds (Mood's median test on risk, "
+        "binomial test on failures)."
+    )
     t1 = table(ctx.methods) if ctx.methods else {}
     numbers["table1"] = t1
     for g, block in t1.items():
@@ -755,8 +1023,10 @@ def _section_table1(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None
     unsafe = unsafe_runs(ctx.out, ctx.stages)
     numbers["unsafe_runs"] = unsafe
     if unsafe:
-        rep.p(f"**UNSAFE** (no candidate checkpoint passed the safety screen; the rule's pick is in the "
-              f"table): {', '.join(unsafe)}.")
+        rep.p(
+            f"**UNSAFE** (no candidate checkpoint passed the safety screen; the rule's pick is in the "
+            f"table): {', '.join(unsafe)}."
+        )
     if ctx.methods:
         paired = paired_tests(ctx.methods)
         numbers["table1_paired"] = paired
@@ -772,9 +1042,11 @@ def _section_table2(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None
     t2_methods = table2_methods(ctx)
     t2 = table(t2_methods) if t2_methods else {}
     numbers["table2"] = t2
-    rep.p(f"The restart each patient's selection picks (validation risk of its selected epoch); "
-          f"baselines over every restart's seeds. With {ctx.R} restart(s), Table 2 "
-          + ("equals Table 1." if ctx.R == 1 else "is a subset of Table 1."))
+    rep.p(
+        f"The restart each patient's selection picks (validation risk of its selected epoch); "
+        f"baselines over every restart's seeds. With {ctx.R} restart(s), Table 2 "
+        + ("equals Table 1." if ctx.R == 1 else "is a subset of Table 1.")
+    )
     if "all" in t2:
         rep.table(TABLE_HEAD, table_rows(t2["all"]))
 
@@ -787,8 +1059,13 @@ def table2_methods(ctx: _Context) -> dict[str, Rows]:
         if m not in ctx.methods:
             continue
         if m == "rl-trans":
-            chosen = set().union(*[best_restarts(ctx.out / s.name, s.patients, ctx.R) for s in ctx.stages
-                                   if s.kind == "train" and s.method == "rl-trans"])
+            chosen = set().union(
+                *[
+                    best_restarts(ctx.out / s.name, s.patients, ctx.R)
+                    for s in ctx.stages
+                    if s.kind == "train" and s.method == "rl-trans"
+                ]
+            )
         else:
             chosen = best_restarts(ctx.out / f"train-{m}", ctx.patients, ctx.R)
         t2_methods[m] = ctx.methods[m].on(chosen)
@@ -812,32 +1089,50 @@ def _section_figures(rep: Report, numbers: dict[str, Any], ctx: _Context) -> Non
     rep.h(2, "Figures")
     if ctx.methods:
         f = ctx.figs / "risk_by_patient.png"
-        risk_points_figure({LABELS.get(k, k): (v.patient.tolist(), v.cols["risk"])
-                            for k, v in ctx.methods.items()}, f, LABELS,
-                           patient_table.builtin_names() + list(ctx.patients))
-        rep.figure(f, "Risk per patient and method: one point per test rollout (all restarts), "
-                      "median as a line")
-    day = _one_day(ctx.out, ctx.patients, ctx.scale, ctx.figs / "one_day.png",
-                   patient_table.table(ctx.state["request"].get("cohort", ""), "the paper job's patients file"))
+        risk_points_figure(
+            {LABELS.get(k, k): (v.patient.tolist(), v.cols["risk"]) for k, v in ctx.methods.items()},
+            f,
+            LABELS,
+            patient_table.builtin_names() + list(ctx.patients),
+        )
+        rep.figure(
+            f, "Risk per patient and method: one point per test rollout (all restarts), median as a line"
+        )
+    day = _one_day(
+        ctx.out,
+        ctx.patients,
+        ctx.scale,
+        ctx.figs / "one_day.png",
+        patient_table.table(ctx.state["request"].get("cohort", ""), "the paper job's patients file"),
+    )
     if day:
         rep.figure(ctx.figs / "one_day.png", day)
     for s in ctx.stages:
         if s.kind == "train" and (ctx.out / s.name).exists():
             f = ctx.figs / f"learning_{s.name}.png"
-            curves = {p: [JobFolder(ctx.out / s.name).run(p, r).records() for r in range(s.restarts)]
-                      for p in s.patients}
+            curves = {
+                p: [JobFolder(ctx.out / s.name).run(p, r).records() for r in range(s.restarts)]
+                for p in s.patients
+            }
             if learning_curves_figure(curves, f, f"{s.name}: validation risk"):
-                rep.figure(f, f"Learning curves of {s.name} (validation risk per epoch, "
-                              "one line per restart)")
+                rep.figure(
+                    f, f"Learning curves of {s.name} (validation risk per epoch, one line per restart)"
+                )
 
 
 def _section_analyses(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
     """Analyses (protocol §7): each of its subsections in order, each left out without its data
     (the heading of insulin after meals is always there)."""
     rep.h(2, "Analyses")
-    for analysis in (_section_insulin_after_meals, _section_model_selection, _section_random_restarts,
-                     _section_transfer, _section_termination, _section_action_space,
-                     _section_meal_predictability):
+    for analysis in (
+        _section_insulin_after_meals,
+        _section_model_selection,
+        _section_random_restarts,
+        _section_transfer,
+        _section_termination,
+        _section_action_space,
+        _section_meal_predictability,
+    ):
         analysis(rep, numbers, ctx)
 
 
@@ -847,10 +1142,13 @@ def _section_insulin_after_meals(rep: Report, numbers: dict[str, Any], ctx: _Con
     rep.h(3, "Insulin in the hour after meals")
     post = {LABELS.get(k, k): v for k, v in ctx.methods.items() if k in ("rl-scratch", "bb", "pid", "pidma")}
     if post:
-        rep.table(["Method", "% of daily insulin in the hour after meal starts, median (IQR)"],
-                  [[k, _iqr(metrics.median_iqr(v.cols["post_meal_insulin"]), 1)] for k, v in post.items()])
-        numbers["post_meal_insulin"] = {k: metrics.median_iqr(v.cols["post_meal_insulin"])
-                                        for k, v in post.items()}
+        rep.table(
+            ["Method", "% of daily insulin in the hour after meal starts, median (IQR)"],
+            [[k, _iqr(metrics.median_iqr(v.cols["post_meal_insulin"]), 1)] for k, v in post.items()],
+        )
+        numbers["post_meal_insulin"] = {
+            k: metrics.median_iqr(v.cols["post_meal_insulin"]) for k, v in post.items()
+        }
 
 
 def _section_model_selection(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
@@ -864,8 +1162,10 @@ def _section_model_selection(rep: Report, numbers: dict[str, Any], ctx: _Context
     rep.h(3, f"Model selection (RL-Scratch, restarts-study patients: {sel_stage.name})")
     t = {k: entry(v, {}) for k, v in rows_.items()}
     numbers["selection"] = t
-    rep.table(["Rule", "Patients", "% failure", "Risk"],
-              [[k, str(v["n_patients"]), f"{v['fail_rate']:.2f}", _iqr(v["risk"])] for k, v in t.items()])
+    rep.table(
+        ["Rule", "Patients", "% failure", "Risk"],
+        [[k, str(v["n_patients"]), f"{v['fail_rate']:.2f}", _iqr(v["risk"])] for k, v in t.items()],
+    )
 
 
 SELECTION_RULE = "lowest risk with min BG ≥ 30 (the rule)"
@@ -874,20 +1174,30 @@ SELECTION_RULE = "lowest risk with min BG ≥ 30 (the rule)"
 def selection_rows(ctx: _Context) -> tuple[ex.Stage, dict[str, Rows]] | None:
     """The model-selection study's rows by rule (last epoch, lowest validation risk, the rule,
     the rule with the screen) from the first selection or restarts test stage; None without."""
-    sel_stage = next((s for s in ctx.stages if s.kind == "test" and s.study in ("selection", "restarts")
-                      and "rl-scratch@last" in ctx.data.get(s.name, {})), None)
+    sel_stage = next(
+        (
+            s
+            for s in ctx.stages
+            if s.kind == "test"
+            and s.study in ("selection", "restarts")
+            and "rl-scratch@last" in ctx.data.get(s.name, {})
+        ),
+        None,
+    )
     if sel_stage is None:
         return None
     sel_rows = ctx.data[sel_stage.name]
     study = sel_rows["rl-scratch@last"].pairs()
-    rows_ = {"last epoch": sel_rows["rl-scratch@last"],
-             "lowest validation risk": sel_rows["rl-scratch@lowest-risk"]}
+    rows_ = {
+        "last epoch": sel_rows["rl-scratch@last"],
+        "lowest validation risk": sel_rows["rl-scratch@lowest-risk"],
+    }
     rule, screened = SELECTION_RULE, "the rule with the safety screen"
-    if "rl-scratch@screened" in sel_rows:      # the stage tested the authors' rule
+    if "rl-scratch@screened" in sel_rows:  # the stage tested the authors' rule
         rows_ |= {rule: sel_rows["rl-scratch"].on(study), screened: sel_rows["rl-scratch@screened"]}
-    elif "rl-scratch@rule" in sel_rows:        # the stage tested the screened pick
+    elif "rl-scratch@rule" in sel_rows:  # the stage tested the screened pick
         rows_ |= {rule: sel_rows["rl-scratch@rule"], screened: sel_rows["rl-scratch"].on(study)}
-    else:                                      # a stage tested before the screen was built
+    else:  # a stage tested before the screen was built
         rows_[rule] = sel_rows["rl-scratch"].on(study)
     return sel_stage, rows_
 
@@ -895,21 +1205,30 @@ def selection_rows(ctx: _Context) -> tuple[ex.Stage, dict[str, Rows]] | None:
 def _section_random_restarts(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
     """Random restarts: the restarts study's RL-Scratch over every restart, restart 0 only and
     the restart the selection rule picks per patient."""
-    restarts = next((s for s in ctx.stages if s.kind == "test" and s.study == "restarts"
-                     and s.name in ctx.data), None)
+    restarts = next(
+        (s for s in ctx.stages if s.kind == "test" and s.study == "restarts" and s.name in ctx.data), None
+    )
     if restarts is None:
         return
     rows = ctx.data[restarts.name]["rl-scratch"]
-    chosen = best_restarts(ctx.out / restarts.name.replace("test-", "train-", 1), restarts.patients,
-                           restarts.restarts)
-    t = {"every restart": entry(rows, {}), "restart 0 only": entry(rows.where(rows.restart == 0), {}),
-         "the restart the rule picks": entry(rows.on(chosen), {})}
+    chosen = best_restarts(
+        ctx.out / restarts.name.replace("test-", "train-", 1), restarts.patients, restarts.restarts
+    )
+    t = {
+        "every restart": entry(rows, {}),
+        "restart 0 only": entry(rows.where(rows.restart == 0), {}),
+        "the restart the rule picks": entry(rows.on(chosen), {}),
+    }
     numbers["restarts"] = t
     rep.h(3, f"Random restarts ({restarts.note}; {len(restarts.patients)} patients)")
-    rep.p("Test figures of each restart's selected epoch; the rule picks one restart per patient by "
-          "its validation records (protocol §6: Table 2's choice).")
-    rep.table(["Restarts", "Patients", "% failure", "Risk"],
-              [[k, str(v["n_patients"]), f"{v['fail_rate']:.2f}", _iqr(v["risk"])] for k, v in t.items()])
+    rep.p(
+        "Test figures of each restart's selected epoch; the rule picks one restart per patient by "
+        "its validation records (protocol §6: Table 2's choice)."
+    )
+    rep.table(
+        ["Restarts", "Patients", "% failure", "Risk"],
+        [[k, str(v["n_patients"]), f"{v['fail_rate']:.2f}", _iqr(v["risk"])] for k, v in t.items()],
+    )
 
 
 def _section_transfer(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
@@ -920,9 +1239,13 @@ def _section_transfer(rep: Report, numbers: dict[str, Any], ctx: _Context) -> No
         return
     numbers["transfer"] = curve
     rep.h(3, "Transfer with 0…N epochs of patient data")
-    rep.table(["Epochs", "Runs", "Median test risk", "% runs beating PID"],
-              [[str(c["epochs"]), str(c["runs"]), f"{c['median_risk']:.2f}", f"{c['share_beating_pid']:.0f}"]
-               for c in curve])
+    rep.table(
+        ["Epochs", "Runs", "Median test risk", "% runs beating PID"],
+        [
+            [str(c["epochs"]), str(c["runs"]), f"{c['median_risk']:.2f}", f"{c['share_beating_pid']:.0f}"]
+            for c in curve
+        ],
+    )
     transfer_figure(curve, ctx.figs / "transfer.png")
     rep.figure(ctx.figs / "transfer.png", "RL-Trans after 0…N epochs on the target patient")
 
@@ -944,8 +1267,11 @@ def _variant_study(rep: Report, numbers: dict[str, Any], ctx: _Context, study: s
     scratch = ctx.methods.get("rl-scratch")
     if st and scratch is not None:
         variant = ctx.data[st[0].name]["rl-scratch"]
-        numbers[study] = _study_block(rep, f"{title} ({st[0].note})", {
-            "RL-Scratch (as in Table 1)": scratch.on(variant.pairs()), st[0].note: variant})
+        numbers[study] = _study_block(
+            rep,
+            f"{title} ({st[0].note})",
+            {"RL-Scratch (as in Table 1)": scratch.on(variant.pairs()), st[0].note: variant},
+        )
 
 
 def _section_meal_predictability(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
@@ -961,8 +1287,9 @@ def _section_meal_predictability(rep: Report, numbers: dict[str, Any], ctx: _Con
     numbers["meals"] = _study_block(rep, "Meal predictability (adult#001, predictable meals)", rows_)
 
 
-def _one_day(out: Path, patients: Sequence[str], scale: ex.Scale, path: Path,
-             table: patient_table.PatientTable) -> str | None:
+def _one_day(
+    out: Path, patients: Sequence[str], scale: ex.Scale, path: Path, table: patient_table.PatientTable
+) -> str | None:
     """One test day of RL-Scratch, PID, BB and PID-MA on the same seed (adult#001 where it is
     in the run, else the first patient) of ``table`` (the job's patients); returns the
     caption, or None without RL-Scratch."""
@@ -980,21 +1307,34 @@ def _one_day(out: Path, patients: Sequence[str], scale: ex.Scale, path: Path,
     restart = ckpt["restart"]
     seed = ex.seed_pools.seed_for_test(restart, 0)
     w = checkpoints.stacked_weights([checkpoints.load(ckpt["checkpoint"])], cfg)
-    traces = {"rl-scratch": run_rollouts(lambda sim: StackedPolicyController(sim, cfg, w), [patient], [seed],
-                                         protocol_of(cfg), 1.0, table=table)}
+    traces = {
+        "rl-scratch": run_rollouts(
+            lambda sim: StackedPolicyController(sim, cfg, w),
+            [patient],
+            [seed],
+            protocol_of(cfg),
+            1.0,
+            table=table,
+        )
+    }
     for b in ("pid", "bb", "pidma"):
-        traces[b] = run_rollouts(baseline_factory(b, get_protocol("paper")), [patient], [seed], protocol_of(cfg), 1.0,
-                                 table=table)
+        traces[b] = run_rollouts(
+            baseline_factory(b, get_protocol("paper")), [patient], [seed], protocol_of(cfg), 1.0, table=table
+        )
     one_day_figure(traces, patient, seed, path, LABELS)
-    return (f"The first test day of {patient} (seed {seed}, test seeds of restart {restart}): BG and insulin "
-            f"of RL-Scratch (selected model), PID, BB and PID-MA on the same meals and sensor noise")
+    return (
+        f"The first test day of {patient} (seed {seed}, test seeds of restart {restart}): BG and insulin "
+        f"of RL-Scratch (selected model), PID, BB and PID-MA on the same meals and sensor noise"
+    )
 
 
 # ---------------------------------------------------------------------- browser check
 BROWSERS = ("chromium-headless-shell", "chromium", "chromium-browser", "google-chrome")
-_COUNT_IMAGES = ("<script>window.addEventListener('load',function(){var im=document.images,ok=0;"
-                 "for(var i=0;i<im.length;i++){if(im[i].complete&&im[i].naturalWidth>0)ok++;}"
-                 "document.title='figures '+ok+'/'+im.length;});</script>")
+_COUNT_IMAGES = (
+    "<script>window.addEventListener('load',function(){var im=document.images,ok=0;"
+    "for(var i=0;i<im.length;i++){if(im[i].complete&&im[i].naturalWidth>0)ok++;}"
+    "document.title='figures '+ok+'/'+im.length;});</script>"
+)
 
 
 def browser() -> str | None:
@@ -1002,8 +1342,9 @@ def browser() -> str | None:
     return next((b for b in map(shutil.which, BROWSERS) if b), None)
 
 
-def check_in_browser(report_html: Path, screenshot: Path | None = None,
-                     exe: str | None = None) -> tuple[int, int]:
+def check_in_browser(
+    report_html: Path, screenshot: Path | None = None, exe: str | None = None
+) -> tuple[int, int]:
     """Open ``report_html`` in headless Chromium: (figures decoded, figures in the page);
     with ``screenshot``, also a PNG of the page's top 1280 × 2400 pixels."""
     exe = exe or browser()
@@ -1013,12 +1354,17 @@ def check_in_browser(report_html: Path, screenshot: Path | None = None,
     with tempfile.TemporaryDirectory() as d:
         probe = Path(d) / "probe.html"
         probe.write_text(report_html.read_text().replace("</body>", _COUNT_IMAGES + "</body>"))
-        dom = subprocess.run(flags + ["--dump-dom", probe.as_uri()], capture_output=True, text=True,
-                             timeout=120).stdout
+        dom = subprocess.run(
+            flags + ["--dump-dom", probe.as_uri()], capture_output=True, text=True, timeout=120
+        ).stdout
     m = re.search(r"<title>figures (\d+)/(\d+)</title>", dom)
     if m is None:
         raise RuntimeError(f"{report_html} did not load in {exe}")
     if screenshot is not None:
-        subprocess.run(flags + [f"--screenshot={screenshot}", "--window-size=1280,2400",
-                                report_html.resolve().as_uri()], capture_output=True, timeout=120, check=True)
+        subprocess.run(
+            flags + [f"--screenshot={screenshot}", "--window-size=1280,2400", report_html.resolve().as_uri()],
+            capture_output=True,
+            timeout=120,
+            check=True,
+        )
     return int(m.group(1)), int(m.group(2))

@@ -21,6 +21,7 @@ Named layers (:data:`LAYERS`): ``lgs`` (suspend below 70 mg/dL), ``plgs`` (also 
 minutes ahead on the last 15 minutes' trend is below 80 mg/dL), ``cap`` (4 × basal, 3 U
 on board above basal); or ``key=value,...`` of :class:`SafetyLayer`'s fields.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -39,14 +40,14 @@ class SafetyLayer:
     minutes, U, multiples of the basal rate."""
 
     name: str = "custom"
-    suspend_below: float | None = None   #: mg/dL: no insulin while CGM is below
-    predict_below: float | None = None   #: mg/dL: no insulin while the projected CGM is below
-    horizon: float = 30.0                #: minutes ahead of the projection
-    trend: float = 15.0                  #: minutes of CGM the trend is taken over
-    max_rate: float | None = None        #: the rate's cap, a multiple of the basal rate
-    max_iob: float | None = None         #: U: the cap on insulin on board above basal
-    peak: float = 75.0                   #: minutes: the insulin curve's peak activity
-    dia: float = 360.0                   #: minutes: the insulin's duration of action
+    suspend_below: float | None = None  #: mg/dL: no insulin while CGM is below
+    predict_below: float | None = None  #: mg/dL: no insulin while the projected CGM is below
+    horizon: float = 30.0  #: minutes ahead of the projection
+    trend: float = 15.0  #: minutes of CGM the trend is taken over
+    max_rate: float | None = None  #: the rate's cap, a multiple of the basal rate
+    max_iob: float | None = None  #: U: the cap on insulin on board above basal
+    peak: float = 75.0  #: minutes: the insulin curve's peak activity
+    dia: float = 360.0  #: minutes: the insulin's duration of action
 
     def __post_init__(self) -> None:
         for key in ("suspend_below", "predict_below", "max_rate", "max_iob"):
@@ -58,11 +59,14 @@ class SafetyLayer:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"invalid safety {key}={v!r}: a number of minutes > 0")
         if not 2 * self.peak < self.dia:
-            raise ValueError(f"invalid safety peak={self.peak!r}: less than half the duration of "
-                             f"action dia={self.dia!r} (the exponential curve needs it)")
+            raise ValueError(
+                f"invalid safety peak={self.peak!r}: less than half the duration of "
+                f"action dia={self.dia!r} (the exponential curve needs it)"
+            )
         if all(getattr(self, k) is None for k in ("suspend_below", "predict_below", "max_rate", "max_iob")):
-            raise ValueError("a safety layer that does nothing: give suspend_below, predict_below, "
-                             "max_rate or max_iob")
+            raise ValueError(
+                "a safety layer that does nothing: give suspend_below, predict_below, max_rate or max_iob"
+            )
 
     def describe(self) -> str:
         """One line of what it does (a result's settings and caption)."""
@@ -70,13 +74,17 @@ class SafetyLayer:
         if self.suspend_below is not None:
             parts.append(f"no insulin while CGM < {self.suspend_below:g} mg/dL")
         if self.predict_below is not None:
-            parts.append(f"no insulin while CGM {self.horizon:g} min ahead (trend of the last "
-                         f"{self.trend:g} min) < {self.predict_below:g} mg/dL")
+            parts.append(
+                f"no insulin while CGM {self.horizon:g} min ahead (trend of the last "
+                f"{self.trend:g} min) < {self.predict_below:g} mg/dL"
+            )
         if self.max_rate is not None:
             parts.append(f"rate at most {self.max_rate:g} x basal")
         if self.max_iob is not None:
-            parts.append(f"insulin on board above basal at most {self.max_iob:g} U "
-                         f"(exponential curve, peak {self.peak:g} min, DIA {self.dia:g} min)")
+            parts.append(
+                f"insulin on board above basal at most {self.max_iob:g} U "
+                f"(exponential curve, peak {self.peak:g} min, DIA {self.dia:g} min)"
+            )
         return "; ".join(parts)
 
     def wrap(self, controller: Any, sim) -> SafeController:
@@ -103,8 +111,10 @@ def get(spec: str) -> SafetyLayer:
     for item in filter(None, (s.strip() for s in spec.split(","))):
         key, eq, text = item.partition("=")
         if not eq or key.strip() not in fields:
-            raise ValueError(f"unknown safety layer {spec!r}; valid: {', '.join(LAYERS)}, or KEY=VALUE,... "
-                             f"of {', '.join(sorted(fields))}")
+            raise ValueError(
+                f"unknown safety layer {spec!r}; valid: {', '.join(LAYERS)}, or KEY=VALUE,... "
+                f"of {', '.join(sorted(fields))}"
+            )
         try:
             values[key.strip()] = None if text.strip() == "off" else float(text)
         except ValueError:
@@ -121,7 +131,7 @@ def iob_fraction(age: Tensor, peak: float = 75.0, dia: float = 360.0) -> Tensor:
     a = 2 * tau / dia
     S = 1 / (1 - a + (1 + a) * math.exp(-dia / tau))
     t = torch.clamp(age, min=0.0)
-    left = 1 - S * (1 - a) * ((t ** 2 / (tau * dia * (1 - a)) - t / tau - 1) * torch.exp(-t / tau) + 1)
+    left = 1 - S * (1 - a) * ((t**2 / (tau * dia * (1 - a)) - t / tau - 1) * torch.exp(-t / tau) + 1)
     return torch.where(t < dia, left, torch.zeros_like(left))
 
 
@@ -139,7 +149,7 @@ class SafeController:
         #: U above basal delivered in each of the last n steps, newest first
         self.above = torch.zeros((len(sim), n), dtype=sim.dtype, device=sim.device)
         ages = (torch.arange(n, dtype=sim.dtype, device=sim.device) + 0.5) * self.M
-        self.on_board = iob_fraction(ages, layer.peak, layer.dia)   #: share left, by step age
+        self.on_board = iob_fraction(ages, layer.peak, layer.dia)  #: share left, by step age
 
     def reset(self, sim, rows: Tensor | None = None) -> None:
         self.inner.reset(sim, rows)
@@ -172,7 +182,7 @@ class SafeController:
         u = torch.where(self.suspended(sim), torch.zeros_like(u), u)
         if layer.max_rate is not None:
             u = torch.minimum(u, layer.max_rate * self.basal)
-        if layer.max_iob is not None:   # iob + (u - basal)·M <= max_iob
+        if layer.max_iob is not None:  # iob + (u - basal)·M <= max_iob
             room = torch.clamp(layer.max_iob - self.iob(), min=0.0) / self.M
             u = torch.minimum(u, self.basal + room)
         self.above = torch.cat([((u - self.basal) * self.M)[:, None], self.above[:, :-1]], 1)

@@ -17,11 +17,12 @@ Base 0 keeps the seeds of the first layout (``pool · POOL_SIZE + i``).
 Code that trains calls :func:`check_pool` on every seed it resets with, so a test seed can
 never reach a training environment.
 """
+
 from __future__ import annotations
 
 POOL_SIZE = 1_000_000
-BASES = 10                      #: seed bases (restarts) a pool holds
-BLOCK = POOL_SIZE // BASES      #: seeds of one base in one pool
+BASES = 10  #: seed bases (restarts) a pool holds
+BLOCK = POOL_SIZE // BASES  #: seeds of one base in one pool
 POOLS = ("train", "validation", "test", "screen")
 
 
@@ -78,5 +79,4 @@ def check_pool(seeds, pool: str) -> None:
     """Raise SeedPoolError unless every seed is in ``pool``."""
     for s in seeds:
         if pool_of(int(s)) != pool:
-            raise SeedPoolError(f"seed {int(s)} belongs to the {pool_of(int(s))} pool, "
-                                f"not {pool}")
+            raise SeedPoolError(f"seed {int(s)} belongs to the {pool_of(int(s))} pool, not {pool}")

@@ -37,6 +37,7 @@ The gains file (``glucorl tune pid --out gains.csv``, read back with ``--pid-gai
 CSV ``patient,kp,ki,kd`` with optionally ``kp_ma,ki_ma,kd_ma`` (the PID-MA gains); see
 :func:`glucorl.gains.read_gains` and :func:`glucorl.gains.write_gains`.
 """
+
 from __future__ import annotations
 
 import math
@@ -102,14 +103,14 @@ class Grid:
 
     def refined(self, best: np.ndarray, iteration: int) -> np.ndarray:
         """The grid of ``iteration`` (>= 1) around ``best`` (log10 |gain|, [3]): [points³, 3]."""
-        step = self.spacing / 2 ** iteration
+        step = self.spacing / 2**iteration
         offsets = (np.arange(self.points) - (self.points - 1) / 2) * step
         return _product(*(b + offsets for b in best))
 
     def sizes(self) -> list[int]:
         """Candidates per patient and form in each iteration."""
         first = math.prod(len(v) for v in self.start)
-        return [first] + [self.points ** 3] * (self.iterations - 1)
+        return [first] + [self.points**3] * (self.iterations - 1)
 
 
 def _product(a: Sequence[float], b: Sequence[float], c: Sequence[float]) -> np.ndarray:
@@ -120,7 +121,7 @@ def to_gains(log10_abs: np.ndarray) -> np.ndarray:
     """Negative gains from log10 |gain| ([..., 3]), rounded to 4 significant digits (what is
     scored is what the gains file holds)."""
     a = np.asarray(log10_abs, dtype=np.float64)
-    return -np.array([float(f"{10.0 ** x:.4g}") for x in a.reshape(-1)]).reshape(a.shape)
+    return -np.array([float(f"{10.0**x:.4g}") for x in a.reshape(-1)]).reshape(a.shape)
 
 
 def training_seeds(n: int, first: int = 0) -> list[int]:
@@ -176,9 +177,16 @@ class Scores:
     batches: list[int] = field(default_factory=list)
 
 
-def score(candidates: dict[tuple[str, str], np.ndarray], seeds: Sequence[int], protocol: Protocol,
-          days: float, law: str = "tuning", max_batch: int | None = None,
-          progress: Callable[[int], None] | None = None, table: PatientTable | None = None) -> Scores:
+def score(
+    candidates: dict[tuple[str, str], np.ndarray],
+    seeds: Sequence[int],
+    protocol: Protocol,
+    days: float,
+    law: str = "tuning",
+    max_batch: int | None = None,
+    progress: Callable[[int], None] | None = None,
+    table: PatientTable | None = None,
+) -> Scores:
     """The objective of every candidate: ``candidates`` maps (form, patient), for every form
     and patient named (all pairs), to gains [C, 3] (the same C for all); one rollout per
     (form, patient, candidate, seed), all in ONE simulator batch (rows = form × candidate ×
@@ -211,7 +219,7 @@ def score(candidates: dict[tuple[str, str], np.ndarray], seeds: Sequence[int], p
     chunk = len(patients) if not max_batch else max(1, max_batch // per_patient)
     out = Scores({}, {}, {}, {})
     for i in range(0, len(patients), chunk):
-        part = patients[i:i + chunk]
+        part = patients[i : i + chunk]
         res = _score_batch(forms, part, candidates, seeds, protocol, days, law, progress, table)
         out.batches.append(len(part) * per_patient)
         for unit, (risk, low, term) in res.items():
@@ -220,8 +228,13 @@ def score(candidates: dict[tuple[str, str], np.ndarray], seeds: Sequence[int], p
     return out
 
 
-def warm_starts(patients: Sequence[str], seeds: Sequence[int], protocol: Protocol,
-                days: float, table: PatientTable | None = None) -> list[tuple[Simulator, list[tuple[str, int]]]]:
+def warm_starts(
+    patients: Sequence[str],
+    seeds: Sequence[int],
+    protocol: Protocol,
+    days: float,
+    table: PatientTable | None = None,
+) -> list[tuple[Simulator, list[tuple[str, int]]]]:
     """The start of every (patient, seed) rollout: one warmed-up simulator per start kind —
     the protocol's (the authors' stored state under ``warmup="stored"``) for the 30, a
     simulated warm-up day for a patients file's patients
@@ -234,8 +247,16 @@ def warm_starts(patients: Sequence[str], seeds: Sequence[int], protocol: Protoco
     for kind, names in groups.items():
         rows = [(p, int(s)) for p in names for s in seeds]
         wdays = protocol.warmup_days if kind == protocol.warmup else 1
-        sim = warmed_up([p for p, _ in rows], [s for _, s in rows], protocol.sim, days, kind,
-                        wdays, protocol.warmup_controller, table)
+        sim = warmed_up(
+            [p for p, _ in rows],
+            [s for _, s in rows],
+            protocol.sim,
+            days,
+            kind,
+            wdays,
+            protocol.warmup_controller,
+            table,
+        )
         out.append((sim, rows))
     return out
 
@@ -246,24 +267,30 @@ def _score_batch(forms, patients, candidates, seeds, protocol, days, law, progre
     candidate) (:meth:`~glucorl.simulation.simulator.Simulator.tiled`), so every copy of a
     (patient, seed) shares its meals and CGM noise, drawn once."""
     starts = warm_starts(patients, seeds, protocol, days, table)
-    order = [ps for _, rows in starts for ps in rows]          # (patient, seed) of a block
+    order = [ps for _, rows in starts for ps in rows]  # (patient, seed) of a block
     C, n = len(next(iter(candidates.values()))), len(order)
     if len(starts) == 1:
         base = starts[0][0]
-    else:   # the starts' rows side by side: one block of every (patient, seed)
-        base = Simulator([row for warm, _ in starts for row in warm.patients],
-                         [s for _, s in order], protocol.sim, days=starts[0][0].days)
+    else:  # the starts' rows side by side: one block of every (patient, seed)
+        base = Simulator(
+            [row for warm, _ in starts for row in warm.patients],
+            [s for _, s in order],
+            protocol.sim,
+            days=starts[0][0].days,
+        )
         offset = 0
         for warm, rows in starts:
             base.load_rows(range(offset, offset + len(rows)), warm)
             offset += len(rows)
-    sim = base.tiled(len(forms) * C, move=True)   # a copy of the block per (form, candidate)
+    sim = base.tiled(len(forms) * C, move=True)  # a copy of the block per (form, candidate)
     blocks = []
     for j, form in enumerate(forms):
-        gains = np.stack([np.asarray(candidates[(form, p)], dtype=np.float64)[c]
-                          for c in range(C) for p, _ in order])
-        blocks.append((j * C * n, (j + 1) * C * n,
-                       lambda view, f=form, g=gains: make_tuned_controller(f, law, view, g)))
+        gains = np.stack(
+            [np.asarray(candidates[(form, p)], dtype=np.float64)[c] for c in range(C) for p, _ in order]
+        )
+        blocks.append(
+            (j * C * n, (j + 1) * C * n, lambda view, f=form, g=gains: make_tuned_controller(f, law, view, g))
+        )
     controller = _Blocks(sim, blocks)
     controller.reset(sim)
     steps = int(round(days * 1440 / protocol.sim.control_minutes))
@@ -317,10 +344,18 @@ class TuneResult:
     settings: dict
 
 
-def tune(patients: Sequence[str], forms: Sequence[str] = FORMS, seeds: Sequence[int] | None = None,
-         days: float = 10.0, protocol: Protocol | None = None, law: str = "tuning",
-         grid: Grid = Grid(), max_batch: int | None = None,
-         progress: Callable[[int], None] | None = None, table: PatientTable | None = None) -> TuneResult:
+def tune(
+    patients: Sequence[str],
+    forms: Sequence[str] = FORMS,
+    seeds: Sequence[int] | None = None,
+    days: float = 10.0,
+    protocol: Protocol | None = None,
+    law: str = "tuning",
+    grid: Grid = Grid(),
+    max_batch: int | None = None,
+    progress: Callable[[int], None] | None = None,
+    table: PatientTable | None = None,
+) -> TuneResult:
     """Grid-search the gains of ``forms`` ("pid", "pidma") for every patient (module
     docstring): ``grid.iterations`` iterations, each ONE batch of every form × patient ×
     candidate × seed (:func:`score`); seeds: training seeds (default
@@ -348,8 +383,9 @@ def tune(patients: Sequence[str], forms: Sequence[str] = FORMS, seeds: Sequence[
     all_scores, grids, batches = [], [], []
     for it in range(grid.iterations):
         logs = {u: grid.first() if it == 0 else grid.refined(best_log[u], it) for u in units}
-        sc = score({u: to_gains(v) for u, v in logs.items()}, seeds, protocol, days, law,
-                   max_batch, progress, table)
+        sc = score(
+            {u: to_gains(v) for u, v in logs.items()}, seeds, protocol, days, law, max_batch, progress, table
+        )
         for u in units:
             obj = np.where(np.isfinite(sc.objective[u]), sc.objective[u], np.inf)
             k = int(np.argmin(obj))
@@ -362,16 +398,39 @@ def tune(patients: Sequence[str], forms: Sequence[str] = FORMS, seeds: Sequence[
     gains: dict[str, dict[str, tuple[float, float, float]]] = {p: {} for p in names}
     for (f, p), v in best_log.items():
         gains[p][FORM_FIELD[f]] = tuple(float(x) for x in to_gains(v))
-    settings = {"forms": forms, "law": law, "seeds": seeds, "days": days,
-                "iterations": grid.iterations, "points": grid.points, "start": grid.start,
-                "protocol": protocol.name, "warmup": protocol.warmup}
-    return TuneResult(gains, {u: b[0] for u, b in best.items()}, {u: b[1] for u, b in best.items()},
-                      {u: b[2] for u, b in best.items()}, all_scores, grids, batches,
-                      time.perf_counter() - t0, settings)
+    settings = {
+        "forms": forms,
+        "law": law,
+        "seeds": seeds,
+        "days": days,
+        "iterations": grid.iterations,
+        "points": grid.points,
+        "start": grid.start,
+        "protocol": protocol.name,
+        "warmup": protocol.warmup,
+    }
+    return TuneResult(
+        gains,
+        {u: b[0] for u, b in best.items()},
+        {u: b[1] for u, b in best.items()},
+        {u: b[2] for u, b in best.items()},
+        all_scores,
+        grids,
+        batches,
+        time.perf_counter() - t0,
+        settings,
+    )
 
 
-def steps_of(patients: int, forms: int, grid: Grid, days: float, control_minutes: int = 5,
-             max_batch: int | None = None, seeds: int = 3) -> int:
+def steps_of(
+    patients: int,
+    forms: int,
+    grid: Grid,
+    days: float,
+    control_minutes: int = 5,
+    max_batch: int | None = None,
+    seeds: int = 3,
+) -> int:
     """Control steps a :func:`tune` run simulates (batches × steps), for a progress bar."""
     steps = int(round(days * 1440 / control_minutes))
     total = 0
@@ -389,6 +448,8 @@ def table(result: TuneResult) -> str:
     lines = [head, "-" * len(head)]
     for (f, p), obj in result.objective.items():
         kp, ki, kd = result.gains[p][FORM_FIELD[f]]
-        lines.append(f"{p:<16} {FORM_LABEL[f]:<6} {kp:>10.3g} {ki:>10.3g} {kd:>10.3g} "
-                     f"{obj:>8.3f} {result.terminated[(f, p)]:>4d}")
+        lines.append(
+            f"{p:<16} {FORM_LABEL[f]:<6} {kp:>10.3g} {ki:>10.3g} {kd:>10.3g} "
+            f"{obj:>8.3f} {result.terminated[(f, p)]:>4d}"
+        )
     return "\n".join(lines)

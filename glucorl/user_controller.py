@@ -17,6 +17,7 @@ Every insulin rate it returns is checked (:class:`CheckedController`): NaN, infi
 negative insulin ends the evaluation with a one-line :class:`ControllerError` naming the
 controller, the patient, the seed and the minute.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -54,17 +55,22 @@ def check_controller_class(obj: Any, spec: str) -> None:
     if inspect.isclass(obj):
         missing = [m for m in ("act", "reset") if not callable(getattr(obj, m, None))]
         if missing:
-            raise ControllerError(f"controller {spec} has no {' and no '.join(f'{m}()' for m in missing)} "
-                                  "method: a controller needs act(sim) -> insulin [B] (U/min) and "
-                                  "reset(sim, rows) (docs/controllers.md)")
+            raise ControllerError(
+                f"controller {spec} has no {' and no '.join(f'{m}()' for m in missing)} "
+                "method: a controller needs act(sim) -> insulin [B] (U/min) and "
+                "reset(sim, rows) (docs/controllers.md)"
+            )
         return
     if callable(getattr(obj, "act", None)) and not callable(obj):
-        raise ControllerError(f"controller {spec} is an instance ({type(obj).__name__}): give its "
-                              "class, or a function that builds one for a simulator, so every batch "
-                              "gets a fresh controller")
+        raise ControllerError(
+            f"controller {spec} is an instance ({type(obj).__name__}): give its "
+            "class, or a function that builds one for a simulator, so every batch "
+            "gets a fresh controller"
+        )
     if not callable(obj):
-        raise ControllerError(f"controller {spec} is a {type(obj).__name__}, not a class or a "
-                              "function of the simulator")
+        raise ControllerError(
+            f"controller {spec} is a {type(obj).__name__}, not a class or a function of the simulator"
+        )
 
 
 def load_controller(spec: str) -> Any:
@@ -73,8 +79,10 @@ def load_controller(spec: str) -> Any:
     :func:`check_controller_class`; :class:`ControllerError` (one line) if it is not there."""
     module, colon, name = spec.rpartition(":")
     if not (colon and module and name):
-        raise ControllerError(f"--controller {spec!r}: expected module:Class or file.py:Class, "
-                              "e.g. my_controllers:ConstantBasal")
+        raise ControllerError(
+            f"--controller {spec!r}: expected module:Class or file.py:Class, "
+            "e.g. my_controllers:ConstantBasal"
+        )
     try:
         if module.endswith(".py"):
             path = Path(module)
@@ -82,21 +90,24 @@ def load_controller(spec: str) -> Any:
                 raise ControllerError(f"--controller {spec!r}: no file {module!r}")
             mod_spec = importlib.util.spec_from_file_location(f"glucorl_user_{path.stem}", path)
             mod = importlib.util.module_from_spec(mod_spec)
-            sys.modules[mod_spec.name] = mod      # dataclasses and pickling look it up there
+            sys.modules[mod_spec.name] = mod  # dataclasses and pickling look it up there
             mod_spec.loader.exec_module(mod)
         else:
             if os.getcwd() not in sys.path and "" not in sys.path:
-                sys.path.append(os.getcwd())     # as `python -m` would find it
+                sys.path.append(os.getcwd())  # as `python -m` would find it
             mod = importlib.import_module(module)
     except ControllerError:
         raise
     except ModuleNotFoundError as exc:
-        raise ControllerError(f"--controller {spec!r}: cannot import module {module!r} ({exc}); it "
-                              "must be importable from here (PYTHONPATH or the working folder), or give "
-                              "a file: path/to/file.py:Class") from None
+        raise ControllerError(
+            f"--controller {spec!r}: cannot import module {module!r} ({exc}); it "
+            "must be importable from here (PYTHONPATH or the working folder), or give "
+            "a file: path/to/file.py:Class"
+        ) from None
     except Exception as exc:  # noqa: BLE001 - whatever the user's module raises as it imports
-        raise ControllerError(f"--controller {spec!r}: importing {module!r} failed: "
-                              f"{type(exc).__name__}: {exc}") from None
+        raise ControllerError(
+            f"--controller {spec!r}: importing {module!r} failed: {type(exc).__name__}: {exc}"
+        ) from None
     if not hasattr(mod, name):
         raise ControllerError(f"--controller {spec!r}: module {module!r} has no {name!r}")
     obj = getattr(mod, name)
@@ -112,16 +123,19 @@ class CheckedController:
     def __init__(self, inner: Any, name: str):
         for m in ("act", "reset"):
             if not callable(getattr(inner, m, None)):
-                raise ControllerError(f"controller {name}: what it built ({type(inner).__name__}) "
-                                      f"has no {m}() method (docs/controllers.md)")
+                raise ControllerError(
+                    f"controller {name}: what it built ({type(inner).__name__}) "
+                    f"has no {m}() method (docs/controllers.md)"
+                )
         self.inner, self.name = inner, name
 
     def reset(self, sim, rows: torch.Tensor | None = None) -> None:
         try:
             self.inner.reset(sim, rows)
         except Exception as exc:  # noqa: BLE001
-            raise ControllerError(f"controller {self.name}: reset(sim, rows) raised "
-                                  f"{type(exc).__name__}: {exc}") from None
+            raise ControllerError(
+                f"controller {self.name}: reset(sim, rows) raised {type(exc).__name__}: {exc}"
+            ) from None
 
     def act(self, sim) -> torch.Tensor:
         try:
@@ -129,19 +143,24 @@ class CheckedController:
         except ControllerError:
             raise
         except Exception as exc:  # noqa: BLE001
-            raise ControllerError(f"controller {self.name}: act(sim) raised {type(exc).__name__}: "
-                                  f"{exc}") from None
+            raise ControllerError(
+                f"controller {self.name}: act(sim) raised {type(exc).__name__}: {exc}"
+            ) from None
         try:
             u = torch.as_tensor(out, dtype=sim.dtype, device=sim.device)
         except (TypeError, ValueError, RuntimeError):
-            raise ControllerError(f"controller {self.name}: act(sim) returned {type(out).__name__}; "
-                                  "expected insulin in U/min, a tensor of shape [B]") from None
+            raise ControllerError(
+                f"controller {self.name}: act(sim) returned {type(out).__name__}; "
+                "expected insulin in U/min, a tensor of shape [B]"
+            ) from None
         B = len(sim)
         if u.dim() == 0:
             u = u.expand(B)
         if tuple(u.shape) not in ((B,), (B, 1)):
-            raise ControllerError(f"controller {self.name}: act(sim) returned shape {list(u.shape)} "
-                                  f"for {B} rows; expected [{B}] (insulin in U/min per row)")
+            raise ControllerError(
+                f"controller {self.name}: act(sim) returned shape {list(u.shape)} "
+                f"for {B} rows; expected [{B}] (insulin in U/min per row)"
+            )
         u = u.reshape(B)
         bad = ~torch.isfinite(u) | (u < 0)
         if bad.any():
@@ -149,21 +168,25 @@ class CheckedController:
             raise ControllerError(
                 f"controller {self.name} gave insulin {float(u[i]):.4g} U/min for {sim.names[i]} "
                 f"(seed {int(sim.seeds[i])}) at simulator minute {int(sim.t[i])}: insulin must be "
-                f"finite and >= 0 U/min ({int(bad.sum())} of {B} rows)")
+                f"finite and >= 0 U/min ({int(bad.sum())} of {B} rows)"
+            )
         return u
 
 
 def checked_factory(make: Callable[[Any], Any], name: str) -> Callable[[Any], CheckedController]:
     """``make`` (a class or a function of the simulator) whose controllers are checked."""
+
     def build(sim):
         try:
             inner = make(sim)
         except ControllerError:
             raise
         except Exception as exc:  # noqa: BLE001
-            raise ControllerError(f"controller {name}: building it for a simulator failed: "
-                                  f"{type(exc).__name__}: {exc}") from None
+            raise ControllerError(
+                f"controller {name}: building it for a simulator failed: {type(exc).__name__}: {exc}"
+            ) from None
         return CheckedController(inner, name)
+
     return build
 
 
@@ -193,15 +216,24 @@ def _patients(patients: str | Sequence[str], table: patient_table.PatientTable) 
         raise ValueError(str(exc)) from None
 
 
-def evaluate_controller(controller: Any, *, patients: str | Sequence[str] = "all",
-                        rollouts: int = 100, days: float = 10.0,
-                        baselines: Sequence[str] = REFERENCES, name: str | None = None,
-                        preset: str = "paper", warmup: str | None = None, seed_base: int = 0,
-                        out: str | Path | None = None, max_batch: int = 3000,
-                        safety: str | Any | None = None,
-                        progress: Callable[[int], None] | None = None,
-                        description: str | None = None,
-                        table: patient_table.PatientTable | None = None) -> ControllerEvaluation:
+def evaluate_controller(
+    controller: Any,
+    *,
+    patients: str | Sequence[str] = "all",
+    rollouts: int = 100,
+    days: float = 10.0,
+    baselines: Sequence[str] = REFERENCES,
+    name: str | None = None,
+    preset: str = "paper",
+    warmup: str | None = None,
+    seed_base: int = 0,
+    out: str | Path | None = None,
+    max_batch: int = 3000,
+    safety: str | Any | None = None,
+    progress: Callable[[int], None] | None = None,
+    description: str | None = None,
+    table: patient_table.PatientTable | None = None,
+) -> ControllerEvaluation:
     """Test ``controller`` on the test protocol beside ``baselines`` (default PID and BB), on
     the same test seeds (protocol §3: indices 0 … ``rollouts`` − 1 of block ``seed_base`` of the
     test pool), from the same start, in the same simulator batches: ``rollouts`` rollouts of
@@ -257,18 +289,27 @@ def evaluate_controller(controller: Any, *, patients: str | Sequence[str] = "all
 
         layer = safety if isinstance(safety, safety_layers.SafetyLayer) else safety_layers.get(str(safety))
         makes[f"{label}+{layer.name}"] = safety_layers.wrap_factory(makes[label], layer)
-        descriptions[f"{label}+{layer.name}"] = (f"{label} behind the safety layer {layer.name}: "
-                                                 f"{layer.describe()}")
+        descriptions[f"{label}+{layer.name}"] = (
+            f"{label} behind the safety layer {layer.name}: {layer.describe()}"
+        )
     makes |= {b: baseline_factory(b, protocol) for b in baselines}
     seeds = seeds_for_test(seed_base, rollouts)
     rows_p = [p for p in names for _ in seeds]
     rows_s = [s for _ in names for s in seeds]
-    ro = run_methods(makes, rows_p, rows_s, protocol, days, max_batch=max_batch, progress=progress,
-                     table=table)
+    ro = run_methods(
+        makes, rows_p, rows_s, protocol, days, max_batch=max_batch, progress=progress, table=table
+    )
     results = {m: (r, r.metrics()) for m, r in ro.items()}
-    meta = {"preset": preset, "protocol": protocol.to_dict(), "rollouts": rollouts, "days": days,
-            "seed_base": seed_base, "patients": names, "controller": label,
-            "seeds": {"pool": "test", "first": seeds[0], "last": seeds[-1]}}
+    meta = {
+        "preset": preset,
+        "protocol": protocol.to_dict(),
+        "rollouts": rollouts,
+        "days": days,
+        "seed_base": seed_base,
+        "patients": names,
+        "controller": label,
+        "seeds": {"pool": "test", "first": seeds[0], "last": seeds[-1]},
+    }
     title = f"{label} beside {', '.join(baselines) or 'no baseline'}, {preset} protocol"
     if out is None:
         from glucorl.controllers import DESCRIPTIONS
@@ -290,7 +331,9 @@ def _describe(controller: Any) -> str:
     """The one-line description of a user's controller in a result's settings and caption:
     the first line of its docstring, else its qualified name."""
     doc = (inspect.getdoc(controller) or "").strip().splitlines()
-    where = f"{getattr(controller, '__module__', '?')}.{getattr(controller, '__qualname__', _label(controller))}"
-    if getattr(controller, "path", None) and hasattr(controller, "method"):   # a Policy
+    where = (
+        f"{getattr(controller, '__module__', '?')}.{getattr(controller, '__qualname__', _label(controller))}"
+    )
+    if getattr(controller, "path", None) and hasattr(controller, "method"):  # a Policy
         return f"{controller.method} policy of checkpoint {controller.path}"
     return f"{doc[0]} ({where})" if doc else where

@@ -1,6 +1,7 @@
 """Checks of config values, shared by the typed configs (``EnvConfig``, ``NetConfig``,
 ``TrainConfig``): each refusal is one ``ValueError`` that names the field, the value given and
 what is valid, raised when the config is built, before any file of a job is written."""
+
 from __future__ import annotations
 
 import math

@@ -69,10 +69,19 @@ def ray_local():
 
     os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
     warnings.filterwarnings("ignore", category=DeprecationWarning)
-    ray.init(address="local", num_cpus=2, include_dashboard=False, logging_level="WARNING",
-             _system_config=EMBEDDED_RAY_CONFIG,
-             runtime_env={"env_vars": {"PYTHONWARNINGS": "ignore::DeprecationWarning,ignore::UserWarning",
-                                       "RL_LOGGING_LEVEL": "WARNING"}})
+    ray.init(
+        address="local",
+        num_cpus=2,
+        include_dashboard=False,
+        logging_level="WARNING",
+        _system_config=EMBEDDED_RAY_CONFIG,
+        runtime_env={
+            "env_vars": {
+                "PYTHONWARNINGS": "ignore::DeprecationWarning,ignore::UserWarning",
+                "RL_LOGGING_LEVEL": "WARNING",
+            }
+        },
+    )
     yield ray
     ray.shutdown()
 

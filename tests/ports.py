@@ -18,6 +18,7 @@ before it is handed out.
     port = block.take()                # one of them, bindable now
     low, high = block.take_range(32)   # a run of 32 bindable ports (a Ray worker port range)
 """
+
 from __future__ import annotations
 
 import errno
@@ -53,8 +54,9 @@ def ephemeral_range(path: str = "/proc/sys/net/ipv4/ip_local_port_range") -> tup
         return DEFAULT_EPHEMERAL
 
 
-def pool(ephemeral: tuple[int, int] | None = None,
-         avoid: tuple[tuple[int, int], ...] = RAY_RANGES) -> list[tuple[int, int]]:
+def pool(
+    ephemeral: tuple[int, int] | None = None, avoid: tuple[tuple[int, int], ...] = RAY_RANGES
+) -> list[tuple[int, int]]:
     """The port ranges blocks are cut from: 1024-65535 less the ephemeral range and ``avoid``
     (inclusive bounds). Empty only where the ephemeral range covers everything else."""
     low, high = ephemeral or ephemeral_range()
@@ -130,7 +132,7 @@ class PortBlock:
     def release(self) -> None:
         """Give the block back (its ports stay handed within this process: none twice)."""
         if self._fd >= 0:
-            os.close(self._fd)     # closing the descriptor drops the flock
+            os.close(self._fd)  # closing the descriptor drops the flock
             self._fd = -1
 
 
@@ -138,14 +140,19 @@ class PortAllocator:
     """Claims blocks for this process. One per process (``ALLOCATOR``) in normal use; a test
     of the allocator makes its own, with its own lock folder."""
 
-    def __init__(self, lock_dir: Path = LOCK_DIR, ranges: list[tuple[int, int]] | None = None,
-                 block_size: int = BLOCK, seed: int | None = None) -> None:
+    def __init__(
+        self,
+        lock_dir: Path = LOCK_DIR,
+        ranges: list[tuple[int, int]] | None = None,
+        block_size: int = BLOCK,
+        seed: int | None = None,
+    ) -> None:
         self.lock_dir, self.block_size = Path(lock_dir), block_size
         self.ranges = pool() if ranges is None else ranges
         self.starts = [s for a, b in self.ranges for s in range(a, b - block_size + 2, block_size)]
         # blocks scanned from a random one: concurrent processes do not all contend for the
         # first, and a block given back is not the next one claimed
-        self._rng = random.Random(seed)     # None: seeded from os.urandom
+        self._rng = random.Random(seed)  # None: seeded from os.urandom
         self._handed: set[int] = set()
         self._held: dict[int, PortBlock] = {}
         self._lock = threading.RLock()
@@ -162,7 +169,7 @@ class PortAllocator:
         path = self.lock_dir / f"tcp-{first}-{first + self.block_size - 1}.lock"
         try:
             fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o666)
-        except PermissionError:       # another user's lock file: read access is enough
+        except PermissionError:  # another user's lock file: read access is enough
             try:
                 fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
             except OSError:
@@ -182,7 +189,7 @@ class PortAllocator:
         with self._lock:
             self.lock_dir.mkdir(parents=True, exist_ok=True)
             try:
-                os.chmod(self.lock_dir, 0o1777)   # other users' tests claim blocks here too
+                os.chmod(self.lock_dir, 0o1777)  # other users' tests claim blocks here too
             except OSError:
                 pass
             if not self.starts:
@@ -190,8 +197,9 @@ class PortAllocator:
             k0 = self._rng.randrange(len(self.starts))
             for i in range(len(self.starts)):
                 first = self.starts[(k0 + i) % len(self.starts)]
-                if first in self._held or any(p in self._handed for p in
-                                              range(first, first + self.block_size)):
+                if first in self._held or any(
+                    p in self._handed for p in range(first, first + self.block_size)
+                ):
                     continue
                 fd = self._claim(first)
                 if fd is None:
@@ -201,8 +209,9 @@ class PortAllocator:
                     continue
                 self._held[first] = b = PortBlock(self, first, self.block_size, fd)
                 return b
-            raise PortsExhausted(f"every block of {self.ranges} is held or used "
-                                 f"(locks under {self.lock_dir})")
+            raise PortsExhausted(
+                f"every block of {self.ranges} is held or used (locks under {self.lock_dir})"
+            )
 
     def port(self) -> int:
         """One port, from a block this allocator keeps for single ports."""

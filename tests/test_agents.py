@@ -1,5 +1,6 @@
 """SAC agents: the stacked networks and loss, learning on a small task, model selection,
 checkpoints, seeds, specs."""
+
 import numpy as np
 import pytest
 import torch
@@ -18,20 +19,30 @@ from glucorl.agents.selection import FALLBACK, RULE, select, select_epoch, selec
 from glucorl.envs import EnvConfig, GlucoseEnv, observation
 from glucorl.simulation.simulator import SimConfig, Simulator
 
-NETS = [(NetConfig("mlp", 32, 2), (2, 48)), (NetConfig("gru", 8, 2), (2, 12)),
-        (NetConfig("mlp", 32, 2, batch_norm=True), (13,)),
-        # rl-pop's window with the 7 context channels (the MLP reads them once)
-        (NetConfig("mlp", 32, 2), (9, 48)), (NetConfig("gru", 8, 2), (9, 12))]
+NETS = [
+    (NetConfig("mlp", 32, 2), (2, 48)),
+    (NetConfig("gru", 8, 2), (2, 12)),
+    (NetConfig("mlp", 32, 2, batch_norm=True), (13,)),
+    # rl-pop's window with the 7 context channels (the MLP reads them once)
+    (NetConfig("mlp", 32, 2), (9, 48)),
+    (NetConfig("gru", 8, 2), (9, 12)),
+]
 IDS = ["mlp", "gru", "batchnorm", "mlp-context", "gru-context"]
 
 
 def _batch(K, B, shape, seed=0, dtype=torch.float32):
     g = torch.Generator().manual_seed(seed)
     r = lambda *s: torch.randn(*s, generator=g, dtype=dtype)  # noqa: E731
-    return TensorDict({"observation": r(K, B, *shape), "action": torch.rand(K, B, 1, generator=g, dtype=dtype) * 2 - 1,
-                       "reward": -torch.rand(K, B, 1, generator=g, dtype=dtype),
-                       "terminated": torch.rand(K, B, 1, generator=g) < 0.1,
-                       "next_observation": r(K, B, *shape)}, [K, B]), r(K, B, 1)
+    return TensorDict(
+        {
+            "observation": r(K, B, *shape),
+            "action": torch.rand(K, B, 1, generator=g, dtype=dtype) * 2 - 1,
+            "reward": -torch.rand(K, B, 1, generator=g, dtype=dtype),
+            "terminated": torch.rand(K, B, 1, generator=g) < 0.1,
+            "next_observation": r(K, B, *shape),
+        },
+        [K, B],
+    ), r(K, B, 1)
 
 
 @pytest.mark.parametrize("net, shape", NETS, ids=IDS)
@@ -44,7 +55,7 @@ def test_stacked_networks_equal_the_torchrl_modules(net, shape):
         runs.append(make_modules(net, shape))
     p, s = stacked.from_modules(runs, net)
     obs, a = torch.randn(3, 10, *shape), torch.rand(3, 10, 1) * 2 - 1
-    stats = s.clone() if net.batch_norm else None   # updated by the training pass, as the modules'
+    stats = s.clone() if net.batch_norm else None  # updated by the training pass, as the modules'
     for training in (True, False):
         mu, log_std = stacked.actor(p["actor"], obs, net, None if stats is None else stats["actor"], training)
         q = stacked.qvalue(p["qvalue"], obs, a, net, None if stats is None else stats["qvalue"], training)
@@ -71,10 +82,27 @@ def test_stacked_gru_gradients_equal_nn_grus(K):
     for one agent and for K stacked (a 2-layer GRU over a 48-step window, the paper's T)."""
     torch.manual_seed(0)
     grus = [torch.nn.GRU(3, 16, num_layers=2, batch_first=True) for _ in range(K)]
-    params = TensorDict({f"l{i}": TensorDict({
-        key: torch.stack([getattr(g, f"{name}_l{i}") for g in grus]).detach().clone().requires_grad_(True)
-        for key, name in (("w_ih", "weight_ih"), ("w_hh", "weight_hh"), ("b_ih", "bias_ih"), ("b_hh", "bias_hh"))},
-        [K]) for i in range(2)}, [K])
+    params = TensorDict(
+        {
+            f"l{i}": TensorDict(
+                {
+                    key: torch.stack([getattr(g, f"{name}_l{i}") for g in grus])
+                    .detach()
+                    .clone()
+                    .requires_grad_(True)
+                    for key, name in (
+                        ("w_ih", "weight_ih"),
+                        ("w_hh", "weight_hh"),
+                        ("b_ih", "bias_ih"),
+                        ("b_hh", "bias_hh"),
+                    )
+                },
+                [K],
+            )
+            for i in range(2)
+        },
+        [K],
+    )
     x = torch.randn(K, 5, 48, 3)
     xs = x.clone().requires_grad_(True)
     h = stacked.gru_layer(stacked.gru_layer(xs, params["l0"], False), params["l1"], True)
@@ -87,9 +115,15 @@ def test_stacked_gru_gradients_equal_nn_grus(K):
         (out[:, -1] * weight[k]).sum().backward()
         torch.testing.assert_close(xs.grad[k], xk.grad, rtol=1e-5, atol=1e-6)
         for i in range(2):
-            for key, name in (("w_ih", "weight_ih"), ("w_hh", "weight_hh"), ("b_ih", "bias_ih"), ("b_hh", "bias_hh")):
-                torch.testing.assert_close(params[f"l{i}", key].grad[k], getattr(g, f"{name}_l{i}").grad,
-                                           rtol=1e-4, atol=1e-6)
+            for key, name in (
+                ("w_ih", "weight_ih"),
+                ("w_hh", "weight_hh"),
+                ("b_ih", "bias_ih"),
+                ("b_hh", "bias_hh"),
+            ):
+                torch.testing.assert_close(
+                    params[f"l{i}", key].grad[k], getattr(g, f"{name}_l{i}").grad, rtol=1e-4, atol=1e-6
+                )
 
 
 def test_the_update_is_one_function_of_one_tensordict():
@@ -104,7 +138,7 @@ def test_the_update_is_one_function_of_one_tensordict():
     sac._step = lambda *args, **kw: calls.append((args, kw)) or step(*args, **kw)
     batch, noise = _batch(2, 16, shape)
     out = sac.update(batch, noise)
-    (args, kw), = calls
+    ((args, kw),) = calls
     assert kw == {} and len(args) == 1 and isinstance(args[0], TensorDict)
     assert set(args[0].keys()) == set(batch.keys()) | {"noise"} and torch.equal(args[0]["noise"], noise)
     losses = ref.losses(batch, noise)
@@ -130,7 +164,9 @@ def test_updates_at_one_and_two_threads_agree():
             results.append(sac.params)
     finally:
         torch.set_num_threads(threads)
-    assert all(torch.equal(a, b) for a, b in zip(results[0].values(True, True), results[1].values(True, True)))
+    assert all(
+        torch.equal(a, b) for a, b in zip(results[0].values(True, True), results[1].values(True, True))
+    )
 
 
 def _fixture_cases():
@@ -172,12 +208,12 @@ def test_three_runs_stacked_train_exactly_as_alone(net, shape):
     try:
         p, s = stacked.init_params(net, shape, [11, 12, 13])
         group = StackedSAC(p, s, net, SACConfig())
-        alone = [StackedSAC(p[k:k + 1], s[k:k + 1], net, SACConfig()) for k in range(3)]
+        alone = [StackedSAC(p[k : k + 1], s[k : k + 1], net, SACConfig()) for k in range(3)]
         for i in range(4):
             batch, noise = _batch(3, 16, shape, seed=i, dtype=torch.float64)
             group.update(batch, noise)
             for k in range(3):
-                alone[k].update(batch[k:k + 1], noise[k:k + 1])
+                alone[k].update(batch[k : k + 1], noise[k : k + 1])
         for k in range(3):
             for a, b in zip(group.params[k].values(True, True), alone[k].params[0].values(True, True)):
                 torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
@@ -196,13 +232,13 @@ def test_changing_one_runs_data_changes_no_other_run():
     for i in range(3):
         batch, noise = _batch(3, 32, shape, seed=i)
         other = batch.clone()
-        other["reward"][1] = 100.0                 # run 1's data only
+        other["reward"][1] = 100.0  # run 1's data only
         other["observation"][1] *= -1
         a.update(batch, noise)
         b.update(other, noise)
     for k, same in ((0, True), (1, False), (2, True)):
         pairs = list(zip(a.params[k].values(True, True), b.params[k].values(True, True)))
-        if same:   # bit for bit: nothing of run 1 reached runs 0 and 2
+        if same:  # bit for bit: nothing of run 1 reached runs 0 and 2
             assert all(torch.equal(x, y) for x, y in pairs)
         else:
             assert not all(torch.equal(x, y) for x, y in pairs)
@@ -216,9 +252,9 @@ def test_update_lowers_the_critic_losses_on_a_fixed_batch(net, shape):
     first = sac.update(batch, noise)
     for _ in range(100):
         last = sac.update(batch, noise)
-    q, v, alpha = 1, 2, 4   # rows of LOSS_KEYS
+    q, v, alpha = 1, 2, 4  # rows of LOSS_KEYS
     assert (last[q] < 0.5 * first[q]).all() and (last[v] < 0.5 * first[v]).all()
-    assert (last[alpha] < first[alpha]).all()   # entropy above the target -1: α decreases
+    assert (last[alpha] < first[alpha]).all()  # entropy above the target -1: α decreases
 
 
 def test_bfloat16_is_opt_in_with_float32_master_copies():
@@ -247,8 +283,9 @@ def test_bfloat16_is_opt_in_with_float32_master_copies():
         with Products() as seen:
             first[dtype] = sac.update(batch, noise)
         assert seen.dtypes == {getattr(torch, dtype)}
-        assert all(t.dtype == torch.float32 and t.grad.dtype == torch.float32
-                   for t in sac.params.values(True, True))
+        assert all(
+            t.dtype == torch.float32 and t.grad.dtype == torch.float32 for t in sac.params.values(True, True)
+        )
         assert all(v.dtype == torch.float32 for st in sac.optim.state.values() for v in st.values())
         assert sac.target_v.dtype == torch.float32 and first[dtype].dtype == torch.float32
     torch.testing.assert_close(first["bfloat16"], first["float32"], rtol=0.03, atol=0.01)
@@ -272,12 +309,17 @@ def test_agent_solves_a_small_control_task_in_seconds():
     for _ in range(60):
         c = torch.rand(32, K, generator=g) * 2 - 1
         obs = c[..., None, None].expand(32, K, *shape).clone()
-        a = stacked_policy(sac.policy_weights(), net, obs.transpose(0, 1), torch.randn(K, 32, 1)).transpose(0, 1)
-        r = -(a[..., 0] - 0.8 * c) ** 2
-        buf.extend(replay.compact(obs, a, r[..., None], torch.zeros(32, K, 1, dtype=torch.bool),
-                                  obs.clone(), window=False))
+        a = stacked_policy(sac.policy_weights(), net, obs.transpose(0, 1), torch.randn(K, 32, 1)).transpose(
+            0, 1
+        )
+        r = -((a[..., 0] - 0.8 * c) ** 2)
+        buf.extend(
+            replay.compact(
+                obs, a, r[..., None], torch.zeros(32, K, 1, dtype=torch.bool), obs.clone(), window=False
+            )
+        )
         for _ in range(16):
-            batch = replay.expand(buf.sample(64))          # [64, K]: each run's own data
+            batch = replay.expand(buf.sample(64))  # [64, K]: each run's own data
             sac.update(batch.permute(1, 0), torch.randn(K, 64, 1))
     c = torch.linspace(-1, 1, 41)
     obs = c[None, :, None, None].expand(K, 41, *shape)
@@ -294,12 +336,14 @@ def test_the_replay_buffer_holds_no_multiprocessing_semaphore(monkeypatch):
 
     made = []
     real = sync.SemLock.__init__
-    monkeypatch.setattr(sync.SemLock, "__init__", lambda self, *a, **k: (made.append(a), real(self, *a, **k))[1])
+    monkeypatch.setattr(
+        sync.SemLock, "__init__", lambda self, *a, **k: (made.append(a), real(self, *a, **k))[1]
+    )
     buf = replay.make_buffer(100)
     buf.extend(TensorDict({"x": torch.arange(30.0).reshape(10, 3)}, [10, 3]))
     assert buf.sample(4).shape == (4, 3) and len(buf) == 10 and buf._writer._write_count == 10
     assert made == []
-    torchrl_default = ReplayBuffer(storage=LazyTensorStorage(100))   # what it replaces: the test can fail
+    torchrl_default = ReplayBuffer(storage=LazyTensorStorage(100))  # what it replaces: the test can fail
     torchrl_default.extend(TensorDict({"x": torch.zeros(2, 3)}, [2, 3]))
     assert made
 
@@ -307,21 +351,33 @@ def test_the_replay_buffer_holds_no_multiprocessing_semaphore(monkeypatch):
 def test_compact_replay_rebuilds_the_next_window():
     obs = torch.arange(2 * 2 * 5, dtype=torch.float32).reshape(2, 1, 2, 5)
     nxt = torch.cat([obs[..., 1:], torch.full((2, 1, 2, 1), -1.0)], -1)
-    td = replay.compact(obs, torch.zeros(2, 1, 1), torch.zeros(2, 1, 1),
-                        torch.zeros(2, 1, 1, dtype=torch.bool), nxt, window=True)
+    td = replay.compact(
+        obs,
+        torch.zeros(2, 1, 1),
+        torch.zeros(2, 1, 1),
+        torch.zeros(2, 1, 1, dtype=torch.bool),
+        nxt,
+        window=True,
+    )
     assert "next_observation" not in td.keys() and td["next_step"].shape == (2, 1, 2)
     assert torch.equal(replay.expand(td)["next_observation"], nxt)
     with pytest.raises(ValueError, match="shifted"):
-        replay.compact(obs, torch.zeros(2, 1, 1), torch.zeros(2, 1, 1),
-                       torch.zeros(2, 1, 1, dtype=torch.bool), obs, window=True)
+        replay.compact(
+            obs,
+            torch.zeros(2, 1, 1),
+            torch.zeros(2, 1, 1),
+            torch.zeros(2, 1, 1, dtype=torch.bool),
+            obs,
+            window=True,
+        )
 
 
 def test_model_selection_rule():
     recs = [
-        {"epoch": 0, "val_risk": 3.0, "val_min_bg": 25.0, "val_terminated": False},   # hypo
-        {"epoch": 1, "val_risk": 2.0, "val_min_bg": 80.0, "val_terminated": True},    # ended early
+        {"epoch": 0, "val_risk": 3.0, "val_min_bg": 25.0, "val_terminated": False},  # hypo
+        {"epoch": 1, "val_risk": 2.0, "val_min_bg": 80.0, "val_terminated": True},  # ended early
         {"epoch": 2, "val_risk": 6.0, "val_min_bg": 30.0, "val_terminated": False},
-        {"epoch": 3, "val_risk": 5.0, "val_min_bg": 45.0, "val_terminated": False},   # winner
+        {"epoch": 3, "val_risk": 5.0, "val_min_bg": 45.0, "val_terminated": False},  # winner
         {"epoch": 4, "val_risk": 9.0, "val_min_bg": 90.0, "val_terminated": False},
     ]
     assert select_epoch(recs)["epoch"] == 3
@@ -329,30 +385,33 @@ def test_model_selection_rule():
     assert select_restart([None, recs[3], recs[2]]) == 1
     assert select_restart([None, None]) is None
     assert select([recs[:2], recs]) == (1, recs[3], RULE)
-    assert select([recs[:2], recs[:1]]) == (0, recs[0], FALLBACK)   # the authors' rule, said so
+    assert select([recs[:2], recs[:1]]) == (0, recs[0], FALLBACK)  # the authors' rule, said so
 
 
 def test_checkpoint_split_round_trip_gives_identical_actions(tmp_path):
     cfg = make_config("smoke", "oracle", **{"net.batch_norm": True})
     p, s = stacked.init_params(cfg.net, cfg.env.obs_shape, [4, 5])
-    s = s.apply(lambda t: t + torch.rand_like(t))   # running statistics of a trained BatchNorm
+    s = s.apply(lambda t: t + torch.rand_like(t))  # running statistics of a trained BatchNorm
     log_alpha = torch.tensor([-0.5, 0.25])
-    for k, ckpt in enumerate(checkpoints.per_run(p, s, cfg, ["adult#001", "child#002"], [{"epoch": 0}] * 2,
-                                               log_alpha)):
+    for k, ckpt in enumerate(
+        checkpoints.per_run(p, s, cfg, ["adult#001", "child#002"], [{"epoch": 0}] * 2, log_alpha)
+    ):
         checkpoints.atomic_torch_save(tmp_path / f"{k}.pt", ckpt)
     states = [checkpoints.load(tmp_path / f"{k}.pt") for k in range(2)]
     assert states[1]["patient"] == "child#002" and states[1]["format"] == checkpoints.CHECKPOINT_FORMAT
-    assert [st["log_alpha"] for st in states] == [-0.5, 0.25]   # each run's temperature
+    assert [st["log_alpha"] for st in states] == [-0.5, 0.25]  # each run's temperature
     obs = torch.randn(2, 16, *cfg.env.obs_shape)
     w = checkpoints.stacked_weights(states, cfg)
-    torch.testing.assert_close(stacked_policy(w, cfg.net, obs),
-                               stacked_policy(checkpoints.policy_weights(p, s), cfg.net, obs))
+    torch.testing.assert_close(
+        stacked_policy(w, cfg.net, obs), stacked_policy(checkpoints.policy_weights(p, s), cfg.net, obs)
+    )
     # and each split checkpoint loads into plain TorchRL modules that act the same
     modules = make_modules(cfg.net, cfg.env.obs_shape)
     for m, name in zip(modules, stacked.NETS):
         m.load_state_dict(states[1][name])
-    torch.testing.assert_close(deterministic_action(modules[0], obs[1]),
-                               stacked_policy(w, cfg.net, obs)[1], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(
+        deterministic_action(modules[0], obs[1]), stacked_policy(w, cfg.net, obs)[1], rtol=1e-5, atol=1e-6
+    )
 
 
 def test_bad_checkpoints_are_refused(tmp_path):
@@ -366,7 +425,9 @@ def test_bad_checkpoints_are_refused(tmp_path):
     with pytest.raises(CheckpointError, match="not a glucorl"):
         checkpoints.load(tmp_path / "other.pt")
     p, s = stacked.init_params(cfg.net, cfg.env.obs_shape, [0])
-    checkpoints.atomic_torch_save(tmp_path / "p.pt", checkpoints.per_run(p, s, cfg, ["adult#001"], [{}], torch.zeros(1))[0])
+    checkpoints.atomic_torch_save(
+        tmp_path / "p.pt", checkpoints.per_run(p, s, cfg, ["adult#001"], [{}], torch.zeros(1))[0]
+    )
     bigger = make_config("smoke", "rl-scratch", net=NetConfig("mlp", 32, 1))
     with pytest.raises(CheckpointError, match="does not match"):
         checkpoints.stacked_weights([checkpoints.load(tmp_path / "p.pt")], bigger)
@@ -382,8 +443,12 @@ def test_bad_config_is_refused():
     with pytest.raises(ValueError, match="compile"):
         make_config("smoke", "rl-scratch", **{"sac.compile": "fast"})
     with pytest.raises(ValueError, match="cudagraphs needs a CUDA"):
-        StackedSAC(*stacked.init_params(NETS[0][0], NETS[0][1], [0]), NETS[0][0],
-                   SACConfig(compile="cudagraphs"), "cpu")
+        StackedSAC(
+            *stacked.init_params(NETS[0][0], NETS[0][1], [0]),
+            NETS[0][0],
+            SACConfig(compile="cudagraphs"),
+            "cpu",
+        )
 
 
 def test_nan_in_observation_is_refused():
@@ -402,17 +467,25 @@ def test_env_specs(variant):
 def test_seed_streams_are_per_run_and_never_test_seeds():
     with pytest.raises(seeds.SeedPoolError):
         GlucoseEnv(["adult#001"], EnvConfig(episode_days=0.05), seed_base=2_000_000).reset()
-    cfg = EnvConfig(episode_days=10 / 1440)          # 2 steps
-    env = GlucoseEnv(["adult#001", "adult#001", "child#001"], cfg, seed_base=[0, 2],
-                     first_seed=[10, 500], streams=[0, 0, 1])
+    cfg = EnvConfig(episode_days=10 / 1440)  # 2 steps
+    env = GlucoseEnv(
+        ["adult#001", "adult#001", "child#001"],
+        cfg,
+        seed_base=[0, 2],
+        first_seed=[10, 500],
+        streams=[0, 0, 1],
+    )
     env.reset()
-    b2 = 2 * seeds.BLOCK                              # base 2's block of the training pool
+    b2 = 2 * seeds.BLOCK  # base 2's block of the training pool
     assert env.sim.seeds.tolist() == [10, 11, b2 + 500]
     assert env.seed_cursors == [12, 501]
     td = env.reset()
     td.set("_reset", torch.tensor([[False], [True], [True]]))
     env.reset(td)
-    assert env.sim.seeds.tolist() == [12, 14, b2 + 502] and env.seed_cursors == [15, 503]   # base 2's block + index
+    assert env.sim.seeds.tolist() == [12, 14, b2 + 502] and env.seed_cursors == [
+        15,
+        503,
+    ]  # base 2's block + index
     assert all(seeds.pool_of(int(x)) == "train" for x in env.sim.seeds)
 
 
@@ -427,7 +500,7 @@ def test_final_tests_of_several_policies_in_one_batch_equal_each_alone():
     weights = checkpoints.policy_weights(p, s)
     together = results_on_test_seeds(weights, cfg, runs, ("pid", "bb"))
     for k, run in enumerate(runs):
-        alone, = results_on_test_seeds(weights[k:k + 1], cfg, [run], ("pid", "bb"))
+        (alone,) = results_on_test_seeds(weights[k : k + 1], cfg, [run], ("pid", "bb"))
         assert set(together[k]) == set(alone) == {"rl-scratch", "pid", "bb"}
         for method, (r, m) in alone.items():
             r2, m2 = together[k][method]

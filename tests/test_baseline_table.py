@@ -2,6 +2,7 @@
 configuration (BB, PID and PID-MA, the 30 patients × 3 test rollouts × 2 days, one simulator
 batch of 270 rows, real simulator) against the files the harness wrote before it shared one
 batch between the methods (tests/fixtures/baseline_table_small)."""
+
 import importlib.util
 import json
 import sys
@@ -20,8 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _bench():
     sys.path.insert(0, str(ROOT / "bench"))
-    spec = importlib.util.spec_from_file_location("baseline_table",
-                                                  ROOT / "bench/baseline_table.py")
+    spec = importlib.util.spec_from_file_location("baseline_table", ROOT / "bench/baseline_table.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -74,17 +74,25 @@ def test_a_method_sharing_the_batch_gets_its_rollouts_alone():
     composite splits the rows; controllers, CGM noise and meals are per row)."""
     protocol = get_protocol("paper")
     names, seeds = ["child#003", "adult#007", "adolescent#002"], [2_000_004, 2_000_001, 7]
-    shared = run_methods({m: baseline_factory(m, protocol) for m in ("bb", "pid", "pidma")},
-                         names, seeds, protocol, days=0.5)
+    shared = run_methods(
+        {m: baseline_factory(m, protocol) for m in ("bb", "pid", "pidma")}, names, seeds, protocol, days=0.5
+    )
     for method in ("bb", "pidma"):
         alone = run_rollouts(baseline_factory(method, protocol), names, seeds, protocol, days=0.5)
         for k in ("bg", "cgm", "insulin", "cho"):
-            np.testing.assert_allclose(getattr(shared[method], k), getattr(alone, k),
-                                       rtol=1e-6, atol=1e-6, err_msg=f"{method} {k}")
+            np.testing.assert_allclose(
+                getattr(shared[method], k), getattr(alone, k), rtol=1e-6, atol=1e-6, err_msg=f"{method} {k}"
+            )
     assert not np.allclose(shared["bb"].insulin, shared["pidma"].insulin)
     # one chunk per batch of at most max_batch rows, every method in each
-    chunked = run_methods({m: baseline_factory(m, protocol) for m in ("bb", "pidma")},
-                          names, seeds, protocol, days=0.5, max_batch=2)
+    chunked = run_methods(
+        {m: baseline_factory(m, protocol) for m in ("bb", "pidma")},
+        names,
+        seeds,
+        protocol,
+        days=0.5,
+        max_batch=2,
+    )
     np.testing.assert_allclose(chunked["pidma"].bg, shared["pidma"].bg, rtol=1e-6, atol=1e-6)
 
 
@@ -104,7 +112,9 @@ class _Log:
 
 
 def test_row_blocks_give_each_controller_its_rows():
-    sim = Simulator(patient_table.table().rows(["adult#001", "child#002", "adult#003", "child#004"]), [1, 2, 3, 4])
+    sim = Simulator(
+        patient_table.table().rows(["adult#001", "child#002", "adult#003", "child#004"]), [1, 2, 3, 4]
+    )
     blocks = RowBlocks(sim, [_Log, _Log])
     (va, a), (vb, b) = blocks.blocks
     assert a.names == ["adult#001", "child#002"] and b.names == ["adult#003", "child#004"]

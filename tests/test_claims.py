@@ -1,4 +1,5 @@
 """The claims' verdict rule (glucorl.claims): pooled and per-patient tests must agree."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -21,7 +22,7 @@ def test_a_lower_risk_on_every_patient_is_supported_and_the_reverse_is_not():
     got = cl.compare(a, pa, b, pb)
     assert got["verdict"] == cl.SUPPORTED and got["paired"]["better"] == 8 and got["mood_p"] < 1e-6
     assert cl.compare(b, pb, a, pa)["verdict"] == cl.NOT_SUPPORTED
-    assert cl.compare(b, pb, a, pa, lower=False)["verdict"] == cl.SUPPORTED     # "higher" claims
+    assert cl.compare(b, pb, a, pa, lower=False)["verdict"] == cl.SUPPORTED  # "higher" claims
 
 
 def test_one_patient_carrying_the_pooled_median_is_not_enough():
@@ -51,7 +52,7 @@ def test_failure_claims_use_the_binomial_test_and_the_bound():
     assert cl.compare_failures(often, rare)["verdict"] == cl.NOT_SUPPORTED
     got = cl.within_bound({"rl-scratch": rare, "rl-ma": often})
     assert got["rates"] == {"rl-scratch": 0.1, "rl-ma": 20.0} and got["verdict"] == cl.NOT_SUPPORTED
-    assert cl.within_bound({"rl-scratch": rare})["verdict"] == cl.SUPPORTED   # 0.10 % ≤ 0.22 %
+    assert cl.within_bound({"rl-scratch": rare})["verdict"] == cl.SUPPORTED  # 0.10 % ≤ 0.22 %
     assert cl.shares_grow((12, 30), (27, 30))["verdict"] == cl.SUPPORTED
     assert cl.shares_grow((12, 30), (13, 30))["verdict"] == cl.NO_DIFFERENCE
 

@@ -1,5 +1,6 @@
 """The command line (``python launch.py ...``): an end-to-end baseline run, ``simulate``, and
 bad input (one-line ``error: ...``, non-zero exit, no half-written output)."""
+
 import csv
 import json
 import os
@@ -21,8 +22,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def launch(*args, timeout=120):
     """Run launch.py with this interpreter (the venv's) from the repository root."""
-    return subprocess.run([sys.executable, "launch.py", *map(str, args)], cwd=ROOT,
-                          capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "launch.py", *map(str, args)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def read_csv(path):
@@ -31,23 +37,40 @@ def read_csv(path):
         return r.fieldnames, list(r)
 
 
-
 # ---------------------------------------------------------------------------- baseline
 
+
 def test_baseline_end_to_end(tmp_path):
-    out = tmp_path / "deep" / "out"          # created by the command
-    p = launch("baseline", "--method", "all", "--patients", "adult#001,child#001",
-               "--rollouts", 3, "--days", 1, "--out", out, "--quiet")
+    out = tmp_path / "deep" / "out"  # created by the command
+    p = launch(
+        "baseline",
+        "--method",
+        "all",
+        "--patients",
+        "adult#001,child#001",
+        "--rollouts",
+        3,
+        "--days",
+        1,
+        "--out",
+        out,
+        "--quiet",
+    )
     assert p.returncode == 0, p.stderr
     assert "error" not in p.stderr.lower()
-    assert sorted(f.name for f in out.iterdir()) == ["risk_by_patient.png", "rollouts.csv",
-                                                      "summary.json", "table.md"]
+    assert sorted(f.name for f in out.iterdir()) == [
+        "risk_by_patient.png",
+        "rollouts.csv",
+        "summary.json",
+        "table.md",
+    ]
     header, rows = read_csv(out / "rollouts.csv")
     assert header[:4] == ["method", "patient", "seed", "risk"]
     assert len(rows) == 3 * 2 * 3
     assert sorted({r["method"] for r in rows}) == ["bb", "pid", "pidma"]
     assert {(r["patient"], r["seed"]) for r in rows} == {
-        (p_, str(2_000_000 + k)) for p_ in ("adult#001", "child#001") for k in range(3)}
+        (p_, str(2_000_000 + k)) for p_ in ("adult#001", "child#001") for k in range(3)
+    }
     for r in rows:
         assert 0 <= float(r["eu"]) <= 100 and float(r["risk"]) >= 0
     summary = json.loads((out / "summary.json").read_text())
@@ -74,33 +97,50 @@ def test_bad_input_through_the_real_entry_point(tmp_path):
 
 # ---------------------------------------------------------------------------- simulate
 
+
 @pytest.mark.parametrize("res", [1, 5])
 def test_simulate_writes_the_trace(tmp_path, capsys, res):
     out = tmp_path / "trace.csv"
-    rc, stdout, err = run_main(["simulate", "--patient", "adult#001", "--days", 1,
-                                "--meals", "60:50", "--resolution", res, "--out", out], capsys)
+    rc, stdout, err = run_main(
+        [
+            "simulate",
+            "--patient",
+            "adult#001",
+            "--days",
+            1,
+            "--meals",
+            "60:50",
+            "--resolution",
+            res,
+            "--out",
+            out,
+        ],
+        capsys,
+    )
     assert rc == 0, err
     header, rows = read_csv(out)
     assert header == ["minute", "bg", "cgm", "cho", "insulin"]
     assert len(rows) == 1440 // res
     assert [int(r["minute"]) for r in rows] == list(range(res, 1441, res))
     cho = np.array([float(r["cho"]) for r in rows])
-    assert cho.sum() * res == pytest.approx(50.0, abs=1e-3)   # the whole meal, g/min × min
-    assert cho[: 60 // res].sum() == 0                        # nothing before minute 60
+    assert cho.sum() * res == pytest.approx(50.0, abs=1e-3)  # the whole meal, g/min × min
+    assert cho[: 60 // res].sum() == 0  # nothing before minute 60
     ins = np.array([float(r["insulin"]) for r in rows])
     np.testing.assert_allclose(ins, patient_table.table().get("adult#001").basal, rtol=1e-6)
     bg = np.array([float(r["bg"]) for r in rows])
     cgm = np.array([float(r["cgm"]) for r in rows])
-    assert bg.max() > bg[0] + 30                              # the meal raises BG
-    assert cgm.min() >= 40 and cgm.max() <= 400               # the paper's Dexcom
-    assert sorted(os.listdir(tmp_path)) == ["trace.csv"]      # no temporary files left
+    assert bg.max() > bg[0] + 30  # the meal raises BG
+    assert cgm.min() >= 40 and cgm.max() <= 400  # the paper's Dexcom
+    assert sorted(os.listdir(tmp_path)) == ["trace.csv"]  # no temporary files left
     assert "288" in stdout or "1440" in stdout
 
 
 def test_simulate_with_pid_controller(tmp_path, capsys):
     out = tmp_path / "pid.csv"
-    rc, _, err = run_main(["simulate", "--patient", "child#001", "--meals", "420:60",
-                           "--controller", "pid", "--out", out], capsys)
+    rc, _, err = run_main(
+        ["simulate", "--patient", "child#001", "--meals", "420:60", "--controller", "pid", "--out", out],
+        capsys,
+    )
     assert rc == 0, err
     _, rows = read_csv(out)
     assert len(rows) == 288
@@ -124,8 +164,7 @@ def test_simulate_with_pid_controller(tmp_path, capsys):
 
 def test_simulate_insulin_rate(tmp_path, capsys):
     out = tmp_path / "zero.csv"
-    rc, _, err = run_main(["simulate", "--patient", "adult#001", "--insulin", "0",
-                           "--out", out], capsys)
+    rc, _, err = run_main(["simulate", "--patient", "adult#001", "--insulin", "0", "--out", out], capsys)
     assert rc == 0, err
     _, rows = read_csv(out)
     assert all(float(r["insulin"]) == 0 for r in rows)
@@ -144,10 +183,14 @@ def _replace(argv, flag, value):
 
 
 BAD_BASELINE = {
-    "unknown method": (["baseline", "--method", "bb,mpc", "--patients", "adult#001"],
-                       ["unknown method 'mpc'", "pidma"]),
-    "unknown patient": (_replace(BASELINE, "--patients", "adult#011"),
-                        ["adult#011", "adult#001", "child#010", "adolescent#005"]),
+    "unknown method": (
+        ["baseline", "--method", "bb,mpc", "--patients", "adult#001"],
+        ["unknown method 'mpc'", "pidma"],
+    ),
+    "unknown patient": (
+        _replace(BASELINE, "--patients", "adult#011"),
+        ["adult#011", "adult#001", "child#010", "adolescent#005"],
+    ),
     "zero rollouts": (_replace(BASELINE, "--rollouts", 0), ["--rollouts"]),
     "negative rollouts": (_replace(BASELINE, "--rollouts", -3), ["--rollouts"]),
     "fractional rollouts": (_replace(BASELINE, "--rollouts", 1.5), ["--rollouts"]),
@@ -177,7 +220,7 @@ def test_baseline_unwritable_output(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(glucorl.evaluation, "run_rollouts", never)
     blocker = tmp_path / "afile"
     blocker.write_text("x")
-    script = tmp_path / "script"        # an executable file passes os.access(W_OK | X_OK)
+    script = tmp_path / "script"  # an executable file passes os.access(W_OK | X_OK)
     script.write_text("x")
     script.chmod(0o755)
     for out in (blocker / "out", script / "out", blocker / "a" / "b", blocker):
@@ -187,8 +230,7 @@ def test_baseline_unwritable_output(tmp_path, capsys, monkeypatch):
     assert sorted(os.listdir(tmp_path)) == ["afile", "script"]
 
 
-@pytest.mark.skipif(hasattr(os, "geteuid") and os.geteuid() == 0,
-                    reason="root writes into read-only folders")
+@pytest.mark.skipif(hasattr(os, "geteuid") and os.geteuid() == 0, reason="root writes into read-only folders")
 def test_baseline_read_only_folder(tmp_path, capsys):
     ro = tmp_path / "ro"
     ro.mkdir()
@@ -217,13 +259,13 @@ def test_baseline_results_replace_the_folder_as_a_set(tmp_path, capsys, monkeypa
     rc, _, err = run_main(_replace(BASELINE, "--days", 0.05) + ["--out", out, "--quiet"], capsys)
     assert_one_line_error(rc, err, "No space left")
     assert {f: (out / f).read_bytes() for f in RESULT_FILES} == first  # the old set, whole
-    assert os.listdir(tmp_path) == ["out"]                             # no temporary folder
+    assert os.listdir(tmp_path) == ["out"]  # no temporary folder
     monkeypatch.undo()
     rc, _, _ = run_main(_replace(BASELINE, "--days", 0.05) + ["--out", out, "--quiet"], capsys)
     assert rc == 0 and json.loads((out / "summary.json").read_text())["settings"]["days"] == 0.05
     assert sorted(os.listdir(out)) == sorted(RESULT_FILES) and os.listdir(tmp_path) == ["out"]
 
-    mine = tmp_path / "mine"   # a folder holding other things is never replaced
+    mine = tmp_path / "mine"  # a folder holding other things is never replaced
     mine.mkdir()
     (mine / "notes.txt").write_text("x")
     rc, _, err = run_main(BASELINE + ["--out", mine], capsys)
@@ -233,8 +275,7 @@ def test_baseline_results_replace_the_folder_as_a_set(tmp_path, capsys, monkeypa
 
 SIMULATE = ["simulate", "--patient", "adult#001", "--days", 0.125]
 BAD_SIMULATE = {
-    "unknown patient": (_replace(SIMULATE, "--patient", "adult#0"),
-                        ["adult#0", "adult#001", "child#010"]),
+    "unknown patient": (_replace(SIMULATE, "--patient", "adult#0"), ["adult#0", "adult#001", "child#010"]),
     "nan insulin": (SIMULATE + ["--insulin", "nan"], ["--insulin"]),
     "inf insulin": (SIMULATE + ["--insulin", "inf"], ["--insulin"]),
     "negative insulin": (SIMULATE + ["--insulin", "-0.01"], ["--insulin"]),
@@ -246,8 +287,10 @@ BAD_SIMULATE = {
     "negative bolus": (SIMULATE + ["--bolus", "60:-1"], ["60:-1"]),
     "zero days": (_replace(SIMULATE, "--days", 0), ["--days"]),
     "negative days": (_replace(SIMULATE, "--days", -2), ["--days"]),
-    "controller at 1-minute resolution": (SIMULATE + ["--controller", "pid", "--resolution", 1],
-                                          ["--resolution 5"]),
+    "controller at 1-minute resolution": (
+        SIMULATE + ["--controller", "pid", "--resolution", 1],
+        ["--resolution 5"],
+    ),
 }
 
 
@@ -276,8 +319,7 @@ def test_simulate_unwritable_output(tmp_path, capsys):
 def _modules_after(code: str) -> set[str]:
     """The modules a fresh interpreter (from the repository root) holds after running ``code``."""
     probe = f"{code}\nimport json, sys\nprint(json.dumps(sorted(sys.modules)))"
-    p = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True,
-                       timeout=300)
+    p = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
     return set(json.loads(p.stdout.splitlines()[-1]))
 
@@ -287,8 +329,9 @@ def _training_stack(modules: set[str]) -> list[str]:
 
 
 def test_help_imports_neither_torch_nor_the_training_stack():
-    modules = _modules_after("from glucorl.cli import main\n"
-                             "try:\n    main(['--help'])\nexcept SystemExit:\n    pass")
+    modules = _modules_after(
+        "from glucorl.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass"
+    )
     assert _training_stack(modules) == [] and "torch" not in modules
 
 
@@ -298,13 +341,15 @@ def test_simulate_and_baseline_run_without_ray_torchrl_or_workers(tmp_path):
         f"assert main(['simulate', '--patient', 'adult#001', '--days', '0.25', "
         f"'--out', {str(tmp_path / 't.csv')!r}]) == 0\n"
         f"assert main(['baseline', '--method', 'pid', '--patients', 'adult#001', '--rollouts', '1', "
-        f"'--days', '0.25', '--quiet', '--out', {str(tmp_path / 'b')!r}]) == 0")
+        f"'--days', '0.25', '--quiet', '--out', {str(tmp_path / 'b')!r}]) == 0"
+    )
     assert (tmp_path / "t.csv").exists() and (tmp_path / "b" / "summary.json").exists()
     assert _training_stack(modules) == []
 
 
 def test_run_command_trains_the_three_sources_in_one_learner_and_prints_the_margin(
-        ray_local, tmp_path, capsys, monkeypatch):
+    ray_local, tmp_path, capsys, monkeypatch
+):
     """`make run`'s job, shrunk (smoke-sized through the preset override): RL-Scratch on the
     three source patients, RUN_RESTARTS runs each, as one stacked group; each patient's restart
     selected by validation and tested beside PID and BB, then the summary
@@ -319,16 +364,18 @@ def test_run_command_trains_the_three_sources_in_one_learner_and_prints_the_marg
     for patient in ("child001", "adolescent004", "adult001"):
         trained = json.loads((tmp_path / patient / "summary.json").read_text())
         assert set(trained["methods"]) == {"rl-scratch", "pid", "bb"}
-        for restart in range(RUN_RESTARTS):                         # every restart trained
+        for restart in range(RUN_RESTARTS):  # every restart trained
             assert (tmp_path / patient / f"restart_{restart}" / "learning_curve.png").exists()
-        assert (tmp_path / patient / "one_day.png").exists()        # its first test day
-        assert json.loads((tmp_path / patient / "selection.json").read_text())["restart"] in range(RUN_RESTARTS)
-    assert len(list((tmp_path / "groups").iterdir())) == 1          # one stacked learner
+        assert (tmp_path / patient / "one_day.png").exists()  # its first test day
+        assert json.loads((tmp_path / patient / "selection.json").read_text())["restart"] in range(
+            RUN_RESTARTS
+        )
+    assert len(list((tmp_path / "groups").iterdir())) == 1  # one stacked learner
     assert f"{RUN_RESTARTS} restarts each (the one with the best validation tested)" in out
     assert "median over patients of the median test risk: RL-Scratch" in out
     # the margin's sign is the smoke run's outcome (seconds of training on a busy machine)
     assert re.search(r"RL \d+ % (below|above) PID", out) and "report: " in out and "next: " in out
-    assert main(["run", "--out", str(tmp_path), "--quiet"]) == 0     # finished: nothing to do
+    assert main(["run", "--out", str(tmp_path), "--quiet"]) == 0  # finished: nothing to do
 
 
 @pytest.mark.ray
@@ -341,16 +388,33 @@ def test_a_train_job_off_a_terminal_logs_every_scalar_to_csv_and_prints_no_trace
     import tempfile
 
     out = tmp_path / "job"
-    ray_tmp = tempfile.mkdtemp(prefix="ray-", dir="/tmp")   # short: Ray's socket paths
+    ray_tmp = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # short: Ray's socket paths
     try:
-        p = subprocess.run([sys.executable, str(ROOT / "launch.py"), "train", "--method", "rl-scratch",
-                            "--patients", "adult#001", "--preset", "smoke", "--logger", "csv",
-                            "--no-dashboard", "--out", str(out)],
-                           cwd=ROOT, capture_output=True, text=True, timeout=900,
-                           env=os.environ | {"RAY_TMPDIR": ray_tmp})
+        p = subprocess.run(
+            [
+                sys.executable,
+                str(ROOT / "launch.py"),
+                "train",
+                "--method",
+                "rl-scratch",
+                "--patients",
+                "adult#001",
+                "--preset",
+                "smoke",
+                "--logger",
+                "csv",
+                "--no-dashboard",
+                "--out",
+                str(out),
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=900,
+            env=os.environ | {"RAY_TMPDIR": ray_tmp},
+        )
         # the actors' own stderr too (what Ray forwards to the screen while the driver runs)
-        workers = {f.name: f.read_text(errors="replace")
-                   for f in Path(ray_tmp).glob("**/logs/worker-*.err")}
+        workers = {f.name: f.read_text(errors="replace") for f in Path(ray_tmp).glob("**/logs/worker-*.err")}
     finally:
         shutil.rmtree(ray_tmp, ignore_errors=True)
     assert p.returncode == 0, p.stderr[-4000:]
@@ -382,8 +446,9 @@ def _checkpoint(path: Path, preset: str, method: str) -> Path:
     from glucorl.agents.config import make_config
 
     cfg = make_config(preset, method)
-    states = stacked.to_states(*stacked.init_params(cfg.net, cfg.env.obs_shape, [0]), cfg.net,
-                               cfg.env.obs_shape)
+    states = stacked.to_states(
+        *stacked.init_params(cfg.net, cfg.env.obs_shape, [0]), cfg.net, cfg.env.obs_shape
+    )
     checkpoints.save(path, cfg, "adult#001", states[0], {"epoch": 0})
     return path
 
@@ -393,32 +458,76 @@ TRAIN = ["train", "--method", "rl-trans", "--patients", "adult#001", "--preset",
 #: (argv with {d} for the test's folder, what the one error line must name); the folder must
 #: hold the same files afterwards, and nothing may raise past main()
 BAD_EVERYWHERE = {
-    "simulate: negative days": (["simulate", "--patient", "adult#001", "--days", "-1", "--out", "{d}/t.csv"], ["--days"]),
+    "simulate: negative days": (
+        ["simulate", "--patient", "adult#001", "--days", "-1", "--out", "{d}/t.csv"],
+        ["--days"],
+    ),
     "baseline: unknown method": (["baseline", "--method", "mpc", "--out", "{d}/b"], ["mpc"]),
-    "baseline: into a folder of other files": (["baseline", "--patients", "adult#001", "--rollouts", "1",
-                                                "--days", "0.1", "--out", "{d}"], ["new or empty"]),
+    "baseline: into a folder of other files": (
+        ["baseline", "--patients", "adult#001", "--rollouts", "1", "--days", "0.1", "--out", "{d}"],
+        ["new or empty"],
+    ),
     "run: negative minutes": (["run", "--minutes", "-1", "--out", "{d}/r"], ["--minutes"]),
     "run: nan minutes": (["run", "--minutes", "nan", "--out", "{d}/r"], ["--minutes"]),
     "run: unknown patient": (["run", "--patients", "adult#999", "--out", "{d}/r"], ["adult#999"]),
     "run: zero rollouts": (["run", "--rollouts", "0", "--out", "{d}/r"], ["--rollouts"]),
     "run: a file as the folder": (["run", "--out", "{d}/scratch.ckpt"], ["not a folder"]),
-    "train: source of another method's action map": (TRAIN + ["--source-checkpoint", "{d}/ma.pt", "--out", "{d}/t"],
-                                                      ["variant='ma'"]),
-    "train: source of another network": (TRAIN + ["--source-checkpoint", "{d}/laptop.pt", "--out", "{d}/t"],
-                                         ["does not match"]),
-    "train: source for a method from scratch": (["train", "--method", "rl-scratch", "--patients", "adult#001",
-                                                 "--preset", "smoke", "--source-checkpoint", "{d}/scratch.ckpt",
-                                                 "--out", "{d}/t"], ["only rl-trans"]),
-    "train: corrupt source": (TRAIN + ["--source-checkpoint", "{d}/corrupt.pt", "--out", "{d}/t"], ["corrupt"]),
+    "train: source of another method's action map": (
+        TRAIN + ["--source-checkpoint", "{d}/ma.pt", "--out", "{d}/t"],
+        ["variant='ma'"],
+    ),
+    "train: source of another network": (
+        TRAIN + ["--source-checkpoint", "{d}/laptop.pt", "--out", "{d}/t"],
+        ["does not match"],
+    ),
+    "train: source for a method from scratch": (
+        [
+            "train",
+            "--method",
+            "rl-scratch",
+            "--patients",
+            "adult#001",
+            "--preset",
+            "smoke",
+            "--source-checkpoint",
+            "{d}/scratch.ckpt",
+            "--out",
+            "{d}/t",
+        ],
+        ["only rl-trans"],
+    ),
+    "train: corrupt source": (
+        TRAIN + ["--source-checkpoint", "{d}/corrupt.pt", "--out", "{d}/t"],
+        ["corrupt"],
+    ),
     "train: type of a setting": (TRAIN + ["--set", "utd=abc", "--out", "{d}/t"], ["utd"]),
     "train: resume of no job": (["train", "--resume", "{d}"], ["job.json"]),
     "paper: unknown scale": (["paper", "--scale", "huge", "--out", "{d}/p"], ["huge"]),
     "paper: resume of no job": (["paper", "--resume", "{d}"], ["paper.json"]),
-    "evaluate: corrupt checkpoint": (["evaluate", "--checkpoint", "{d}/corrupt.pt", "--out", "{d}/e"], ["corrupt"]),
-    "evaluate: unknown baseline": (["evaluate", "--checkpoint", "{d}/scratch.ckpt", "--baselines", "mpc",
-                                    "--rollouts", "1", "--days", "0.1", "--out", "{d}/e"], ["mpc"]),
-    "evaluate: unknown patient": (["evaluate", "--checkpoint", "{d}/scratch.ckpt", "--patient", "adult#999",
-                                   "--out", "{d}/e"], ["adult#999"]),
+    "evaluate: corrupt checkpoint": (
+        ["evaluate", "--checkpoint", "{d}/corrupt.pt", "--out", "{d}/e"],
+        ["corrupt"],
+    ),
+    "evaluate: unknown baseline": (
+        [
+            "evaluate",
+            "--checkpoint",
+            "{d}/scratch.ckpt",
+            "--baselines",
+            "mpc",
+            "--rollouts",
+            "1",
+            "--days",
+            "0.1",
+            "--out",
+            "{d}/e",
+        ],
+        ["mpc"],
+    ),
+    "evaluate: unknown patient": (
+        ["evaluate", "--checkpoint", "{d}/scratch.ckpt", "--patient", "adult#999", "--out", "{d}/e"],
+        ["adult#999"],
+    ),
     "report: no folder": (["report", "{d}/missing"], ["not a folder"]),
     "report: not a job folder": (["report", "{d}"], ["summary.json"]),
 }
@@ -430,6 +539,7 @@ def test_every_subcommand_refuses_bad_values_with_one_line_and_writes_nothing(ca
     _checkpoint(tmp_path / "ma.pt", "smoke", "rl-ma")
     _checkpoint(tmp_path / "laptop.pt", "laptop", "rl-scratch")
     _checkpoint(tmp_path / "scratch.ckpt", "smoke", "rl-scratch")
+
     def files():
         return {p: p.is_file() and p.read_bytes() for p in tmp_path.rglob("*")}
 
@@ -512,22 +622,35 @@ def test_help_shows_defaults_and_usage_lines_show_what_is_required(capsys):
 #: the least each command that takes --device needs beside it ({d}: the test's folder)
 DEVICE_COMMANDS = {
     "simulate": ["--patient", "adult#001", "--days", "0.1", "--out", "{d}/t.csv"],
-    "train": ["--method", "rl-scratch", "--patients", "adult#001", "--preset", "smoke", "--no-dashboard",
-              "--out", "{d}/job"],
+    "train": [
+        "--method",
+        "rl-scratch",
+        "--patients",
+        "adult#001",
+        "--preset",
+        "smoke",
+        "--no-dashboard",
+        "--out",
+        "{d}/job",
+    ],
 }
 
 
 def test_the_commands_with_a_device_are_the_ones_checked_here():
-    assert sorted(c for c, p in _commands().items()
-                  if any("--device" in a.option_strings for a in p._actions)) == sorted(DEVICE_COMMANDS)
+    assert sorted(
+        c for c, p in _commands().items() if any("--device" in a.option_strings for a in p._actions)
+    ) == sorted(DEVICE_COMMANDS)
 
 
 @pytest.mark.parametrize("command", list(DEVICE_COMMANDS))
-@pytest.mark.parametrize("device, needles", [
-    ("gpu", ["invalid device 'gpu'", "cpu, cuda or cuda:N"]),
-    ("cuda:x", ["invalid device 'cuda:x'"]),
-    ("cuda:99", ["--device cuda:99"]),    # no machine has 100 GPUs
-])
+@pytest.mark.parametrize(
+    "device, needles",
+    [
+        ("gpu", ["invalid device 'gpu'", "cpu, cuda or cuda:N"]),
+        ("cuda:x", ["invalid device 'cuda:x'"]),
+        ("cuda:99", ["--device cuda:99"]),  # no machine has 100 GPUs
+    ],
+)
 def test_every_command_with_a_device_checks_it_in_one_line(command, device, needles, tmp_path, capsys):
     argv = [command, *(a.format(d=tmp_path) for a in DEVICE_COMMANDS[command]), "--device", device]
     rc, _, err = run_main(argv, capsys)
@@ -545,9 +668,21 @@ def test_cuda_on_a_cpu_only_torch_is_one_error_line(command, tmp_path, capsys):
 
 
 def test_refilling_a_lost_buffer_is_a_resumes_option(tmp_path, capsys):
-    for argv in (["train", "--method", "rl-scratch", "--patients", "adult#001", "--preset", "smoke",
-                  "--out", tmp_path / "t", "--refill-lost-buffer"],
-                 ["paper", "--scale", "smoke", "--out", tmp_path / "p", "--refill-lost-buffer"]):
+    for argv in (
+        [
+            "train",
+            "--method",
+            "rl-scratch",
+            "--patients",
+            "adult#001",
+            "--preset",
+            "smoke",
+            "--out",
+            tmp_path / "t",
+            "--refill-lost-buffer",
+        ],
+        ["paper", "--scale", "smoke", "--out", tmp_path / "p", "--refill-lost-buffer"],
+    ):
         rc, _, err = run_main(argv, capsys)
         assert rc == 2 and "--refill-lost-buffer is a resume's" in err
         assert not (tmp_path / "t").exists() and not (tmp_path / "p").exists()

@@ -6,6 +6,7 @@ tree), a new head and worker start on the same port, and the launcher resumes th
 itself (``workers.supervisor``); then the launcher is killed and ``--resume`` finishes it.
 The head runs no work (``--num-cpus=0``, as on a production cluster), so the job's learner,
 collectors and evaluator are all on the node that dies."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -31,11 +32,17 @@ ROOT = Path(__file__).resolve().parents[1]
 RAY = str(Path(sys.executable).parent / "ray")
 #: node processes: token auth off (set explicitly), and a lost node noticed within seconds
 #: (Ray's default health check takes about 15 s to declare a node dead)
-NODE_ENV = dict(os.environ, RAY_AUTH_MODE="disabled", RAY_health_check_period_ms="1000",
-                RAY_health_check_timeout_ms="1000", RAY_health_check_failure_threshold="3",
-                RAY_health_check_initial_delay_ms="1000", PYTHONWARNINGS="ignore",
-                # a driver (and a raylet) whose GCS is gone ends after 3 s, not Ray's 60
-                RAY_gcs_rpc_server_reconnect_timeout_s="3")
+NODE_ENV = dict(
+    os.environ,
+    RAY_AUTH_MODE="disabled",
+    RAY_health_check_period_ms="1000",
+    RAY_health_check_timeout_ms="1000",
+    RAY_health_check_failure_threshold="3",
+    RAY_health_check_initial_delay_ms="1000",
+    PYTHONWARNINGS="ignore",
+    # a driver (and a raylet) whose GCS is gone ends after 3 s, not Ray's 60
+    RAY_gcs_rpc_server_reconnect_timeout_s="3",
+)
 
 
 #: `ray start` of a node, tried this many times (each on a fresh block of ports) while it
@@ -46,8 +53,12 @@ WORKER_PORTS = 40
 #: seconds a node has to come up (every server of it listening)
 NODE_UP_SECONDS = 60
 #: Ray's words for a port someone else has (lower case)
-COLLISION_WORDS = ("is trying to use a port number", "address already in use", "failed to bind",
-                   "failed to start the grpc server")
+COLLISION_WORDS = (
+    "is trying to use a port number",
+    "address already in use",
+    "failed to bind",
+    "failed to start the grpc server",
+)
 log = logging.getLogger(__name__)
 
 
@@ -57,6 +68,7 @@ class NodePorts:
     a kernel ``bind(0)`` that can land on a port another node of this host was handed).
     The head's GCS port is the cluster's (a restarted head takes it again); the ``None``
     fields are the head's only."""
+
     node_manager: int
     object_manager: int
     dashboard_agent_http: int
@@ -77,12 +89,22 @@ class NodePorts:
     def from_block(cls, block: PortBlock, gcs: int | None = None) -> NodePorts:
         """A worker node's ports from ``block`` or, with ``gcs``, a head's."""
         head = gcs is not None
-        fixed = {name: block.take() for name in (
-            "node_manager", "object_manager", "dashboard_agent_http", "dashboard_agent_grpc",
-            "runtime_env_agent", "metrics_export")}
+        fixed = {
+            name: block.take()
+            for name in (
+                "node_manager",
+                "object_manager",
+                "dashboard_agent_http",
+                "dashboard_agent_grpc",
+                "runtime_env_agent",
+                "metrics_export",
+            )
+        }
         if head:
-            fixed |= {name: block.take() for name in (
-                "client_server", "dashboard", "autoscaler_metrics", "dashboard_metrics")}
+            fixed |= {
+                name: block.take()
+                for name in ("client_server", "dashboard", "autoscaler_metrics", "dashboard_metrics")
+            }
         low, high = block.take_range(WORKER_PORTS)
         return cls(**fixed, min_worker=low, max_worker=high, gcs=gcs)
 
@@ -92,29 +114,44 @@ class NodePorts:
 
     def flags(self) -> list[str]:
         """The ``ray start`` options that give them."""
-        flags = [f"--node-manager-port={self.node_manager}", f"--object-manager-port={self.object_manager}",
-                 f"--dashboard-agent-listen-port={self.dashboard_agent_http}",
-                 f"--dashboard-agent-grpc-port={self.dashboard_agent_grpc}",
-                 f"--runtime-env-agent-port={self.runtime_env_agent}",
-                 f"--metrics-export-port={self.metrics_export}",
-                 f"--min-worker-port={self.min_worker}", f"--max-worker-port={self.max_worker}"]
+        flags = [
+            f"--node-manager-port={self.node_manager}",
+            f"--object-manager-port={self.object_manager}",
+            f"--dashboard-agent-listen-port={self.dashboard_agent_http}",
+            f"--dashboard-agent-grpc-port={self.dashboard_agent_grpc}",
+            f"--runtime-env-agent-port={self.runtime_env_agent}",
+            f"--metrics-export-port={self.metrics_export}",
+            f"--min-worker-port={self.min_worker}",
+            f"--max-worker-port={self.max_worker}",
+        ]
         if self.head:
-            flags += [f"--port={self.gcs}", f"--ray-client-server-port={self.client_server}",
-                      f"--dashboard-port={self.dashboard}"]
+            flags += [
+                f"--port={self.gcs}",
+                f"--ray-client-server-port={self.client_server}",
+                f"--dashboard-port={self.dashboard}",
+            ]
         return flags
 
     def env(self) -> dict[str, str]:
         """The environment variables that give the rest."""
         if not self.head:
             return {}
-        return {"AUTOSCALER_METRIC_PORT": str(self.autoscaler_metrics),
-                "DASHBOARD_METRIC_PORT": str(self.dashboard_metrics)}
+        return {
+            "AUTOSCALER_METRIC_PORT": str(self.autoscaler_metrics),
+            "DASHBOARD_METRIC_PORT": str(self.dashboard_metrics),
+        }
 
     def servers(self) -> dict[str, int]:
         """The ports that listen once the node is up (the dashboard's does not: the heads
         here run none; the two metrics ports are Ray's best effort, not waited for)."""
-        names = ["node_manager", "object_manager", "dashboard_agent_http", "dashboard_agent_grpc",
-                 "runtime_env_agent", "metrics_export"]
+        names = [
+            "node_manager",
+            "object_manager",
+            "dashboard_agent_http",
+            "dashboard_agent_grpc",
+            "runtime_env_agent",
+            "metrics_export",
+        ]
         if self.head:
             names = ["gcs", "client_server", *names]
         return {name: getattr(self, name) for name in names}
@@ -198,10 +235,23 @@ class LoopbackCluster:
             ports = self.next_ports.pop(0) if self.next_ports else self.fresh_ports(role == "head")
             out = self.logs / f"node{len(self.nodes)}-{role}-try{attempt}.log"
             with out.open("w") as f:
-                proc = subprocess.Popen([RAY, "start", "--block", "--node-ip-address=127.0.0.1",
-                                         "--disable-usage-stats", *ports.flags(), *args],
-                                        env=dict(NODE_ENV, **ports.env()), cwd=ROOT, start_new_session=True,
-                                        stdout=f, stderr=subprocess.STDOUT, text=True)
+                proc = subprocess.Popen(
+                    [
+                        RAY,
+                        "start",
+                        "--block",
+                        "--node-ip-address=127.0.0.1",
+                        "--disable-usage-stats",
+                        *ports.flags(),
+                        *args,
+                    ],
+                    env=dict(NODE_ENV, **ports.env()),
+                    cwd=ROOT,
+                    start_new_session=True,
+                    stdout=f,
+                    stderr=subprocess.STDOUT,
+                    text=True,
+                )
             failure = self._wait_up(proc, ports, out, timeout)
             if failure is None:
                 self.nodes.append(proc)
@@ -210,20 +260,27 @@ class LoopbackCluster:
                 return proc
             self._kill_session(proc)
             text = out.read_text(errors="replace")
-            collision = failure if failure.startswith("port ") else collision_in(text) or held_by_others(ports)
+            collision = (
+                failure if failure.startswith("port ") else collision_in(text) or held_by_others(ports)
+            )
             if collision is None:
-                raise AssertionError(f"`ray start` ({role}) {failure}; its output ({out.name}):\n{text[-6000:]}")
-            reason = f"`ray start` ({role}, try {attempt} of {START_ATTEMPTS}) collided on a port: {collision}"
+                raise AssertionError(
+                    f"`ray start` ({role}) {failure}; its output ({out.name}):\n{text[-6000:]}"
+                )
+            reason = (
+                f"`ray start` ({role}, try {attempt} of {START_ATTEMPTS}) collided on a port: {collision}"
+            )
             self.collisions.append((role, attempt, collision))
             log.warning("%s; trying again on fresh ports", reason)
             print(f"loopback cluster: {reason}; trying again on fresh ports", file=sys.stderr, flush=True)
-            if role == "head" and not self._had_head:   # no one knows the address yet: a new one
+            if role == "head" and not self._had_head:  # no one knows the address yet: a new one
                 self.port = free_port()
                 self.address = f"127.0.0.1:{self.port}"
         raise AssertionError(
             f"`ray start` ({role}) collided on a port {START_ATTEMPTS} times in a row, on fresh blocks "
             f"each time: other processes of this host keep taking ports handed to this test (a race "
-            f"this test does not control, not a fault of the job): {self.collisions[-START_ATTEMPTS:]}")
+            f"this test does not control, not a fault of the job): {self.collisions[-START_ATTEMPTS:]}"
+        )
 
     @staticmethod
     def _wait_up(proc: subprocess.Popen, ports: NodePorts, out: Path, timeout: float) -> str | None:
@@ -236,13 +293,14 @@ class LoopbackCluster:
             exited = proc.poll()
             mine = _session(proc.pid)
             listening = _listeners(set(servers.values()))
-            foreign = {name: port for name, port in servers.items()
-                       if listening.get(port, set()) - mine}
+            foreign = {name: port for name, port in servers.items() if listening.get(port, set()) - mine}
             seen_foreign = seen_foreign + 1 if foreign else 0
-            if seen_foreign >= 2:      # twice in a row: not a process of the node just born
+            if seen_foreign >= 2:  # twice in a row: not a process of the node just born
                 who = {name: sorted(listening[port] - mine, key=str) for name, port in foreign.items()}
-                return (f"port {', '.join(f'{n}={p}' for n, p in foreign.items())} already listened on by "
-                        f"another process (pid {who})")
+                return (
+                    f"port {', '.join(f'{n}={p}' for n, p in foreign.items())} already listened on by "
+                    f"another process (pid {who})"
+                )
             if exited is not None:
                 return f"exited {exited}"
             up = all(listening.get(port, set()) & mine for port in servers.values())
@@ -273,14 +331,17 @@ class LoopbackCluster:
 
     def wait_for_cpus(self, cpus: float, timeout: float = 90) -> None:
         """Until the cluster's alive nodes offer ``cpus`` CPUs (asked by a driver of its own)."""
-        code = ("import ray, sys, time\n"
-                f"ray.init(address='{self.address}', logging_level='ERROR')\n"
-                f"t0 = time.monotonic()\n"
-                f"while ray.cluster_resources().get('CPU', 0) != {cpus}:\n"
-                f"    assert time.monotonic() - t0 < {timeout}, ray.cluster_resources()\n"
-                "    time.sleep(0.5)\n")
-        subprocess.run([sys.executable, "-c", code], env=NODE_ENV, check=True, timeout=timeout + 30,
-                       capture_output=True)
+        code = (
+            "import ray, sys, time\n"
+            f"ray.init(address='{self.address}', logging_level='ERROR')\n"
+            f"t0 = time.monotonic()\n"
+            f"while ray.cluster_resources().get('CPU', 0) != {cpus}:\n"
+            f"    assert time.monotonic() - t0 < {timeout}, ray.cluster_resources()\n"
+            "    time.sleep(0.5)\n"
+        )
+        subprocess.run(
+            [sys.executable, "-c", code], env=NODE_ENV, check=True, timeout=timeout + 30, capture_output=True
+        )
 
     @staticmethod
     def kill(proc: subprocess.Popen) -> list[int]:
@@ -303,14 +364,20 @@ class LoopbackCluster:
 
     def launcher(self, *args: str) -> subprocess.Popen:
         """``launch.py train ARGS`` in its own process group (a driver of this cluster)."""
-        proc = subprocess.Popen([sys.executable, str(ROOT / "launch.py"), "train", *args,
-                                 "--no-dashboard", "--quiet"], cwd=ROOT, env=NODE_ENV, text=True,
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+        proc = subprocess.Popen(
+            [sys.executable, str(ROOT / "launch.py"), "train", *args, "--no-dashboard", "--quiet"],
+            cwd=ROOT,
+            env=NODE_ENV,
+            text=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            start_new_session=True,
+        )
         self.drivers.append(proc)
         return proc
 
     def shutdown(self) -> None:
-        for proc in self.drivers:   # a launcher left by a failed test first
+        for proc in self.drivers:  # a launcher left by a failed test first
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait(30)
@@ -363,20 +430,43 @@ def test_a_job_survives_the_loss_of_its_worker_node_its_head_and_its_launcher(cl
     out, epochs = tmp_path / "job", 24
     cluster.worker(3)
     cluster.wait_for_cpus(3)
-    p = cluster.launcher("--address", cluster.address, "--method", "rl-scratch", "--patients", "adult#001",
-                 "--preset", "smoke", "--epochs", str(epochs), "--set", "test_every=0",
-                 "--collectors", "2", "--evaluators", "1", "--out", str(out), "--reconnect-minutes", "3")
+    p = cluster.launcher(
+        "--address",
+        cluster.address,
+        "--method",
+        "rl-scratch",
+        "--patients",
+        "adult#001",
+        "--preset",
+        "smoke",
+        "--epochs",
+        str(epochs),
+        "--set",
+        "test_every=0",
+        "--collectors",
+        "2",
+        "--evaluators",
+        "1",
+        "--out",
+        str(out),
+        "--reconnect-minutes",
+        "3",
+    )
     run, group = out / "adult001" / "restart_0", out / "groups" / "g000"
     lost_at = wait_for("two epochs trained", lambda: (e := state_of(group).get("epoch", 0)) >= 2 and e, p)
 
     # the node with the learner (and its replay buffer), both collectors and the evaluator
     killed = cluster.kill(cluster.nodes[1])
-    assert len(killed) >= 5                # ray start, raylet, agents, the job's actors
-    time.sleep(3)                          # lost for a while; then a replacement joins
+    assert len(killed) >= 5  # ray start, raylet, agents, the job's actors
+    time.sleep(3)  # lost for a while; then a replacement joins
     cluster.worker(3)
-    healed = wait_for("an epoch trained after the rebuild",
-                      lambda: (st := state_of(group)).get("recoveries", 0) >= 1 and st["epoch"] >= lost_at + 2
-                      and st["epoch"], p)
+    healed = wait_for(
+        "an epoch trained after the rebuild",
+        lambda: (
+            (st := state_of(group)).get("recoveries", 0) >= 1 and st["epoch"] >= lost_at + 2 and st["epoch"]
+        ),
+        p,
+    )
 
     # the head goes, its whole process tree (GCS, its raylet); the worker node's raylet and
     # the launcher's driver end when their GCS has been gone 3 s; a new head and a new worker
@@ -384,11 +474,14 @@ def test_a_job_survives_the_loss_of_its_worker_node_its_head_and_its_launcher(cl
     assert healed < epochs - 6, "the job ran too fast to lose its head mid-run"
     cluster.kill(cluster.nodes[0])
     time.sleep(8)
-    assert p.poll() is None                # the launcher waits for its cluster
+    assert p.poll() is None  # the launcher waits for its cluster
     cluster.head()
     cluster.worker(3)
-    wait_for("two epochs trained after the new head",
-             lambda: len(records_of(run)) >= healed + 2 and state_of(group)["epoch"] >= healed + 2, p)
+    wait_for(
+        "two epochs trained after the new head",
+        lambda: len(records_of(run)) >= healed + 2 and state_of(group)["epoch"] >= healed + 2,
+        p,
+    )
 
     # the launcher dies (the cluster goes on): --resume finishes the job
     os.killpg(p.pid, signal.SIGKILL)
@@ -399,21 +492,22 @@ def test_a_job_survives_the_loss_of_its_worker_node_its_head_and_its_launcher(cl
     assert p.returncode == 0, stderr[-3000:]
 
     records = records_of(run)
-    assert [r["epoch"] for r in records] == list(range(epochs))      # every epoch once
-    assert records[:len(before)] == before                          # nothing written was changed
+    assert [r["epoch"] for r in records] == list(range(epochs))  # every epoch once
+    assert records[: len(before)] == before  # nothing written was changed
     updates = [r["updates"] for r in records]
     assert updates == sorted(updates) and updates[0] > 0
-    for e in range(epochs):                                          # checkpoints intact
+    for e in range(epochs):  # checkpoints intact
         ckpt = load_checkpoint(run / "checkpoints" / f"epoch_{e:04d}.pt")
         assert ckpt["record"]["epoch"] == e
-    assert sorted(f.name for f in (run / "checkpoints").iterdir()) == \
-        [f"epoch_{e:04d}.pt" for e in range(epochs)]
+    assert sorted(f.name for f in (run / "checkpoints").iterdir()) == [
+        f"epoch_{e:04d}.pt" for e in range(epochs)
+    ]
     recoveries = state_of(group)["recoveries"]
     assert recoveries >= 1 and records[-1]["recoveries"] == recoveries
-    assert all(r["recoveries"] >= 1 for r in records[lost_at + 1:])  # trained after the loss
+    assert all(r["recoveries"] >= 1 for r in records[lost_at + 1 :])  # trained after the loss
     summary = json.loads((out / "summary.json").read_text())
     assert summary["runs"]["adult001 restart_0"]["recoveries"] == recoveries
-    assert (out / "adult001" / "summary.json").exists()            # tested after training
+    assert (out / "adult001" / "summary.json").exists()  # tested after training
 
 
 @pytest.mark.ray
@@ -424,9 +518,28 @@ def test_a_launcher_gives_up_on_a_cluster_that_does_not_come_back(cluster, tmp_p
     out = tmp_path / "job"
     cluster.worker(2)
     cluster.wait_for_cpus(2)
-    p = cluster.launcher("--address", cluster.address, "--method", "rl-scratch", "--patients", "adult#001",
-                 "--preset", "smoke", "--epochs", "200", "--set", "test_every=0", "--collectors", "1",
-                 "--evaluators", "1", "--out", str(out), "--reconnect-minutes", "0.2")
+    p = cluster.launcher(
+        "--address",
+        cluster.address,
+        "--method",
+        "rl-scratch",
+        "--patients",
+        "adult#001",
+        "--preset",
+        "smoke",
+        "--epochs",
+        "200",
+        "--set",
+        "test_every=0",
+        "--collectors",
+        "1",
+        "--evaluators",
+        "1",
+        "--out",
+        str(out),
+        "--reconnect-minutes",
+        "0.2",
+    )
     group = out / "groups" / "g000"
     wait_for("an epoch trained", lambda: state_of(group).get("epoch", 0) >= 1, p)
     cluster.kill(cluster.nodes[0])
@@ -437,7 +550,7 @@ def test_a_launcher_gives_up_on_a_cluster_that_does_not_come_back(cluster, tmp_p
     assert last.startswith("error: no Ray cluster at") and f"--resume {out}" in last
     assert "Traceback" not in stderr
     assert state_of(group)["epoch"] >= 1 and len(records_of(out / "adult001" / "restart_0")) >= 1
-    assert (out / "job.json").exists() and not (out / ".launcher.lock").read_text()   # lock released
+    assert (out / "job.json").exists() and not (out / ".launcher.lock").read_text()  # lock released
 
 
 @pytest.mark.ray
@@ -453,10 +566,30 @@ def test_a_job_that_loses_capacity_fits_itself_to_the_node_left(tmp_path):
         c.worker(1)
         c.wait_for_cpus(2)
         out, epochs = tmp_path / "job", 12
-        p = c.launcher("--address", c.address, "--method", "rl-scratch", "--patients", "adult#001",
-                       "--preset", "smoke", "--epochs", str(epochs), "--set", "test_every=0",
-                       "--collectors", "2", "--evaluators", "1", "--out", str(out),
-                       "--stall-seconds", "20", "--wait-minutes", "2")
+        p = c.launcher(
+            "--address",
+            c.address,
+            "--method",
+            "rl-scratch",
+            "--patients",
+            "adult#001",
+            "--preset",
+            "smoke",
+            "--epochs",
+            str(epochs),
+            "--set",
+            "test_every=0",
+            "--collectors",
+            "2",
+            "--evaluators",
+            "1",
+            "--out",
+            str(out),
+            "--stall-seconds",
+            "20",
+            "--wait-minutes",
+            "2",
+        )
         run, group = out / "adult001" / "restart_0", out / "groups" / "g000"
         wait_for("the first checkpoint", lambda: state_of(group).get("epoch", 0) >= 1, p)
         c.kill(c.nodes[1])
@@ -499,7 +632,7 @@ def test_a_start_that_collides_on_a_port_is_tried_again_on_fresh_ports(caplog):
         assert len(logged) == 2 and head_why in logged[0] and worker_why in logged[1], logged
         assert "try 1 of 3" in logged[0] and "trying again on fresh ports" in logged[0]
 
-        with pytest.raises(AssertionError, match="No such option"):   # not a collision
+        with pytest.raises(AssertionError, match="No such option"):  # not a collision
             c.worker(1, "--no-such-option")
         assert len(c.collisions) == 2
     finally:
@@ -509,16 +642,20 @@ def test_a_start_that_collides_on_a_port_is_tried_again_on_fresh_ports(caplog):
 def test_a_collision_is_told_from_another_failure():
     """Ray's words for a port taken (as in issue 38's failure) and, where its output has
     none, a port of the failed node that another process still holds."""
-    bug = ("ValueError: Ray component dashboard_agent_http is trying to use a port number 37109 that is "
-           "used by other components.")
+    bug = (
+        "ValueError: Ray component dashboard_agent_http is trying to use a port number 37109 that is "
+        "used by other components."
+    )
     assert collision_in(f"Traceback (most recent call last):\n  ...\n{bug}\n") == bug
     assert collision_in("Exception: The current node timed out during startup.") is None
     block = ALLOCATOR.block()
     try:
         ports = NodePorts.from_block(block)
         assert held_by_others(ports) is None
-        with socket.socket() as s:      # bound, not listening: no listener to see, but held
+        with socket.socket() as s:  # bound, not listening: no listener to see, but held
             s.bind(("127.0.0.1", ports.object_manager))
-            assert held_by_others(ports) == f"port object_manager={ports.object_manager} held by another process"
+            assert (
+                held_by_others(ports) == f"port object_manager={ports.object_manager} held by another process"
+            )
     finally:
         block.release()

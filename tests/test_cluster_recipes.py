@@ -1,5 +1,6 @@
 """The cluster recipes (docs/cluster.md): the KubeRay RayJob manifest parses and holds what the
 job needs, and every ``launch.py`` command of the doc parses with the real command line."""
+
 import re
 import shlex
 from pathlib import Path
@@ -42,7 +43,7 @@ def test_the_rayjob_runs_the_train_command_on_the_cluster_it_makes(job):
     claims = {v["name"] for v in head["volumes"] if "persistentVolumeClaim" in v}
     mounts = {m["mountPath"]: m["name"] for c in head["containers"] for m in c["volumeMounts"]}
     root = next(p for p in mounts if args.out.startswith(p + "/"))
-    assert mounts[root] in claims          # the job's folder outlives the cluster
+    assert mounts[root] in claims  # the job's folder outlives the cluster
     assert spec["shutdownAfterJobFinishes"] is True and spec["submissionMode"] == "K8sJobMode"
     assert spec["rayClusterSpec"]["authOptions"]["mode"] == "token"
     assert isinstance(spec["ttlSecondsAfterFinished"], int) and isinstance(spec["activeDeadlineSeconds"], int)
@@ -55,7 +56,7 @@ def test_the_image_the_ray_version_and_the_pods(job):
     pin = re.search(r'"ray\[default\]==([0-9.]+)"', (ROOT / "pyproject.toml").read_text()).group(1)
     assert spec["rayVersion"] == pin == ray.__version__
     dockerfile = (ROOT / "docker" / "Dockerfile").read_text()
-    assert "COPY launch.py /app/" in dockerfile       # the entrypoint's file in the image
+    assert "COPY launch.py /app/" in dockerfile  # the entrypoint's file in the image
     images = set()
     for name, group in _pods(job):
         pod = group["template"]["spec"]
@@ -69,9 +70,12 @@ def test_the_image_the_ray_version_and_the_pods(job):
             req, lim = c["resources"]["requests"], c["resources"]["limits"]
             assert float(req["cpu"]) <= float(lim["cpu"]) and req["memory"] == lim["memory"], name
         assert all(isinstance(v, str) for v in group["rayStartParams"].values()), name
-    assert len(images) == 1                            # head and workers: the same image
+    assert len(images) == 1  # head and workers: the same image
     assert spec["headGroupSpec"]["rayStartParams"]["num-cpus"] == "0"
-    ports = {p["name"]: p["containerPort"] for p in spec["headGroupSpec"]["template"]["spec"]["containers"][0]["ports"]}
+    ports = {
+        p["name"]: p["containerPort"]
+        for p in spec["headGroupSpec"]["template"]["spec"]["containers"][0]["ports"]
+    }
     assert ports == {"gcs-server": 6379, "dashboard": 8265, "client": 10001}
     for g in spec["workerGroupSpecs"]:
         assert g["minReplicas"] <= g["replicas"] <= g["maxReplicas"]
@@ -86,7 +90,7 @@ def _commands(doc):
         for line in block.replace("\\\n", " ").splitlines():
             line = line.split(" #")[0].strip()
             if "python launch.py " in line:
-                out.append(shlex.split(line[line.index("python launch.py "):])[2:])
+                out.append(shlex.split(line[line.index("python launch.py ") :])[2:])
     return out
 
 
@@ -95,6 +99,6 @@ def test_every_launch_command_of_the_cluster_doc_parses():
     assert len(commands) >= 4
     for argv in commands:
         args = _parse(argv)
-        assert args.address is not None, argv              # every one joins a cluster
+        assert args.address is not None, argv  # every one joins a cluster
     submitted = [a for a in commands if "--preset" in a and "smoke" in a]
-    assert submitted and _parse(submitted[0]).out.startswith("/")   # absolute: on the head
+    assert submitted and _parse(submitted[0]).out.startswith("/")  # absolute: on the head

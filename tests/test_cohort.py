@@ -1,4 +1,5 @@
 """The cohort generator and the steady-state solver (glucorl.cohort, `glucorl cohort`)."""
+
 import csv
 import hashlib
 import io
@@ -76,8 +77,14 @@ def test_fit_shrinks_the_correlations():
         assert 0 < f.shrinkage < 1
         assert np.linalg.eigvalsh(f.correlation).min() > 0
         assert np.allclose(np.diag(f.correlation), 1.0)
-        assert f.constants == {"HEb": 0.6, "f": 0.9, "ke1": 0.0005, "ke2": 339.0, "Fsnc": 1.0,
-                               "dosekempt": 90000.0}
+        assert f.constants == {
+            "HEb": 0.6,
+            "f": 0.9,
+            "ke1": 0.0005,
+            "ke2": 339.0,
+            "Fsnc": 1.0,
+            "dosekempt": 90000.0,
+        }
 
 
 def test_sample_is_a_valid_steady_patients_file(drawn):
@@ -116,8 +123,9 @@ def test_same_seed_same_file_other_seed_other_file(drawn, tmp_path, capsys):
     """The CLI writes the file of cohort.sample, byte for byte, and the record of its rejected
     draws beside it; another seed another file."""
     out = tmp_path / "c.csv"
-    rc, stdout, err = run_main(["cohort", "sample", "--group", "child", "--n", N, "--seed", 0,
-                                "--out", out], capsys)
+    rc, stdout, err = run_main(
+        ["cohort", "sample", "--group", "child", "--n", N, "--seed", 0, "--out", out], capsys
+    )
     assert rc == 0, err
     assert out.read_bytes() == drawn.text.encode()
     rejected = tmp_path / "c.rejected.csv"
@@ -155,8 +163,25 @@ def test_cli_writes_the_rejected_record(drawn_bb, tmp_path, capsys):
     """--screen ideal-bb gives the old screen's file; the record has one line per rejected
     draw (its number, seed, check, figure, bound) and with the kept draws numbers 1..drawn."""
     out, rec = tmp_path / "c.csv", tmp_path / "why.csv"
-    rc, stdout, err = run_main(["cohort", "sample", "--group", "child", "--n", N, "--seed", 0,
-                                "--screen", "ideal-bb", "--rejected", rec, "--out", out], capsys)
+    rc, stdout, err = run_main(
+        [
+            "cohort",
+            "sample",
+            "--group",
+            "child",
+            "--n",
+            N,
+            "--seed",
+            0,
+            "--screen",
+            "ideal-bb",
+            "--rejected",
+            rec,
+            "--out",
+            out,
+        ],
+        capsys,
+    )
     assert rc == 0, err
     assert out.read_bytes() == drawn_bb.text.encode()
     lines = list(csv.DictReader(io.StringIO(rec.read_text())))
@@ -188,15 +213,15 @@ def test_screen_rejects_out_of_range_draws_with_the_reason():
     ok = _fundamental("child#002")
     cases = [
         ok,
-        ok | {"Gb": 200.0},                        # fasting BG out of range
-        ok | {"BW": 80.0},                         # weight (and basal) out of range
-        ok | {"EGPb": 0.9},                        # EGPb < Fsnc: no basal state
-        ok | {"kmin": 0.1},                        # kmin > kmax
+        ok | {"Gb": 200.0},  # fasting BG out of range
+        ok | {"BW": 80.0},  # weight (and basal) out of range
+        ok | {"EGPb": 0.9},  # EGPb < Fsnc: no basal state
+        ok | {"kmin": 0.1},  # kmin > kmax
     ]
     got = cohort.screen(cases, "child", [5] * len(cases))
     assert got[0] == []
     assert [(f.check, f.quantity) for f in got[1]] == [("range", "renal"), ("range", "Gb")]
-    gb = got[1][1]                                 # (at 200 mg/dL, Gpb = Gb·Vg > ke2 too)
+    gb = got[1][1]  # (at 200 mg/dL, Gpb = Gb·Vg > ke2 too)
     assert gb.value == 200.0 and "Gb 200" in gb.text
     lo, hi = cohort.limits("child")["Gb"]
     assert gb.bound == f"[{lo:.4g}, {hi:.4g}] mg/dL"
@@ -213,9 +238,11 @@ def test_screen_bg_floor_and_ceiling_under_basal():
     gb = patients.table().get("child#002").params["Gb"]
     tight = cohort.ScreenBounds(days=1, bg_floor=gb + 1.0, bg_ceiling=gb + 20.0)
     (fails,) = cohort.screen([ok], "child", [5], tight)
-    assert [(f.check, f.quantity) for f in fails] == [("basal-only day", "BG min"),
-                                                      ("basal-only day", "BG max")]
-    assert fails[0].value == pytest.approx(gb, abs=1e-6)       # the fasting BG at midnight
+    assert [(f.check, f.quantity) for f in fails] == [
+        ("basal-only day", "BG min"),
+        ("basal-only day", "BG max"),
+    ]
+    assert fails[0].value == pytest.approx(gb, abs=1e-6)  # the fasting BG at midnight
     assert fails[1].value > gb + 20.0 and "basal rate only" in fails[1].text
     assert cohort.screen([ok], "child", [5], cohort.ScreenBounds(days=1)) == [[]]
     assert cohort.steady_failures(ok)[1] == []
@@ -234,6 +261,7 @@ def test_screen_rejects_an_x0_that_is_not_steady(monkeypatch):
     assert [(f.check, f.quantity) for f in fails] == [("steady state", "residual")]
     assert fails[0].value > cohort.ScreenBounds().steady_tolerance
     from glucorl.evaluation import TERMINATION_HIGH
+
     assert cohort.ScreenBounds().bg_ceiling == TERMINATION_HIGH
     with pytest.raises(cohort.CohortError, match="checked_from"):
         cohort.ScreenBounds(days=1, checked_from=1)
@@ -255,13 +283,20 @@ def test_sample_counts_a_rejected_draw(monkeypatch):
             calls.append(int(seeds[0]))
         return out
 
-    monkeypatch.setattr(cohort.sampling, "screen", first_rejected)   # the name the generator calls
+    monkeypatch.setattr(cohort.sampling, "screen", first_rejected)  # the name the generator calls
     s = cohort.sample("adult", 1, seed=3)
     assert s.rejected[0] == cohort.Rejection(1, calls[0], (forced,))
     assert s.drawn == 1 + len(s.rejected) and s.reject_counts()["range"]["Gb"] >= 1
     assert len(s.rows) == 1 and s.kept == [s.drawn]
     assert list(csv.reader(io.StringIO(s.rejected_csv())))[1] == [
-        "1", str(calls[0]), "range", "Gb", "200", "[1, 2] mg/dL", "forced"]
+        "1",
+        str(calls[0]),
+        "range",
+        "Gb",
+        "200",
+        "[1, 2] mg/dL",
+        "forced",
+    ]
 
 
 def test_bad_sample_arguments():
@@ -289,10 +324,10 @@ def _user_file(tmp_path, rows, drop=()):
 
 
 def test_steady_resolves_an_edited_file(tmp_path, capsys):
-    rows = _table_rows()[10:12]                    # adult#001, adult#002
+    rows = _table_rows()[10:12]  # adult#001, adult#002
     for r in rows:
         r["Name"] = r["Name"].replace("#", "#u")
-    rows[1]["Vg"] = "2.2"                           # fasting BG Gs/Vg no longer Gb
+    rows[1]["Vg"] = "2.2"  # fasting BG Gs/Vg no longer Gb
     rows[1]["k1"] = str(1.2 * float(rows[1]["k1"]))  # x0 no longer steady
     src = _user_file(tmp_path, rows)
     with pytest.raises(patients.PatientFileError, match="cohort steady"):
@@ -303,7 +338,7 @@ def test_steady_resolves_an_edited_file(tmp_path, capsys):
     got = patients.parse_patients(out.read_text())
     a, b = got["adult#u001"], got["adult#u002"]
     assert "adult#u001: already steady" in stdout
-    assert a.init_state == patients.table().get("adult#001").init_state      # cells kept as written
+    assert a.init_state == patients.table().get("adult#001").init_state  # cells kept as written
     assert b.params["Gb"] == patients.table().get("adult#002").params["Gb"]
     assert b.params["Gpb"] == pytest.approx(b.params["Gb"] * 2.2, rel=1e-14)
     assert b.params["u2ss"] == patients.table().get("adult#002").params["u2ss"]
@@ -315,7 +350,7 @@ def test_steady_resolves_an_edited_file(tmp_path, capsys):
 
 
 def test_steady_without_basal_targets_keeps_kp1_and_vm0(tmp_path, capsys):
-    rows = _table_rows()[12:13]                    # adult#003
+    rows = _table_rows()[12:13]  # adult#003
     rows[0]["Name"] = "mine"
     rows[0]["group"] = "adult"
     rows[0]["kp1"] = str(float(rows[0]["kp1"]) * 1.1)
@@ -331,27 +366,29 @@ def test_steady_without_basal_targets_keeps_kp1_and_vm0(tmp_path, capsys):
 
 
 def test_steady_from_clearance(tmp_path, capsys):
-    rows = _table_rows()[13:14]                    # adult#004
+    rows = _table_rows()[13:14]  # adult#004
     rows[0]["Name"] = "adult#u004"
     src = _user_file(tmp_path, rows)
     out = tmp_path / "out.csv"
-    rc, stdout, err = run_main(["cohort", "steady", "--in", src, "--out", out, "--from-clearance"],
-                               capsys)
+    rc, stdout, err = run_main(["cohort", "steady", "--in", src, "--out", out, "--from-clearance"], capsys)
     assert rc == 0, err
     p = patients.parse_patients(out.read_text())["adult#u004"]
     assert p.params["m2"] == pytest.approx(cohort.insulin_rates(p.params)["m2"], rel=1e-14)
     assert "m2" in stdout and "u2ss" in stdout
 
 
-@pytest.mark.parametrize("argv, needles", [
-    (["--group", "elder"], ("elder", "--group")),
-    (["--group", "adult", "--n", "0"], ("--n",)),
-    (["--group", "adult", "--out", "afile/x.csv"], ("does not exist",)),
-    (["--group", "adult", "--out", "."], ("is a folder",)),
-    (["--group", "adult", "--screen", "bb"], ("--screen", "ideal-bb")),
-    (["--group", "adult", "--rejected", "."], ("is a folder",)),
-    (["--group", "adult", "--rejected", "c.csv"], ("--rejected", "is the --out file")),
-])
+@pytest.mark.parametrize(
+    "argv, needles",
+    [
+        (["--group", "elder"], ("elder", "--group")),
+        (["--group", "adult", "--n", "0"], ("--n",)),
+        (["--group", "adult", "--out", "afile/x.csv"], ("does not exist",)),
+        (["--group", "adult", "--out", "."], ("is a folder",)),
+        (["--group", "adult", "--screen", "bb"], ("--screen", "ideal-bb")),
+        (["--group", "adult", "--rejected", "."], ("is a folder",)),
+        (["--group", "adult", "--rejected", "c.csv"], ("--rejected", "is the --out file")),
+    ],
+)
 def test_cli_bad_input_one_line(argv, needles, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "afile").write_text("x")
@@ -367,7 +404,8 @@ def test_cli_steady_bad_input(tmp_path, capsys):
     bad.write_text("Name,BW\nx,1\n")
     rc, _, err = run_main(["cohort", "steady", "--in", bad, "--out", tmp_path / "o.csv"], capsys)
     assert_one_line_error(rc, err, "missing column")
-    rc, _, err = run_main(["cohort", "steady", "--in", tmp_path / "none.csv",
-                           "--out", tmp_path / "o.csv"], capsys)
+    rc, _, err = run_main(
+        ["cohort", "steady", "--in", tmp_path / "none.csv", "--out", tmp_path / "o.csv"], capsys
+    )
     assert_one_line_error(rc, err, "cannot read")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.csv"]

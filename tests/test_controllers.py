@@ -5,6 +5,7 @@ minute) and, where a known CGM is needed, writes it as the newest entry of the C
 (what ``sim.last("cgm")`` returns and the controllers read). Expected doses are computed
 from the package's CSV tables read independently here.
 """
+
 import csv
 import math
 from pathlib import Path
@@ -29,14 +30,15 @@ def _csv(name):
 
 BB = {r["patient"]: (float(r["CR"]), float(r["CF"])) for r in _csv("bb_params.csv")}
 PID_GAINS = {r["patient"]: tuple(float(r[k]) for k in ("kp", "ki", "kd")) for r in _csv("pid_gains.csv")}
-PIDMA_GAINS = {r["patient"]: tuple(float(r[k]) for k in ("kp", "ki", "kd"))
-               for r in _csv("pid_ma_gains.csv")}
+PIDMA_GAINS = {r["patient"]: tuple(float(r[k]) for k in ("kp", "ki", "kd")) for r in _csv("pid_ma_gains.csv")}
 BASAL = {r["Name"]: float(r["u2ss"]) * float(r["BW"]) / 6000.0 for r in _csv("vpatient_params.csv")}
 
 
 def make_sim(names, meals, seeds=None):
     seeds = list(range(len(names))) if seeds is None else seeds
-    return Simulator(patient_table.table().rows(names), seeds, SimConfig(sensor="none", meals="none"), days=1, meals=meals)
+    return Simulator(
+        patient_table.table().rows(names), seeds, SimConfig(sensor="none", meals="none"), days=1, meals=meals
+    )
 
 
 def set_cgm(sim, values):
@@ -51,11 +53,11 @@ def basal(names):
 
 
 def close(a, b, tol=1e-12):
-    np.testing.assert_allclose(np.asarray(a, dtype=float), np.asarray(b, dtype=float),
-                               rtol=tol, atol=tol)
+    np.testing.assert_allclose(np.asarray(a, dtype=float), np.asarray(b, dtype=float), rtol=tol, atol=tol)
 
 
 # ---------------------------------------------------------------------------- basal
+
 
 def test_basal_controller_returns_u2ss_bw_over_6000():
     names = ["adult#001", "child#001", "adolescent#002"]
@@ -73,17 +75,18 @@ def test_basal_controller_returns_u2ss_bw_over_6000():
 
 # ---------------------------------------------------------------------------- BB
 
+
 def test_bb_doses_basal_plus_bolus_over_5_for_the_meal_of_the_previous_step():
     names = ["adult#001", "child#001"]
     sim = make_sim(names, [[(2, 50.0)], [(4, 30.0)]])
     c = BBController(sim)
     assert c.name == "bb"
-    u0 = c.act(sim)                        # nothing eaten yet: basal only
+    u0 = c.act(sim)  # nothing eaten yet: basal only
     close(u0, basal(names))
     sim.step(u0)
-    close(sim.last("meal") * M, [50.0, 30.0])   # the meal was reported in this step
-    cgm = sim.last("cgm").numpy().copy()   # the real (noise-free) CGM of the step
-    assert cgm[0] < 140 < cgm[1]           # a negative and a positive correction
+    close(sim.last("meal") * M, [50.0, 30.0])  # the meal was reported in this step
+    cgm = sim.last("cgm").numpy().copy()  # the real (noise-free) CGM of the step
+    assert cgm[0] < 140 < cgm[1]  # a negative and a positive correction
     u1 = c.act(sim)
     cr, cf = np.array([BB[n] for n in names]).T
     bolus = np.array([50.0, 30.0]) / cr + (cgm - 140) / cf
@@ -95,7 +98,7 @@ def test_bb_doses_basal_plus_bolus_over_5_for_the_meal_of_the_previous_step():
         assert BB[n][0] == pytest.approx(500 / tdi[n], rel=2e-3)
         assert BB[n][1] == pytest.approx(1800 / tdi[n], rel=2e-3)
     sim.step(u1)
-    set_cgm(sim, 250.0)                    # high, but no meal in this step: basal only
+    set_cgm(sim, 250.0)  # high, but no meal in this step: basal only
     close(c.act(sim), basal(names))
 
 
@@ -127,10 +130,14 @@ def test_bb_correction_cooldown_only_counts_given_boluses():
     sim = make_sim(names, [[(12, 20.0), (22, 20.0)]])
     c = BBController(sim)
     cr, cf = BB["adult#001"]
-    for t, expect in [(0, 0.0), (5, 0.0), (10, 0.0),
-                      (15, 20.0 / cr + 60.0 / cf),  # first correction (no meal before)
-                      (20, 0.0),
-                      (25, 20.0 / cr)]:             # in the cooldown
+    for t, expect in [
+        (0, 0.0),
+        (5, 0.0),
+        (10, 0.0),
+        (15, 20.0 / cr + 60.0 / cf),  # first correction (no meal before)
+        (20, 0.0),
+        (25, 20.0 / cr),
+    ]:  # in the cooldown
         assert int(sim.t[0]) == t
         set_cgm(sim, 200.0)
         u = c.act(sim)
@@ -145,8 +152,8 @@ def test_bb_hypo_with_small_meal_gives_no_bolus():
     sim.step(c.act(sim))
     set_cgm(sim, 60.0)
     cr, cf = np.array([BB[n] for n in names]).T
-    assert np.all(10.0 / cr - 80.0 / cf < 0)     # the rule gives a negative bolus
-    close(c.act(sim), basal(names))              # clamped at 0: basal only
+    assert np.all(10.0 / cr - 80.0 / cf < 0)  # the rule gives a negative bolus
+    close(c.act(sim), basal(names))  # clamped at 0: basal only
     # exactly at target: no correction either way
     sim2 = make_sim(names, [[(1, 10.0)]] * 2)
     c2 = BBController(sim2)
@@ -165,7 +172,7 @@ def _paper_bb_errors(n_rows, meal_steps, seeds=None):
     cr = BB["adult#001"][0]
     errs = []
     while int(sim.t[0]) <= 5 * max(meal_steps) + 5:
-        set_cgm(sim, 140.0)                      # no correction: bolus = carbs·(1+err)/CR
+        set_cgm(sim, 140.0)  # no correction: bolus = carbs·(1+err)/CR
         u = c.act(sim)
         if int(sim.t[0]) // 5 - 1 in meal_steps:
             bolus = ((u - sim.basal) * M).numpy()
@@ -177,13 +184,13 @@ def _paper_bb_errors(n_rows, meal_steps, seeds=None):
 
 
 def test_noisy_bb_carb_errors_and_missed_boluses_have_the_scripts_rates():
-    err = _paper_bb_errors(5000, [0, 2, 3, 7])   # 20,000 meal boluses
+    err = _paper_bb_errors(5000, [0, 2, 3, 7])  # 20,000 meal boluses
     missed = np.isnan(err)
     assert missed.mean() == pytest.approx(0.05, abs=0.01)
     e = err[~missed]
     assert e.std() == pytest.approx(0.2, abs=0.01)
     assert abs(e.mean()) < 0.01
-    assert np.mean(np.abs(e) < 0.2) == pytest.approx(0.683, abs=0.02)   # Gaussian
+    assert np.mean(np.abs(e) < 0.2) == pytest.approx(0.683, abs=0.02)  # Gaussian
     # fresh draws per step: errors of one row at two minutes are uncorrelated
     a, b = err[0], err[1]
     ok = ~np.isnan(a) & ~np.isnan(b)
@@ -196,15 +203,32 @@ def test_noisy_bb_draws_depend_only_on_seed_and_minute():
     seeds = [100, 101, 102, 103, 104, 105]
     alone = _paper_bb_errors(6, [0, 3], seeds)
     again = _paper_bb_errors(6, [0, 3], seeds)
-    np.testing.assert_array_equal(alone, again)          # reproducible
+    np.testing.assert_array_equal(alone, again)  # reproducible
     assert len(np.unique(np.round(alone[~np.isnan(alone)], 12))) == (~np.isnan(alone)).sum()
     # inside a bigger, shuffled batch with other patients and meals
-    big_names = ["child#001", "adult#001", "adult#001", "adolescent#003", "adult#001",
-                 "adult#001", "child#001", "adult#001", "adult#001"]
+    big_names = [
+        "child#001",
+        "adult#001",
+        "adult#001",
+        "adolescent#003",
+        "adult#001",
+        "adult#001",
+        "child#001",
+        "adult#001",
+        "adult#001",
+    ]
     big_seeds = [105, 103, 100, 7, 105, 101, 100, 104, 102]
-    big_meals = [[(2, 40.0)], [(2, 50.0), (17, 50.0)], [(2, 50.0), (17, 50.0)], [(9, 30.0)],
-                 [(2, 50.0), (17, 50.0)], [(2, 50.0), (17, 50.0)], [(17, 20.0)],
-                 [(2, 50.0), (17, 50.0)], [(2, 50.0), (17, 50.0)]]
+    big_meals = [
+        [(2, 40.0)],
+        [(2, 50.0), (17, 50.0)],
+        [(2, 50.0), (17, 50.0)],
+        [(9, 30.0)],
+        [(2, 50.0), (17, 50.0)],
+        [(2, 50.0), (17, 50.0)],
+        [(17, 20.0)],
+        [(2, 50.0), (17, 50.0)],
+        [(2, 50.0), (17, 50.0)],
+    ]
     sim = make_sim(big_names, big_meals, big_seeds)
     c = make_controller("bb-noisy", sim)
     cr = BB["adult#001"][0]
@@ -230,6 +254,7 @@ def test_paper_bb_is_the_ideal_bb_without_randomness():
 
 
 # ---------------------------------------------------------------------------- PID
+
 
 def _pid_expected(gains, cgms, setpoint=140.0, basal=0.0, floor=True, prev0=0.0):
     """The PID law as the authors' pid.py: previous error 0 at reset, basal added (prev0=None:
@@ -258,7 +283,7 @@ def test_pid_law_setpoint_140_basal_added_gains_and_clamp():
         u = c.act(sim)
         close(u, expect[k])
         sim.step(u)
-    assert np.any(expect == 0) and np.all(expect[:2] > 0)   # the clamp was exercised
+    assert np.any(expect == 0) and np.all(expect[:2] > 0)  # the clamp was exercised
     # at the setpoint on a fresh controller: exactly the basal rate
     sim2 = make_sim(names, [[], []])
     set_cgm(sim2, 140.0)
@@ -275,8 +300,7 @@ def test_pid_tuning_form_has_setpoint_120_no_basal_and_no_first_derivative():
     c = make_controller("pid-tuning", sim)
     assert c.name == "pid-tuning"
     cgms = [200.0, 250.0, 100.0, 130.0]
-    expect = np.array([_pid_expected(PID_GAINS[n], cgms, setpoint=120.0, prev0=None)
-                       for n in names]).T
+    expect = np.array([_pid_expected(PID_GAINS[n], cgms, setpoint=120.0, prev0=None) for n in names]).T
     paper = np.array([_pid_expected(PID_GAINS[n], cgms, basal=BASAL[n]) for n in names]).T
     for k, g in enumerate(cgms):
         set_cgm(sim, g)
@@ -304,9 +328,10 @@ def test_pid_reset_clears_integral_and_derivative():
         sim.step(c.act(sim))
     set_cgm(sim, 200.0)
     first = np.array([_pid_expected(PID_GAINS[n], [200.0], basal=BASAL[n]) for n in names])[:, 0]
-    cont = np.array([_pid_expected(PID_GAINS[n], [250.0, 300.0, 280.0, 200.0], basal=BASAL[n])[-1]
-                     for n in names])
-    c.reset(sim, torch.tensor([1]))          # row 1 starts afresh, row 0 goes on
+    cont = np.array(
+        [_pid_expected(PID_GAINS[n], [250.0, 300.0, 280.0, 200.0], basal=BASAL[n])[-1] for n in names]
+    )
+    c.reset(sim, torch.tensor([1]))  # row 1 starts afresh, row 0 goes on
     close(c.act(sim), [cont[0], first[1]])
     c.reset(sim)
     close(c.act(sim), first)
@@ -314,6 +339,7 @@ def test_pid_reset_clears_integral_and_derivative():
 
 
 # ---------------------------------------------------------------------------- PID-MA
+
 
 def _pidma_run(names, meals, cgm_of_t, steps):
     """Run PIDMAController over ``steps`` steps with CGM set per step; returns (t, u) per step
@@ -330,17 +356,18 @@ def _pidma_run(names, meals, cgm_of_t, steps):
         cgms.append(cgm)
         us.append(u.numpy().copy())
         sim.step(u)
-    pid = np.array([_pid_expected(PIDMA_GAINS[n], cgms, basal=BASAL[n], floor=False)
-                    for n in names]).T
+    pid = np.array([_pid_expected(PIDMA_GAINS[n], cgms, basal=BASAL[n], floor=False) for n in names]).T
     return ts, np.array(us), pid
 
 
 def test_pidma_announces_the_bolus_in_the_step_that_ends_at_the_meal():
     names = ["adult#001", "child#001", "adult#001", "child#001"]
-    meals = [[(23, 40.0)],                 # step (20,25]: announced at t=20
-             [(20, 30.0)],                 # starts at 20: announced in (15,20], i.e. at t=15
-             [(25, 40.0)],                 # at t=20
-             [(26, 30.0)]]                 # at t=25
+    meals = [
+        [(23, 40.0)],  # step (20,25]: announced at t=20
+        [(20, 30.0)],  # starts at 20: announced in (15,20], i.e. at t=15
+        [(25, 40.0)],  # at t=20
+        [(26, 30.0)],
+    ]  # at t=25
     at = {0: 20, 1: 15, 2: 20, 3: 25}
     grams = {0: 40.0, 1: 30.0, 2: 40.0, 3: 30.0}
     sim = make_sim(names, meals)
@@ -349,12 +376,13 @@ def test_pidma_announces_the_bolus_in_the_step_that_ends_at_the_meal():
     for r, n in enumerate(names):
         cr, cf = BB[n]
         for k, t in enumerate(ts):
-            bolus = grams[r] / cr + 10.0 / cf if t == at[r] else 0.0   # first meal corrects
+            bolus = grams[r] / cr + 10.0 / cf if t == at[r] else 0.0  # first meal corrects
             close(us[k, r], max(0.0, pid[k, r] + bolus / M))
     # the PID part uses pid_ma_gains.csv, not pid_gains.csv
     assert PIDMA_GAINS["child#001"] != PID_GAINS["child#001"]
-    assert not math.isclose(pid[0, 1], _pid_expected(PID_GAINS["child#001"], [150.0],
-                                                      basal=BASAL["child#001"])[0])
+    assert not math.isclose(
+        pid[0, 1], _pid_expected(PID_GAINS["child#001"], [150.0], basal=BASAL["child#001"])[0]
+    )
 
 
 @pytest.mark.parametrize("gap, corrects", [(180, False), (185, True)])
@@ -398,9 +426,9 @@ def test_pidma_negative_correction_lowers_the_total_but_never_below_zero():
     total = pid[k] + bolus / M
     close(us[k], np.maximum(total, 0.0))
     assert bolus[0] > 0 > bolus[1] > bolus[2]
-    assert 0.0 < us[k, 1] < pid[k, 1]          # the negative bolus lowered the rate...
-    assert total[2] < 0 and us[k, 2] == 0.0    # ...and the total is floored at 0
-    close(us[k + 1], np.maximum(pid[k + 1], 0.0))   # the next step: the PID alone
+    assert 0.0 < us[k, 1] < pid[k, 1]  # the negative bolus lowered the rate...
+    assert total[2] < 0 and us[k, 2] == 0.0  # ...and the total is floored at 0
+    close(us[k + 1], np.maximum(pid[k + 1], 0.0))  # the next step: the PID alone
 
 
 def test_pidma_tuning_is_pidma_before_the_fix():
@@ -418,9 +446,15 @@ def test_pidma_tuning_is_pidma_before_the_fix():
 
 def test_make_controller_names():
     sim = make_sim(["adult#001"], [[]])
-    for name, cls in [("basal", BasalController), ("bb", BBController), ("bb-noisy", BBController),
-                      ("pid", PIDController), ("pid-tuning", PIDController),
-                      ("pidma", PIDMAController), ("pidma-tuning", PIDMAController)]:
+    for name, cls in [
+        ("basal", BasalController),
+        ("bb", BBController),
+        ("bb-noisy", BBController),
+        ("pid", PIDController),
+        ("pid-tuning", PIDController),
+        ("pidma", PIDMAController),
+        ("pidma-tuning", PIDMAController),
+    ]:
         c = make_controller(name, sim)
         assert isinstance(c, cls) and c.name == name
     with pytest.raises(ValueError, match="valid: .*pidma"):

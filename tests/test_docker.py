@@ -12,6 +12,7 @@ The real thing is opt-in (it builds an image and starts four containers: minutes
 2-core machine): ``GLUCORL_DOCKER_TEST=1`` (``make test-docker``) runs it, after
 ``docker/dev-engine.sh`` has installed and started an engine if none answers (root on a
 Debian machine). CI (``.ci/run``: ``make test``) does not opt in."""
+
 from __future__ import annotations
 
 import json
@@ -50,6 +51,7 @@ def resolve(value: str, env: dict[str, str] | None = None) -> str:
     def one(m):
         name, default = m.group(1), m.group(3)
         return env.get(name) or (default if default is not None else "")
+
     return re.sub(r"\$\{(\w+)(:?-([^}]*))?\}", one, value).replace("$$", "$")
 
 
@@ -76,11 +78,11 @@ def test_compose_services_fit_together():
     assert "replicas" in c["services"]["ray-worker"]["deploy"]  # scalable: --scale ray-worker=N
     args = dockerfile_args()
     for name, svc in c["services"].items():
-        assert svc["environment"]["RAY_AUTH_MODE"], name           # auth mode explicit everywhere
+        assert svc["environment"]["RAY_AUTH_MODE"], name  # auth mode explicit everywhere
         assert svc["entrypoint"][:2] == ["sh", AUTH_SCRIPT], name  # the token, then the command
-        assert re.fullmatch(r"\d+(\.\d+)?[kmg]b", svc["shm_size"]), name   # /dev/shm for Ray
+        assert re.fullmatch(r"\d+(\.\d+)?[kmg]b", svc["shm_size"]), name  # /dev/shm for Ray
         assert svc["build"]["dockerfile"] == "docker/Dockerfile"
-        assert set(svc["build"]["args"]) <= set(args), name         # build args the file declares
+        assert set(svc["build"]["args"]) <= set(args), name  # build args the file declares
     assert c["services"]["launcher"]["depends_on"]["ray-head"]["condition"] == "service_healthy"
     assert c["services"]["launcher"]["user"] == "${GLUCORL_UID:-1000}:${GLUCORL_GID:-1000}"
 
@@ -94,16 +96,16 @@ def test_compose_is_secure_by_default():
     assert set(services) == {"ray-head", "ray-worker", "launcher"}
     for name, svc in services.items():
         env = svc["environment"]
-        assert resolve(env["RAY_AUTH_MODE"]) == "token", name                 # on by default
+        assert resolve(env["RAY_AUTH_MODE"]) == "token", name  # on by default
         assert resolve(env["RAY_AUTH_MODE"], {"RAY_AUTH_MODE": "disabled"}) == "disabled", name
-        assert env["RAY_AUTH_TOKEN_PATH"] == TOKEN_PATH, name                 # Ray reads the file
-        assert "RAY_AUTH_TOKEN" not in env, name                              # no token in the env
-        assert resolve(env["GLUCORL_TOKEN_OWNER"]) == "1000:1000"             # the launcher's user
+        assert env["RAY_AUTH_TOKEN_PATH"] == TOKEN_PATH, name  # Ray reads the file
+        assert "RAY_AUTH_TOKEN" not in env, name  # no token in the env
+        assert resolve(env["GLUCORL_TOKEN_OWNER"]) == "1000:1000"  # the launcher's user
         assert env["GLUCORL_TOKEN_OWNER"] == services["launcher"]["user"]
         mounts = {v.split(":")[1]: v for v in svc["volumes"]}
-        assert mounts[AUTH_SCRIPT] == f"./ray-auth.sh:{AUTH_SCRIPT}:ro", name   # not in the image
+        assert mounts[AUTH_SCRIPT] == f"./ray-auth.sh:{AUTH_SCRIPT}:ro", name  # not in the image
         assert (DOCKER / mounts[AUTH_SCRIPT].split(":")[0]).is_file()
-        writable = name == "ray-head"                                          # it alone writes
+        writable = name == "ray-head"  # it alone writes
         assert mounts["/ray-auth"] == ("ray-auth:/ray-auth" if writable else "ray-auth:/ray-auth:ro"), name
         assert svc["entrypoint"] == ["sh", AUTH_SCRIPT] + (["--create"] if writable else []), name
         # nothing reaches a container from outside but the dashboard: no host network, no
@@ -121,10 +123,12 @@ def test_compose_is_secure_by_default():
     text = (DOCKER / "docker-compose.yml").read_text()
     docker = (DOCKER / "Dockerfile").read_text()
     for src in (text, docker):
-        assert not re.search(r"\b[0-9a-f]{32,}\b", src, re.I)                  # no secret-like hex
+        assert not re.search(r"\b[0-9a-f]{32,}\b", src, re.I)  # no secret-like hex
         assert not re.search(r"RAY_AUTH_TOKEN\s*[:=]", src)
     assert "RAY_AUTH" not in docker and "auth_token" not in docker and "ray-auth" not in docker
-    allowed = [ln[1:].strip() for ln in (ROOT / ".dockerignore").read_text().splitlines() if ln.startswith("!")]
+    allowed = [
+        ln[1:].strip() for ln in (ROOT / ".dockerignore").read_text().splitlines() if ln.startswith("!")
+    ]
     assert "docker/ray-auth.sh" not in allowed and "docker" not in allowed
 
 
@@ -132,17 +136,22 @@ def test_ray_auth_script_writes_a_private_token_once_as_ray_reads_it(tmp_path):
     script = DOCKER / "ray-auth.sh"
     token = tmp_path / "vol" / "token"
     owner = (4242, 4242) if not os.getuid() else (os.getuid(), os.getgid())
-    env = {"PATH": os.environ["PATH"], "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN_PATH": str(token),
-           "GLUCORL_TOKEN_OWNER": f"{owner[0]}:{owner[1]}"}
+    env = {
+        "PATH": os.environ["PATH"],
+        "RAY_AUTH_MODE": "token",
+        "RAY_AUTH_TOKEN_PATH": str(token),
+        "GLUCORL_TOKEN_OWNER": f"{owner[0]}:{owner[1]}",
+    }
 
     def sh(*args, **extra):
-        return subprocess.run(["sh", str(script), *args], env={**env, **extra}, capture_output=True,
-                              text=True, timeout=30)
+        return subprocess.run(
+            ["sh", str(script), *args], env={**env, **extra}, capture_output=True, text=True, timeout=30
+        )
 
     # a worker or the launcher before the head made one: a clear refusal, not Ray's
     r = sh("true")
     assert r.returncode == 1 and "no token at" in r.stderr and "RAY_AUTH_MODE=disabled" in r.stderr
-    assert sh("echo", "open", RAY_AUTH_MODE="disabled").stdout == "open\n"   # an open cluster
+    assert sh("echo", "open", RAY_AUTH_MODE="disabled").stdout == "open\n"  # an open cluster
     # the head: a new token, 256 random bits in hex, 0600, the launcher's user's; then the command
     r = sh("--create", "printf", "%s|", "a b", "c")
     assert r.returncode == 0 and r.stdout == "a b|c|", r.stderr
@@ -150,7 +159,7 @@ def test_ray_auth_script_writes_a_private_token_once_as_ray_reads_it(tmp_path):
     assert re.fullmatch(r"[0-9a-f]{64}", first) and "generated a new Ray token" in r.stderr
     st = token.stat()
     assert st.st_mode & 0o777 == 0o600 and (st.st_uid, st.st_gid) == owner
-    assert [p.name for p in token.parent.iterdir()] == ["token"]             # no temp file left
+    assert [p.name for p in token.parent.iterdir()] == ["token"]  # no temp file left
     # a later start keeps it (and makes it private again); the readers pass
     token.chmod(0o644)
     r = sh("--create", "true")
@@ -160,7 +169,7 @@ def test_ray_auth_script_writes_a_private_token_once_as_ray_reads_it(tmp_path):
     # an empty file is no token: a new one
     token.write_text("")
     assert sh("--create", "true").returncode == 0 and re.fullmatch(r"[0-9a-f]{64}", token.read_text())
-    assert sh("--create").returncode == 2                                     # no command
+    assert sh("--create").returncode == 2  # no command
     # the token Ray 2.60's loader reads from RAY_AUTH_TOKEN_PATH is the file's
     from ray._raylet import AuthenticationTokenLoader
 
@@ -196,10 +205,15 @@ def test_image_installs_what_the_makefile_installs():
     pin = re.search(r"torch==([\d.]+)", make).group(1)
     args = dockerfile_args()
     assert args["TORCH_VERSION"] == pin and args["TORCH_INDEX_URL"] == "https://download.pytorch.org/whl/cpu"
-    assert args["BASE"] == "python:3.11-slim" and {"TORCH_FIND_LINKS", "PIP_INDEX", "EXTRA_CA_CERTS"} <= set(args)
+    assert args["BASE"] == "python:3.11-slim" and {"TORCH_FIND_LINKS", "PIP_INDEX", "EXTRA_CA_CERTS"} <= set(
+        args
+    )
     # torch first, alone (--no-deps) from the CPU source, then everything else under a constraint
-    assert docker.index('--no-deps --index-url "$TORCH_INDEX_URL" "torch==$TORCH_VERSION"') \
-        < docker.index("COPY pyproject.toml") < docker.index("pip wheel -q --no-deps -w /wheels /src")
+    assert (
+        docker.index('--no-deps --index-url "$TORCH_INDEX_URL" "torch==$TORCH_VERSION"')
+        < docker.index("COPY pyproject.toml")
+        < docker.index("pip wheel -q --no-deps -w /wheels /src")
+    )
     assert 'echo "torch==$TORCH_VERSION" > /tmp/constraints.txt' in docker
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())
     for pattern in project["tool"]["setuptools"]["packages"]["find"]["include"]:
@@ -214,18 +228,25 @@ def test_image_installs_what_the_makefile_installs():
 
 
 def test_build_context_lets_in_what_the_dockerfile_copies():
-    ignore = [ln.strip() for ln in (ROOT / ".dockerignore").read_text().splitlines()
-              if ln.strip() and not ln.startswith("#")]
+    ignore = [
+        ln.strip()
+        for ln in (ROOT / ".dockerignore").read_text().splitlines()
+        if ln.strip() and not ln.startswith("#")
+    ]
     assert ignore[0] == "*"  # everything out, then the few paths the build needs
     allowed = {p[1:].rstrip("/") for p in ignore if p.startswith("!")}
-    sources = [w for line in re.findall(r"^COPY (?!--from)(.+)$", (DOCKER / "Dockerfile").read_text(), re.M)
-               for w in line.split()[:-1]]
+    sources = [
+        w
+        for line in re.findall(r"^COPY (?!--from)(.+)$", (DOCKER / "Dockerfile").read_text(), re.M)
+        for w in line.split()[:-1]
+    ]
     assert sources and {s.rstrip("/") for s in sources} <= allowed
     assert not allowed & {"tests", "docs", "bench", "runs", ".venv", ".git"}
     assert (DOCKER / "local" / ".gitignore").exists()  # the folder the build stage copies
 
 
 # -- the real thing -------------------------------------------------------------------------
+
 
 def _engine_answers() -> bool:
     try:
@@ -241,7 +262,9 @@ def _compose_cmd() -> list[str]:
         return ["docker", "compose"]
     if shutil.which("docker-compose"):
         return ["docker-compose"]
-    pytest.skip("no compose tool (docker compose or docker-compose); docker/dev-engine.sh engine installs one")
+    pytest.skip(
+        "no compose tool (docker compose or docker-compose); docker/dev-engine.sh engine installs one"
+    )
 
 
 @pytest.fixture(scope="module")
@@ -251,21 +274,33 @@ def docker_image():
     installed, or its stand-in base image is there), else with the Dockerfile's public defaults."""
     asked = os.environ.get("GLUCORL_DOCKER_TEST")
     if asked != "1":
-        pytest.skip("opt-in: GLUCORL_DOCKER_TEST=1 (make test-docker) builds the image and trains "
-                    "on a compose cluster (docker/dev-engine.sh installs an engine where none answers)")
+        pytest.skip(
+            "opt-in: GLUCORL_DOCKER_TEST=1 (make test-docker) builds the image and trains "
+            "on a compose cluster (docker/dev-engine.sh installs an engine where none answers)"
+        )
     installed = not _engine_answers()
     if installed:  # a machine like the dev machine: its engine, base image and wheels
         subprocess.run([str(DOCKER / "dev-engine.sh"), "engine"], check=True)
     image = os.environ.get("GLUCORL_TEST_IMAGE", "glucorl:test")
-    dev = installed or subprocess.run(["docker", "image", "inspect", "glucorl-base:bookworm"],
-                                      capture_output=True).returncode == 0
+    dev = (
+        installed
+        or subprocess.run(
+            ["docker", "image", "inspect", "glucorl-base:bookworm"], capture_output=True
+        ).returncode
+        == 0
+    )
     t0 = time.monotonic()
     if dev:
-        subprocess.run([str(DOCKER / "dev-engine.sh"), "image"], check=True,
-                       env={**os.environ, "GLUCORL_IMAGE": image})
+        subprocess.run(
+            [str(DOCKER / "dev-engine.sh"), "image"], check=True, env={**os.environ, "GLUCORL_IMAGE": image}
+        )
     else:
-        subprocess.run(["docker", "build", "-q", "-f", "docker/Dockerfile", "-t", image, "."],
-                       cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
+        subprocess.run(
+            ["docker", "build", "-q", "-f", "docker/Dockerfile", "-t", image, "."],
+            cwd=ROOT,
+            check=True,
+            stdout=subprocess.DEVNULL,
+        )
     print(f"\nimage {image} built in {time.monotonic() - t0:.0f} s")
     return image
 
@@ -284,17 +319,25 @@ def cluster(docker_image, tmp_path_factory):
     if not os.getuid():
         os.chown(runs, uid, gid)
     port = free_port()
-    env = {**os.environ, "GLUCORL_IMAGE": docker_image, "GLUCORL_RUNS": str(runs),
-           "GLUCORL_UID": str(uid), "GLUCORL_GID": str(gid), "GLUCORL_DASHBOARD_PORT": str(port),
-           "HEAD_CPUS": "1", "WORKER_CPUS": "1"}
+    env = {
+        **os.environ,
+        "GLUCORL_IMAGE": docker_image,
+        "GLUCORL_RUNS": str(runs),
+        "GLUCORL_UID": str(uid),
+        "GLUCORL_GID": str(gid),
+        "GLUCORL_DASHBOARD_PORT": str(port),
+        "HEAD_CPUS": "1",
+        "WORKER_CPUS": "1",
+    }
     for name in ("RAY_AUTH_MODE", "RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH"):
         env.pop(name, None)  # the compose file's default: token auth on
     project = f"glucorl-test-{os.getpid()}"
     base = _compose_cmd() + ["-f", str(DOCKER / "docker-compose.yml"), "-p", project]
 
     def dc(*args, timeout=300, check=True):
-        return subprocess.run(base + list(args), env=env, cwd=ROOT, capture_output=True, text=True,
-                              timeout=timeout, check=check)
+        return subprocess.run(
+            base + list(args), env=env, cwd=ROOT, capture_output=True, text=True, timeout=timeout, check=check
+        )
 
     try:
         dc("up", "-d", "--no-build", "--scale", "ray-worker=2", "ray-head", "ray-worker")
@@ -302,8 +345,11 @@ def cluster(docker_image, tmp_path_factory):
     finally:
         logs = dc("logs", "--no-color", "--tail", "30", check=False).stdout
         dc("down", "--volumes", "--remove-orphans", "--timeout", "10", check=False)
-        left = subprocess.run(["docker", "ps", "-aq", "--filter", f"label=com.docker.compose.project={project}"],
-                              capture_output=True, text=True).stdout.split()
+        left = subprocess.run(
+            ["docker", "ps", "-aq", "--filter", f"label=com.docker.compose.project={project}"],
+            capture_output=True,
+            text=True,
+        ).stdout.split()
         assert not left, f"containers of {project} left behind\n{logs}"
 
 
@@ -347,10 +393,33 @@ def test_compose_cluster_trains_a_smoke_job(cluster):
     assert len(re.findall(r"^ 1 node_[0-9a-f]+$", status, re.M)) == 3, status
 
     t0 = time.monotonic()
-    job = dc("run", "--rm", "launcher", "python", "launch.py", "train", "--address",
-             "ray://ray-head:10001", "--method", "rl-scratch", "--patients", "adult#001",
-             "--preset", "smoke", "--epochs", "3", "--collectors", "2", "--evaluators", "1",
-             "--quiet", "--out", "/runs/smoke", timeout=900, check=False)
+    job = dc(
+        "run",
+        "--rm",
+        "launcher",
+        "python",
+        "launch.py",
+        "train",
+        "--address",
+        "ray://ray-head:10001",
+        "--method",
+        "rl-scratch",
+        "--patients",
+        "adult#001",
+        "--preset",
+        "smoke",
+        "--epochs",
+        "3",
+        "--collectors",
+        "2",
+        "--evaluators",
+        "1",
+        "--quiet",
+        "--out",
+        "/runs/smoke",
+        timeout=900,
+        check=False,
+    )
     seconds = time.monotonic() - t0
     assert job.returncode == 0, job.stdout[-3000:] + job.stderr[-3000:]
     assert "adult#001: median test risk rl-scratch" in job.stdout
@@ -362,8 +431,10 @@ def test_compose_cluster_trains_a_smoke_job(cluster):
     # every result file is the launcher's user's, none root's
     owners = {p.stat().st_uid for p in (runs / "smoke").rglob("*")}
     assert owners == {cluster["uid"]}, owners
-    print(f"smoke job through compose: {seconds:.0f} s, test risk "
-          f"{summary['patients']['adult#001']['rl-scratch']['risk_median']:.2f}")
+    print(
+        f"smoke job through compose: {seconds:.0f} s, test risk "
+        f"{summary['patients']['adult#001']['rl-scratch']['risk_median']:.2f}"
+    )
 
 
 @pytest.mark.ray
@@ -378,12 +449,42 @@ def test_a_compose_job_outlives_its_head(cluster):
     dc, runs = cluster["dc"], cluster["runs"]
     out = runs / "headloss"
     epochs = 8
-    launcher = sp.Popen(cluster["base"] + [
-        "run", "--rm", "-T", "launcher", "python", "launch.py", "train", "--address",
-        "ray://ray-head:10001", "--method", "rl-scratch", "--patients", "adult#001", "--preset",
-        "smoke", "--epochs", str(epochs), "--collectors", "1", "--evaluators", "1", "--quiet",
-        "--reconnect-minutes", "10", "--out", "/runs/headloss"],
-        env=cluster["env"], cwd=ROOT, stdout=sp.PIPE, stderr=sp.PIPE, text=True)
+    launcher = sp.Popen(
+        cluster["base"]
+        + [
+            "run",
+            "--rm",
+            "-T",
+            "launcher",
+            "python",
+            "launch.py",
+            "train",
+            "--address",
+            "ray://ray-head:10001",
+            "--method",
+            "rl-scratch",
+            "--patients",
+            "adult#001",
+            "--preset",
+            "smoke",
+            "--epochs",
+            str(epochs),
+            "--collectors",
+            "1",
+            "--evaluators",
+            "1",
+            "--quiet",
+            "--reconnect-minutes",
+            "10",
+            "--out",
+            "/runs/headloss",
+        ],
+        env=cluster["env"],
+        cwd=ROOT,
+        stdout=sp.PIPE,
+        stderr=sp.PIPE,
+        text=True,
+    )
     records = out / "adult001" / "restart_0" / "epochs.json"
     try:
         deadline = time.monotonic() + 600
@@ -408,6 +509,6 @@ def test_a_compose_job_outlives_its_head(cluster):
     assert launcher.returncode == 0, stdout[-3000:] + stderr[-3000:]
     assert "lost its Ray cluster" in stderr or "ended without its result" in stderr, stderr[-3000:]
     after = json.loads(records.read_text())
-    assert [r["epoch"] for r in after] == list(range(epochs))       # every epoch once
-    assert after[:len(before)] == before                             # none rewritten
+    assert [r["epoch"] for r in after] == list(range(epochs))  # every epoch once
+    assert after[: len(before)] == before  # none rewritten
     print(f"compose head loss: the job finished {seconds:.0f} s after the head was killed")

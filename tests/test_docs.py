@@ -4,6 +4,7 @@ made there for real: a checkpoint of fresh networks). The README starts with the
 of a fresh machine, every relative link of the guide and the docs leads to a file of the
 repository, docs/README.md indexes every page, and docs/protocol.md holds every section the
 code cites."""
+
 import re
 import subprocess
 from pathlib import Path
@@ -21,7 +22,7 @@ def blocks(doc: str, lang: str = "python") -> dict[str, list[str]]:
     for part in re.split(r"(^```\w*\n.*?^```$)", (DOCS / doc).read_text(), flags=re.S | re.M):
         if part.startswith("```"):
             if part.startswith(f"```{lang}\n"):
-                out.setdefault(heading, []).append(part[len(lang) + 4:-3])
+                out.setdefault(heading, []).append(part[len(lang) + 4 : -3])
             continue
         for line in part.splitlines():
             if line.startswith("## "):
@@ -46,7 +47,9 @@ def test_the_policy_example_runs_on_a_real_checkpoint(tmp_path, monkeypatch, cap
     assert f'"{path.relative_to(tmp_path)}"' in code[0]
     path.parent.mkdir(parents=True)
     cfg = make_config("laptop", "rl-scratch")
-    states = stacked.to_states(*stacked.init_params(cfg.net, cfg.env.obs_shape, [0]), cfg.net, cfg.env.obs_shape)
+    states = stacked.to_states(
+        *stacked.init_params(cfg.net, cfg.env.obs_shape, [0]), cfg.net, cfg.env.obs_shape
+    )
     checkpoints.save(path, cfg, "adult#001", states[0], {"epoch": 10})
     ns = run_blocks(code, tmp_path, monkeypatch)
     out = capsys.readouterr().out
@@ -75,10 +78,17 @@ def test_the_controller_example_runs_and_its_command_line_gives_the_same_table(t
     assert list(ev.summary["methods"]) == ["basal+correction", "pid", "bb"]
     assert "| basal+correction |" in out and "| PID |" in out
     assert sorted(p.name for p in (tmp_path / "runs/my-controller").iterdir()) == [
-        "one_day.png", "risk_by_patient.png", "rollouts.csv", "summary.json", "table.md"]
+        "one_day.png",
+        "risk_by_patient.png",
+        "rollouts.csv",
+        "summary.json",
+        "table.md",
+    ]
     # the command line of the doc, on the class as a file beside it: the same numbers
     (tmp_path / "my_controllers.py").write_text(code[0].split("\nev = ")[0])
-    line, = [c.strip() for c in blocks("controllers.md", "bash")["Your own controller on the test protocol"]]
+    (line,) = [
+        c.strip() for c in blocks("controllers.md", "bash")["Your own controller on the test protocol"]
+    ]
     argv = shlex.split(line)
     assert argv[:2] == ["python", "launch.py"]
     rc, _, err = run_main(argv[2:] + ["--quiet"], capsys)
@@ -86,7 +96,8 @@ def test_the_controller_example_runs_and_its_command_line_gives_the_same_table(t
     cli = json.loads((tmp_path / "runs/my-controller/summary.json").read_text())
     assert cli["methods"] == ev.summary["methods"]
     assert cli["settings"]["methods"]["basal+correction"].startswith(
-        "Basal rate plus 1 U/h for every 50 mg/dL of CGM above 180")
+        "Basal rate plus 1 U/h for every 50 mg/dL of CGM above 180"
+    )
 
 
 def test_the_safety_command_of_the_doc_runs_at_a_smaller_size(tmp_path, monkeypatch, capsys):
@@ -97,13 +108,18 @@ def test_the_safety_command_of_the_doc_runs_at_a_smaller_size(tmp_path, monkeypa
 
     from conftest import run_main
 
-    line, = [c.strip() for c in blocks("controllers.md", "bash")["A safety layer, as deployed pumps have"]]
+    (line,) = [c.strip() for c in blocks("controllers.md", "bash")["A safety layer, as deployed pumps have"]]
     argv = shlex.split(line)[2:]
     argv[argv.index("--rollouts") + 1] = "1"
     monkeypatch.chdir(tmp_path)
     rc, out, err = run_main(argv + ["--patients", "child#001", "--days", "0.5", "--quiet"], capsys)
     assert rc == 0, err
-    assert [r.split(":")[0].strip() for r in out.splitlines()[:4]] == ["pid-copy", "pid-copy+plgs", "pid", "bb"]
+    assert [r.split(":")[0].strip() for r in out.splitlines()[:4]] == [
+        "pid-copy",
+        "pid-copy+plgs",
+        "pid",
+        "bb",
+    ]
     with open(tmp_path / "runs/pid-plgs/rollouts.csv", newline="") as fh:
         rows = {r["method"]: {k: v for k, v in r.items() if k != "method"} for r in csv.DictReader(fh)}
     assert rows["pid-copy"] == rows["pid"] != rows["pid-copy+plgs"]
@@ -116,7 +132,9 @@ def _fresh_checkpoint(path: Path) -> None:
 
     path.parent.mkdir(parents=True)
     cfg = make_config("laptop", "rl-scratch")
-    states = stacked.to_states(*stacked.init_params(cfg.net, cfg.env.obs_shape, [0]), cfg.net, cfg.env.obs_shape)
+    states = stacked.to_states(
+        *stacked.init_params(cfg.net, cfg.env.obs_shape, [0]), cfg.net, cfg.env.obs_shape
+    )
     checkpoints.save(path, cfg, "adult#001", states[0], {"epoch": 14})
 
 
@@ -128,7 +146,7 @@ def test_the_readme_starts_with_the_two_commands_of_a_fresh_machine():
     assert lines[0] == "# glucorl"
     first = re.search(r"^```bash\n(.*?)^```$", text, flags=re.S | re.M)
     assert first.group(1) == "make run\nmake test\n"
-    intro = text[len(lines[0]):first.start()].strip()
+    intro = text[len(lines[0]) : first.start()].strip()
     assert 0 < len(intro.splitlines()) <= 3 and "```" not in intro
     second = re.findall(r"^```bash\n(.*?)^```$", text, flags=re.S | re.M)[1]
     assert second == "pip install -e .\n"
@@ -158,7 +176,7 @@ def test_the_readme_quickstart_runs_and_its_command_line_gives_the_same_table(tm
     mine = json.loads((tmp_path / "runs/my-controller/summary.json").read_text())
     # the command line beside it, on the class as a file: the same numbers
     (tmp_path / "my_controllers.py").write_text(code[2].split("\nev = ")[0])
-    line, = [c.strip() for c in blocks("../README.md", "bash")["Python quickstart"]]
+    (line,) = [c.strip() for c in blocks("../README.md", "bash")["Python quickstart"]]
     argv = shlex.split(line)
     assert argv[:2] == ["python", "launch.py"]
     rc, _, err = run_main(argv[2:] + ["--quiet"], capsys)
@@ -170,8 +188,12 @@ def test_the_readme_quickstart_runs_and_its_command_line_gives_the_same_table(tm
 def _guide_pages() -> list[Path]:
     """The README, the docs' pages and the hand-written pages of docs/results (a result
     folder's generated job reports name figures that were not committed with them)."""
-    return [ROOT / "README.md", *sorted(DOCS.glob("*.md")), *sorted((DOCS / "results").rglob("README.md")),
-            DOCS / "results/history.md"]
+    return [
+        ROOT / "README.md",
+        *sorted(DOCS.glob("*.md")),
+        *sorted((DOCS / "results").rglob("README.md")),
+        DOCS / "results/history.md",
+    ]
 
 
 def test_every_relative_link_of_the_guide_and_the_docs_leads_to_a_file_of_the_repository():
@@ -202,9 +224,19 @@ def test_the_protocol_holds_every_section_the_code_cites():
     titles = re.findall(r"^## (\d+)\. (.+)$", protocol, flags=re.M)
     assert [int(n) for n, _ in titles] == list(range(1, 10))
     assert [t.split(" (")[0] for _, t in titles] == [
-        "The job", "Simulator", "Environment of the paper", "Meal schedule", "Baselines",
-        "RL agents", "Evaluation", "Distributed shape", "Data"]
-    files = subprocess.run(["git", "ls-files", "*.py", "*.md"], cwd=ROOT, capture_output=True, text=True).stdout.split()
+        "The job",
+        "Simulator",
+        "Environment of the paper",
+        "Meal schedule",
+        "Baselines",
+        "RL agents",
+        "Evaluation",
+        "Distributed shape",
+        "Data",
+    ]
+    files = subprocess.run(
+        ["git", "ls-files", "*.py", "*.md"], cwd=ROOT, capture_output=True, text=True
+    ).stdout.split()
     if not files:
         pytest.skip("not a git checkout")
     cited = set()

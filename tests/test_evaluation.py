@@ -1,4 +1,5 @@
 """Seed pools (protocol §3) and the evaluation harness and its outputs (protocol §7)."""
+
 import csv
 import json
 
@@ -26,6 +27,7 @@ STEPS_PER_DAY = 288
 
 # ---------------------------------------------------------------------------- seeds
 
+
 def test_seed_pools_never_overlap():
     n = 20_000  # resets of a long training run
     train = {pools.train_seed(b, i) for b in (0, 1, 2) for i in range(n)}
@@ -33,7 +35,10 @@ def test_seed_pools_never_overlap():
     test = {pools.seed_for_test(b, k) for b in (0, 1, 2) for k in range(100)}
     assert not (train & test) and not (val & test) and not (train & val)
     assert test == {2_000_000 + b * pools.BLOCK + k for b in (0, 1, 2) for k in range(100)}
-    assert pools.validation_seed(2, 5) == 1_000_005 + 2 * pools.BLOCK and pools.train_seed(1, 3) == pools.BLOCK + 3
+    assert (
+        pools.validation_seed(2, 5) == 1_000_005 + 2 * pools.BLOCK
+        and pools.train_seed(1, 3) == pools.BLOCK + 3
+    )
     assert seeds_for_test(1, 3) == [2_000_000 + pools.BLOCK + k for k in range(3)]
     assert {pools.pool_of(s) for s in train} == {"train"}
     assert {pools.pool_of(s) for s in val} == {"validation"}
@@ -61,6 +66,7 @@ def test_check_pool_refuses_a_test_seed_in_training():
 
 # ---------------------------------------------------------------------------- rollouts
 
+
 @pytest.fixture(scope="module")
 def protocol():
     return get_protocol("paper")
@@ -86,7 +92,7 @@ def test_rollout_shapes(small):
     for k in ("bg", "cgm", "insulin", "cho"):
         a = getattr(r, k)
         assert a.shape == (6, STEPS_PER_DAY) and np.isfinite(a).all()
-    assert (r.cho > 0).any(1).all()           # every rollout has meals
+    assert (r.cho > 0).any(1).all()  # every rollout has meals
     for k in ("risk", "eu", "hypo", "hyper", "failure", "terminated"):
         assert m[k].shape == (6,)
     np.testing.assert_allclose(m["eu"] + m["hypo"] + m["hyper"], 100.0, atol=1e-6)
@@ -101,17 +107,32 @@ def test_rollouts_do_not_depend_on_the_batch(small, protocol):
     split over several simulator batches (CGM noise, meals and BB errors are per row)."""
     r, _ = small["bb"]
     pairs = list(zip(r.patients, r.seeds))
-    big = [("child#001", 2_000_002), ("adolescent#003", 2_000_000), ("adult#001", 2_000_001),
-           ("adult#002", 2_000_000), ("adult#001", 2_000_000), ("child#001", 2_000_000),
-           ("adult#001", 2_000_002), ("child#001", 7), ("child#001", 2_000_001)]
-    rb = run_rollouts(baseline_factory("bb", protocol), [p for p, _ in big], [s for _, s in big],
-                      protocol, days=1, max_batch=4)
+    big = [
+        ("child#001", 2_000_002),
+        ("adolescent#003", 2_000_000),
+        ("adult#001", 2_000_001),
+        ("adult#002", 2_000_000),
+        ("adult#001", 2_000_000),
+        ("child#001", 2_000_000),
+        ("adult#001", 2_000_002),
+        ("child#001", 7),
+        ("child#001", 2_000_001),
+    ]
+    rb = run_rollouts(
+        baseline_factory("bb", protocol),
+        [p for p, _ in big],
+        [s for _, s in big],
+        protocol,
+        days=1,
+        max_batch=4,
+    )
     assert rb.bg.shape == (len(big), STEPS_PER_DAY)
     for i, pair in enumerate(pairs):
         j = big.index(pair)
         for k in ("bg", "cgm", "insulin", "cho"):
-            np.testing.assert_allclose(getattr(rb, k)[j], getattr(r, k)[i], rtol=1e-6, atol=1e-6,
-                                       err_msg=f"{pair} {k}")
+            np.testing.assert_allclose(
+                getattr(rb, k)[j], getattr(r, k)[i], rtol=1e-6, atol=1e-6, err_msg=f"{pair} {k}"
+            )
     # and a row that differs only in its seed differs
     assert not np.allclose(rb.bg[big.index(("child#001", 7))], rb.bg[0])
 
@@ -142,10 +163,10 @@ def test_warm_up_day_is_excluded(warmup):
 
     names, seeds = PATIENTS, seeds_for_test(0, 2)
     r = run_rollouts(make, names, seeds, protocol, days=0.5)
-    c, = made
+    (c,) = made
     assert c.resets == 1
     assert len(c.t) == STEPS_PER_DAY // 2
-    for i, t in enumerate(c.t):                 # the controller starts at minute 1440
+    for i, t in enumerate(c.t):  # the controller starts at minute 1440
         assert t.tolist() == [1440 + 5 * i] * 2
     # trace column i is the step (1440 + 5i, 1440 + 5i + 5]
     got = torch.stack(c.last_bg[1:], 1).numpy()
@@ -154,7 +175,9 @@ def test_warm_up_day_is_excluded(warmup):
     np.testing.assert_allclose(r.insulin, np.broadcast_to(basal, r.insulin.shape), rtol=1e-6)
     # a fresh simulator started the same way (the stored state, or a warm-up day under the
     # ideal BB) reaches the state the first trace step started from
-    sim = Simulator(patient_table.table().rows(names), seeds, protocol.sim, days=protocol.warmup_days + 0.5 + 1)
+    sim = Simulator(
+        patient_table.table().rows(names), seeds, protocol.sim, days=protocol.warmup_days + 0.5 + 1
+    )
     if warmup == "stored":
         starts = [patient_table.table().stored_start(n) for n in names]
         sim.start_stored(starts)
@@ -182,8 +205,9 @@ class _Overdose:
 
 
 def test_terminated_flags_rollouts_leaving_10_1000(protocol):
-    r = run_rollouts(_Overdose, ["adult#001", "child#001", "adult#003"], seeds_for_test(1, 3),
-                     protocol, days=0.5)
+    r = run_rollouts(
+        _Overdose, ["adult#001", "child#001", "adult#003"], seeds_for_test(1, 3), protocol, days=0.5
+    )
     m = r.metrics()
     assert m["terminated"].tolist() == [True, False, True]
     assert m["failure"].tolist() == [True, False, True]
@@ -192,26 +216,37 @@ def test_terminated_flags_rollouts_leaving_10_1000(protocol):
     T = 12
     bg = np.full((5, T), 120.0, np.float32)
     bg[1, 3], bg[2, 7], bg[3, 0], bg[4, -1] = 9.9, 1000.5, 10.0, 1000.0
-    hand = Rollouts(["adult#001"] * 5, list(range(5)), bg, bg.copy(), np.zeros_like(bg),
-                    np.zeros_like(bg))
+    hand = Rollouts(["adult#001"] * 5, list(range(5)), bg, bg.copy(), np.zeros_like(bg), np.zeros_like(bg))
     assert hand.metrics()["terminated"].tolist() == [False, True, True, False, False]
 
 
 # ---------------------------------------------------------------------------- outputs
 
+
 def test_write_results_files(small, tmp_path):
-    meta = {"preset": "paper", "rollouts": 3, "days": 1, "patients": PATIENTS, "seed_base": 0,
-            "protocol": get_protocol("paper").to_dict(),
-            "seeds": {"pool": "test", "first": 2_000_000, "last": 2_000_002}}
+    meta = {
+        "preset": "paper",
+        "rollouts": 3,
+        "days": 1,
+        "patients": PATIENTS,
+        "seed_base": 0,
+        "protocol": get_protocol("paper").to_dict(),
+        "seeds": {"pool": "test", "first": 2_000_000, "last": 2_000_002},
+    }
     out = tmp_path / "res"
     out.mkdir()
     summary = write_results(out, small, meta, title="Test evaluation")
-    assert sorted(p.name for p in out.iterdir()) == ["risk_by_patient.png", "rollouts.csv",
-                                                      "summary.json", "table.md"]  # no temp files
+    assert sorted(p.name for p in out.iterdir()) == [
+        "risk_by_patient.png",
+        "rollouts.csv",
+        "summary.json",
+        "table.md",
+    ]  # no temp files
     data = json.loads((out / "summary.json").read_text())
     assert data == json.loads(json.dumps(summary))
-    assert data["settings"] == json.loads(json.dumps(meta)) | {"methods": {
-        "bb": DESCRIPTIONS["bb"], "pid": DESCRIPTIONS["pid"]}}
+    assert data["settings"] == json.loads(json.dumps(meta)) | {
+        "methods": {"bb": DESCRIPTIONS["bb"], "pid": DESCRIPTIONS["pid"]}
+    }
     assert set(data["methods"]) == {"bb", "pid"}
     for method, (_, m) in small.items():
         s = data["methods"][method]
@@ -226,11 +261,17 @@ def test_write_results_files(small, tmp_path):
     table = (out / "table.md").read_text()
     # the caption names the protocol that produced the table
     caption = table.split("## All patients")[0]
-    for words in ("stored state at t = 1440", "meals `paper`", "sensor `dexcom`", "Dbar `paper`",
-                  "setpoint 140", "3 test rollouts × 1 days"):
+    for words in (
+        "stored state at t = 1440",
+        "meals `paper`",
+        "sensor `dexcom`",
+        "Dbar `paper`",
+        "setpoint 140",
+        "3 test rollouts × 1 days",
+    ):
         assert words in caption, words
     rows = [line for line in table.splitlines() if line.startswith("| BB |")]
-    assert len(rows) == 3                     # all patients, children, adults
+    assert len(rows) == 3  # all patients, children, adults
     bb_risk = data["methods"]["bb"]["risk"]
     assert f"| BB | {bb_risk['median']:.2f} ({bb_risk['q25']:.2f}" in table
     assert any(line.startswith("| PID |") for line in table.splitlines())
@@ -244,8 +285,8 @@ def test_write_results_files(small, tmp_path):
     assert metric_keys <= set(header) and set(ROLLOUT_COLUMNS) <= set(header)
     assert len(lines) == 2 * 6
     assert [(row["method"], row["patient"], int(row["seed"])) for row in lines] == [
-        (meth, p, s) for meth in ("bb", "pid") for p, s in zip(small[meth][0].patients,
-                                                             small[meth][0].seeds)]
+        (meth, p, s) for meth in ("bb", "pid") for p, s in zip(small[meth][0].patients, small[meth][0].seeds)
+    ]
     for i, line in enumerate(lines[:6]):
         m = small["bb"][1]
         assert float(line["risk"]) == pytest.approx(m["risk"][i], rel=1e-5)

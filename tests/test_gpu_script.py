@@ -1,5 +1,6 @@
 """bench/gpu.sh, the GPU measurements in one call: its dry run on the CPU (every part at toy
 sizes, eager: the script, not the GPU paths) and its refusal without a GPU."""
+
 import os
 import subprocess
 import sys
@@ -14,8 +15,14 @@ ROOT = Path(__file__).resolve().parents[1]
 def _run(*args, timeout=600):
     env = {**os.environ, "PY": sys.executable}
     env.pop("OUT", None)
-    return subprocess.run(["bash", str(ROOT / "bench/gpu.sh"), *map(str, args)], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        ["bash", str(ROOT / "bench/gpu.sh"), *map(str, args)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 @pytest.mark.ray
@@ -29,7 +36,11 @@ def test_the_dry_run_runs_every_part(tmp_path):
     assert all(" ok: " in line for line in parts.values()), lines
     assert lines[-1].startswith("gpu_sh device=cpu parts=6 ok=6 ")
     assert "patient_minutes_per_s=" in parts["sim"] and "mlp_k3=" in parts["mlp-eager"]
-    assert "gru_k1=" in parts["gru-eager"] and "mlp_equal=True" in parts["graphs"] and "gru_equal=True" in parts["graphs"]
+    assert (
+        "gru_k1=" in parts["gru-eager"]
+        and "mlp_equal=True" in parts["graphs"]
+        and "gru_equal=True" in parts["graphs"]
+    )
     assert (tmp_path / "job" / "summary.json").exists()
     assert all((tmp_path / f"{name}.log").exists() for name in parts)
 

@@ -1,4 +1,5 @@
 """The Gymnasium face of the environment (glucorl/gym_env.py, id glucorl/T1D-v0)."""
+
 import importlib
 import subprocess
 import sys
@@ -16,7 +17,7 @@ from glucorl.envs import EnvConfig, GlucoseEnv
 from glucorl.gym_env import GlucoseGymEnv
 from glucorl.seeds import SeedPoolError
 
-SHORT = EnvConfig(episode_days=0.05)   # 14.4 min -> 3 steps
+SHORT = EnvConfig(episode_days=0.05)  # 14.4 min -> 3 steps
 MAX = np.ones(1, dtype=np.float32)
 
 
@@ -32,7 +33,7 @@ def run_until_done(env, action, limit=2000):
 def test_check_env_passes():
     env = gym.make("glucorl/T1D-v0", config=SHORT)
     check_env(env.unwrapped)
-    obs, info = env.reset(seed=0)            # through make's wrappers (passive checker)
+    obs, info = env.reset(seed=0)  # through make's wrappers (passive checker)
     obs, r, term, trunc, info = env.step(env.action_space.sample())
     assert obs.shape == (2, 48) and obs.dtype == np.float32 and isinstance(r, float)
     assert set(info) >= {"bg", "cgm", "insulin", "cho", "seed", "patient"}
@@ -96,7 +97,7 @@ def test_same_seed_same_observations_and_seed_pools():
 def test_matches_torchrl_env():
     gym_env = GlucoseGymEnv("child#003", SHORT)
     obs, _ = gym_env.reset(seed=2)
-    trl = GlucoseEnv(["child#003"], SHORT, first_seed=2)   # index 2 of base 0, as reset(seed=2)
+    trl = GlucoseEnv(["child#003"], SHORT, first_seed=2)  # index 2 of base 0, as reset(seed=2)
     td = trl.reset()
     np.testing.assert_array_equal(obs, td["observation"][0].numpy())
     obs, r, *_ = gym_env.step(np.array([0.2], np.float32))
@@ -106,7 +107,7 @@ def test_matches_torchrl_env():
 
 
 def test_random_rollout_truncates_at_episode_steps():
-    cfg = EnvConfig(episode_days=0.1)          # 144 min -> 29 steps of 5 min
+    cfg = EnvConfig(episode_days=0.1)  # 144 min -> 29 steps of 5 min
     env = GlucoseGymEnv("adult#001", cfg)
     env.action_space.seed(0)
     obs, info = env.reset(seed=0)
@@ -140,7 +141,7 @@ def test_paper_and_transfer_rewards():
     assert r == pytest.approx(100.0 - float(metrics.magni_risk(info["bg"])))
     n, obs, r, term, trunc, info = run_until_done(env, MAX)
     assert term and r == pytest.approx(100.0 - float(metrics.magni_risk(info["bg"])))
-    assert r > -1e3   # no termination penalty
+    assert r > -1e3  # no termination penalty
 
 
 def test_actions_validated_and_clipped():
@@ -153,7 +154,7 @@ def test_actions_validated_and_clipped():
         env.step(np.zeros(2, np.float32))
     other = GlucoseGymEnv("adult#001", SHORT)
     other.reset(seed=0)
-    o1, r1, *_, i1 = env.step(np.array([5.0], np.float32))   # clipped to 1
+    o1, r1, *_, i1 = env.step(np.array([5.0], np.float32))  # clipped to 1
     o2, r2, *_, i2 = other.step(MAX)
     np.testing.assert_array_equal(o1, o2)
     assert i1["insulin"] == i2["insulin"] > 0 and r1 == r2
@@ -170,7 +171,9 @@ def test_test_seed_refused_in_training_env():
 
 
 def test_oracle_variant_and_bad_arguments():
-    env = gym.make("glucorl/T1D-v0", patient="adult#002", config=EnvConfig(variant="oracle", episode_days=0.05))
+    env = gym.make(
+        "glucorl/T1D-v0", patient="adult#002", config=EnvConfig(variant="oracle", episode_days=0.05)
+    )
     assert env.observation_space.shape == (13,)
     obs, _ = env.reset(seed=0)
     assert obs.shape == (13,) and obs.dtype == np.float32 and obs in env.observation_space

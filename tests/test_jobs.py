@@ -1,4 +1,5 @@
 """glucorl.jobs without Ray: the typed request, the folder's layout, one launcher per folder."""
+
 from __future__ import annotations
 
 import os
@@ -21,8 +22,12 @@ def test_a_request_round_trips_through_job_json_and_refuses_what_is_not_a_job():
     d = r.to_dict()
     assert d["patients"] == ["adult#001", "child#002"] and d["settings"] == {"utd": 0.5}
     assert TrainRequest.from_dict(d) == r
-    assert r.config().utd == 0.5 and r.spec().runs() == [("adult#001", 0), ("adult#001", 1),
-                                                         ("child#002", 0), ("child#002", 1)]
+    assert r.config().utd == 0.5 and r.spec().runs() == [
+        ("adult#001", 0),
+        ("adult#001", 1),
+        ("child#002", 0),
+        ("child#002", 1),
+    ]
     with pytest.raises(JobError, match="unknown request field.*colour"):
         TrainRequest.from_dict(d | {"colour": "red"})
     with pytest.raises(JobError, match="unknown method 'ppo'"):
@@ -35,7 +40,7 @@ def test_a_request_round_trips_through_job_json_and_refuses_what_is_not_a_job():
         TrainRequest("rl-scratch", ["adult#001"], train_patients=["adult#002"])
     with pytest.raises(JobError, match="give --source-checkpoint"):
         TrainRequest("rl-trans", ["adult#001"]).spec()
-    with pytest.raises(ValueError, match="utd"):   # a setting is checked as the config checks it
+    with pytest.raises(ValueError, match="utd"):  # a setting is checked as the config checks it
         TrainRequest("rl-scratch", ["adult#001"], settings={"utd": "abc"}).config()
 
 
@@ -46,8 +51,12 @@ def test_the_updates_budget_is_a_typed_field_of_the_request_as_epochs_and_minute
     assert r.to_dict()["updates"] == 20 and TrainRequest.from_dict(r.to_dict()) == r
     assert (r.config().updates, r.config().minutes) == (20, 5.0)
     # a config field still: --set updates=N gives the same config
-    assert TrainRequest("rl-scratch", ["adult#001"], preset="smoke", minutes=5.0,
-                        settings={"updates": 20}).config() == r.config()
+    assert (
+        TrainRequest(
+            "rl-scratch", ["adult#001"], preset="smoke", minutes=5.0, settings={"updates": 20}
+        ).config()
+        == r.config()
+    )
     with pytest.raises(JobError, match="updates: a budget given twice"):
         TrainRequest("rl-scratch", ["adult#001"], updates=20, settings={"updates": 30})
     for bad in (0, 2.5, "20"):
@@ -90,10 +99,13 @@ def test_the_job_folder_is_the_one_place_that_spells_the_layout(tmp_path):
 
 
 def _try_lock(folder: Path, hold_s: float = 0.0) -> subprocess.Popen:
-    code = (f"import time; from glucorl.jobs import launcher_lock\n"
-            f"with launcher_lock({str(folder)!r}):\n    print('locked', flush=True); time.sleep({hold_s})")
-    return subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    code = (
+        f"import time; from glucorl.jobs import launcher_lock\n"
+        f"with launcher_lock({str(folder)!r}):\n    print('locked', flush=True); time.sleep({hold_s})"
+    )
+    return subprocess.Popen(
+        [sys.executable, "-c", code], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
 
 
 def test_a_second_launcher_on_a_folder_is_refused_naming_the_holder(tmp_path):
@@ -102,7 +114,7 @@ def test_a_second_launcher_on_a_folder_is_refused_naming_the_holder(tmp_path):
         out, err = p.communicate(timeout=120)
         assert p.returncode != 0 and "locked" not in out
         assert f"in use by another launcher (pid {os.getpid()} on " in err
-    p = _try_lock(tmp_path)             # released on exit: the next launcher gets it
+    p = _try_lock(tmp_path)  # released on exit: the next launcher gets it
     assert p.communicate(timeout=120)[0].strip() == "locked" and p.returncode == 0
 
 
@@ -115,7 +127,7 @@ def test_a_killed_holder_never_blocks_the_folder(tmp_path):
     os.kill(p.pid, signal.SIGKILL)
     p.wait(timeout=60)
     time.sleep(0.1)
-    with launcher_lock(tmp_path):      # the kernel dropped the dead holder's lock
+    with launcher_lock(tmp_path):  # the kernel dropped the dead holder's lock
         assert (tmp_path / LOCK_FILE).read_text().startswith(f"pid {os.getpid()} ")
 
 
@@ -124,12 +136,25 @@ def test_train_and_paper_on_a_folder_in_use_are_refused_before_anything_starts(t
     for d in (train, paper):
         d.mkdir()
     with launcher_lock(train), launcher_lock(paper):
-        rc, _, err = run_main(["train", "--method", "rl-scratch", "--patients", "adult#001", "--preset",
-                               "smoke", "--no-dashboard", "--out", str(train)], capsys)
+        rc, _, err = run_main(
+            [
+                "train",
+                "--method",
+                "rl-scratch",
+                "--patients",
+                "adult#001",
+                "--preset",
+                "smoke",
+                "--no-dashboard",
+                "--out",
+                str(train),
+            ],
+            capsys,
+        )
         assert_one_line_error(rc, err, "in use by another launcher")
         rc, _, err = run_main(["paper", "--scale", "smoke", "--no-dashboard", "--out", str(paper)], capsys)
         assert_one_line_error(rc, err, "in use by another launcher")
-    assert os.listdir(train) == [LOCK_FILE] and os.listdir(paper) == [LOCK_FILE]   # nothing written
+    assert os.listdir(train) == [LOCK_FILE] and os.listdir(paper) == [LOCK_FILE]  # nothing written
 
 
 def test_a_folder_made_for_a_job_that_never_started_is_left_as_it_was(tmp_path):

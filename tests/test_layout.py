@@ -4,6 +4,7 @@ package (every module of it) the one part of the library that reaches up into ``
 (lazily, inside the commands that need it). The import graph (modules as nodes, every import
 an edge, those inside functions too) has no cycle, and every edge goes down or sideways in
 :data:`LAYERS`."""
+
 from __future__ import annotations
 
 import ast
@@ -95,23 +96,60 @@ def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 #: the layers, bottom first: a module imports only from its own layer or those below. A name
 #: stands for the module and everything under it; the most specific name decides.
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
-    ("simulation and utilities", ("glucorl.simulation", "glucorl.validation", "glucorl.io", "glucorl.seeds",
-                                  "glucorl.metrics", "glucorl.loggers", "glucorl.actor_counts", "glucorl.data")),
+    (
+        "simulation and utilities",
+        (
+            "glucorl.simulation",
+            "glucorl.validation",
+            "glucorl.io",
+            "glucorl.seeds",
+            "glucorl.metrics",
+            "glucorl.loggers",
+            "glucorl.actor_counts",
+            "glucorl.data",
+        ),
+    ),
     ("patients, gains, figures", ("glucorl.patients", "glucorl.gains", "glucorl.figures")),
-    ("controllers, protocol, envs", ("glucorl.controllers", "glucorl.evaluation", "glucorl.safety",
-                                     "glucorl.envs", "glucorl.gym_env", "glucorl.gym_vector",
-                                     "glucorl.tuning", "glucorl.cohort")),
+    (
+        "controllers, protocol, envs",
+        (
+            "glucorl.controllers",
+            "glucorl.evaluation",
+            "glucorl.safety",
+            "glucorl.envs",
+            "glucorl.gym_env",
+            "glucorl.gym_vector",
+            "glucorl.tuning",
+            "glucorl.cohort",
+        ),
+    ),
     ("agents", ("glucorl.agents", "glucorl.policy", "glucorl.user_controller")),
-    ("experiments, jobs, report", ("glucorl.experiments", "glucorl.jobs", "glucorl.report",
-                                   "glucorl.calibration", "glucorl.claims", "glucorl.curves")),
+    (
+        "experiments, jobs, report",
+        (
+            "glucorl.experiments",
+            "glucorl.jobs",
+            "glucorl.report",
+            "glucorl.calibration",
+            "glucorl.claims",
+            "glucorl.curves",
+        ),
+    ),
     ("workers (Ray)", ("workers",)),
     ("command line and the package's API", ("glucorl.cli", "glucorl")),
 ]
 
 
 def _layer(module: str) -> int:
-    best = max(((len(n), i) for i, (_, names) in enumerate(LAYERS) for n in names
-                if module == n or module.startswith(n + ".")), default=None)
+    best = max(
+        (
+            (len(n), i)
+            for i, (_, names) in enumerate(LAYERS)
+            for n in names
+            if module == n or module.startswith(n + ".")
+        ),
+        default=None,
+    )
     if best is None:
         raise AssertionError(f"{module} is in no layer of LAYERS (tests/test_layout.py): add it")
     return best[1]
@@ -141,11 +179,18 @@ def _top_level_imports(path: Path) -> set[str]:
 
 def test_the_graph_holds_the_modules_it_checks():
     lib, ray_layer = _modules("glucorl"), _modules("workers")
-    commands = {f"glucorl.cli.{c}" for c in ("simulate", "baseline", "run", "train", "paper", "evaluate",
-                                            "report", "tune", "cohort")}
-    assert {"glucorl.cli", "glucorl.cli.args", "glucorl.jobs", "glucorl.simulation.simulator"} | commands <= set(lib)
+    commands = {
+        f"glucorl.cli.{c}"
+        for c in ("simulate", "baseline", "run", "train", "paper", "evaluate", "report", "tune", "cohort")
+    }
+    assert {
+        "glucorl.cli",
+        "glucorl.cli.args",
+        "glucorl.jobs",
+        "glucorl.simulation.simulator",
+    } | commands <= set(lib)
     assert {"workers.job", "workers.run", "workers.paper"} <= set(ray_layer)
-    assert "workers.job" in _under(lib["glucorl.cli.train"], "workers")   # the one edge up
+    assert "workers.job" in _under(lib["glucorl.cli.train"], "workers")  # the one edge up
 
 
 def test_the_import_graph_has_no_cycle():
@@ -157,24 +202,42 @@ def test_the_import_graph_has_no_cycle():
 
 
 def test_every_import_goes_down_or_sideways_in_the_layers():
-    up = sorted(f"{a} ({LAYERS[_layer(a)][0]}) imports {b} ({LAYERS[_layer(b)][0]})"
-                for a, names in _graph().items() for b in names if _layer(b) > _layer(a))
+    up = sorted(
+        f"{a} ({LAYERS[_layer(a)][0]}) imports {b} ({LAYERS[_layer(b)][0]})"
+        for a, names in _graph().items()
+        for b in names
+        if _layer(b) > _layer(a)
+    )
     assert up == [], "imports up the layers: " + "; ".join(up)
 
 
 def test_the_layer_rule_sees_an_edge_up_and_a_cycle():
     """The two checks fail where they should: on a graph with an edge up and a circle."""
-    bad = {"glucorl.simulation.simulator": {"glucorl.patients"}, "glucorl.patients": {"glucorl.simulation.simulator"}}
+    bad = {
+        "glucorl.simulation.simulator": {"glucorl.patients"},
+        "glucorl.patients": {"glucorl.simulation.simulator"},
+    }
     assert _cycles(bad) == [["glucorl.patients", "glucorl.simulation.simulator"]]
     assert _layer("glucorl.patients") > _layer("glucorl.simulation.simulator")
-    assert _layer("glucorl.agents.sac") == _layer("glucorl.policy") < _layer("workers.job") < _layer("glucorl.cli")
+    assert (
+        _layer("glucorl.agents.sac")
+        == _layer("glucorl.policy")
+        < _layer("workers.job")
+        < _layer("glucorl.cli")
+    )
 
 
 def test_the_simulator_imports_nothing_of_glucorl_above_it():
     graph = _graph()
-    sim = {m: sorted(b for b in graph[m] if _layer(b) > 0 or not b.startswith(("glucorl.simulation",
-                                                                               "glucorl.validation")))
-           for m in graph if m.startswith("glucorl.simulation")}
+    sim = {
+        m: sorted(
+            b
+            for b in graph[m]
+            if _layer(b) > 0 or not b.startswith(("glucorl.simulation", "glucorl.validation"))
+        )
+        for m in graph
+        if m.startswith("glucorl.simulation")
+    }
     assert {m: v for m, v in sim.items() if v} == {}
 
 
@@ -192,8 +255,10 @@ def test_the_command_line_imports_workers_only_inside_its_commands():
     """No module of ``glucorl.cli`` imports ``workers`` (nor Ray, TorchRL or torch) when it is
     imported: ``--help``, ``simulate`` and ``baseline`` stay free of the training stack."""
     heavy = ("workers", "ray", "torchrl", "torch")
-    eager = {p.stem: sorted(n for n in _top_level_imports(p) if n.split(".")[0] in heavy)
-             for p in sorted((ROOT / "glucorl" / "cli").glob("*.py"))}
+    eager = {
+        p.stem: sorted(n for n in _top_level_imports(p) if n.split(".")[0] in heavy)
+        for p in sorted((ROOT / "glucorl" / "cli").glob("*.py"))
+    }
     assert len(eager) == 11 and {m: v for m, v in eager.items() if v} == {}
 
 
@@ -222,7 +287,7 @@ def test_no_tracked_text_file_names_a_path_of_the_machine_it_was_made_on():
     """A reader of the repository has none of the development machine's folders: a committed
     text file says a path relative to the repo (or as a command), never the checkout's parent
     folder."""
-    parent = ROOT.parent   # a folder of the machine, unless it is the root or a shared system folder
+    parent = ROOT.parent  # a folder of the machine, unless it is the root or a shared system folder
     if len(parent.parts) < 2 or str(parent) in {"/tmp", "/home", "/root", "/usr", "/opt", "/var", "/srv"}:
         pytest.skip(f"the checkout's parent {parent} is not a folder of one machine")
     needle = str(parent) + "/"
@@ -249,3 +314,19 @@ def test_no_library_function_is_named_like_a_test():
                 elif isinstance(node, ast.ClassDef) and node.name.startswith("Test"):
                     bad.append(f"{path.relative_to(ROOT)}: {node.name}")
     assert bad == []
+
+
+def test_the_tree_is_ruff_clean_and_formatted():
+    """`make lint`: ruff's lint rules (pyproject.toml) and its formatter hold over the code, the
+    tests and the benches (a change that breaks either fails here, not only in review)."""
+    import shutil
+    import subprocess
+    import sys
+
+    ruff = shutil.which("ruff", path=str(Path(sys.executable).parent)) or shutil.which("ruff")
+    if ruff is None:
+        pytest.skip("ruff is not installed (pip install -e '.[test]')")
+    paths = ["glucorl", "workers", "tests", "bench", "launch.py"]
+    for args in (["check", "--quiet"], ["format", "--check", "--quiet"]):
+        done = subprocess.run([ruff, *args, *paths], cwd=ROOT, capture_output=True, text=True)
+        assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-1000:]

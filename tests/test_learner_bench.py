@@ -1,6 +1,7 @@
 """bench/learner_throughput.py's FLOP accounting: the FLOPs it counts for one stacked update
 (torch's FlopCounterMode over the real update) against the count written out by hand from
 the networks' shapes, and the same-FLOP matmul it times against."""
+
 import importlib.util
 import sys
 from pathlib import Path
@@ -46,8 +47,9 @@ def mlp_update_flops(preset: str, K: int, **overrides) -> int:
     return K * (trained(pi) + trained(q) + 2 * sum(q[1:]) + trained(v) + sum(v))
 
 
-@pytest.mark.parametrize("preset,K,overrides", [("smoke", 3, {}),
-                                                 ("smoke", 2, {"net.layers": 2, "net.hidden": 8})])
+@pytest.mark.parametrize(
+    "preset,K,overrides", [("smoke", 3, {}), ("smoke", 2, {"net.layers": 2, "net.hidden": 8})]
+)
 def test_counted_flops_are_the_networks_matmuls(preset, K, overrides):
     counted = _bench().update_flops(preset, K, **overrides)
     assert counted == mlp_update_flops(preset, K, **overrides)
@@ -55,5 +57,5 @@ def test_counted_flops_are_the_networks_matmuls(preset, K, overrides):
 
 
 def test_same_flop_matmul():
-    gflops, n = _bench().square_matmul_gflops(2 * 64 ** 3, "cpu", 0.05)
+    gflops, n = _bench().square_matmul_gflops(2 * 64**3, "cpu", 0.05)
     assert n == 64 and gflops > 0

@@ -1,4 +1,5 @@
 """Tests of glucorl.metrics: reward anchors (protocol §3) and evaluation statistics (protocol §7)."""
+
 from __future__ import annotations
 
 import math
@@ -208,8 +209,9 @@ def test_cgm_metrics_are_prefixed_and_bg_metrics_stay_on_bg():
     assert m["tir"][0] == 100 and m["eu"][0] == 100
     assert m["cgm_tir"][0] == 0 and m["cgm_tbr70"][0] == 100
     assert m["cgm_gmi"][0] == pytest.approx(3.31 + 0.02392 * 60)
-    assert {f"cgm_{k}" for k in ("tir", "tbr70", "tbr54", "tar180", "tar250", "cv",
-                                 "gmi", "lbgi", "hbgi")} <= set(m)
+    assert {
+        f"cgm_{k}" for k in ("tir", "tbr70", "tbr54", "tar180", "tar250", "cv", "gmi", "lbgi", "hbgi")
+    } <= set(m)
 
 
 def test_torch_inputs_accepted():
@@ -288,14 +290,14 @@ def test_summarize():
 
 
 def test_post_meal_insulin_share_counts_the_hour_after_each_meal_start():
-    T = 288                                   # one day of 5-minute steps
+    T = 288  # one day of 5-minute steps
     insulin = np.ones((2, T))
     cho = np.zeros((2, T))
-    cho[0, 100:102] = 10.0                    # one meal eaten over two steps: one start
-    cho[1, [50, 200]] = 5.0                   # two meals
+    cho[0, 100:102] = 10.0  # one meal eaten over two steps: one start
+    cho[1, [50, 200]] = 5.0  # two meals
     share = post_meal_insulin_share(insulin, cho, step_minutes=5.0)
     np.testing.assert_allclose(share, [100 * 12 / T, 100 * 24 / T])
-    insulin[0, 100:112] = 0.0                 # nothing delivered after the meal
+    insulin[0, 100:112] = 0.0  # nothing delivered after the meal
     assert post_meal_insulin_share(insulin, cho)[0] == 0.0
     assert np.isnan(post_meal_insulin_share(np.zeros((1, T)), cho[:1]))[0]
 
@@ -308,7 +310,7 @@ def test_paired_patient_test_counts_patients_and_agrees_with_scipy():
     b = {f"p{i}": 6.0 + 0.3 * i for i in range(9)} | {"p9": a["p9"], "only_b": 1.0}
     t = metrics.paired_patient_test(a, b)
     assert (t["n"], t["better"], t["worse"], t["ties"]) == (10, 9, 0, 1)
-    assert t["sign_p"] == pytest.approx(2 * 0.5 ** 9)
+    assert t["sign_p"] == pytest.approx(2 * 0.5**9)
     d = [a[p] - b[p] for p in a if a[p] != b[p]]
     assert t["wilcoxon_p"] == pytest.approx(stats.wilcoxon(d).pvalue)
     assert t["median_diff"] < 0

@@ -1,5 +1,6 @@
 """``launch.py paper``: the plan, the dry run, and the smoke-scale job end to end (two
 patients, every stage) with a kill between stages, a resume, and a stage that fails."""
+
 from __future__ import annotations
 
 import json
@@ -34,8 +35,11 @@ def test_plan_orders_stages_by_dependency_and_covers_the_paper():
     assert {s.source for s in stages if s.method == "rl-trans"} == set(ex.SOURCES.values())
     assert by["train-termination"].patients == ex.TERMINATION_STUDY
     assert by["train-termination"].overrides["env.termination_penalty"] == 0.0
-    assert [by[f"train-meals-{sd:g}"].overrides["env.sim.meals"] for sd in ex.MEAL_SDS] == \
-        ["predictable:0.1", "predictable:1", "predictable:10"]
+    assert [by[f"train-meals-{sd:g}"].overrides["env.sim.meals"] for sd in ex.MEAL_SDS] == [
+        "predictable:0.1",
+        "predictable:1",
+        "predictable:10",
+    ]
 
 
 def test_laptop_plan_trains_the_sources_and_names_the_studies_it_skips():
@@ -84,7 +88,7 @@ def test_the_estimate_is_a_function_of_the_rates_given():
     e = ex.estimate(stage, laptop, 2, ex.StageRates(update_rate=600.0))
     assert e["updates_per_run"] == U and e["seconds"] == U * 3 / 600 and not e["capped"]
     lcfg = ex.stage_config(stage, laptop)
-    assert e["rollout_days"] == epochs * 3 * lcfg.val_rollouts * lcfg.val_days   # its epochs' validations
+    assert e["rollout_days"] == epochs * 3 * lcfg.val_rollouts * lcfg.val_days  # its epochs' validations
     e = ex.estimate(stage, laptop, 2, ex.StageRates(update_rate=10.0))
     assert e["capped"] and e["seconds"] == cap * 60 and e["updates_per_run"] == 10.0 * cap * 60 / 3
     # the reference GRU rate is the eager one (the CPU default), interpolated in K
@@ -98,10 +102,10 @@ def test_laptop_scale_gives_every_method_its_training_as_updates_per_run(capsys)
     stages = [s for s in ex.plan(laptop) if s.kind == "train"]
     configs = {s.name: ex.stage_config(s, laptop) for s in stages}
     main = {configs[f"train-{m}"].budget.planned() for m in ex.RL_METHODS}
-    assert main == {(17, 36_000)}   # 16 epochs of 2,304 updates after the collection-only one
+    assert main == {(17, 36_000)}  # 16 epochs of 2,304 updates after the collection-only one
     assert all(c.updates is not None and c.minutes is not None for c in configs.values())
     assert {c.budget.planned()[1] for n, c in configs.items() if n.startswith("train-rl-trans-")} == {6_000}
-    assert {configs[s.name].budget.planned()[1] for s in stages if s.study} == {36_000}   # the studies
+    assert {configs[s.name].budget.planned()[1] for s in stages if s.study} == {36_000}  # the studies
     rc, out, err = run_main(["paper", "--scale", "laptop", "--dry-run"], capsys)
     assert rc == 0, err
     for s in stages:
@@ -109,7 +113,9 @@ def test_laptop_scale_gives_every_method_its_training_as_updates_per_run(capsys)
         assert f"{configs[s.name].updates:,} " in row, row
 
 
-def test_a_budget_in_updates_trains_every_stage_to_it_with_no_minutes_cap_and_studies_restarts(tmp_path, capsys):
+def test_a_budget_in_updates_trains_every_stage_to_it_with_no_minutes_cap_and_studies_restarts(
+    tmp_path, capsys
+):
     """``paper --updates N`` (the budget a learning curve chose): RL-Scratch, RL-MA, Oracle and
     the studies N updates per run, RL-Trans N/6, no wall cap (a job over several sittings must
     not depend on the machine's speed); the studies train the job's restarts; the budget is
@@ -122,13 +128,29 @@ def test_a_budget_in_updates_trains_every_stage_to_it_with_no_minutes_cap_and_st
     assert {b for n, b in budgets.items() if "rl-trans" in n} == {10_000}
     assert all(ex.stage_config(s, scale).minutes is None for s in train)
     assert {s.restarts for s in stages if s.study in ("termination", "action", "meals")} == {3}
-    assert ex.SCALES["laptop"].train["minutes"] == 90.0   # the scale itself unchanged
-    rc, out, err = run_main(["paper", "--scale", "laptop", "--patients", "adult#001", "--restarts", "3",
-                             "--updates", "60000", "--dry-run"], capsys)
+    assert ex.SCALES["laptop"].train["minutes"] == 90.0  # the scale itself unchanged
+    rc, out, err = run_main(
+        [
+            "paper",
+            "--scale",
+            "laptop",
+            "--patients",
+            "adult#001",
+            "--restarts",
+            "3",
+            "--updates",
+            "60000",
+            "--dry-run",
+        ],
+        capsys,
+    )
     assert rc == 0, err
-    assert re.search(r"^train-rl-scratch\s.*\s60,000\s", out, re.M) and re.search(r"^train-rl-trans-adult\s.*\s10,000\s", out, re.M)
+    assert re.search(r"^train-rl-scratch\s.*\s60,000\s", out, re.M) and re.search(
+        r"^train-rl-trans-adult\s.*\s10,000\s", out, re.M
+    )
     # a folder's request holds its budget: another one on --resume is refused before anything runs
     from workers.paper import PaperJob
+
     job = PaperJob(scale, tmp_path, ["adult#001"], 3, updates=60_000)
     (tmp_path / "paper.json").write_text(json.dumps(job._load()))
     rc, _, err = run_main(["paper", "--resume", tmp_path, "--updates", "90000"], capsys)
@@ -142,19 +164,35 @@ def test_the_report_states_the_updates_per_run_of_every_training_stage(tmp_path)
         for r, p in enumerate(laptop.patients):
             run = tmp_path / name / p.replace("#", "") / "restart_0"
             run.mkdir(parents=True)
-            recs = [{"epoch": e, "updates": min(updates - r, 2400 * e), "wall_minutes": 0.5 * e} for e in range(53)]
+            recs = [
+                {"epoch": e, "updates": min(updates - r, 2400 * e), "wall_minutes": 0.5 * e}
+                for e in range(53)
+            ]
             (run / "epochs.json").write_text(json.dumps(recs))
     rows = report.training_compute(tmp_path, stages, laptop)
-    assert [(r["stage"], r["runs"], r["updates_min"], r["updates_max"], r["epochs"]) for r in rows] == \
-        [("train-rl-scratch", 3, 119_998, 120_000, 53), ("train-oracle", 3, 79_998, 80_000, 53)]
+    assert [(r["stage"], r["runs"], r["updates_min"], r["updates_max"], r["epochs"]) for r in rows] == [
+        ("train-rl-scratch", 3, 119_998, 120_000, 53),
+        ("train-oracle", 3, 79_998, 80_000, 53),
+    ]
     cells = report._compute_rows(rows)
     assert cells[0][3:] == ["36,000 updates, ≤ 90 min", "119,998–120,000", "53", "26.0"]
     assert cells[1][1] == "Oracle" and cells[1][4] == "79,998–80,000"
 
 
 def test_calibrated_dry_run_prints_the_rates_measured_here_beside_the_reference(capsys):
-    rc, out, err = run_main(["paper", "--scale", "smoke", "--patients", "adult#001,child#001",
-                             "--dry-run", "--calibrate", "0.0001"], capsys)
+    rc, out, err = run_main(
+        [
+            "paper",
+            "--scale",
+            "smoke",
+            "--patients",
+            "adult#001,child#001",
+            "--dry-run",
+            "--calibrate",
+            "0.0001",
+        ],
+        capsys,
+    )
     assert rc == 0, err
     assert "calibrating" in err
     assert "reference rates" in out and "measured here" in out
@@ -188,7 +226,9 @@ def test_bad_paper_requests_are_refused(tmp_path, capsys):
     (tmp_path / "paper.json").write_text("{")
     rc, _, err = run_main(["paper", "--resume", tmp_path], capsys)
     assert rc == 2 and "corrupt" in err
-    rc, _, err = run_main(["paper", "--scale", "smoke", "--address", "127.0.0.1:9", "--out", tmp_path / "x"], capsys)
+    rc, _, err = run_main(
+        ["paper", "--scale", "smoke", "--address", "127.0.0.1:9", "--out", tmp_path / "x"], capsys
+    )
     assert rc == 2 and "cannot reach" in err and not (tmp_path / "x").exists()
     rc, _, err = run_main(["paper", "--scale", "smoke", "--calibrate", "--out", tmp_path / "x"], capsys)
     assert rc == 2 and "--dry-run" in err and not (tmp_path / "x").exists()
@@ -198,9 +238,15 @@ def test_bad_paper_requests_are_refused(tmp_path, capsys):
 
 def _launch(*args) -> subprocess.Popen:
     env = dict(os.environ, RAY_AUTH_MODE="disabled", PYTHONWARNINGS="ignore")
-    return subprocess.Popen([sys.executable, str(ROOT / "launch.py"), "paper", *map(str, args),
-                             "--no-dashboard", "--quiet"], cwd=ROOT, env=env, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    return subprocess.Popen(
+        [sys.executable, str(ROOT / "launch.py"), "paper", *map(str, args), "--no-dashboard", "--quiet"],
+        cwd=ROOT,
+        env=env,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+    )
 
 
 def _status(out: Path) -> dict:
@@ -238,8 +284,11 @@ def test_smoke_paper_job_every_stage_killed_between_stages_resumed_and_a_failed_
     # the test stage tested each restart's selected epoch (protocol §6's rule)
     items = json.loads((out / "test-rl-scratch" / "items.json").read_text())["items"]
     for it in (i for i in items if i["label"] == "rl-scratch"):
-        recs = json.loads((out / "train-rl-scratch" / it["patient"].replace("#", "") / "restart_0" /
-                           "epochs.json").read_text())
+        recs = json.loads(
+            (
+                out / "train-rl-scratch" / it["patient"].replace("#", "") / "restart_0" / "epochs.json"
+            ).read_text()
+        )
         rec = selection.select_epoch(recs) or selection.fallback_epoch(recs)
         assert it["epoch"] == rec["epoch"]
     assert {i["label"] for i in items} >= {"rl-scratch", "rl-scratch@last", "rl-scratch@lowest-risk"}
@@ -255,18 +304,34 @@ def test_smoke_paper_job_every_stage_killed_between_stages_resumed_and_a_failed_
     # the dry run's estimate kept at the start beside every stage's hours (over both launches)
     hours = {r["stage"]: r for r in tables["stage_hours"]}
     assert set(hours) == set(st) and all(r["estimate_hours"] > 0 for r in hours.values())
-    assert all(r["hours"] > 0 for n, r in hours.items() if n != "report")   # the report: while it is written
-    assert st["baselines"]["wall_seconds"] == before["baselines"]["wall_seconds"]   # not run again
+    assert all(r["hours"] > 0 for n, r in hours.items() if n != "report")  # the report: while it is written
+    assert st["baselines"]["wall_seconds"] == before["baselines"]["wall_seconds"]  # not run again
     assert "## Hours per stage" in (rep / "report.md").read_text()
     # every claim of the paper has a line; the smoke job tests those of Table 1 and the studies
     from glucorl import claims
+
     verdicts = {c["key"]: c["verdict"] for c in tables["claims"]}
     assert list(verdicts) == [c.key for c in claims.CLAIMS]
-    assert set(verdicts.values()) <= {claims.SUPPORTED, claims.NOT_SUPPORTED, claims.NO_DIFFERENCE, claims.NOT_TESTED}
+    assert set(verdicts.values()) <= {
+        claims.SUPPORTED,
+        claims.NOT_SUPPORTED,
+        claims.NO_DIFFERENCE,
+        claims.NOT_TESTED,
+    }
     tested = {k for k, v in verdicts.items() if v != claims.NOT_TESTED}
-    assert {"scratch_vs_pid", "scratch_vs_bb", "ma_vs_pidma", "oracle_bound", "rl_failures", "transfer_curve",
-            "selection_vs_last", "termination", "action", "meals"} <= tested
-    assert "restarts" not in tested   # one restart: Table 2 is Table 1
+    assert {
+        "scratch_vs_pid",
+        "scratch_vs_bb",
+        "ma_vs_pidma",
+        "oracle_bound",
+        "rl_failures",
+        "transfer_curve",
+        "selection_vs_last",
+        "termination",
+        "action",
+        "meals",
+    } <= tested
+    assert "restarts" not in tested  # one restart: Table 2 is Table 1
     assert "## The paper's claims" in (rep / "report.md").read_text()
     figures = sorted((rep / "figures").glob("*.png"))
     names = {f.name for f in figures}
@@ -304,7 +369,7 @@ def test_laptop_scale_studies_restarts_in_a_stage_of_their_own_outside_table_1()
     by = {s.name: s for s in ex.plan(laptop, patient_table.table().all_names())}
     tr, te = by["train-restarts"], by["test-restarts"]
     assert tr.patients == ex.RESTARTS_STUDY and tr.restarts == te.restarts == 3 and tr.runs == 21
-    assert tr.overrides == by["train-rl-scratch"].overrides   # RL-Scratch's budget
+    assert tr.overrides == by["train-rl-scratch"].overrides  # RL-Scratch's budget
     assert by["test-rl-scratch"].study is None and te.study == "restarts"
     assert by["train-rl-scratch"].restarts == 1
     # the paper scale studies its restarts in RL-Scratch's own stage (3 restarts for all)
@@ -318,10 +383,14 @@ def test_laptop_scale_studies_restarts_in_a_stage_of_their_own_outside_table_1()
 
 def test_hours_per_stage_put_the_kept_estimate_beside_the_attempts_hours():
     stages = ex.plan(ex.SCALES["smoke"], ["adult#001"])
-    state = {"estimate": {"cpus": 2, "seconds": {"baselines": 360.0, "train-rl-scratch": 1800.0}},
-             "stages": {"baselines": {"status": "done", "wall_seconds": 720.0},
-                        "train-rl-scratch": {"status": "interrupted", "wall_seconds": 900.0},
-                        "test-rl-scratch": {"status": "done", "seconds": 36.0}}}   # a folder from before
+    state = {
+        "estimate": {"cpus": 2, "seconds": {"baselines": 360.0, "train-rl-scratch": 1800.0}},
+        "stages": {
+            "baselines": {"status": "done", "wall_seconds": 720.0},
+            "train-rl-scratch": {"status": "interrupted", "wall_seconds": 900.0},
+            "test-rl-scratch": {"status": "done", "seconds": 36.0},
+        },
+    }  # a folder from before
     rows = {r["stage"]: r for r in report.stage_hours(stages, state)}
     assert rows["baselines"]["ratio"] == 2.0 and rows["train-rl-scratch"]["hours"] == 0.25
     assert rows["test-rl-scratch"]["hours"] == 0.01 and rows["test-rl-scratch"]["ratio"] is None

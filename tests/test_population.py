@@ -1,6 +1,7 @@
 """rl-pop: one policy for a set of patients. Its rollout rows mix patients, a held-out patient
 never reaches its training data, its inputs are finite for every patient, and its job tests
 each test patient with the one selected checkpoint (and fine-tunes from it)."""
+
 import json
 
 import numpy as np
@@ -36,7 +37,7 @@ def test_context_tells_every_patient_apart():
     ctx = patient_table.table().context(patient_table.table().all_names())
     assert ctx.shape == (30, len(patient_table.CONTEXT_FEATURES))
     d = np.linalg.norm(ctx[:, None] - ctx[None], axis=-1)
-    assert d[~np.eye(30, dtype=bool)].min() > 1e-3   # so a test can tell patients from it
+    assert d[~np.eye(30, dtype=bool)].min() > 1e-3  # so a test can tell patients from it
     np.testing.assert_allclose(ctx[:, :4].mean(0), 0, atol=1e-12)
     np.testing.assert_allclose(ctx[:, 4:].sum(1), 1)
 
@@ -56,13 +57,20 @@ def test_rollout_rows_mix_patients_over_the_collectors():
     sizes = share_rollouts(cfg.n_envs, 2)
     names, basal = [], []
     for c, n in enumerate(sizes):
-        w = CollectorWorker(cfg, [(POPULATION, 0)], rows=n, first_seeds=[1000 * c], random_frames=0,
-                            seed=c, row_offset=sum(sizes[:c]))
+        w = CollectorWorker(
+            cfg,
+            [(POPULATION, 0)],
+            rows=n,
+            first_seeds=[1000 * c],
+            random_frames=0,
+            seed=c,
+            row_offset=sum(sizes[:c]),
+        )
         w.env.reset()
         names += w.env.names
         basal += w.env.sim.basal.tolist()
     assert sorted(names) == sorted(TRAIN * 2)
-    assert len(set(names[:3])) == 3   # one collector's rows are not all one patient
+    assert len(set(names[:3])) == 3  # one collector's rows are not all one patient
     np.testing.assert_allclose(basal, [patient_table.table().get(p).basal for p in names])
 
 
@@ -103,8 +111,7 @@ def test_resume_of_a_folder_made_before_the_population_settings():
     """job.json of an earlier version (no patients, no context, no train_patients) is the same
     job as the defaults; a job that asks for the context is not."""
     cfg = make_config("smoke", "rl-scratch").to_dict()
-    asked = {"format": JOB_FORMAT, "request": {"method": "rl-scratch", "train_patients": None},
-             "config": cfg}
+    asked = {"format": JOB_FORMAT, "request": {"method": "rl-scratch", "train_patients": None}, "config": cfg}
     old = json.loads(json.dumps(asked))
     del old["config"]["patients"], old["config"]["env"]["context"], old["request"]["train_patients"]
     check_resume(old, asked)
@@ -117,9 +124,25 @@ def test_resume_of_a_folder_made_before_the_population_settings():
 @pytest.fixture(scope="module")
 def pop_job(tmp_path_factory, ray_local):
     out = tmp_path_factory.mktemp("pop") / "job"
-    argv = ["train", "--method", "rl-pop", "--preset", "smoke", "--train-patients", ",".join(TRAIN),
-            "--test-patients", ",".join(HELD_OUT), "--set", "n_envs=6", "--epochs", "3",
-            "--out", out, "--quiet", "--no-dashboard"]
+    argv = [
+        "train",
+        "--method",
+        "rl-pop",
+        "--preset",
+        "smoke",
+        "--train-patients",
+        ",".join(TRAIN),
+        "--test-patients",
+        ",".join(HELD_OUT),
+        "--set",
+        "n_envs=6",
+        "--epochs",
+        "3",
+        "--out",
+        out,
+        "--quiet",
+        "--no-dashboard",
+    ]
     return out, argv
 
 
@@ -142,7 +165,7 @@ def test_held_out_patients_never_reach_the_training_data(pop_job, capsys):
     records = json.loads((out / POPULATION / "restart_0" / "epochs.json").read_text())
     assert [r["epoch"] for r in records] == [0, 1, 2]
     assert all(set(r["val_risk_by_patient"]) == set(TRAIN) for r in records)
-    for r in records:   # the population's validation figure is over its patients
+    for r in records:  # the population's validation figure is over its patients
         assert r["val_risk"] == pytest.approx(np.mean(list(r["val_risk_by_patient"].values())))
     for p in HELD_OUT:
         d = out / p.replace("#", "")
@@ -168,22 +191,42 @@ def test_fine_tuning_from_the_population_policy(pop_job, tmp_path, capsys):
     source = json.loads((out / "adult001" / "selection.json").read_text())["checkpoint"]
     rc, _, err = run_main(["evaluate", "--checkpoint", source, "--out", tmp_path / "e"], capsys)
     assert rc == 2 and "population policy" in err and "--patient" in err
-    rc, stdout, err = run_main(["train", "--method", "rl-trans", "--preset", "smoke", "--patients", "adult#001",
-                                "--source-checkpoint", source, "--epochs", "1", "--out", tmp_path / "ft",
-                                "--quiet", "--no-dashboard"], capsys)
+    rc, stdout, err = run_main(
+        [
+            "train",
+            "--method",
+            "rl-trans",
+            "--preset",
+            "smoke",
+            "--patients",
+            "adult#001",
+            "--source-checkpoint",
+            source,
+            "--epochs",
+            "1",
+            "--out",
+            tmp_path / "ft",
+            "--quiet",
+            "--no-dashboard",
+        ],
+        capsys,
+    )
     assert rc == 0, err
     saved = json.loads((tmp_path / "ft" / "job.json").read_text())
     assert saved["config"]["env"]["context"] is True
     assert "adult#001: median test risk rl-trans" in stdout
 
 
-@pytest.mark.parametrize("argv, needle", [
-    (["--method", "rl-pop", "--patients", "adult#001"], "--train-patients"),
-    (["--method", "rl-scratch", "--patients", "adult#001", "--train-patients", "child"], "only rl-pop"),
-    (["--method", "rl-scratch", "--patients", "adult#001", "--test-patients", "child"], "only rl-pop"),
-    (["--method", "rl-pop", "--train-patients", "adult#999"], "adult#999"),
-    (["--method", "rl-pop", "--train-patients", "child", "--set", "n_envs=4"], "multiple of its 10"),
-])
+@pytest.mark.parametrize(
+    "argv, needle",
+    [
+        (["--method", "rl-pop", "--patients", "adult#001"], "--train-patients"),
+        (["--method", "rl-scratch", "--patients", "adult#001", "--train-patients", "child"], "only rl-pop"),
+        (["--method", "rl-scratch", "--patients", "adult#001", "--test-patients", "child"], "only rl-pop"),
+        (["--method", "rl-pop", "--train-patients", "adult#999"], "adult#999"),
+        (["--method", "rl-pop", "--train-patients", "child", "--set", "n_envs=4"], "multiple of its 10"),
+    ],
+)
 def test_population_options_are_refused_with_one_line(argv, needle, tmp_path, capsys):
     rc, _, err = run_main(["train", "--preset", "smoke", *argv, "--out", tmp_path / "t"], capsys)
     assert_one_line_error(rc, err, needle)

@@ -1,6 +1,7 @@
 """tests/ports.py, the tests' port allocator: ports outside the kernel's ephemeral range and
 Ray's own ranges, none handed twice, blocks disjoint between processes (a ``flock`` each,
 dropped by the kernel when its holder dies), unbindable ports skipped."""
+
 from __future__ import annotations
 
 import json
@@ -35,6 +36,7 @@ def owned():
     def take(n: int) -> list[tuple[int, int]]:
         blocks.extend(ALLOCATOR.block() for _ in range(n))
         return [(b.first, b.last) for b in blocks[-n:]]
+
     yield take
     for b in blocks:
         b.release()
@@ -48,9 +50,9 @@ def test_the_pool_leaves_out_the_ephemeral_range_and_rays_ranges(tmp_path):
     f = tmp_path / "range"
     f.write_text("32768\t60999\n")
     assert ephemeral_range(str(f)) == (32768, 60999)
-    assert ephemeral_range(str(tmp_path / "missing")) == (32768, 60999)   # Linux's default
+    assert ephemeral_range(str(tmp_path / "missing")) == (32768, 60999)  # Linux's default
     assert pool((32768, 60999)) == [(20000, 22999), (24001, 32767), (61000, 65535)]
-    assert pool((1024, 65535)) == []                  # nothing left outside: no block at all
+    assert pool((1024, 65535)) == []  # nothing left outside: no block at all
     assert pool((40000, 50000), avoid=()) == [(1024, 39999), (50001, 65535)]
 
 
@@ -94,13 +96,14 @@ sys.stdin.read()   # holds its blocks until its stdin closes
 def _holder(lock_dir: Path, ranges, size: int, n: int) -> tuple[subprocess.Popen, list[int]]:
     """Another process that claims up to ``n`` blocks and holds them: (it, their first ports)."""
     code = HOLDER.format(here=str(HERE), lock_dir=str(lock_dir), ranges=ranges, size=size, n=n)
-    proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                            text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
     return proc, json.loads(proc.stdout.readline())
 
 
 def test_two_processes_get_disjoint_blocks_and_a_dead_ones_blocks_come_free(tmp_path, owned):
-    ranges = owned(20)                              # 20 blocks
+    ranges = owned(20)  # 20 blocks
     other, theirs = _holder(tmp_path, ranges, BLOCK, 8)
     try:
         mine = PortAllocator(tmp_path, ranges=ranges)
@@ -127,8 +130,8 @@ def test_a_port_someone_listens_on_is_skipped(tmp_path, owned):
         s.listen()
         block = alloc.block()
         assert block.first == first
-        assert block.take() == first + 1            # the first is taken: never handed out
+        assert block.take() == first + 1  # the first is taken: never handed out
         assert block.take_range(10) == (first + 2, first + 11)
     block.release()
-    with pytest.raises(PortsExhausted):             # a block once used is not handed again
+    with pytest.raises(PortsExhausted):  # a block once used is not handed again
         alloc.block()

@@ -1,5 +1,6 @@
 """The protocol as the authors ran it (protocol §3-§5): the stored start, the named variants of
 the baselines and the predictable-meal schedule."""
+
 import json
 
 import numpy as np
@@ -43,9 +44,14 @@ class _FirstLook:
 
     def act(self, sim):
         if self.first:
-            _FirstLook.seen.append({"state": sim.state.clone(), "t": sim.t.clone(),
-                                    "obs": observation(sim, EnvConfig()).clone(),
-                                    "reading": sim.reading.clone()})
+            _FirstLook.seen.append(
+                {
+                    "state": sim.state.clone(),
+                    "t": sim.t.clone(),
+                    "obs": observation(sim, EnvConfig()).clone(),
+                    "reading": sim.reading.clone(),
+                }
+            )
             self.first = False
         return self.inner.act(sim)
 
@@ -60,8 +66,9 @@ def _first_look(method, patients, seeds, protocol):
 def test_stored_start_is_the_same_for_every_seed_and_method():
     protocol = get_protocol("paper")
     assert protocol.warmup == "stored"
-    looks = [_first_look(m, PATIENTS, [s, s], protocol)
-             for m in ("pid", "bb") for s in (2_000_000, 2_000_057)]
+    looks = [
+        _first_look(m, PATIENTS, [s, s], protocol) for m in ("pid", "bb") for s in (2_000_000, 2_000_057)
+    ]
     for look in looks:
         assert look["t"].tolist() == [1440, 1440]
         for i, name in enumerate(PATIENTS):
@@ -89,14 +96,14 @@ def test_stored_start_first_observation_is_the_tables_last_48_steps():
 def test_stored_start_eating_model_at_reset_and_day_zero_meals_skipped():
     sim = Simulator(patient_table.table().rows(PATIENTS), [5, 6], SimConfig(dbar_units="paper"), days=3)
     day0 = [[m for m in row if m[0] < 1440] for row in sim._meal_lists]
-    assert all(day0)                                # the schedule has meals on day 0 ...
+    assert all(day0)  # the schedule has meals on day 0 ...
     sim.start_stored([patient_table.table().stored_start(n) for n in PATIENTS])
-    assert torch.equal(sim.eat, torch.zeros_like(sim.eat))    # plate empty, last_Qsto 0
+    assert torch.equal(sim.eat, torch.zeros_like(sim.eat))  # plate empty, last_Qsto 0
     res = sim.step(sim.basal)
-    assert float(res.meal.sum()) == 0.0             # ... which are not served at 1440
+    assert float(res.meal.sum()) == 0.0  # ... which are not served at 1440
     served = 5 * sum(float(sim.step(sim.basal).meal.sum()) for _ in range(287))  # g/min × 5 min
     first_day = sum(g for row in sim._meal_lists for m, g in row if 1440 <= m < 2880 - 5)
-    assert served == pytest.approx(first_day) and served > 0   # day 1's meals are
+    assert served == pytest.approx(first_day) and served > 0  # day 1's meals are
 
 
 def test_stored_and_simulated_starts_share_the_seeds_meals():
@@ -126,13 +133,13 @@ def test_stored_and_simulated_starts_share_the_seeds_meals():
 
 
 def test_training_env_resets_to_the_stored_start():
-    cfg = EnvConfig(episode_days=15 / 1440)   # 3 steps
+    cfg = EnvConfig(episode_days=15 / 1440)  # 3 steps
     env = GlucoseEnv(PATIENTS, cfg, seed_base=0)
     td = env.reset()
     for i, name in enumerate(PATIENTS):
         np.testing.assert_array_equal(env.sim.state[i].numpy(), _table_rows(name)[0])
     first_obs = td["observation"].clone()
-    for _ in range(3):                         # 3 steps: the episode truncates
+    for _ in range(3):  # 3 steps: the episode truncates
         td = env.step(td.set("action", torch.zeros(2, 1)))["next"]
     assert td["truncated"].all()
     # a partial reset of row 1 only: back to the stored state and observation
@@ -144,8 +151,11 @@ def test_training_env_resets_to_the_stored_start():
 
 
 def test_warmup_settings_are_checked():
-    for bad in ({"warmup": "yesterday"}, {"warmup": "stored", "warmup_days": 2},
-                {"warmup": "simulated", "warmup_controller": "mpc"}):
+    for bad in (
+        {"warmup": "yesterday"},
+        {"warmup": "stored", "warmup_days": 2},
+        {"warmup": "simulated", "warmup_controller": "mpc"},
+    ):
         with pytest.raises(ValueError, match="warmup"):
             EnvConfig(**bad)
     EnvConfig(warmup="simulated", warmup_days=2)
@@ -153,15 +163,18 @@ def test_warmup_settings_are_checked():
 
 # ---------------------------------------------------------------------------- variants
 
+
 def _risks(method, **protocol_args):
     protocol = get_protocol("paper", **protocol_args)
-    r = run_rollouts(baseline_factory(method, protocol), ["adult#001"] * 2, seeds_for_test(0, 2),
-                     protocol, days=1)
+    r = run_rollouts(
+        baseline_factory(method, protocol), ["adult#001"] * 2, seeds_for_test(0, 2), protocol, days=1
+    )
     return r.metrics()["risk"], r
 
 
-@pytest.mark.parametrize("variant, default", [("bb-noisy", "bb"), ("pid-tuning", "pid"),
-                                              ("pidma-tuning", "pidma")])
+@pytest.mark.parametrize(
+    "variant, default", [("bb-noisy", "bb"), ("pid-tuning", "pid"), ("pidma-tuning", "pidma")]
+)
 def test_named_baseline_variants_differ_from_the_default(variant, default):
     rv, tv = _risks(variant)
     rd, td = _risks(default)
@@ -169,9 +182,15 @@ def test_named_baseline_variants_differ_from_the_default(variant, default):
     assert not np.allclose(rv, rd)
 
 
-@pytest.mark.parametrize("protocol_args", [{"warmup": "simulated"}, {"meals": "predictable:1"},
-                                           {"meals": "predictable-kg:1"},
-                                           {"meals": "paper-real-age"}])
+@pytest.mark.parametrize(
+    "protocol_args",
+    [
+        {"warmup": "simulated"},
+        {"meals": "predictable:1"},
+        {"meals": "predictable-kg:1"},
+        {"meals": "paper-real-age"},
+    ],
+)
 def test_protocol_variants_differ_from_the_default(protocol_args):
     rv, tv = _risks("pid", **protocol_args)
     rd, td = _risks("pid")
@@ -185,17 +204,17 @@ def test_predictable_meals_follow_spec_4():
     for sd, spread in ((0.1, 30), (10.0, None)):
         days = meal_lists(f"predictable:{sd}", [p] * 40, list(range(40)), 3)
         for row in days:
-            assert len(row) == 9                          # 3 meals a day, always
+            assert len(row) == 9  # 3 meals a day, always
             for i, (minute, grams) in enumerate(row):
                 lo, hi = bounds[i % 3]
                 assert lo <= minute % 1440 <= hi
                 assert grams == round(carbs * (1.1, 1.3, 1.55)[i % 3] / 4.4)
-        if spread:   # SD 6 min: within 30 min of 7:30, 13:00, 19:00
+        if spread:  # SD 6 min: within 30 min of 7:30, 13:00, 19:00
             for row in days:
                 for i, (minute, _) in enumerate(row):
                     assert abs(minute % 1440 - (450, 780, 1140)[i % 3]) <= spread
     wide = [m % 1440 for row in days for m, _ in row[::3]]
-    assert max(wide) - min(wide) > 200                    # SD 10 h: spread over the bounds
+    assert max(wide) - min(wide) > 200  # SD 10 h: spread over the bounds
     per_kg = meal_lists("predictable-kg:1", [p], [0], 1)[0]
     assert [g for _, g in per_kg] == [round(p.bw * k) for k in (0.7, 1.1, 1.25)]
     with pytest.raises(ValueError, match="meals"):
@@ -209,9 +228,26 @@ def test_cli_reaches_the_variants(tmp_path):
     from glucorl.cli import main
 
     out = tmp_path / "b"
-    rc = main(["baseline", "--method", "bb-noisy,pid-tuning,pidma", "--patients", "adult#001",
-               "--rollouts", "2", "--days", "0.5", "--meals", "predictable:0.1",
-               "--warmup", "simulated", "--quiet", "--out", str(out)])
+    rc = main(
+        [
+            "baseline",
+            "--method",
+            "bb-noisy,pid-tuning,pidma",
+            "--patients",
+            "adult#001",
+            "--rollouts",
+            "2",
+            "--days",
+            "0.5",
+            "--meals",
+            "predictable:0.1",
+            "--warmup",
+            "simulated",
+            "--quiet",
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 0
     s = json.loads((out / "summary.json").read_text())
     assert list(s["methods"]) == ["bb-noisy", "pid-tuning", "pidma"]
@@ -219,6 +255,6 @@ def test_cli_reaches_the_variants(tmp_path):
     assert s["settings"]["protocol"]["warmup"] == "simulated"
     table = (out / "table.md").read_text()
     assert "meals `predictable:0.1`" in table and "simulated warm-up" in table
-    with pytest.raises(SystemExit) as exc:     # argparse: one "error:" line, exit 2
+    with pytest.raises(SystemExit) as exc:  # argparse: one "error:" line, exit 2
         main(["baseline", "--meals", "predictable:x", "--out", str(tmp_path / "c")])
     assert exc.value.code == 2 and not (tmp_path / "c").exists()

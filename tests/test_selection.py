@@ -1,6 +1,7 @@
 """Model selection: seed pools disjoint by construction over every plan, the rule's candidate
 order, and the safety screen on the real simulator (a crafted overdosing checkpoint is refused
 and the next candidate taken; a patient none of whose candidates passes is unsafe)."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -23,11 +24,13 @@ def _run_seeds(cfg, restart: int, collectors: int) -> dict[str, set[int]]:
     own seed functions: its collectors' training ranges (as many resets as its epochs give
     each collector's rows), every epoch's validation seeds, its screening and test seeds."""
     b = seed_base(cfg, restart)
-    episodes = cfg.epochs * cfg.n_envs          # resets of the run at its epoch budget
+    episodes = cfg.epochs * cfg.n_envs  # resets of the run at its epoch budget
     firsts = collector_first_seeds(0, collectors)
     per = -(-episodes // collectors)
     train = {seeds.train_seed(b, f + i) for f in firsts for i in range(per)}
-    val = {seeds.validation_seed(b, i) for e in range(cfg.epochs) for i in evaluate.validation_indices(cfg, e)}
+    val = {
+        seeds.validation_seed(b, i) for e in range(cfg.epochs) for i in evaluate.validation_indices(cfg, e)
+    }
     screen = {seeds.screen_seed(b, i) for i in range(cfg.screen_rollouts)}
     test = {seeds.seed_for_test(b, k) for k in range(cfg.test_rollouts)}
     return {"train": train, "validation": val, "screen": screen, "test": test}
@@ -74,13 +77,21 @@ def test_seed_layout_keeps_base_0_and_refuses_what_leaves_a_block():
 
 # ---------------------------------------------------------------------- candidates
 def _rec(epoch, risk, min_bg=80.0, terminated=False):
-    return {"epoch": epoch, "val_risk": risk, "val_min_bg": min_bg, "val_terminated": terminated,
-            "val_steps": 576.0 if not terminated else 100.0, "val_reward": -risk}
+    return {
+        "epoch": epoch,
+        "val_risk": risk,
+        "val_min_bg": min_bg,
+        "val_terminated": terminated,
+        "val_steps": 576.0 if not terminated else 100.0,
+        "val_reward": -risk,
+    }
 
 
 def test_candidates_follow_the_rule_across_restarts_and_begin_with_its_pick():
-    records = [[_rec(0, 9.0), _rec(1, 5.0, min_bg=20.0), _rec(2, 6.0)],
-               [_rec(0, 7.0), _rec(1, 6.0), _rec(2, 4.0, terminated=True)]]
+    records = [
+        [_rec(0, 9.0), _rec(1, 5.0, min_bg=20.0), _rec(2, 6.0)],
+        [_rec(0, 7.0), _rec(1, 6.0), _rec(2, 4.0, terminated=True)],
+    ]
     order, rule = selection.candidates(records)
     assert rule == selection.RULE
     assert [(k, r["epoch"]) for k, r in order] == [(0, 2), (1, 1), (1, 0), (0, 0)]  # filtered; tie: restart 0
@@ -98,15 +109,20 @@ def test_screening_takes_the_first_candidate_that_passes_and_records_every_one()
     sc = selection.Screening(records, rollouts=100, days=2.0)
     chunk = sc.next_chunk()
     assert [r["epoch"] for _, r in chunk] == list(range(11, 3, -1)) and len(chunk) == selection.SCREEN_CHUNK
-    figs = [{"rollouts": 100, "days": 2.0, "failures": f, "min_bg": lo, "seconds": 0.1}
-            for f, lo in [(3, 0.0), (0, 25.0), (0, 31.0), (0, 50.0)] + [(0, 60.0)] * 4]
+    figs = [
+        {"rollouts": 100, "days": 2.0, "failures": f, "min_bg": lo, "seconds": 0.1}
+        for f, lo in [(3, 0.0), (0, 25.0), (0, 31.0), (0, 50.0)] + [(0, 60.0)] * 4
+    ]
     sc.add(figs)
     assert sc.done and sc.safe
     k, rec, rule = sc.pick()
     assert (k, rec["epoch"]) == (0, 9) and "safety screen passes" in rule
     d = sc.to_dict()
     assert [(c["epoch"], c["failures"], c["min_bg"], c["passed"]) for c in d["candidates"]] == [
-        (11, 3, 0.0, False), (10, 0, 25.0, False), (9, 0, 31.0, True)]
+        (11, 3, 0.0, False),
+        (10, 0, 25.0, False),
+        (9, 0, 31.0, True),
+    ]
     assert d["safe"] and d["rollouts"] == 100 and d["seconds"] == pytest.approx(0.3)
 
 
@@ -147,15 +163,20 @@ def test_the_screen_refuses_an_overdosing_checkpoint_and_takes_the_next_candidat
     assert figs[1]["failures"] == 0 and figs[1]["min_bg"] >= selection.MIN_BG_SELECT
     assert selection.passes_screen(figs[1])
     sc = selection.Screening([[_rec(0, 6.0), _rec(1, 5.0)]], cfg.screen_rollouts, cfg.screen_days)
-    assert [r["epoch"] for _, r in sc.next_chunk()] == [1, 0]   # the overdosing one is the rule's pick
+    assert [r["epoch"] for _, r in sc.next_chunk()] == [1, 0]  # the overdosing one is the rule's pick
     sc.add(figs)
     k, rec, _ = sc.pick()
     assert sc.safe and rec["epoch"] == 0
     # the screening seeds are their own: not the validation's nor the test's
     used, real = [], evaluate.run_rollouts
-    monkeypatch.setattr(evaluate, "run_rollouts",
-                        lambda make, patients, s, *a, **kw: used.extend(s) or real(make, patients, s, *a, **kw))
-    evaluate.screen(crafted_weights(cfg, [0.0]), dataclasses.replace(cfg, screen_days=0.1), [("adult#001", 1)])
+    monkeypatch.setattr(
+        evaluate,
+        "run_rollouts",
+        lambda make, patients, s, *a, **kw: used.extend(s) or real(make, patients, s, *a, **kw),
+    )
+    evaluate.screen(
+        crafted_weights(cfg, [0.0]), dataclasses.replace(cfg, screen_days=0.1), [("adult#001", 1)]
+    )
     assert used == [seeds.screen_seed(1, i) for i in range(4)]
 
 
@@ -166,8 +187,10 @@ def test_the_paper_report_lists_the_tables_unsafe_runs_and_not_a_studys_extra_ch
 
     stage = ex.Stage("test-rl-scratch", "test", method="rl-scratch", patients=("adult#001",), restarts=2)
     (tmp_path / stage.name).mkdir()
-    items = [ex.Item("rl-scratch", "adult#001", 0, 0, epoch=3, safe=True),
-             ex.Item("rl-scratch", "adult#001", 1, 1, epoch=5, safe=False),
-             ex.Item("rl-scratch@screened", "adult#001", 0, 0, epoch=4, safe=False)]
+    items = [
+        ex.Item("rl-scratch", "adult#001", 0, 0, epoch=3, safe=True),
+        ex.Item("rl-scratch", "adult#001", 1, 1, epoch=5, safe=False),
+        ex.Item("rl-scratch@screened", "adult#001", 0, 0, epoch=4, safe=False),
+    ]
     (tmp_path / stage.name / "items.json").write_text(json.dumps({"items": [vars(i) for i in items]}))
     assert report.unsafe_runs(tmp_path, [stage]) == ["rl-scratch adult#001 restart 1"]

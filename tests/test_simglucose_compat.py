@@ -51,6 +51,7 @@ What still differs, and why:
   increment (8.3e-6 U/min, i.e. per 3.8e-4 mg/dL of CGM) if our CGM differed enough at
   those two steps; it differs by <= 7e-7 mg/dL there, against >= 5.5e-5 needed to flip one.
 """
+
 import csv
 import json
 from contextlib import contextmanager
@@ -118,7 +119,7 @@ class SimglucoseBB:
         return torch.clamp(pmol / U2PMOL, self.lo, self.hi)
 
     def act(self, sim: Simulator) -> torch.Tensor:
-        meal, cgm = sim.last("meal"), sim.last("cgm")   # previous step's means, as policy's info
+        meal, cgm = sim.last("meal"), sim.last("cgm")  # previous step's means, as policy's info
         units = meal * STEP_MIN / self.cr + (cgm > 150) * (cgm - self.target) / self.cf
         bolus = torch.where(meal > 0, units, torch.zeros_like(units)) / STEP_MIN
         return self.basal + self._pump(bolus)
@@ -138,14 +139,15 @@ def _one_torch_thread():
 
 def _run_case(substeps: int = 3, shift_noise: bool = True, round_pump: bool = True) -> dict:
     """simglucose's result frame (rows 0..960) from glucorl."""
-    cfg = SimConfig(sensor="dexcom-simglucose", meals="simglucose", control_minutes=STEP_MIN,
-                    substeps=substeps)
+    cfg = SimConfig(
+        sensor="dexcom-simglucose", meals="simglucose", control_minutes=STEP_MIN, substeps=substeps
+    )
     sim = Simulator(patient_table.table().rows([PATIENT]), [SEED], cfg, days=2)
     bg0 = sim.glucose.clone()
-    cgm_row0 = sim.reading.clone()         # BG0 + n0: simglucose's recorded row 0
+    cgm_row0 = sim.reading.clone()  # BG0 + n0: simglucose's recorded row 0
     if shift_noise:
         sim.noise = SimglucoseEnvNoise(sim.sensor, [SEED])
-        sim.reset_rows([0], [SEED])         # re-reads minute 0 with n1 (the env's 2nd measure)
+        sim.reset_rows([0], [SEED])  # re-reads minute 0 with n1 (the env's 2nd measure)
     ctrl = SimglucoseBB(sim, [PATIENT], round_pump)
     with _one_torch_thread():
         out = sim.run(ctrl, STEPS)
@@ -176,15 +178,20 @@ def test_inputs_are_simglucose_streams(fixtures):
     assert simglucose_random_scenario(SEED, 2) == [tuple(m) for m in scen["meals"]]
     with open(fixtures / "simglucose_dexcom_noise_seed1.csv", newline="") as fh:
         n_ref = np.array([float(r["noise"]) for r in csv.DictReader(fh)])
-    sim = Simulator(patient_table.table().rows([PATIENT]), [SEED], SimConfig(sensor="dexcom-simglucose", meals="none"), days=1)
+    sim = Simulator(
+        patient_table.table().rows([PATIENT]),
+        [SEED],
+        SimConfig(sensor="dexcom-simglucose", meals="none"),
+        days=1,
+    )
     n = sim.noise.readings(np.arange(len(n_ref))[None])[0]
-    assert np.abs(n - n_ref).max() <= 1e-13                         # measured 1.4e-14
+    assert np.abs(n - n_ref).max() <= 1e-13  # measured 1.4e-14
     shifted = SimglucoseEnvNoise(sim.sensor, [SEED])
     assert np.abs(shifted.readings(np.arange(50)[None])[0] - n_ref[1:51]).max() <= 1e-13
     ref = _reference(fixtures)
     bg0 = float(sim.glucose[0])
     assert ref["BG"][0] == bg0
-    assert abs(ref["CGM"][0] - (bg0 + n_ref[0])) <= 1e-12          # row 0 recorded with n0
+    assert abs(ref["CGM"][0] - (bg0 + n_ref[0])) <= 1e-12  # row 0 recorded with n0
     # row 1: the first observation (n1) held over minutes 1-2, then minute 3 with n2; BG is
     # still at its steady state there (row 1 BG = BG0 - 7e-13), so Gsub(3) = row 1's BG
     assert abs(ref["BG"][1] - bg0) < 1e-11
@@ -208,15 +215,15 @@ def test_bb_case_matches_simglucose(fixtures, substeps, bg_tol):
     assert d["CHO"] == 0.0, d
     assert d["insulin"] <= 1e-12, d
     assert max(d["LBGI"], d["HBGI"], d["Risk"]) <= bg_tol / 10, d
-    assert abs(got["CGM"][0] - ref["CGM"][0]) <= 1e-12   # row 0: BG0 + n0
-    assert abs(got["CGM"][1] - ref["CGM"][1]) <= 1e-9    # n1 held over minutes 1-2, n2 at 3
+    assert abs(got["CGM"][0] - ref["CGM"][0]) <= 1e-12  # row 0: BG0 + n0
+    assert abs(got["CGM"][1] - ref["CGM"][1]) <= 1e-9  # n1 held over minutes 1-2, n2 at 3
     # the meal stream went in as simglucose's _announce_meal eats it: 5 g/min, all of it
     assert got["_eaten"].max() == 5.0
     assert got["_eaten"].sum() * STEP_MIN == pytest.approx(np.nansum(ref["CHO"]) * STEP_MIN)
 
     # bolus times: every announced meal is bolused over the next 3-minute step, nowhere else
     basal = got["_basal"]
-    assert abs(ref["insulin"][0] - basal) <= 1e-15        # the pump-rounded basal (3 x 1/3)
+    assert abs(ref["insulin"][0] - basal) <= 1e-15  # the pump-rounded basal (3 x 1/3)
     bolus_ref = np.flatnonzero(ref["insulin"][:-1] > basal + 1e-9)
     bolus_got = np.flatnonzero(got["insulin"][:-1] > basal + 1e-9)
     meal_steps = np.flatnonzero(ref["CHO"][:-1] > 0)
@@ -224,11 +231,11 @@ def test_bb_case_matches_simglucose(fixtures, substeps, bg_tol):
     np.testing.assert_array_equal(bolus_ref, meal_steps + 1)
     assert len(bolus_ref) == 9
     # the correction term (CGM > 150 at the bolus) is exercised by at least one bolus
-    cgm_seen = ref["CGM"][bolus_ref]                      # row j+1's CGM = step j's mean
+    cgm_seen = ref["CGM"][bolus_ref]  # row j+1's CGM = step j's mean
     assert (cgm_seen > 150).any() and (cgm_seen <= 150).any()
     # ... and at those boluses our CGM is far closer than a rounding flip needs (5.5e-5 mg/dL)
     corr = bolus_ref[cgm_seen > 150]
-    assert np.abs(got["CGM"][corr] - ref["CGM"][corr]).max() <= 5e-6   # measured <= 7.1e-7
+    assert np.abs(got["CGM"][corr] - ref["CGM"][corr]).max() <= 5e-6  # measured <= 7.1e-7
 
 
 @needs_kernel

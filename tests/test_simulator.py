@@ -1,4 +1,5 @@
 """The batched simulator against simglucose 0.2.11, its two backends, and its row mechanics."""
+
 import csv
 import gzip
 import json
@@ -26,8 +27,13 @@ def _noise_free_reference(fixtures):
 
 
 def _plan_run(plan, names, config, minutes):
-    sim = Simulator(patient_table.table().rows(names), [0] * len(names), config, days=plan["days"],
-                    meals=[[tuple(m) for m in plan["meals"]]] * len(names))
+    sim = Simulator(
+        patient_table.table().rows(names),
+        [0] * len(names),
+        config,
+        days=plan["days"],
+        meals=[[tuple(m) for m in plan["meals"]]] * len(names),
+    )
     ins = sim.basal[:, None].repeat(1, minutes)
     for m, units in plan["boluses"]:
         if m < minutes:
@@ -64,7 +70,9 @@ def test_torch_backend_equals_kernel():
     meals = [[(5, 60.0), (200, 20.0)]] * 3
     out = {}
     for backend in ("kernel", "torch"):
-        sim = Simulator(patient_table.table().rows(names), [1, 2, 3], SimConfig(backend=backend), days=1, meals=meals)
+        sim = Simulator(
+            patient_table.table().rows(names), [1, 2, 3], SimConfig(backend=backend), days=1, meals=meals
+        )
         ins = sim.basal[:, None].repeat(1, 300)
         ins[:, 5] += 4.0
         r = sim.step(ins, minutes=300)
@@ -78,7 +86,9 @@ def test_float32_stays_close_to_float64():
     names = patient_table.table().resolve("all")
     bgs = []
     for dtype in ("float64", "float32"):
-        sim = Simulator(patient_table.table().rows(names), list(range(30)), SimConfig(sensor="none", dtype=dtype), days=1)
+        sim = Simulator(
+            patient_table.table().rows(names), list(range(30)), SimConfig(sensor="none", dtype=dtype), days=1
+        )
         bgs.append(sim.step(sim.basal.double().to(sim.dtype), minutes=1440).bg_minutes.double())
     assert (bgs[0] - bgs[1]).abs().max() < 0.5
 
@@ -87,15 +97,20 @@ def test_eating_model_and_dbar_units():
     """A 50 g meal is eaten at 5 g/min over 10 minutes; Dbar's units change digestion."""
     bgs = {}
     for units in ("mg", "paper"):
-        sim = Simulator(patient_table.table().rows(["adult#001"]), [0], SimConfig(sensor="none", dbar_units=units,
-                                                       backend="torch"), days=1, meals=[[(3, 50.0)]])
+        sim = Simulator(
+            patient_table.table().rows(["adult#001"]),
+            [0],
+            SimConfig(sensor="none", dbar_units=units, backend="torch"),
+            days=1,
+            meals=[[(3, 50.0)]],
+        )
         r = sim.step(sim.basal, minutes=20)
         cho = r.cho_minutes[0]
         assert cho[:3].sum() == 0 and torch.all(cho[3:13] == 5.0) and cho[13:].sum() == 0
         assert float(r.meal[0]) * 20 == 50.0  # the whole meal went on the plate at minute 3
         bgs[units] = torch.cat([r.bg_minutes, sim.step(sim.basal, minutes=100).bg_minutes], 1)[0]
-    assert torch.equal(bgs["mg"][:3], bgs["paper"][:3])          # identical before the meal
-    assert (bgs["mg"] - bgs["paper"]).abs().max() > 0.1          # and not after
+    assert torch.equal(bgs["mg"][:3], bgs["paper"][:3])  # identical before the meal
+    assert (bgs["mg"] - bgs["paper"]).abs().max() > 0.1  # and not after
 
 
 def test_paper_meals_are_spread_over_five_minutes():
@@ -114,7 +129,13 @@ def test_cgm_is_sampled_every_three_minutes_and_clipped():
     for k in range(3, 31):
         assert cgm[k - 1] == cgm[(k // 3) * 3 - 1]
     assert len(torch.unique(cgm[2:])) == 10
-    hi = Simulator(patient_table.table().rows(["adult#001"]), [7], SimConfig(sensor="dexcom"), days=1, meals=[[(0, 400.0)]])
+    hi = Simulator(
+        patient_table.table().rows(["adult#001"]),
+        [7],
+        SimConfig(sensor="dexcom"),
+        days=1,
+        meals=[[(0, 400.0)]],
+    )
     r = hi.step(torch.zeros(1), minutes=1440)
     assert r.bg_minutes.max() > 400 and r.cgm_minutes.max() == 400.0 and r.cgm_minutes.min() >= 40.0
 
@@ -180,8 +201,10 @@ def test_pump_caps_the_rate():
 
 @needs_kernel
 @settings(max_examples=15, deadline=None)
-@given(st.lists(st.tuples(st.integers(1, 1440), st.floats(0.0, 30.0)), min_size=1, max_size=12),
-       st.sampled_from(["float64", "float32"]))
+@given(
+    st.lists(st.tuples(st.integers(1, 1440), st.floats(0.0, 30.0)), min_size=1, max_size=12),
+    st.sampled_from(["float64", "float32"]),
+)
 def test_any_insulin_in_pump_range_keeps_states_finite(segments, dtype):
     """Piecewise-constant insulin anywhere in 0-30 U/min over 10 days, with paper meals, on all
     30 patients: every state stays finite (the guard keeps states >= 0 from going negative)."""
@@ -191,11 +214,11 @@ def test_any_insulin_in_pump_range_keeps_states_finite(segments, dtype):
     pos = 0
     while pos < T:
         for length, rate in segments:
-            rates[pos:pos + length] = rate
+            rates[pos : pos + length] = rate
             pos += length
     sim = Simulator(patient_table.table().rows(names), list(range(30)), SimConfig(dtype=dtype), days=10)
     ins = torch.as_tensor(rates, dtype=sim.dtype)[None].expand(30, T).contiguous()
     for start in range(0, T, 1440):
-        r = sim.step(ins[:, start:start + 1440], minutes=1440)
+        r = sim.step(ins[:, start : start + 1440], minutes=1440)
         assert torch.isfinite(r.bg_minutes).all()
     assert torch.isfinite(sim.state).all()

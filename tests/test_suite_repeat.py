@@ -1,13 +1,14 @@
 """bench/suite_repeat.py on a file of four tests (one passes, one fails, one is skipped, one
 sleeps), run twice in this checkout: its table counts them, names the failing test, lists
 the slow one among the slowest, and its last line tallies the runs."""
+
 import subprocess
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
-TESTS = '''
+TESTS = """
 import time, pytest
 
 def test_passes():
@@ -22,17 +23,30 @@ def test_skipped():
 
 def test_sleeps():
     time.sleep(0.3)
-'''
+"""
 
 
 def test_two_runs_of_a_file_are_tallied(tmp_path):
     target = tmp_path / "test_four.py"
     target.write_text(TESTS)
     out = tmp_path / "results" / "table.md"
-    p = subprocess.run([sys.executable, str(ROOT / "bench" / "suite_repeat.py"), "--target", str(target),
-                        "--count", "2", "--out", str(out)], cwd=ROOT, capture_output=True, text=True,
-                       timeout=300)
-    assert p.returncode == 1, p.stderr            # red: a test fails
+    p = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "bench" / "suite_repeat.py"),
+            "--target",
+            str(target),
+            "--count",
+            "2",
+            "--out",
+            str(out),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert p.returncode == 1, p.stderr  # red: a test fails
     assert p.stdout.strip().splitlines()[-1] == "runs=2 green=0"
     md = out.read_text()
     rows = [x for x in md.splitlines() if x.startswith("| 1 ") or x.startswith("| 2 ")]

@@ -2,6 +2,7 @@
 does with each way its job can end, the command line of a relaunch, the lock its child runs
 under, and a paper stage whose cluster went away (interrupted, not failed). The real head
 loss is in tests/test_cluster.py."""
+
 from __future__ import annotations
 
 import os
@@ -24,8 +25,15 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_a_relaunch_resumes_the_folder_with_the_same_options():
     argv = ["--method", "rl-scratch", "--out", "/r/j", "--address", "h:1", "--quiet"]
-    assert resume_argv(argv, Path("/r/j")) == ["--method", "rl-scratch", "--address", "h:1", "--quiet",
-                                               "--resume", "/r/j"]
+    assert resume_argv(argv, Path("/r/j")) == [
+        "--method",
+        "rl-scratch",
+        "--address",
+        "h:1",
+        "--quiet",
+        "--resume",
+        "/r/j",
+    ]
     assert resume_argv(["--out=/r/j", "--resume", "/r/j"], Path("/r/j")) == ["--resume", "/r/j"]
 
 
@@ -34,7 +42,7 @@ def test_cluster_addresses_name_the_port_a_launcher_reaches(monkeypatch):
 
     assert cluster_endpoint("10.0.0.5:6379") == ("10.0.0.5", 6379)
     assert cluster_endpoint("ray://ray-head:10001") == ("ray-head", 10001)
-    monkeypatch.setenv("RAY_ADDRESS", "10.0.0.7:6380")          # auto: as Ray finds it
+    monkeypatch.setenv("RAY_ADDRESS", "10.0.0.7:6380")  # auto: as Ray finds it
     assert cluster_endpoint("auto") == ("10.0.0.7", 6380)
     monkeypatch.delenv("RAY_ADDRESS")
     monkeypatch.setattr(workers.cluster, "_current_cluster", lambda: None)
@@ -47,8 +55,9 @@ class Scripted(Supervisor):
     """A supervisor whose children are scripted: (exit code, status, files written)."""
 
     def __init__(self, tmp_path: Path, children, reachable=True, comes_back=True):
-        super().__init__("train", ["--method", "rl-scratch", "--out", str(tmp_path)], tmp_path,
-                         "127.0.0.1:1", 1.0)
+        super().__init__(
+            "train", ["--method", "rl-scratch", "--out", str(tmp_path)], tmp_path, "127.0.0.1:1", 1.0
+        )
         self.children, self.argvs, self.waits = list(children), [], 0
         self.reachable, self.comes_back = reachable, comes_back
 
@@ -58,7 +67,7 @@ class Scripted(Supervisor):
         if writes:
             f = self.out / f"epoch_{len(self.argvs)}.json"
             f.write_text("{}")
-            os.utime(f, (2e9 + len(self.argvs),) * 2)   # newer than anything before
+            os.utime(f, (2e9 + len(self.argvs),) * 2)  # newer than anything before
         return rc, status
 
     def _wait_for_cluster(self):
@@ -74,7 +83,12 @@ def reachable(monkeypatch):
 
 
 def test_a_job_that_ends_by_itself_is_not_run_again(tmp_path, reachable):
-    for end in [(0, (0, False), True), (1, (1, False), True), (2, (2, False), False), (130, (130, False), True)]:
+    for end in [
+        (0, (0, False), True),
+        (1, (1, False), True),
+        (2, (2, False), False),
+        (130, (130, False), True),
+    ]:
         s = Scripted(tmp_path, [end])
         assert s._run() == end[0] and len(s.argvs) == 1 and s.waits == 0
 
@@ -92,7 +106,7 @@ def test_a_lost_cluster_is_waited_for_and_the_job_resumed(tmp_path, reachable, c
 
 def test_a_cluster_that_never_answered_or_does_not_come_back_ends_the_launcher(tmp_path, reachable):
     reachable["up"] = False
-    s = Scripted(tmp_path, [(2, (2, True), False)])     # the first launch never joined it
+    s = Scripted(tmp_path, [(2, (2, True), False)])  # the first launch never joined it
     assert s._run() == 2 and s.waits == 0
     s = Scripted(tmp_path, [(1, None, True)], comes_back=False)
     assert s._run() == 1 and s.waits == 1
@@ -107,11 +121,17 @@ def test_a_job_that_keeps_ending_without_progress_is_given_up(tmp_path, reachabl
 
 
 def test_the_supervised_child_runs_under_its_supervisors_lock(tmp_path):
-    code = ("from glucorl.jobs import launcher_lock\n"
-            f"with launcher_lock({str(tmp_path)!r}):\n    print('locked', flush=True)")
+    code = (
+        "from glucorl.jobs import launcher_lock\n"
+        f"with launcher_lock({str(tmp_path)!r}):\n    print('locked', flush=True)"
+    )
     with launcher_lock(tmp_path):
-        run = lambda env: subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env,  # noqa: E731
-                                         capture_output=True, text=True, timeout=120)
+
+        def run(env):
+            return subprocess.run(
+                [sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120
+            )
+
         child = run(dict(os.environ, **{SUPERVISED: str(tmp_path.resolve())}))
         assert child.returncode == 0 and child.stdout.strip() == "locked"
         other = run(dict(os.environ, **{SUPERVISED: str(tmp_path / "elsewhere")}))
@@ -121,7 +141,7 @@ def test_the_supervised_child_runs_under_its_supervisors_lock(tmp_path):
 def test_a_paper_stage_whose_cluster_went_away_is_interrupted_not_failed(tmp_path):
     from workers.paper import PaperJob
 
-    port = free_port()   # nothing listens there: the cluster is gone
+    port = free_port()  # nothing listens there: the cluster is gone
     job = PaperJob(experiments.SCALES["smoke"], tmp_path, None, None, address=f"127.0.0.1:{port}")
     job.state = job._load()
     stage = next(s for s in job.stages if s.kind == "train")
@@ -130,7 +150,9 @@ def test_a_paper_stage_whose_cluster_went_away_is_interrupted_not_failed(tmp_pat
         raise ConnectionError("Ray client has already been disconnected")
 
     job._stage_train = lost
-    with pytest.raises(ClusterUnreachable, match=f"lost the Ray cluster at 127.0.0.1:{port} during {stage.name}"):
+    with pytest.raises(
+        ClusterUnreachable, match=f"lost the Ray cluster at 127.0.0.1:{port} during {stage.name}"
+    ):
         job._run_stage(stage)
     st = job.state["stages"][stage.name]
     assert st["status"] == "interrupted" and st["attempts"] == 1 and "error" not in st

@@ -1,5 +1,6 @@
 """PID gains for new patients (issue 22): the batched grid search, the gains file, the gains
 lookup of the PID controllers and the `tune` command. Small grids and short rollouts."""
+
 from importlib import resources
 
 import numpy as np
@@ -77,8 +78,9 @@ def test_every_candidate_of_every_patient_and_form_is_one_batch(batches):
 def test_max_batch_splits_by_whole_patients(batches):
     seeds = tuning.training_seeds(1)
     grid = tuning.Grid(iterations=1, start=((-5.0, -4.0), (-6.0,), (-3.0,)))
-    r = tuning.tune(["adult#001", "child#001", "adolescent#004"], ["pid"], seeds, DAYS, PROTOCOL,
-                    grid=grid, max_batch=4)
+    r = tuning.tune(
+        ["adult#001", "child#001", "adolescent#004"], ["pid"], seeds, DAYS, PROTOCOL, grid=grid, max_batch=4
+    )
     assert batches == r.batches == [4, 2]
 
 
@@ -94,8 +96,13 @@ def test_the_best_candidate_minimises_the_objective():
         assert r.gains["child#001"][tuning.FORM_FIELD[form]] == pytest.approx(tuple(best))
         # the objective is the evaluation's mean Magni risk of the same rollouts
         gains = np.repeat(best[None], len(seeds), 0)
-        ro = evaluation.run_rollouts(lambda sim: tuning.make_tuned_controller(form, "tuning", sim, gains),
-                                     ["child#001"] * len(seeds), seeds, PROTOCOL, DAYS)
+        ro = evaluation.run_rollouts(
+            lambda sim: tuning.make_tuned_controller(form, "tuning", sim, gains),
+            ["child#001"] * len(seeds),
+            seeds,
+            PROTOCOL,
+            DAYS,
+        )
         assert ro.metrics()["risk"].mean() == pytest.approx(r.objective[unit], rel=1e-6)
 
 
@@ -112,13 +119,20 @@ def test_the_search_finds_what_the_search_before_the_tiled_batch_found(tmp_path)
     path = tmp_path / "mine.csv"
     path.write_text(_patients_file_text())
     want = json.loads((FIXTURES / "tuning_small.json").read_text())
-    r = tuning.tune(["adult#901", "child#003"], tuning.FORMS, tuning.training_seeds(2), 0.3, PROTOCOL,
-                    grid=tuning.Grid(iterations=2, points=2), table=patient_table.read_table(path))
+    r = tuning.tune(
+        ["adult#901", "child#003"],
+        tuning.FORMS,
+        tuning.training_seeds(2),
+        0.3,
+        PROTOCOL,
+        grid=tuning.Grid(iterations=2, points=2),
+        table=patient_table.read_table(path),
+    )
     assert {p: {k: list(v) for k, v in g.items()} for p, g in r.gains.items()} == want["gains"]
     assert len(r.scores) == len(want["scores"])
     for sc, ref in zip(r.scores, want["scores"]):
         assert sorted(f"{f}|{p}" for f, p in sc.objective) == sorted(ref)
-        for (f, p) in sc.objective:
+        for f, p in sc.objective:
             unit = ref[f"{f}|{p}"]
             np.testing.assert_allclose(sc.risk[(f, p)], unit["risk"], rtol=1e-12, atol=0)
             np.testing.assert_allclose(sc.min_bg[(f, p)], unit["min_bg"], rtol=1e-12, atol=0)
@@ -132,7 +146,12 @@ def test_a_tiled_batch_is_its_rows_loaded_into_every_block():
     warm = evaluation.warmed_up(["adult#001", "child#002"], tuning.training_seeds(2), PROTOCOL.sim, 1.2)
     copies = 3
     tiled = warm.tiled(copies)
-    loaded = Simulator(patient_table.table().rows(warm.names * copies), list(warm.seeds) * copies, PROTOCOL.sim, days=warm.days)
+    loaded = Simulator(
+        patient_table.table().rows(warm.names * copies),
+        list(warm.seeds) * copies,
+        PROTOCOL.sim,
+        days=warm.days,
+    )
     for c in range(copies):
         loaded.load_rows(range(2 * c, 2 * c + 2), warm)
     insulin = warm.basal.repeat(copies) * torch.tensor([0.0, 0.0, 1.0, 1.0, 2.5, 2.5], dtype=warm.dtype)
@@ -141,8 +160,8 @@ def test_a_tiled_batch_is_its_rows_loaded_into_every_block():
         assert torch.equal(a.bg_minutes, b.bg_minutes) and torch.equal(a.cgm_minutes, b.cgm_minutes)
     assert torch.equal(tiled.x, loaded.x) and torch.equal(tiled.t, loaded.t)
     assert torch.equal(tiled.history("cgm"), loaded.history("cgm"))
-    assert not torch.equal(a.bg[:2], a.bg[2:4])        # the blocks' insulin told apart
-    assert warm.t.tolist() == [1440, 1440]             # the warm start itself did not move
+    assert not torch.equal(a.bg[:2], a.bg[2:4])  # the blocks' insulin told apart
+    assert warm.t.tolist() == [1440, 1440]  # the warm start itself did not move
     with pytest.raises(ValueError, match="tiled"):
         tiled.reset_rows([0], [5])
     # moved (no copy of the noise generators): the same copies; the source steps no more
@@ -159,7 +178,7 @@ def test_the_grid_refines_around_the_best():
     assert len(grid.first()) == 27 and grid.sizes() == [27, 125, 125]
     assert sorted(set(tuning.to_gains(grid.first())[:, 0])) == [-1e-3, -1e-4, -1e-5]
     g1 = grid.refined(np.array([-4.0, -6.0, -3.0]), 1)
-    assert sorted(set(g1[:, 0])) == [-5.0, -4.5, -4.0, -3.5, -3.0]   # half a decade, to the old neighbours
+    assert sorted(set(g1[:, 0])) == [-5.0, -4.5, -4.0, -3.5, -3.0]  # half a decade, to the old neighbours
     g2 = grid.refined(np.array([-3.0, -6.0, -3.0]), 2)
     assert sorted(set(g2[:, 0])) == [-3.5, -3.25, -3.0, -2.75, -2.5]  # a best at the edge moves outward
 
@@ -174,8 +193,10 @@ def test_the_tuning_law_is_the_authors_and_pidma_gets_the_announced_bolus():
         tuning.make_tuned_controller("pid", "other", sim, [[-1e-4, -1e-6, -1e-3]])
 
 
-@pytest.mark.parametrize("seed", [seed_pools.seed_for_test(0, 0), seed_pools.seed_for_test(2, 99),
-                                  seed_pools.validation_seed(0, 0)])
+@pytest.mark.parametrize(
+    "seed",
+    [seed_pools.seed_for_test(0, 0), seed_pools.seed_for_test(2, 99), seed_pools.validation_seed(0, 0)],
+)
 def test_test_and_validation_seeds_are_refused(seed, batches):
     with pytest.raises(seed_pools.SeedPoolError, match="not train"):
         tuning.tune(["adult#001"], ["pid"], [0, seed], DAYS, PROTOCOL, grid=SMALL)
@@ -194,9 +215,14 @@ def test_a_file_patient_is_tuned_from_a_simulated_warm_up(file_patient, batches)
     for name, warmup in (("adult#901", "simulated"), ("adult#001", "stored")):
         unit = ("pid", name)
         gains = np.repeat(tuning.to_gains(grid.first()), len(seeds), 0)
-        ro = evaluation.run_rollouts(lambda sim: tuning.make_tuned_controller("pid", "tuning", sim, gains),
-                                     [name] * len(gains), seeds * 2,
-                                     evaluation.get_protocol("paper", warmup), DAYS, table=table)
+        ro = evaluation.run_rollouts(
+            lambda sim: tuning.make_tuned_controller("pid", "tuning", sim, gains),
+            [name] * len(gains),
+            seeds * 2,
+            evaluation.get_protocol("paper", warmup),
+            DAYS,
+            table=table,
+        )
         assert ro.metrics()["risk"].reshape(2, 2) == pytest.approx(r.scores[0].risk[unit], rel=1e-6)
 
 
@@ -207,8 +233,10 @@ def test_a_file_patient_without_gains_gets_the_clear_error(file_patient):
         make_controller("pid", sim)
     msg = str(exc.value)
     assert "\n" not in msg
-    assert msg == (f"no PID gains for adult#901: tune them with `glucorl tune pid --patients-file "
-                   f"{file_patient} --out gains.csv` and pass --pid-gains gains.csv")
+    assert msg == (
+        f"no PID gains for adult#901: tune them with `glucorl tune pid --patients-file "
+        f"{file_patient} --out gains.csv` and pass --pid-gains gains.csv"
+    )
     with pytest.raises(MissingGainsError, match="no PID-MA gains for adult#901"):
         make_controller("pidma", sim)
     make_controller("bb", sim)  # no gains needed
@@ -219,7 +247,9 @@ def test_a_patients_own_gains_come_before_the_table(tmp_path):
     path.write_text(_patients_file_text(gains="-2e-4,-3e-7,-4e-3"))
     table = patient_table.read_table(path)
     assert patient_gains(table.rows(["adult#901", "adult#001"])) == [
-        (-2e-4, -3e-7, -4e-3), (-1.58e-4, -1e-7, -1e-2)]  # the second from pid_gains.csv
+        (-2e-4, -3e-7, -4e-3),
+        (-1.58e-4, -1e-7, -1e-2),
+    ]  # the second from pid_gains.csv
     sim = Simulator(table.rows(["adult#901"]), [0], PROTOCOL.sim, days=1)
     c = PIDController(sim)
     assert (float(c.kp[0]), float(c.ki[0]), float(c.kd[0])) == (-2e-4, -3e-7, -4e-3)
@@ -229,8 +259,10 @@ def test_a_patients_own_gains_come_before_the_table(tmp_path):
 
 # ----------------------------------------------------------------------------- gains file
 def test_the_gains_file_round_trips(tmp_path):
-    gains = {"adult#001": {"pid": (-1.58e-4, -1e-7, -1e-2), "pid_ma": (-3.1623e-05, -1e-06, -0.0031623)},
-             "child#001": {"pid": (-9.999999999999999e-06, -0.0, -1e-3)}}
+    gains = {
+        "adult#001": {"pid": (-1.58e-4, -1e-7, -1e-2), "pid_ma": (-3.1623e-05, -1e-06, -0.0031623)},
+        "child#001": {"pid": (-9.999999999999999e-06, -0.0, -1e-3)},
+    }
     path = gains_file.write_gains(tmp_path / "gains.csv", gains)
     assert path.read_text().splitlines()[0] == "patient,kp,ki,kd,kp_ma,ki_ma,kd_ma"
     assert gains_file.read_gains(path, THE_30) == gains
@@ -244,25 +276,46 @@ def test_the_gains_file_round_trips(tmp_path):
 
 
 def test_tuned_gains_read_back_exactly(tmp_path):
-    r = tuning.tune(["adult#001"], tuning.FORMS, tuning.training_seeds(1), 0.05, PROTOCOL,
-                    grid=tuning.Grid(iterations=1, start=((-4.5,), (-6.0,), (-3.0,))))
+    r = tuning.tune(
+        ["adult#001"],
+        tuning.FORMS,
+        tuning.training_seeds(1),
+        0.05,
+        PROTOCOL,
+        grid=tuning.Grid(iterations=1, start=((-4.5,), (-6.0,), (-3.0,))),
+    )
     gains_file.write_gains(tmp_path / "g.csv", r.gains)
     assert gains_file.read_gains(tmp_path / "g.csv", THE_30) == r.gains
     assert r.gains["adult#001"]["pid"] == (-3.162e-05, -1e-06, -0.001)  # 4 significant digits
 
 
 BAD_GAINS = {
-    "unknown patient": ("patient,kp,ki,kd\nadult#099,-1e-4,-1e-6,-1e-3\n", "line 2", "'patient'", "adult#099"),
+    "unknown patient": (
+        "patient,kp,ki,kd\nadult#099,-1e-4,-1e-6,-1e-3\n",
+        "line 2",
+        "'patient'",
+        "adult#099",
+    ),
     "not a number": ("patient,kp,ki,kd\nadult#001,-1e-4,abc,-1e-3\n", "line 2", "'ki'", "not a number"),
-    "positive gain": ("patient,kp,ki,kd\nadult#001,-1e-4,-1e-6,-1e-3\nchild#001,1e-4,-1e-6,-1e-3\n",
-                      "line 3", "'kp'", "> 0"),
+    "positive gain": (
+        "patient,kp,ki,kd\nadult#001,-1e-4,-1e-6,-1e-3\nchild#001,1e-4,-1e-6,-1e-3\n",
+        "line 3",
+        "'kp'",
+        "> 0",
+    ),
     "infinite": ("patient,kp,ki,kd\nadult#001,-inf,-1e-6,-1e-3\n", "line 2", "'kp'", "not finite"),
-    "part of a triple": ("patient,kp,ki,kd,kp_ma,ki_ma,kd_ma\nadult#001,-1e-4,-1e-6,-1e-3,-1e-4,,-1e-3\n",
-                         "line 2", "'ki_ma'"),
+    "part of a triple": (
+        "patient,kp,ki,kd,kp_ma,ki_ma,kd_ma\nadult#001,-1e-4,-1e-6,-1e-3,-1e-4,,-1e-3\n",
+        "line 2",
+        "'ki_ma'",
+    ),
     "missing column": ("patient,kp,kd\nadult#001,-1e-4,-1e-3\n", "line 1", "'ki'"),
     "unknown column": ("patient,kp,ki,kd,kx\nadult#001,-1e-4,-1e-6,-1e-3,0\n", "line 1", "'kx'"),
-    "twice": ("patient,kp,ki,kd\nadult#001,-1e-4,-1e-6,-1e-3\nadult#001,-1e-4,-1e-6,-1e-3\n",
-              "line 3", "twice"),
+    "twice": (
+        "patient,kp,ki,kd\nadult#001,-1e-4,-1e-6,-1e-3\nadult#001,-1e-4,-1e-6,-1e-3\n",
+        "line 3",
+        "twice",
+    ),
     "cells": ("patient,kp,ki,kd\nadult#001,-1e-4,-1e-6\n", "line 2", "3 values"),
     "no rows": ("patient,kp,ki,kd\n", "no patient rows"),
     "empty": ("", "empty"),
@@ -311,19 +364,43 @@ def test_tune_a_file_patient_then_use_the_file(tmp_path, capsys):
     gains = gains_file.read_gains(out, patient_table.read_table(mine).known_names())
     assert set(gains) == {"adult#901"} and set(gains["adult#901"]) == {"pid", "pid_ma"}
     # without gains, the baseline refuses before any rollout, in one line
-    rc, _, err = run_main(["baseline", "--patients-file", mine, "--patients", "all", "--method", "pid",
-                           "--rollouts", 1, "--days", 0.05, "--out", tmp_path / "res"], capsys)
+    rc, _, err = run_main(
+        [
+            "baseline",
+            "--patients-file",
+            mine,
+            "--patients",
+            "all",
+            "--method",
+            "pid",
+            "--rollouts",
+            1,
+            "--days",
+            0.05,
+            "--out",
+            tmp_path / "res",
+        ],
+        capsys,
+    )
     rest = [line for line in err.strip().splitlines() if not line.startswith("patients file")]
-    assert_one_line_error(rc, "\n".join(rest), "no PID gains for adult#901",
-                          f"glucorl tune pid --patients-file {mine}", "--pid-gains gains.csv")
+    assert_one_line_error(
+        rc,
+        "\n".join(rest),
+        "no PID gains for adult#901",
+        f"glucorl tune pid --patients-file {mine}",
+        "--pid-gains gains.csv",
+    )
     assert rc == 2 and not (tmp_path / "res").exists()
 
 
-@pytest.mark.parametrize("argv,needle", [
-    (["--patients", "nobody"], "unknown patient 'nobody'"),
-    (["--patients", "adult#001", "--form", "pidma"], "invalid choice"),
-    (["--patients", "adult#001", "--first-seed", 999_999, "--seeds", 2], "leaves its pool"),
-])
+@pytest.mark.parametrize(
+    "argv,needle",
+    [
+        (["--patients", "nobody"], "unknown patient 'nobody'"),
+        (["--patients", "adult#001", "--form", "pidma"], "invalid choice"),
+        (["--patients", "adult#001", "--first-seed", 999_999, "--seeds", 2], "leaves its pool"),
+    ],
+)
 def test_tune_bad_input(argv, needle, tmp_path, capsys):
     rc, _, err = run_main(TUNE + argv + ["--out", tmp_path / "g.csv"], capsys)
     assert rc == 2
@@ -340,7 +417,23 @@ def test_tune_refuses_another_controller(tmp_path, capsys):
 def test_baseline_refuses_a_bad_gains_file(tmp_path, capsys):
     bad = tmp_path / "gains.csv"
     bad.write_text("patient,kp,ki,kd\nadult#001,-1e-4,oops,-1e-3\n")
-    rc, _, err = run_main(["baseline", "--patients", "adult#001", "--method", "pid", "--rollouts", 1,
-                           "--days", 0.05, "--pid-gains", bad, "--out", tmp_path / "res"], capsys)
+    rc, _, err = run_main(
+        [
+            "baseline",
+            "--patients",
+            "adult#001",
+            "--method",
+            "pid",
+            "--rollouts",
+            1,
+            "--days",
+            0.05,
+            "--pid-gains",
+            bad,
+            "--out",
+            tmp_path / "res",
+        ],
+        capsys,
+    )
     assert rc == 2
     assert_one_line_error(rc, err, "line 2", "'ki'", "not a number")

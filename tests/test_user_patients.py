@@ -2,6 +2,7 @@
 
 docs/patients.md has the formats; glucorl.patients.parse_patients and
 glucorl.simulation.meals.parse_meal_table the checks."""
+
 import csv
 import io
 import pickle
@@ -69,13 +70,13 @@ def test_a_renamed_row_of_the_30_simulates_exactly_as_that_patient(twins):
     assert names == ["adult#t001", "kid-a"]
     assert table.resolve("all") == names
     assert table.resolve("child") == ["kid-a"] and table.group_of("kid-a") == "child"
-    assert table.get("adult#001").name == "adult#001"   # the 30 still answer by name
+    assert table.get("adult#001").name == "adult#001"  # the 30 still answer by name
     np.testing.assert_array_equal(_trace("adult#t001", 7, table), _trace("adult#001", 7))
     np.testing.assert_array_equal(_trace("kid-a", 3, table), _trace("child#003", 3))
     p, q = table.get("kid-a"), table.get("child#003")
     assert (p.cr, p.cf, p.age, p.tdi, p.basal) == (q.cr, q.cf, q.age, q.tdi, q.basal)
     np.testing.assert_allclose(table.context(["kid-a"]), table.context(["child#003"]))
-    assert patients.table().all_names() == patients.builtin_names()   # the 30's table is untouched
+    assert patients.table().all_names() == patients.builtin_names()  # the 30's table is untouched
 
 
 def test_the_stored_start_is_for_the_30_and_a_file_batch_gets_the_simulated_day(twins):
@@ -91,11 +92,11 @@ def test_the_stored_start_is_for_the_30_and_a_file_batch_gets_the_simulated_day(
 
 def test_the_config_carries_the_file_to_a_process_that_never_read_it(twins):
     cfg = pickle.loads(pickle.dumps(SimConfig(cohort=patients.read_table(twins).text)))
-    with pytest.raises(patients.UnknownPatientError):   # a Ray worker: the 30 known, and what it is handed
+    with pytest.raises(patients.UnknownPatientError):  # a Ray worker: the 30 known, and what it is handed
         patients.table().get("kid-a")
     sim = Simulator(patients.table(cfg.cohort).rows(["kid-a"]), [1], cfg, days=1)
     assert sim.names == ["kid-a"] and sim.patients[0].group == "child"
-    assert "cohort" not in repr(cfg)   # the text is carried, not printed
+    assert "cohort" not in repr(cfg)  # the text is carried, not printed
 
 
 def _bad(tmp_path, edit) -> Path:
@@ -109,6 +110,7 @@ def _bad(tmp_path, edit) -> Path:
 def _set(col, value, row=1):
     def edit(header, rows):
         rows[row][col] = value
+
     return edit
 
 
@@ -117,6 +119,7 @@ def _drop(col):
         header.remove(col)
         for r in rows:
             del r[col]
+
     return edit
 
 
@@ -125,6 +128,7 @@ def _add(col, value=""):
         header.append(col)
         for r in rows:
             r[col] = value
+
     return edit
 
 
@@ -154,23 +158,52 @@ def test_a_bad_patients_file_is_refused_in_one_line_before_anything_runs(tmp_pat
     edit, needles = BAD_FILES[case]
     path = _bad(tmp_path, edit)
     out = tmp_path / "out.csv"
-    rc, stdout, err = run_main(["simulate", "--patients-file", path, "--patient", "adult#001",
-                                "--days", "1", "--out", out], capsys)
+    rc, stdout, err = run_main(
+        ["simulate", "--patients-file", path, "--patient", "adult#001", "--days", "1", "--out", out], capsys
+    )
     assert_one_line_error(rc, err, str(path), *needles)
     assert not out.exists()
-    assert patients.table().all_names() == patients.builtin_names()   # nothing half-loaded
+    assert patients.table().all_names() == patients.builtin_names()  # nothing half-loaded
 
 
 def test_cli_names_of_the_file_work_where_names_do_and_unknown_ones_are_refused(twins, tmp_path, capsys):
     out = tmp_path / "base"
-    rc, stdout, err = run_main(["baseline", "--patients-file", twins, "--patients", "child",
-                                "--method", "bb", "--rollouts", "2", "--days", "0.5", "--quiet",
-                                "--out", out], capsys)
+    rc, stdout, err = run_main(
+        [
+            "baseline",
+            "--patients-file",
+            twins,
+            "--patients",
+            "child",
+            "--method",
+            "bb",
+            "--rollouts",
+            "2",
+            "--days",
+            "0.5",
+            "--quiet",
+            "--out",
+            out,
+        ],
+        capsys,
+    )
     assert rc == 0, err
     with open(out / "rollouts.csv") as fh:
         assert {r["patient"] for r in csv.DictReader(fh)} == {"kid-a"}
-    rc, _, err = run_main(["baseline", "--patients-file", twins, "--patients", "kid-b", "--method", "bb",
-                           "--out", tmp_path / "b2"], capsys)
+    rc, _, err = run_main(
+        [
+            "baseline",
+            "--patients-file",
+            twins,
+            "--patients",
+            "kid-b",
+            "--method",
+            "bb",
+            "--out",
+            tmp_path / "b2",
+        ],
+        capsys,
+    )
     assert_one_line_error(rc, err, "unknown patient 'kid-b'", "kid-a")
     rc, _, err = run_main(["report", "--patients-file", twins, tmp_path], capsys)
     assert_one_line_error(rc, err, "report does not take the user's patients")
@@ -181,8 +214,13 @@ def test_make_vec_with_a_patients_file(twins):
 
     import glucorl.gym_vector  # noqa: F401  (registers the env)
 
-    envs = gym.make_vec("glucorl/T1D-v0", num_envs=3, vectorization_mode="vector_entry_point",
-                        patients="all", patients_file=str(twins))
+    envs = gym.make_vec(
+        "glucorl/T1D-v0",
+        num_envs=3,
+        vectorization_mode="vector_entry_point",
+        patients="all",
+        patients_file=str(twins),
+    )
     obs, info = envs.reset(seed=0)
     assert list(info["patient"]) == ["adult#t001", "kid-a", "adult#t001"]
     obs, r, term, trunc, info = envs.step(np.zeros((3, 1), np.float32))
@@ -195,13 +233,29 @@ def test_make_vec_with_a_patients_file(twins):
 
 def test_a_meals_file_reaches_the_simulator(tmp_path, capsys):
     path = tmp_path / "meals.csv"
-    path.write_text("minute,grams,day,probability,minute_sd,grams_sd\n"
-                    "480,60,,1,0,0\n"        # every day at 8:00
-                    "720,25,1,1,0,0\n"       # day 1 only, noon
-                    "1000,90,,0,0,0\n")      # never eaten
+    path.write_text(
+        "minute,grams,day,probability,minute_sd,grams_sd\n"
+        "480,60,,1,0,0\n"  # every day at 8:00
+        "720,25,1,1,0,0\n"  # day 1 only, noon
+        "1000,90,,0,0,0\n"
+    )  # never eaten
     out = tmp_path / "trace.csv"
-    rc, _, err = run_main(["simulate", "--patient", "adult#001", "--days", "3", "--schedule", path,
-                           "--resolution", "1", "--out", out], capsys)
+    rc, _, err = run_main(
+        [
+            "simulate",
+            "--patient",
+            "adult#001",
+            "--days",
+            "3",
+            "--schedule",
+            path,
+            "--resolution",
+            "1",
+            "--out",
+            out,
+        ],
+        capsys,
+    )
     assert rc == 0, err
     with open(out) as fh:
         # a row is the minute that ends at its ``minute``
@@ -212,19 +266,24 @@ def test_a_meals_file_reaches_the_simulator(tmp_path, capsys):
     assert day1_noon == pytest.approx(25.0)
 
 
-@pytest.mark.parametrize("text,needles", [
-    ("minute,grams\n480,abc\n", ["line 2", "'grams'", "not a number"]),
-    ("minute,grams\n1500,40\n", ["line 2", "'minute'", "[0, 1439]"]),
-    ("minute,grams,probability\n480,40,1.5\n", ["line 2", "'probability'"]),
-    ("minute,grams,day\n480,40,1.5\n", ["line 2", "whole day"]),
-    ("time,grams\n480,40\n", ["unknown column 'time'"]),
-    ("grams\n40\n", ["missing column 'minute'"]),
-])
+@pytest.mark.parametrize(
+    "text,needles",
+    [
+        ("minute,grams\n480,abc\n", ["line 2", "'grams'", "not a number"]),
+        ("minute,grams\n1500,40\n", ["line 2", "'minute'", "[0, 1439]"]),
+        ("minute,grams,probability\n480,40,1.5\n", ["line 2", "'probability'"]),
+        ("minute,grams,day\n480,40,1.5\n", ["line 2", "whole day"]),
+        ("time,grams\n480,40\n", ["unknown column 'time'"]),
+        ("grams\n40\n", ["missing column 'minute'"]),
+    ],
+)
 def test_a_bad_meals_file_is_refused_in_one_line(tmp_path, capsys, text, needles):
     path = tmp_path / "meals.csv"
     path.write_text(text)
-    rc, _, err = run_main(["baseline", "--meals", path, "--patients", "adult#001", "--method", "bb",
-                           "--out", tmp_path / "b"], capsys)
+    rc, _, err = run_main(
+        ["baseline", "--meals", path, "--patients", "adult#001", "--method", "bb", "--out", tmp_path / "b"],
+        capsys,
+    )
     assert_one_line_error(rc, err, str(path), *needles)
     assert not (tmp_path / "b").exists()
 
@@ -261,7 +320,7 @@ def test_a_reward_of_the_user_on_the_gym_envs_and_by_name_in_the_config():
     cfg = EnvConfig(reward="test_user_patients:in_range", reward_scale=0.5, termination_penalty=7.0)
     bg = torch.tensor([30.0, 100.0, 250.0, 5.0], dtype=torch.float64)
     r, term = reward_and_termination(bg, cfg)
-    assert r.tolist() == [0.0, 0.5, 0.0, -3.5]       # (in range − penalty if terminated) · scale
+    assert r.tolist() == [0.0, 0.5, 0.0, -3.5]  # (in range − penalty if terminated) · scale
     td = GlucoseEnv(["adult#001"], cfg).rollout(6)
     assert set(td["next", "reward"].flatten().tolist()) <= {0.0, 0.5}
     for bad, needle in (("nomodule:f", "cannot import"), ("in_range", "module:function")):
@@ -278,15 +337,21 @@ def test_a_custom_reward_and_a_file_patient_reach_the_learners_replay_batches(tw
     from glucorl.agents.config import make_config
     from workers.collector import CollectorWorker
 
-    cfg = make_config("smoke", "rl-scratch", **{"env.reward": "test_user_patients:in_range",
-                                                 "env.reward_scale": 2.0,
-                                                 "env.sim.cohort": patients.read_table(twins).text})
-    cfg = pickle.loads(pickle.dumps(cfg))         # as a fresh worker process gets it
+    cfg = make_config(
+        "smoke",
+        "rl-scratch",
+        **{
+            "env.reward": "test_user_patients:in_range",
+            "env.reward_scale": 2.0,
+            "env.sim.cohort": patients.read_table(twins).text,
+        },
+    )
+    cfg = pickle.loads(pickle.dumps(cfg))  # as a fresh worker process gets it
     worker = CollectorWorker(cfg, [("kid-a", 0)], rows=2, first_seeds=[0], random_frames=10**6, seed=0)
     counters, data = worker.collect(None, 24, [0])
     buffer = replay.make_buffer(1000)
     buffer.extend(data)
     batch = replay.expand(buffer.sample(batch_size=64))
     rewards = set(batch["reward"].flatten().tolist())
-    assert rewards <= {0.0, 2.0} and 2.0 in rewards      # in range · reward_scale, never −risk
+    assert rewards <= {0.0, 2.0} and 2.0 in rewards  # in range · reward_scale, never −risk
     assert worker.env.names == ["kid-a", "kid-a"]

@@ -1,6 +1,7 @@
 """The Ray layer on a real local Ray (2 CPUs): run groups of collectors, the stacked learner
 with its TorchRL replay buffer, and the evaluator pool, end to end; actor deaths; a killed
 launcher resuming."""
+
 from __future__ import annotations
 
 import json
@@ -38,12 +39,18 @@ def smoke_job(tmp_path: Path, epochs: int, on_epoch=None, **plan_kw) -> jobs.Job
 
 
 def test_rollouts_split_over_collectors():
-    assert share_rollouts(8, 2) == [4, 4] and share_rollouts(5, 2) == [3, 2] and share_rollouts(3, 3) == [1, 1, 1]
+    assert (
+        share_rollouts(8, 2) == [4, 4]
+        and share_rollouts(5, 2) == [3, 2]
+        and share_rollouts(3, 3) == [1, 1, 1]
+    )
 
 
 def _logical_cpus(p: jobs.ActorPlan) -> float:
-    return p.parallel_groups * (p.resources.learner_cpus + p.collectors * p.resources.collector_cpus) \
+    return (
+        p.parallel_groups * (p.resources.learner_cpus + p.collectors * p.resources.collector_cpus)
         + p.evaluators * p.evaluator_cpus
+    )
 
 
 def test_plan_fits_a_two_core_machine_and_scales():
@@ -56,7 +63,12 @@ def test_plan_fits_a_two_core_machine_and_scales():
     assert _logical_cpus(p) <= 2 + 1e-9 and p.resources.learner_threads == 1
     assert jobs.plan_actors(4, collectors=None, evaluators=None, groups=1).resources.learner_threads == 2
     assert p.resources.learner_cpus > p.resources.collector_cpus
-    assert jobs.plan_actors(2, collectors=None, evaluators=None, groups=1, learner_threads=2).resources.learner_threads == 2
+    assert (
+        jobs.plan_actors(
+            2, collectors=None, evaluators=None, groups=1, learner_threads=2
+        ).resources.learner_threads
+        == 2
+    )
     big = jobs.plan_actors(64, collectors=None, evaluators=None, groups=12)
     assert big.parallel_groups > 1 and big.evaluator_cpus == 1.0
     assert big.resources.collector_cpus == jobs.COLLECTOR_CPUS and _logical_cpus(big) <= 64 + 1e-9
@@ -69,10 +81,10 @@ def test_plan_fits_a_two_core_machine_and_scales():
 
 def test_time_left_of_a_minutes_job_fills_the_free_slots_first():
     left = jobs.training_seconds_left
-    assert left(600, [100.0], 0, 1) == 500                 # one group, 100 s into 600
-    assert left(600, [100.0, 550.0], 1, 2) == 650          # the queued one starts at 50 s
-    assert left(600, [], 3, 2) == 1200                     # waves of 2: 600 + 600
-    assert left(600, [700.0], 0, 1) == 0                   # over budget: ends at its epoch
+    assert left(600, [100.0], 0, 1) == 500  # one group, 100 s into 600
+    assert left(600, [100.0, 550.0], 1, 2) == 650  # the queued one starts at 50 s
+    assert left(600, [], 3, 2) == 1200  # waves of 2: 600 + 600
+    assert left(600, [700.0], 0, 1) == 0  # over budget: ends at its epoch
     assert left(600, [], 0, 4) == 0
 
 
@@ -84,8 +96,22 @@ def test_groups_of_a_job():
     assert spec.groups() == [spec.runs()[:4], spec.runs()[4:]]
 
 
-SMOKE = ["train", "--method", "rl-scratch", "--patients", "adult#001", "--preset", "smoke",
-         "--epochs", "3", "--collectors", "2", "--evaluators", "1", "--quiet"]
+SMOKE = [
+    "train",
+    "--method",
+    "rl-scratch",
+    "--patients",
+    "adult#001",
+    "--preset",
+    "smoke",
+    "--epochs",
+    "3",
+    "--collectors",
+    "2",
+    "--evaluators",
+    "1",
+    "--quiet",
+]
 
 
 @pytest.fixture(scope="module")
@@ -115,8 +141,15 @@ def test_smoke_training_end_to_end(smoke_cli_job):
     assert [r["epoch"] for r in records] == [0, 1, 2]
     cfg = make_config("smoke", "rl-scratch")
     for r in records:  # validation and per-checkpoint test figures came back from the pool
-        assert {"val_risk", "val_min_bg", "val_steps", "val_reward", "test_risk", "test_fail_rate",
-                "train_return"} <= set(r)
+        assert {
+            "val_risk",
+            "val_min_bg",
+            "val_steps",
+            "val_reward",
+            "test_risk",
+            "test_fail_rate",
+            "train_return",
+        } <= set(r)
     # the learner kept to utd updates per transition after the random frames, within one
     # collector call per collector and the learn calls under way
     last = records[-1]
@@ -126,7 +159,7 @@ def test_smoke_training_end_to_end(smoke_cli_job):
     assert last["updates"] > 0 and last["group_size"] == 1
     ck = load_checkpoint(run / "checkpoints" / "epoch_0002.pt")
     assert ck["patient"] == "adult#001" and ck["record"]["epoch"] == 2
-    assert ck["log_alpha"] == st["learner"]["sac"]["log_alpha"][0].item()   # the run's α then
+    assert ck["log_alpha"] == st["learner"]["sac"]["log_alpha"][0].item()  # the run's α then
     summary = json.loads((tmp_path / "adult001" / "summary.json").read_text())
     assert set(summary["methods"]) == {"rl-scratch", "pid", "bb"}
     assert summary["methods"]["pid"]["n_rollouts"] == cfg.test_rollouts
@@ -138,7 +171,7 @@ def test_smoke_training_end_to_end(smoke_cli_job):
     shards = sorted((group / "state").glob("buffer_*.pt"))
     data = torch.cat([torch.load(s, weights_only=False) for s in shards])
     assert data.shape[0] == sum(st["shard_rows"].values()) == st["learner"]["write_count"]
-    assert data.shape[0] == st["frames"]    # the snapshot's transitions, no more, no fewer
+    assert data.shape[0] == st["frames"]  # the snapshot's transitions, no more, no fewer
     assert data.shape[1] == 1 and data["observation"].shape[2:] == cfg.env.obs_shape
     assert torch.isfinite(data["reward"]).all() and "next_step" in data.keys()
     cursors = [c[0] for c in st["seed_cursors"]]
@@ -198,11 +231,14 @@ def test_ray_client_initialization_failure_is_tried_again(monkeypatch):
     assert len(calls) == 3
 
 
-@pytest.mark.parametrize("address, message", [
-    ("127.0.0.1:9", "cannot reach a Ray cluster at 127.0.0.1:9"),
-    ("no-such-host.invalid:6379", "cannot reach a Ray cluster at no-such-host.invalid:6379"),
-    ("nonsense", "expected auto or HOST:PORT"),
-])
+@pytest.mark.parametrize(
+    "address, message",
+    [
+        ("127.0.0.1:9", "cannot reach a Ray cluster at 127.0.0.1:9"),
+        ("no-such-host.invalid:6379", "cannot reach a Ray cluster at no-such-host.invalid:6379"),
+        ("nonsense", "expected auto or HOST:PORT"),
+    ],
+)
 def test_unreachable_address_fails_within_seconds(tmp_path, capsys, address, message):
     rc, err, seconds = _cli(SMOKE + ["--address", address, "--out", str(tmp_path / "j")], capsys)
     assert rc == 2 and message in err and err.startswith("error: ")
@@ -248,11 +284,17 @@ def test_resume_after_training_is_done_trains_no_more(smoke_cli_job, tmp_path, c
     assert (out / "adult001" / "restart_0" / "epochs.json").read_bytes() == records
 
 
-@pytest.mark.parametrize("name, message", [("groups/g000/state/state.pt", "is corrupt"),
-                                           ("adult001/restart_0/epochs.json", "is unreadable"),
-                                           ("groups/g000/state/buffer_0000.pt", "is corrupt")])
-def test_a_truncated_file_on_resume_is_refused_in_one_line_and_kept(smoke_cli_job, tmp_path, capsys,
-                                                                   name, message):
+@pytest.mark.parametrize(
+    "name, message",
+    [
+        ("groups/g000/state/state.pt", "is corrupt"),
+        ("adult001/restart_0/epochs.json", "is unreadable"),
+        ("groups/g000/state/buffer_0000.pt", "is corrupt"),
+    ],
+)
+def test_a_truncated_file_on_resume_is_refused_in_one_line_and_kept(
+    smoke_cli_job, tmp_path, capsys, name, message
+):
     """A truncated copy (power loss, a killed cp) of the group's state, a run's records or a
     buffer shard: one ``error:`` line naming the file, exit 2, the file as it was (never read
     as a shorter run or a smaller buffer)."""
@@ -274,34 +316,37 @@ def test_a_truncated_file_on_resume_is_refused_in_one_line_and_kept(smoke_cli_jo
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
 
 
-@pytest.mark.parametrize("setting, message", [
-    ("bogus=1", "unknown setting(s) ['bogus']"),
-    ("env.nope=1", "env: unknown setting(s) ['nope']"),
-    ("utd", "expected KEY=VALUE"),
-    ("utd=abc", "invalid utd='abc'; valid: a number >= 0"),
-    ("utd=-1", "invalid utd=-1; valid: a number >= 0"),
-    ("batch_size=0", "invalid batch_size=0; valid: an integer >= 1"),
-    ("batch_size=12.5", "invalid batch_size=12.5"),
-    ("batch_size=100000", "larger than buffer_size"),
-    ("n_envs=-2", "invalid n_envs=-2"),
-    ("val_days=0", "invalid val_days=0"),
-    ("test_days=nan", "invalid test_days='nan'"),
-    ("test_every=true", "invalid test_every=True"),
-    ("minutes=-1", "invalid minutes=-1"),
-    ("--device tpu", "invalid device 'tpu'"),
-    ("env=3", "settings of env are set one by one"),
-    ("env.episode_days=0", "env: invalid episode_days=0"),
-    ("env.episode_days=0.001", "shorter than one 5-minute control step"),
-    ("env.reward_scale=-1", "env: invalid reward_scale=-1"),
-    ("env.residual_basal=1", "env: invalid residual_basal=1; valid: true or false"),
-    ("env.warmup=cold", "env: invalid warmup='cold'"),
-    ("env.sim.sensor=libre", "env: sim: unknown sensor 'libre'"),
-    ("env.sim.meals=lots", "env: sim: invalid meals='lots'"),
-    ("net.hidden=0", "net: invalid hidden=0"),
-    ("net.kind=lstm", "net: unknown network kind 'lstm'"),
-    ("sac.gamma=x", "sac: invalid gamma='x'"),
-    ("sac.tau=2", "sac: invalid tau=2"),
-])
+@pytest.mark.parametrize(
+    "setting, message",
+    [
+        ("bogus=1", "unknown setting(s) ['bogus']"),
+        ("env.nope=1", "env: unknown setting(s) ['nope']"),
+        ("utd", "expected KEY=VALUE"),
+        ("utd=abc", "invalid utd='abc'; valid: a number >= 0"),
+        ("utd=-1", "invalid utd=-1; valid: a number >= 0"),
+        ("batch_size=0", "invalid batch_size=0; valid: an integer >= 1"),
+        ("batch_size=12.5", "invalid batch_size=12.5"),
+        ("batch_size=100000", "larger than buffer_size"),
+        ("n_envs=-2", "invalid n_envs=-2"),
+        ("val_days=0", "invalid val_days=0"),
+        ("test_days=nan", "invalid test_days='nan'"),
+        ("test_every=true", "invalid test_every=True"),
+        ("minutes=-1", "invalid minutes=-1"),
+        ("--device tpu", "invalid device 'tpu'"),
+        ("env=3", "settings of env are set one by one"),
+        ("env.episode_days=0", "env: invalid episode_days=0"),
+        ("env.episode_days=0.001", "shorter than one 5-minute control step"),
+        ("env.reward_scale=-1", "env: invalid reward_scale=-1"),
+        ("env.residual_basal=1", "env: invalid residual_basal=1; valid: true or false"),
+        ("env.warmup=cold", "env: invalid warmup='cold'"),
+        ("env.sim.sensor=libre", "env: sim: unknown sensor 'libre'"),
+        ("env.sim.meals=lots", "env: sim: invalid meals='lots'"),
+        ("net.hidden=0", "net: invalid hidden=0"),
+        ("net.kind=lstm", "net: unknown network kind 'lstm'"),
+        ("sac.gamma=x", "sac: invalid gamma='x'"),
+        ("sac.tau=2", "sac: invalid tau=2"),
+    ],
+)
 def test_wrong_config_key_or_value_is_refused(tmp_path, capsys, setting, message):
     """Refused when the config is built: one error line, exit 2, nothing written."""
     extra = setting.split() if setting.startswith("--") else ["--set", setting]
@@ -403,8 +448,9 @@ def kill_the_rebuilt_learner_in_its_refill(monkeypatch) -> list[int]:
 
 
 @pytest.mark.slow
-def test_killed_collector_evaluator_and_learner_come_back_and_training_goes_on(ray_local, tmp_path,
-                                                                            monkeypatch):
+def test_killed_collector_evaluator_and_learner_come_back_and_training_goes_on(
+    ray_local, tmp_path, monkeypatch
+):
     killed = kill_a_collector(monkeypatch, lambda d: d.collector_restarts > 0, restarts=True)
     # the learner after the collector's restart is counted (a rebuild starts new collectors),
     # then the new learner while it refills its buffer: a second rebuild
@@ -418,9 +464,9 @@ def test_killed_collector_evaluator_and_learner_come_back_and_training_goes_on(r
             wait_until_alive(driver.pool.actors[0])
 
     res = smoke_job(tmp_path, epochs=8, on_epoch=on_epoch)
-    d, = res.groups
+    (d,) = res.groups
     records = d.records[0]
-    assert [r["epoch"] for r in records] == list(range(8))   # each epoch's record once
+    assert [r["epoch"] for r in records] == list(range(8))  # each epoch's record once
     # the killed process answers no more (the pids are those seen since the last rebuild: a
     # collector that has not answered since is not in them)
     assert d.collector_restarts == 1 and killed["pid"] not in d.health.pids.values()
@@ -449,12 +495,18 @@ def test_a_group_out_of_recoveries_fails_and_the_job_goes_on(ray_local, tmp_path
     learners = kill_the_learner_after(monkeypatch, epoch=0)
     cfg = make_config("smoke", "rl-scratch", epochs=3)
     spec = JobSpec(cfg, ["adult#001", "child#001"], restarts=1, group_size=1)
-    plan = jobs.plan_actors(ray.cluster_resources()["CPU"], collectors=1, evaluators=1, groups=2,
-                     parallel_groups=1, max_recoveries=0)
+    plan = jobs.plan_actors(
+        ray.cluster_resources()["CPU"],
+        collectors=1,
+        evaluators=1,
+        groups=2,
+        parallel_groups=1,
+        max_recoveries=0,
+    )
     res = jobs.Job(spec, tmp_path, plan, progress=False, logger="none").run()
     assert len(learners) == 1 and res.recoveries == 1
     assert len(res.failed) == 1 and "adult#001" in res.failed[0] and "max_recoveries=0" in res.failed[0]
-    assert not (tmp_path / "adult001" / "summary.json").exists()    # stopped: no test results
+    assert not (tmp_path / "adult001" / "summary.json").exists()  # stopped: no test results
     assert not load_state(tmp_path / "groups" / "g000" / "state" / "state.pt")["training_done"]
     child = json.loads((tmp_path / "child001" / "restart_0" / "epochs.json").read_text())
     assert [r["epoch"] for r in child] == [0, 1, 2] and (tmp_path / "child001" / "summary.json").exists()
@@ -471,7 +523,7 @@ def test_a_collector_out_of_restarts_is_dropped_and_the_others_go_on(ray_local, 
     plan = jobs.plan_actors(ray.cluster_resources()["CPU"], collectors=2, evaluators=1, groups=1)
     plan = dataclasses.replace(plan, resources=dataclasses.replace(plan.resources, max_restarts=0))
     res = jobs.Job(spec, tmp_path, plan, progress=False, logger="none").run()
-    d, = res.groups
+    (d,) = res.groups
     assert [r["epoch"] for r in d.records[0]] == list(range(10))
     assert d.health.alive == {1 - killed["c"]} and d.collector_restarts == 0
 
@@ -481,10 +533,16 @@ def _launcher(out: Path, *args: str) -> subprocess.Popen:
     env = dict(os.environ, RAY_AUTH_MODE="disabled", PYTHONWARNINGS="ignore")
     # SIGINT at its default, as for a launcher started from a terminal: a pytest-xdist worker
     # ignores SIGINT, a child inherits that, and Python then installs no KeyboardInterrupt
-    return subprocess.Popen([sys.executable, str(ROOT / "launch.py"), "train", *args,
-                             "--no-dashboard", "--quiet"], cwd=ROOT, env=env, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    return subprocess.Popen(
+        [sys.executable, str(ROOT / "launch.py"), "train", *args, "--no-dashboard", "--quiet"],
+        cwd=ROOT,
+        env=env,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
 
 
 def _wait_for_records(run: Path, n: int, proc: subprocess.Popen, timeout: float = 240) -> None:
@@ -509,10 +567,24 @@ def test_killed_launcher_resumes_with_the_same_epochs_and_no_lost_records(tmp_pa
     group) that run, resume; ``docker stop`` (SIGTERM to the launcher alone, once its Ray
     runs) that one, resume again: the run ends with every epoch's record and checkpoint."""
     out = tmp_path / "job"
-    epochs = 12   # on a loaded machine records lag training by the evaluations: room for the signals
-    p = _launcher(out, "--method", "rl-scratch", "--patients", "adult#001", "--preset", "smoke",
-                  "--epochs", str(epochs), "--set", "test_every=0", "--set", "buffer_size=200",
-                  "--out", str(out))
+    epochs = 12  # on a loaded machine records lag training by the evaluations: room for the signals
+    p = _launcher(
+        out,
+        "--method",
+        "rl-scratch",
+        "--patients",
+        "adult#001",
+        "--preset",
+        "smoke",
+        "--epochs",
+        str(epochs),
+        "--set",
+        "test_every=0",
+        "--set",
+        "buffer_size=200",
+        "--out",
+        str(out),
+    )
     run = out / "adult001" / "restart_0"
     _wait_for_records(run, 2, p)
     os.killpg(p.pid, signal.SIGKILL)
@@ -531,16 +603,17 @@ def test_killed_launcher_resumes_with_the_same_epochs_and_no_lost_records(tmp_pa
     p.send_signal(signal.SIGTERM)
     stdout, stderr = p.communicate(timeout=60)
     assert p.returncode == 130 and "interrupted" in stderr and "--resume" in stderr, stderr[-2000:]
-    assert "SIGTERM received" not in stderr   # Ray's own handler did not end it
+    assert "SIGTERM received" not in stderr  # Ray's own handler did not end it
 
     p = _launcher(out, "--resume", str(out))
     stdout, stderr = p.communicate(timeout=300)
     assert p.returncode == 0, stderr[-3000:]
     records = json.loads((run / "epochs.json").read_text())
     assert [r["epoch"] for r in records] == list(range(epochs))
-    assert records[:len(records_before)] == records_before  # nothing written was lost or changed
-    assert sorted(c.name for c in (run / "checkpoints").glob("*.pt")) == \
-        [f"epoch_{e:04d}.pt" for e in range(epochs)]
+    assert records[: len(records_before)] == records_before  # nothing written was lost or changed
+    assert sorted(c.name for c in (run / "checkpoints").glob("*.pt")) == [
+        f"epoch_{e:04d}.pt" for e in range(epochs)
+    ]
     frames = [r["frames"] for r in records]
     assert frames == sorted(frames) and len(set(frames)) == epochs  # counters went on, not over
     updates = [r["updates"] for r in records]
@@ -566,12 +639,16 @@ def test_two_patients_with_two_restarts_in_groups(ray_local, tmp_path):
 
     cfg = make_config("smoke", "rl-scratch", epochs=2, test_every=0)
     spec = JobSpec(cfg, ["adult#001", "child#001"], restarts=2, group_size=2)
-    plan = jobs.plan_actors(ray.cluster_resources()["CPU"], collectors=1, evaluators=1, groups=2, parallel_groups=2)
+    plan = jobs.plan_actors(
+        ray.cluster_resources()["CPU"], collectors=1, evaluators=1, groups=2, parallel_groups=2
+    )
     assert plan.parallel_groups == 2 and plan.resources.collector_cpus < 0.5
     res = jobs.Job(spec, tmp_path, plan, progress=False, logger="none").run()
     assert [[(r.patient, r.restart) for r in d.runs] for d in res.groups] == [
-        [("adult#001", 0), ("adult#001", 1)], [("child#001", 0), ("child#001", 1)]]
-    for d in res.groups:   # each run's collectors took seeds of its own base
+        [("adult#001", 0), ("adult#001", 1)],
+        [("child#001", 0), ("child#001", 1)],
+    ]
+    for d in res.groups:  # each run's collectors took seeds of its own base
         st = load_state(d.folder.state)
         assert [json.loads(r.folder.config.read_text())["seed_base"] for r in d.runs] == [0, 1]
         assert len(st["seed_cursors"][0]) == 2
@@ -580,19 +657,30 @@ def test_two_patients_with_two_restarts_in_groups(ray_local, tmp_path):
         recs = [json.loads((tmp_path / slug / f"restart_{r}" / "epochs.json").read_text()) for r in (0, 1)]
         assert all(len(r) == 2 for r in recs)
         assert "test_risk" not in recs[0][0]  # test_every=0: only the selected policy is tested
-        best = min((r for rs in recs for r in rs if not r["val_terminated"] and r["val_min_bg"] >= 30),
-                   key=lambda r: r["val_risk"])
-        screened = sel["screen"]["candidates"]   # the smoke preset screens: the rule's pick first
-        assert screened[0]["val_risk"] == best["val_risk"] == sel["compared"]["lowest_risk_min_bg_30"]["val_risk"] \
+        best = min(
+            (r for rs in recs for r in rs if not r["val_terminated"] and r["val_min_bg"] >= 30),
+            key=lambda r: r["val_risk"],
+        )
+        screened = sel["screen"]["candidates"]  # the smoke preset screens: the rule's pick first
+        assert (
+            screened[0]["val_risk"]
+            == best["val_risk"]
+            == sel["compared"]["lowest_risk_min_bg_30"]["val_risk"]
             or sel["restart"] != screened[0]["restart"]
+        )
         passed = [c for c in screened if c["passed"]]
         pick = passed[0] if passed else screened[0]
-        assert sel["safe"] == bool(passed) and (sel["restart"], sel["epoch"]) == (pick["restart"], pick["epoch"])
+        assert sel["safe"] == bool(passed) and (sel["restart"], sel["epoch"]) == (
+            pick["restart"],
+            pick["epoch"],
+        )
         assert sel["record"]["val_risk"] == pick["val_risk"]
         summary = json.loads((tmp_path / slug / "summary.json").read_text())
         assert summary["settings"]["patient"] == patient
         assert summary["settings"]["seed_base"] == sel["restart"]
-        first = seeds.seed_for_test(sel["restart"], 0)   # the selected restart's test seeds, PID and BB on them too
+        first = seeds.seed_for_test(
+            sel["restart"], 0
+        )  # the selected restart's test seeds, PID and BB on them too
         rows = (tmp_path / slug / "rollouts.csv").read_text().splitlines()[1:]
         assert {int(r.split(",")[2]) for r in rows} == set(range(first, first + cfg.test_rollouts))
     report = (tmp_path / "report.md").read_text()
@@ -603,7 +691,9 @@ def test_two_patients_with_two_restarts_in_groups(ray_local, tmp_path):
     assert any(not torch.equal(w0[k], w1[k]) for k in w0)
 
 
-def test_a_patient_whose_every_candidate_fails_the_screen_is_marked_unsafe_end_to_end(ray_local, tmp_path, capsys):
+def test_a_patient_whose_every_candidate_fails_the_screen_is_marked_unsafe_end_to_end(
+    ray_local, tmp_path, capsys
+):
     """RL-Trans from a crafted source that always gives 11 × basal (a = 1 of the smoke
     preset's residual map), one epoch and no update in it (the authors' warm start): the only
     candidate is the source, which a one-day screen sees below 30 mg/dL. It is tested anyway
@@ -620,10 +710,33 @@ def test_a_patient_whose_every_candidate_fails_the_screen_is_marked_unsafe_end_t
     rec = {"epoch": 0, "val_risk": 1.0}
     torch.save(checkpoints.per_run(params, stats, cfg, ["adult#001"], [rec], torch.zeros(1))[0], source)
     out = tmp_path / "job"
-    rc, stdout, err = run_main(["train", "--method", "rl-trans", "--patients", "adult#002", "--preset", "smoke",
-                     "--source-checkpoint", str(source), "--collectors", "1", "--evaluators", "1",
-                     "--epochs", "1", "--set", "test_every=0", "--set", "screen_days=1", "--quiet",
-                     "--out", str(out)], capsys)
+    rc, stdout, err = run_main(
+        [
+            "train",
+            "--method",
+            "rl-trans",
+            "--patients",
+            "adult#002",
+            "--preset",
+            "smoke",
+            "--source-checkpoint",
+            str(source),
+            "--collectors",
+            "1",
+            "--evaluators",
+            "1",
+            "--epochs",
+            "1",
+            "--set",
+            "test_every=0",
+            "--set",
+            "screen_days=1",
+            "--quiet",
+            "--out",
+            str(out),
+        ],
+        capsys,
+    )
     assert rc == 0, err
     assert "adult#002: UNSAFE (no checkpoint passed the safety screen) median test risk" in stdout
     sel = json.loads((out / "adult002" / "selection.json").read_text())
@@ -642,16 +755,33 @@ def test_rl_trans_starts_from_the_source_without_random_frames(smoke_cli_job, tm
     epoch of its own transitions: epoch 0's checkpoint is the source and its record has 0
     updates; learning starts at that epoch's frames and goes on at utd per frame."""
     source = smoke_cli_job[0] / "adult001" / "restart_0" / "checkpoints" / "epoch_0002.pt"
-    common = ["train", "--method", "rl-trans", "--patients", "adult#002,child#001", "--preset", "smoke",
-              "--source-checkpoint", str(source), "--collectors", "1", "--evaluators", "1", "--quiet",
-              "--set", "test_every=0"]
+    common = [
+        "train",
+        "--method",
+        "rl-trans",
+        "--patients",
+        "adult#002,child#001",
+        "--preset",
+        "smoke",
+        "--source-checkpoint",
+        str(source),
+        "--collectors",
+        "1",
+        "--evaluators",
+        "1",
+        "--quiet",
+        "--set",
+        "test_every=0",
+    ]
     rc, err, _ = _cli(common + ["--epochs", "1", "--set", "utd=0", "--out", str(tmp_path / "frozen")], capsys)
     assert rc == 0, err
     src = load_checkpoint(source)
     for slug in ("adult002", "child001"):
         ck = load_checkpoint(tmp_path / "frozen" / slug / "restart_0" / "checkpoints" / "epoch_0000.pt")
         assert all(torch.equal(ck[n][k], src[n][k]) for n in ("actor", "qvalue", "value") for k in src[n])
-    rc, err, _ = _cli(common + ["--epochs", "1", "--set", "random_frames=8", "--out", str(tmp_path / "r")], capsys)
+    rc, err, _ = _cli(
+        common + ["--epochs", "1", "--set", "random_frames=8", "--out", str(tmp_path / "r")], capsys
+    )
     assert rc == 2 and "invalid random_frames=8 for rl-trans" in err
     rc, err, _ = _cli(common + ["--epochs", "2", "--out", str(tmp_path / "learns")], capsys)
     assert rc == 0, err
@@ -661,8 +791,11 @@ def test_rl_trans_starts_from_the_source_without_random_frames(smoke_cli_job, tm
     for slug in ("adult002", "child001"):
         recs = json.loads((tmp_path / "learns" / slug / "restart_0" / "epochs.json").read_text())
         first, last = recs
-        assert first["updates"] == 0 and cfg.epoch_frames <= first["frames"] < cfg.epoch_frames + cfg.collect_frames
-        assert st["learn_from"] == first["frames"]      # the first update came after epoch 0's frames
+        assert (
+            first["updates"] == 0
+            and cfg.epoch_frames <= first["frames"] < cfg.epoch_frames + cfg.collect_frames
+        )
+        assert st["learn_from"] == first["frames"]  # the first update came after epoch 0's frames
         assert last["updates"] > 0
         ck = load_checkpoint(tmp_path / "learns" / slug / "restart_0" / "checkpoints" / "epoch_0000.pt")
         assert all(torch.equal(ck[n][k], src[n][k]) for n in ("actor", "qvalue", "value") for k in src[n])
@@ -673,10 +806,33 @@ def test_an_updates_budget_ends_training_at_the_first_epoch_end_past_it(ray_loca
     every run has done it (long before ``epochs``); validation on a new seed every epoch
     (``val_seeds=per-epoch``) on the way."""
     cfg = make_config("smoke", "rl-scratch", updates=20)
-    rc, err, _ = _cli(["train", "--method", "rl-scratch", "--patients", "adult#001,child#001", "--preset", "smoke",
-                       "--epochs", "50", "--collectors", "1", "--evaluators", "1", "--quiet",
-                       "--updates", "20", "--set", "val_seeds=per-epoch", "--set", "test_every=0",
-                       "--out", str(tmp_path)], capsys)
+    rc, err, _ = _cli(
+        [
+            "train",
+            "--method",
+            "rl-scratch",
+            "--patients",
+            "adult#001,child#001",
+            "--preset",
+            "smoke",
+            "--epochs",
+            "50",
+            "--collectors",
+            "1",
+            "--evaluators",
+            "1",
+            "--quiet",
+            "--updates",
+            "20",
+            "--set",
+            "val_seeds=per-epoch",
+            "--set",
+            "test_every=0",
+            "--out",
+            str(tmp_path),
+        ],
+        capsys,
+    )
     assert rc == 0, err
     for slug in ("adult001", "child001"):
         recs = json.loads((tmp_path / slug / "restart_0" / "epochs.json").read_text())
@@ -703,18 +859,31 @@ def test_oracle_with_batchnorm_collects_with_one_rollout_per_collector(ray_local
 def test_evaluate_and_report_commands(smoke_cli_job, tmp_path, capsys):
     out = smoke_cli_job[0]
     ckpt = out / "adult001" / "restart_0" / "checkpoints" / "epoch_0001.pt"
-    rc, err, _ = _cli(["evaluate", "--checkpoint", str(ckpt), "--rollouts", "3", "--days", "0.2",
-                       "--out", str(tmp_path / "ev")], capsys)
+    rc, err, _ = _cli(
+        [
+            "evaluate",
+            "--checkpoint",
+            str(ckpt),
+            "--rollouts",
+            "3",
+            "--days",
+            "0.2",
+            "--out",
+            str(tmp_path / "ev"),
+        ],
+        capsys,
+    )
     assert rc == 0, err
     summary = json.loads((tmp_path / "ev" / "summary.json").read_text())
     assert set(summary["methods"]) == {"rl-scratch", "pid", "bb"}
     assert summary["methods"]["rl-scratch"]["n_rollouts"] == 3
     assert summary["settings"]["patient"] == "adult#001"  # from the checkpoint
-    assert (tmp_path / "ev" / "one_day.png").read_bytes()[:4] == b"\x89PNG"   # the first test day
-    assert not (tmp_path / ".ev.tmp").exists()            # written as a set, then renamed
+    assert (tmp_path / "ev" / "one_day.png").read_bytes()[:4] == b"\x89PNG"  # the first test day
+    assert not (tmp_path / ".ev.tmp").exists()  # written as a set, then renamed
     (tmp_path / "junk.pt").write_bytes(b"junk")
-    rc, err, _ = _cli(["evaluate", "--checkpoint", str(tmp_path / "junk.pt"), "--out", str(tmp_path / "e2")],
-                      capsys)
+    rc, err, _ = _cli(
+        ["evaluate", "--checkpoint", str(tmp_path / "junk.pt"), "--out", str(tmp_path / "e2")], capsys
+    )
     assert rc == 2 and "corrupt" in err and not (tmp_path / "e2").exists()
     (out / "report.md").unlink()
     rc, err, _ = _cli(["report", str(out)], capsys)
@@ -730,8 +899,9 @@ def small_disk(tmp_path):
     and a function that grows it (the user freeing space)."""
     mnt = tmp_path / "disk"
     mnt.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=448k", "tmpfs", str(mnt)],
-                      capture_output=True).returncode:
+    if subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=448k", "tmpfs", str(mnt)], capture_output=True
+    ).returncode:
         pytest.skip("needs a tmpfs mount (root)")
 
     def grow():
@@ -742,14 +912,29 @@ def small_disk(tmp_path):
 
 
 def test_a_full_disk_stops_the_job_in_one_line_and_resume_finishes_it_with_nothing_lost(
-        ray_local, small_disk, capsys):
+    ray_local, small_disk, capsys
+):
     """The disk fills mid-run (a checkpoint, a shard, the group's state or a log): one
     ``error:`` line saying so and how to go on, exit 2, the last complete state intact; after
     space is freed, ``--resume`` finishes every epoch, each recorded once."""
     mnt, grow = small_disk
     out = mnt / "job"
-    args = ["train", "--method", "rl-scratch", "--preset", "smoke", "--patients", "adult#001",
-            "--epochs", "6", "--logger", "csv", "--quiet", "--out", str(out)]
+    args = [
+        "train",
+        "--method",
+        "rl-scratch",
+        "--preset",
+        "smoke",
+        "--patients",
+        "adult#001",
+        "--epochs",
+        "6",
+        "--logger",
+        "csv",
+        "--quiet",
+        "--out",
+        str(out),
+    ]
     rc, err, _ = _cli(args, capsys)
     lines = [line for line in err.strip().splitlines() if line.startswith("error:")]
     assert rc == 2 and len(lines) == 1, err
@@ -764,11 +949,13 @@ def test_a_full_disk_stops_the_job_in_one_line_and_resume_finishes_it_with_nothi
     assert rc == 0, err
     records = json.loads((run / "epochs.json").read_text())
     assert [r["epoch"] for r in records] == list(range(6))
-    assert records[: len(before)] == before                # what was written stays as it was
+    assert records[: len(before)] == before  # what was written stays as it was
     assert (out / "adult001" / "summary.json").exists()
 
 
-def test_a_resume_without_its_replay_shards_is_refused_or_refills_the_buffer_by_collection(ray_local, tmp_path):
+def test_a_resume_without_its_replay_shards_is_refused_or_refills_the_buffer_by_collection(
+    ray_local, tmp_path
+):
     """A job folder moved to another machine without its replay shards (the bulk of it):
     a resume names the missing shards and the way on; with ``refill_lost_buffer`` the runs
     collect before they learn again (one epoch's frames: no update in the first epoch after),
@@ -801,5 +988,5 @@ def test_a_resume_without_its_replay_shards_is_refused_or_refills_the_buffer_by_
     u = [r["updates"] for r in recs]
     # the epoch after the refill only collects (but for a collector call's overshoot)
     assert u[2] - u[1] <= longer.config.utd * longer.config.collect_frames < per_epoch
-    assert u[4] - u[2] >= per_epoch              # then learning catches up at utd
+    assert u[4] - u[2] >= per_epoch  # then learning catches up at utd
     assert load_state(state_file)["buffer_refills"] == 1

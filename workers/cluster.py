@@ -2,6 +2,7 @@
 ``--address`` (``HOST:PORT``, ``ray://HOST:PORT``, ``auto``) and a TCP probe of its port. Ray-free,
 used by the launcher (``workers.job``), the paper job and the supervisor.
 """
+
 from __future__ import annotations
 
 import os
@@ -19,11 +20,11 @@ def cluster_endpoint(address: str | None) -> tuple[str, int] | None:
     :class:`JobError` on an address of neither form."""
     if address is None:
         return None
-    if address == "auto":   # as Ray finds it: RAY_ADDRESS, else the cluster started on this machine
+    if address == "auto":  # as Ray finds it: RAY_ADDRESS, else the cluster started on this machine
         address = os.environ.get("RAY_ADDRESS") or _current_cluster()
         if not address or address == "auto":
             return None
-    rest = address[len("ray://"):] if address.startswith("ray://") else address
+    rest = address[len("ray://") :] if address.startswith("ray://") else address
     host, _, port = rest.rpartition(":")
     if not host or not port.isdigit():
         raise JobError(f"--address {address!r}: expected auto or HOST:PORT (e.g. 10.0.0.5:6379)")

@@ -19,6 +19,7 @@ collector once, at construction, so a collector that Ray restarts would keep its
 weights; here the weights (an ObjectRef) travel with every call, so a restart is harmless.
 The seed cursors travel the same way: a restarted collector continues its seed ranges.
 """
+
 from __future__ import annotations
 
 import os
@@ -41,16 +42,28 @@ class CollectorWorker:
     a restart, when the group is already past them); seed: this actor's torch seed.
     """
 
-    def __init__(self, cfg: TrainConfig, runs: list[tuple[str, int]], *, rows: int,
-                 first_seeds: list[int], random_frames: int, seed: int, threads: int = 1,
-                 row_offset: int = 0):
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        runs: list[tuple[str, int]],
+        *,
+        rows: int,
+        first_seeds: list[int],
+        random_frames: int,
+        seed: int,
+        threads: int = 1,
+        row_offset: int = 0,
+    ):
         import ray
 
         torch.set_num_threads(threads)
         torch.manual_seed(int(seed))
         # False outside an actor (a benchmark or test drives the class in-process)
-        self.reconstructed = ray.is_initialized() and ray.get_runtime_context().worker.mode == \
-            ray.WORKER_MODE and ray.get_runtime_context().was_current_actor_reconstructed
+        self.reconstructed = (
+            ray.is_initialized()
+            and ray.get_runtime_context().worker.mode == ray.WORKER_MODE
+            and ray.get_runtime_context().was_current_actor_reconstructed
+        )
         self.cfg, self.K, self.rows = cfg, len(runs), int(rows)
         self.window = len(cfg.env.obs_shape) == 2
         patients = []
@@ -58,13 +71,20 @@ class CollectorWorker:
             names = cfg.run_patients(p)
             patients += [names[(row_offset + j) % len(names)] for j in range(self.rows)]
         streams = [k for k in range(self.K) for _ in range(self.rows)]
-        self.env = GlucoseEnv(patients, cfg.env, seed_base=[b for _, b in runs], pool="train",
-                              first_seed=first_seeds, streams=streams)
+        self.env = GlucoseEnv(
+            patients,
+            cfg.env,
+            seed_base=[b for _, b in runs],
+            pool="train",
+            first_seed=first_seeds,
+            streams=streams,
+        )
         self.random_left = 0 if self.reconstructed else int(random_frames)
         self.td = None
 
-    def collect(self, weights: TensorDict, steps: int, seed_cursors: list[int]
-                ) -> tuple[dict[str, Any], TensorDict]:
+    def collect(
+        self, weights: TensorDict, steps: int, seed_cursors: list[int]
+    ) -> tuple[dict[str, Any], TensorDict]:
         """Run ``steps`` environment steps of every row with the policies in ``weights``."""
         env, K, n = self.env, self.K, self.rows
         # after a restart: never replay seeds the group has used
@@ -82,24 +102,47 @@ class CollectorWorker:
                 self.random_left -= n
             else:
                 noise = torch.randn(K, n, 1)
-                action = stacked_policy(weights, self.cfg.net, obs.reshape(K, n, *obs.shape[1:]),
-                                        noise).reshape(K * n, 1)
+                action = stacked_policy(
+                    weights, self.cfg.net, obs.reshape(K, n, *obs.shape[1:]), noise
+                ).reshape(K * n, 1)
             self.td.set("action", action)
             step, self.td = env.step_and_maybe_reset(self.td)
             nxt = step["next"]
-            for k, v in (("observation", obs), ("action", action), ("reward", nxt["reward"]),
-                         ("terminated", nxt["terminated"]), ("next_observation", nxt["observation"])):
+            for k, v in (
+                ("observation", obs),
+                ("action", action),
+                ("reward", nxt["reward"]),
+                ("terminated", nxt["terminated"]),
+                ("next_observation", nxt["observation"]),
+            ):
                 out[k].append(v)
             done += nxt["done"][:, 0]
             terminated += nxt["terminated"][:, 0]
         # [steps, K·n, ...] → [steps·n, K, ...]: element i holds one transition of every run
-        cols = {k: torch.stack(v).reshape(steps, K, n, *v[0].shape[1:]).transpose(1, 2)
-                .reshape(steps * n, K, *v[0].shape[1:]) for k, v in out.items()}
-        data = replay.compact(cols["observation"], cols["action"], cols["reward"],
-                              cols["terminated"], cols["next_observation"], self.window)
-        per_run = lambda t: t.reshape(K, n).sum(1).tolist()   # noqa: E731
+        cols = {
+            k: torch.stack(v)
+            .reshape(steps, K, n, *v[0].shape[1:])
+            .transpose(1, 2)
+            .reshape(steps * n, K, *v[0].shape[1:])
+            for k, v in out.items()
+        }
+        data = replay.compact(
+            cols["observation"],
+            cols["action"],
+            cols["reward"],
+            cols["terminated"],
+            cols["next_observation"],
+            self.window,
+        )
+        per_run = lambda t: t.reshape(K, n).sum(1).tolist()  # noqa: E731
         rewards = cols["reward"].sum((0, 2)).tolist()
-        counters = {"frames": steps * n, "reward": rewards, "episodes": per_run(done),
-                    "terminated": per_run(terminated), "seed_cursors": env.seed_cursors,
-                    "pid": os.getpid(), "reconstructed": self.reconstructed}
+        counters = {
+            "frames": steps * n,
+            "reward": rewards,
+            "episodes": per_run(done),
+            "terminated": per_run(terminated),
+            "seed_cursors": env.seed_cursors,
+            "pid": os.getpid(),
+            "reconstructed": self.reconstructed,
+        }
         return counters, data

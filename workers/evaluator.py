@@ -12,6 +12,7 @@ The pool keeps a queue and gives each idle evaluator the next job. An evaluator 
 restarted by Ray (``max_restarts``) and the pool submits its job again (jobs are pure
 functions of their inputs); ``restarts`` counts these.
 """
+
 from __future__ import annotations
 
 import os
@@ -31,8 +32,9 @@ class EvaluatorWorker:
     def __init__(self, threads: int = 1):
         torch.set_num_threads(threads)
 
-    def epoch(self, cfg: TrainConfig, runs: list[EvalRun], weights: TensorDict,
-              test: bool, epoch: int) -> list[dict[str, Any]]:
+    def epoch(
+        self, cfg: TrainConfig, runs: list[EvalRun], weights: TensorDict, test: bool, epoch: int
+    ) -> list[dict[str, Any]]:
         """Per run: its validation figures of epoch ``epoch`` (and test figures when ``test``)."""
         out = validate(weights, cfg, runs, epoch)
         if test:
@@ -43,8 +45,9 @@ class EvaluatorWorker:
         """The safety screen of M candidate checkpoints (weights [M]) on their runs' screening seeds."""
         return screen(weights, cfg, runs)
 
-    def final(self, cfg: TrainConfig, runs: list[EvalRun], weights: TensorDict,
-              baselines: tuple[str, ...]) -> list[dict]:
+    def final(
+        self, cfg: TrainConfig, runs: list[EvalRun], weights: TensorDict, baselines: tuple[str, ...]
+    ) -> list[dict]:
         """The test rollouts of K selected policies (weights [K]) and the baselines."""
         return results_on_test_seeds(weights, cfg, runs, baselines)
 
@@ -59,8 +62,9 @@ class EvaluatorPool:
     def __init__(self, n: int, num_cpus: float, loop, max_restarts: int = 10):
         import ray
 
-        remote = ray.remote(EvaluatorWorker).options(num_cpus=num_cpus, max_restarts=max_restarts,
-                                                     max_task_retries=0)
+        remote = ray.remote(EvaluatorWorker).options(
+            num_cpus=num_cpus, max_restarts=max_restarts, max_task_retries=0
+        )
         self.actors = [remote.remote(max(1, int(num_cpus))) for _ in range(n)]
         self.idle = list(range(n))
         self.queue: deque = deque()

@@ -12,6 +12,7 @@ rl-pop: the job's runs are the restarts of one :data:`~glucorl.agents.config.POP
 (folder ``population/restart_R/``) that trains on ``config.patients``; the job's ``patients``
 are its test patients, each tested (``PATIENT/``) with the one selected checkpoint.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -62,8 +63,11 @@ from workers.run import GroupDriver, Resources, Run, load_state, seed_base
 #: spinning threads a multi-thread learner beside one other busy process (an evaluator's
 #: validation) slowed several-fold on the 2-core development machine, with passive ones it
 #: kept its speed
-WORKER_ENV = {"MALLOC_MMAP_THRESHOLD_": "268435456", "MALLOC_TRIM_THRESHOLD_": "1073741824",
-              "OMP_WAIT_POLICY": "PASSIVE"}
+WORKER_ENV = {
+    "MALLOC_MMAP_THRESHOLD_": "268435456",
+    "MALLOC_TRIM_THRESHOLD_": "1073741824",
+    "OMP_WAIT_POLICY": "PASSIVE",
+}
 #: an embedded Ray's system config. A worker process that ran a task (a test stage's
 #: evaluation) stays alive this long while idle: at Ray's default (1 s) it is killed at once
 #: whenever more workers than CPUs exist (a training stage's actors), and the next stage's
@@ -90,8 +94,14 @@ def training_seconds_left(budget_s: float, elapsed_s: list[float], queued: int, 
     return max(slots, default=0.0)
 
 
-def connect(address: str | None, *, num_cpus: int | None = None, dashboard: bool = True,
-            timeout_s: float = 5.0, wait_for_cpus_s: float = 0.0) -> dict[str, Any]:
+def connect(
+    address: str | None,
+    *,
+    num_cpus: int | None = None,
+    dashboard: bool = True,
+    timeout_s: float = 5.0,
+    wait_for_cpus_s: float = 0.0,
+) -> dict[str, Any]:
     """Start an embedded local Ray sized to this machine (``address`` None) or join a cluster
     (``auto`` or ``HOST:PORT``). Fails within seconds with a clear message if unreachable
     (:class:`~glucorl.jobs.ClusterUnreachable`). A joined cluster with no CPU yet (a head
@@ -104,8 +114,10 @@ def connect(address: str | None, *, num_cpus: int | None = None, dashboard: bool
         try:
             socket.create_connection(end, timeout=timeout_s).close()
         except OSError as exc:
-            raise ClusterUnreachable(f"cannot reach a Ray cluster at {address} ({exc.strerror or exc}); "
-                                     f"is `ray start --head` running there?") from None
+            raise ClusterUnreachable(
+                f"cannot reach a Ray cluster at {address} ({exc.strerror or exc}); "
+                f"is `ray start --head` running there?"
+            ) from None
     if ray.is_initialized():  # a caller (a test, a notebook) already set Ray up
         return _cluster_info()
     import logging
@@ -115,17 +127,26 @@ def connect(address: str | None, *, num_cpus: int | None = None, dashboard: bool
     # Ray's notice that a new local cluster turned token auth on: describe() says it in one
     # line with what to do (its warning that auth is OFF is kept: that one is a risk)
     logging.getLogger("ray._private.authentication.authentication_token_setup").addFilter(
-        lambda r: not r.getMessage().startswith("Token authentication is enabled"))
-    env = {"PYTHONWARNINGS": "ignore::DeprecationWarning,ignore::UserWarning",
-           "RL_LOGGING_LEVEL": "WARNING", **WORKER_ENV}
+        lambda r: not r.getMessage().startswith("Token authentication is enabled")
+    )
+    env = {
+        "PYTHONWARNINGS": "ignore::DeprecationWarning,ignore::UserWarning",
+        "RL_LOGGING_LEVEL": "WARNING",
+        **WORKER_ENV,
+    }
     try:
         if address is None:
             for attempt in range(3):
                 try:
-                    ctx = ray.init(address="local", num_cpus=num_cpus or os.cpu_count(),
-                                   include_dashboard=dashboard, dashboard_host="127.0.0.1",
-                                   runtime_env={"env_vars": env}, logging_level="WARNING",
-                                   _system_config=EMBEDDED_RAY_CONFIG)
+                    ctx = ray.init(
+                        address="local",
+                        num_cpus=num_cpus or os.cpu_count(),
+                        include_dashboard=dashboard,
+                        dashboard_host="127.0.0.1",
+                        runtime_env={"env_vars": env},
+                        logging_level="WARNING",
+                        _system_config=EMBEDDED_RAY_CONFIG,
+                    )
                     break
                 except Exception as exc:  # noqa: BLE001 (Ray raises a bare Exception here)
                     # on a loaded machine the raylet can give up waiting for its agents
@@ -134,9 +155,11 @@ def connect(address: str | None, *, num_cpus: int | None = None, dashboard: bool
                         raise
                     ray.shutdown()
                     if attempt == 2:
-                        raise JobError("the embedded Ray did not start: its node timed out during "
-                                       "start-up three times (a machine this busy slows Ray's agents "
-                                       "past its start-up timeout); try again when it is less busy") from None
+                        raise JobError(
+                            "the embedded Ray did not start: its node timed out during "
+                            "start-up three times (a machine this busy slows Ray's agents "
+                            "past its start-up timeout); try again when it is less busy"
+                        ) from None
                     time.sleep(5.0)
         else:
             for attempt in range(3):
@@ -146,14 +169,19 @@ def connect(address: str | None, *, num_cpus: int | None = None, dashboard: bool
                 except ConnectionError as exc:
                     # a Ray Client server that could not start this client's server in time
                     # (a busy head) says so at once; a second try usually gets one
-                    if not (address.startswith("ray://") and attempt < 2
-                            and str(exc).startswith("Initialization failure")):
+                    if not (
+                        address.startswith("ray://")
+                        and attempt < 2
+                        and str(exc).startswith("Initialization failure")
+                    ):
                         raise
                     time.sleep(2.0)
     except ray.exceptions.AuthenticationError as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise JobError(f"the Ray cluster at {address} refused this launcher's token ({first}); "
-                       "give its token: RAY_AUTH_MODE=token and RAY_AUTH_TOKEN_PATH (or RAY_AUTH_TOKEN)") from None
+        raise JobError(
+            f"the Ray cluster at {address} refused this launcher's token ({first}); "
+            "give its token: RAY_AUTH_MODE=token and RAY_AUTH_TOKEN_PATH (or RAY_AUTH_TOKEN)"
+        ) from None
     except ConnectionError as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ClusterUnreachable(f"cannot join the Ray cluster at {address}: {first}") from None
@@ -173,8 +201,13 @@ def _cluster_info() -> dict[str, Any]:
     import ray
 
     res = ray.cluster_resources()
-    return {"cpus": float(res.get("CPU", 0)), "gpus": float(res.get("GPU", 0)), "dashboard": None,
-            "token_auth": False, "node_cpus": alive_cpus()[1]}
+    return {
+        "cpus": float(res.get("CPU", 0)),
+        "gpus": float(res.get("GPU", 0)),
+        "dashboard": None,
+        "token_auth": False,
+        "node_cpus": alive_cpus()[1],
+    }
 
 
 def alive_cpus() -> tuple[float, float]:
@@ -193,11 +226,17 @@ def _wait_for_cpus(address: str, seconds: float) -> None:
     said = False
     while ray.cluster_resources().get("CPU", 0) <= 0:
         if time.monotonic() - t0 >= seconds:
-            raise JobError(f"the Ray cluster at {address} has no CPU for the job's actors (no worker "
-                           f"node has joined{f' within {seconds / 60:.3g} min' if seconds else ''})")
+            raise JobError(
+                f"the Ray cluster at {address} has no CPU for the job's actors (no worker "
+                f"node has joined{f' within {seconds / 60:.3g} min' if seconds else ''})"
+            )
         if not said:
-            print(f"the Ray cluster at {address} has no CPU yet (its workers have not joined): "
-                  f"waiting up to {seconds / 60:.3g} min", file=sys.stderr, flush=True)
+            print(
+                f"the Ray cluster at {address} has no CPU yet (its workers have not joined): "
+                f"waiting up to {seconds / 60:.3g} min",
+                file=sys.stderr,
+                flush=True,
+            )
             said = True
         time.sleep(2.0)
 
@@ -220,10 +259,20 @@ COLLECTOR_CPUS = 0.25
 MAX_LEARNER_THREADS = 8
 
 
-def plan_actors(cpus: float, *, collectors: int | None, evaluators: int | None, groups: int,
-         parallel_groups: int | None = None, learner_gpus: float = 0.0, max_recoveries: int = 3,
-         learner_threads: int | None = None, node_cpus: float | None = None,
-         stall_s: float = 120.0, wait_s: float = 300.0) -> ActorPlan:
+def plan_actors(
+    cpus: float,
+    *,
+    collectors: int | None,
+    evaluators: int | None,
+    groups: int,
+    parallel_groups: int | None = None,
+    learner_gpus: float = 0.0,
+    max_recoveries: int = 3,
+    learner_threads: int | None = None,
+    node_cpus: float | None = None,
+    stall_s: float = 120.0,
+    wait_s: float = 300.0,
+) -> ActorPlan:
     """Defaults from the cluster's CPUs: 2 collectors per group (more on big machines), one
     evaluator per 4 CPUs; as many groups at once as fit.
 
@@ -251,10 +300,21 @@ def plan_actors(cpus: float, *, collectors: int | None, evaluators: int | None, 
     if node_cpus:
         learner_cpus = min(learner_cpus, node_cpus)
         threads = learner_threads or max(1, min(threads, int(node_cpus)))
-    return ActorPlan(c, e, p, Resources(learner_cpus=learner_cpus, learner_threads=threads,
-                                   learner_gpus=learner_gpus, collector_cpus=collector_cpus,
-                                   max_recoveries=max_recoveries, stall_s=stall_s, wait_s=wait_s),
-                     evaluator_cpus)
+    return ActorPlan(
+        c,
+        e,
+        p,
+        Resources(
+            learner_cpus=learner_cpus,
+            learner_threads=threads,
+            learner_gpus=learner_gpus,
+            collector_cpus=collector_cpus,
+            max_recoveries=max_recoveries,
+            stall_s=stall_s,
+            wait_s=wait_s,
+        ),
+        evaluator_cpus,
+    )
 
 
 # ---------------------------------------------------------------------- the job
@@ -265,18 +325,26 @@ class JobResult:
     groups: list[GroupDriver] = field(default_factory=list)
     collector_restarts: int = 0
     evaluator_restarts: int = 0
-    recoveries: int = 0                  #: learner rebuilds, all groups
-    failed: list[str] = field(default_factory=list)   #: one line per group out of recoveries
+    recoveries: int = 0  #: learner rebuilds, all groups
+    failed: list[str] = field(default_factory=list)  #: one line per group out of recoveries
 
 
 class Job:
     """Every run group of ``spec``, then the per-patient test evaluation."""
 
-    def __init__(self, spec: JobSpec, out: Path, plan: ActorPlan, *, progress: bool = True,
-                 logger: str = "tensorboard",
-                 on_epoch: Callable[[GroupDriver, int, dict], None] | None = None,
-                 cpus: float | None = None, source: dict[str, Any] | None = None,
-                 refill_lost_buffer: bool = False):
+    def __init__(
+        self,
+        spec: JobSpec,
+        out: Path,
+        plan: ActorPlan,
+        *,
+        progress: bool = True,
+        logger: str = "tensorboard",
+        on_epoch: Callable[[GroupDriver, int, dict], None] | None = None,
+        cpus: float | None = None,
+        source: dict[str, Any] | None = None,
+        refill_lost_buffer: bool = False,
+    ):
         """``source``: RL-Trans's source checkpoint as :func:`train` read it (default: read
         from ``spec.source_checkpoint`` here, with ``weights_only=True``);
         ``refill_lost_buffer``: a group whose replay shards are gone refills its buffer by
@@ -297,31 +365,40 @@ class Job:
         if source is None and spec.source_checkpoint:
             source = checkpoints.load(spec.source_checkpoint)
         self.source = source
-        self.pool: EvaluatorPool | None = None      # started by run()
-        self.queue: list[int] = []                  # groups not started yet
-        self.patients_left: list[str] = []          # patients not tested yet
+        self.pool: EvaluatorPool | None = None  # started by run()
+        self.queue: list[int] = []  # groups not started yet
+        self.patients_left: list[str] = []  # patients not tested yet
         self.bar = None
         self.t0 = time.monotonic()
-        self.last: tuple[str, dict] | None = None   # the newest epoch record, for the bar
+        self.last: tuple[str, dict] | None = None  # the newest epoch record, for the bar
         #: no terminal (a log file, CI): one plain line per group epoch instead of the bar
         self.lines = progress and not sys.stderr.isatty()
-        self.epoch_records: dict[tuple[int, int], list[dict]] = {}   # (group, epoch) → records
+        self.epoch_records: dict[tuple[int, int], list[dict]] = {}  # (group, epoch) → records
 
     # -- main loop
     def run(self) -> JobResult:
         from tqdm import tqdm
 
         spec, cfg = self.spec, self.spec.config
-        self.pool = EvaluatorPool(self.plan.evaluators, self.plan.evaluator_cpus, self.loop,
-                                  max_restarts=self.plan.resources.max_restarts)
+        self.pool = EvaluatorPool(
+            self.plan.evaluators,
+            self.plan.evaluator_cpus,
+            self.loop,
+            max_restarts=self.plan.resources.max_restarts,
+        )
         self.queue = [g for g in range(len(self.groups)) if not self._group_complete(g)]
         self.patients_left = [p for p in spec.patients if not self.folder.patient_summary(p).exists()]
         todo = spec.runs()
         total = len(todo) * cfg.budget.planned()[0] if cfg.minutes is None else None
         # a resumed job starts the bar at the epochs already done (so its rate is this launch's)
-        self.bar = tqdm(total=total, unit="epoch", desc=f"{cfg.method} ×{len(todo)} runs",
-                        initial=sum(len(self._records(p, r)) for p, r in todo),
-                        disable=not self.progress or self.lines, dynamic_ncols=True)
+        self.bar = tqdm(
+            total=total,
+            unit="epoch",
+            desc=f"{cfg.method} ×{len(todo)} runs",
+            initial=sum(len(self._records(p, r)) for p, r in todo),
+            disable=not self.progress or self.lines,
+            dynamic_ncols=True,
+        )
         self.t0 = time.monotonic()
         try:
             self._maybe_finals(list(self.patients_left))
@@ -339,9 +416,15 @@ class Job:
                 d.shutdown()
             self.pool.shutdown()
         summary = write_job_report(self.out)
-        return JobResult(self.out, summary, self.drivers,
-                         sum(d.collector_restarts for d in self.drivers), self.pool.restarts,
-                         sum(d.recoveries for d in self.drivers), [d.failed for d in self.drivers if d.failed])
+        return JobResult(
+            self.out,
+            summary,
+            self.drivers,
+            sum(d.collector_restarts for d in self.drivers),
+            self.pool.restarts,
+            sum(d.recoveries for d in self.drivers),
+            [d.failed for d in self.drivers if d.failed],
+        )
 
     def _start_groups(self) -> None:
         """Start queued groups while fewer than ``parallel_groups`` are training (a group whose
@@ -350,10 +433,20 @@ class Job:
         while self.queue and active < self.plan.parallel_groups:
             g = self.queue.pop(0)
             runs = [Run(p, r, self.folder.run(p, r)) for p, r in self.groups[g]]
-            d = GroupDriver(self.spec.config, runs, self.folder.group(g), collectors=self.plan.collectors,
-                            resources=self.plan.resources, pool=self.pool, loop=self.loop,
-                            done=self._group_done, source=self.source, on_epoch=self._epoch,
-                            replan=self._replan, refill_lost_buffer=self.refill_lost_buffer)
+            d = GroupDriver(
+                self.spec.config,
+                runs,
+                self.folder.group(g),
+                collectors=self.plan.collectors,
+                resources=self.plan.resources,
+                pool=self.pool,
+                loop=self.loop,
+                done=self._group_done,
+                source=self.source,
+                on_epoch=self._epoch,
+                replan=self._replan,
+                refill_lost_buffer=self.refill_lost_buffer,
+            )
             self.drivers.append(d)
             d.start()
             active += 1
@@ -366,10 +459,19 @@ class Job:
         r = self.plan.resources
         if self.cpus_planned is None or (cpus >= self.cpus_planned and node >= r.learner_cpus):
             return r
-        p = plan_actors(cpus, collectors=self.plan.collectors, evaluators=self.plan.evaluators,
-                        groups=len(self.groups), parallel_groups=self.plan.parallel_groups,
-                        learner_gpus=r.learner_gpus, max_recoveries=r.max_recoveries,
-                        learner_threads=r.learner_threads, node_cpus=node, stall_s=r.stall_s, wait_s=r.wait_s)
+        p = plan_actors(
+            cpus,
+            collectors=self.plan.collectors,
+            evaluators=self.plan.evaluators,
+            groups=len(self.groups),
+            parallel_groups=self.plan.parallel_groups,
+            learner_gpus=r.learner_gpus,
+            max_recoveries=r.max_recoveries,
+            learner_threads=r.learner_threads,
+            node_cpus=node,
+            stall_s=r.stall_s,
+            wait_s=r.wait_s,
+        )
         return dataclasses.replace(p.resources, max_restarts=r.max_restarts)
 
     def _rebuild_stalled(self) -> None:
@@ -385,7 +487,8 @@ class Job:
             w = self.writers.get((run.patient, run.restart))
             if w is None:
                 w = self.writers[(run.patient, run.restart)] = loggers.open_logger(
-                    self.logger, self.out, run.folder.path, f"{slug(run.patient)}-r{run.restart}")
+                    self.logger, self.out, run.folder.path, f"{slug(run.patient)}-r{run.restart}"
+                )
             loggers.log_record(w, record)
         self.last = (run.name, record)
         if self.lines:
@@ -409,9 +512,13 @@ class Job:
         epoch = f"{record['epoch'] + 1}" + (f"/{cfg.epochs}" if cfg.budget.counts_epochs else "")
         updates = f"{record['updates']:,}" + (f"/{cfg.updates:,}" if cfg.updates is not None else "")
         spread = f" ({risks[0]:.2f}–{risks[-1]:.2f})" if len(risks) > 1 else ""
-        print(f"{d.name}: epoch {epoch}, validation risk {float(np.median(risks)):.2f}{spread}, "
-              f"{updates} updates per run, {record['updates_per_s'] * d.K:.0f} agent-updates/s, "
-              f"{record['wall_minutes']:.1f} min", file=sys.stderr, flush=True)
+        print(
+            f"{d.name}: epoch {epoch}, validation risk {float(np.median(risks)):.2f}{spread}, "
+            f"{updates} updates per run, {record['updates_per_s'] * d.K:.0f} agent-updates/s, "
+            f"{record['wall_minutes']:.1f} min",
+            file=sys.stderr,
+            flush=True,
+        )
 
     def _refresh(self) -> None:
         active = [p for p in (d.progress() for d in self.drivers) if not p.finished]
@@ -440,7 +547,9 @@ class Job:
             return False
         st = load_state(s)
         return st["training_done"] and all(
-            {rec["epoch"] for rec in self._records(p, r)} >= set(range(st["epoch"])) for p, r in self.groups[g])
+            {rec["epoch"] for rec in self._records(p, r)} >= set(range(st["epoch"]))
+            for p, r in self.groups[g]
+        )
 
     def _group_done(self, d: GroupDriver) -> None:
         self._start_groups()
@@ -467,20 +576,40 @@ class Job:
                 ready.append(self._pick(patient, records, *selection.select(records)))
                 continue
             sc = selection.Screening(records, cfg.screen_rollouts, cfg.screen_days)
-            sc.add_known({(r, e): f for r in restarts
-                          for e, f in self.folder.run(run, r).screened(sc.rollouts, sc.days).items()})
-            if sc.done:   # screened before (a resumed job)
+            sc.add_known(
+                {
+                    (r, e): f
+                    for r in restarts
+                    for e, f in self.folder.run(run, r).screened(sc.rollouts, sc.days).items()
+                }
+            )
+            if sc.done:  # screened before (a resumed job)
                 ready.append(self._pick(patient, records, *sc.pick(), screen=sc))
             else:
                 screens.append((patient, records, sc))
         self._screen(screens)
         self._test(ready)
 
-    def _pick(self, patient: str, records: list, restart: int, record: dict, rule: str,
-              screen: selection.Screening | None = None) -> _Final:
+    def _pick(
+        self,
+        patient: str,
+        records: list,
+        restart: int,
+        record: dict,
+        rule: str,
+        screen: selection.Screening | None = None,
+    ) -> _Final:
         ckpt = self.folder.run(self.spec.run_name(patient), restart).checkpoint(record["epoch"])
-        return _Final(patient, restart, record, rule, ckpt, records, seed_base(self.spec.config, restart),
-                      None if screen is None else screen.to_dict())
+        return _Final(
+            patient,
+            restart,
+            record,
+            rule,
+            ckpt,
+            records,
+            seed_base(self.spec.config, restart),
+            None if screen is None else screen.to_dict(),
+        )
 
     def _screen(self, screens: list[tuple[str, list, selection.Screening]]) -> None:
         """The next chunk of candidates of every patient of ``screens``, a few patients to an
@@ -491,24 +620,28 @@ class Job:
         cfg = self.spec.config
         per_job = max(1, FINAL_ROWS // (selection.SCREEN_CHUNK * cfg.screen_rollouts))
         for start in range(0, len(screens), per_job):
-            self._screen_job(screens[start:start + per_job])
+            self._screen_job(screens[start : start + per_job])
 
     def _screen_job(self, screens: list[tuple[str, list, selection.Screening]]) -> None:
         cfg = self.spec.config
         items = [(patient, k, rec) for patient, _, sc in screens for k, rec in sc.next_chunk()]
         weights = checkpoints.stacked_weights(
-            [checkpoints.load(self.folder.run(self.spec.run_name(p), k).checkpoint(rec["epoch"]))
-             for p, k, rec in items], cfg)
+            [
+                checkpoints.load(self.folder.run(self.spec.run_name(p), k).checkpoint(rec["epoch"]))
+                for p, k, rec in items
+            ],
+            cfg,
+        )
         runs = [(p, seed_base(cfg, k)) for p, k, _ in items]
 
         def screened(figures: list[dict]) -> None:
             at, ready, more = 0, [], []
             for patient, records, sc in screens:
                 n = len(sc.next_chunk())
-                sc.add(figures[at:at + n])
+                sc.add(figures[at : at + n])
                 at += n
                 run = self.spec.run_name(patient)
-                for r in range(self.spec.restarts):   # kept: a resumed job screens no checkpoint twice
+                for r in range(self.spec.restarts):  # kept: a resumed job screens no checkpoint twice
                     mine = {e: f for (k, e), f in sc.figures().items() if k == r}
                     if mine:
                         self.folder.run(run, r).add_screened(sc.rollouts, sc.days, mine)
@@ -525,24 +658,51 @@ class Job:
         cfg = self.spec.config
         per_job = max(1, FINAL_ROWS // cfg.test_rollouts)
         for start in range(0, len(ready), per_job):
-            chunk = ready[start:start + per_job]
+            chunk = ready[start : start + per_job]
             weights = checkpoints.stacked_weights([checkpoints.load(f.checkpoint) for f in chunk], cfg)
-            self.pool.submit("final", (cfg, [(f.patient, f.seed_base) for f in chunk], weights, REFERENCES),
-                             lambda results, chunk=chunk: [self._final(f, r) for f, r in zip(chunk, results)])
+            self.pool.submit(
+                "final",
+                (cfg, [(f.patient, f.seed_base) for f in chunk], weights, REFERENCES),
+                lambda results, chunk=chunk: [self._final(f, r) for f, r in zip(chunk, results)],
+            )
 
     def _final(self, f: _Final, results) -> None:
         cfg = self.spec.config
         pdir = self.folder.patient(f.patient)
         pdir.mkdir(parents=True, exist_ok=True)  # an rl-pop test patient has no run folder
         run = "" if self.spec.run_name(f.patient) == f.patient else " (population policy)"
-        learning_curve(f.records[f.restart], pdir / "learning_curve.png",
-                       f"{cfg.method} {f.patient}{run} (restart {f.restart})", MIN_BG_SELECT)
-        chosen = {"restart": f.restart, "epoch": f.record["epoch"], "rule": f.rule,
-                  "safe": f.screen is None or f.screen["safe"], "screen": f.screen}
-        atomic_write_json(self.folder.selection(f.patient), chosen | {
-            "checkpoint": str(f.checkpoint), "record": f.record, "compared": selection.comparison(f.records[f.restart])})
-        write_test_results(cfg, f.patient, results, pdir, f.checkpoint, f.record, f.seed_base,  # summary.json last
-                           selection=chosen)
+        learning_curve(
+            f.records[f.restart],
+            pdir / "learning_curve.png",
+            f"{cfg.method} {f.patient}{run} (restart {f.restart})",
+            MIN_BG_SELECT,
+        )
+        chosen = {
+            "restart": f.restart,
+            "epoch": f.record["epoch"],
+            "rule": f.rule,
+            "safe": f.screen is None or f.screen["safe"],
+            "screen": f.screen,
+        }
+        atomic_write_json(
+            self.folder.selection(f.patient),
+            chosen
+            | {
+                "checkpoint": str(f.checkpoint),
+                "record": f.record,
+                "compared": selection.comparison(f.records[f.restart]),
+            },
+        )
+        write_test_results(
+            cfg,
+            f.patient,
+            results,
+            pdir,
+            f.checkpoint,
+            f.record,
+            f.seed_base,  # summary.json last
+            selection=chosen,
+        )
         self.finals_pending.discard(f.patient)
         self.patients_left.remove(f.patient)
 
@@ -559,7 +719,7 @@ class _Final:
     checkpoint: Path
     records: list
     seed_base: int
-    screen: dict | None = None    #: the safety screen (selection.Screening.to_dict), where run
+    screen: dict | None = None  #: the safety screen (selection.Screening.to_dict), where run
 
 
 @dataclass(frozen=True)
@@ -594,9 +754,17 @@ class RayOptions:
     wait_s: float = 300.0
 
 
-def train(request: TrainRequest, out: Path, ray_options: RayOptions | None = None, *,
-          resume: bool = False, progress: bool = True, logger: str = "tensorboard",
-          trust_checkpoint: bool = False, refill_lost_buffer: bool = False) -> JobResult:
+def train(
+    request: TrainRequest,
+    out: Path,
+    ray_options: RayOptions | None = None,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    logger: str = "tensorboard",
+    trust_checkpoint: bool = False,
+    refill_lost_buffer: bool = False,
+) -> JobResult:
     """Run a training job: check the request (and, with ``resume``, that ``out`` holds the
     same job), start or join Ray (``ray_options``: :class:`RayOptions`, default: an embedded
     local Ray with its defaults), plan the actors, write job.json, train every group, select
@@ -616,42 +784,62 @@ def train(request: TrainRequest, out: Path, ray_options: RayOptions | None = Non
     folder = JobFolder(out)
     saved = folder.saved() if resume else None
     if saved is None and folder.job.exists():
-        raise JobError(f"{out} already holds a training job: resume it with --resume {out}, "
-                       f"or choose another --out")
-    source = (checkpoints.load(request.source_checkpoint, trust=trust_checkpoint)
-              if request.source_checkpoint else None)
+        raise JobError(
+            f"{out} already holds a training job: resume it with --resume {out}, or choose another --out"
+        )
+    source = (
+        checkpoints.load(request.source_checkpoint, trust=trust_checkpoint)
+        if request.source_checkpoint
+        else None
+    )
     spec = request.spec(source)
     cfg = spec.config
     opts = ray_options or RayOptions()
-    if cfg.device.startswith("cuda") and opts.address is None:   # a cluster's GPUs are its own
+    if cfg.device.startswith("cuda") and opts.address is None:  # a cluster's GPUs are its own
         if not torch.cuda.is_available():
             raise JobError(f"--device {cfg.device}: no CUDA device is available")
         if int(cfg.device.partition(":")[2] or 0) >= torch.cuda.device_count():
-            raise JobError(f"--device {cfg.device}: this machine has {torch.cuda.device_count()} "
-                           "CUDA device(s)")
+            raise JobError(
+                f"--device {cfg.device}: this machine has {torch.cuda.device_count()} CUDA device(s)"
+            )
     if source is not None:  # refuse a bad source before anything starts
         checkpoints.check_source(source, cfg)
     record = job_record(request, cfg)
     if saved is not None:
         check_resume({k: saved.get(k) for k in record}, record)
     with launcher_lock(folder.path):
-        if saved is None and folder.job.exists():   # another launcher made it meanwhile
+        if saved is None and folder.job.exists():  # another launcher made it meanwhile
             raise JobError(f"{out} already holds a training job: resume it with --resume {out}")
         started_ray = not ray.is_initialized()
         info = connect(opts.address, dashboard=opts.dashboard, wait_for_cpus_s=opts.reconnect_minutes * 60)
         try:
-            p = plan_actors(info["cpus"], collectors=request.collectors, evaluators=opts.evaluators,
-                            groups=len(spec.groups()), parallel_groups=opts.parallel_groups,
-                            learner_threads=opts.learner_threads,
-                            learner_gpus=opts.gpus_per_group if cfg.device.startswith("cuda") else 0.0,
-                            max_recoveries=opts.max_recoveries, node_cpus=info.get("node_cpus"),
-                            stall_s=opts.stall_s, wait_s=opts.wait_s)
+            p = plan_actors(
+                info["cpus"],
+                collectors=request.collectors,
+                evaluators=opts.evaluators,
+                groups=len(spec.groups()),
+                parallel_groups=opts.parallel_groups,
+                learner_threads=opts.learner_threads,
+                learner_gpus=opts.gpus_per_group if cfg.device.startswith("cuda") else 0.0,
+                max_recoveries=opts.max_recoveries,
+                node_cpus=info.get("node_cpus"),
+                stall_s=opts.stall_s,
+                wait_s=opts.wait_s,
+            )
             if saved is None:
                 atomic_write_json(folder.job, record)
             print(describe(info, p), flush=True)
             with sigterm_as_interrupt():
-                return Job(spec, folder.path, p, progress=progress, logger=logger, cpus=info["cpus"],
-                           source=source, refill_lost_buffer=refill_lost_buffer).run()
+                return Job(
+                    spec,
+                    folder.path,
+                    p,
+                    progress=progress,
+                    logger=logger,
+                    cpus=info["cpus"],
+                    source=source,
+                    refill_lost_buffer=refill_lost_buffer,
+                ).run()
         finally:
             if started_ray and ray.is_initialized():
                 ray.shutdown()
@@ -683,12 +871,16 @@ def result_lines(result: JobResult) -> list[str]:
     lines = []
     unsafe = result.summary.get("unsafe", [])
     for patient, methods in result.summary.get("patients", {}).items():
-        cells = ", ".join(f"{m} {v['risk_median']:.2f} ({v['fail_rate']:.1f}% fail)" for m, v in methods.items())
+        cells = ", ".join(
+            f"{m} {v['risk_median']:.2f} ({v['fail_rate']:.1f}% fail)" for m, v in methods.items()
+        )
         mark = " UNSAFE (no checkpoint passed the safety screen)" if patient in unsafe else ""
         lines.append(f"{patient}:{mark} median test risk {cells}")
     if result.collector_restarts or result.evaluator_restarts or result.recoveries:
-        lines.append(f"actor restarts: {result.collector_restarts} collector, {result.evaluator_restarts} "
-                     f"evaluator; learner recoveries: {result.recoveries}")
+        lines.append(
+            f"actor restarts: {result.collector_restarts} collector, {result.evaluator_restarts} "
+            f"evaluator; learner recoveries: {result.recoveries}"
+        )
     lines.append(f"wrote {result.out} (report.md, summary.json; per patient and run below it)")
     return lines
 
@@ -697,14 +889,17 @@ def describe(info: dict[str, Any], p: ActorPlan) -> str:
     dash = info.get("dashboard")
     if dash and not dash.startswith("http"):
         dash = "http://" + dash
-    text = [f"Ray: {info['cpus']:g} CPUs, {info['gpus']:g} GPUs; {p.collectors} collectors per group, "
-            f"{p.evaluators} evaluators, {p.parallel_groups} group(s) at once, "
-            f"learner: {p.resources.learner_threads} torch thread(s), {p.resources.learner_cpus:.3g} CPU; "
-            f"{p.resources.collector_cpus:.2g} CPU per collector, {p.evaluator_cpus:.2g} per evaluator"]
+    text = [
+        f"Ray: {info['cpus']:g} CPUs, {info['gpus']:g} GPUs; {p.collectors} collectors per group, "
+        f"{p.evaluators} evaluators, {p.parallel_groups} group(s) at once, "
+        f"learner: {p.resources.learner_threads} torch thread(s), {p.resources.learner_cpus:.3g} CPU; "
+        f"{p.resources.collector_cpus:.2g} CPU per collector, {p.evaluator_cpus:.2g} per evaluator"
+    ]
     if dash:
         text.append(f"Ray dashboard: {dash}")
     if info.get("token_auth"):
-        text.append("Ray token authentication is on: `ray get-auth-token` prints the token "
-                    "(the dashboard and `ray` commands ask for it)")
+        text.append(
+            "Ray token authentication is on: `ray get-auth-token` prints the token "
+            "(the dashboard and `ray` commands ask for it)"
+        )
     return "\n".join(text)
-

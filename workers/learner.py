@@ -11,6 +11,7 @@ the driver's memory either.
 of B for every run), does n updates and returns the per-run losses and the new policy
 weights (with ``num_returns=2``: the weights' ObjectRef goes to the collectors' next calls).
 """
+
 from __future__ import annotations
 
 import os
@@ -31,15 +32,22 @@ class LearnerWorker:
     (its policy noise and batch indices); resume: a :meth:`snapshot` to go on from.
     """
 
-    def __init__(self, cfg: TrainConfig, init: tuple[TensorDict, TensorDict], *, seed: int,
-                 resume: dict | None = None, threads: int = 1):
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        init: tuple[TensorDict, TensorDict],
+        *,
+        seed: int,
+        resume: dict | None = None,
+        threads: int = 1,
+    ):
         torch.set_num_threads(threads)
         self.cfg = cfg
         self.device = torch.device(cfg.device)
         self.sac = StackedSAC(*init, cfg.net, cfg.sac, self.device)
         self.K = self.sac.K
         self.buffer = replay.make_buffer(cfg.buffer_size, self.device)
-        torch.manual_seed(int(seed))   # this process's RNG: the sampler's indices, the noise
+        torch.manual_seed(int(seed))  # this process's RNG: the sampler's indices, the noise
         if resume is not None:
             self.sac.load_state_dict(resume["sac"])
             torch.set_rng_state(resume["rng"])
@@ -69,15 +77,18 @@ class LearnerWorker:
     # ------------------------------------------------------------------ learning
     def learn(self, n: int) -> tuple[dict[str, Any], TensorDict]:
         B, K = self.cfg.batch_size, self.K
-        data = replay.expand(self.buffer.sample(batch_size=n * B))   # [n·B, K]
-        data = data.reshape(n, B, K).permute(0, 2, 1)                # [n, K, B]
+        data = replay.expand(self.buffer.sample(batch_size=n * B))  # [n·B, K]
+        data = data.reshape(n, B, K).permute(0, 2, 1)  # [n, K, B]
         noise = torch.randn((n, K, B, 1), device=self.device)
         out = None
         for i in range(n):
             out = self.sac.update(data[i], noise[i])
         losses = {k: out[j].tolist() for j, k in enumerate(LOSS_KEYS)}
-        return {"losses": losses, "updates": self.sac.updates,
-                "compile_seconds": self.sac.compile_seconds}, self.weights()
+        return {
+            "losses": losses,
+            "updates": self.sac.updates,
+            "compile_seconds": self.sac.compile_seconds,
+        }, self.weights()
 
     def weights(self) -> TensorDict:
         """The policies' weights [K] on the CPU (what collectors and evaluators load)."""
@@ -87,5 +98,11 @@ class LearnerWorker:
         """Everything a resumed group needs from the learner (networks, target V, optimiser,
         temperatures, RNG), as CPU tensors; ``write_count`` says how much data it has seen."""
         cuda_rng = torch.cuda.get_rng_state(self.device) if self.device.type == "cuda" else None
-        return {"sac": self.sac.state_dict(), "rng": torch.get_rng_state(), "cuda_rng": cuda_rng,
-                "updates": self.sac.updates, "write_count": self.write_count(), "pid": os.getpid()}
+        return {
+            "sac": self.sac.state_dict(),
+            "rng": torch.get_rng_state(),
+            "cuda_rng": cuda_rng,
+            "updates": self.sac.updates,
+            "write_count": self.write_count(),
+            "pid": os.getpid(),
+        }

@@ -3,6 +3,7 @@
 Everything the driver does happens in these callbacks, on one thread, so the run drivers
 and the evaluator pool need no locks.
 """
+
 from __future__ import annotations
 
 import heapq
@@ -73,7 +74,7 @@ class ActorHealth:
     def __init__(self, n: int, max_restarts: int, what: str):
         self.max_restarts, self.what = max_restarts, what
         self.alive = set(range(n))
-        self.deaths: dict[int, int] = {}    # ActorDiedError answers per actor
+        self.deaths: dict[int, int] = {}  # ActorDiedError answers per actor
         self.pids: dict[int, int] = {}
 
     def failed(self, i: int, exc: Exception) -> bool:

@@ -15,6 +15,7 @@ A stage that fails is retried once; if it fails again it is recorded (with its e
 the stages that depend on it are skipped; the others go on. ``--resume`` continues at the
 first unfinished stage (a failed one gets its two tries again).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -98,20 +99,43 @@ def items_of_test_stage(stage: ex.Stage, out: Path, cfg) -> list[ex.Item]:
             recs = run.records()
             sel, safe = restart_pick(cfg, run, p, r)
             ck = lambda e: str(run.checkpoint(e))  # noqa: E731
-            items.append(ex.Item(stage.method, p, r, r, checkpoint=ck(sel["epoch"]), epoch=sel["epoch"], safe=safe))
+            items.append(
+                ex.Item(stage.method, p, r, r, checkpoint=ck(sel["epoch"]), epoch=sel["epoch"], safe=safe)
+            )
             if stage.study in ("selection", "restarts") and p in _study_patients(stage):
                 last = recs[-1]
                 low = min(recs, key=lambda x: x["val_risk"])
                 # the rule the stage did not test: with the screen where it had none, and without
-                other = dataclasses.replace(cfg, screen_rollouts=0) if cfg.screen_rollouts else \
-                    dataclasses.replace(cfg, screen_rollouts=selection.STUDY_SCREEN[0],
-                                        screen_days=selection.STUDY_SCREEN[1])
+                other = (
+                    dataclasses.replace(cfg, screen_rollouts=0)
+                    if cfg.screen_rollouts
+                    else dataclasses.replace(
+                        cfg, screen_rollouts=selection.STUDY_SCREEN[0], screen_days=selection.STUDY_SCREEN[1]
+                    )
+                )
                 alt, alt_safe = restart_pick(other, run, p, r)
-                items += [ex.Item(f"{stage.method}@last", p, r, r, checkpoint=ck(last["epoch"]), epoch=last["epoch"]),
-                          ex.Item(f"{stage.method}@lowest-risk", p, r, r, checkpoint=ck(low["epoch"]),
-                                  epoch=low["epoch"]),
-                          ex.Item(f"{stage.method}@{'rule' if cfg.screen_rollouts else 'screened'}", p, r, r,
-                                  checkpoint=ck(alt["epoch"]), epoch=alt["epoch"], safe=alt_safe)]
+                items += [
+                    ex.Item(
+                        f"{stage.method}@last", p, r, r, checkpoint=ck(last["epoch"]), epoch=last["epoch"]
+                    ),
+                    ex.Item(
+                        f"{stage.method}@lowest-risk",
+                        p,
+                        r,
+                        r,
+                        checkpoint=ck(low["epoch"]),
+                        epoch=low["epoch"],
+                    ),
+                    ex.Item(
+                        f"{stage.method}@{'rule' if cfg.screen_rollouts else 'screened'}",
+                        p,
+                        r,
+                        r,
+                        checkpoint=ck(alt["epoch"]),
+                        epoch=alt["epoch"],
+                        safe=alt_safe,
+                    ),
+                ]
             if stage.study == "transfer":
                 src = selected_checkpoint(out / stage.source_stage, stage.source)
                 items.append(ex.Item(f"{stage.method}@0", p, r, r, checkpoint=str(src), epoch=0))
@@ -126,28 +150,46 @@ def _study_patients(stage: ex.Stage) -> tuple[str, ...]:
 
 
 def baseline_items(stage: ex.Stage) -> list[ex.Item]:
-    return [ex.Item(b, p, r, r, baseline=b) for b in ex.BASELINES for p in stage.patients
-            for r in range(stage.restarts)]
+    return [
+        ex.Item(b, p, r, r, baseline=b)
+        for b in ex.BASELINES
+        for p in stage.patients
+        for r in range(stage.restarts)
+    ]
 
 
 def _evaluate(items: list[ex.Item], cfg, weights, rollouts: int, days: float):
     """A Ray task: one group of items in one simulator batch; per-rollout metrics come back."""
     import torch
+
     torch.set_num_threads(1)
     return ex.evaluate_items(items, cfg, weights, rollouts, days)
 
 
 class PaperJob:
-    def __init__(self, scale: ex.Scale, out: Path, patients: list[str] | None, restarts: int | None,
-                 *, updates: int | None = None, refill_lost_buffer: bool = False, address: str | None = None, quiet: bool = False, dashboard: bool = True,
-                 logger: str = "tensorboard", cohort: str = "", reconnect_minutes: float = 0.0):
+    def __init__(
+        self,
+        scale: ex.Scale,
+        out: Path,
+        patients: list[str] | None,
+        restarts: int | None,
+        *,
+        updates: int | None = None,
+        refill_lost_buffer: bool = False,
+        address: str | None = None,
+        quiet: bool = False,
+        dashboard: bool = True,
+        logger: str = "tensorboard",
+        cohort: str = "",
+        reconnect_minutes: float = 0.0,
+    ):
         self.scale, self.out, self.quiet, self.dashboard = scale, out, quiet, dashboard
-        self.cohort = cohort   #: the patients file's CSV text ("": the 30 only)
+        self.cohort = cohort  #: the patients file's CSV text ("": the 30 only)
         #: a training stage whose replay shards are gone refills them by collection (workers.job.train)
         self.refill_lost_buffer = refill_lost_buffer
         self.logger = logger
         self.address = address
-        self.reconnect_minutes = reconnect_minutes   #: a joined cluster with no CPU: waited for
+        self.reconnect_minutes = reconnect_minutes  #: a joined cluster with no CPU: waited for
         self.patients = list(patients or scale.patients)
         self.restarts = restarts or scale.restarts
         self.stages = ex.plan(scale, self.patients, self.restarts, patient_table.table(cohort))
@@ -161,8 +203,12 @@ class PaperJob:
     def _load(self) -> dict[str, Any]:
         f = self.out / "paper.json"
         if not f.exists():
-            return {"format": PAPER_FORMAT, "request": self.request,
-                    "plan": [s.to_dict() for s in self.stages], "stages": {}}
+            return {
+                "format": PAPER_FORMAT,
+                "request": self.request,
+                "plan": [s.to_dict() for s in self.stages],
+                "stages": {},
+            }
         try:
             saved = json.loads(f.read_text())
         except json.JSONDecodeError:
@@ -170,8 +216,9 @@ class PaperJob:
         if saved.get("format") != PAPER_FORMAT:
             raise PaperError(f"{f}: not a glucorl paper job")
         if saved["request"] != self.request:
-            raise PaperError(f"{self.out} holds another paper job ({saved['request']}); "
-                             f"asked: {self.request}")
+            raise PaperError(
+                f"{self.out} holds another paper job ({saved['request']}); asked: {self.request}"
+            )
         return saved
 
     def _save(self) -> None:
@@ -204,33 +251,48 @@ class PaperJob:
 
         started = not ray.is_initialized()
         try:
-            print(jobs.describe(jobs.connect(self.address, dashboard=self.dashboard,
-                                             wait_for_cpus_s=self.reconnect_minutes * 60),
-                                jobs.plan_actors(ray.cluster_resources()["CPU"], collectors=None,
-                                          evaluators=None, groups=1)), flush=True)
+            print(
+                jobs.describe(
+                    jobs.connect(
+                        self.address, dashboard=self.dashboard, wait_for_cpus_s=self.reconnect_minutes * 60
+                    ),
+                    jobs.plan_actors(
+                        ray.cluster_resources()["CPU"], collectors=None, evaluators=None, groups=1
+                    ),
+                ),
+                flush=True,
+            )
         except jobs.JobError as exc:
             raise PaperError(str(exc)) from None
         self.out.mkdir(parents=True, exist_ok=True)
-        if "estimate" not in self.state:   # the dry run's figures, kept beside the hours spent
+        if "estimate" not in self.state:  # the dry run's figures, kept beside the hours spent
             cpus = float(ray.cluster_resources().get("CPU", 1))
-            self.state["estimate"] = {"cpus": cpus, "rates": "reference", "seconds": {
-                s.name: ex.estimate(s, self.scale, cpus, ex.reference_rates(s, self.scale))["seconds"]
-                for s in self.stages}}
+            self.state["estimate"] = {
+                "cpus": cpus,
+                "rates": "reference",
+                "seconds": {
+                    s.name: ex.estimate(s, self.scale, cpus, ex.reference_rates(s, self.scale))["seconds"]
+                    for s in self.stages
+                },
+            }
         self._save()
         ran = False
         try:
-            with jobs.sigterm_as_interrupt():   # `docker stop`: as Ctrl-C
+            with jobs.sigterm_as_interrupt():  # `docker stop`: as Ctrl-C
                 for stage in self.stages:
                     st = self.state["stages"].get(stage.name, {})
                     # the report is made again whenever a stage before it ran in this launch
                     if st.get("status") == "done" and not (stage.kind == "report" and ran):
                         continue
                     ran = True
-                    failed = [d for d in stage.deps
-                              if self.state["stages"].get(d, {}).get("status") != "done"]
+                    failed = [
+                        d for d in stage.deps if self.state["stages"].get(d, {}).get("status") != "done"
+                    ]
                     if failed and stage.kind != "report":
-                        self.state["stages"][stage.name] = {"status": "skipped",
-                                                            "reason": f"depends on {', '.join(failed)}"}
+                        self.state["stages"][stage.name] = {
+                            "status": "skipped",
+                            "reason": f"depends on {', '.join(failed)}",
+                        }
                         self._save()
                         continue
                     self._run_stage(stage)
@@ -239,8 +301,11 @@ class PaperJob:
                 ray.shutdown()
         bad = [n for n, s in self.state["stages"].items() if s.get("status") != "done"]
         if bad:
-            print(f"stages not done: {', '.join(bad)} (paper.json has the reasons); "
-                  f"after a fix: launch.py paper --resume {self.out}", file=sys.stderr)
+            print(
+                f"stages not done: {', '.join(bad)} (paper.json has the reasons); "
+                f"after a fix: launch.py paper --resume {self.out}",
+                file=sys.stderr,
+            )
             return 1
         self._log(f"wrote {self.out}/report/report.md and report.html")
         return 0
@@ -259,22 +324,24 @@ class PaperJob:
             try:
                 try:
                     getattr(self, f"_stage_{stage.kind}")(stage)
-                finally:   # every attempt's hours, interrupted and failed ones too (over launches)
+                finally:  # every attempt's hours, interrupted and failed ones too (over launches)
                     st["wall_seconds"] = st.get("wall_seconds", 0.0) + time.monotonic() - t0
             except KeyboardInterrupt:
                 st["status"] = "interrupted"
                 self._save()
                 raise
             except Exception as exc:  # recorded, retried, then the job goes on without it
-                if disk_full(exc):    # no stage can go on: stop the job, its state kept
+                if disk_full(exc):  # no stage can go on: stop the job, its state kept
                     st["status"] = "interrupted"
                     self._save_if_room()
                     raise
-                if not cluster_reachable(self.address):   # its cluster went away: no stage's fault
+                if not cluster_reachable(self.address):  # its cluster went away: no stage's fault
                     st["status"] = "interrupted"
                     self._save()
-                    raise ClusterUnreachable(f"lost the Ray cluster at {self.address} during "
-                                             f"{stage.name} ({type(exc).__name__}: {exc})") from exc
+                    raise ClusterUnreachable(
+                        f"lost the Ray cluster at {self.address} during "
+                        f"{stage.name} ({type(exc).__name__}: {exc})"
+                    ) from exc
                 st["status"], st["error"] = "failed", f"{type(exc).__name__}: {exc}"
                 st["traceback"] = traceback.format_exc(limit=8)
                 self._log(f"   {stage.name} failed: {st['error']}")
@@ -296,13 +363,25 @@ class PaperJob:
             request = TrainRequest.from_dict(folder.saved()["request"])
         else:
             source = stage.source and str(selected_checkpoint(self.out / stage.source_stage, stage.source))
-            request = TrainRequest(stage.method, stage.patients, preset=self.scale.preset,
-                                   restarts=stage.restarts, settings=stage.overrides,
-                                   source_checkpoint=source or None, cohort=self.cohort,
-                                   collectors=self.scale.collectors)
-        result = train(request, folder.path, RayOptions(address=self.address, dashboard=False),
-                       resume=folder.job.exists(), progress=not self.quiet, logger=self.logger,
-                       refill_lost_buffer=self.refill_lost_buffer)
+            request = TrainRequest(
+                stage.method,
+                stage.patients,
+                preset=self.scale.preset,
+                restarts=stage.restarts,
+                settings=stage.overrides,
+                source_checkpoint=source or None,
+                cohort=self.cohort,
+                collectors=self.scale.collectors,
+            )
+        result = train(
+            request,
+            folder.path,
+            RayOptions(address=self.address, dashboard=False),
+            resume=folder.job.exists(),
+            progress=not self.quiet,
+            logger=self.logger,
+            refill_lost_buffer=self.refill_lost_buffer,
+        )
         for line in result_lines(result):
             self._log(line)
         if result.failed:
@@ -321,8 +400,9 @@ class PaperJob:
         cfg = ex.stage_config(stage, self.scale)
         if not self.cohort:
             return cfg
-        return dataclasses.replace(cfg, env=dataclasses.replace(
-            cfg.env, sim=dataclasses.replace(cfg.env.sim, cohort=self.cohort)))
+        return dataclasses.replace(
+            cfg, env=dataclasses.replace(cfg.env, sim=dataclasses.replace(cfg.env.sim, cohort=self.cohort))
+        )
 
     def _evaluate_stage(self, stage: ex.Stage, items: list[ex.Item], cfg) -> None:
         import ray
@@ -341,16 +421,34 @@ class PaperJob:
         rows = []
         for group, ref in pending:
             for it, m in zip(group, ray.get(ref)):
-                rows += [[it.label, it.patient, it.restart, ex.seed_pools.seed_for_test(it.base, k),
-                          "" if it.epoch is None else it.epoch, *metric_cells(m, k)] for k in range(n)]
+                rows += [
+                    [
+                        it.label,
+                        it.patient,
+                        it.restart,
+                        ex.seed_pools.seed_for_test(it.base, k),
+                        "" if it.epoch is None else it.epoch,
+                        *metric_cells(m, k),
+                    ]
+                    for k in range(n)
+                ]
         with folder_as_a_set(self.out / stage.name) as tmp:
-            atomic_write_csv(tmp / "rollouts.csv", ["label", "patient", "restart", "seed", "epoch",
-                                                    *ROLLOUT_COLUMNS], rows)
-            atomic_write_json(tmp / "items.json", {"stage": stage.to_dict(), "rollouts": cfg.test_rollouts,
-                                                   "days": cfg.test_days, "items": [vars(i) for i in items]})
+            atomic_write_csv(
+                tmp / "rollouts.csv", ["label", "patient", "restart", "seed", "epoch", *ROLLOUT_COLUMNS], rows
+            )
+            atomic_write_json(
+                tmp / "items.json",
+                {
+                    "stage": stage.to_dict(),
+                    "rollouts": cfg.test_rollouts,
+                    "days": cfg.test_days,
+                    "items": [vars(i) for i in items],
+                },
+            )
 
     def _stage_report(self, stage: ex.Stage) -> None:
         from glucorl import report
+
         report.write(self.out, self.scale, self.stages, self.state)
 
 
@@ -359,9 +457,15 @@ def _cell(value: float, scale: float = 1.0) -> str:
     return f"{value / scale:.3g}" if value else "-"
 
 
-def dry_run(scale: ex.Scale, patients: list[str] | None, restarts: int | None, cpus: float,
-            rate: float | None = None, measured: Calibration | None = None,
-            table: patient_table.PatientTable | None = None) -> str:
+def dry_run(
+    scale: ex.Scale,
+    patients: list[str] | None,
+    restarts: int | None,
+    cpus: float,
+    rate: float | None = None,
+    measured: Calibration | None = None,
+    table: patient_table.PatientTable | None = None,
+) -> str:
     """The plan as text: per stage its runs and rollout-days, and for each set of rates the
     learner's agent-updates/s, the evaluations' patient-minutes/s of one process, updates per
     run (its budget's, or with ``*`` what its wall-minutes cap allows) and wall time on
@@ -371,27 +475,39 @@ def dry_run(scale: ex.Scale, patients: list[str] | None, restarts: int | None, c
     the patients named (default simglucose's 30)."""
     stages = ex.plan(scale, patients, restarts, table)
     reference = {s.name: ex.reference_rates(s, scale) for s in stages}
-    source = ("reference rates: measured once, December 2026, on this project's 2-core development "
-              "machine by the benches glucorl/experiments.py names; not this machine's")
+    source = (
+        "reference rates: measured once, December 2026, on this project's 2-core development "
+        "machine by the benches glucorl/experiments.py names; not this machine's"
+    )
     if rate:
-        reference = {n: dataclasses.replace(r, update_rate=rate) if r.update_rate else r
-                     for n, r in reference.items()}
+        reference = {
+            n: dataclasses.replace(r, update_rate=rate) if r.update_rate else r for n, r in reference.items()
+        }
         source += f"; every learner at {rate:g} agent-updates/s (--updates-per-s)"
     sets = [("reference rates", reference)]
-    lines = [f"paper job, scale {scale.name} (preset {scale.preset}), {len(stages)} stages, "
-             f"estimated on {cpus:g} CPUs", source]
+    lines = [
+        f"paper job, scale {scale.name} (preset {scale.preset}), {len(stages)} stages, "
+        f"estimated on {cpus:g} CPUs",
+        source,
+    ]
     if measured is not None:
         sets.append(("measured here", measured.rates))
-        lines.append(f"measured here: on this machine just now (--calibrate: {measured.seconds:g} s "
-                     f"per measurement, the learner on {measured.threads} torch thread(s); "
-                     f"glucorl/calibration.py)")
+        lines.append(
+            f"measured here: on this machine just now (--calibrate: {measured.seconds:g} s "
+            f"per measurement, the learner on {measured.threads} torch thread(s); "
+            f"glucorl/calibration.py)"
+        )
         lines += [f"  {note}" for note in measured.notes]
-    lines += ["upd/s: the learner's agent-updates/s; Mpm/s: million patient-minutes/s of one "
-              "evaluation process", ""]
+    lines += [
+        "upd/s: the learner's agent-updates/s; Mpm/s: million patient-minutes/s of one evaluation process",
+        "",
+    ]
     per_set = f"{'upd/s':>8} {'Mpm/s':>7} {'updates/run':>12} {'hours':>9}"
-    lines += [" " * 66 + "  ".join(f"{'-- ' + label + ' --':^39}" for label, _ in sets),
-              f"{'stage':<26} {'kind':<9} {'patients':>8} {'runs':>5} {'rollout-days':>12}  "
-              + "  ".join(per_set for _ in sets)]
+    lines += [
+        " " * 66 + "  ".join(f"{'-- ' + label + ' --':^39}" for label, _ in sets),
+        f"{'stage':<26} {'kind':<9} {'patients':>8} {'runs':>5} {'rollout-days':>12}  "
+        + "  ".join(per_set for _ in sets),
+    ]
     totals = [0.0] * len(sets)
     capped = False
     for s in stages:
@@ -402,18 +518,26 @@ def dry_run(scale: ex.Scale, patients: list[str] | None, restarts: int | None, c
             totals[i] += e["seconds"]
             capped |= bool(e.get("capped"))
             mark = "*" if e.get("capped") else " "
-            cells.append(f"{_cell(r.update_rate):>8} {_cell(r.sim, 1e6):>7} {e['updates_per_run']:>11,.0f}{mark} "
-                         f"{e['seconds'] / 3600:>9,.2f}")
-        lines.append(f"{s.name:<26} {s.kind:<9} {len(s.patients):>8} {e['runs']:>5} "  # rate-free
-                     f"{e['rollout_days']:>12,.0f}  " + "  ".join(cells))
+            cells.append(
+                f"{_cell(r.update_rate):>8} {_cell(r.sim, 1e6):>7} {e['updates_per_run']:>11,.0f}{mark} "
+                f"{e['seconds'] / 3600:>9,.2f}"
+            )
+        lines.append(
+            f"{s.name:<26} {s.kind:<9} {len(s.patients):>8} {e['runs']:>5} "  # rate-free
+            f"{e['rollout_days']:>12,.0f}  " + "  ".join(cells)
+        )
     hours = ", ".join(f"{t / 3600:,.1f} hours ({label})" for t, (label, _) in zip(totals, sets))
     lines += ["", f"total: {hours}; one stage after another, one learner per stage"]
     if capped:
-        lines.append("*: the stage's wall-minutes cap ends it before its budget of updates at these "
-                     "rates; the updates are those the cap allows")
+        lines.append(
+            "*: the stage's wall-minutes cap ends it before its budget of updates at these "
+            "rates; the updates are those the cap allows"
+        )
     if not rate:
-        lines.append("a GPU learner is not among these rates: give --updates-per-s "
-                     "(bench/learner_throughput.py --device cuda)")
+        lines.append(
+            "a GPU learner is not among these rates: give --updates-per-s "
+            "(bench/learner_throughput.py --device cuda)"
+        )
     for s in ex.skipped_studies(scale, list(patients or scale.patients)):
         lines.append(f"skipped: {s}")
     return "\n".join(lines)

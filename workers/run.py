@@ -36,6 +36,7 @@ buffer from the shards, re-submits the evaluations that had not come back, and g
 A collector that dies is restarted by Ray (``max_restarts``) and given its call again with
 the current weights and its seed cursors.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -72,11 +73,11 @@ class Resources:
     """Logical Ray resources of each actor of a group (fractions share a small machine)."""
 
     learner_cpus: float = 1.0
-    learner_threads: int = 1      #: torch threads of the learner (``workers.job.plan`` picks them)
+    learner_threads: int = 1  #: torch threads of the learner (``workers.job.plan`` picks them)
     learner_gpus: float = 0.0
     collector_cpus: float = 1.0
-    max_restarts: int = 10        #: Ray restarts of a collector or evaluator before it is dropped
-    max_recoveries: int = 3       #: in-job rebuilds of a group's learner before the group fails
+    max_restarts: int = 10  #: Ray restarts of a collector or evaluator before it is dropped
+    max_recoveries: int = 3  #: in-job rebuilds of a group's learner before the group fails
     #: seconds a training group may go without an answer from its actors (one of them waits
     #: for a CPU the cluster no longer has) before it is rebuilt to fit the cluster left
     stall_s: float = 120.0
@@ -170,17 +171,28 @@ class GroupDriver:
                    that, a death rebuilds the group from its last state.pt: ``start`` again)
     """
 
-    def __init__(self, cfg: TrainConfig, runs: list[Run], folder: GroupFolder, *, collectors: int,
-                 resources: Resources, pool, loop, done: Callable[[GroupDriver], None],
-                 source: dict | None = None,
-                 on_epoch: Callable[[GroupDriver, int, dict], None] | None = None,
-                 replan: Callable[[], Resources] | None = None, refill_lost_buffer: bool = False):
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        runs: list[Run],
+        folder: GroupFolder,
+        *,
+        collectors: int,
+        resources: Resources,
+        pool,
+        loop,
+        done: Callable[[GroupDriver], None],
+        source: dict | None = None,
+        on_epoch: Callable[[GroupDriver, int, dict], None] | None = None,
+        replan: Callable[[], Resources] | None = None,
+        refill_lost_buffer: bool = False,
+    ):
         self.cfg, self.runs, self.folder = cfg, runs, folder
         #: a resume whose replay shards are gone (a job moved without them): refill the buffer
         #: by collection instead of refusing (:meth:`_drop_lost_shards`)
         self.refill_lost_buffer = refill_lost_buffer
-        self.buffer_refills = 0           # resumes that refilled a lost buffer (over launches)
-        self.budget = cfg.budget          # epochs, updates, minutes: the updates owed, when done
+        self.buffer_refills = 0  # resumes that refilled a lost buffer (over launches)
+        self.budget = cfg.budget  # epochs, updates, minutes: the updates owed, when done
         self.K = len(runs)
         self.n_collectors = min(collectors, cfg.n_envs)
         self.resources, self.pool, self.loop, self.done_cb = resources, pool, loop, done
@@ -188,44 +200,44 @@ class GroupDriver:
         self.source, self.on_epoch = source, on_epoch
         #: the resources of a group that fits the cluster as it is now (after a lost node)
         self.replan = replan
-        self.replans = 0                  # rebuilds on fewer resources than planned, in this job
-        self.last_answer = time.monotonic()   # an actor's last answer (the stall watchdog's clock)
+        self.replans = 0  # rebuilds on fewer resources than planned, in this job
+        self.last_answer = time.monotonic()  # an actor's last answer (the stall watchdog's clock)
         self.name = folder.path.name if self.K > 1 else runs[0].name
         self.records: list[list[dict[str, Any]]] = [[] for _ in runs]
         self.pending: dict[int, list[dict[str, Any]]] = {}  # epoch -> training records awaiting eval
         self.finished = False
         self.training_done = False
         self.collector_restarts = 0
-        self.recoveries = 0               # learner rebuilds in this job (and before: from the state)
-        self.carried_s = 0.0              # training seconds up to the last rebuild (wall time goes on)
-        self.failed: str | None = None    # why the group stopped, once out of recoveries
-        self.gen = 0                      # the actors' generation: answers of older ones are dropped
-        self.eval_submitted: set[int] = set()   # epochs whose evaluation is with the pool
+        self.recoveries = 0  # learner rebuilds in this job (and before: from the state)
+        self.carried_s = 0.0  # training seconds up to the last rebuild (wall time goes on)
+        self.failed: str | None = None  # why the group stopped, once out of recoveries
+        self.gen = 0  # the actors' generation: answers of older ones are dropped
+        self.eval_submitted: set[int] = set()  # epochs whose evaluation is with the pool
         self.eval_runs = [(r.patient, seed_base(cfg, r.restart)) for r in runs]
         # what ``start`` sets from the saved state (or afresh), and the epoch's counters
-        self.epoch = 0                    # next epoch to train
-        self.frames = 0                   # frames collected per run
-        self.elapsed0 = 0.0               # training seconds before this start
-        self.t0 = time.monotonic()        # this start
+        self.epoch = 0  # next epoch to train
+        self.frames = 0  # frames collected per run
+        self.elapsed0 = 0.0  # training seconds before this start
+        self.t0 = time.monotonic()  # this start
         self.learn_from: int | None = None  # frame count at which learning started
         self.n_shards = 0
-        self.shard_rows: dict[int, int] = {}   # kept buffer shards: rows of each
-        self.written = 0                  # learner rows already in shards
-        self.updates = 0                  # updates per run done (the learner's count)
-        self.updates0 = 0                 # ... at this start
+        self.shard_rows: dict[int, int] = {}  # kept buffer shards: rows of each
+        self.written = 0  # learner rows already in shards
+        self.updates = 0  # updates per run done (the learner's count)
+        self.updates0 = 0  # ... at this start
         self.collectors: list = []
         self.learner = None
-        self.weights = None               # ObjectRef of the newest policy weights [K]
+        self.weights = None  # ObjectRef of the newest policy weights [K]
         self.in_flight_updates = 0
         self.learn_calls = 0
-        self.snapshot_due = False         # the epoch has ended; its snapshot is on its way
-        self.cut: dict[str, Any] = {}     # the ended epoch's figures, until its snapshot
+        self.snapshot_due = False  # the epoch has ended; its snapshot is on its way
+        self.cut: dict[str, Any] = {}  # the ended epoch's figures, until its snapshot
         self.cursors: list[list[int]] = []
-        self.steps: list[int] = []        # steps per collector call, per collector
+        self.steps: list[int] = []  # steps per collector call, per collector
         self.frames_per_call: list[int] = []
         self.health = ActorHealth(0, resources.max_restarts, f"collector of {self.name}")
-        self.parked: set[int] = set()     # collectors waiting for the learner to catch up
-        self.answered: set[int] = set()   # collectors that answered since the last start (a
+        self.parked: set[int] = set()  # collectors waiting for the learner to catch up
+        self.answered: set[int] = set()  # collectors that answered since the last start (a
         #                                   start under load is slow: no stall before they all did)
         self.losses: list[dict[str, float]] = [{} for _ in runs]
         self.compile_seconds: float | None = None
@@ -245,10 +257,15 @@ class GroupDriver:
     def progress(self) -> GroupProgress:
         """Where the group stands, for the job's progress line."""
         now = time.monotonic()
-        return GroupProgress(frames=self.frames, runs=self.K, updates_here=self.updates - self.updates0,
-                             training_s=self.elapsed0 + now - self.t0,
-                             training_done=self.training_done, finished=self.finished,
-                             phase=self.phase)
+        return GroupProgress(
+            frames=self.frames,
+            runs=self.K,
+            updates_here=self.updates - self.updates0,
+            training_s=self.elapsed0 + now - self.t0,
+            training_done=self.training_done,
+            finished=self.finished,
+            phase=self.phase,
+        )
 
     # ------------------------------------------------------------------ start / resume
     def start(self) -> None:
@@ -257,22 +274,32 @@ class GroupDriver:
 
         cfg, res = self.cfg, self.resources
         self.folder.state_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(self.folder.runs, {"runs": [[r.patient, r.restart] for r in self.runs],
-                                                    "config": cfg.to_dict()})
+        atomic_write_json(
+            self.folder.runs, {"runs": [[r.patient, r.restart] for r in self.runs], "config": cfg.to_dict()}
+        )
         for run in self.runs:
             run.folder.checkpoints.mkdir(parents=True, exist_ok=True)
             if not run.folder.config.exists():
-                atomic_write_json(run.folder.config, {
-                    "config": cfg.to_dict(), "patient": run.patient, "restart": run.restart,
-                    "seed_base": seed_base(cfg, run.restart), "group": str(self.folder.path)})
+                atomic_write_json(
+                    run.folder.config,
+                    {
+                        "config": cfg.to_dict(),
+                        "patient": run.patient,
+                        "restart": run.restart,
+                        "seed_base": seed_base(cfg, run.restart),
+                        "group": str(self.folder.path),
+                    },
+                )
         state_path = self.folder.state
         state = load_state(state_path) if state_path.exists() else None
-        if state is not None and [tuple(x) for x in state["runs"]] != [(r.patient, r.restart) for r in self.runs]:
+        if state is not None and [tuple(x) for x in state["runs"]] != [
+            (r.patient, r.restart) for r in self.runs
+        ]:
             raise RunStateError(f"{state_path} holds other runs than this group's")
         for k, run in enumerate(self.runs):
             self.records[k] = run.folder.records()
-        self.epoch = state["epoch"] if state else 0            # next epoch to train
-        self.frames = state["frames"] if state else 0           # per run
+        self.epoch = state["epoch"] if state else 0  # next epoch to train
+        self.frames = state["frames"] if state else 0  # per run
         # training seconds before now: after an in-job rebuild, the time since the state counts
         # too (the epoch redone is paid from the --minutes budget)
         self.elapsed0 = max(state["elapsed_s"] if state else 0.0, self.carried_s)
@@ -280,7 +307,9 @@ class GroupDriver:
         self.training_done = state["training_done"] if state else False
         self.n_shards = state["shards"] if state else 0
         self.shard_rows: dict[int, int] = dict(state["shard_rows"]) if state else {}  # kept shards
-        self.collector_restarts = max(self.collector_restarts, state.get("collector_restarts", 0) if state else 0)
+        self.collector_restarts = max(
+            self.collector_restarts, state.get("collector_restarts", 0) if state else 0
+        )
         self.recoveries = max(self.recoveries, state.get("recoveries", 0) if state else 0)
         self.replans = max(self.replans, state.get("replans", 0) if state else 0)
         self.buffer_refills = max(self.buffer_refills, state.get("buffer_refills", 0) if state else 0)
@@ -300,20 +329,28 @@ class GroupDriver:
 
         if state is not None:
             init = (state["learner"]["sac"]["params"], state["learner"]["sac"]["stats"])
-        elif self.source is not None:   # RL-Trans: the source's networks, not its α (protocol §6)
+        elif self.source is not None:  # RL-Trans: the source's networks, not its α (protocol §6)
             init = checkpoints.stacked_networks([self.source] * self.K, cfg)
         else:
-            init = stacked.init_params(cfg.net, cfg.env.obs_shape,
-                                       [run_seed(cfg, r.patient, r.restart) for r in self.runs])
+            init = stacked.init_params(
+                cfg.net, cfg.env.obs_shape, [run_seed(cfg, r.patient, r.restart) for r in self.runs]
+            )
         group_seed = zlib.crc32(json.dumps([[r.patient, r.restart] for r in self.runs]).encode())
 
         def new_learner(res: Resources):
-            return ray.remote(LearnerWorker).options(
-                num_cpus=res.learner_cpus, num_gpus=res.learner_gpus, max_restarts=0).remote(
-                cfg, init, seed=group_seed + 1000 * cfg.seed_base,
-                resume=state["learner"] if state else None, threads=res.learner_threads)
+            return (
+                ray.remote(LearnerWorker)
+                .options(num_cpus=res.learner_cpus, num_gpus=res.learner_gpus, max_restarts=0)
+                .remote(
+                    cfg,
+                    init,
+                    seed=group_seed + 1000 * cfg.seed_base,
+                    resume=state["learner"] if state else None,
+                    threads=res.learner_threads,
+                )
+            )
 
-        if self.recoveries and self.replan is not None:   # a rebuild: to the cluster as it is
+        if self.recoveries and self.replan is not None:  # a rebuild: to the cluster as it is
             self._fit(self.replan())
         self.learner = new_learner(self.resources)
         try:
@@ -323,7 +360,7 @@ class GroupDriver:
         except RayActorError as exc:  # the new learner died while its buffer was refilled
             self._recover(exc)
             return
-        except Unplaceable as exc:    # no node for it within wait_s: a failed recovery
+        except Unplaceable as exc:  # no node for it within wait_s: a failed recovery
             self._fail(str(exc))
             return
         self.last_answer = time.monotonic()
@@ -339,22 +376,30 @@ class GroupDriver:
             self.cursors = [list(c) for c in cursors]
         else:
             used = max(max(c) for c in cursors) if cursors else 0
-            self.cursors = [[first] * self.K for first in
-                            collector_first_seeds(used, self.n_collectors)]
+            self.cursors = [[first] * self.K for first in collector_first_seeds(used, self.n_collectors)]
         random_each = 0 if self.frames >= cfg.random_frames else cfg.random_frames // self.n_collectors
         remote = ray.remote(CollectorWorker).options(
-            num_cpus=res.collector_cpus, max_restarts=res.max_restarts, max_task_retries=0)
+            num_cpus=res.collector_cpus, max_restarts=res.max_restarts, max_task_retries=0
+        )
         runs = [(r.patient, seed_base(cfg, r.restart)) for r in self.runs]
         offsets = [sum(sizes[:c]) for c in range(len(sizes))]
-        self.collectors = [remote.remote(cfg, runs, rows=n, first_seeds=self.cursors[c],
-                                         random_frames=random_each, seed=group_seed + 7919 * c + self.epoch,
-                                         row_offset=offsets[c])
-                           for c, n in enumerate(sizes)]
+        self.collectors = [
+            remote.remote(
+                cfg,
+                runs,
+                rows=n,
+                first_seeds=self.cursors[c],
+                random_frames=random_each,
+                seed=group_seed + 7919 * c + self.epoch,
+                row_offset=offsets[c],
+            )
+            for c, n in enumerate(sizes)
+        ]
         self.steps = [max(1, cfg.collect_frames // n) for n in sizes]
         self.frames_per_call = [s * n for s, n in zip(self.steps, sizes)]
         self.health = ActorHealth(self.n_collectors, res.max_restarts, f"collector of {self.name}")
         self.parked: set[int] = set()
-        self.answered: set[int] = set()   # collectors that answered since this start
+        self.answered: set[int] = set()  # collectors that answered since this start
         self._new_epoch()
         self._evaluate_pending()
         for c in range(self.n_collectors):
@@ -367,9 +412,13 @@ class GroupDriver:
         old = self.resources
         self.resources = res
         self.replans += 1
-        print(f"glucorl: {self.name}: re-planned to the cluster left: learner {old.learner_cpus:.3g} → "
-              f"{res.learner_cpus:.3g} CPU ({res.learner_threads} thread(s)), collectors "
-              f"{old.collector_cpus:.3g} → {res.collector_cpus:.3g} CPU each", file=sys.stderr, flush=True)
+        print(
+            f"glucorl: {self.name}: re-planned to the cluster left: learner {old.learner_cpus:.3g} → "
+            f"{res.learner_cpus:.3g} CPU ({res.learner_threads} thread(s)), collectors "
+            f"{old.collector_cpus:.3g} → {res.collector_cpus:.3g} CPU each",
+            file=sys.stderr,
+            flush=True,
+        )
 
     def _place_learner(self, new_learner) -> None:
         """Until the learner runs: every 10 s without it, the plan is made again for the
@@ -391,10 +440,12 @@ class GroupDriver:
             if self.recoveries and waited >= self.resources.wait_s:
                 ray.kill(self.learner, no_restart=True)
                 self.learner = None
-                raise Unplaceable(f"no node of the cluster could host the learner within "
-                                  f"{self.resources.wait_s / 60:.3g} min (it asks "
-                                  f"{self.resources.learner_cpus:.3g} CPU; the cluster has "
-                                  f"{ray.available_resources().get('CPU', 0):.3g} CPU free)")
+                raise Unplaceable(
+                    f"no node of the cluster could host the learner within "
+                    f"{self.resources.wait_s / 60:.3g} min (it asks "
+                    f"{self.resources.learner_cpus:.3g} CPU; the cluster has "
+                    f"{ray.available_resources().get('CPU', 0):.3g} CPU free)"
+                )
             if self.replan is not None:
                 res = self.replan()
                 if res != self.resources:
@@ -404,17 +455,26 @@ class GroupDriver:
                     continue
             if waited >= 60 and not said:
                 limit = f"; gives up after {self.resources.wait_s / 60:.3g} min" if self.recoveries else ""
-                print(f"glucorl: {self.name}: the learner has not started after {waited:.0f} s (no node "
-                      f"has {self.resources.learner_cpus:.3g} CPU free, or a busy machine starts it "
-                      f"slowly){limit}", file=sys.stderr, flush=True)
+                print(
+                    f"glucorl: {self.name}: the learner has not started after {waited:.0f} s (no node "
+                    f"has {self.resources.learner_cpus:.3g} CPU free, or a busy machine starts it "
+                    f"slowly){limit}",
+                    file=sys.stderr,
+                    flush=True,
+                )
                 said = True
 
     def stalled(self) -> bool:
         """A training group none of whose actors answered for ``stall_s`` (one waits for a CPU
         that went with a lost node): the job rebuilds it (:meth:`rebuild_stalled`)."""
-        return (not self.finished and not self.failed and not self.training_done
-                and self.learner is not None and len(self.answered) == self.n_collectors
-                and time.monotonic() - self.last_answer > self.resources.stall_s)
+        return (
+            not self.finished
+            and not self.failed
+            and not self.training_done
+            and self.learner is not None
+            and len(self.answered) == self.n_collectors
+            and time.monotonic() - self.last_answer > self.resources.stall_s
+        )
 
     def rebuild_stalled(self) -> None:
         self._recover(Stalled(f"no answer from its actors for {self.resources.stall_s:.0f} s"))
@@ -442,12 +502,17 @@ class GroupDriver:
         self.gen += 1
         what = f"stalled: {exc}" if isinstance(exc, Stalled) else f"the learner died ({type(exc).__name__})"
         if self.recoveries > self.resources.max_recoveries:
-            self._fail(f"{what}; {self.recoveries} rebuilds, more than max_recoveries="
-                       f"{self.resources.max_recoveries}")
+            self._fail(
+                f"{what}; {self.recoveries} rebuilds, more than max_recoveries="
+                f"{self.resources.max_recoveries}"
+            )
             return
-        print(f"glucorl: {self.name}: {what}; rebuilding it from the last epoch "
-              f"state (recovery {self.recoveries} of at most {self.resources.max_recoveries})",
-              file=sys.stderr, flush=True)
+        print(
+            f"glucorl: {self.name}: {what}; rebuilding it from the last epoch "
+            f"state (recovery {self.recoveries} of at most {self.resources.max_recoveries})",
+            file=sys.stderr,
+            flush=True,
+        )
         self.start()
 
     def _fail(self, why: str) -> None:
@@ -481,7 +546,8 @@ class GroupDriver:
             raise RunStateError(
                 f"{self.folder.state_dir}: {len(lost)} of {len(self.shard_rows)} replay-buffer shards are "
                 f"missing ({self.folder.shard(lost[0]).name} …): restore them, or resume with "
-                f"--refill-lost-buffer to refill the buffer by collection (learning pauses meanwhile)")
+                f"--refill-lost-buffer to refill the buffer by collection (learning pauses meanwhile)"
+            )
         for i in lost:
             del self.shard_rows[i]
         kept = sum(self.shard_rows.values())
@@ -490,9 +556,12 @@ class GroupDriver:
         if need and self.learn_from is not None:
             self.learn_from = self.frames + need - updates / self.cfg.utd
         self.buffer_refills += 1
-        print(f"glucorl: {self.name}: {len(lost)} replay shard(s) lost; {kept} transitions per run kept, "
-              f"collecting {need} frames per run before learning goes on (refill {self.buffer_refills})",
-              file=sys.stderr, flush=True)
+        print(
+            f"glucorl: {self.name}: {len(lost)} replay shard(s) lost; {kept} transitions per run kept, "
+            f"collecting {need} frames per run before learning goes on (refill {self.buffer_refills})",
+            file=sys.stderr,
+            flush=True,
+        )
 
     def _refill(self) -> None:
         """Put back the newest ``buffer_size`` transitions of the saved shards."""
@@ -506,15 +575,17 @@ class GroupDriver:
             kept += self.shard_rows[i]
         wc = 0
         for i in reversed(shards):
-            td = load_torch_file(self.folder.shard(i), None, RunStateError,
-                                 "replay-buffer shard")
+            td = load_torch_file(self.folder.shard(i), None, RunStateError, "replay-buffer shard")
             wc = ray.get(self.learner.add.remote(td))
-        self.written = wc    # learner rows already in shards
+        self.written = wc  # learner rows already in shards
 
     # ------------------------------------------------------------------ event handlers
     def _collect(self, c: int) -> None:
-        counters, data = self.collectors[c].collect.options(num_returns=2).remote(
-            self.weights, self.steps[c], self.cursors[c])
+        counters, data = (
+            self.collectors[c]
+            .collect.options(num_returns=2)
+            .remote(self.weights, self.steps[c], self.cursors[c])
+        )
         self._watch(counters, lambda r, c=c, d=data: self._collected(c, r, d))
 
     def _collected(self, c: int, ref, data) -> None:
@@ -536,7 +607,7 @@ class GroupDriver:
             return
         self.last_answer = time.monotonic()
         self.answered.add(c)
-        self.learner.add.remote(data)   # the transitions go from the collector to the learner
+        self.learner.add.remote(data)  # the transitions go from the collector to the learner
         self.collector_restarts += self.health.answered(c, out["pid"])
         self.cursors[c] = out["seed_cursors"]
         self.frames += out["frames"]
@@ -623,8 +694,13 @@ class GroupDriver:
     def _end_epoch(self) -> None:
         self.snapshot_due = True
         # this epoch's figures stop here; frames collected from now count towards the next
-        self.cut = {"frames": self.frames, "reward": self.epoch_reward, "episodes": self.epoch_episodes,
-                    "terminated": self.epoch_terminated, "seconds": time.monotonic() - self.t_epoch}
+        self.cut = {
+            "frames": self.frames,
+            "reward": self.epoch_reward,
+            "episodes": self.epoch_episodes,
+            "terminated": self.epoch_terminated,
+            "seconds": time.monotonic() - self.t_epoch,
+        }
         self._new_epoch()
         self._watch(self.learner.snapshot.remote(), self._snapshot)
 
@@ -646,16 +722,27 @@ class GroupDriver:
         now = time.monotonic()
         elapsed = self.elapsed0 + now - self.t0
         cut = self.cut
-        records = [{"epoch": epoch, "train_return": cut["reward"][k] / cfg.n_envs / cfg.env.reward_scale,
-                    "frames": cut["frames"], "updates": snap["updates"],
-                    "updates_per_s": (snap["updates"] - self.updates0) / max(1e-9, now - self.t0),
-                    "group_size": self.K, "epoch_seconds": cut["seconds"],
-                    "episodes": cut["episodes"][k], "terminated_episodes": cut["terminated"][k],
-                    "collector_restarts": self.collector_restarts, "recoveries": self.recoveries,
-                    "replans": self.replans, "buffer_refills": self.buffer_refills,
-                    "learner_cpus": self.resources.learner_cpus,
-                    "wall_minutes": elapsed / 60,
-                    **self.losses[k]} for k in range(self.K)]
+        records = [
+            {
+                "epoch": epoch,
+                "train_return": cut["reward"][k] / cfg.n_envs / cfg.env.reward_scale,
+                "frames": cut["frames"],
+                "updates": snap["updates"],
+                "updates_per_s": (snap["updates"] - self.updates0) / max(1e-9, now - self.t0),
+                "group_size": self.K,
+                "epoch_seconds": cut["seconds"],
+                "episodes": cut["episodes"][k],
+                "terminated_episodes": cut["terminated"][k],
+                "collector_restarts": self.collector_restarts,
+                "recoveries": self.recoveries,
+                "replans": self.replans,
+                "buffer_refills": self.buffer_refills,
+                "learner_cpus": self.resources.learner_cpus,
+                "wall_minutes": elapsed / 60,
+                **self.losses[k],
+            }
+            for k in range(self.K)
+        ]
         # the transitions written since the last epoch, then the checkpoints, then the state
         if rows is not None:
             atomic_torch_save(self.folder.shard(self.n_shards), rows)
@@ -669,23 +756,38 @@ class GroupDriver:
             newer += self.shard_rows[i]
         self.written = wc
         sac = snap["sac"]
-        for run, ckpt in zip(self.runs, checkpoints.per_run(sac["params"], sac["stats"], cfg,
-                                                          [r.patient for r in self.runs], records,
-                                                          sac["log_alpha"])):
+        for run, ckpt in zip(
+            self.runs,
+            checkpoints.per_run(
+                sac["params"], sac["stats"], cfg, [r.patient for r in self.runs], records, sac["log_alpha"]
+            ),
+        ):
             atomic_torch_save(run.folder.checkpoint(epoch), ckpt)
         self.epoch += 1
         self.training_done = self.budget.done(self.epoch, snap["updates"], elapsed / 60)
         self.pending[epoch] = records
-        atomic_torch_save(self.folder.state, {
-            "format": STATE_FORMAT, "runs": [[r.patient, r.restart] for r in self.runs],
-            # the frames of the snapshot: exactly the transitions its shards hold
-            "epoch": self.epoch, "frames": cut["frames"], "elapsed_s": elapsed,
-            "learn_from": self.learn_from, "training_done": self.training_done,
-            "shards": self.n_shards, "shard_rows": {i: r for i, r in self.shard_rows.items() if i not in stale},
-            "seed_cursors": self.cursors, "pending": self.pending,
-            "collector_restarts": self.collector_restarts, "recoveries": self.recoveries,
-            "replans": self.replans, "buffer_refills": self.buffer_refills,
-            "learner": {k: snap[k] for k in ("updates", "rng", "cuda_rng", "sac", "write_count")}})
+        atomic_torch_save(
+            self.folder.state,
+            {
+                "format": STATE_FORMAT,
+                "runs": [[r.patient, r.restart] for r in self.runs],
+                # the frames of the snapshot: exactly the transitions its shards hold
+                "epoch": self.epoch,
+                "frames": cut["frames"],
+                "elapsed_s": elapsed,
+                "learn_from": self.learn_from,
+                "training_done": self.training_done,
+                "shards": self.n_shards,
+                "shard_rows": {i: r for i, r in self.shard_rows.items() if i not in stale},
+                "seed_cursors": self.cursors,
+                "pending": self.pending,
+                "collector_restarts": self.collector_restarts,
+                "recoveries": self.recoveries,
+                "replans": self.replans,
+                "buffer_refills": self.buffer_refills,
+                "learner": {k: snap[k] for k in ("updates", "rng", "cuda_rng", "sac", "write_count")},
+            },
+        )
         for i in stale:  # only once the state that no longer lists them is written
             self.folder.shard(i).unlink(missing_ok=True)
             del self.shard_rows[i]
@@ -702,8 +804,11 @@ class GroupDriver:
     def _evaluate(self, epoch: int, weights) -> None:
         test = self.cfg.test_every > 0 and (epoch + 1) % self.cfg.test_every == 0
         self.eval_submitted.add(epoch)
-        self.pool.submit("epoch", (self.cfg, self.eval_runs, weights, test, epoch),
-                         lambda result, e=epoch: self._evaluated(e, result))
+        self.pool.submit(
+            "epoch",
+            (self.cfg, self.eval_runs, weights, test, epoch),
+            lambda result, e=epoch: self._evaluated(e, result),
+        )
 
     def _evaluated(self, epoch: int, results: list[dict]) -> None:
         self.eval_submitted.discard(epoch)
@@ -712,8 +817,9 @@ class GroupDriver:
             return
         for k, run in enumerate(self.runs):
             record = trained[k] | {key: v for key, v in results[k].items() if key != "eval_pid"}
-            self.records[k] = sorted([r for r in self.records[k] if r["epoch"] != epoch] + [record],
-                                     key=lambda r: r["epoch"])
+            self.records[k] = sorted(
+                [r for r in self.records[k] if r["epoch"] != epoch] + [record], key=lambda r: r["epoch"]
+            )
             atomic_write_json(run.folder.epochs, self.records[k])
             if self.on_epoch is not None:
                 self.on_epoch(self, k, record)
@@ -723,8 +829,12 @@ class GroupDriver:
         self.finished = True
         for run, records in zip(self.runs, self.records):
             if records:
-                learning_curve(records, run.folder.learning_curve,
-                               f"{self.cfg.method} {run.patient}, restart {run.restart}", MIN_BG_SELECT)
+                learning_curve(
+                    records,
+                    run.folder.learning_curve,
+                    f"{self.cfg.method} {run.patient}, restart {run.restart}",
+                    MIN_BG_SELECT,
+                )
         self.done_cb(self)
 
     # ------------------------------------------------------------------ shutdown

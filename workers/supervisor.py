@@ -15,6 +15,7 @@ The child tells how it ended through a status file (its exit code and whether it
 error was a lost cluster), since an exit code alone cannot tell Ray's end of a driver (1)
 from a job whose groups failed (1).
 """
+
 from __future__ import annotations
 
 import os
@@ -83,8 +84,9 @@ class Supervisor:
     """Runs ``launch.py COMMAND ARGV`` as a child until its job ends, waiting up to
     ``reconnect_minutes`` for the cluster at ``address`` whenever it is lost."""
 
-    def __init__(self, command: str, argv: Sequence[str], out: Path, address: str,
-                 reconnect_minutes: float) -> None:
+    def __init__(
+        self, command: str, argv: Sequence[str], out: Path, address: str, reconnect_minutes: float
+    ) -> None:
         self.command, self.argv, self.out = command, list(argv), Path(out)
         self.address, self.wait_s = address, reconnect_minutes * 60
         self.child: subprocess.Popen | None = None
@@ -107,21 +109,30 @@ class Supervisor:
                 if code == 0:
                     return 0
                 if not lost and cluster_reachable(self.address):
-                    return code              # the job's own end: a failed group, a bad request
+                    return code  # the job's own end: a failed group, a bad request
                 if first and not wrote:
-                    return code              # the cluster never answered: the child said so
+                    return code  # the cluster never answered: the child said so
             # the cluster went away, or Ray ended the child without a word (a head that came
             # back under it is a new cluster, whose GCS its driver cannot rejoin)
             fruitless = 0 if wrote else fruitless + 1
             if fruitless >= FRUITLESS:
-                print(f"error: the job ended {FRUITLESS} times in a row without writing anything "
-                      f"(last exit code {rc}); its state is kept: {self._resume_hint()}",
-                      file=sys.stderr, flush=True)
+                print(
+                    f"error: the job ended {FRUITLESS} times in a row without writing anything "
+                    f"(last exit code {rc}); its state is kept: {self._resume_hint()}",
+                    file=sys.stderr,
+                    flush=True,
+                )
                 return 1
-            how = "lost its Ray cluster" if status is not None or not cluster_reachable(self.address) \
+            how = (
+                "lost its Ray cluster"
+                if status is not None or not cluster_reachable(self.address)
                 else f"ended without its result (exit code {rc}; Ray ends a driver whose cluster went away)"
-            print(f"the job {how} at {time.strftime('%H:%M:%S')}; its state is kept", file=sys.stderr,
-                  flush=True)
+            )
+            print(
+                f"the job {how} at {time.strftime('%H:%M:%S')}; its state is kept",
+                file=sys.stderr,
+                flush=True,
+            )
             if not self._wait_for_cluster():
                 return 130 if self.terminated else 1
             argv, first = resume_argv(self.argv, self.out), False
@@ -166,10 +177,19 @@ class Supervisor:
 
         host, port = cluster_endpoint(self.address)
         tty = sys.stderr.isatty()
-        print(f"waiting up to {self.wait_s / 60:.3g} min for a Ray cluster at {host}:{port} "
-              f"(Ctrl-C stops; the job's state is kept)", file=sys.stderr, flush=True)
-        bar = tqdm(total=int(self.wait_s), desc=f"waiting for the Ray cluster at {host}:{port}",
-                   unit="s", disable=not tty, bar_format="{desc}: {elapsed} of {total}s")
+        print(
+            f"waiting up to {self.wait_s / 60:.3g} min for a Ray cluster at {host}:{port} "
+            f"(Ctrl-C stops; the job's state is kept)",
+            file=sys.stderr,
+            flush=True,
+        )
+        bar = tqdm(
+            total=int(self.wait_s),
+            desc=f"waiting for the Ray cluster at {host}:{port}",
+            unit="s",
+            disable=not tty,
+            bar_format="{desc}: {elapsed} of {total}s",
+        )
         t0 = time.monotonic()
         last_line = t0
         signal.signal(signal.SIGTERM, self._terminate)
@@ -179,12 +199,20 @@ class Supervisor:
                     return False
                 now = time.monotonic()
                 if now - t0 >= self.wait_s:
-                    print(f"error: no Ray cluster at {host}:{port} within {self.wait_s / 60:.3g} min; "
-                          f"the job's state is kept: {self._resume_hint()}", file=sys.stderr, flush=True)
+                    print(
+                        f"error: no Ray cluster at {host}:{port} within {self.wait_s / 60:.3g} min; "
+                        f"the job's state is kept: {self._resume_hint()}",
+                        file=sys.stderr,
+                        flush=True,
+                    )
                     return False
                 if not tty and now - last_line >= 300:
-                    print(f"still waiting for the Ray cluster at {host}:{port} "
-                          f"({(self.wait_s - (now - t0)) / 60:.0f} min left)", file=sys.stderr, flush=True)
+                    print(
+                        f"still waiting for the Ray cluster at {host}:{port} "
+                        f"({(self.wait_s - (now - t0)) / 60:.0f} min left)",
+                        file=sys.stderr,
+                        flush=True,
+                    )
                     last_line = now
                 bar.n = int(now - t0)
                 bar.refresh()
@@ -196,8 +224,12 @@ class Supervisor:
         finally:
             bar.close()
             signal.signal(signal.SIGTERM, signal.SIG_DFL)
-        print(f"the Ray cluster at {host}:{port} answers again after {time.monotonic() - t0:.0f} s: "
-              f"resuming the job", file=sys.stderr, flush=True)
+        print(
+            f"the Ray cluster at {host}:{port} answers again after {time.monotonic() - t0:.0f} s: "
+            f"resuming the job",
+            file=sys.stderr,
+            flush=True,
+        )
         time.sleep(SETTLE_S)
         return True
 
@@ -207,6 +239,11 @@ def supervises(command: str, address: str | None, reconnect_minutes: float, dry_
     cluster by a HOST:PORT or ray:// address, with a reconnect time, not itself a child. A
     cluster that does not answer at the start is no lost one: that launch runs as a plain one,
     which says so and ends."""
-    return (command in ("train", "paper") and cluster_endpoint(address) is not None
-            and reconnect_minutes > 0 and not dry_run and supervised_folder() is None
-            and cluster_reachable(address))
+    return (
+        command in ("train", "paper")
+        and cluster_endpoint(address) is not None
+        and reconnect_minutes > 0
+        and not dry_run
+        and supervised_folder() is None
+        and cluster_reachable(address)
+    )

@@ -7,6 +7,7 @@ driver (``workers.run.GroupDriver``) keeps its learner to it.
 Three budgets, per run: ``epochs``, ``updates`` and ``minutes`` (wall time of the training
 loop); training ends at the first epoch end where any of them is spent.
 """
+
 from __future__ import annotations
 
 import math
@@ -51,8 +52,11 @@ class Budget:
     def done(self, epochs: int, updates: int, minutes: float) -> bool:
         """Whether a run's training is over after ``epochs`` epochs, ``updates`` updates
         (per run) and ``minutes`` of wall time: any of its budgets spent."""
-        return (epochs >= self.epochs or (self.minutes is not None and minutes >= self.minutes)
-                or (self.updates is not None and updates >= self.updates))
+        return (
+            epochs >= self.epochs
+            or (self.minutes is not None and minutes >= self.minutes)
+            or (self.updates is not None and updates >= self.updates)
+        )
 
     @property
     def counts_epochs(self) -> bool:

@@ -20,6 +20,7 @@ pickle after a warning (:class:`TrustedCheckpointWarning`). Checkpoints written 
 so far hold plain data already and load without it. The job's own run state and replay
 shards (``workers/run.py``) hold TensorDicts and go through :func:`load_torch_file`.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -62,21 +63,23 @@ def atomic_torch_save(path: Path, obj: Any) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def load_torch_file(path: str | Path, fmt: str | None, error: type[Exception], what: str, *,
-                    weights_only: bool = False) -> Any:
+def load_torch_file(
+    path: str | Path, fmt: str | None, error: type[Exception], what: str, *, weights_only: bool = False
+) -> Any:
     """torch.load of a glucorl file; ``error`` with a one-line reason if it is missing,
     corrupt, or (``fmt`` given) not a dict of that format. With the full pickle unless
     ``weights_only``: for the files a job writes for itself (its run state and replay shards,
     TensorDicts); a checkpoint, which people share, goes through :func:`load`."""
     try:
-        with warnings.catch_warnings():   # torch's note on a pickle protocol it reads warily
+        with warnings.catch_warnings():  # torch's note on a pickle protocol it reads warily
             warnings.simplefilter("ignore", UserWarning)
             state = torch.load(path, map_location="cpu", weights_only=weights_only)
     except FileNotFoundError:
         raise error(f"{what} {str(path)!r} does not exist") from None
     except Exception as exc:  # noqa: BLE001 - torch raises many kinds on corrupt files
-        raise error(f"{what} {str(path)!r} is corrupt or not a glucorl {what} "
-                    f"({type(exc).__name__})") from None
+        raise error(
+            f"{what} {str(path)!r} is corrupt or not a glucorl {what} ({type(exc).__name__})"
+        ) from None
     if fmt is not None and (not isinstance(state, dict) or state.get("format") != fmt):
         raise error(f"{str(path)!r} is not a {fmt} file")
     return state
@@ -93,7 +96,7 @@ def pickled_globals(path: str | Path) -> list[str] | None:
         except Exception:  # noqa: BLE001 - a damaged archive
             return None
     names: list[str] = []
-    strings: list[str] = []   # the last strings pushed: STACK_GLOBAL's module and name
+    strings: list[str] = []  # the last strings pushed: STACK_GLOBAL's module and name
     try:
         for op, arg, _ in pickletools.genops(path.read_bytes()):
             if op.name == "GLOBAL":
@@ -114,35 +117,54 @@ def plain(value: Any) -> Any:
     settings and record are saved as, so ``torch.load(weights_only=True)`` reads them and a
     JSON round trip leaves them as they are (tuples become lists, numpy and 0-d torch
     scalars Python numbers, dict keys strings)."""
+
     def convert(v: Any) -> Any:
-        if hasattr(v, "tolist"):          # numpy arrays and scalars, tensors
+        if hasattr(v, "tolist"):  # numpy arrays and scalars, tensors
             return v.tolist()
         raise TypeError(f"a checkpoint's settings hold plain data only, not {type(v).__name__}")
 
     return json.loads(json.dumps(value, default=convert))
 
 
-def checkpoint(cfg: TrainConfig, patient: str, states: dict[str, Any], record: dict[str, Any],
-               log_alpha: float) -> dict[str, Any]:
+def checkpoint(
+    cfg: TrainConfig, patient: str, states: dict[str, Any], record: dict[str, Any], log_alpha: float
+) -> dict[str, Any]:
     """A checkpoint of one run from its three networks' state dicts and its ln α: tensors
     and plain data only (:func:`plain`), so :func:`load` reads it with ``weights_only=True``."""
-    meta = plain({"format": CHECKPOINT_FORMAT, "method": cfg.method, "patient": patient,
-                  "train_patients": list(cfg.run_patients(patient)),
-                  "net": dataclasses.asdict(cfg.net), "obs_shape": list(cfg.env.obs_shape),
-                  "env": dataclasses.asdict(cfg.env), "record": record, "log_alpha": float(log_alpha)})
+    meta = plain(
+        {
+            "format": CHECKPOINT_FORMAT,
+            "method": cfg.method,
+            "patient": patient,
+            "train_patients": list(cfg.run_patients(patient)),
+            "net": dataclasses.asdict(cfg.net),
+            "obs_shape": list(cfg.env.obs_shape),
+            "env": dataclasses.asdict(cfg.env),
+            "record": record,
+            "log_alpha": float(log_alpha),
+        }
+    )
     return meta | {k: states[k] for k in stacked.NETS}
 
 
-def save(path: Path, cfg: TrainConfig, patient: str, states: dict[str, Any],
-         record: dict[str, Any], log_alpha: float | None = None) -> None:
+def save(
+    path: Path,
+    cfg: TrainConfig,
+    patient: str,
+    states: dict[str, Any],
+    record: dict[str, Any],
+    log_alpha: float | None = None,
+) -> None:
     """:func:`checkpoint` to ``path``; ``log_alpha`` None: a fresh run's, ln ``cfg.sac.alpha_init``."""
     la = math.log(cfg.sac.alpha_init) if log_alpha is None else log_alpha
     atomic_torch_save(path, checkpoint(cfg, patient, states, record, la))
 
 
 #: how the one-line refusal of an unsafe checkpoint ends: what to do if it is trusted
-TRUST_HINT = ("if you trust where it came from (e.g. a checkpoint of an older glucorl), "
-              "pass --trust-checkpoint (Python: trust=True)")
+TRUST_HINT = (
+    "if you trust where it came from (e.g. a checkpoint of an older glucorl), "
+    "pass --trust-checkpoint (Python: trust=True)"
+)
 
 
 def load(path: str | Path, *, trust: bool = False) -> dict[str, Any]:
@@ -153,22 +175,27 @@ def load(path: str | Path, *, trust: bool = False) -> dict[str, Any]:
     :class:`TrustedCheckpointWarning`; a missing, corrupt or foreign file raises
     :class:`CheckpointError`."""
     try:
-        return _complete(load_torch_file(path, CHECKPOINT_FORMAT, CheckpointError, "checkpoint",
-                                         weights_only=True), path)
+        return _complete(
+            load_torch_file(path, CHECKPOINT_FORMAT, CheckpointError, "checkpoint", weights_only=True), path
+        )
     except CheckpointError:
         names = pickled_globals(path) if Path(path).is_file() else None
-        if not names:    # missing, no pickle, or plain data that is not a checkpoint
+        if not names:  # missing, no pickle, or plain data that is not a checkpoint
             raise
     shown = ", ".join(sorted(set(names))[:4]) + (", ..." if len(set(names)) > 4 else "")
     if not trust:
         raise UntrustedCheckpointError(
             f"checkpoint {str(path)!r} holds Python objects besides tensors and plain data "
-            f"({shown}): reading it could run code from the file, so it is refused; {TRUST_HINT}")
-    warnings.warn(f"reading checkpoint {str(path)!r} with the full pickle (trusted): it holds "
-                  f"{shown}, and the file's code runs as it loads", TrustedCheckpointWarning,
-                  stacklevel=2)
+            f"({shown}): reading it could run code from the file, so it is refused; {TRUST_HINT}"
+        )
+    warnings.warn(
+        f"reading checkpoint {str(path)!r} with the full pickle (trusted): it holds "
+        f"{shown}, and the file's code runs as it loads",
+        TrustedCheckpointWarning,
+        stacklevel=2,
+    )
     state = load_torch_file(path, CHECKPOINT_FORMAT, CheckpointError, "checkpoint")
-    try:   # from here on plain data like every other checkpoint
+    try:  # from here on plain data like every other checkpoint
         state = {k: (v if k in stacked.NETS else plain(v)) for k, v in state.items()}
     except TypeError as exc:
         raise CheckpointError(f"checkpoint {str(path)!r}: {exc}") from None
@@ -183,8 +210,11 @@ def _complete(state: dict[str, Any], path: str | Path) -> dict[str, Any]:
     missing = [k for k in REQUIRED if k not in state]
     if missing:
         raise CheckpointError(f"checkpoint {str(path)!r} lacks {', '.join(missing)}")
-    bad = [k for k in stacked.NETS if not isinstance(state[k], dict)
-           or not all(isinstance(t, torch.Tensor) for t in state[k].values())]
+    bad = [
+        k
+        for k in stacked.NETS
+        if not isinstance(state[k], dict) or not all(isinstance(t, torch.Tensor) for t in state[k].values())
+    ]
     if bad:
         raise CheckpointError(f"checkpoint {str(path)!r}: {', '.join(bad)} must be state dicts of tensors")
     return state
@@ -193,8 +223,10 @@ def _complete(state: dict[str, Any], path: str | Path) -> dict[str, Any]:
 def check_shape(state: dict[str, Any], cfg: TrainConfig) -> None:
     """Refuse a checkpoint of another network shape or observation than ``cfg``'s."""
     if state["net"] != dataclasses.asdict(cfg.net) or tuple(state["obs_shape"]) != cfg.env.obs_shape:
-        raise CheckpointError(f"checkpoint network {state['net']} / observation {state['obs_shape']} "
-                              f"does not match {dataclasses.asdict(cfg.net)} / {list(cfg.env.obs_shape)}")
+        raise CheckpointError(
+            f"checkpoint network {state['net']} / observation {state['obs_shape']} "
+            f"does not match {dataclasses.asdict(cfg.net)} / {list(cfg.env.obs_shape)}"
+        )
 
 
 #: what a policy's outputs mean: a source must share them with the run that starts from it
@@ -209,20 +241,31 @@ def check_source(state: dict[str, Any], cfg: TrainConfig) -> None:
     check_shape(state, cfg)
     env = {"ma_map": LEGACY_MA_MAP} | (state.get("env") or {})
     keys = ACTION_SETTINGS + (("ma_map",) if cfg.env.variant == "ma" else ())
-    other = [f"{k}={env.get(k)!r} (this run: {getattr(cfg.env, k)!r})"
-             for k in keys if env.get(k) != getattr(cfg.env, k)]
+    other = [
+        f"{k}={env.get(k)!r} (this run: {getattr(cfg.env, k)!r})"
+        for k in keys
+        if env.get(k) != getattr(cfg.env, k)
+    ]
     if other:
-        raise CheckpointError(f"source checkpoint of {state.get('method')} acts with another action "
-                              f"map: {', '.join(other)}")
+        raise CheckpointError(
+            f"source checkpoint of {state.get('method')} acts with another action map: {', '.join(other)}"
+        )
 
 
-def per_run(params: TensorDict, stats: TensorDict, cfg: TrainConfig, patients: list[str],
-          records: list[dict[str, Any]], log_alpha: torch.Tensor) -> list[dict[str, Any]]:
+def per_run(
+    params: TensorDict,
+    stats: TensorDict,
+    cfg: TrainConfig,
+    patients: list[str],
+    records: list[dict[str, Any]],
+    log_alpha: torch.Tensor,
+) -> list[dict[str, Any]]:
     """K per-run checkpoints from stacked networks and temperatures ``log_alpha`` [K] (run k:
     ``patients[k]``, ``records[k]``)."""
     states = stacked.to_states(params, stats, cfg.net, cfg.env.obs_shape)
-    return [checkpoint(cfg, p, s, r, la)
-            for p, s, r, la in zip(patients, states, records, log_alpha.tolist())]
+    return [
+        checkpoint(cfg, p, s, r, la) for p, s, r, la in zip(patients, states, records, log_alpha.tolist())
+    ]
 
 
 def stacked_networks(states: list[dict[str, Any]], cfg: TrainConfig) -> tuple[TensorDict, TensorDict]:

@@ -46,6 +46,7 @@ each patient that many rows), the residual-basal action in every preset (insulin
 each patient's basal rate), the patient context (``env.context``) on, and no test rollouts
 during training (its test is per test patient, after selection).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -77,15 +78,15 @@ class TrainConfig:
     env: EnvConfig
     net: NetConfig
     sac: SACConfig = field(default_factory=SACConfig)
-    n_envs: int = 1                  #: rollouts collected in parallel
+    n_envs: int = 1  #: rollouts collected in parallel
     epochs: int = 300
     batch_size: int = 256
     buffer_size: int = 1_000_000
-    utd: float = 1.0                 #: gradient updates per collected transition
-    random_frames: int = 0           #: frames per run of uniform random actions at the start
+    utd: float = 1.0  #: gradient updates per collected transition
+    random_frames: int = 0  #: frames per run of uniform random actions at the start
     #: frames per run collected before a run's first update (see :attr:`learn_start`)
     learn_after: int = 0
-    collect_frames: int = 256        #: frames per run per collector call
+    collect_frames: int = 256  #: frames per run per collector call
     val_rollouts: int = 1
     val_days: float = 10.0
     #: validation seeds of epoch e: "per-epoch" indices e·val_rollouts + i (a new seed each
@@ -100,11 +101,11 @@ class TrainConfig:
     screen_days: float = 2.0
     test_rollouts: int = 100
     test_days: float = 10.0
-    test_every: int = 1              #: test rollouts for every n-th checkpoint (0: selected only)
-    learn_chunk: int = 32            #: updates per learner call in the distributed loop
+    test_every: int = 1  #: test rollouts for every n-th checkpoint (0: selected only)
+    learn_chunk: int = 32  #: updates per learner call in the distributed loop
     device: str = "cpu"
-    seed_base: int = 0               #: restart r trains and is evaluated on seed base seed_base + r
-    minutes: float | None = None     #: wall-time budget of the training loop (minutes)
+    seed_base: int = 0  #: restart r trains and is evaluated on seed base seed_base + r
+    minutes: float | None = None  #: wall-time budget of the training loop (minutes)
     #: updates per run: training ends at the first epoch end where every run has done this many
     #: (the learner stops there, so every run ends with exactly this many)
     updates: int | None = None
@@ -116,51 +117,78 @@ class TrainConfig:
             object.__setattr__(self, "patients", tuple(self.patients))
         else:
             raise ValueError(f"invalid patients={self.patients!r}: a list of patient names")
-        cohort = getattr(getattr(self.env, "sim", None), "cohort", "")   # (env checked below)
-        patient_table.table(cohort).rows(self.patients)   # the 30 and the user's (docs/patients.md)
+        cohort = getattr(getattr(self.env, "sim", None), "cohort", "")  # (env checked below)
+        patient_table.table(cohort).rows(self.patients)  # the 30 and the user's (docs/patients.md)
         if self.method == "rl-pop":
             if not self.patients:
                 raise ValueError("rl-pop needs its training patients (patients=...)")
             if len(set(self.patients)) != len(self.patients):
                 raise ValueError(f"invalid patients={list(self.patients)}: a patient twice")
             if isinstance(self.n_envs, int) and self.n_envs % len(self.patients):
-                raise ValueError(f"invalid n_envs={self.n_envs}: rl-pop needs a multiple of its "
-                                 f"{len(self.patients)} training patients (every patient the same rows)")
+                raise ValueError(
+                    f"invalid n_envs={self.n_envs}: rl-pop needs a multiple of its "
+                    f"{len(self.patients)} training patients (every patient the same rows)"
+                )
         elif self.patients:
-            raise ValueError(f"invalid patients={list(self.patients)}: only rl-pop trains on a "
-                             f"set of patients ({self.method} trains one run per patient)")
-        check(self, {
-            # "checkpoint": a config rebuilt from a checkpoint's settings (``evaluate``)
-            "preset": (self.preset in PRESETS + ("checkpoint",), ", ".join(PRESETS)),
-            "method": (self.method in METHODS, ", ".join(METHODS)),
-            **ints(self, 1, "n_envs", "epochs", "batch_size", "buffer_size", "collect_frames",
-                   "val_rollouts", "test_rollouts", "learn_chunk"),
-            **ints(self, 0, "random_frames", "learn_after", "test_every", "seed_base", "screen_rollouts"),
-            "utd": (is_number(self.utd, 0.0, open_low=False), "a number >= 0 (0: collect only)"),
-            **positive(self, "val_days", "test_days", "screen_days"),
-            "val_seeds": (self.val_seeds in VAL_SEEDS, ", ".join(VAL_SEEDS)),
-            "minutes": (self.minutes is None or is_number(self.minutes, 0.0), "a number > 0 or null"),
-            "updates": (self.updates is None or is_int(self.updates, 1), "an integer >= 1 or null"),
-            "device": (isinstance(self.device, str) and (self.device == "cpu" or self.device.startswith("cuda")),
-                       "cpu, cuda or cuda:N"),
-        })
+            raise ValueError(
+                f"invalid patients={list(self.patients)}: only rl-pop trains on a "
+                f"set of patients ({self.method} trains one run per patient)"
+            )
+        check(
+            self,
+            {
+                # "checkpoint": a config rebuilt from a checkpoint's settings (``evaluate``)
+                "preset": (self.preset in PRESETS + ("checkpoint",), ", ".join(PRESETS)),
+                "method": (self.method in METHODS, ", ".join(METHODS)),
+                **ints(
+                    self,
+                    1,
+                    "n_envs",
+                    "epochs",
+                    "batch_size",
+                    "buffer_size",
+                    "collect_frames",
+                    "val_rollouts",
+                    "test_rollouts",
+                    "learn_chunk",
+                ),
+                **ints(self, 0, "random_frames", "learn_after", "test_every", "seed_base", "screen_rollouts"),
+                "utd": (is_number(self.utd, 0.0, open_low=False), "a number >= 0 (0: collect only)"),
+                **positive(self, "val_days", "test_days", "screen_days"),
+                "val_seeds": (self.val_seeds in VAL_SEEDS, ", ".join(VAL_SEEDS)),
+                "minutes": (self.minutes is None or is_number(self.minutes, 0.0), "a number > 0 or null"),
+                "updates": (self.updates is None or is_int(self.updates, 1), "an integer >= 1 or null"),
+                "device": (
+                    isinstance(self.device, str) and (self.device == "cpu" or self.device.startswith("cuda")),
+                    "cpu, cuda or cuda:N",
+                ),
+            },
+        )
         for key, typ in (("env", EnvConfig), ("net", NetConfig), ("sac", SACConfig)):
             if not isinstance(getattr(self, key), typ):
-                raise ValueError(f"invalid {key}={getattr(self, key)!r}: settings of {key} are set "
-                                 f"one by one, e.g. {key}.{fields(typ)[0].name}=...")
+                raise ValueError(
+                    f"invalid {key}={getattr(self, key)!r}: settings of {key} are set "
+                    f"one by one, e.g. {key}.{fields(typ)[0].name}=..."
+                )
         if self.val_seeds == "per-epoch" and self.epochs * self.val_rollouts > BLOCK:
-            raise ValueError(f"epochs={self.epochs} × val_rollouts={self.val_rollouts} new validation seeds "
-                             f"per run leave the validation pool's {BLOCK:,} seeds per seed base")
+            raise ValueError(
+                f"epochs={self.epochs} × val_rollouts={self.val_rollouts} new validation seeds "
+                f"per run leave the validation pool's {BLOCK:,} seeds per seed base"
+            )
         if self.batch_size > self.buffer_size:
             raise ValueError(f"batch_size={self.batch_size} is larger than buffer_size={self.buffer_size}")
         if self.updates is not None and self.utd == 0:
             raise ValueError(f"updates={self.updates} with utd=0: a run that collects only makes no update")
         if self.method == "rl-pop" and self.screen_rollouts:
-            raise ValueError(f"invalid screen_rollouts={self.screen_rollouts} for rl-pop: its test patients are "
-                             f"unseen, and a screen on them would select on them; valid: 0")
+            raise ValueError(
+                f"invalid screen_rollouts={self.screen_rollouts} for rl-pop: its test patients are "
+                f"unseen, and a screen on them would select on them; valid: 0"
+            )
         if self.method == "rl-trans" and self.random_frames:
-            raise ValueError(f"invalid random_frames={self.random_frames} for rl-trans: the loaded policy "
-                             f"collects from the start (protocol §6); valid: 0")
+            raise ValueError(
+                f"invalid random_frames={self.random_frames} for rl-trans: the loaded policy "
+                f"collects from the start (protocol §6); valid: 0"
+            )
 
     @property
     def epoch_frames(self) -> int:
@@ -178,8 +206,14 @@ class TrainConfig:
         """The run's budget (``epochs``, ``updates``, ``minutes``) and its update rule
         (:class:`~glucorl.agents.budget.Budget`: updates owed, epochs and updates planned,
         when training is done)."""
-        return Budget(epochs=self.epochs, updates=self.updates, minutes=self.minutes, utd=self.utd,
-                      learn_start=self.learn_start, epoch_frames=self.epoch_frames)
+        return Budget(
+            epochs=self.epochs,
+            updates=self.updates,
+            minutes=self.minutes,
+            utd=self.utd,
+            learn_start=self.learn_start,
+            epoch_frames=self.epoch_frames,
+        )
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -201,7 +235,8 @@ def _with(obj, values: dict[str, Any]):
             head, rest = k.split(".", 1)
             nested.setdefault(head, {})[rest] = v
     unknown = sorted(set(top) - names) + sorted(
-        f"{h}.*" for h in nested if h not in names or not dataclasses.is_dataclass(getattr(obj, h)))
+        f"{h}.*" for h in nested if h not in names or not dataclasses.is_dataclass(getattr(obj, h))
+    )
     if unknown:
         raise ValueError(f"unknown setting(s) {unknown} of {type(obj).__name__}; valid: {sorted(names)}")
     types = {f.name: f.type for f in fields(obj)}
@@ -232,8 +267,12 @@ def make_config(preset: str, method: str, **overrides: Any) -> TrainConfig:
     if pop:  # one row per training patient to start with; overrides may give more
         names = overrides.pop("patients", None)
         names = tuple(patient_table.builtin_names()) if names is None else names
-        pop_kw = {"patients": names, "n_envs": len(names) if isinstance(names, (list, tuple)) else 1,
-                  "test_every": 0, "screen_rollouts": 0}
+        pop_kw = {
+            "patients": names,
+            "n_envs": len(names) if isinstance(names, (list, tuple)) else 1,
+            "test_every": 0,
+            "screen_rollouts": 0,
+        }
         for k, v in (("env.residual_basal", True), ("env.context", True)):
             overrides.setdefault(k, v)
         if preset == "paper":  # the residual-basal action of the action study
@@ -246,23 +285,59 @@ def make_config(preset: str, method: str, **overrides: Any) -> TrainConfig:
         net = NetConfig("mlp", 256, 2) if method == "oracle" else NetConfig("gru", 128, 2)
         kw = dict(epochs=50 if method == "rl-trans" else 300, val_seeds="per-epoch")
     elif preset == "laptop":
-        env = EnvConfig(sim=sim, variant=variant, reward=reward, episode_days=2.0,
-                        reward_scale=0.01, residual_basal=variant != "ma", action_scale=5.0)
+        env = EnvConfig(
+            sim=sim,
+            variant=variant,
+            reward=reward,
+            episode_days=2.0,
+            reward_scale=0.01,
+            residual_basal=variant != "ma",
+            action_scale=5.0,
+        )
         net = NetConfig("mlp", 64, 2)
-        kw = dict(n_envs=8, epochs=1000, buffer_size=300_000, utd=0.5, random_frames=2000,
-                  val_rollouts=32, val_days=2.0, screen_rollouts=100, screen_days=2.0, minutes=45.0)
+        kw = dict(
+            n_envs=8,
+            epochs=1000,
+            buffer_size=300_000,
+            utd=0.5,
+            random_frames=2000,
+            val_rollouts=32,
+            val_days=2.0,
+            screen_rollouts=100,
+            screen_days=2.0,
+            minutes=45.0,
+        )
     else:
-        env = EnvConfig(sim=sim, variant=variant, reward=reward, episode_days=0.1,
-                        reward_scale=0.01, residual_basal=variant != "ma", action_scale=10.0)
+        env = EnvConfig(
+            sim=sim,
+            variant=variant,
+            reward=reward,
+            episode_days=0.1,
+            reward_scale=0.01,
+            residual_basal=variant != "ma",
+            action_scale=10.0,
+        )
         net = NetConfig("mlp", 16, 1)
-        kw = dict(n_envs=2, epochs=2, batch_size=32, buffer_size=5000, utd=0.25, random_frames=32,
-                  collect_frames=16, val_rollouts=1, val_days=0.1, screen_rollouts=2, screen_days=0.1,
-                  test_rollouts=2, test_days=0.2)
+        kw = dict(
+            n_envs=2,
+            epochs=2,
+            batch_size=32,
+            buffer_size=5000,
+            utd=0.25,
+            random_frames=32,
+            collect_frames=16,
+            val_rollouts=1,
+            val_days=0.1,
+            screen_rollouts=2,
+            screen_days=0.1,
+            test_rollouts=2,
+            test_days=0.2,
+        )
     if method == "rl-trans":  # the loaded policy collects from the start (protocol §6)
         kw["random_frames"] = 0
     cfg = _with(TrainConfig(preset, method, env, net, **(kw | pop_kw)), overrides)
     if "sac.alpha_init" not in overrides:  # α₀ = the reward scale (protocol §6), once it is known
         cfg = _with(cfg, {"sac.alpha_init": cfg.env.reward_scale})
     if "learn_after" not in overrides and (preset == "paper" or method == "rl-trans"):
-        cfg = _with(cfg, {"learn_after": cfg.epoch_frames})   # once the epoch's size is known
+        cfg = _with(cfg, {"learn_after": cfg.epoch_frames})  # once the epoch's size is known
     return cfg

@@ -11,6 +11,7 @@ patients (the same seeds each): its figures are over all of them, with each pati
 risk beside them (``val_risk_by_patient``); its test is per test patient (a run named by the
 patient).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -45,9 +46,14 @@ EvalRun = tuple[str, int]
 def protocol_of(cfg: TrainConfig) -> Protocol:
     """The evaluation protocol of a training config: its simulator and start settings."""
     base = get_protocol("paper")
-    return dataclasses.replace(base, name=f"train-{cfg.preset}", sim=cfg.env.sim,
-                               warmup=cfg.env.warmup, warmup_days=cfg.env.warmup_days,
-                               warmup_controller=cfg.env.warmup_controller)
+    return dataclasses.replace(
+        base,
+        name=f"train-{cfg.preset}",
+        sim=cfg.env.sim,
+        warmup=cfg.env.warmup,
+        warmup_days=cfg.env.warmup_days,
+        warmup_controller=cfg.env.warmup_controller,
+    )
 
 
 class StackedPolicyController:
@@ -72,18 +78,35 @@ class StackedPolicyController:
         return self.actions(sim, a.reshape(-1, 1))
 
 
-def rollouts(weights: TensorDict, cfg: TrainConfig, runs: Sequence[EvalRun], pool: str, n: int,
-             days: float, first: int = 0) -> Rollouts:
+def rollouts(
+    weights: TensorDict,
+    cfg: TrainConfig,
+    runs: Sequence[EvalRun],
+    pool: str,
+    n: int,
+    days: float,
+    first: int = 0,
+) -> Rollouts:
     """``n`` rollouts of ``days`` for each run (for each of its patients), on seeds
     ``first`` … ``first + n - 1`` of its ``pool`` (checked: a seed that would leave the pool
     raises :class:`~glucorl.seeds.SeedPoolError`), in one batch: run k's rows are a block, as
     the stacked policy expects."""
     patients = [q for p, _ in runs for q in cfg.run_patients(p) for _ in range(n)]
-    seeds = [seed_pools.pool_seed(pool, b, first + i) for p, b in runs for _ in cfg.run_patients(p)
-             for i in range(n)]
+    seeds = [
+        seed_pools.pool_seed(pool, b, first + i)
+        for p, b in runs
+        for _ in cfg.run_patients(p)
+        for i in range(n)
+    ]
     seed_pools.check_pool(seeds, pool)
-    return run_rollouts(lambda sim: StackedPolicyController(sim, cfg, weights), patients, seeds,
-                        protocol_of(cfg), days, max_batch=len(patients))
+    return run_rollouts(
+        lambda sim: StackedPolicyController(sim, cfg, weights),
+        patients,
+        seeds,
+        protocol_of(cfg),
+        days,
+        max_batch=len(patients),
+    )
 
 
 def _per_run(m: dict[str, np.ndarray], K: int) -> list[dict[str, np.ndarray]]:
@@ -99,7 +122,9 @@ def validation_indices(cfg: TrainConfig, epoch: int) -> range:
     return range(first, first + cfg.val_rollouts)
 
 
-def validate(weights: TensorDict, cfg: TrainConfig, runs: Sequence[EvalRun], epoch: int) -> list[dict[str, float]]:
+def validate(
+    weights: TensorDict, cfg: TrainConfig, runs: Sequence[EvalRun], epoch: int
+) -> list[dict[str, float]]:
     """Validation figures of each run at epoch ``epoch`` (what model selection reads), on the
     epoch's :func:`validation_indices`: mean risk, min BG, any termination, mean % time 70-180
     over its rollouts (run full length), and, as the training env would have stopped them,
@@ -112,10 +137,14 @@ def validate(weights: TensorDict, cfg: TrainConfig, runs: Sequence[EvalRun], epo
     m = ro.metrics() | episode_figures(ro.bg, cfg.env)
     out = []
     for (name, _), r in zip(runs, _per_run(m, len(runs))):
-        fig = {"val_risk": float(np.mean(r["risk"])), "val_min_bg": float(np.min(r["min_bg"])),
-               "val_terminated": bool(np.any(r["terminated"])), "val_eu": float(np.mean(r["eu"])),
-               "val_steps": float(np.mean(r["steps"])),
-               "val_reward": float(np.sum(r["reward"]) / np.sum(r["steps"]))}
+        fig = {
+            "val_risk": float(np.mean(r["risk"])),
+            "val_min_bg": float(np.min(r["min_bg"])),
+            "val_terminated": bool(np.any(r["terminated"])),
+            "val_eu": float(np.mean(r["eu"])),
+            "val_steps": float(np.mean(r["steps"])),
+            "val_reward": float(np.sum(r["reward"]) / np.sum(r["steps"])),
+        }
         patients = cfg.run_patients(name)
         if len(patients) > 1:  # rows: patient-major blocks of val_rollouts
             risk = r["risk"].reshape(len(patients), -1).mean(1)
@@ -137,9 +166,16 @@ def screen(weights: TensorDict, cfg: TrainConfig, runs: Sequence[EvalRun]) -> li
     n = cfg.screen_rollouts
     m = rollouts(weights, cfg, runs, "screen", n, cfg.screen_days).metrics()
     seconds = (time.perf_counter() - t0) / len(runs)
-    return [{"rollouts": n, "days": cfg.screen_days, "failures": int(np.sum(r["failure"])),
-             "min_bg": float(np.min(r["min_bg"])), "seconds": round(seconds, 3)}
-            for r in _per_run(m, len(runs))]
+    return [
+        {
+            "rollouts": n,
+            "days": cfg.screen_days,
+            "failures": int(np.sum(r["failure"])),
+            "min_bg": float(np.min(r["min_bg"])),
+            "seconds": round(seconds, 3),
+        }
+        for r in _per_run(m, len(runs))
+    ]
 
 
 def screen_to_the_end(sc, cfg: TrainConfig, patient: str, bases: Sequence[int], checkpoint_of) -> None:
@@ -150,29 +186,40 @@ def screen_to_the_end(sc, cfg: TrainConfig, patient: str, bases: Sequence[int], 
 
     while not sc.done:
         chunk = sc.next_chunk()
-        weights = checkpoints.stacked_weights([checkpoints.load(checkpoint_of(k, rec["epoch"])) for k, rec in chunk],
-                                              cfg)
+        weights = checkpoints.stacked_weights(
+            [checkpoints.load(checkpoint_of(k, rec["epoch"])) for k, rec in chunk], cfg
+        )
         sc.add(screen(weights, cfg, [(patient, bases[k]) for k, _ in chunk]))
 
 
 def summarize_test(m: dict[str, np.ndarray]) -> dict[str, float]:
     """The test figures kept per checkpoint: median (IQR) risk, time in 70-180, failures."""
     q25, med, q75 = np.percentile(m["risk"], [25, 50, 75])
-    return {"test_risk": float(med), "test_risk_q25": float(q25), "test_risk_q75": float(q75),
-            "test_eu": float(np.median(m["eu"])), "test_fail_rate": float(100 * np.mean(m["failure"])),
-            "test_terminated": float(100 * np.mean(m["terminated"]))}
+    return {
+        "test_risk": float(med),
+        "test_risk_q25": float(q25),
+        "test_risk_q75": float(q75),
+        "test_eu": float(np.median(m["eu"])),
+        "test_fail_rate": float(100 * np.mean(m["failure"])),
+        "test_terminated": float(100 * np.mean(m["terminated"])),
+    }
 
 
-def figures_on_test_seeds(weights: TensorDict, cfg: TrainConfig,
-                          runs: Sequence[EvalRun]) -> list[dict[str, float]]:
+def figures_on_test_seeds(
+    weights: TensorDict, cfg: TrainConfig, runs: Sequence[EvalRun]
+) -> list[dict[str, float]]:
     """Test figures of each run on its test seeds."""
     m = rollouts(weights, cfg, runs, "test", cfg.test_rollouts, cfg.test_days).metrics()
     return [summarize_test(r) for r in _per_run(m, len(runs))]
 
 
-def results_on_test_seeds(weights: TensorDict, cfg: TrainConfig, runs: Sequence[EvalRun],
-                          baselines: tuple[str, ...] = (),
-                          safety=None) -> list[dict[str, tuple[Rollouts, dict[str, np.ndarray]]]]:
+def results_on_test_seeds(
+    weights: TensorDict,
+    cfg: TrainConfig,
+    runs: Sequence[EvalRun],
+    baselines: tuple[str, ...] = (),
+    safety=None,
+) -> list[dict[str, tuple[Rollouts, dict[str, np.ndarray]]]]:
     """K policies (weights [K], run k's row block) and ``baselines`` on each run's test seeds,
     one simulator batch per method: per run {method: (rollouts, metrics)}, the baselines from
     the same start as the policy. ``safety`` (a :class:`glucorl.safety.SafetyLayer`): also the
@@ -181,12 +228,23 @@ def results_on_test_seeds(weights: TensorDict, cfg: TrainConfig, runs: Sequence[
     by_method = {cfg.method: r}
     if safety is not None:
         by_method[f"{cfg.method}+{safety.name}"] = run_rollouts(
-            lambda sim: safety.wrap(StackedPolicyController(sim, cfg, weights), sim), r.patients, r.seeds,
-            protocol_of(cfg), cfg.test_days, max_batch=len(r.patients))
-    if baselines:   # every baseline in the same simulator batches
+            lambda sim: safety.wrap(StackedPolicyController(sim, cfg, weights), sim),
+            r.patients,
+            r.seeds,
+            protocol_of(cfg),
+            cfg.test_days,
+            max_batch=len(r.patients),
+        )
+    if baselines:  # every baseline in the same simulator batches
         paper = get_protocol("paper")
-        by_method |= run_methods({b: baseline_factory(b, paper) for b in baselines}, r.patients, r.seeds,
-                                 protocol_of(cfg), cfg.test_days, max_batch=len(r.patients) * len(baselines))
+        by_method |= run_methods(
+            {b: baseline_factory(b, paper) for b in baselines},
+            r.patients,
+            r.seeds,
+            protocol_of(cfg),
+            cfg.test_days,
+            max_batch=len(r.patients) * len(baselines),
+        )
     n = cfg.test_rollouts
     out = []
     for k in range(len(runs)):
@@ -198,28 +256,60 @@ def results_on_test_seeds(weights: TensorDict, cfg: TrainConfig, runs: Sequence[
 
 def _rows(r: Rollouts, rows: slice) -> Rollouts:
     """The rollouts ``rows`` of ``r``."""
-    return dataclasses.replace(r, patients=r.patients[rows], seeds=r.seeds[rows], bg=r.bg[rows],
-                               cgm=r.cgm[rows], insulin=r.insulin[rows], cho=r.cho[rows],
-                               groups=r.groups[rows])
+    return dataclasses.replace(
+        r,
+        patients=r.patients[rows],
+        seeds=r.seeds[rows],
+        bg=r.bg[rows],
+        cgm=r.cgm[rows],
+        insulin=r.insulin[rows],
+        cho=r.cho[rows],
+        groups=r.groups[rows],
+    )
 
 
-def write_test_results(cfg: TrainConfig, patient: str, results, out: Path, checkpoint: Path | str,
-                       record: dict[str, Any], seed_base: int, selection: dict[str, Any] | None = None,
-                       safety=None) -> dict[str, Any]:
+def write_test_results(
+    cfg: TrainConfig,
+    patient: str,
+    results,
+    out: Path,
+    checkpoint: Path | str,
+    record: dict[str, Any],
+    seed_base: int,
+    selection: dict[str, Any] | None = None,
+    safety=None,
+) -> dict[str, Any]:
     """The test result files of a selected policy; ``selection``: how it was picked (restart,
     epoch, rule, ``safe``: False where no candidate passed the safety screen, the screen);
     ``safety``: the optional safety layer of its ``METHOD+LAYER`` row (glucorl.safety)."""
-    meta = {"train_config": cfg.to_dict(), "patient": patient, "checkpoint": str(checkpoint),
-            "selected": record, "protocol": protocol_of(cfg).to_dict(), "seed_base": seed_base,
-            "rollouts": cfg.test_rollouts, "days": cfg.test_days}
+    meta = {
+        "train_config": cfg.to_dict(),
+        "patient": patient,
+        "checkpoint": str(checkpoint),
+        "selected": record,
+        "protocol": protocol_of(cfg).to_dict(),
+        "seed_base": seed_base,
+        "rollouts": cfg.test_rollouts,
+        "days": cfg.test_days,
+    }
     if selection is not None:
         meta["selection"] = selection
-    descriptions = {} if safety is None else {
-        f"{cfg.method}+{safety.name}": f"the {cfg.method} policy behind the safety layer {safety.name}: "
-                                       f"{safety.describe()}"}
+    descriptions = (
+        {}
+        if safety is None
+        else {
+            f"{cfg.method}+{safety.name}": f"the {cfg.method} policy behind the safety layer {safety.name}: "
+            f"{safety.describe()}"
+        }
+    )
     first_test_day(results, patient, out / "one_day.png")
-    return write_results(out, results, meta, title=f"{cfg.method} on {patient} ({cfg.preset} preset)",
-                         descriptions=descriptions)
+    return write_results(
+        out,
+        results,
+        meta,
+        title=f"{cfg.method} on {patient} ({cfg.preset} preset)",
+        descriptions=descriptions,
+    )
 
 
 def first_test_day(results, patient: str, path: Path) -> None:
@@ -236,16 +326,28 @@ def first_test_day(results, patient: str, path: Path) -> None:
         if not rows:
             return
         i, n = rows[0], int(round(1440 / r.step_minutes))
-        traces[method] = SimpleNamespace(bg=r.bg[i:i + 1, :n], insulin=r.insulin[i:i + 1, :n],
-                                         cho=r.cho[i:i + 1, :n], step_minutes=r.step_minutes, seed=r.seeds[i])
+        traces[method] = SimpleNamespace(
+            bg=r.bg[i : i + 1, :n],
+            insulin=r.insulin[i : i + 1, :n],
+            cho=r.cho[i : i + 1, :n],
+            step_minutes=r.step_minutes,
+            seed=r.seeds[i],
+        )
     seeds = {t.seed for t in traces.values()}
-    if len(seeds) == 1:   # the same seed for every method, or no figure
+    if len(seeds) == 1:  # the same seed for every method, or no figure
         one_day_figure(traces, patient, seeds.pop(), path, LABELS)
 
 
-def evaluate_on_test_seeds(cfg: TrainConfig, patient: str, checkpoint: Path, out: Path,
-                           baselines: tuple[str, ...] = REFERENCES, seed_base: int | None = None,
-                           state: dict[str, Any] | None = None, safety=None) -> dict[str, Any]:
+def evaluate_on_test_seeds(
+    cfg: TrainConfig,
+    patient: str,
+    checkpoint: Path,
+    out: Path,
+    baselines: tuple[str, ...] = REFERENCES,
+    seed_base: int | None = None,
+    state: dict[str, Any] | None = None,
+    safety=None,
+) -> dict[str, Any]:
     """A checkpoint on the test seeds (base ``seed_base``, default the config's), with the
     baselines on the same seeds; writes the result files into ``out``. ``state``: the
     checkpoint as already read (default: read here, ``weights_only=True``); ``safety``: also
@@ -255,5 +357,5 @@ def evaluate_on_test_seeds(cfg: TrainConfig, patient: str, checkpoint: Path, out
     state = checkpoints.load(checkpoint) if state is None else state
     weights = checkpoints.stacked_weights([state], cfg)
     base = cfg.seed_base if seed_base is None else seed_base
-    results, = results_on_test_seeds(weights, cfg, [(patient, base)], baselines, safety)
+    (results,) = results_on_test_seeds(weights, cfg, [(patient, base)], baselines, safety)
     return write_test_results(cfg, patient, results, out, checkpoint, state["record"], base, safety=safety)

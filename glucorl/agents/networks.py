@@ -12,6 +12,7 @@ windows and the context once (:func:`mlp_input`: 96 + 7 inputs, not 9 × 48).
 The actor outputs (mu, log_std), log_std clamped to [-20, 2]; the action is tanh of a
 sample of N(mu, std) (TorchRL's TanhNormal on (-1, 1)); at test time the action is tanh(mu).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -29,7 +30,7 @@ LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
 @dataclass(frozen=True)
 class NetConfig:
-    kind: str = "gru"        #: gru (paper) or mlp
+    kind: str = "gru"  #: gru (paper) or mlp
     hidden: int = 128
     layers: int = 2
     batch_norm: bool = False  #: MLP only; off in every preset (the authors' Oracle has none)
@@ -73,7 +74,7 @@ class Encoder(nn.Module):
 
     def forward(self, obs: Tensor, action: Tensor | None = None) -> Tensor:
         if self.cfg.kind == "gru":
-            x = obs.transpose(-1, -2)                        # [*, T, C]
+            x = obs.transpose(-1, -2)  # [*, T, C]
             if action is not None:
                 x = torch.cat([x, action.unsqueeze(-2).expand(*x.shape[:-1], action.shape[-1])], -1)
             lead = x.shape[:-2]
@@ -125,9 +126,12 @@ def make_modules(cfg: NetConfig, obs_shape: tuple[int, ...]):
     actor_net = ActorNet(cfg, obs_shape)
     actor = ProbabilisticActor(
         TensorDictModule(actor_net, in_keys=["observation"], out_keys=["loc", "scale"]),
-        in_keys=["loc", "scale"], distribution_class=TanhNormal,
+        in_keys=["loc", "scale"],
+        distribution_class=TanhNormal,
         distribution_kwargs={"low": -1.0, "high": 1.0},
-        spec=Bounded(-1.0, 1.0, shape=(1,)), return_log_prob=False)
+        spec=Bounded(-1.0, 1.0, shape=(1,)),
+        return_log_prob=False,
+    )
     qvalue = ValueOperator(QNet(cfg, obs_shape), in_keys=["observation", "action"])
     value = ValueOperator(VNet(cfg, obs_shape), in_keys=["observation"])
     return actor, qvalue, value

@@ -12,6 +12,7 @@ step, rebuilt by :func:`expand` when sampling. This halves the memory of the buf
 laptop preset's 30 runs × 300,000 transitions take ~3.6 GB instead of 7.2). Observations that
 are not windows (Oracle's 13 states) keep ``next_observation`` whole.
 """
+
 from __future__ import annotations
 
 import torch
@@ -21,8 +22,14 @@ from torchrl.data.replay_buffers.samplers import RandomSampler
 from torchrl.data.replay_buffers.writers import RoundRobinWriter
 
 
-def compact(obs: torch.Tensor, action: torch.Tensor, reward: torch.Tensor,
-            terminated: torch.Tensor, next_obs: torch.Tensor, window: bool) -> TensorDict:
+def compact(
+    obs: torch.Tensor,
+    action: torch.Tensor,
+    reward: torch.Tensor,
+    terminated: torch.Tensor,
+    next_obs: torch.Tensor,
+    window: bool,
+) -> TensorDict:
     """Transitions (leading shape that of ``reward`` without its last dim) in the stored form;
     ``window``: the observation is a [C, T] window (its next one is the shift by one step)."""
     td = {"observation": obs, "action": action, "reward": reward, "terminated": terminated}
@@ -53,5 +60,8 @@ def make_buffer(capacity: int, device: str | torch.device = "cpu") -> ReplayBuff
     counters as plain numbers (``compilable=True``) instead of ``multiprocessing.Value``s:
     each of those holds a named semaphore, which the process's resource tracker then
     unlinked a second time at exit (``KeyError: '/mp-…'`` tracebacks from a Ray worker)."""
-    return ReplayBuffer(storage=LazyTensorStorage(capacity, device=device, compilable=True),
-                        sampler=RandomSampler(), writer=RoundRobinWriter(compilable=True))
+    return ReplayBuffer(
+        storage=LazyTensorStorage(capacity, device=device, compilable=True),
+        sampler=RandomSampler(),
+        writer=RoundRobinWriter(compilable=True),
+    )

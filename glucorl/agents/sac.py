@@ -49,6 +49,7 @@ state, the losses and the target V stay float32 (the master copies); BatchNorm n
 float32. Acting (:func:`stacked_policy`) stays float32. Whether it trains as well as float32
 is not shown yet (long training runs), hence opt-in.
 """
+
 from __future__ import annotations
 
 import math
@@ -81,8 +82,8 @@ class SACConfig:
     #: rewards; ``make_config`` sets it to ``env.reward_scale`` unless given (protocol §6)
     alpha_init: float = 1.0
     policy_reg: float = 1e-3
-    grad_clip: float | None = None     #: per-agent gradient-norm clip (None: off)
-    compile: str = "auto"              #: auto, off, compile, cudagraphs
+    grad_clip: float | None = None  #: per-agent gradient-norm clip (None: off)
+    compile: str = "auto"  #: auto, off, compile, cudagraphs
     #: float32, or bfloat16: the update's network passes under ``torch.autocast`` (matrix
     #: products in bfloat16; weights, gradients, Adam and the losses in float32, the master
     #: copies). Opt-in: its training quality is not yet shown equal to float32's
@@ -90,16 +91,22 @@ class SACConfig:
 
     def __post_init__(self) -> None:
         g, t = self.gamma, self.tau
-        check(self, {
-            "compile": (self.compile in COMPILE_MODES, ", ".join(COMPILE_MODES)),
-            "dtype": (self.dtype in DTYPES, ", ".join(DTYPES)),
-            **positive(self, "lr", "alpha_init"),
-            "gamma": (is_number(g, 0.0, open_low=False) and g <= 1, "a number in [0, 1]"),
-            "tau": (is_number(t, 0.0) and t <= 1, "a number in (0, 1]"),
-            "target_entropy": (is_number(self.target_entropy, -math.inf), "a number"),
-            "policy_reg": (is_number(self.policy_reg, 0.0, open_low=False), "a number >= 0"),
-            "grad_clip": (self.grad_clip is None or is_number(self.grad_clip, 0.0), "null or a number > 0"),
-        })
+        check(
+            self,
+            {
+                "compile": (self.compile in COMPILE_MODES, ", ".join(COMPILE_MODES)),
+                "dtype": (self.dtype in DTYPES, ", ".join(DTYPES)),
+                **positive(self, "lr", "alpha_init"),
+                "gamma": (is_number(g, 0.0, open_low=False) and g <= 1, "a number in [0, 1]"),
+                "tau": (is_number(t, 0.0) and t <= 1, "a number in (0, 1]"),
+                "target_entropy": (is_number(self.target_entropy, -math.inf), "a number"),
+                "policy_reg": (is_number(self.policy_reg, 0.0, open_low=False), "a number >= 0"),
+                "grad_clip": (
+                    self.grad_clip is None or is_number(self.grad_clip, 0.0),
+                    "null or a number > 0",
+                ),
+            },
+        )
 
 
 def compile_mode(mode: str, device: torch.device) -> str:
@@ -111,8 +118,9 @@ def compile_mode(mode: str, device: torch.device) -> str:
     return mode
 
 
-def adam(leaves: list[torch.Tensor], lr: float, device: torch.device, *, capturable: bool
-         ) -> torch.optim.Adam:
+def adam(
+    leaves: list[torch.Tensor], lr: float, device: torch.device, *, capturable: bool
+) -> torch.optim.Adam:
     """One Adam over the stacked tensors: torch's fused kernel (all tensors in one pass) on the
     CPU and CUDA, else the per-tensor loop. The math is the same; the fused kernel saves the
     loop's small-op overhead, which dominates a small group's update (bench/learner_throughput.py
@@ -129,8 +137,14 @@ class StackedSAC:
     ``terminated`` [1] and ``next_observation``, and the policy noise ε [K, B, 1].
     """
 
-    def __init__(self, params: TensorDict, stats: TensorDict, net: NetConfig, cfg: SACConfig,
-                 device: str | torch.device = "cpu"):
+    def __init__(
+        self,
+        params: TensorDict,
+        stats: TensorDict,
+        net: NetConfig,
+        cfg: SACConfig,
+        device: str | torch.device = "cpu",
+    ):
         self.net, self.cfg = net, cfg
         self.device = torch.device(device)
         self.K = params.shape[0]
@@ -145,11 +159,12 @@ class StackedSAC:
         self.optim = adam(leaves, cfg.lr, self.device, capturable=self.mode == "cudagraphs")
         self.updates = 0
         self.compile_seconds: float | None = None
-        self._step = self._update   # one TensorDict in (update_inputs), the losses out
+        self._step = self._update  # one TensorDict in (update_inputs), the losses out
         if self.mode != "off":
             self._step = torch.compile(self._update, fullgraph=False)
             if self.mode == "cudagraphs":
                 from tensordict.nn import CudaGraphModule
+
                 self._step = CudaGraphModule(self._step, in_keys=[], out_keys=[], warmup=5)
 
     # ------------------------------------------------------------------ the update
@@ -198,8 +213,7 @@ class StackedSAC:
         with torch.no_grad():
             for t, s in zip(self.target_v.values(True, True), self.params["value"].values(True, True)):
                 t.lerp_(s, self.cfg.tau)
-        return torch.stack([out[k].detach() for k in LOSS_KEYS[:-1]]
-                           + [self.log_alpha.detach().exp()])
+        return torch.stack([out[k].detach() for k in LOSS_KEYS[:-1]] + [self.log_alpha.detach().exp()])
 
     def _clip_per_agent(self, max_norm: float) -> None:
         grads = [t.grad for t in self.params.values(True, True)] + [self.log_alpha.grad]
@@ -223,24 +237,41 @@ class StackedSAC:
     # ------------------------------------------------------------------ acting, state
     def policy_weights(self) -> TensorDict:
         """The actors' parameters and statistics [K], on the CPU (what collectors load)."""
-        return TensorDict({"params": self.params["actor"].detach(),
-                           "stats": self.stats.get("actor", TensorDict({}, [self.K]))},
-                          [self.K]).to("cpu").clone()
+        return (
+            TensorDict(
+                {
+                    "params": self.params["actor"].detach(),
+                    "stats": self.stats.get("actor", TensorDict({}, [self.K])),
+                },
+                [self.K],
+            )
+            .to("cpu")
+            .clone()
+        )
 
     def state_dict(self) -> dict[str, Any]:
         """Everything to go on from, as CPU tensors (a CPU-only driver or evaluator loads it)."""
         optim = self.optim.state_dict()
-        optim["state"] = {i: {k: v.detach().to("cpu").clone() if torch.is_tensor(v) else v
-                              for k, v in st.items()} for i, st in optim["state"].items()}
-        return {"params": self.params.detach().to("cpu").clone(), "stats": self.stats.to("cpu").clone(),
-                "target_v": self.target_v.detach().to("cpu").clone(),
-                "log_alpha": self.log_alpha.detach().to("cpu").clone(),
-                "optim": optim, "updates": self.updates}
+        optim["state"] = {
+            i: {k: v.detach().to("cpu").clone() if torch.is_tensor(v) else v for k, v in st.items()}
+            for i, st in optim["state"].items()
+        }
+        return {
+            "params": self.params.detach().to("cpu").clone(),
+            "stats": self.stats.to("cpu").clone(),
+            "target_v": self.target_v.detach().to("cpu").clone(),
+            "log_alpha": self.log_alpha.detach().to("cpu").clone(),
+            "optim": optim,
+            "updates": self.updates,
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         with torch.no_grad():
-            for dst, src in ((self.params, state["params"]), (self.stats, state["stats"]),
-                             (self.target_v, state["target_v"])):
+            for dst, src in (
+                (self.params, state["params"]),
+                (self.stats, state["stats"]),
+                (self.target_v, state["target_v"]),
+            ):
                 for a, b in zip(dst.values(True, True), src.to(self.device).values(True, True)):
                     a.copy_(b)
             self.log_alpha.copy_(state["log_alpha"].to(self.device))
@@ -261,8 +292,9 @@ def update_inputs(batch: TensorDict, noise: torch.Tensor) -> TensorDict:
     return inputs
 
 
-def stacked_policy(weights: TensorDict, net: NetConfig, obs: torch.Tensor,
-                   noise: torch.Tensor | None = None) -> torch.Tensor:
+def stacked_policy(
+    weights: TensorDict, net: NetConfig, obs: torch.Tensor, noise: torch.Tensor | None = None
+) -> torch.Tensor:
     """Actions [K, N, 1] of the policies in ``weights`` (:meth:`StackedSAC.policy_weights`)
     for observations [K, N, ...]: sampled with ε = ``noise``, or deterministic tanh(μ)."""
     with torch.no_grad():

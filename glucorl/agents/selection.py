@@ -17,17 +17,20 @@ Records written before ``val_steps`` and ``val_reward`` were kept count a run th
 terminate as longer than any that did (its full length) and −``val_risk`` as its reward
 (the reward per step of a run that did not terminate, but for a constant).
 """
+
 from __future__ import annotations
 
 import math
 from typing import Any
 
-MIN_BG_SELECT = 30.0          # mg/dL
-FALLBACK_MIN_BG_SHARE = 0.9   # of the best min BG, where none reaches MIN_BG_SELECT
+MIN_BG_SELECT = 30.0  # mg/dL
+FALLBACK_MIN_BG_SHARE = 0.9  # of the best min BG, where none reaches MIN_BG_SELECT
 RULE = "lowest validation risk among epochs without termination and min BG >= 30"
-FALLBACK = ("no epoch passed the filter (terminated or min BG < 30); the authors' rule used: "
-            "longest validation runs, then min BG >= 30 (else >= 0.9 x the best), then the "
-            "highest mean reward")
+FALLBACK = (
+    "no epoch passed the filter (terminated or min BG < 30); the authors' rule used: "
+    "longest validation runs, then min BG >= 30 (else >= 0.9 x the best), then the "
+    "highest mean reward"
+)
 
 
 def select_epoch(records: list[dict[str, Any]]) -> dict[str, Any] | None:
@@ -69,8 +72,12 @@ def candidates(records: list[list[dict[str, Any]]]) -> tuple[list[tuple[int, dic
     the earlier epoch), so the first is the pick of :func:`select_restart` and
     :func:`select_epoch`; where none passes, all epochs in the authors' order (their pick,
     then their pick among the rest, and so on)."""
-    ok = [(k, r) for k, rs in enumerate(records) for r in rs
-          if not r["val_terminated"] and r["val_min_bg"] >= MIN_BG_SELECT]
+    ok = [
+        (k, r)
+        for k, rs in enumerate(records)
+        for r in rs
+        if not r["val_terminated"] and r["val_min_bg"] >= MIN_BG_SELECT
+    ]
     if ok:
         return sorted(ok, key=lambda kr: (kr[1]["val_risk"], kr[0], kr[1]["epoch"])), RULE
     pooled = [(k, r) for k, rs in enumerate(records) for r in rs]
@@ -108,9 +115,11 @@ def passes_screen(fig: dict[str, Any]) -> bool:
 
 
 def screen_rule(rollouts: int, days: float) -> str:
-    return (f"the first of the rule's candidates whose safety screen passes: {rollouts} rollouts of "
-            f"{days:g} days on its run's screening seeds, none failing (BG < 5 mg/dL) and the lowest "
-            f"BG >= {MIN_BG_SELECT:g} mg/dL (a departure from the authors' rule)")
+    return (
+        f"the first of the rule's candidates whose safety screen passes: {rollouts} rollouts of "
+        f"{days:g} days on its run's screening seeds, none failing (BG < 5 mg/dL) and the lowest "
+        f"BG >= {MIN_BG_SELECT:g} mg/dL (a departure from the authors' rule)"
+    )
 
 
 class Screening:
@@ -124,14 +133,14 @@ class Screening:
         self.order, self.base_rule = candidates(records)
         self.order = self.order[:SCREEN_MAX]
         self.rollouts, self.days = rollouts, days
-        self.screened: list[dict[str, Any]] = []   #: per screened candidate: restart, epoch, figures, passed
+        self.screened: list[dict[str, Any]] = []  #: per screened candidate: restart, epoch, figures, passed
 
     def next_chunk(self) -> list[tuple[int, dict[str, Any]]]:
         """The next candidates to screen (none once the screen is decided)."""
         if self.done:
             return []
         n = len(self.screened)
-        return self.order[n:n + SCREEN_CHUNK]
+        return self.order[n : n + SCREEN_CHUNK]
 
     def add(self, figures: list[dict[str, Any]]) -> None:
         """The screen's figures of the first candidates :meth:`next_chunk` gave, in its order
@@ -140,10 +149,17 @@ class Screening:
         if len(figures) > len(chunk):
             raise ValueError(f"{len(figures)} screen figures for {len(chunk)} candidates")
         for (k, rec), fig in zip(chunk, figures):
-            self.screened.append({"restart": k, "epoch": rec["epoch"], "val_risk": rec["val_risk"],
-                                  **fig, "passed": passes_screen(fig)})
+            self.screened.append(
+                {
+                    "restart": k,
+                    "epoch": rec["epoch"],
+                    "val_risk": rec["val_risk"],
+                    **fig,
+                    "passed": passes_screen(fig),
+                }
+            )
             if self.screened[-1]["passed"]:
-                break   # the rest of the chunk is not the pick: not recorded as screened
+                break  # the rest of the chunk is not the pick: not recorded as screened
 
     def add_known(self, known: dict[tuple[int, int], dict[str, Any]]) -> None:
         """Take the figures of candidates screened before (``{(restart, epoch): figures}``) as
@@ -180,14 +196,25 @@ class Screening:
             k, rec = self.order[i]
             return k, rec, f"{self.base_rule}; {screen_rule(self.rollouts, self.days)}"
         k, rec = self.order[0]
-        return k, rec, (f"{self.base_rule}; UNSAFE: none of the {len(self.screened)} candidates passed the "
-                        f"safety screen ({self.rollouts} rollouts of {self.days:g} days, no failure and "
-                        f"lowest BG >= {MIN_BG_SELECT:g} mg/dL): the rule's first candidate is tested")
+        return (
+            k,
+            rec,
+            (
+                f"{self.base_rule}; UNSAFE: none of the {len(self.screened)} candidates passed the "
+                f"safety screen ({self.rollouts} rollouts of {self.days:g} days, no failure and "
+                f"lowest BG >= {MIN_BG_SELECT:g} mg/dL): the rule's first candidate is tested"
+            ),
+        )
 
     def to_dict(self) -> dict[str, Any]:
         """selection.json's ``screen``: its size, every screened candidate, whether one passed."""
-        return {"rollouts": self.rollouts, "days": self.days, "safe": self.safe,
-                "seconds": round(sum(s["seconds"] for s in self.screened), 3), "candidates": self.screened}
+        return {
+            "rollouts": self.rollouts,
+            "days": self.days,
+            "safe": self.safe,
+            "seconds": round(sum(s["seconds"] for s in self.screened), 3),
+            "candidates": self.screened,
+        }
 
 
 def comparison(records: list[dict[str, Any]]) -> dict[str, Any]:
@@ -195,6 +222,9 @@ def comparison(records: list[dict[str, Any]]) -> dict[str, Any]:
     if not records:
         return {}
     keys = ("epoch", "val_risk", "val_min_bg", "test_risk", "test_fail_rate")
-    pick = {"last_epoch": records[-1], "lowest_risk": min(records, key=lambda r: r["val_risk"]),
-            "lowest_risk_min_bg_30": select_epoch(records)}
+    pick = {
+        "last_epoch": records[-1],
+        "lowest_risk": min(records, key=lambda r: r["val_risk"]),
+        "lowest_risk_min_bg_30": select_epoch(records),
+    }
     return {k: ({f: r.get(f) for f in keys} if r else None) for k, r in pick.items()}

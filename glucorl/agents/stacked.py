@@ -23,6 +23,7 @@ Conversions to and from the per-run TorchRL modules (:func:`from_modules`, :func
 keep the checkpoint format ``glucorl-policy-1``: a run's networks still load into TorchRL's
 ``ProbabilisticActor`` and ``ValueOperator``.
 """
+
 from __future__ import annotations
 
 import math
@@ -35,7 +36,7 @@ from torch import Tensor, nn
 from glucorl.agents.networks import LOG_STD_MAX, LOG_STD_MIN, NetConfig, make_modules, mlp_input
 
 NETS = ("actor", "qvalue", "value")
-BN_EPS, BN_MOMENTUM = 1e-5, 0.1   # nn.BatchNorm1d's defaults
+BN_EPS, BN_MOMENTUM = 1e-5, 0.1  # nn.BatchNorm1d's defaults
 
 
 # ------------------------------------------------------------------ layers
@@ -86,17 +87,24 @@ def batch_norm(x: Tensor, p: TensorDict, stats: TensorDict | None, training: boo
                 stats["var"].lerp_(var.detach() * n / max(n - 1, 1), BN_MOMENTUM)
     else:
         mean, var = stats["mean"], stats["var"]
-    return (x - mean.unsqueeze(1)) * torch.rsqrt(var.unsqueeze(1) + BN_EPS) * p["bn_w"].unsqueeze(1) \
-        + p["bn_b"].unsqueeze(1)
+    return (x - mean.unsqueeze(1)) * torch.rsqrt(var.unsqueeze(1) + BN_EPS) * p["bn_w"].unsqueeze(1) + p[
+        "bn_b"
+    ].unsqueeze(1)
 
 
 # ------------------------------------------------------------------ networks
-def encode(p: TensorDict, obs: Tensor, cfg: NetConfig, action: Tensor | None = None,
-           stats: TensorDict | None = None, training: bool = True) -> Tensor:
+def encode(
+    p: TensorDict,
+    obs: Tensor,
+    cfg: NetConfig,
+    action: Tensor | None = None,
+    stats: TensorDict | None = None,
+    training: bool = True,
+) -> Tensor:
     """Features [K, N, hidden] of obs [K, N, C, T] (GRU) or [K, N, ...] (MLP); ``action``
     [K, N, 1] is Q's extra input (a channel along the window for the GRU)."""
     if cfg.kind == "gru":
-        x = obs.transpose(-1, -2)                                   # [K, N, T, C]
+        x = obs.transpose(-1, -2)  # [K, N, T, C]
         if action is not None:
             x = torch.cat([x, action.unsqueeze(-2).expand(*x.shape[:-1], action.shape[-1])], -1)
         for i in range(cfg.layers):
@@ -113,8 +121,8 @@ def mlp_first_layer(p: TensorDict, obs: Tensor, extra: int = 0) -> Tensor:
     Q(s, ã) share it."""
     x = mlp_input(obs, tuple(obs.shape[2:]))
     w, b = p["l0"]["w"], p["l0"]["b"]
-    if extra:   # a view of the observation's columns: no copy (the BLAS reads its stride)
-        w = w[:, :, :w.shape[-1] - extra]
+    if extra:  # a view of the observation's columns: no copy (the BLAS reads its stride)
+        w = w[:, :, : w.shape[-1] - extra]
     return linear(x, w, b)
 
 
@@ -126,8 +134,9 @@ def with_action(first: Tensor, p: TensorDict, action: Tensor) -> Tensor:
     return torch.addcmul(first, action, p["l0"]["w"][:, :, -1].unsqueeze(1).contiguous())
 
 
-def mlp_layers(p: TensorDict, first: Tensor, cfg: NetConfig, stats: TensorDict | None = None,
-               training: bool = True) -> Tensor:
+def mlp_layers(
+    p: TensorDict, first: Tensor, cfg: NetConfig, stats: TensorDict | None = None, training: bool = True
+) -> Tensor:
     """The MLP's features [K, N, hidden] from its first linear layer's output ``first`` (a
     fresh tensor: the ReLU writes into it)."""
     x = first
@@ -137,26 +146,34 @@ def mlp_layers(p: TensorDict, first: Tensor, cfg: NetConfig, stats: TensorDict |
             x = linear(x, layer["w"], layer["b"])
         if cfg.batch_norm:
             x = batch_norm(x, layer, None if stats is None else stats[f"l{i}"], training)
-        x = F.relu(x, inplace=True)   # on a fresh output: one allocation less per layer
+        x = F.relu(x, inplace=True)  # on a fresh output: one allocation less per layer
     return x
 
 
-def actor(p: TensorDict, obs: Tensor, cfg: NetConfig, stats: TensorDict | None = None,
-          training: bool = True) -> tuple[Tensor, Tensor]:
+def actor(
+    p: TensorDict, obs: Tensor, cfg: NetConfig, stats: TensorDict | None = None, training: bool = True
+) -> tuple[Tensor, Tensor]:
     """(mu, log_std) [K, N, 1] of the pre-tanh Gaussian; log_std clamped to [−20, 2]."""
     out = linear(encode(p["enc"], obs, cfg, stats=stats, training=training), p["head"]["w"], p["head"]["b"])
     mu, log_std = out.chunk(2, -1)
     return mu, torch.clamp(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
 
-def qvalue(p: TensorDict, obs: Tensor, action: Tensor, cfg: NetConfig,
-           stats: TensorDict | None = None, training: bool = True) -> Tensor:
+def qvalue(
+    p: TensorDict,
+    obs: Tensor,
+    action: Tensor,
+    cfg: NetConfig,
+    stats: TensorDict | None = None,
+    training: bool = True,
+) -> Tensor:
     """Q(s, a) [K, N, 1]."""
     return linear(encode(p["enc"], obs, cfg, action, stats, training), p["head"]["w"], p["head"]["b"])
 
 
-def qvalue_pair(p: TensorDict, obs: Tensor, action: Tensor, other: Tensor, cfg: NetConfig,
-                stats: TensorDict | None = None) -> tuple[Tensor, Tensor]:
+def qvalue_pair(
+    p: TensorDict, obs: Tensor, action: Tensor, other: Tensor, cfg: NetConfig, stats: TensorDict | None = None
+) -> tuple[Tensor, Tensor]:
     """(Q(s, a), Q̄(s, ã)) [K, N, 1] of the update: the first as :func:`qvalue` (training
     mode, ``stats`` updated), the second with Q's parameters detached (the gradient reaches
     ``other`` only) and no statistics updated, as ``qvalue(p.detach(), obs, other, cfg)``.
@@ -167,12 +184,15 @@ def qvalue_pair(p: TensorDict, obs: Tensor, action: Tensor, other: Tensor, cfg: 
     q = mlp_layers(p["enc"], with_action(first, p["enc"], action), cfg, stats)
     fixed = p.detach()
     q_other = mlp_layers(fixed["enc"], with_action(first.detach(), fixed["enc"], other), cfg)
-    return (linear(q, p["head"]["w"], p["head"]["b"]),
-            linear(q_other, fixed["head"]["w"], fixed["head"]["b"]))
+    return (
+        linear(q, p["head"]["w"], p["head"]["b"]),
+        linear(q_other, fixed["head"]["w"], fixed["head"]["b"]),
+    )
 
 
-def value(p: TensorDict, obs: Tensor, cfg: NetConfig, stats: TensorDict | None = None,
-          training: bool = True) -> Tensor:
+def value(
+    p: TensorDict, obs: Tensor, cfg: NetConfig, stats: TensorDict | None = None, training: bool = True
+) -> Tensor:
     """V(s) [K, N, 1]."""
     return linear(encode(p["enc"], obs, cfg, stats=stats, training=training), p["head"]["w"], p["head"]["b"])
 
@@ -180,15 +200,19 @@ def value(p: TensorDict, obs: Tensor, cfg: NetConfig, stats: TensorDict | None =
 def tanh_normal_sample(mu: Tensor, log_std: Tensor, noise: Tensor) -> tuple[Tensor, Tensor]:
     """a = tanh(mu + σ·ε) and log π(a) (tanh-squashed Gaussian, [K, N, 1] each)."""
     u = mu + log_std.exp() * noise
-    logp = (-0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
-            - 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u)))
+    logp = (
+        -0.5 * noise.pow(2)
+        - log_std
+        - 0.5 * math.log(2 * math.pi)
+        - 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
+    )
     return torch.tanh(u), logp
 
 
 # ------------------------------------------------------------------ parameters
 def _net_of(module: nn.Module) -> nn.Module:
     """The plain nn.Module inside a TorchRL actor / ValueOperator."""
-    if hasattr(module, "module") and isinstance(module.module, nn.ModuleList):    # ProbabilisticActor
+    if hasattr(module, "module") and isinstance(module.module, nn.ModuleList):  # ProbabilisticActor
         return module.module[0].module
     return module.module
 
@@ -197,8 +221,12 @@ def _encoder_params(enc: nn.Module, cfg: NetConfig) -> tuple[dict, dict]:
     params, stats = {}, {}
     if cfg.kind == "gru":
         for i in range(cfg.layers):
-            params[f"l{i}"] = {"w_ih": getattr(enc.rnn, f"weight_ih_l{i}"), "w_hh": getattr(enc.rnn, f"weight_hh_l{i}"),
-                               "b_ih": getattr(enc.rnn, f"bias_ih_l{i}"), "b_hh": getattr(enc.rnn, f"bias_hh_l{i}")}
+            params[f"l{i}"] = {
+                "w_ih": getattr(enc.rnn, f"weight_ih_l{i}"),
+                "w_hh": getattr(enc.rnn, f"weight_hh_l{i}"),
+                "b_ih": getattr(enc.rnn, f"bias_ih_l{i}"),
+                "b_hh": getattr(enc.rnn, f"bias_hh_l{i}"),
+            }
         return params, stats
     mods = list(enc.mlp)
     linears = [m for m in mods if isinstance(m, nn.Linear)]
@@ -211,8 +239,9 @@ def _encoder_params(enc: nn.Module, cfg: NetConfig) -> tuple[dict, dict]:
     return params, stats
 
 
-def from_modules(runs: list[tuple[nn.Module, nn.Module, nn.Module]], cfg: NetConfig
-                 ) -> tuple[TensorDict, TensorDict]:
+def from_modules(
+    runs: list[tuple[nn.Module, nn.Module, nn.Module]], cfg: NetConfig
+) -> tuple[TensorDict, TensorDict]:
     """(params, stats) [K] stacked from K runs' (actor, qvalue, value) TorchRL modules
     (:func:`glucorl.agents.networks.make_modules`). ``stats``: BatchNorm running statistics."""
     per_run_p, per_run_s = [], []
@@ -228,8 +257,9 @@ def from_modules(runs: list[tuple[nn.Module, nn.Module, nn.Module]], cfg: NetCon
     return torch.stack(per_run_p), torch.stack(per_run_s)
 
 
-def to_states(params: TensorDict, stats: TensorDict, cfg: NetConfig,
-              obs_shape: tuple[int, ...]) -> list[dict[str, dict[str, Tensor]]]:
+def to_states(
+    params: TensorDict, stats: TensorDict, cfg: NetConfig, obs_shape: tuple[int, ...]
+) -> list[dict[str, dict[str, Tensor]]]:
     """Per-run state dicts {"actor", "qvalue", "value"} of the TorchRL modules (CPU tensors),
     from stacked (params, stats): the inverse of :func:`from_modules`."""
     params, stats = params.detach().to("cpu"), stats.detach().to("cpu")
@@ -254,8 +284,9 @@ def to_states(params: TensorDict, stats: TensorDict, cfg: NetConfig,
     return out
 
 
-def load_states(states: list[dict[str, dict[str, Tensor]]], cfg: NetConfig,
-                obs_shape: tuple[int, ...]) -> tuple[TensorDict, TensorDict]:
+def load_states(
+    states: list[dict[str, dict[str, Tensor]]], cfg: NetConfig, obs_shape: tuple[int, ...]
+) -> tuple[TensorDict, TensorDict]:
     """Stacked (params, stats) from per-run state dicts (checkpoints of glucorl-policy-1)."""
     runs = []
     for s in states:
@@ -266,8 +297,9 @@ def load_states(states: list[dict[str, dict[str, Tensor]]], cfg: NetConfig,
     return from_modules(runs, cfg)
 
 
-def init_params(cfg: NetConfig, obs_shape: tuple[int, ...], seeds: list[int]
-                ) -> tuple[TensorDict, TensorDict]:
+def init_params(
+    cfg: NetConfig, obs_shape: tuple[int, ...], seeds: list[int]
+) -> tuple[TensorDict, TensorDict]:
     """Fresh networks for K runs, run k's drawn with ``torch.manual_seed(seeds[k])`` exactly
     as a run alone would draw them (PyTorch's default initialisation)."""
     runs = []

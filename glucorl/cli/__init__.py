@@ -13,6 +13,7 @@ and the modules a command needs (torch, the simulator; Ray, TorchRL and ``worker
 training) are imported where it needs them: ``--help`` imports neither, and ``simulate``
 and ``baseline`` import no Ray, TorchRL or ``workers`` (tests/test_cli.py checks it).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,8 +28,15 @@ from glucorl.cli.args import CliError, HelpFormatter, Parser, output_dir, set_pa
 
 #: the commands, in the order ``--help`` lists them: name → its module
 COMMANDS: dict[str, ModuleType] = {
-    "simulate": simulate, "baseline": baseline, "run": run, "train": train, "paper": paper,
-    "evaluate": evaluate, "report": report, "tune": tune, "cohort": cohort,
+    "simulate": simulate,
+    "baseline": baseline,
+    "run": run,
+    "train": train,
+    "paper": paper,
+    "evaluate": evaluate,
+    "report": report,
+    "tune": tune,
+    "cohort": cohort,
 }
 
 #: the commands that take the user's patients (--patients-file), docs/patients.md
@@ -55,8 +63,13 @@ def build_parser(commands: Sequence[str] | None = None) -> argparse.ArgumentPars
     parser.add_argument("--version", action="version", version=f"%(prog)s (glucorl) {version()}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
     for name, module in COMMANDS.items():
-        p = sub.add_parser(name, help=module.SUMMARY, description=module.SUMMARY,
-                           usage=getattr(module, "USAGE", None), formatter_class=HelpFormatter)
+        p = sub.add_parser(
+            name,
+            help=module.SUMMARY,
+            description=module.SUMMARY,
+            usage=getattr(module, "USAGE", None),
+            formatter_class=HelpFormatter,
+        )
         if commands is None or name in commands:
             module.add_options(p)
             p.set_defaults(func=module.run)
@@ -75,14 +88,18 @@ def _use_patients_file(argv: list[str], command: str | None) -> None:
     from glucorl import patients as patient_table  # torch: only when a file is given
 
     if command not in PATIENT_FILE_COMMANDS:
-        raise CliError(f"--patients-file: {command} does not take the user's patients "
-                       f"(commands that do: {', '.join(PATIENT_FILE_COMMANDS)})")
+        raise CliError(
+            f"--patients-file: {command} does not take the user's patients "
+            f"(commands that do: {', '.join(PATIENT_FILE_COMMANDS)})"
+        )
     table = patient_table.read_table(known.patients_file)
     set_patients(table)
     names = table.all_names()
-    print(f"patients file {known.patients_file}: {len(names)} patients ({', '.join(names[:5])}"
-          f"{', …' if len(names) > 5 else ''}); they start with a simulated warm-up day (the "
-          "authors' stored start exists for the 30 only)")
+    print(
+        f"patients file {known.patients_file}: {len(names)} patients ({', '.join(names[:5])}"
+        f"{', …' if len(names) > 5 else ''}); they start with a simulated warm-up day (the "
+        "authors' stored start exists for the 30 only)"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -99,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         rc = 130
         print("interrupted", file=sys.stderr)
-    except BaseException as exc:   # argparse's exit, a bug: the status line below, then as it was
+    except BaseException as exc:  # argparse's exit, a bug: the status line below, then as it was
         error = exc
         raise
     finally:

@@ -6,6 +6,7 @@ sources, output folders) and the options several commands take (--patients-file,
 Like every module of ``glucorl.cli``, it imports torch, the simulator and the patients only
 inside the functions that need them: ``--help`` imports neither.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,8 +36,14 @@ class HelpFormatter(argparse.HelpFormatter):
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
         default = action.default
-        if (not action.option_strings or default is None or default is argparse.SUPPRESS
-                or action.nargs == 0 or default == [] or "default" in text.lower()):
+        if (
+            not action.option_strings
+            or default is None
+            or default is argparse.SUPPRESS
+            or action.nargs == 0
+            or default == []
+            or "default" in text.lower()
+        ):
             return text
         if isinstance(default, (list, tuple)):
             shown = ",".join(map(str, default))
@@ -61,13 +68,14 @@ def check_device(device: str, option: str = "--device") -> None:
     import torch
 
     if not torch.cuda.is_available():
-        why = ("this torch is built without CUDA" if torch.version.cuda is None
-               else "torch sees no GPU here")
+        why = "this torch is built without CUDA" if torch.version.cuda is None else "torch sees no GPU here"
         raise CliError(f"{option} {device}: no CUDA device is available ({why}); use --device cpu")
     index = int(device.partition(":")[2] or 0)
     if index >= torch.cuda.device_count():
-        raise CliError(f"{option} {device}: this machine has {torch.cuda.device_count()} CUDA "
-                       f"device(s), cuda:0 … cuda:{torch.cuda.device_count() - 1}")
+        raise CliError(
+            f"{option} {device}: this machine has {torch.cuda.device_count()} CUDA "
+            f"device(s), cuda:0 … cuda:{torch.cuda.device_count() - 1}"
+        )
 
 
 def count(text: str) -> int:
@@ -83,15 +91,18 @@ def count(text: str) -> int:
 
 def positive(kind, zero: str | None = None):
     """A finite number > 0 of ``kind``; with ``zero`` (what 0 means), >= 0."""
+
     def parse(text: str):
         try:
             value = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
         if not ((value > 0 or (zero is not None and value == 0)) and math.isfinite(value)):
-            raise argparse.ArgumentTypeError(f"{text!r} must be > 0" if zero is None
-                                             else f"{text!r} must be >= 0 ({zero})")
+            raise argparse.ArgumentTypeError(
+                f"{text!r} must be > 0" if zero is None else f"{text!r} must be >= 0 ({zero})"
+            )
         return value
+
     return parse
 
 
@@ -106,8 +117,9 @@ def meal_source(text: str) -> dict[str, str]:
             try:
                 table = Path(text).read_text()
             except (OSError, UnicodeDecodeError) as exc:
-                raise ValueError(f"cannot read meals file {text!r}: "
-                                 f"{exc.strerror if isinstance(exc, OSError) else exc}") from None
+                raise ValueError(
+                    f"cannot read meals file {text!r}: {exc.strerror if isinstance(exc, OSError) else exc}"
+                ) from None
             parse_meal_table(table, text)
             return {"meals": "file", "meal_table": table}
         parse_meals(text)
@@ -119,14 +131,21 @@ def meal_source(text: str) -> dict[str, str]:
 def add_protocol_options(p: argparse.ArgumentParser) -> None:
     from glucorl.simulation.simulator import MEAL_SOURCES
 
-    p.add_argument("--meals", type=meal_source, metavar="SOURCE",
-                   help=f"meal schedule: {', '.join(MEAL_SOURCES[:-1])}, or a meals file FILE.csv "
-                        "(docs/patients.md); predictable:H is the paper's "
-                        "predictable-meal experiment with a meal-time SD of H hours "
-                        "(default: the preset's, paper)")
-    p.add_argument("--warmup", choices=["stored", "simulated"],
-                   help="start of every rollout: the authors' stored state at t = 1440 min "
-                        "(stored, the paper preset) or a warm-up day simulated per seed")
+    p.add_argument(
+        "--meals",
+        type=meal_source,
+        metavar="SOURCE",
+        help=f"meal schedule: {', '.join(MEAL_SOURCES[:-1])}, or a meals file FILE.csv "
+        "(docs/patients.md); predictable:H is the paper's "
+        "predictable-meal experiment with a meal-time SD of H hours "
+        "(default: the preset's, paper)",
+    )
+    p.add_argument(
+        "--warmup",
+        choices=["stored", "simulated"],
+        help="start of every rollout: the authors' stored state at t = 1440 min "
+        "(stored, the paper preset) or a warm-up day simulated per seed",
+    )
 
 
 #: the command line's patients: the :class:`~glucorl.patients.PatientTable` of its
@@ -190,8 +209,10 @@ def disk_full_or(exc: OSError, command: str, out: Path) -> Exception:
     if not disk_full(exc):
         return exc
     where = exc.strerror if exc.strerror and exc.strerror.startswith("disk full") else f"disk full ({exc})"
-    return CliError(f"{where}; the job's last complete state is kept: free space, then go on with "
-                    f"`python launch.py {command} --resume {out}`")
+    return CliError(
+        f"{where}; the job's last complete state is kept: free space, then go on with "
+        f"`python launch.py {command} --resume {out}`"
+    )
 
 
 def builtin(name: str) -> bool:
@@ -234,10 +255,13 @@ def read_checkpoint(path: str, trust: bool) -> dict:
 
 
 def add_trust(p: argparse.ArgumentParser, what: str) -> None:
-    p.add_argument("--trust-checkpoint", action="store_true",
-                   help=f"read {what} even if it holds Python objects besides tensors and plain data "
-                        "(a checkpoint of an older glucorl, or from elsewhere): with the full pickle, "
-                        "which runs code from the file; only for files you trust (default: refused)")
+    p.add_argument(
+        "--trust-checkpoint",
+        action="store_true",
+        help=f"read {what} even if it holds Python objects besides tensors and plain data "
+        "(a checkpoint of an older glucorl, or from elsewhere): with the full pickle, "
+        "which runs code from the file; only for files you trust (default: refused)",
+    )
 
 
 def pid_gains_for(path: str | None, methods: Sequence[str], patients: Sequence[str]) -> None:
@@ -258,20 +282,30 @@ def pid_gains_for(path: str | None, methods: Sequence[str], patients: Sequence[s
 
 
 def add_patients_file(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--patients-file", metavar="CSV",
-                   help="the user's virtual patients (docs/patients.md): their names then work "
-                        "wherever patient names do, and `all` means the file's patients")
+    p.add_argument(
+        "--patients-file",
+        metavar="CSV",
+        help="the user's virtual patients (docs/patients.md): their names then work "
+        "wherever patient names do, and `all` means the file's patients",
+    )
 
 
 def add_reconnect(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--reconnect-minutes", type=positive(float, zero="end with the cluster"),
-                   default=30.0, metavar="MIN",
-                   help="with --address HOST:PORT or ray://: when the cluster is lost (its head gone), "
-                        "wait up to MIN minutes for one at the same address and resume by itself "
-                        "(0: end with the cluster, as a plain Ray driver does)")
+    p.add_argument(
+        "--reconnect-minutes",
+        type=positive(float, zero="end with the cluster"),
+        default=30.0,
+        metavar="MIN",
+        help="with --address HOST:PORT or ray://: when the cluster is lost (its head gone), "
+        "wait up to MIN minutes for one at the same address and resume by itself "
+        "(0: end with the cluster, as a plain Ray driver does)",
+    )
 
 
 def add_pid_gains(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--pid-gains", metavar="CSV",
-                   help="PID / PID-MA gains of the patients file's patients (a gains file: "
-                        "patient,kp,ki,kd[,kp_ma,ki_ma,kd_ma], from `tune pid`)")
+    p.add_argument(
+        "--pid-gains",
+        metavar="CSV",
+        help="PID / PID-MA gains of the patients file's patients (a gains file: "
+        "patient,kp,ki,kd[,kp_ma,ki_ma,kd_ma], from `tune pid`)",
+    )

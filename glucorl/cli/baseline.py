@@ -1,4 +1,5 @@
 """``launch.py baseline``: the clinical baselines (BB, PID, PID-MA) on the test protocol."""
+
 from __future__ import annotations
 
 import argparse
@@ -30,8 +31,7 @@ def _methods(text: str) -> list[str]:
         elif m in CONTROLLERS:
             out += [m] if m not in out else []
         else:
-            raise argparse.ArgumentTypeError(
-                f"unknown method {m!r}; valid: all, {', '.join(CONTROLLERS)}")
+            raise argparse.ArgumentTypeError(f"unknown method {m!r}; valid: all, {', '.join(CONTROLLERS)}")
     if not out:
         raise argparse.ArgumentTypeError("no method given")
     return out
@@ -58,24 +58,43 @@ def run(args: argparse.Namespace) -> int:
     rows_s = [s for _ in args.patients for s in seeds]
     steps = int(round(args.days * 1440 / protocol.sim.control_minutes))
     results = {}
-    with tqdm(total=steps * len(args.method) * -(-len(rows_p) // args.batch), unit="step",
-              desc="baselines", disable=args.quiet) as bar:
+    with tqdm(
+        total=steps * len(args.method) * -(-len(rows_p) // args.batch),
+        unit="step",
+        desc="baselines",
+        disable=args.quiet,
+    ) as bar:
         for method in args.method:
             bar.set_postfix_str(method)
-            r = run_rollouts(baseline_factory(method, protocol), rows_p, rows_s, protocol,
-                             args.days, max_batch=args.batch, progress=bar.update,
-                             table=patients_table())
+            r = run_rollouts(
+                baseline_factory(method, protocol),
+                rows_p,
+                rows_s,
+                protocol,
+                args.days,
+                max_batch=args.batch,
+                progress=bar.update,
+                table=patients_table(),
+            )
             results[method] = (r, r.metrics())
-    meta = {"preset": args.preset, "protocol": protocol.to_dict(), "rollouts": args.rollouts,
-            "days": args.days, "seed_base": args.seed_base, "patients": args.patients,
-            "seeds": {"pool": "test", "first": seeds[0], "last": seeds[-1]}}
+    meta = {
+        "preset": args.preset,
+        "protocol": protocol.to_dict(),
+        "rollouts": args.rollouts,
+        "days": args.days,
+        "seed_base": args.seed_base,
+        "patients": args.patients,
+        "seeds": {"pool": "test", "first": seeds[0], "last": seeds[-1]},
+    }
     with folder_as_a_set(out) as tmp:
         summary = write_results(tmp, results, meta, title=f"Baselines, {args.preset} preset")
     for method, v in summary["methods"].items():
         r = v["risk"]
-        print(f"{method:>6}: risk {r['median']:.2f} ({r['q25']:.2f}-{r['q75']:.2f}), "
-              f"eu {v['eu']['median']:.1f}%, hypo {v['hypo']['median']:.1f}%, "
-              f"failure {v['fail_rate']:.2f}%")
+        print(
+            f"{method:>6}: risk {r['median']:.2f} ({r['q25']:.2f}-{r['q75']:.2f}), "
+            f"eu {v['eu']['median']:.1f}%, hypo {v['hypo']['median']:.1f}%, "
+            f"failure {v['fail_rate']:.2f}%"
+        )
     print(f"wrote {out}/rollouts.csv, summary.json, table.md, risk_by_patient.png")
     return 0
 
@@ -84,18 +103,36 @@ def add_options(p: argparse.ArgumentParser) -> None:
     add_patients_file(p)
     from glucorl.controllers import BASELINES, CONTROLLERS
 
-    p.add_argument("--method", type=_methods, default=list(BASELINES),
-                   help=f"{', '.join(CONTROLLERS)}, a comma list, or all (bb,pid,pidma)")
-    p.add_argument("--patients", type=patient_names, default=patients_table().all_names(),
-                   help="all, a group (child/adolescent/adult), or NAME,NAME (default: all)")
+    p.add_argument(
+        "--method",
+        type=_methods,
+        default=list(BASELINES),
+        help=f"{', '.join(CONTROLLERS)}, a comma list, or all (bb,pid,pidma)",
+    )
+    p.add_argument(
+        "--patients",
+        type=patient_names,
+        default=patients_table().all_names(),
+        help="all, a group (child/adolescent/adult), or NAME,NAME (default: all)",
+    )
     p.add_argument("--rollouts", type=positive(int), default=100, help="test rollouts per patient")
     p.add_argument("--days", type=positive(float), default=10.0, help="days per rollout")
-    p.add_argument("--preset", default="paper", choices=["paper", "simglucose"],
-                   help="the test protocol: paper (protocol §3-§5: the authors' gut Dbar and sensor) or "
-                        "simglucose (simglucose 0.2.11's gut equation and sensor limits)")
+    p.add_argument(
+        "--preset",
+        default="paper",
+        choices=["paper", "simglucose"],
+        help="the test protocol: paper (protocol §3-§5: the authors' gut Dbar and sensor) or "
+        "simglucose (simglucose 0.2.11's gut equation and sensor limits)",
+    )
     add_protocol_options(p)
-    p.add_argument("--seed-base", type=int, default=0, choices=range(seed_pools.BASES), metavar="0..9",
-                   help="the test seeds' block, a restart's (glucorl.seeds: 2,000,000 + base·100,000 + k)")
+    p.add_argument(
+        "--seed-base",
+        type=int,
+        default=0,
+        choices=range(seed_pools.BASES),
+        metavar="0..9",
+        help="the test seeds' block, a restart's (glucorl.seeds: 2,000,000 + base·100,000 + k)",
+    )
     p.add_argument("--batch", type=positive(int), default=3000, help="rollouts per batch")
     p.add_argument("--substeps", type=positive(int), default=None, help="RK4 steps per minute")
     add_pid_gains(p)

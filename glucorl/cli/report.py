@@ -1,4 +1,5 @@
 """``launch.py report``: report.md and summary.json of a training job folder."""
+
 from __future__ import annotations
 
 import argparse

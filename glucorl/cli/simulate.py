@@ -1,5 +1,6 @@
 """``launch.py simulate``: one patient simulated, its trace written as CSV (minute, BG,
 CGM, CHO, insulin)."""
+
 from __future__ import annotations
 
 import argparse
@@ -49,16 +50,33 @@ def _add_sim_options(p: argparse.ArgumentParser) -> None:
     from glucorl.simulation.sensor import sensor_names
     from glucorl.simulation.simulator import SimConfig
 
-    p.add_argument("--sensor", default="dexcom", choices=sensor_names(),
-                   help="CGM sensor (dexcom: the paper's Dexcom clipped to [40, 400])")
-    p.add_argument("--dbar-units", default="mg", choices=["mg", "paper"],
-                   help="Dbar of the gut model: simglucose 0.2.11 (mg) or the paper's code")
-    p.add_argument("--substeps", type=positive(int), default=SimConfig.substeps,
-                   help="RK4 steps per simulator minute")
-    p.add_argument("--dtype", default="float64", choices=["float64", "float32"],
-                   help="floating-point type of the simulator's state")
-    p.add_argument("--device", type=device_name, default="cpu",
-                   help="where the simulator runs: cpu (its fused C kernel), cuda or cuda:N (torch)")
+    p.add_argument(
+        "--sensor",
+        default="dexcom",
+        choices=sensor_names(),
+        help="CGM sensor (dexcom: the paper's Dexcom clipped to [40, 400])",
+    )
+    p.add_argument(
+        "--dbar-units",
+        default="mg",
+        choices=["mg", "paper"],
+        help="Dbar of the gut model: simglucose 0.2.11 (mg) or the paper's code",
+    )
+    p.add_argument(
+        "--substeps", type=positive(int), default=SimConfig.substeps, help="RK4 steps per simulator minute"
+    )
+    p.add_argument(
+        "--dtype",
+        default="float64",
+        choices=["float64", "float32"],
+        help="floating-point type of the simulator's state",
+    )
+    p.add_argument(
+        "--device",
+        type=device_name,
+        default="cpu",
+        help="where the simulator runs: cpu (its fused C kernel), cuda or cuda:N (torch)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -77,12 +95,22 @@ def run(args: argparse.Namespace) -> int:
     if args.meals is not None:
         explicit = [[(m + warm, g) for m, g in _events(args.meals, "meal", "grams")]]
     boluses = _events(args.bolus or "", "bolus", "units")
-    cfg = SimConfig(sensor=args.sensor, dbar_units=args.dbar_units, substeps=args.substeps,
-                    **args.schedule, dtype=args.dtype, device=args.device,
-                    control_minutes=res)
-    sim = Simulator(patients_table().rows([args.patient]), [args.seed], cfg,
-                    days=(warm + minutes) / 1440 + 1,
-                    meals=explicit)
+    cfg = SimConfig(
+        sensor=args.sensor,
+        dbar_units=args.dbar_units,
+        substeps=args.substeps,
+        **args.schedule,
+        dtype=args.dtype,
+        device=args.device,
+        control_minutes=res,
+    )
+    sim = Simulator(
+        patients_table().rows([args.patient]),
+        [args.seed],
+        cfg,
+        days=(warm + minutes) / 1440 + 1,
+        meals=explicit,
+    )
     base = sim.basal if args.insulin == "basal" else torch.full_like(sim.basal, float(args.insulin))
     total = warm + minutes
     ins = base[:, None].repeat(1, total)
@@ -94,18 +122,23 @@ def run(args: argparse.Namespace) -> int:
         if res != 5 and args.controller != "basal":
             raise CliError("--controller needs --resolution 5 (the controllers' step)")
         from glucorl.controllers import make_controller
+
         controller = make_controller(args.controller, sim)
     rows = []
     for start in range(0, total, res):
-        step_ins = ins[:, start:start + res]
+        step_ins = ins[:, start : start + res]
         if controller is not None:
             step_ins = step_ins - base[:, None] + controller.act(sim)[:, None]
         r = sim.step(step_ins, minutes=res)
         if start >= warm:
-            rows.append((start + res - warm, float(r.bg[0]), float(r.cgm[0]), float(r.cho[0]),
-                         float(r.insulin[0])))
-    atomic_write_csv(args.out, ["minute", "bg", "cgm", "cho", "insulin"],
-                     [(m, f"{b:.6f}", f"{c:.6f}", f"{h:.6f}", f"{i:.8f}") for m, b, c, h, i in rows])
+            rows.append(
+                (start + res - warm, float(r.bg[0]), float(r.cgm[0]), float(r.cho[0]), float(r.insulin[0]))
+            )
+    atomic_write_csv(
+        args.out,
+        ["minute", "bg", "cgm", "cho", "insulin"],
+        [(m, f"{b:.6f}", f"{c:.6f}", f"{h:.6f}", f"{i:.8f}") for m, b, c, h, i in rows],
+    )
     bgs = [r[1] for r in rows]
     print(f"wrote {args.out}: {len(rows)} rows, {args.patient}, BG {min(bgs):.1f}-{max(bgs):.1f} mg/dL")
     return 0
@@ -133,16 +166,31 @@ def add_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the CGM noise and meal schedule")
     meals = p.add_mutually_exclusive_group()
     meals.add_argument("--meals", help="MIN:GRAMS,... grams put on the plate at that minute")
-    meals.add_argument("--schedule", default={"meals": "none"}, type=meal_source, metavar="SOURCE",
-                       help=f"a meal schedule drawn from the seed: {', '.join(MEAL_SOURCES[:-1])}, "
-                            "or a meals file FILE.csv (docs/patients.md) (default: none)")
+    meals.add_argument(
+        "--schedule",
+        default={"meals": "none"},
+        type=meal_source,
+        metavar="SOURCE",
+        help=f"a meal schedule drawn from the seed: {', '.join(MEAL_SOURCES[:-1])}, "
+        "or a meals file FILE.csv (docs/patients.md) (default: none)",
+    )
     p.add_argument("--bolus", help="MIN:UNITS,... a bolus delivered over that minute")
-    p.add_argument("--insulin", type=_insulin, default="basal",
-                   help="'basal' (the patient's u2ss*BW/6000) or a rate in U/min")
+    p.add_argument(
+        "--insulin",
+        type=_insulin,
+        default="basal",
+        help="'basal' (the patient's u2ss*BW/6000) or a rate in U/min",
+    )
     p.add_argument("--resolution", type=int, choices=[1, 5], default=5, help="minutes per row")
-    p.add_argument("--warmup", action="store_true",
-                   help="simulate one day first (not written); minutes count from its end")
-    p.add_argument("--controller", choices=list(CONTROLLERS),
-                   help="a baseline controller decides the insulin (instead of --insulin)")
+    p.add_argument(
+        "--warmup",
+        action="store_true",
+        help="simulate one day first (not written); minutes count from its end",
+    )
+    p.add_argument(
+        "--controller",
+        choices=list(CONTROLLERS),
+        help="a baseline controller decides the insulin (instead of --insulin)",
+    )
     p.add_argument("--out", required=True, help="output CSV: minute,bg,cgm,cho,insulin")
     _add_sim_options(p)

@@ -1,5 +1,6 @@
 """``launch.py train``: a training job on Ray (``workers.job.train``): the request of the
 command line (or of the folder it resumes) and the Ray options."""
+
 from __future__ import annotations
 
 import argparse
@@ -29,7 +30,7 @@ from glucorl.cli.args import (
     read_checkpoint,
 )
 
-if TYPE_CHECKING:   # annotations only: workers is imported by the commands that run a job
+if TYPE_CHECKING:  # annotations only: workers is imported by the commands that run a job
     from glucorl.jobs import TrainRequest
     from workers.job import RayOptions
 
@@ -37,9 +38,11 @@ if TYPE_CHECKING:   # annotations only: workers is imported by the commands that
 SUMMARY = "train RL agents on Ray (collectors, learner, evaluator pool)"
 #: the usage lines (argparse would show every option in brackets: the required ones depend on
 #: each other)
-USAGE = ("%(prog)s --method METHOD --patients NAMES --out DIR [options]\n"
-         "       %(prog)s --method rl-pop [--train-patients NAMES] [--test-patients NAMES] --out DIR [options]\n"
-         "       %(prog)s --resume DIR [options]")
+USAGE = (
+    "%(prog)s --method METHOD --patients NAMES --out DIR [options]\n"
+    "       %(prog)s --method rl-pop [--train-patients NAMES] [--test-patients NAMES] --out DIR [options]\n"
+    "       %(prog)s --resume DIR [options]"
+)
 
 
 def _setting(text: str) -> tuple[str, object]:
@@ -48,7 +51,9 @@ def _setting(text: str) -> tuple[str, object]:
 
     key, eq, value = text.partition("=")
     if not eq or not key.strip():
-        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=VALUE, e.g. utd=0.5 or env.reward_scale=0.1")
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected KEY=VALUE, e.g. utd=0.5 or env.reward_scale=0.1"
+        )
     try:
         parsed = json.loads(value)
     except json.JSONDecodeError:
@@ -58,9 +63,22 @@ def _setting(text: str) -> tuple[str, object]:
 
 #: train options that define the job (a resume may repeat them, never change them): the
 #: fields of :class:`glucorl.jobs.TrainRequest` (rl-pop's --test-patients are its patients)
-JOB_OPTIONS = ("method", "patients", "preset", "restarts", "epochs", "minutes", "updates", "settings",
-               "source_checkpoint", "collectors", "device", "group_size", "train_patients",
-               "test_patients")
+JOB_OPTIONS = (
+    "method",
+    "patients",
+    "preset",
+    "restarts",
+    "epochs",
+    "minutes",
+    "updates",
+    "settings",
+    "source_checkpoint",
+    "collectors",
+    "device",
+    "group_size",
+    "train_patients",
+    "test_patients",
+)
 
 
 def _population_patients(given: dict, method: str | None) -> None:
@@ -69,12 +87,16 @@ def _population_patients(given: dict, method: str | None) -> None:
     if method != "rl-pop":
         for k in ("train_patients", "test_patients"):
             if k in given:
-                raise CliError(f"--{k.replace('_', '-')}: only rl-pop trains on one set of patients "
-                               f"and tests on another (use --patients)")
+                raise CliError(
+                    f"--{k.replace('_', '-')}: only rl-pop trains on one set of patients "
+                    f"and tests on another (use --patients)"
+                )
         return
     if "patients" in given:
-        raise CliError("rl-pop trains one policy for a set of patients: give --train-patients and "
-                       "--test-patients (default: all 30 each), not --patients")
+        raise CliError(
+            "rl-pop trains one policy for a set of patients: give --train-patients and "
+            "--test-patients (default: all 30 each), not --patients"
+        )
     given["patients"] = given.pop("test_patients", None) or patients_table().all_names()
     given.setdefault("train_patients", patients_table().all_names())
 
@@ -94,12 +116,15 @@ def _train_request(args: argparse.Namespace, saved: dict | None) -> TrainRequest
     if saved is not None:
         req = saved["request"]
 
-        def saved_value(k: str):   # a budget of an older folder may be in its settings
+        def saved_value(k: str):  # a budget of an older folder may be in its settings
             v = req.get(k)
             return req.get("settings", {}).get(k) if v is None and k in BUDGETS else v
 
-        changed = [f"--{k.replace('_', '-')} {v!r} (saved: {saved_value(k)!r})" for k, v in given.items()
-                   if saved_value(k) != v]
+        changed = [
+            f"--{k.replace('_', '-')} {v!r} (saved: {saved_value(k)!r})"
+            for k, v in given.items()
+            if saved_value(k) != v
+        ]
         if changed:
             raise CliError("the resume folder was made by another job: " + ", ".join(changed))
         return TrainRequest.from_dict(req)
@@ -124,10 +149,12 @@ def run(args: argparse.Namespace) -> int:
             out = output_dir(args.out)
             saved = None
         source = args.source_checkpoint or (saved or {}).get("request", {}).get("source_checkpoint")
-        if source:   # refused (or trusted, with a warning line) before Ray starts
+        if source:  # refused (or trusted, with a warning line) before Ray starts
             read_checkpoint(source, args.trust_checkpoint)
-        if args.pid_gains or saved is None:   # the test compares with PID on the same seeds
-            names = list(args.patients or []) + list(args.train_patients or []) + list(args.test_patients or [])
+        if args.pid_gains or saved is None:  # the test compares with PID on the same seeds
+            names = (
+                list(args.patients or []) + list(args.train_patients or []) + list(args.test_patients or [])
+            )
             pid_gains_for(args.pid_gains, ["pid"], [n for n in names if not builtin(n)])
         # --meals and --warmup are shorthands of --set env.sim.meals=… and --set env.warmup=…
         args.settings += [(f"env.sim.{k}", v) for k, v in (args.meals or {}).items()]
@@ -135,20 +162,43 @@ def run(args: argparse.Namespace) -> int:
         request = _train_request(args, saved)
     except JobError as exc:
         raise CliError(str(exc)) from None
-    options = RayOptions(address=args.address, dashboard=not args.no_dashboard,
-                         reconnect_minutes=args.reconnect_minutes, evaluators=args.evaluators,
-                         parallel_groups=args.parallel_groups, learner_threads=args.learner_threads,
-                         gpus_per_group=args.gpus_per_group, max_recoveries=args.max_recoveries,
-                         stall_s=args.stall_seconds, wait_s=args.wait_minutes * 60)
+    options = RayOptions(
+        address=args.address,
+        dashboard=not args.no_dashboard,
+        reconnect_minutes=args.reconnect_minutes,
+        evaluators=args.evaluators,
+        parallel_groups=args.parallel_groups,
+        learner_threads=args.learner_threads,
+        gpus_per_group=args.gpus_per_group,
+        max_recoveries=args.max_recoveries,
+        stall_s=args.stall_seconds,
+        wait_s=args.wait_minutes * 60,
+    )
     if args.refill_lost_buffer and saved is None:
         raise CliError("--refill-lost-buffer is a resume's: give --resume DIR")
-    return train_job(request, out, options, resume=saved is not None, progress=not args.quiet,
-                     logger=args.logger, trust_checkpoint=args.trust_checkpoint,
-                     refill_lost_buffer=args.refill_lost_buffer)
+    return train_job(
+        request,
+        out,
+        options,
+        resume=saved is not None,
+        progress=not args.quiet,
+        logger=args.logger,
+        trust_checkpoint=args.trust_checkpoint,
+        refill_lost_buffer=args.refill_lost_buffer,
+    )
 
 
-def train_job(request: TrainRequest, out: Path, options: RayOptions, *, resume: bool, progress: bool,
-              logger: str, trust_checkpoint: bool = False, refill_lost_buffer: bool = False) -> int:
+def train_job(
+    request: TrainRequest,
+    out: Path,
+    options: RayOptions,
+    *,
+    resume: bool,
+    progress: bool,
+    logger: str,
+    trust_checkpoint: bool = False,
+    refill_lost_buffer: bool = False,
+) -> int:
     """Run the training job of ``request`` (a :class:`~glucorl.jobs.TrainRequest`) in ``out``
     (``workers.job.train`` with the :class:`~workers.job.RayOptions` ``options``) and print
     its result lines. Returns the exit code: 0 done, 1 a group failed, 130 interrupted;
@@ -160,14 +210,24 @@ def train_job(request: TrainRequest, out: Path, options: RayOptions, *, resume: 
     from workers import job as jobs
 
     try:
-        with warnings.catch_warnings():   # a trusted source was said before, in one line
+        with warnings.catch_warnings():  # a trusted source was said before, in one line
             warnings.filterwarnings("ignore", category=TrustedCheckpointWarning)
-            result = jobs.train(request, out, options, resume=resume, progress=progress,
-                                logger=logger, trust_checkpoint=trust_checkpoint,
-                                refill_lost_buffer=refill_lost_buffer)
-    except KeyboardInterrupt:   # Ctrl-C, or `docker stop` (SIGTERM: workers.job.sigterm_as_interrupt)
-        print(f"interrupted: the run state is saved at every epoch; go on with "
-              f"`python launch.py train --resume {out}`", file=sys.stderr)
+            result = jobs.train(
+                request,
+                out,
+                options,
+                resume=resume,
+                progress=progress,
+                logger=logger,
+                trust_checkpoint=trust_checkpoint,
+                refill_lost_buffer=refill_lost_buffer,
+            )
+    except KeyboardInterrupt:  # Ctrl-C, or `docker stop` (SIGTERM: workers.job.sigterm_as_interrupt)
+        print(
+            f"interrupted: the run state is saved at every epoch; go on with "
+            f"`python launch.py train --resume {out}`",
+            file=sys.stderr,
+        )
         return 130
     except JobError as exc:
         raise CliError(str(exc)) from None
@@ -186,63 +246,126 @@ def add_options(p: argparse.ArgumentParser) -> None:
     from glucorl.loggers import LOGGERS
 
     cpus = os.cpu_count() or 1
-    p.add_argument("--method", choices=["rl-scratch", "rl-trans", "rl-ma", "oracle", "rl-pop"],
-                   help="required for a new job: what to train (protocol §6; rl-pop: one policy for a "
-                        "set of patients)")
-    p.add_argument("--patients", "--patient", dest="patients", type=patient_names,
-                   help="all, a group (child/adolescent/adult), or NAME,NAME: one run per patient")
-    p.add_argument("--train-patients", type=patient_names,
-                   help="rl-pop: the patients its one policy trains on (default all; heldin: the "
-                        "21 of the held-out study)")
-    p.add_argument("--test-patients", type=patient_names,
-                   help="rl-pop: the patients it is tested on, each apart (default all; heldout: "
-                        f"{', '.join(patient_table.HELD_OUT)})")
+    p.add_argument(
+        "--method",
+        choices=["rl-scratch", "rl-trans", "rl-ma", "oracle", "rl-pop"],
+        help="required for a new job: what to train (protocol §6; rl-pop: one policy for a set of patients)",
+    )
+    p.add_argument(
+        "--patients",
+        "--patient",
+        dest="patients",
+        type=patient_names,
+        help="all, a group (child/adolescent/adult), or NAME,NAME: one run per patient",
+    )
+    p.add_argument(
+        "--train-patients",
+        type=patient_names,
+        help="rl-pop: the patients its one policy trains on (default all; heldin: the "
+        "21 of the held-out study)",
+    )
+    p.add_argument(
+        "--test-patients",
+        type=patient_names,
+        help="rl-pop: the patients it is tested on, each apart (default all; heldout: "
+        f"{', '.join(patient_table.HELD_OUT)})",
+    )
     p.add_argument("--preset", choices=["paper", "laptop", "smoke"], help="default: laptop")
     p.add_argument("--restarts", type=positive(int), help="random restarts per patient (default 1)")
     p.add_argument("--epochs", type=positive(int), help="override the preset's epoch count")
-    p.add_argument("--updates", type=positive(int),
-                   help="budget of gradient updates per run: training ends at the first epoch end "
-                        "where every run has done them (the same as --set updates=N)")
+    p.add_argument(
+        "--updates",
+        type=positive(int),
+        help="budget of gradient updates per run: training ends at the first epoch end "
+        "where every run has done them (the same as --set updates=N)",
+    )
     p.add_argument("--minutes", type=positive(float), help="wall-time budget of each run's training")
-    p.add_argument("--set", dest="settings", action="append", type=_setting, default=[],
-                   metavar="KEY=VALUE", help="any config field, e.g. utd=0.5, env.reward_scale=0.1")
+    p.add_argument(
+        "--set",
+        dest="settings",
+        action="append",
+        type=_setting,
+        default=[],
+        metavar="KEY=VALUE",
+        help="any config field, e.g. utd=0.5, env.reward_scale=0.1",
+    )
     add_protocol_options(p)
     p.add_argument("--source-checkpoint", help="RL-Trans: checkpoint of a trained source patient")
     add_trust(p, "--source-checkpoint")
-    p.add_argument("--refill-lost-buffer", action="store_true",
-                   help="with --resume: a group whose replay-buffer shards are gone (the folder moved "
-                        "without them) refills its buffer by collection; its runs pause learning for "
-                        "one epoch's frames, then go on (default: refused, naming the shards)")
-    p.add_argument("--collectors", type=positive(int),
-                   help=f"collector actors per group (default from the CPUs: {default_collectors(cpus)} here)")
-    p.add_argument("--group-size", type=positive(int),
-                   help="runs trained together by one stacked learner (default: all runs of the job)")
-    p.add_argument("--evaluators", type=positive(int),
-                   help=f"evaluator actors (default from the CPUs: {default_evaluators(cpus)} here)")
+    p.add_argument(
+        "--refill-lost-buffer",
+        action="store_true",
+        help="with --resume: a group whose replay-buffer shards are gone (the folder moved "
+        "without them) refills its buffer by collection; its runs pause learning for "
+        "one epoch's frames, then go on (default: refused, naming the shards)",
+    )
+    p.add_argument(
+        "--collectors",
+        type=positive(int),
+        help=f"collector actors per group (default from the CPUs: {default_collectors(cpus)} here)",
+    )
+    p.add_argument(
+        "--group-size",
+        type=positive(int),
+        help="runs trained together by one stacked learner (default: all runs of the job)",
+    )
+    p.add_argument(
+        "--evaluators",
+        type=positive(int),
+        help=f"evaluator actors (default from the CPUs: {default_evaluators(cpus)} here)",
+    )
     p.add_argument("--parallel-groups", type=positive(int), help="groups at once (default: what fits)")
-    p.add_argument("--learner-threads", type=positive(int),
-                   help="torch threads of each group's learner (default: the cores of its share of the "
-                        "cluster that no evaluator holds whole, at most 8)")
-    p.add_argument("--gpus-per-group", type=positive(float), default=1.0,
-                   help="with --device cuda: the GPU share of each group's learner (e.g. 0.25: "
-                        "four groups share one GPU)")
-    p.add_argument("--max-recoveries", type=count, default=3,
-                   help="rebuilds of a group's dead learner from its last epoch before the group "
-                        "fails and the job goes on without it")
-    p.add_argument("--stall-seconds", type=positive(float), default=120.0, metavar="S",
-                   help="a group whose actors give no answer for S seconds (one waits for a CPU that "
-                        "went with a lost node) is rebuilt to fit the cluster left")
-    p.add_argument("--wait-minutes", type=positive(float), default=5.0, metavar="MIN",
-                   help="how long a rebuilt group waits for a node that can host its learner, even at "
-                        "the smallest plan, before the recovery fails")
+    p.add_argument(
+        "--learner-threads",
+        type=positive(int),
+        help="torch threads of each group's learner (default: the cores of its share of the "
+        "cluster that no evaluator holds whole, at most 8)",
+    )
+    p.add_argument(
+        "--gpus-per-group",
+        type=positive(float),
+        default=1.0,
+        help="with --device cuda: the GPU share of each group's learner (e.g. 0.25: "
+        "four groups share one GPU)",
+    )
+    p.add_argument(
+        "--max-recoveries",
+        type=count,
+        default=3,
+        help="rebuilds of a group's dead learner from its last epoch before the group "
+        "fails and the job goes on without it",
+    )
+    p.add_argument(
+        "--stall-seconds",
+        type=positive(float),
+        default=120.0,
+        metavar="S",
+        help="a group whose actors give no answer for S seconds (one waits for a CPU that "
+        "went with a lost node) is rebuilt to fit the cluster left",
+    )
+    p.add_argument(
+        "--wait-minutes",
+        type=positive(float),
+        default=5.0,
+        metavar="MIN",
+        help="how long a rebuilt group waits for a node that can host its learner, even at "
+        "the smallest plan, before the recovery fails",
+    )
     p.add_argument("--address", help="join a Ray cluster: auto or HOST:PORT (default: embedded local Ray)")
     add_reconnect(p)
     p.add_argument("--resume", metavar="DIR", help="go on with the job in DIR from its last epoch")
-    p.add_argument("--device", type=device_name,
-                   help="learner device: cpu (default), cuda or cuda:N (checked here unless --address)")
+    p.add_argument(
+        "--device",
+        type=device_name,
+        help="learner device: cpu (default), cuda or cuda:N (checked here unless --address)",
+    )
     p.add_argument("--no-dashboard", action="store_true", help="embedded Ray without its dashboard")
-    p.add_argument("--logger", default="tensorboard", choices=LOGGERS,
-                   help="experiment logger of every run (TorchRL's; mlflow and "
-                        "wandb need their extras: pip install 'glucorl[mlflow]')")
+    p.add_argument(
+        "--logger",
+        default="tensorboard",
+        choices=LOGGERS,
+        help="experiment logger of every run (TorchRL's; mlflow and "
+        "wandb need their extras: pip install 'glucorl[mlflow]')",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar (one line per epoch)")
     p.add_argument("--out", help="required for a new job: its output folder")

@@ -13,6 +13,7 @@ the rounded ones (glucorl.cohort.steady). The age is rounded to whole years and 
 the group's range of real ages in the paper's table (it is used only by the
 ``paper-real-age`` meals).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -25,12 +26,43 @@ from glucorl.cohort.steady import insulin_rates, steady_state
 from glucorl.cohort.table import CohortError
 
 #: the fundamental parameters of a draw (the derived ones, the rates and x0 follow from them)
-FUNDAMENTAL = ("BW", "EGPb", "Gb", "Ib", "kabs", "kmax", "kmin", "b", "d", "Vg", "Vi", "Vmx",
-               "Km0", "k2", "k1", "p2u", "m1", "m5", "CL", "HEb", "ki", "kp2", "kp3", "f", "ke1",
-               "ke2", "Fsnc", "kd", "ksc", "ka1", "ka2", "dosekempt")
+FUNDAMENTAL = (
+    "BW",
+    "EGPb",
+    "Gb",
+    "Ib",
+    "kabs",
+    "kmax",
+    "kmin",
+    "b",
+    "d",
+    "Vg",
+    "Vi",
+    "Vmx",
+    "Km0",
+    "k2",
+    "k1",
+    "p2u",
+    "m1",
+    "m5",
+    "CL",
+    "HEb",
+    "ki",
+    "kp2",
+    "kp3",
+    "f",
+    "ke1",
+    "ke2",
+    "Fsnc",
+    "kd",
+    "ksc",
+    "ka1",
+    "ka2",
+    "dosekempt",
+)
 #: fundamental parameters in (0, 1): drawn as logits
 FRACTIONS = ("b", "d")
-SIGNIFICANT = 6      #: significant digits of a drawn fundamental parameter
+SIGNIFICANT = 6  #: significant digits of a drawn fundamental parameter
 
 
 @dataclass(frozen=True)
@@ -38,14 +70,14 @@ class GroupFit:
     """The fitted distribution of one age group (see the module docstring)."""
 
     group: str
-    names: tuple[str, ...]           #: the 10 patients it was fitted to
-    variables: tuple[str, ...]       #: the drawn parameters (and "age"), in order
-    mean: np.ndarray                 #: of the transformed variables
+    names: tuple[str, ...]  #: the 10 patients it was fitted to
+    variables: tuple[str, ...]  #: the drawn parameters (and "age"), in order
+    mean: np.ndarray  #: of the transformed variables
     sd: np.ndarray
-    correlation: np.ndarray          #: shrunk
-    shrinkage: float                 #: Schäfer-Strimmer λ
-    constants: dict[str, float]      #: the parameters equal across the group
-    ranges: dict[str, tuple[float, float]]   #: Gb, basal (U/min), BW, age of the 10
+    correlation: np.ndarray  #: shrunk
+    shrinkage: float  #: Schäfer-Strimmer λ
+    constants: dict[str, float]  #: the parameters equal across the group
+    ranges: dict[str, tuple[float, float]]  #: Gb, basal (U/min), BW, age of the 10
 
 
 def _transform(name: str, v: np.ndarray) -> np.ndarray:
@@ -61,7 +93,7 @@ def shrunk_correlation(z: np.ndarray) -> tuple[np.ndarray, float]:
     [n, p] toward the identity, with its analytic intensity λ (clipped to [0, 1])."""
     n = z.shape[0]
     x = (z - z.mean(0)) / z.std(0, ddof=1)
-    w = x[:, :, None] * x[:, None, :]                   # [n, p, p]
+    w = x[:, :, None] * x[:, None, :]  # [n, p, p]
     wbar = w.mean(0)
     r = n / (n - 1.0) * wbar
     var_r = n / (n - 1.0) ** 3 * ((w - wbar) ** 2).sum(0)
@@ -86,11 +118,23 @@ def fit(group: str) -> GroupFit:
     z = np.stack([_transform(k, values[k]) for k in variables], axis=1)
     corr, lam = shrunk_correlation(z)
     basal = np.array([p.basal for p in pats])
-    ranges = {"Gb": (values["Gb"].min(), values["Gb"].max()), "basal": (basal.min(), basal.max()),
-              "BW": (values["BW"].min(), values["BW"].max()),
-              "age": (values["age"].min(), values["age"].max())}
-    return GroupFit(group, names, variables, z.mean(0), z.std(0, ddof=1), corr, lam, constants,
-                    {k: (float(a), float(b)) for k, (a, b) in ranges.items()})
+    ranges = {
+        "Gb": (values["Gb"].min(), values["Gb"].max()),
+        "basal": (basal.min(), basal.max()),
+        "BW": (values["BW"].min(), values["BW"].max()),
+        "age": (values["age"].min(), values["age"].max()),
+    }
+    return GroupFit(
+        group,
+        names,
+        variables,
+        z.mean(0),
+        z.std(0, ddof=1),
+        corr,
+        lam,
+        constants,
+        {k: (float(a), float(b)) for k, (a, b) in ranges.items()},
+    )
 
 
 def _round(v: float, digits: int = SIGNIFICANT) -> float:

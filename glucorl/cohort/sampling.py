@@ -3,6 +3,7 @@
 are accepted; the result is a function of (group, n, seed, screen) alone, and its CSV texts
 (the patients file and the record of the rejected draws) are byte-identical for the same
 call."""
+
 from __future__ import annotations
 
 import csv
@@ -28,9 +29,9 @@ class Rejection:
     """A rejected draw of :func:`sample`: which one, and why (its :class:`Failure` s, all of
     one check: the screen stops at a draw's first failed check)."""
 
-    draw: int                        #: the draw's number in the generator's order (1, 2, …)
-    seed: int                        #: its simulator seed (the meals and CGM noise of its days)
-    failures: tuple[Failure, ...]    #: what failed
+    draw: int  #: the draw's number in the generator's order (1, 2, …)
+    seed: int  #: its simulator seed (the meals and CGM noise of its days)
+    failures: tuple[Failure, ...]  #: what failed
 
     @property
     def check(self) -> str:
@@ -52,10 +53,10 @@ class Sample:
     seed: int
     rows: list[dict[str, object]]
     text: str
-    drawn: int                       #: draws screened until ``n`` were accepted
-    rejected: list[Rejection] = field(default_factory=list)   #: the rejected draws, in order
-    kept: list[int] = field(default_factory=list)   #: the draw number of each row (draw order)
-    screen_rule: str = "basal"       #: the rule's name (glucorl.cohort.screening.SCREENS)
+    drawn: int  #: draws screened until ``n`` were accepted
+    rejected: list[Rejection] = field(default_factory=list)  #: the rejected draws, in order
+    kept: list[int] = field(default_factory=list)  #: the draw number of each row (draw order)
+    screen_rule: str = "basal"  #: the rule's name (glucorl.cohort.screening.SCREENS)
 
     def reject_counts(self) -> dict[str, Counter[str]]:
         """Rejected draws by check ("steady state", "range", the simulated day's), each by the
@@ -83,14 +84,21 @@ class Sample:
         w = csv.writer(buf, lineterminator="\n")
         w.writerow(REJECTED_COLUMNS)
         for r in self.rejected:
-            w.writerow([r.draw, r.seed, r.check, ";".join(f.quantity for f in r.failures),
-                        ";".join(f"{f.value:.6g}" for f in r.failures),
-                        ";".join(f.bound for f in r.failures), r.reason])
+            w.writerow(
+                [
+                    r.draw,
+                    r.seed,
+                    r.check,
+                    ";".join(f.quantity for f in r.failures),
+                    ";".join(f"{f.value:.6g}" for f in r.failures),
+                    ";".join(f.bound for f in r.failures),
+                    r.reason,
+                ]
+            )
         return buf.getvalue()
 
 
-def sample(group: str, n: int, seed: int, max_draws: int | None = None,
-           screen_rule: str = "basal") -> Sample:
+def sample(group: str, n: int, seed: int, max_draws: int | None = None, screen_rule: str = "basal") -> Sample:
     """``n`` new patients of ``group`` (named ``group#s0001`` …), drawn and screened in rounds
     (see the module docstring) by the rule ``screen_rule`` (a name of
     glucorl.cohort.screening.SCREENS: "basal", controller-free, or "ideal-bb", the screen
@@ -112,8 +120,7 @@ def sample(group: str, n: int, seed: int, max_draws: int | None = None,
     drawn = 0
     while len(accepted) < n:
         if drawn >= max_draws:
-            raise CohortError(f"only {len(accepted)} of {n} {group} draws accepted in {drawn} "
-                              "draws")
+            raise CohortError(f"only {len(accepted)} of {n} {group} draws accepted in {drawn} draws")
         k = min(max_draws - drawn, math.ceil(1.25 * (n - len(accepted))) + 4)
         cands = draw(group, rng, k)
         seeds = sim_rng.integers(0, 2**31 - 1, size=k)
@@ -126,6 +133,5 @@ def sample(group: str, n: int, seed: int, max_draws: int | None = None,
             else:
                 accepted.append(c)
                 kept.append(drawn)
-    rows = [patient_row(f"{group}#s{i + 1:04d}", complete(c), group, i + 1)
-            for i, c in enumerate(accepted)]
+    rows = [patient_row(f"{group}#s{i + 1:04d}", complete(c), group, i + 1) for i, c in enumerate(accepted)]
     return Sample(group, int(seed), rows, patients_csv(rows), drawn, rejected, kept, screen_rule)

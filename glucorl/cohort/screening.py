@@ -24,6 +24,7 @@ the next), when
 Each rejected draw gets its failures (:class:`Failure`: the check, the quantity, its figure
 and the bound it broke).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -75,32 +76,43 @@ class ScreenBounds:
     def __post_init__(self) -> None:
         if self.day not in DAY_CHECKS:
             raise CohortError(f"screen day {self.day!r}: valid: {', '.join(DAY_CHECKS)}")
-        if not (isinstance(self.days, int) and self.days >= 1
-                and isinstance(self.checked_from, int) and 0 <= self.checked_from < self.days):
-            raise CohortError(f"screen days {self.days!r}, checked_from {self.checked_from!r}: "
-                              "need days >= 1 and 0 <= checked_from < days")
-        if not (0 <= self.bg_floor < self.bg_ceiling and self.gb_margin >= 0
-                and self.range_factor >= 1 and self.steady_tolerance > 0):
+        if not (
+            isinstance(self.days, int)
+            and self.days >= 1
+            and isinstance(self.checked_from, int)
+            and 0 <= self.checked_from < self.days
+        ):
+            raise CohortError(
+                f"screen days {self.days!r}, checked_from {self.checked_from!r}: "
+                "need days >= 1 and 0 <= checked_from < days"
+            )
+        if not (
+            0 <= self.bg_floor < self.bg_ceiling
+            and self.gb_margin >= 0
+            and self.range_factor >= 1
+            and self.steady_tolerance > 0
+        ):
             raise CohortError(f"screen bounds out of order: {self}")
 
 
 #: the named rules (``cohort sample --screen``): ``basal`` (the default, controller-free) and
 #: ``ideal-bb`` (the screen before issue 37, for docs/results/population/cohort2026)
-SCREENS = {"basal": ScreenBounds(),
-           "ideal-bb": ScreenBounds(day="ideal-bb", bg_floor=40.0, bg_ceiling=400.0, days=2,
-                                    checked_from=1)}
+SCREENS = {
+    "basal": ScreenBounds(),
+    "ideal-bb": ScreenBounds(day="ideal-bb", bg_floor=40.0, bg_ceiling=400.0, days=2, checked_from=1),
+}
 
 
 @dataclass(frozen=True)
 class Failure:
     """One failed check of a draw."""
 
-    check: str       #: "steady state", "range", "basal-only day" or "ideal-BB day"
+    check: str  #: "steady state", "range", "basal-only day" or "ideal-BB day"
     #: what failed: Gb, basal, BW, renal, kmin, d, EGPb, Gtb, residual, BG min or BG max
     quantity: str
-    value: float     #: its figure (mg/dL, U/min, kg, mg/kg, 1/min or mg/kg/min as the quantity)
-    bound: str       #: the bound it broke, e.g. "[123.4, 161.3] mg/dL" or ">= 40 mg/dL"
-    text: str        #: the sentence (what the generator's record writes as the reason)
+    value: float  #: its figure (mg/dL, U/min, kg, mg/kg, 1/min or mg/kg/min as the quantity)
+    bound: str  #: the bound it broke, e.g. "[123.4, 161.3] mg/dL" or ">= 40 mg/dL"
+    text: str  #: the sentence (what the generator's record writes as the reason)
 
     def __str__(self) -> str:
         return self.text
@@ -110,44 +122,68 @@ def limits(group: str, bounds: ScreenBounds = SCREENS["basal"]) -> dict[str, tup
     """The accepted ranges of a draw of ``group``: Gb (mg/dL), basal (U/min), BW (kg)."""
     r = fit(group).ranges
     m, f = bounds.gb_margin, bounds.range_factor
-    return {"Gb": (r["Gb"][0] - m, r["Gb"][1] + m),
-            "basal": (r["basal"][0] / f, r["basal"][1] * f),
-            "BW": (r["BW"][0] / f, r["BW"][1] * f)}
+    return {
+        "Gb": (r["Gb"][0] - m, r["Gb"][1] + m),
+        "basal": (r["basal"][0] / f, r["basal"][1] * f),
+        "BW": (r["BW"][0] / f, r["BW"][1] * f),
+    }
 
 
-def range_failures(p: dict[str, float], group: str,
-                   bounds: ScreenBounds = SCREENS["basal"]) -> list[Failure]:
+def range_failures(p: dict[str, float], group: str, bounds: ScreenBounds = SCREENS["basal"]) -> list[Failure]:
     """The range failures of a completed draw ``p`` of ``group`` ([]: none): the structural
     checks and the Gb, basal-rate and BW ranges (:func:`limits`)."""
     out = []
     if p["Gpb"] > p["ke2"]:
-        out.append(Failure("range", "renal", p["Gpb"], f"Gpb <= ke2 {p['ke2']:.4g} mg/kg",
-                           f"renal excretion at fasting (Gpb {p['Gpb']:.4g} > ke2 {p['ke2']:.4g})"))
+        out.append(
+            Failure(
+                "range",
+                "renal",
+                p["Gpb"],
+                f"Gpb <= ke2 {p['ke2']:.4g} mg/kg",
+                f"renal excretion at fasting (Gpb {p['Gpb']:.4g} > ke2 {p['ke2']:.4g})",
+            )
+        )
     if not p["kmin"] < p["kmax"]:
-        out.append(Failure("range", "kmin", p["kmin"], f"< kmax {p['kmax']:.4g} 1/min",
-                           f"kmin {p['kmin']:.4g} >= kmax {p['kmax']:.4g}"))
+        out.append(
+            Failure(
+                "range",
+                "kmin",
+                p["kmin"],
+                f"< kmax {p['kmax']:.4g} 1/min",
+                f"kmin {p['kmin']:.4g} >= kmax {p['kmax']:.4g}",
+            )
+        )
     if not p["d"] < p["b"]:
-        out.append(Failure("range", "d", p["d"], f"< b {p['b']:.4g}",
-                           f"d {p['d']:.4g} >= b {p['b']:.4g}"))
+        out.append(Failure("range", "d", p["d"], f"< b {p['b']:.4g}", f"d {p['d']:.4g} >= b {p['b']:.4g}"))
     lim = limits(group, bounds)
-    for key, value, unit in (("Gb", p["Gb"], "mg/dL"), ("basal", basal_rate(p), "U/min"),
-                             ("BW", p["BW"], "kg")):
+    for key, value, unit in (
+        ("Gb", p["Gb"], "mg/dL"),
+        ("basal", basal_rate(p), "U/min"),
+        ("BW", p["BW"], "kg"),
+    ):
         lo, hi = lim[key]
         if not lo <= value <= hi:
-            out.append(Failure("range", key, value, f"[{lo:.4g}, {hi:.4g}] {unit}",
-                               f"{key} {value:.4g} {unit} outside [{lo:.4g}, {hi:.4g}]"))
+            out.append(
+                Failure(
+                    "range",
+                    key,
+                    value,
+                    f"[{lo:.4g}, {hi:.4g}] {unit}",
+                    f"{key} {value:.4g} {unit} outside [{lo:.4g}, {hi:.4g}]",
+                )
+            )
     return out
 
 
-def range_reasons(p: dict[str, float], group: str,
-                  bounds: ScreenBounds = SCREENS["basal"]) -> list[str]:
+def range_reasons(p: dict[str, float], group: str, bounds: ScreenBounds = SCREENS["basal"]) -> list[str]:
     """Why a completed draw ``p`` is out of the physiological ranges of ``group`` ([]: it is
     not), one sentence per :func:`range_failures`."""
     return [f.text for f in range_failures(p, group, bounds)]
 
 
-def steady_failures(c: dict[str, float], bounds: ScreenBounds = SCREENS["basal"]
-                    ) -> tuple[dict[str, float] | None, list[Failure]]:
+def steady_failures(
+    c: dict[str, float], bounds: ScreenBounds = SCREENS["basal"]
+) -> tuple[dict[str, float] | None, list[Failure]]:
     """(the completed draw, []) where the draw ``c`` (fundamental parameters) has a fasting
     steady state at its basal rate, else (None or the completed draw, its failure): no basal
     state (:func:`glucorl.cohort.steady.steady_state`), or x0 not a fixed point of the model
@@ -158,14 +194,22 @@ def steady_failures(c: dict[str, float], bounds: ScreenBounds = SCREENS["basal"]
         return None, [Failure("steady state", exc.quantity, exc.value, exc.bound, str(exc))]
     worst = float(patient_table.steady_state_residual(p, tuple(p[k] for k in X0)).max())
     if not worst <= bounds.steady_tolerance:
-        return p, [Failure("steady state", "residual", worst, f"<= {bounds.steady_tolerance:g}",
-                           f"x0 is not a steady state at the basal rate (|dx/dt| {worst:.3g} "
-                           f"relative > {bounds.steady_tolerance:g})")]
+        return p, [
+            Failure(
+                "steady state",
+                "residual",
+                worst,
+                f"<= {bounds.steady_tolerance:g}",
+                f"x0 is not a steady state at the basal rate (|dx/dt| {worst:.3g} "
+                f"relative > {bounds.steady_tolerance:g})",
+            )
+        ]
     return p, []
 
 
-def simulate_days(rows: list[dict[str, object]], seeds: Sequence[int], days: int,
-                  day: str = "basal") -> tuple[np.ndarray, np.ndarray]:
+def simulate_days(
+    rows: list[dict[str, object]], seeds: Sequence[int], days: int, day: str = "basal"
+) -> tuple[np.ndarray, np.ndarray]:
     """(min, max) of BG (Gsub, every minute, mg/dL) of each patient row (:func:`patient_row`
     cells) on each of ``days`` days [rows, days] from the steady state at midnight, protocol
     ``paper`` (its meals and sensor), one simulator batch, with ``day``'s insulin: "basal"
@@ -201,8 +245,11 @@ def simulate_days(rows: list[dict[str, object]], seeds: Sequence[int], days: int
 
 def _day_failures(lo: float, hi: float, bounds: ScreenBounds) -> list[Failure]:
     check = DAY_CHECKS[bounds.day]
-    days = (f"{bounds.days} simulated day{'s' if bounds.days > 1 else ''}"
-            if bounds.checked_from == 0 else f"simulated days {bounds.checked_from + 1}–{bounds.days}")
+    days = (
+        f"{bounds.days} simulated day{'s' if bounds.days > 1 else ''}"
+        if bounds.checked_from == 0
+        else f"simulated days {bounds.checked_from + 1}–{bounds.days}"
+    )
     if bounds.day == "basal":
         where = f"with its basal rate only on {days}"
     elif (bounds.checked_from, bounds.days) == (1, 2):
@@ -212,16 +259,30 @@ def _day_failures(lo: float, hi: float, bounds: ScreenBounds) -> list[Failure]:
     span = f"BG min {lo + 0.0:.1f}, max {hi + 0.0:.1f} mg/dL {where}"
     out = []
     if not lo >= bounds.bg_floor:
-        out.append(Failure(check, "BG min", lo, f">= {bounds.bg_floor:g} mg/dL",
-                           f"{span} (below {bounds.bg_floor:g})"))
+        out.append(
+            Failure(
+                check, "BG min", lo, f">= {bounds.bg_floor:g} mg/dL", f"{span} (below {bounds.bg_floor:g})"
+            )
+        )
     if not hi <= bounds.bg_ceiling:
-        out.append(Failure(check, "BG max", hi, f"<= {bounds.bg_ceiling:g} mg/dL",
-                           f"{span} (above {bounds.bg_ceiling:g})"))
+        out.append(
+            Failure(
+                check,
+                "BG max",
+                hi,
+                f"<= {bounds.bg_ceiling:g} mg/dL",
+                f"{span} (above {bounds.bg_ceiling:g})",
+            )
+        )
     return out
 
 
-def screen(candidates: list[dict[str, float]], group: str, seeds: Sequence[int],
-           bounds: ScreenBounds = SCREENS["basal"]) -> list[list[Failure]]:
+def screen(
+    candidates: list[dict[str, float]],
+    group: str,
+    seeds: Sequence[int],
+    bounds: ScreenBounds = SCREENS["basal"],
+) -> list[list[Failure]]:
     """The failures of each candidate (fundamental parameters, as
     :func:`glucorl.cohort.fitting.draw` gives) under the rule ``bounds``, [] where it is
     accepted: steady state (:func:`steady_failures`), range (:func:`range_failures`), then
@@ -240,7 +301,7 @@ def screen(candidates: list[dict[str, float]], group: str, seeds: Sequence[int],
         where.append(j)
     if rows:
         lo, hi = simulate_days(rows, [seeds[j] for j in where], bounds.days, bounds.day)
-        lo, hi = lo[:, bounds.checked_from:].min(1), hi[:, bounds.checked_from:].max(1)
+        lo, hi = lo[:, bounds.checked_from :].min(1), hi[:, bounds.checked_from :].max(1)
         for j, a, b in zip(where, lo, hi):
             failures[j] = _day_failures(float(a), float(b), bounds)
     return failures

@@ -24,6 +24,7 @@ BW = 63 kg give: they match a BW of 66.6 kg; the table's rates are what the mode
 Where a patients file has no Gb and EGPb columns, :func:`steady_state_kept` keeps kp1 and Vm0
 and solves the fasting glucose instead (a one-dimensional root).
 """
+
 from __future__ import annotations
 
 import csv
@@ -50,8 +51,7 @@ class NoSteadyState(CohortError):
     and the quantity that failed, its figure and the bound it broke (the generator's record
     of a rejected draw, glucorl.cohort.screening)."""
 
-    def __init__(self, message: str, quantity: str = "", value: float = math.nan,
-                 bound: str = "") -> None:
+    def __init__(self, message: str, quantity: str = "", value: float = math.nan, bound: str = "") -> None:
         super().__init__(message)
         self.quantity, self.value, self.bound = quantity, value, bound
 
@@ -60,8 +60,7 @@ def insulin_rates(p: dict[str, float]) -> dict[str, float]:
     """m2, m4, m30 (1/min) from CL (L/min), HEb, Vi (L/kg), BW (kg) and m1 (Dalla Man 2007's
     basal constraints, as simglucose's table has them)."""
     cl, he, vi, bw = p["CL"], p["HEb"], p["Vi"], p["BW"]
-    return {"m2": 0.6 * cl / (he * vi * bw), "m4": 0.4 * cl / (vi * bw),
-            "m30": he * p["m1"] / (1.0 - he)}
+    return {"m2": 0.6 * cl / (he * vi * bw), "m4": 0.4 * cl / (vi * bw), "m30": he * p["m1"] / (1.0 - he)}
 
 
 def _insulin_state(p: dict[str, float]) -> dict[str, float]:
@@ -73,8 +72,21 @@ def _insulin_state(p: dict[str, float]) -> dict[str, float]:
 
 
 def _with_x0(d: dict[str, float], ib: float) -> dict[str, float]:
-    x0 = (0.0, 0.0, 0.0, d["Gpb"], d["Gtb"], d["Ipb"], 0.0, ib, ib, d["Ilb"], d["isc1ss"],
-          d["isc2ss"], d["Gpb"])
+    x0 = (
+        0.0,
+        0.0,
+        0.0,
+        d["Gpb"],
+        d["Gtb"],
+        d["Ipb"],
+        0.0,
+        ib,
+        ib,
+        d["Ilb"],
+        d["isc1ss"],
+        d["isc2ss"],
+        d["Gpb"],
+    )
     return d | dict(zip(X0, x0))
 
 
@@ -93,15 +105,26 @@ def steady_state(p: dict[str, float]) -> dict[str, float]:
     uid = p["EGPb"] - p["Fsnc"] - et
     gtb = (p["Fsnc"] + et - p["EGPb"] + p["k1"] * gpb) / p["k2"]
     if not uid > 0:
-        raise NoSteadyState(f"no basal state: EGPb = {p['EGPb']:.6g} <= Fsnc + renal excretion = "
-                            f"{p['Fsnc'] + et:.6g} mg/kg/min (no insulin-dependent uptake left)",
-                            "EGPb", p["EGPb"], f"> Fsnc + Et {p['Fsnc'] + et:.6g} mg/kg/min")
+        raise NoSteadyState(
+            f"no basal state: EGPb = {p['EGPb']:.6g} <= Fsnc + renal excretion = "
+            f"{p['Fsnc'] + et:.6g} mg/kg/min (no insulin-dependent uptake left)",
+            "EGPb",
+            p["EGPb"],
+            f"> Fsnc + Et {p['Fsnc'] + et:.6g} mg/kg/min",
+        )
     if not gtb > 0:
-        raise NoSteadyState(f"no basal state: Gtb = (Fsnc − EGPb + k1·Gb·Vg)/k2 = {gtb:.6g} <= 0",
-                            "Gtb", gtb, "> 0 mg/kg")
-    d = {"Gpb": gpb, "Gtb": gtb, "Vm0": uid * (p["Km0"] + gtb) / gtb,
-         "kp1": p["EGPb"] + p["kp2"] * gpb + p["kp3"] * p["Ib"],
-         **_insulin_state(p), "Rdb": p["EGPb"], "PCRb": p["EGPb"] / p["Gb"]}
+        raise NoSteadyState(
+            f"no basal state: Gtb = (Fsnc − EGPb + k1·Gb·Vg)/k2 = {gtb:.6g} <= 0", "Gtb", gtb, "> 0 mg/kg"
+        )
+    d = {
+        "Gpb": gpb,
+        "Gtb": gtb,
+        "Vm0": uid * (p["Km0"] + gtb) / gtb,
+        "kp1": p["EGPb"] + p["kp2"] * gpb + p["kp3"] * p["Ib"],
+        **_insulin_state(p),
+        "Rdb": p["EGPb"],
+        "PCRb": p["EGPb"] / p["Gb"],
+    }
     return _with_x0(d, p["Ib"])
 
 
@@ -120,7 +143,7 @@ def steady_state_kept(p: dict[str, float]) -> dict[str, float]:
         c = -k1 * gp * km0
         return (-b + math.sqrt(b * b - 4.0 * k2 * c)) / (2.0 * k2) if gp > 0 else 0.0
 
-    def balance(gp: float) -> float:   # decreasing in gp
+    def balance(gp: float) -> float:  # decreasing in gp
         return base - p["kp2"] * gp - _renal(p, gp) - (k1 * gp - k2 * gt(gp))
 
     if not base > 0:
@@ -134,8 +157,17 @@ def steady_state_kept(p: dict[str, float]) -> dict[str, float]:
     gtb = gt(gpb)
     egpb = p["kp1"] - p["kp2"] * gpb - p["kp3"] * p["Ib"]
     gb = gpb / p["Vg"]
-    d = {"Gpb": gpb, "Gtb": gtb, "Vm0": vm0, "kp1": p["kp1"], **_insulin_state(p),
-         "Rdb": egpb, "PCRb": egpb / gb, "Gb": gb, "EGPb": egpb}
+    d = {
+        "Gpb": gpb,
+        "Gtb": gtb,
+        "Vm0": vm0,
+        "kp1": p["kp1"],
+        **_insulin_state(p),
+        "Rdb": egpb,
+        "PCRb": egpb / gb,
+        "Gb": gb,
+        "EGPb": egpb,
+    }
     return _with_x0(d, p["Ib"])
 
 
@@ -145,7 +177,7 @@ class Resolved:
     value changed by more than 1e-9 relative (the only cells rewritten)."""
 
     text: str
-    mode: str                      #: "targets" (Gb, EGPb kept) or "kept" (kp1, Vm0 kept)
+    mode: str  #: "targets" (Gb, EGPb kept) or "kept" (kp1, Vm0 kept)
     changed: dict[str, list[str]]
 
 
@@ -163,15 +195,17 @@ def resteady(text: str, source: str = "patients file", from_clearance: bool = Fa
     header = rows[0]
     mode = "targets" if all(c in header for c in BASAL_TARGETS) else "kept"
     rates = RATES if from_clearance else ()
-    if mode == "targets":   # kp1 and Vm0 follow from Gb and EGPb
+    if mode == "targets":  # kp1 and Vm0 follow from Gb and EGPb
         needs = [c for c in (*PARAM_NAMES, *BASAL_TARGETS) if c not in ("kp1", "Vm0", *rates)]
-    else:                   # kp1 and Vm0 kept, Gb and EGPb follow
+    else:  # kp1 and Vm0 kept, Gb and EGPb follow
         needs = [c for c in PARAM_NAMES if c not in rates]
     needs += ["CL", "HEb"] if from_clearance else []
     missing = [c for c in needs if c not in header]
     if missing:
-        raise CohortError(f"{source}: line 1: missing column(s) {', '.join(map(repr, missing))} "
-                          "(the steady state is solved from them)")
+        raise CohortError(
+            f"{source}: line 1: missing column(s) {', '.join(map(repr, missing))} "
+            "(the steady state is solved from them)"
+        )
     out_header = header + [c for c in patient_table.FILE_REQUIRED if c not in header]
     out_rows, changed = [], {}
     for line, cells in enumerate(rows[1:], start=2):
@@ -186,18 +220,22 @@ def resteady(text: str, source: str = "patients file", from_clearance: bool = Fa
             try:
                 p[c] = float(row[c])
             except ValueError:
-                raise CohortError(f"{source}: line {line} ({name}), column {c!r}: "
-                                  f"{row[c]!r} is not a number") from None
+                raise CohortError(
+                    f"{source}: line {line} ({name}), column {c!r}: {row[c]!r} is not a number"
+                ) from None
             if not math.isfinite(p[c]) or (p[c] <= 0 and c not in ("HEb",)):
-                raise CohortError(f"{source}: line {line} ({name}), column {c!r}: {row[c]!r} "
-                                  "must be a finite number > 0")
+                raise CohortError(
+                    f"{source}: line {line} ({name}), column {c!r}: {row[c]!r} must be a finite number > 0"
+                )
         if from_clearance:
             if not 0 < p["HEb"] < 1:
                 raise CohortError(f"{source}: line {line} ({name}), column 'HEb': must be in (0, 1)")
             p |= insulin_rates(p)
         try:
-            new = {**(insulin_rates(p) if from_clearance else {}),
-                   **(steady_state(p) if mode == "targets" else steady_state_kept(p))}
+            new = {
+                **(insulin_rates(p) if from_clearance else {}),
+                **(steady_state(p) if mode == "targets" else steady_state_kept(p)),
+            }
         except CohortError as exc:
             raise CohortError(f"{source}: line {line} ({name}): {exc}") from None
         diffs = []
@@ -210,7 +248,7 @@ def resteady(text: str, source: str = "patients file", from_clearance: bool = Fa
                 old = math.nan
             if not abs(v - old) <= 1e-9 * max(abs(old), abs(v), 1e-300):
                 diffs.append(c)
-                row[c] = cell(v)   # (a value within 1e-9 stays as the file wrote it)
+                row[c] = cell(v)  # (a value within 1e-9 stays as the file wrote it)
         changed[name] = diffs
         out_rows.append([row[c] for c in out_header])
     if not out_rows:

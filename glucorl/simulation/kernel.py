@@ -13,6 +13,7 @@ Threads: OpenMP, as many as torch's intra-op threads unless a call asks for a nu
 or ``torch.set_num_threads``); batches of fewer than 8 tiles of 64 rows run on the calling
 thread alone (:func:`threads`).
 """
+
 from __future__ import annotations
 
 import ctypes
@@ -72,8 +73,10 @@ def _build() -> ctypes.CDLL:
         os.close(fd)
         obj = tmp[:-3] + ".o"
         try:
-            for cmd in ([cc, *_FLAGS, f"-I{_HERE}", "-c", str(_SOURCES[0]), "-o", obj],
-                        [cc, *_LINK, obj, "-o", tmp, "-lm"]):
+            for cmd in (
+                [cc, *_FLAGS, f"-I{_HERE}", "-c", str(_SOURCES[0]), "-o", obj],
+                [cc, *_LINK, obj, "-o", tmp, "-lm"],
+            ):
                 proc = subprocess.run(cmd, capture_output=True, text=True)
                 if proc.returncode != 0:
                     raise RuntimeError(f"compiling the simulator kernel failed: {proc.stderr.strip()}")
@@ -86,8 +89,9 @@ def _build() -> ctypes.CDLL:
     for suffix, real in (("f64", ctypes.c_double), ("f32", ctypes.c_float)):
         fn = getattr(lib, f"glucorl_advance_{suffix}")
         fn.restype = None
-        fn.argtypes = ([ctypes.c_long, ctypes.c_int, ctypes.c_int, real] + [ctypes.c_void_p] * 7
-                       + [ctypes.c_int])
+        fn.argtypes = (
+            [ctypes.c_long, ctypes.c_int, ctypes.c_int, real] + [ctypes.c_void_p] * 7 + [ctypes.c_int]
+        )
     lib.glucorl_threads.restype = ctypes.c_int
     lib.glucorl_threads.argtypes = [ctypes.c_long, ctypes.c_int]
     return lib
@@ -123,8 +127,16 @@ def threads(batch: int, requested: int | None = None) -> int:
     return load().glucorl_threads(batch, asked)
 
 
-def advance(x: Tensor, eat: Tensor, params: Tensor, meal: Tensor, insulin: Tensor,
-            substeps: int, dbar_scale: float, threads: int | None = None) -> tuple[Tensor, Tensor]:
+def advance(
+    x: Tensor,
+    eat: Tensor,
+    params: Tensor,
+    meal: Tensor,
+    insulin: Tensor,
+    substeps: int,
+    dbar_scale: float,
+    threads: int | None = None,
+) -> tuple[Tensor, Tensor]:
     """Advance ``meal.shape[0]`` minutes in place, on ``threads`` OpenMP threads (default:
     torch's intra-op threads; rows are split between threads, results do not depend on it).
 
@@ -142,7 +154,18 @@ def advance(x: Tensor, eat: Tensor, params: Tensor, meal: Tensor, insulin: Tenso
     bg = torch.empty((minutes, batch), dtype=dtype)
     cho = torch.empty((minutes, batch), dtype=dtype)
     fn = lib.glucorl_advance_f64 if dtype == torch.float64 else lib.glucorl_advance_f32
-    fn(batch, minutes, substeps, dbar_scale, x.data_ptr(), eat.data_ptr(), params.data_ptr(),
-       meal.data_ptr(), insulin.data_ptr(), bg.data_ptr(), cho.data_ptr(),
-       torch.get_num_threads() if threads is None else threads)
+    fn(
+        batch,
+        minutes,
+        substeps,
+        dbar_scale,
+        x.data_ptr(),
+        eat.data_ptr(),
+        params.data_ptr(),
+        meal.data_ptr(),
+        insulin.data_ptr(),
+        bg.data_ptr(),
+        cho.data_ptr(),
+        torch.get_num_threads() if threads is None else threads,
+    )
     return bg, cho

@@ -6,6 +6,7 @@ simulator turns meals into *plate additions*: grams put on the patient's plate a
 minutes (amount/5 g per minute; where two meals overlap, the earlier one keeps the minute);
 simglucose's scenarios and user-given meals put the whole meal on the plate at its start.
 """
+
 from __future__ import annotations
 
 import csv
@@ -29,10 +30,24 @@ _T_LB = (5.0, 9.0, 10.0, 14.0, 16.0, 20.0)
 _T_UB = (9.0, 10.0, 14.0, 16.0, 20.0, 23.0)
 _FRACTION = (1.1, 0.15, 1.3, 0.15, 1.55, 0.15)  # of daily carbs / 4.4
 
-_CHILD = ((25.6, 7, 121.9), (28.6, 8, 128.0), (32.0, 9, 133.3), (35.6, 10, 138.4),
-          (39.9, 11, 143.5), (float("inf"), 12, 149.1))
-_ADOLESCENT = ((50.8, 13, 156.2), (56.0, 14, 163.8), (60.8, 15, 170.1), (64.4, 16, 173.4),
-               (66.9, 17, 175.2), (68.9, 18, 175.7), (70.3, 19, 176.5), (float("inf"), 20, 177.0))
+_CHILD = (
+    (25.6, 7, 121.9),
+    (28.6, 8, 128.0),
+    (32.0, 9, 133.3),
+    (35.6, 10, 138.4),
+    (39.9, 11, 143.5),
+    (float("inf"), 12, 149.1),
+)
+_ADOLESCENT = (
+    (50.8, 13, 156.2),
+    (56.0, 14, 163.8),
+    (60.8, 15, 170.1),
+    (64.4, 16, 173.4),
+    (66.9, 17, 175.2),
+    (68.9, 18, 175.7),
+    (70.3, 19, 176.5),
+    (float("inf"), 20, 177.0),
+)
 
 
 @dataclass(frozen=True)
@@ -71,21 +86,24 @@ def daily_carbs(patient: PatientRow, real_age: bool = False) -> float:
 def paper_slots(patient: PatientRow, real_age: bool = False) -> list[Slot]:
     """The six slots of the paper's Harris-Benedict schedule for ``patient``."""
     carbs = daily_carbs(patient, real_age)
-    return [Slot(p, 60 * m, 60 * s, 60 * lb, 60 * ub, carbs * f / 4.4, 0.15 * carbs * f / 4.4)
-            for p, m, s, lb, ub, f in zip(_PROB, _T_MEAN, _T_SD, _T_LB, _T_UB, _FRACTION)]
+    return [
+        Slot(p, 60 * m, 60 * s, 60 * lb, 60 * ub, carbs * f / 4.4, 0.15 * carbs * f / 4.4)
+        for p, m, s, lb, ub, f in zip(_PROB, _T_MEAN, _T_SD, _T_LB, _T_UB, _FRACTION)
+    ]
 
 
 # Predictable meals (paper §5.1.2, the authors' code): breakfast, lunch, dinner; hours.
 _PRED_T_MEAN = (7.5, 13.0, 19.0)
 _PRED_T_LB = (5.0, 10.0, 16.0)
 _PRED_T_UB = (10.0, 16.0, 22.0)
-_PRED_HB_FRACTION = (1.1, 1.3, 1.55)   # of daily carbs / 4.4: the paper schedule's main meals
-_PRED_PER_KG = (0.7, 1.1, 1.25)        # g per kg of body weight (the variant)
+_PRED_HB_FRACTION = (1.1, 1.3, 1.55)  # of daily carbs / 4.4: the paper schedule's main meals
+_PRED_PER_KG = (0.7, 1.1, 1.25)  # g per kg of body weight (the variant)
 PREDICTABLE_AMOUNTS = ("harris-benedict", "per-kg")
 
 
-def predictable_slots(patient: PatientRow, time_sd_hours: float, amounts: str = "harris-benedict",
-                      real_age: bool = False) -> list[Slot]:
+def predictable_slots(
+    patient: PatientRow, time_sd_hours: float, amounts: str = "harris-benedict", real_age: bool = False
+) -> list[Slot]:
     """Paper §5.1.2 (protocol §4): three meals a day, always eaten, at truncated-normal times
     (means 7.5, 13 and 19 h, bounds [5, 10], [10, 16], [16, 22] h, SD ``time_sd_hours``:
     0.1, 1 or 10 in the paper), constant amounts rounded to the gram: the Harris-Benedict
@@ -100,15 +118,19 @@ def predictable_slots(patient: PatientRow, time_sd_hours: float, amounts: str = 
         grams = [g * patient.bw for g in _PRED_PER_KG]
     else:
         raise ValueError(f"unknown meal amounts {amounts!r}; valid: {', '.join(PREDICTABLE_AMOUNTS)}")
-    return [Slot(1.0, 60 * m, 60 * time_sd_hours, 60 * lb, 60 * ub, float(round(g)), 0.0)
-            for m, lb, ub, g in zip(_PRED_T_MEAN, _PRED_T_LB, _PRED_T_UB, grams)]
+    return [
+        Slot(1.0, 60 * m, 60 * time_sd_hours, 60 * lb, 60 * ub, float(round(g)), 0.0)
+        for m, lb, ub, g in zip(_PRED_T_MEAN, _PRED_T_LB, _PRED_T_UB, grams)
+    ]
 
 
 def simglucose_slots() -> list[Slot]:
     """simglucose 0.2.11's ``RandomScenario`` (fixed grams 45/10/70/10/80/10, SD 10/5)."""
     g_mean, g_sd = (45, 10, 70, 10, 80, 10), (10, 5, 10, 5, 10, 5)
-    return [Slot(p, 60 * m, 60 * s, 60 * lb, 60 * ub, g, gs)
-            for p, m, s, lb, ub, g, gs in zip(_PROB, _T_MEAN, _T_SD, _T_LB, _T_UB, g_mean, g_sd)]
+    return [
+        Slot(p, 60 * m, 60 * s, 60 * lb, 60 * ub, g, gs)
+        for p, m, s, lb, ub, g, gs in zip(_PROB, _T_MEAN, _T_SD, _T_LB, _T_UB, g_mean, g_sd)
+    ]
 
 
 def truncated_normal(rng: np.random.RandomState, a: float, b: float) -> float:
@@ -169,11 +191,15 @@ def parse_meal_table(text: str, source: str = "meals file") -> list[TableMeal]:
     :class:`MealFileError` names the line and column of the first problem."""
     rows = list(csv.reader(io.StringIO(text)))
     if not rows or not any(c.strip() for c in rows[0]):
-        raise MealFileError(f"{source}: empty file (expected a header: minute,grams[,day,probability,minute_sd,grams_sd])")
+        raise MealFileError(
+            f"{source}: empty file (expected a header: minute,grams[,day,probability,minute_sd,grams_sd])"
+        )
     header = [c.strip() for c in rows[0]]
     for col in header:
         if col not in MEAL_FILE_COLUMNS:
-            raise MealFileError(f"{source}: line 1: unknown column {col!r}; valid: {', '.join(MEAL_FILE_COLUMNS)}")
+            raise MealFileError(
+                f"{source}: line 1: unknown column {col!r}; valid: {', '.join(MEAL_FILE_COLUMNS)}"
+            )
     for col in ("minute", "grams"):
         if col not in header:
             raise MealFileError(f"{source}: line 1: missing column {col!r}")
@@ -192,9 +218,13 @@ def parse_meal_table(text: str, source: str = "meals file") -> list[TableMeal]:
             try:
                 v = float(text)
             except ValueError:
-                raise MealFileError(f"{source}: line {line}, column {col!r}: {text!r} is not a number") from None
+                raise MealFileError(
+                    f"{source}: line {line}, column {col!r}: {text!r} is not a number"
+                ) from None
             if not (math.isfinite(v) and low <= v <= high):
-                raise MealFileError(f"{source}: line {line}, column {col!r}: {text} is not in [{low:g}, {high:g}]")
+                raise MealFileError(
+                    f"{source}: line {line}, column {col!r}: {text} is not in [{low:g}, {high:g}]"
+                )
             return v
 
         day = number("day", None, 0)
@@ -207,8 +237,15 @@ def parse_meal_table(text: str, source: str = "meals file") -> list[TableMeal]:
         if grams is None:
             raise MealFileError(f"{source}: line {line}, column 'grams': empty")
         sd = number("minute_sd", 0.0, 0)
-        slot = Slot(number("probability", 1.0, 0, 1), minute, sd, max(minute - 3 * sd, 0.0),
-                    min(minute + 3 * sd, 1439.0), grams, number("grams_sd", 0.0, 0))
+        slot = Slot(
+            number("probability", 1.0, 0, 1),
+            minute,
+            sd,
+            max(minute - 3 * sd, 0.0),
+            min(minute + 3 * sd, 1439.0),
+            grams,
+            number("grams_sd", 0.0, 0),
+        )
         out.append(TableMeal(None if day is None else int(day), slot))
     return out
 
@@ -258,8 +295,12 @@ class MealPlan:
     PAD = 2**40
 
     @staticmethod
-    def from_lists(meals: list[list[tuple[int, float]]], spread: int,
-                   dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu") -> MealPlan:
+    def from_lists(
+        meals: list[list[tuple[int, float]]],
+        spread: int,
+        dtype: torch.dtype = torch.float64,
+        device: str | torch.device = "cpu",
+    ) -> MealPlan:
         """``meals[b]`` is row b's list of (start minute, grams); ``spread`` 1 or 5 minutes."""
         adds = [plate_additions(m, spread) for m in meals]
         return MealPlan(*_pad(meals, dtype, device), *_pad(adds, dtype, device))
@@ -277,8 +318,10 @@ class MealPlan:
             minute[rows], grams[rows] = new_minute, new_grams
             return minute, grams
 
-        return MealPlan(*put(self.meal_minute, self.meal_grams, new.meal_minute, new.meal_grams),
-                        *put(self.add_minute, self.add_grams, new.add_minute, new.add_grams))
+        return MealPlan(
+            *put(self.meal_minute, self.meal_grams, new.meal_minute, new.meal_grams),
+            *put(self.add_minute, self.add_grams, new.add_minute, new.add_grams),
+        )
 
 
 def plate_additions(meals: list[tuple[int, float]], spread: int) -> list[tuple[int, float]]:
@@ -291,7 +334,9 @@ def plate_additions(meals: list[tuple[int, float]], spread: int) -> list[tuple[i
     return sorted(taken.items())
 
 
-def _pad(rows: list[list[tuple[int, float]]], dtype: torch.dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
+def _pad(
+    rows: list[list[tuple[int, float]]], dtype: torch.dtype, device
+) -> tuple[torch.Tensor, torch.Tensor]:
     n = max(1, max((len(r) for r in rows), default=0))
     minute = torch.full((len(rows), n + 1), MealPlan.PAD, dtype=torch.int64)
     grams = torch.zeros((len(rows), n + 1), dtype=dtype)
@@ -305,6 +350,13 @@ def _pad(rows: list[list[tuple[int, float]]], dtype: torch.dtype, device) -> tup
 def _widen(minute: torch.Tensor, grams: torch.Tensor, width: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Copies of a padded (minute, grams) pair with ``width`` columns (more padding)."""
     extra = width - minute.shape[1]
-    return (torch.cat([minute, torch.full((minute.shape[0], extra), MealPlan.PAD, dtype=minute.dtype,
-                                          device=minute.device)], 1),
-            torch.cat([grams, grams.new_zeros((grams.shape[0], extra))], 1))
+    return (
+        torch.cat(
+            [
+                minute,
+                torch.full((minute.shape[0], extra), MealPlan.PAD, dtype=minute.dtype, device=minute.device),
+            ],
+            1,
+        ),
+        torch.cat([grams, grams.new_zeros((grams.shape[0], extra))], 1),
+    )

@@ -13,6 +13,7 @@ Inputs, held constant over one simulator minute:
 
 The observation of the whole system is the subcutaneous glucose Gsub = Gs / Vg (mg/dL).
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -27,9 +28,37 @@ N_STATES = 13
 
 #: Parameters the derivatives read, in the order of the packed parameter tensor.
 PARAM_NAMES: tuple[str, ...] = (
-    "BW", "kabs", "kmax", "kmin", "b", "d", "f", "kp1", "kp2", "kp3", "Fsnc", "ke1", "ke2",
-    "k1", "k2", "Vm0", "Vmx", "Km0", "m1", "m2", "m4", "m30", "ka1", "ka2", "kd", "Vi",
-    "p2u", "Ib", "ki", "ksc", "Vg",
+    "BW",
+    "kabs",
+    "kmax",
+    "kmin",
+    "b",
+    "d",
+    "f",
+    "kp1",
+    "kp2",
+    "kp3",
+    "Fsnc",
+    "ke1",
+    "ke2",
+    "k1",
+    "k2",
+    "Vm0",
+    "Vmx",
+    "Km0",
+    "m1",
+    "m2",
+    "m4",
+    "m30",
+    "ka1",
+    "ka2",
+    "kd",
+    "Vi",
+    "p2u",
+    "Ib",
+    "ki",
+    "ksc",
+    "Vg",
 )
 P = {name: i for i, name in enumerate(PARAM_NAMES)}
 
@@ -39,11 +68,11 @@ class PatientRow(Protocol):
     parameters and initial state, and what the meal schedules read. ``glucorl.patients.Patient``
     is one; the simulator never looks a patient up by name."""
 
-    name: str                       #: the row's label (records, meal-list sharing)
-    params: Mapping[str, float]     #: at least :data:`PARAM_NAMES` and ``u2ss`` (pmol/kg/min)
-    init_state: tuple[float, ...]   #: the 13 initial states (units as above)
-    group: str                      #: child, adolescent or adult (the meal model's tables)
-    age: float                      #: real age (years): the ``paper-real-age`` meal schedule
+    name: str  #: the row's label (records, meal-list sharing)
+    params: Mapping[str, float]  #: at least :data:`PARAM_NAMES` and ``u2ss`` (pmol/kg/min)
+    init_state: tuple[float, ...]  #: the 13 initial states (units as above)
+    group: str  #: child, adolescent or adult (the meal model's tables)
+    age: float  #: real age (years): the ``paper-real-age`` meal schedule
 
     @property
     def bw(self) -> float:
@@ -63,11 +92,11 @@ class StoredStart:
     day's per-step history (oldest first, 289 steps of 5 min, minute 0 … 1440); the authors'
     are read by ``glucorl.patients.stored_start``."""
 
-    state: tuple[float, ...]   #: 13 model states, units as above
-    bg: np.ndarray             #: mg/dL
-    cgm: np.ndarray            #: mg/dL
-    cho: np.ndarray            #: g/min
-    insulin: np.ndarray        #: U/min
+    state: tuple[float, ...]  #: 13 model states, units as above
+    bg: np.ndarray  #: mg/dL
+    cgm: np.ndarray  #: mg/dL
+    cho: np.ndarray  #: g/min
+    insulin: np.ndarray  #: U/min
 
 
 class EatState(NamedTuple):
@@ -104,14 +133,16 @@ def eat(eat_state: EatState, x: Tensor, meal: Tensor) -> tuple[Tensor, EatState]
     return cho, EatState(plate, cho, last_qsto, last_food)
 
 
-def derivatives(x: tuple[Tensor, ...], cho: Tensor, insulin: Tensor, dbar: Tensor,
-                p: tuple[Tensor, ...]) -> tuple[Tensor, ...]:
+def derivatives(
+    x: tuple[Tensor, ...], cho: Tensor, insulin: Tensor, dbar: Tensor, p: tuple[Tensor, ...]
+) -> tuple[Tensor, ...]:
     """dx/dt (per minute) of the 13 states, shape [batch, 13].
 
     x [batch, 13]; cho (g/min), insulin (U/min), dbar (mg) [batch]; p [batch, len(PARAM_NAMES)].
     ``dbar`` is the amount of the current meal, last_Qsto + last_foodtaken in mg
     (see :func:`meal_dbar`).
     """
+
     def q(name: str) -> Tensor:
         return p[P[name]]
 
@@ -125,7 +156,8 @@ def derivatives(x: tuple[Tensor, ...], cho: Tensor, insulin: Tensor, dbar: Tenso
     aa = 5.0 / (2.0 * safe * (1.0 - b))
     cc = 5.0 / (2.0 * safe * d)
     kgut_meal = kmin + (kmax - kmin) / 2.0 * (
-        torch.tanh(aa * (qsto - b * safe)) - torch.tanh(cc * (qsto - d * safe)) + 2.0)
+        torch.tanh(aa * (qsto - b * safe)) - torch.tanh(cc * (qsto - d * safe)) + 2.0
+    )
     kgut = torch.where(has_meal, kgut_meal, kmax)
 
     dx0 = -kmax * x0 + d_mg
@@ -157,8 +189,19 @@ def derivatives(x: tuple[Tensor, ...], cho: Tensor, insulin: Tensor, dbar: Tenso
         return torch.where(xi >= 0, dx, torch.zeros_like(dx))
 
     return (
-        dx0, dx1, dx2, guard(dx3, x3), guard(dx4, x4), guard(dx5, x5), dx6, dx7, dx8,
-        guard(dx9, x9), guard(dx10, x10), guard(dx11, x11), guard(dx12, x12),
+        dx0,
+        dx1,
+        dx2,
+        guard(dx3, x3),
+        guard(dx4, x4),
+        guard(dx5, x5),
+        dx6,
+        dx7,
+        dx8,
+        guard(dx9, x9),
+        guard(dx10, x10),
+        guard(dx11, x11),
+        guard(dx12, x12),
     )
 
 
@@ -169,8 +212,7 @@ def meal_dbar(eat_state: EatState, dbar_units: str) -> Tensor:
     return eat_state.last_qsto + scale * eat_state.last_food
 
 
-def rk4_minute(x: Tensor, cho: Tensor, insulin: Tensor, dbar: Tensor, p: Tensor,
-               substeps: int) -> Tensor:
+def rk4_minute(x: Tensor, cho: Tensor, insulin: Tensor, dbar: Tensor, p: Tensor, substeps: int) -> Tensor:
     """Advance the state by one minute with ``substeps`` classical RK4 steps, inputs held."""
     h = 1.0 / substeps
     for _ in range(substeps):
@@ -178,8 +220,9 @@ def rk4_minute(x: Tensor, cho: Tensor, insulin: Tensor, dbar: Tensor, p: Tensor,
         k2 = derivatives(tuple(a + 0.5 * h * k for a, k in zip(x, k1)), cho, insulin, dbar, p)
         k3 = derivatives(tuple(a + 0.5 * h * k for a, k in zip(x, k2)), cho, insulin, dbar, p)
         k4 = derivatives(tuple(a + h * k for a, k in zip(x, k3)), cho, insulin, dbar, p)
-        x = tuple(a + (h / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-                  for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4))
+        x = tuple(
+            a + (h / 6.0) * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4)
+        )
     return x
 
 

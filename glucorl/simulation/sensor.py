@@ -10,6 +10,7 @@ noise as simglucose's ``CGMSensor.withName(..., seed=seed)``.
 A reading is taken every ``sample_time`` minutes (t mod sample_time = 0) and held in between:
 reading = clip(Gsub + noise, min, max) (mg/dL).
 """
+
 from __future__ import annotations
 
 import copy
@@ -22,8 +23,8 @@ import numpy as np
 from numpy.random.bit_generator import ISeedSequence
 from scipy.interpolate import interp1d
 
-_NOISE_BLOCK = 10   # 15-minute values per block (simglucose's PRECOMPUTE)
-_NOISE_DT = 15.0    # minutes between AR(1) values (MDL_SAMPLE_TIME)
+_NOISE_BLOCK = 10  # 15-minute values per block (simglucose's PRECOMPUTE)
+_NOISE_DT = 15.0  # minutes between AR(1) values (MDL_SAMPLE_TIME)
 
 
 @dataclass(frozen=True)
@@ -51,9 +52,16 @@ def _simglucose_sensors() -> dict[str, SensorSpec]:
         rows = list(csv.DictReader(fh))
     return {
         r["Name"].lower(): SensorSpec(
-            r["Name"], float(r["PACF"]), float(r["gamma"]), float(r["lambda"]),
-            float(r["delta"]), float(r["xi"]), int(float(r["sample_time"])),
-            float(r["min"]), float(r["max"]))
+            r["Name"],
+            float(r["PACF"]),
+            float(r["gamma"]),
+            float(r["lambda"]),
+            float(r["delta"]),
+            float(r["xi"]),
+            int(float(r["sample_time"])),
+            float(r["min"]),
+            float(r["max"]),
+        )
         for r in rows
     }
 
@@ -146,7 +154,7 @@ class PumpSpec:
     name: str
     min_rate: float = 0.0
     max_rate: float = 30.0
-    increment: float = 0.05      # pmol/min, as simglucose's pump table
+    increment: float = 0.05  # pmol/min, as simglucose's pump table
     round_to_increment: bool = False
 
 
@@ -156,8 +164,7 @@ def get_pump(name: str = "insulet") -> PumpSpec:
     if name.lower() not in rows:
         raise ValueError(f"unknown pump {name!r}; valid: {', '.join(sorted(rows))}")
     r = rows[name.lower()]
-    return PumpSpec(r["Name"], float(r["min_basal"]), float(r["max_basal"]),
-                    float(r["inc_basal"]))
+    return PumpSpec(r["Name"], float(r["min_basal"]), float(r["max_basal"]), float(r["inc_basal"]))
 
 
 class _Unseeded(ISeedSequence):
@@ -197,7 +204,7 @@ class NoiseStream:
             self._rng = [None] * n
             self._e = np.zeros(n)
             self._carry = np.zeros(n)
-            self._start = np.zeros(n, dtype=np.int64)   #: reading index of each row's buffer[0]
+            self._start = np.zeros(n, dtype=np.int64)  #: reading index of each row's buffer[0]
             self._buf = np.zeros((self._BLOCKS * self.per_block, n))
         if not self.spec.noise:
             return
@@ -218,7 +225,8 @@ class NoiseStream:
             if short > 0:  # equal buffer lengths: grow the shorter one
                 n = len(stream._start)
                 stream._buf = np.concatenate(
-                    [stream._buf, stream._blocks(np.arange(n), short // self.per_block).T])
+                    [stream._buf, stream._blocks(np.arange(n), short // self.per_block).T]
+                )
                 stream._BLOCKS = ref._BLOCKS
         for dst, src in zip(rows, range(len(other._start))):
             self._rng[dst] = copy.deepcopy(other._rng[src])
@@ -235,7 +243,7 @@ class NoiseStream:
         ``one_by_one``: interpolate each block in a product of its own, as a block drawn alone
         is (a product over several blocks rounds differently in the last bit)."""
         draws = np.stack([self._rng[r].randn(n_blocks * _NOISE_BLOCK) for r in rows], axis=1)
-        e = np.empty_like(draws)                  # [draws, rows]: one contiguous row per step
+        e = np.empty_like(draws)  # [draws, rows]: one contiguous row per step
         prev = self._e[rows]
         for j in range(len(draws)):
             prev = self.spec.pacf * (prev + draws[j])
@@ -295,6 +303,6 @@ class NoiseStream:
             rows = over[drop == d]
             cols = slice(None) if len(rows) == len(lo) else rows  # all rows: no fancy copy
             keep = len(self._buf) - d * P
-            self._buf[:keep, cols] = self._buf[d * P:, cols]
+            self._buf[:keep, cols] = self._buf[d * P :, cols]
             self._buf[keep:, cols] = self._blocks(rows, d, True).T
             self._start[rows] += d * P

@@ -9,6 +9,7 @@ per-minute values. The last ``history`` steps of those means are kept per row (t
 observation window). Rows keep their own clocks: any row can be reset with a new seed while
 the others go on.
 """
+
 from __future__ import annotations
 
 import copy
@@ -54,29 +55,33 @@ def parse_meals(source: str) -> tuple[str, float | None]:
         except ValueError:
             value = float("nan")
         if not (value >= 0 and math.isfinite(value)):
-            raise ValueError(f"invalid meals={source!r}: the meal-time SD after ':' must be a "
-                             f"number of hours >= 0, e.g. {kind}:0.1")
+            raise ValueError(
+                f"invalid meals={source!r}: the meal-time SD after ':' must be a "
+                f"number of hours >= 0, e.g. {kind}:0.1"
+            )
         return kind, value
     if kind in ("paper", "paper-real-age", "simglucose", "none", "file") and not colon:
         return kind, None
-    raise ValueError(f"invalid meals={source!r}; valid: {', '.join(MEAL_SOURCES)} "
-                     f"(e.g. predictable:0.1, predictable:1, predictable:10)")
+    raise ValueError(
+        f"invalid meals={source!r}; valid: {', '.join(MEAL_SOURCES)} "
+        f"(e.g. predictable:0.1, predictable:1, predictable:10)"
+    )
 
 
 @dataclass(frozen=True)
 class SimConfig:
     """Settings of the simulator (units: minutes, mg/dL, U/min, g)."""
 
-    sensor: str = "dexcom"        #: see glucorl.simulation.sensor.get_sensor
-    dbar_units: str = "mg"        #: "mg" (simglucose 0.2.11) or "paper" (authors' code)
-    substeps: int = 3             #: RK4 steps per simulator minute (3 meets 0.01 mg/dL)
-    control_minutes: int = 5      #: simulator minutes per control step
-    meals: str = "paper"          #: meal schedule, one of MEAL_SOURCES
-    dtype: str = "float64"        #: "float64" or "float32"
-    device: str = "cpu"           #: "cpu" or "cuda[:k]"
-    backend: str = "auto"         #: "auto" (C kernel on CPU, torch elsewhere), "kernel", "torch"
-    pump: str = "insulet"         #: pump limits (simglucose's table)
-    history: int = 48             #: control steps of history kept per row
+    sensor: str = "dexcom"  #: see glucorl.simulation.sensor.get_sensor
+    dbar_units: str = "mg"  #: "mg" (simglucose 0.2.11) or "paper" (authors' code)
+    substeps: int = 3  #: RK4 steps per simulator minute (3 meets 0.01 mg/dL)
+    control_minutes: int = 5  #: simulator minutes per control step
+    meals: str = "paper"  #: meal schedule, one of MEAL_SOURCES
+    dtype: str = "float64"  #: "float64" or "float32"
+    device: str = "cpu"  #: "cpu" or "cuda[:k]"
+    backend: str = "auto"  #: "auto" (C kernel on CPU, torch elsewhere), "kernel", "torch"
+    pump: str = "insulet"  #: pump limits (simglucose's table)
+    history: int = 48  #: control steps of history kept per row
     #: the CSV text of the user's patients file ("": simglucose's 30 only), carried with the
     #: settings so Ray workers and checkpoints know its patients (docs/patients.md); the
     #: simulator itself is handed its patients' rows and never reads it
@@ -85,16 +90,22 @@ class SimConfig:
     meal_table: str = field(default="", repr=False)
 
     def __post_init__(self) -> None:
-        check(self, {
-            "dbar_units": (self.dbar_units in ("mg", "paper"), "mg, paper"),
-            "dtype": (self.dtype in ("float64", "float32"), "float64, float32"),
-            "backend": (self.backend in ("auto", "kernel", "torch"), "auto, kernel, torch"),
-            **ints(self, 1, "substeps", "control_minutes", "history"),
-        })
+        check(
+            self,
+            {
+                "dbar_units": (self.dbar_units in ("mg", "paper"), "mg, paper"),
+                "dtype": (self.dtype in ("float64", "float32"), "float64, float32"),
+                "backend": (self.backend in ("auto", "kernel", "torch"), "auto, kernel, torch"),
+                **ints(self, 1, "substeps", "control_minutes", "history"),
+            },
+        )
         parse_meals(self.meals)
         if (self.meals == "file") != bool(self.meal_table):
-            raise ValueError("meals='file' takes the meals file's CSV text in meal_table (and only it)"
-                             if self.meal_table else "meals='file' needs the meals file's text in meal_table")
+            raise ValueError(
+                "meals='file' takes the meals file's CSV text in meal_table (and only it)"
+                if self.meal_table
+                else "meals='file' needs the meals file's text in meal_table"
+            )
         if self.meal_table:
             parse_meal_table(self.meal_table)
         get_sensor(self.sensor)
@@ -121,14 +132,14 @@ class SimConfig:
 class StepResult(NamedTuple):
     """What one control step returns; [B] are per-step means, [B, M] per-minute values."""
 
-    bg: Tensor            #: [B] mean Gsub (mg/dL)
-    cgm: Tensor           #: [B] mean CGM (mg/dL)
-    cho: Tensor           #: [B] mean carbohydrate eaten (g/min), the model's input
-    insulin: Tensor       #: [B] mean insulin delivered (U/min)
-    meal: Tensor          #: [B] mean carbohydrate put on the plate (g/min): the scenario's CHO
-    bg_minutes: Tensor    #: [B, M]
-    cgm_minutes: Tensor   #: [B, M]
-    cho_minutes: Tensor   #: [B, M]
+    bg: Tensor  #: [B] mean Gsub (mg/dL)
+    cgm: Tensor  #: [B] mean CGM (mg/dL)
+    cho: Tensor  #: [B] mean carbohydrate eaten (g/min), the model's input
+    insulin: Tensor  #: [B] mean insulin delivered (U/min)
+    meal: Tensor  #: [B] mean carbohydrate put on the plate (g/min): the scenario's CHO
+    bg_minutes: Tensor  #: [B, M]
+    cgm_minutes: Tensor  #: [B, M]
+    cho_minutes: Tensor  #: [B, M]
     insulin_minutes: Tensor  #: [B, M]
 
 
@@ -146,8 +157,9 @@ def meal_spread(source: str) -> int:
     return 1 if source in ("none", "simglucose") else 5
 
 
-def meal_lists(source: str, patients: Sequence[PatientRow], seeds: Sequence[int],
-               days: int, table: str = "") -> list[list[tuple[int, float]]]:
+def meal_lists(
+    source: str, patients: Sequence[PatientRow], seeds: Sequence[int], days: int, table: str = ""
+) -> list[list[tuple[int, float]]]:
     """Meals (start minute, grams) of every row (``patients``: one row each) for ``days`` days
     from a named source (``file``: the meals file's CSV ``table``), sorted by minute. Rows of
     the same (patient, seed) share one list object, drawn once (lists are never modified in
@@ -224,15 +236,17 @@ def _cgm_tables(sample_time: int, minutes: int, device: torch.device) -> tuple[T
     return at, slot
 
 
-def param_matrix(patients: Sequence[PatientRow], dtype: torch.dtype = torch.float64,
-                 device: str | torch.device = "cpu") -> Tensor:
+def param_matrix(
+    patients: Sequence[PatientRow], dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu"
+) -> Tensor:
     """Model parameters of the rows, [len(PARAM_NAMES), batch], for the simulator kernels."""
     rows = np.array([[p.params[k] for k in PARAM_NAMES] for p in patients], dtype=np.float64)
     return torch.as_tensor(rows.T.copy(), dtype=dtype, device=device)
 
 
-def init_states(patients: Sequence[PatientRow], dtype: torch.dtype = torch.float64,
-                device: str | torch.device = "cpu") -> Tensor:
+def init_states(
+    patients: Sequence[PatientRow], dtype: torch.dtype = torch.float64, device: str | torch.device = "cpu"
+) -> Tensor:
     """Initial states of the rows, [13, batch]."""
     rows = np.array([p.init_state for p in patients], dtype=np.float64)
     return torch.as_tensor(rows.T.copy(), dtype=dtype, device=device)
@@ -248,15 +262,23 @@ class Simulator:
     (grams put on the plate at that minute).
     """
 
-    def __init__(self, patients: Sequence[PatientRow], seeds: Sequence[int], config: SimConfig | None = None,
-                 days: float = 11, meals: list[list[tuple[int, float]]] | None = None):
+    def __init__(
+        self,
+        patients: Sequence[PatientRow],
+        seeds: Sequence[int],
+        config: SimConfig | None = None,
+        days: float = 11,
+        meals: list[list[tuple[int, float]]] | None = None,
+    ):
         self.config = config or SimConfig()
         cfg = self.config
         self.patients = list(patients)
         for p in self.patients:
             if isinstance(p, str):
-                raise TypeError(f"Simulator takes its patients' rows, not names ({p!r}): "
-                                "glucorl.patients.rows(names) gives them")
+                raise TypeError(
+                    f"Simulator takes its patients' rows, not names ({p!r}): "
+                    "glucorl.patients.rows(names) gives them"
+                )
         self.names = [p.name for p in self.patients]
         if len(seeds) != len(self.names):
             raise ValueError(f"{len(self.names)} patients but {len(seeds)} seeds")
@@ -266,8 +288,9 @@ class Simulator:
             for row in meals:
                 for minute, grams in row:
                     if not (math.isfinite(grams) and grams >= 0) or minute < 0:
-                        raise ValueError(f"bad meal ({minute}, {grams}): minute and grams "
-                                         "must be >= 0 and finite")
+                        raise ValueError(
+                            f"bad meal ({minute}, {grams}): minute and grams must be >= 0 and finite"
+                        )
         self.days = days
         self.dtype = cfg.torch_dtype
         self.device = torch.device(cfg.device)
@@ -280,22 +303,25 @@ class Simulator:
         self.use_kernel = cfg.backend != "torch" and self.device.type == "cpu" and kernel.available()
         B = len(self.names)
         self.params = param_matrix(self.patients, self.dtype, self.device)
-        self.basal = torch.tensor([p.basal for p in self.patients],
-                                  dtype=self.dtype, device=self.device)  #: U/min per row
+        self.basal = torch.tensor(
+            [p.basal for p in self.patients], dtype=self.dtype, device=self.device
+        )  #: U/min per row
         self.x = torch.empty((model.N_STATES, B), dtype=self.dtype, device=self.device)
         self.eat = torch.zeros((4, B), dtype=self.dtype, device=self.device)
-        self.t = torch.zeros(B, dtype=torch.int64, device=self.device)   #: minutes since start
+        self.t = torch.zeros(B, dtype=torch.int64, device=self.device)  #: minutes since start
         self.reading = torch.zeros(B, dtype=self.dtype, device=self.device)  #: latest CGM reading
         self.seeds = np.asarray(seeds, dtype=np.int64)
         self.noise = NoiseStream(self.sensor, self.seeds)
         H = cfg.history
         # ring buffers written twice (at c and c + H), so the window is always one slice
-        self._hist = {k: torch.zeros((2 * H, B), dtype=self.dtype, device=self.device)
-                      for k in HISTORY_KEYS}
+        self._hist = {k: torch.zeros((2 * H, B), dtype=self.dtype, device=self.device) for k in HISTORY_KEYS}
         self._hpos = 0
         self._explicit_meals = meals is not None
-        self._meal_lists = ([sorted(row, key=lambda m: m[0]) for row in meals] if meals is not None
-                            else meal_lists(cfg.meals, self.patients, self.seeds, math.ceil(days), cfg.meal_table))
+        self._meal_lists = (
+            [sorted(row, key=lambda m: m[0]) for row in meals]
+            if meals is not None
+            else meal_lists(cfg.meals, self.patients, self.seeds, math.ceil(days), cfg.meal_table)
+        )
         self._spread = 1 if meals is not None else meal_spread(cfg.meals)
         #: per row: index of its next plate addition in the plan, and that addition's minute
         self._ptr = torch.zeros(B, dtype=torch.int64, device=self.device)
@@ -326,8 +352,9 @@ class Simulator:
         self.t[rows] = 0
         self._point(rows, 0)
         bg0 = model.glucose(tuple(self.x[:, rows]), tuple(self.params[:, rows]))
-        noise0 = torch.as_tensor(self.noise.window()[rows.cpu().numpy(), 0],
-                                 dtype=self.dtype, device=self.device)
+        noise0 = torch.as_tensor(
+            self.noise.window()[rows.cpu().numpy(), 0], dtype=self.dtype, device=self.device
+        )
         self.reading[rows] = self._clip(bg0 + noise0)
         for k in self._hist:
             self._hist[k][:, rows] = 0.0
@@ -345,8 +372,13 @@ class Simulator:
             raise ValueError("rows with user-given meals cannot be re-seeded")
         self.seeds[rows_np] = seeds
         self.noise.reset_rows(rows_np, seeds)
-        new = meal_lists(self.config.meals, [self.patients[i] for i in rows_np], seeds,
-                         math.ceil(self.days), self.config.meal_table)
+        new = meal_lists(
+            self.config.meals,
+            [self.patients[i] for i in rows_np],
+            seeds,
+            math.ceil(self.days),
+            self.config.meal_table,
+        )
         for i, m in zip(rows_np, new):
             self._meal_lists[i] = m
         self.plan = self.plan.with_rows(rows_t, new, self._spread)
@@ -368,8 +400,10 @@ class Simulator:
             raise ValueError(f"{len(self)} rows but {len(starts)} stored starts")
         t0 = STORED_START_MINUTE
         if t0 % self.config.control_minutes:
-            raise ValueError(f"the stored start (minute {t0}) is not on a "
-                             f"{self.config.control_minutes}-minute control step")
+            raise ValueError(
+                f"the stored start (minute {t0}) is not on a "
+                f"{self.config.control_minutes}-minute control step"
+            )
         rows = torch.arange(len(self), device=self.device)
         self.x[:] = torch.tensor([s.state for s in starts], dtype=self.dtype, device=self.device).T
         init = init_states(self.patients, self.dtype, self.device)
@@ -378,11 +412,15 @@ class Simulator:
         self.t.fill_(t0)
         self._point(rows, (self.plan.add_minute < t0).sum(1))
         noise = self.noise.readings(np.full(len(self), t0 // self.sensor.sample_time))
-        self.reading = self._clip(self.glucose + torch.as_tensor(noise, dtype=self.dtype,
-                                                                 device=self.device))
+        self.reading = self._clip(self.glucose + torch.as_tensor(noise, dtype=self.dtype, device=self.device))
         H = self.config.history
-        for key, column in (("bg", "bg"), ("cgm", "cgm"), ("cho", "cho"), ("insulin", "insulin"),
-                            ("meal", "cho")):
+        for key, column in (
+            ("bg", "bg"),
+            ("cgm", "cgm"),
+            ("cho", "cho"),
+            ("insulin", "insulin"),
+            ("meal", "cho"),
+        ):
             values = np.stack([getattr(s, column)[-H:] for s in starts])
             self._set_window(rows, key, torch.as_tensor(values, dtype=self.dtype, device=self.device))
 
@@ -425,7 +463,7 @@ class Simulator:
         out = object.__new__(Simulator)
         out.__dict__.update(self.__dict__)
 
-        def rep(t: Tensor) -> Tensor:   # [..., B]: the rows along the last dimension
+        def rep(t: Tensor) -> Tensor:  # [..., B]: the rows along the last dimension
             return t.repeat(*([1] * (t.dim() - 1)), n)
 
         out.patients, out.names = self.patients * n, self.names * n
@@ -491,7 +529,8 @@ class Simulator:
         rows = (self._next_add < end).nonzero()[:, 0]
         if len(rows):
             col = (self._ptr[rows, None] + torch.arange(M, device=self.device)).clamp_(
-                max=self.plan.add_minute.shape[1] - 1)                 # [R, M]
+                max=self.plan.add_minute.shape[1] - 1
+            )  # [R, M]
             minute = self.plan.add_minute[rows[:, None], col]
             due = minute < end[rows, None]
             offset = torch.where(due, minute - self.t[rows, None], 0)
@@ -516,18 +555,27 @@ class Simulator:
         threads = torch.get_num_threads()
         with one_torch_thread():
             M = self.config.control_minutes if minutes is None else int(minutes)
-            ins = self._check_insulin(insulin, M)          # [M, B]
-            meal = self._meal_additions(M)                  # [M, B]
+            ins = self._check_insulin(insulin, M)  # [M, B]
+            meal = self._meal_additions(M)  # [M, B]
             if self.use_kernel:
-                bg, cho = kernel.advance(self.x, self.eat, self.params, meal, ins,
-                                         self.config.substeps, self.config.dbar_scale, threads)
+                bg, cho = kernel.advance(
+                    self.x,
+                    self.eat,
+                    self.params,
+                    meal,
+                    ins,
+                    self.config.substeps,
+                    self.config.dbar_scale,
+                    threads,
+                )
             else:
                 bg, cho = self._advance_torch(meal, ins, self.config.dbar_scale)
             t0 = self.t
             self.t = self.t + M
             cgm = self._read_cgm(t0, bg)
-            res = StepResult(bg.mean(0), cgm.mean(0), cho.mean(0), ins.mean(0), meal.mean(0),
-                             bg.T, cgm.T, cho.T, ins.T)
+            res = StepResult(
+                bg.mean(0), cgm.mean(0), cho.mean(0), ins.mean(0), meal.mean(0), bg.T, cgm.T, cho.T, ins.T
+            )
             H = self.config.history
             for k, buf in self._hist.items():
                 v = getattr(res, k)
@@ -564,7 +612,7 @@ class Simulator:
         first, last = (int(v) for v in torch.aminmax(t0))
         if first == last:
             before, phase = divmod(first, st)
-            k = before + 1 + np.arange(J)[None]                       # [1, J]: every row's
+            k = before + 1 + np.arange(J)[None]  # [1, J]: every row's
 
             def pick(values: Tensor, table: Tensor) -> Tensor:
                 return values.index_select(0, table[phase])
@@ -575,9 +623,10 @@ class Simulator:
 
             def pick(values: Tensor, table: Tensor) -> Tensor:
                 return values.gather(0, table[phase].T)
+
         nz = torch.as_tensor(self.noise.readings(k), dtype=self.dtype, device=self.device)
-        new = self._clip(pick(bg, at_table) + nz.T)                    # [J, B]
-        out = pick(torch.cat([self.reading[None], new]), slot_table)   # [M, B]
+        new = self._clip(pick(bg, at_table) + nz.T)  # [J, B]
+        out = pick(torch.cat([self.reading[None], new]), slot_table)  # [M, B]
         self.reading = out[-1]
         return out
 
@@ -590,7 +639,7 @@ class Simulator:
         """The last ``config.history`` per-step means of ``key``, oldest first, [B, H] (a view;
         zeros before the rollout's first step, the initial BG and CGM as the newest)."""
         H = self.config.history
-        return self._hist[key][self._hpos:self._hpos + H].T
+        return self._hist[key][self._hpos : self._hpos + H].T
 
     def _set_window(self, rows: Tensor, key: str, values: Tensor) -> None:
         """Write ``values`` [R, n] as the newest n entries of rows' history of ``key``."""
@@ -609,8 +658,12 @@ class Simulator:
             raise ValueError("warm_up needs every row at minute 0")
         self.run(controller, minutes // self.config.control_minutes)
 
-    def run(self, controller: Controller, steps: int,
-            on_step: Callable[[Simulator, StepResult], None] | None = None) -> dict[str, Tensor]:
+    def run(
+        self,
+        controller: Controller,
+        steps: int,
+        on_step: Callable[[Simulator, StepResult], None] | None = None,
+    ) -> dict[str, Tensor]:
         """Run ``steps`` control steps with ``controller``; returns per-step means [B, steps]
         under keys bg, cgm, cho, insulin, meal (and calls ``on_step`` after each step)."""
         out: dict[str, list[Tensor]] = {k: [] for k in HISTORY_KEYS}
@@ -620,9 +673,10 @@ class Simulator:
                 out[k].append(getattr(res, k))
             if on_step is not None:
                 on_step(self, res)
-        return {k: (torch.stack(v, 1) if v else torch.zeros((len(self), 0), dtype=self.dtype,
-                                                            device=self.device))
-                for k, v in out.items()}
+        return {
+            k: (torch.stack(v, 1) if v else torch.zeros((len(self), 0), dtype=self.dtype, device=self.device))
+            for k, v in out.items()
+        }
 
 
 class _Moved:
