@@ -218,6 +218,63 @@ def with_patients_file(config: EnvConfig, patients_file: str | Path | None) -> E
     return dataclasses.replace(config, sim=dataclasses.replace(config.sim, cohort=text))
 
 
+def env_config(
+    config: EnvConfig | None = None,
+    *,
+    patients_file: str | Path | None = None,
+    meals: str | None = None,
+    episode_days: float | None = None,
+) -> EnvConfig:
+    """The settings of an env built with the keywords every face takes alike (GlucoseEnv,
+    GlucoseGymEnv, GlucoseVectorEnv): ``config`` (the paper preset by default) with the
+    patients of ``patients_file`` (:func:`with_patients_file`), the meal schedule ``meals``
+    (``SimConfig.meals``: ``"paper"``, ``"predictable:1"``, ``"none"``, ... protocol §4) and
+    ``episode_days`` (days) in place of the config's, where given."""
+    if config is not None and not isinstance(config, EnvConfig):
+        raise TypeError(f"config must be a glucorl.envs.EnvConfig, got {type(config).__name__}")
+    cfg = with_patients_file(config or EnvConfig(), patients_file)
+    if meals is not None:
+        if not isinstance(meals, str):
+            raise TypeError(f"meals must be a meal-schedule name (str), got {type(meals).__name__}")
+        cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, meals=meals))
+    if episode_days is not None:
+        cfg = dataclasses.replace(cfg, episode_days=episode_days)
+    return cfg
+
+
+def env_patients(
+    patient: str | Sequence[str] | None, patients: str | Sequence[str] | None, cohort: str, default: str
+) -> list[str]:
+    """The names that ``patient`` or ``patients`` (the same keyword under two names; give one)
+    stand for: a name, a group (``child``, ``adolescent``, ``adult``), ``all``, or a list /
+    comma string of those (:meth:`glucorl.patients.PatientTable.resolve`), of the patients
+    ``cohort`` (a patients file's text) adds to the 30; ``default`` when neither is given."""
+    if patient is not None and patients is not None:
+        raise ValueError("give patient= or patients= (the same keyword), not both")
+    spec = patients if patient is None else patient
+    if spec is None:
+        spec = default
+    if not isinstance(spec, str) and not (
+        isinstance(spec, Sequence) and spec and all(isinstance(s, str) for s in spec)
+    ):
+        raise TypeError(f"patients must be a name, a group, 'all' or a list of names, got {spec!r}")
+    return patient_table.table(cohort).resolve(spec)
+
+
+def check_seed_pool(seed_pool: str) -> None:
+    """``seed_pool`` is one of :data:`glucorl.seeds.POOLS` (else ``ValueError``)."""
+    if seed_pool not in seed_pools.POOLS:
+        raise ValueError(f"unknown seed_pool {seed_pool!r}; valid: {', '.join(seed_pools.POOLS)}")
+
+
+def check_pool_index(seed: Any) -> int:
+    """A seed given to ``reset(seed=...)`` / ``set_seed``: a non-negative int, the index of
+    the rollout in the seed pool (protocol §3); else ``ValueError``."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative int (a pool index), got {seed!r}")
+    return int(seed)
+
+
 def oracle_reference(sim: Simulator) -> Tensor:
     init = init_states(sim.patients, sim.dtype, sim.device).T
     return torch.where(init > 0, init, torch.full_like(init, 1000.0))
@@ -255,6 +312,54 @@ class ActionMap:
 
 
 RewardFn = Callable[[Tensor], Tensor]
+#: a reward of the last hour: (BG mg/dL [12], insulin U/min [12], oldest first) → float
+HistoryRewardFn = Callable[[np.ndarray, np.ndarray], float]
+#: the steps of the last hour a history reward sees (12 five-minute steps)
+REWARD_WINDOW = 12
+
+
+def history_reward_function(spec: HistoryRewardFn | str) -> HistoryRewardFn:
+    """A reward of the last hour (``reward_fn`` of the envs): a callable, or a name:
+    ``"paper"`` (−Magni risk of the newest step's mean BG: the paper's reward, the default)
+    or a user's ``module:function`` (importable wherever the env runs). It is called once
+    per row and step with the per-step means of BG (mg/dL, float64 [12]) and of the insulin
+    delivered (U/min, float64 [12]) over the last hour, oldest first, the step just taken
+    last, and returns a float; the termination penalty and ``reward_scale`` apply as to the
+    paper's reward (:func:`reward_and_termination`)."""
+    if callable(spec):
+        return spec
+    if spec == "paper":
+        return paper_history_reward
+    if isinstance(spec, str) and ":" in spec:
+        return reward_function(spec)
+    raise ValueError(
+        f"unknown reward_fn {spec!r}; valid: a callable (bg [12] mg/dL, insulin [12] U/min) -> float, "
+        "'paper', or module:function"
+    )
+
+
+def paper_history_reward(bg: np.ndarray, insulin: np.ndarray) -> float:
+    """The paper's reward seen as a reward of the last hour: −Magni risk of the newest BG
+    (mg/dL); ``insulin`` (U/min) is not used."""
+    return float(-metrics.magni_risk(torch.as_tensor(bg[-1:], dtype=torch.float64))[0])
+
+
+def history_reward(sim: Simulator, fn: HistoryRewardFn) -> RewardFn:
+    """The batched reward (:data:`RewardFn`) that gives each row ``fn`` of its last hour of
+    BG and insulin (``sim``'s history after the step)."""
+    bg_hist = sim.history("bg")[:, -REWARD_WINDOW:].double().cpu().numpy()
+    ins_hist = sim.history("insulin")[:, -REWARD_WINDOW:].double().cpu().numpy()
+
+    def batched(bg: Tensor) -> Tensor:
+        values = []
+        for i in range(bg.shape[0]):
+            v = fn(bg_hist[i].copy(), ins_hist[i].copy())
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.number)) or not np.isfinite(v):
+                raise ValueError(f"reward_fn returned {v!r}; it must return a finite float")
+            values.append(float(v))
+        return torch.tensor(values, dtype=bg.dtype, device=bg.device)
+
+    return batched
 
 
 @cache
@@ -381,10 +486,15 @@ class Episodes:
         first_seed: int | Sequence[int] = 0,
         streams: Sequence[int] | None = None,
         reward: RewardFn | None = None,
+        reward_fn: HistoryRewardFn | str | None = None,
     ):
         self.names = list(names)
         self.cfg = cfg
-        self.reward = reward  #: the user's reward function (None: ``cfg.reward``)
+        self.reward = reward  #: the user's reward function of the step's BG (None: ``cfg.reward``)
+        if reward is not None and reward_fn is not None:
+            raise ValueError("give reward= (of the step's BG) or reward_fn= (of the last hour), not both")
+        #: the user's reward of the last hour (None: ``reward`` or ``cfg.reward``)
+        self.reward_fn = None if reward_fn is None else history_reward_function(reward_fn)
         self.pool = pool
         self.streams = [0] * len(self.names) if streams is None else [int(k) for k in streams]
         if len(self.streams) != len(self.names):
@@ -437,7 +547,8 @@ class Episodes:
         means, and reward [B], terminated [B] and truncated [B] (bool)."""
         sim = self.sim
         res = sim.step(self.actions(sim, action))
-        reward, terminated = reward_and_termination(res.bg, self.cfg, self.reward)
+        fn = self.reward if self.reward_fn is None else history_reward(sim, self.reward_fn)
+        reward, terminated = reward_and_termination(res.bg, self.cfg, fn)
         truncated = (self.elapsed() >= self.cfg.episode_steps * sim.config.control_minutes) & ~terminated
         return res, reward, terminated, truncated
 
@@ -453,15 +564,22 @@ class GlucoseEnv(EnvBase):
     """N rollouts of the paper's environment stepped together (TorchRL ``EnvBase``) over
     :class:`Episodes`.
 
-    patients: one name per row. Seeds come from ``pool`` (train by default): each reset of a
-    row takes the next seed of its stream (protocol §3: indices 0, 1, 2, ... of the base's block), checked with
+    patients (or patient, the same keyword): a list gives one row per name (repeats kept); a
+    name, a group or ``all`` one row per patient of it. Seeds come from ``seed_pool`` (train by
+    default): each reset of a row takes the next seed of its stream (protocol §3: indices 0, 1, 2, ... of the base's block), checked with
     :func:`glucorl.seeds.check_pool`, so a training env can never see a test seed. A stream is
     one run's share of the rows: ``streams`` gives each row's stream (default: one stream),
     and ``seed_base`` and ``first_seed`` (the index in the pool of the stream's first seed;
     collectors of one run get disjoint ranges) are an int or one per stream.
     ``seed_cursors`` are the indices of each stream's next seed. ``patients_file``: the
     user's patients (docs/patients.md); ``reward``: a function of the step's mean BG (mg/dL)
-    in place of the paper's −risk (:func:`reward_and_termination`).
+    in place of the paper's −risk (:func:`reward_and_termination`); ``reward_fn``: a reward of
+    the last hour of BG and insulin (:func:`history_reward_function`); ``meals``,
+    ``episode_days``: the config's meal schedule and episode length in its place
+    (:func:`env_config`). ``set_seed(k)``: the next resets take pool index k on, as the
+    Gymnasium envs' ``reset(seed=k)``. The observation spec is ``Bounded`` by
+    :func:`observation_bounds` (the Gymnasium envs' Box), ``Unbounded`` where a bound is
+    infinite (Oracle, the unclipped sensor).
     Keys: ``observation`` (float32), ``action`` [N, 1], ``reward`` [N, 1], ``done``,
     ``terminated``, ``truncated`` (after ``episode_days``), and ``bg``/``cgm``/``insulin``
     (the step's means, float32) for logging.
@@ -469,33 +587,56 @@ class GlucoseEnv(EnvBase):
 
     def __init__(
         self,
-        patients: list[str],
+        patients: str | Sequence[str] | None = None,
         config: EnvConfig | None = None,
         *,
         seed_base: int | Sequence[int] = 0,
-        pool: str = "train",
+        seed_pool: str = "train",
         first_seed: int | Sequence[int] = 0,
         streams: Sequence[int] | None = None,
         device: str | torch.device = "cpu",
         patients_file: str | Path | None = None,
         reward: RewardFn | None = None,
+        reward_fn: HistoryRewardFn | str | None = None,
+        meals: str | None = None,
+        episode_days: float | None = None,
+        patient: str | Sequence[str] | None = None,
     ):
-        super().__init__(batch_size=torch.Size([len(patients)]), device=device)
-        self.cfg = with_patients_file(config or EnvConfig(), patients_file)
-        self.names = list(patients)
-        patient_table.table(self.cfg.sim.cohort).rows(self.names)  # UnknownPatientError names the valid ones
+        self.cfg = env_config(config, patients_file=patients_file, meals=meals, episode_days=episode_days)
+        if isinstance(patients, (list, tuple)) and patient is None:
+            self.names = list(patients)  # one row per name, repeats kept
+            patient_table.table(self.cfg.sim.cohort).rows(
+                self.names
+            )  # UnknownPatientError names the valid ones
+        else:  # a name, a group, all: one row per patient
+            self.names = env_patients(patient, patients, self.cfg.sim.cohort, "adult#001")
+        check_seed_pool(seed_pool)
+        N = len(self.names)
+        super().__init__(batch_size=torch.Size([N]), device=device)
         self.episodes = Episodes(
             self.names,
             self.cfg,
-            pool=pool,
+            pool=seed_pool,
             seed_base=seed_base,
             first_seed=first_seed,
             streams=streams,
             reward=reward,
+            reward_fn=reward_fn,
         )
-        N = len(patients)
+        self._first_seeds = list(self.episodes.cursors)
+        low, high = observation_bounds(self.cfg)
+        if np.isfinite(low).all() and np.isfinite(high).all():
+            obs_spec = Bounded(
+                low=torch.from_numpy(low).expand(N, *low.shape),
+                high=torch.from_numpy(high).expand(N, *high.shape),
+                shape=(N, *self.cfg.obs_shape),
+                dtype=torch.float32,
+                device=device,
+            )
+        else:  # Oracle's states and the unclipped sensor have no upper bound
+            obs_spec = Unbounded(shape=(N, *self.cfg.obs_shape), dtype=torch.float32, device=device)
         self.observation_spec = Composite(
-            observation=Unbounded(shape=(N, *self.cfg.obs_shape), dtype=torch.float32, device=device),
+            observation=obs_spec,
             bg=Unbounded(shape=(N, 1), dtype=torch.float32, device=device),
             cgm=Unbounded(shape=(N, 1), dtype=torch.float32, device=device),
             insulin=Unbounded(shape=(N, 1), dtype=torch.float32, device=device),
@@ -528,9 +669,13 @@ class GlucoseEnv(EnvBase):
         self.episodes.cursors = _per_stream(list(cursors), len(self.episodes.cursors), "seed_cursors")
 
     def _set_seed(self, seed: int | None) -> None:
+        """``set_seed(k)``: the next resets take pool index k on, as Gymnasium's
+        ``reset(seed=k)`` (a stream's cursor is k plus its ``first_seed`` offset from the
+        first stream's, so the default one stream's rows take k, k + 1, ..., k + N − 1, as
+        the vector env's rows do); ``seed_base`` is kept."""
         if seed is not None:
-            n = len(self.episodes.cursors)
-            self.episodes.seed_bases, self.episodes.cursors = [int(seed)] * n, [0] * n
+            check_pool_index(seed)
+            self.episodes.cursors = [int(seed) + f - self._first_seeds[0] for f in self._first_seeds]
 
     # -- TorchRL API
     def _obs_td(self, extra: dict[str, Tensor] | None = None) -> TensorDict:

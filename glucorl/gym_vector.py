@@ -43,53 +43,56 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from glucorl import patients as patient_table
 from glucorl.envs import (
     EnvConfig,
     Episodes,
+    HistoryRewardFn,
     RewardFn,
+    check_pool_index,
+    env_config,
+    env_patients,
     observation_bounds,
     termination_reason,
-    with_patients_file,
 )
-from glucorl.gym_env import check_env_args
+from glucorl.gym_env import RENDER_MODES, Trace, check_env_args
 from glucorl.simulation.simulator import Simulator
-
-
-def row_patients(patients: str | Sequence[str], num_envs: int, cohort: str = "") -> list[str]:
-    """One patient name per row from a name, a group, or a list of those (taken in turn), of
-    the patients ``cohort`` (a patients file's text, "": simglucose's 30) adds to the 30."""
-    names = patient_table.table(cohort).resolve(patients)
-    return [names[i % len(names)] for i in range(num_envs)]
 
 
 class GlucoseVectorEnv(VectorEnv):
     """``num_envs`` rollouts of the paper's environment in one batched simulator (see the
-    module docstring); the constructor keywords are the single env's, with ``patients``."""
+    module docstring); the constructor keywords are the single env's (``patients`` and
+    ``patient`` the same keyword), but a row keeps its patient: row i takes names[i % len]."""
 
-    metadata: dict[str, Any] = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+    metadata: dict[str, Any] = {
+        "render_modes": list(RENDER_MODES),
+        "render_fps": 4,
+        "autoreset_mode": AutoresetMode.NEXT_STEP,
+    }
 
     def __init__(
         self,
         num_envs: int = 1,
-        patients: str | Sequence[str] = "adult#001",
+        patients: str | Sequence[str] | None = None,
         config: EnvConfig | None = None,
         seed_pool: str = "train",
         seed_base: int = 0,
         render_mode: str | None = None,
-        patient: str | None = None,
+        patient: str | Sequence[str] | None = None,
         patients_file: str | Path | None = None,
         reward: RewardFn | None = None,
+        reward_fn: HistoryRewardFn | str | None = None,
+        meals: str | None = None,
+        episode_days: float | None = None,
     ):
         if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
-        check_env_args(config, seed_pool, render_mode, reward)
+        check_env_args(config, seed_pool, render_mode, reward, reward_fn)
         self.num_envs = int(num_envs)
-        self.cfg = with_patients_file(config or EnvConfig(), patients_file)
-        self.names = row_patients(
-            patient if patient is not None else patients, self.num_envs, self.cfg.sim.cohort
-        )
-        self.render_mode = None
+        self.cfg = env_config(config, patients_file=patients_file, meals=meals, episode_days=episode_days)
+        names = env_patients(patient, patients, self.cfg.sim.cohort, "adult#001")
+        self.names = [names[i % len(names)] for i in range(self.num_envs)]
+        self.render_mode = render_mode
+        self._trace = Trace(self.num_envs) if render_mode is not None else None
         rows = list(range(self.num_envs))  # a seed stream per row, row i from pool index i
         self.episodes = Episodes(
             self.names,
@@ -99,6 +102,7 @@ class GlucoseVectorEnv(VectorEnv):
             first_seed=rows,
             streams=rows,
             reward=reward,
+            reward_fn=reward_fn,
         )
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
         self.single_observation_space = spaces.Box(*observation_bounds(self.cfg), dtype=np.float32)
@@ -145,14 +149,19 @@ class GlucoseVectorEnv(VectorEnv):
                 if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool)
                 else list(seed)
             )
-            if len(seeds) != self.num_envs or any(
-                isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0 for s in seeds
-            ):
+            if len(seeds) != self.num_envs:
                 raise ValueError(f"seed must be a non-negative int or {self.num_envs} of them (pool indices)")
-            self.episodes.cursors = [int(s) for s in seeds]
+            self.episodes.cursors = [check_pool_index(s) for s in seeds]
+        if options:
+            raise ValueError(f"unknown reset options {sorted(options)}; the vector env takes none")
         self.episodes.reset()
         self._autoreset[:] = False
-        return self._obs(), self._info(self._last(), np.full(self.num_envs, "", dtype=object))
+        last = self._last()
+        if self._trace is not None:
+            self._trace.reset(
+                range(self.num_envs), self.episodes.elapsed().numpy(), last["bg"], last["insulin"]
+            )
+        return self._obs(), self._info(last, np.full(self.num_envs, "", dtype=object))
 
     def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         """One 5-minute control step of every row; ``actions`` of shape (N, 1) (or (N,))."""
@@ -182,7 +191,19 @@ class GlucoseVectorEnv(VectorEnv):
             terminated[resetting] = truncated[resetting] = False
             reason[resetting] = ""
         self._autoreset = terminated | truncated
+        if self._trace is not None:
+            minute = self.episodes.elapsed().numpy()
+            self._trace.add(minute, values["bg"], values["insulin"])
+            if len(resetting):
+                self._trace.reset(resetting, minute, values["bg"], values["insulin"])
         return self._obs(), reward, terminated, truncated, self._info(values, reason)
 
-    def render(self) -> None:
-        return None
+    def render(self) -> tuple[np.ndarray, ...] | None:
+        """``render_mode="rgb_array"``: each row's BG/insulin trace of its episode so far, a
+        tuple of N uint8 [480, 640, 3] frames (as ``SyncVectorEnv.render`` gives); ``None``
+        without a render mode."""
+        if self._trace is None:
+            return None
+        if self.sim is None:
+            raise RuntimeError("call reset() before render()")
+        return tuple(self._trace.frame(i, self.names[i]) for i in range(self.num_envs))

@@ -75,7 +75,7 @@ class CollectorWorker:
             patients,
             cfg.env,
             seed_base=[b for _, b in runs],
-            pool="train",
+            seed_pool="train",
             first_seed=first_seeds,
             streams=streams,
         )
