@@ -171,6 +171,48 @@ def test_simulate_insulin_rate(tmp_path, capsys):
     assert float(rows[-1]["bg"]) > float(rows[0]["bg"]) + 20  # no insulin: BG climbs
 
 
+def test_simulate_plot(tmp_path, capsys):
+    """--plot draws the trace (BG, CGM, insulin, meals) beside the CSV, nothing else left."""
+    out, png = tmp_path / "trace.csv", tmp_path / "trace.png"
+    rc, stdout, err = run_main(
+        [
+            "simulate",
+            "--patient",
+            "child#001",
+            "--meals",
+            "420:40",
+            "--controller",
+            "pid",
+            "--out",
+            out,
+            "--plot",
+            png,
+        ],
+        capsys,
+    )
+    assert rc == 0, err
+    data = png.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
+    assert f"wrote {png}" in stdout and "insulin (U/h)" in stdout
+    assert sorted(os.listdir(tmp_path)) == ["trace.csv", "trace.png"]
+
+
+@pytest.mark.parametrize("case", ["not a png", "no folder", "a folder", "under a file"])
+def test_simulate_plot_bad_path(case, tmp_path, capsys):
+    """A bad --plot path is refused in one line before anything is simulated or written."""
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "dir.png").mkdir()
+    png = {
+        "not a png": tmp_path / "trace.jpg",
+        "no folder": tmp_path / "missing" / "trace.png",
+        "a folder": tmp_path / "dir.png",
+        "under a file": tmp_path / "afile" / "trace.png",
+    }[case]
+    rc, _, err = run_main(SIMULATE + ["--out", tmp_path / "trace.csv", "--plot", png], capsys)
+    assert_one_line_error(rc, err, "--plot")
+    assert sorted(os.listdir(tmp_path)) == ["afile", "dir.png"]
+
+
 # ---------------------------------------------------------------------------- bad input
 
 BASELINE = ["baseline", "--patients", "adult#001", "--rollouts", 1, "--days", 0.1]

@@ -1,10 +1,11 @@
 """``launch.py simulate``: one patient simulated, its trace written as CSV (minute, BG,
-CGM, CHO, insulin)."""
+CGM, CHO, insulin) and, with ``--plot``, drawn as a PNG (glucorl.figures.trace_figure)."""
 
 from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
 
 from glucorl.cli.args import (
     CliError,
@@ -141,7 +142,35 @@ def run(args: argparse.Namespace) -> int:
     )
     bgs = [r[1] for r in rows]
     print(f"wrote {args.out}: {len(rows)} rows, {args.patient}, BG {min(bgs):.1f}-{max(bgs):.1f} mg/dL")
+    if args.plot is not None:
+        import numpy as np
+
+        from glucorl.figures import trace_figure
+
+        cols = np.array(rows, dtype=float).T
+        trace_figure(
+            cols[0] - res,  # each row's start minute: the insulin and meals of its step
+            *cols[1:3],
+            cols[4],
+            cols[3],
+            args.plot,
+            f"{args.patient}, seed {args.seed}: {args.days:g} day(s), "
+            + (f"controller {args.controller}" if args.controller else f"insulin {args.insulin}"),
+        )
+        print(f"wrote {args.plot}: BG, CGM, insulin (U/h) and meals (g)")
     return 0
+
+
+def _plot_path(text: str) -> Path:
+    """A new PNG's path in an existing folder (checked before the simulation runs)."""
+    path = Path(text)
+    if path.suffix.lower() != ".png":
+        raise argparse.ArgumentTypeError(f"{text!r}: the plot is a PNG (a path ending in .png)")
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a folder, not a PNG file")
+    if not path.parent.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r}: no folder {str(path.parent)!r} to write it into")
+    return path
 
 
 def _insulin(text: str) -> str:
@@ -193,4 +222,10 @@ def add_options(p: argparse.ArgumentParser) -> None:
         help="a baseline controller decides the insulin (instead of --insulin)",
     )
     p.add_argument("--out", required=True, help="output CSV: minute,bg,cgm,cho,insulin")
+    p.add_argument(
+        "--plot",
+        type=_plot_path,
+        metavar="PNG",
+        help="also draw the trace as a PNG: BG (true) and CGM (mg/dL), insulin (U/h), meals (g)",
+    )
     _add_sim_options(p)
