@@ -27,7 +27,7 @@ from glucorl import metrics
 from glucorl import patients as patient_table
 from glucorl import seeds as seed_pools
 from glucorl.controllers import make_controller
-from glucorl.figures import risk_points_figure
+from glucorl.figures import risk_by_patient_figure
 from glucorl.io import atomic_write_csv, atomic_write_json, atomic_write_text
 from glucorl.patients import PatientTable
 from glucorl.simulation.simulator import SimConfig, Simulator
@@ -433,12 +433,11 @@ def markdown_table(summary: dict[str, Any], title: str) -> str:
 
 
 def risk_figure(results: dict[str, tuple[Rollouts, dict[str, np.ndarray]]], path: Path) -> None:
-    """One point per rollout per patient, the median as a line, methods side by side."""
-    risk_points_figure(
-        {k: (r.patients, m["risk"]) for k, (r, m) in results.items()},
-        path,
-        LABELS,
-        patient_table.builtin_names(),
+    """Risk per patient faceted by age group (:func:`glucorl.figures.risk_by_patient_figure`):
+    median and IQR of each patient's rollouts, methods side by side."""
+    groups = {p: g for r, _ in results.values() for p, g in zip(r.patients, r.groups)}
+    risk_by_patient_figure(
+        {k: (r.patients, m["risk"]) for k, (r, m) in results.items()}, groups, path, LABELS
     )
 
 

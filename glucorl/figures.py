@@ -1,6 +1,7 @@
-"""Every figure of glucorl (matplotlib, Agg): the risk per patient of a result set, the
-learning curves, one test day, the transfer curve. Each is a function of the numbers it
-draws and the PNG path it writes (atomically); none reads a job folder or a patients table.
+"""Every figure of glucorl (matplotlib, Agg): the risk per patient of a result set faceted by
+age group, the learning curves, one test day, a simulated trace, the time-in-range bars, the
+ambulatory glucose profile, the transfer curve. Each is a function of the numbers it draws and
+the PNG path it writes (atomically); none reads a job folder or a patients table.
 """
 
 from __future__ import annotations
@@ -23,38 +24,82 @@ def _plt():
     return plt
 
 
+def _plain_log(ax: Any, axis: str = "y") -> None:
+    """Log-scale ticks written as plain numbers (2, 5, 10 rather than 2x10^0)."""
+    from matplotlib.ticker import FuncFormatter
+
+    a = ax.yaxis if axis == "y" else ax.xaxis
+    a.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    a.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if f"{v:g}"[0] in "25" else ""))
+
+
 def learning_curves_figure(
-    curves: Mapping[str, Sequence[Sequence[dict[str, Any]]]], path: Path, title: str
+    curves: Mapping[str, Sequence[Sequence[dict[str, Any]]]],
+    path: Path,
+    title: str,
+    selected: Mapping[str, tuple[int, int]] | None = None,
+    pid_risk: Mapping[str, float] | None = None,
 ) -> bool:
-    """Validation risk per epoch, one panel per patient, one line per restart.
+    """Validation risk per epoch, one panel per patient, one line per restart; the selected
+    epoch of each patient marked (a star on its restart's line) and PID's test risk on the
+    same test seeds as a dashed line where the caller has them; one legend for the figure.
 
     Args:
         curves: {patient: the epoch records of each restart (``epoch``, ``val_risk``)}.
         path: the PNG to write.
         title: the figure's title.
+        selected: {patient: (restart, epoch)} the selection rule's pick (selection.json).
+        pid_risk: {patient: PID's median test risk (mean Magni risk per rollout)}.
 
     Returns:
         Whether any line was drawn."""
     plt = _plt()
+    selected, pid_risk = selected or {}, pid_risk or {}
     patients = list(curves)
+    if not patients:
+        raise ValueError("learning_curves_figure: no patient's curves to draw")
     n = len(patients)
     cols = min(5, n)
     rows = -(-n // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.4 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.4 * rows + 0.6), squeeze=False)
     drawn = False
+    handles: dict[str, Any] = {}
     for ax, p in zip(axes.flat, patients):
         for r, recs in enumerate(curves[p]):
             if recs:
-                ax.plot([x["epoch"] for x in recs], [x["val_risk"] for x in recs], lw=1, label=f"restart {r}")
+                (line,) = ax.plot(
+                    [x["epoch"] for x in recs], [x["val_risk"] for x in recs], lw=1, color=f"C{r % 10}"
+                )
+                handles.setdefault(f"restart {r}", line)
                 drawn = True
+        if p in selected:
+            r, epoch = selected[p]
+            recs = curves[p][r] if r < len(curves[p]) else []
+            hit = [x["val_risk"] for x in recs if x["epoch"] == epoch]
+            if hit:
+                handles["selected epoch"] = ax.plot(
+                    [epoch], hit[:1], "*", ms=11, color="k", mfc="gold", zorder=5
+                )[0]
+        if p in pid_risk and np.isfinite(pid_risk[p]):
+            handles["PID test risk (median)"] = ax.axhline(pid_risk[p], color="k", lw=1, ls="--")
         ax.set_title(p, fontsize=9)
         ax.set_yscale("log")
+        _plain_log(ax)
+        ax.set_xlabel("epoch", fontsize=8)
     for ax in list(axes.flat)[n:]:
         ax.axis("off")
-    fig.supxlabel("epoch")
     fig.supylabel("validation risk")
     fig.suptitle(title)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.5 / fig.get_size_inches()[1], 1, 1))
+    if handles:
+        fig.legend(
+            list(handles.values()),
+            list(handles),
+            loc="lower center",
+            ncol=min(6, len(handles)),
+            fontsize=8,
+            frameon=False,
+        )
     atomic_save_figure(fig, path, dpi=100)
     return drawn
 
@@ -108,72 +153,322 @@ def transfer_figure(curve: list[dict[str, Any]], path: Path) -> None:
     atomic_save_figure(fig, path, dpi=110)
 
 
-def risk_points_figure(
+#: the age groups' panels, top to bottom
+AGE_GROUPS = ("child", "adolescent", "adult")
+
+
+def risk_by_patient_figure(
     series: Mapping[str, tuple[Sequence[str], np.ndarray]],
+    groups: Mapping[str, str],
     path: Path,
     labels: Mapping[str, str],
-    order: Sequence[str],
-) -> None:
-    """One point per rollout per patient, the median as a line, methods side by side.
+) -> dict[str, list[str]]:
+    """Risk per patient, one panel per age group (child, adolescent, adult): per patient and
+    method the median of its test rollouts as a dot and the inter-quartile range as a bar,
+    methods side by side, the patients of a panel sorted by the first method's median;
+    readable at 300 patients (fixed width, tick labels thinned to about 60 per panel).
 
     Args:
-        series: {method: (patient of each rollout, risk of each rollout)}.
+        series: {method: (patient of each rollout, risk of each rollout)}; risk is the mean
+            Magni risk per rollout.
+        groups: {patient: age group}; every patient of ``series`` needs one.
         path: the PNG to write.
         labels: the methods' names as shown.
-        order: the patients' order on the x axis (those of ``series`` not in it follow, in
-            the order they first appear)."""
-    plt = _plt()
-    seen = list(dict.fromkeys(p for names, _ in series.values() for p in names))
-    order = list(dict.fromkeys(order))
-    patients = [p for p in order if p in set(seen)] + [p for p in seen if p not in set(order)]
-    methods = list(series)
-    width = 0.8 / len(methods)
-    fig, ax = plt.subplots(figsize=(max(8, 0.55 * len(patients) * max(1, len(methods) / 2)), 4.5))
-    rng = np.random.default_rng(0)
-    for j, method in enumerate(methods):
-        names, risk = np.asarray(series[method][0]), np.asarray(series[method][1])
-        color = f"C{j}"
-        for i, p in enumerate(patients):
-            v = risk[names == p]
-            if not len(v):
-                continue
-            x = i + (j - (len(methods) - 1) / 2) * width
-            ax.scatter(
-                x + rng.uniform(-width / 3, width / 3, len(v)),
-                v,
-                s=4,
-                alpha=0.35,
-                color=color,
-                linewidths=0,
-                label=labels.get(method, method) if i == 0 else None,
+
+    Returns:
+        {age group: its patients in the panel's order} (the panels drawn)."""
+    if not series or not any(len(names) for names, _ in series.values()):
+        raise ValueError("risk_by_patient_figure: no rollouts to draw")
+    data: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for method, (names, risk) in series.items():
+        names, risk = np.asarray(names, dtype=str), np.asarray(risk, dtype=float)
+        if names.shape != risk.shape:
+            raise ValueError(f"risk_by_patient_figure: {method}: {len(names)} patients for {len(risk)} risks")
+        bad = ~np.isfinite(risk)
+        if bad.any():
+            raise ValueError(
+                f"risk_by_patient_figure: {method}: {int(bad.sum())} rollouts with a non-finite risk "
+                f"(first of {names[bad][0]})"
             )
-            ax.hlines(np.median(v), x - width / 2, x + width / 2, color=color, lw=2)
-    ax.set_xticks(range(len(patients)))
-    ax.set_xticklabels(patients, rotation=70, fontsize=7)
-    ax.set_yscale("log")
-    ax.set_ylabel("mean Magni risk per rollout (log)")
-    ax.legend(markerscale=3, fontsize=8)
-    ax.set_title("Risk per patient: one point per test rollout, median as a line")
+        data[method] = (names, risk)
+    seen = list(dict.fromkeys(p for names, _ in data.values() for p in names.tolist()))
+    missing = [p for p in seen if groups.get(p) not in AGE_GROUPS]
+    if missing:
+        raise ValueError(f"risk_by_patient_figure: no age group ({', '.join(AGE_GROUPS)}) for {missing[:5]}")
+    methods = list(data)
+    first = methods[0]
+
+    def key(p: str) -> tuple[float, str]:
+        names, risk = data[first]
+        v = risk[names == p]
+        return (float(np.median(v)) if len(v) else np.inf, p)
+
+    panels = {g: sorted((p for p in seen if groups[p] == g), key=key) for g in AGE_GROUPS}
+    panels = {g: ps for g, ps in panels.items() if ps}
+    plt = _plt()
+    fig, axes = plt.subplots(len(panels), 1, figsize=(14, 3.0 * len(panels) + 0.6), squeeze=False)
+    width = 0.8 / len(methods)
+    for ax, (g, ps) in zip(axes[:, 0], panels.items()):
+        for j, method in enumerate(methods):
+            names, risk = data[method]
+            med, lo, hi, xs = [], [], [], []
+            for i, p in enumerate(ps):
+                v = risk[names == p]
+                if len(v):
+                    q = np.percentile(v, [25, 50, 75])
+                    lo.append(q[1] - q[0])
+                    med.append(q[1])
+                    hi.append(q[2] - q[1])
+                    xs.append(i + (j - (len(methods) - 1) / 2) * width)
+            ax.errorbar(
+                xs,
+                med,
+                yerr=[lo, hi],
+                fmt="o",
+                ms=3 if len(ps) > 40 else 4,
+                lw=0.8,
+                color=f"C{j}",
+                label=labels.get(method, method),
+            )
+        step = max(1, -(-len(ps) // 60))
+        ticks = list(range(0, len(ps), step))
+        ax.set_xticks(ticks)
+        ax.set_xticklabels([ps[i] for i in ticks], rotation=70, fontsize=7)
+        ax.set_xlim(-0.6, len(ps) - 0.4)
+        ax.set_yscale("log")
+        _plain_log(ax)
+        ax.set_title(
+            f"{g}: {len(ps)} patients" + (f" (one in {step} named)" if step > 1 else ""),
+            fontsize=9,
+            loc="left",
+        )
+        ax.grid(axis="y", lw=0.3, alpha=0.5)
+    axes[0, 0].legend(fontsize=8, ncol=min(6, len(methods)), loc="upper left")
+    fig.supylabel("mean Magni risk per rollout (log)")
+    fig.suptitle(
+        f"Risk per patient by age group: median (dot) and IQR (bar) of the test rollouts, "
+        f"sorted by {labels.get(first, first)}'s median"
+    )
     fig.tight_layout()
-    atomic_save_figure(fig, path, dpi=130)
+    atomic_save_figure(fig, path, dpi=110)
+    return panels
 
 
-def learning_curve(records: Sequence[Mapping[str, Any]], path: Path, title: str, min_bg: float) -> None:
+def learning_curve(
+    records: Sequence[Mapping[str, Any]],
+    path: Path,
+    title: str,
+    min_bg: float,
+    selected_epoch: int | None = None,
+    pid_risk: float | None = None,
+) -> None:
     """One run's training return, validation risk and lowest validation BG (mg/dL) per epoch
     (``records``: its epoch records), the selection rule's BG floor ``min_bg`` (mg/dL) as a
-    dashed line."""
+    dashed line; the selected epoch (``selected_epoch``, the rule's pick) as a dotted line on
+    every panel and a star on the risk, PID's median test risk on the same test seeds
+    (``pid_risk``) as a dashed line on the risk; a legend on each panel."""
+    if not records:
+        raise ValueError("learning_curve: no epoch records to draw")
     plt = _plt()
     ep = [r["epoch"] for r in records]
     fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
-    axes[0].plot(ep, [r["train_return"] for r in records])
+    axes[0].plot(ep, [r["train_return"] for r in records], label="training return")
     axes[0].set_ylabel("training return")
-    axes[1].plot(ep, [r["val_risk"] for r in records], color="C1")
+    risk = [r["val_risk"] for r in records]
+    axes[1].plot(ep, risk, color="C1", label="validation risk")
     axes[1].set_ylabel("validation risk")
     axes[1].set_yscale("log")
-    axes[2].plot(ep, [r["val_min_bg"] for r in records], color="C2")
-    axes[2].axhline(min_bg, color="k", lw=0.8, ls="--")
+    _plain_log(axes[1])
+    axes[2].plot(ep, [r["val_min_bg"] for r in records], color="C2", label="min validation BG")
+    axes[2].axhline(min_bg, color="k", lw=0.8, ls="--", label=f"selection floor {min_bg:g} mg/dL")
     axes[2].set_ylabel("min validation BG (mg/dL)")
     axes[2].set_xlabel("epoch")
+    if pid_risk is not None and np.isfinite(pid_risk):
+        axes[1].axhline(pid_risk, color="k", lw=1, ls="--", label=f"PID test risk (median) {pid_risk:.2f}")
+    if selected_epoch is not None:
+        for ax in axes:
+            ax.axvline(selected_epoch, color="k", lw=0.8, ls=":")
+        hit = [v for e, v in zip(ep, risk) if e == selected_epoch]
+        if hit:
+            axes[1].plot(
+                [selected_epoch],
+                hit[:1],
+                "*",
+                ms=12,
+                color="k",
+                mfc="gold",
+                label=f"selected epoch {selected_epoch}",
+            )
+    for ax in axes:
+        ax.legend(fontsize=7, loc="best")
     fig.suptitle(title)
     fig.tight_layout()
     atomic_save_figure(fig, path, dpi=110)
+
+
+def trace_figure(
+    minutes: np.ndarray,
+    bg: np.ndarray,
+    cgm: np.ndarray,
+    insulin: np.ndarray,
+    cho: np.ndarray,
+    path: Path,
+    title: str,
+) -> None:
+    """One simulated trace (``launch.py simulate --plot``): BG (true) and CGM (mg/dL) with the
+    70-180 mg/dL range, insulin (U/h), meals (g/min eaten, as bars).
+
+    Args:
+        minutes: each row's minute (from the trace's start).
+        bg, cgm: mg/dL per row.
+        insulin: U/min per row (drawn as U/h).
+        cho: carbohydrate eaten per row, g/min.
+        path: the PNG to write.
+        title: the figure's title."""
+    arrays = [np.asarray(a, dtype=float) for a in (minutes, bg, cgm, insulin, cho)]
+    if not len(arrays[0]) or any(a.shape != arrays[0].shape for a in arrays):
+        raise ValueError("trace_figure: the trace is empty or its columns differ in length")
+    t, bg, cgm, insulin, cho = arrays
+    h = t / 60
+    plt = _plt()
+    fig, (a1, a2, a3) = plt.subplots(
+        3, 1, figsize=(10, 7), sharex=True, gridspec_kw={"height_ratios": [3, 1.4, 1]}
+    )
+    a1.axhspan(70, 180, color="g", alpha=0.08, label="70-180 mg/dL")
+    a1.plot(h, bg, lw=1.3, color="C0", label="BG (true)")
+    a1.plot(h, cgm, lw=0.8, color="C1", alpha=0.8, label="CGM")
+    a1.set_ylabel("glucose (mg/dL)")
+    a1.legend(fontsize=8, loc="upper right")
+    a2.step(h, insulin * 60, where="post", lw=1, color="C3")
+    a2.set_ylabel("insulin (U/h)")
+    a2.set_yscale("symlog", linthresh=1)
+    a2.set_ylim(bottom=0)
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
+    a3.bar(h, cho * dt, width=dt / 60, align="edge", color="C2")
+    a3.set_ylabel(f"meals (g per {dt:g} min)")
+    a3.set_xlabel("hours")
+    fig.suptitle(title)
+    fig.tight_layout()
+    atomic_save_figure(fig, path, dpi=110)
+
+
+#: the consensus time-in-range bands (Battelino et al. 2019), low to high: (label, colour)
+TIR_BANDS = (
+    ("TBR <54", "#8b0000"),
+    ("TBR 54-70", "#e41a1c"),
+    ("TIR 70-180", "#4daf4a"),
+    ("TAR 180-250", "#ffd92f"),
+    ("TAR >250", "#ff7f00"),
+)
+
+
+#: the per-rollout metrics (% of time) the bands are drawn from (glucorl.metrics.CONSENSUS)
+TIR_KEYS = ("tbr54", "tbr70", "tir", "tar180", "tar250")
+
+
+def tir_shares(m: Mapping[str, np.ndarray]) -> np.ndarray:
+    """The mean % of time in each band of :data:`TIR_BANDS` over the rollouts of one method
+    (``m``: per-rollout ``tbr54``, ``tbr70``, ``tir``, ``tar180``, ``tar250`` in %)."""
+    missing = [k for k in TIR_KEYS if k not in m]
+    if missing:
+        raise ValueError(f"tir_shares: the rows have no {missing} column")
+    with np.errstate(all="ignore"):
+        mean = {k: float(np.mean(np.asarray(m[k], dtype=float))) if len(m[k]) else np.nan for k in TIR_KEYS}
+    bad = [k for k, v in mean.items() if not np.isfinite(v)]
+    if bad:
+        raise ValueError(f"tir_shares: no finite mean of {bad} (empty or NaN rows)")
+    return np.array(
+        [
+            mean["tbr54"],
+            mean["tbr70"] - mean["tbr54"],
+            mean["tir"],
+            mean["tar180"] - mean["tar250"],
+            mean["tar250"],
+        ]
+    )
+
+
+def tir_bars_figure(
+    methods: Mapping[str, Mapping[str, np.ndarray]], path: Path, labels: Mapping[str, str]
+) -> dict[str, np.ndarray]:
+    """Time-in-range stacked bars, one per method: the mean % of time below 54, 54-70, 70-180,
+    180-250 and above 250 mg/dL over its rollouts, in the consensus colours.
+
+    Args:
+        methods: {method: per-rollout metrics with ``tbr54``, ``tbr70``, ``tir``, ``tar180``,
+            ``tar250`` (% of time)}.
+        path: the PNG to write.
+        labels: the methods' names as shown.
+
+    Returns:
+        {method: the five shares (%), low to high}."""
+    if not methods:
+        raise ValueError("tir_bars_figure: no method to draw")
+    shares = {k: tir_shares(m) for k, m in methods.items()}
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(1.3 * len(shares) + 3.2, 4.5))
+    x = np.arange(len(shares))
+    bottom = np.zeros(len(shares))
+    for b, (band, colour) in enumerate(TIR_BANDS):
+        v = np.array([s[b] for s in shares.values()])
+        ax.bar(x, v, 0.6, bottom=bottom, color=colour, edgecolor="k", lw=0.3, label=band)
+        for xi, (vi, bi) in enumerate(zip(v, bottom)):
+            if vi >= 4:
+                ax.text(xi, bi + vi / 2, f"{vi:.0f}%", ha="center", va="center", fontsize=7)
+        bottom += v
+    ax.set_xticks(x)
+    ax.set_xticklabels([labels.get(k, k) for k in shares], fontsize=8)
+    ax.set_ylim(0, 100)
+    ax.set_ylabel("% of time (mean over test rollouts)")
+    handles, names = ax.get_legend_handles_labels()
+    ax.legend(handles[::-1], names[::-1], fontsize=8, loc="center left", bbox_to_anchor=(1.0, 0.5))
+    ax.set_title("Time in ranges (mg/dL)", fontsize=10)
+    fig.tight_layout()
+    atomic_save_figure(fig, path, dpi=110)
+    return shares
+
+
+def agp_figure(traces: Mapping[str, Any], path: Path, labels: Mapping[str, str], title: str) -> int:
+    """Ambulatory glucose profile per method: the median BG (mg/dL) by hour of the test day and
+    its 25-75 % and 5-95 % bands over the days (rows) of its trace, one panel per method.
+
+    Args:
+        traces: {method: its ``glucorl.evaluation.Rollouts`` (one row per day, every row
+            starting at the same time of day)}.
+        path: the PNG to write.
+        labels: the methods' names as shown.
+        title: the figure's title.
+
+    Returns:
+        The number of days per method (the least over methods)."""
+    if not traces:
+        raise ValueError("agp_figure: no method's traces to draw")
+    days = min(r.bg.shape[0] for r in traces.values())
+    if days < 1 or min(r.bg.shape[1] for r in traces.values()) < 2:
+        raise ValueError("agp_figure: a method has no day of BG")
+    plt = _plt()
+    n = len(traces)
+    cols = 2 if n == 4 else min(3, n)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.4 * cols, 3.0 * rows + 0.5), squeeze=False, sharey=True)
+    for ax, (k, r) in zip(axes.flat, traces.items()):
+        bg = np.asarray(r.bg, dtype=float)
+        t = np.arange(bg.shape[1]) * r.step_minutes / 60
+        q = np.nanpercentile(bg, [5, 25, 50, 75, 95], axis=0)
+        ax.fill_between(t, q[0], q[4], color="C0", alpha=0.18, lw=0, label="5-95 %")
+        ax.fill_between(t, q[1], q[3], color="C0", alpha=0.4, lw=0, label="25-75 %")
+        ax.plot(t, q[2], color="C0", lw=1.4, label="median")
+        for y in (70, 180):
+            ax.axhline(y, color="g", lw=0.7, ls="--")
+        ax.set_title(f"{labels.get(k, k)} ({bg.shape[0]} days)", fontsize=9)
+        ax.set_xlim(0, t[-1])
+        ax.set_xticks(np.arange(0, t[-1] + 1e-9, 6))
+    for ax in list(axes.flat)[n:]:
+        ax.axis("off")
+    axes[0, 0].legend(fontsize=7, loc="upper left")
+    fig.supxlabel("hours into the test day")
+    fig.supylabel("BG (mg/dL)")
+    fig.suptitle(title)
+    fig.tight_layout()
+    atomic_save_figure(fig, path, dpi=110)
+    return days

@@ -32,12 +32,31 @@ from glucorl import metrics
 from glucorl import patients as patient_table
 from glucorl.controllers import REFERENCES
 from glucorl.evaluation import GROUP_TITLES, LABELS, ROLLOUT_COLUMNS, protocol_caption
-from glucorl.figures import learning_curves_figure, one_day_figure, risk_points_figure, transfer_figure
+from glucorl.figures import (
+    TIR_KEYS,
+    agp_figure,
+    learning_curves_figure,
+    one_day_figure,
+    risk_by_patient_figure,
+    tir_bars_figure,
+    transfer_figure,
+)
 from glucorl.io import atomic_write_json, atomic_write_text, folder_as_a_set
 from glucorl.jobs import JobFolder
 
 TABLE_METHODS = ("bb", "pid", "pidma", "rl-scratch", "rl-trans", "rl-ma", "oracle")
 RL_TABLE2 = ("rl-scratch", "rl-trans", "rl-ma")
+#: test days of the paper report's ambulatory glucose profile (its first is the one-day figure)
+AGP_DAYS = 7
+#: the captions of the per-patient risk and the time-in-range figures
+RISK_CAPTION = (
+    "Risk per patient by age group: median (dot) and inter-quartile range (bar) of each patient's "
+    "test rollouts, methods side by side, patients sorted by the first method's median"
+)
+TIR_CAPTION = (
+    "Time in ranges per method: mean % of time below 54, 54-70, 70-180, 180-250 and above 250 mg/dL "
+    "over the test rollouts (consensus colours)"
+)
 
 
 # ---------------------------------------------------------------------- data
@@ -458,13 +477,18 @@ def _table_one(out: Path, per_patient: dict[str, dict], lines: list[str]) -> dic
         [[g, str(v["n_patients"]), *(f"{v[m]:.2f}" for m in names)] for g, v in medians.items()],
     )
     figure = out / "risk_by_patient.png"
-    risk_points_figure(
+    seen = {p for r in methods.values() for p in r.patient.tolist()}
+    risk_by_patient_figure(
         {m: (r.patient, r.cols["risk"]) for m, r in methods.items()},
+        {p: patients.group_of(p) for p in seen},
         figure,
         LABELS,
-        patient_table.builtin_names() + patients.all_names(),
     )
-    rep.figure(figure, "Risk per patient: one point per test rollout, the median as a line")
+    rep.figure(figure, RISK_CAPTION)
+    if all(set(TIR_KEYS) <= set(r.cols) for r in methods.values()):
+        bars = out / "time_in_range.png"
+        tir_bars_figure({m: r.cols for m, r in methods.items()}, bars, LABELS)
+        rep.figure(bars, TIR_CAPTION)
     lines += ["", rep.markdown(out).rstrip("\n")]
     return {"table": tables, "paired": paired, "median_of_patient_medians": medians}
 
@@ -1089,24 +1113,27 @@ def _section_figures(rep: Report, numbers: dict[str, Any], ctx: _Context) -> Non
     rep.h(2, "Figures")
     if ctx.methods:
         f = ctx.figs / "risk_by_patient.png"
-        risk_points_figure(
-            {LABELS.get(k, k): (v.patient.tolist(), v.cols["risk"]) for k, v in ctx.methods.items()},
+        table = patient_table.table(ctx.state["request"].get("cohort", ""), "the paper job's patients file")
+        seen = {p for r in ctx.methods.values() for p in r.patient.tolist()}
+        risk_by_patient_figure(
+            {k: (v.patient.tolist(), v.cols["risk"]) for k, v in ctx.methods.items()},
+            {p: table.group_of(p) for p in seen},
             f,
             LABELS,
-            patient_table.builtin_names() + list(ctx.patients),
         )
-        rep.figure(
-            f, "Risk per patient and method: one point per test rollout (all restarts), median as a line"
-        )
-    day = _one_day(
+        rep.figure(f, RISK_CAPTION + " (all restarts)")
+        if all(set(TIR_KEYS) <= set(v.cols) for v in ctx.methods.values()):
+            bars = ctx.figs / "time_in_range.png"
+            tir_bars_figure({k: v.cols for k, v in ctx.methods.items()}, bars, LABELS)
+            rep.figure(bars, TIR_CAPTION + " (all restarts)")
+    for f, caption in _one_day(
         ctx.out,
         ctx.patients,
         ctx.scale,
-        ctx.figs / "one_day.png",
+        ctx.figs,
         patient_table.table(ctx.state["request"].get("cohort", ""), "the paper job's patients file"),
-    )
-    if day:
-        rep.figure(ctx.figs / "one_day.png", day)
+    ):
+        rep.figure(f, caption)
     for s in ctx.stages:
         if s.kind == "train" and (ctx.out / s.name).exists():
             f = ctx.figs / f"learning_{s.name}.png"
@@ -1114,10 +1141,34 @@ def _section_figures(rep: Report, numbers: dict[str, Any], ctx: _Context) -> Non
                 p: [JobFolder(ctx.out / s.name).run(p, r).records() for r in range(s.restarts)]
                 for p in s.patients
             }
-            if learning_curves_figure(curves, f, f"{s.name}: validation risk"):
+            selected, pid_risk = _selected_and_pid(ctx, s)
+            if learning_curves_figure(curves, f, f"{s.name}: validation risk", selected, pid_risk):
                 rep.figure(
-                    f, f"Learning curves of {s.name} (validation risk per epoch, one line per restart)"
+                    f,
+                    f"Learning curves of {s.name}: validation risk per epoch, one line per restart; "
+                    "the star the selected epoch (selection.json), the dashed line PID's median test "
+                    "risk on the selected restart's test seeds",
                 )
+
+
+def _selected_and_pid(ctx: _Context, s: ex.Stage) -> tuple[dict[str, tuple[int, int]], dict[str, float]]:
+    """The training stage ``s``'s pick per patient, {patient: (restart, epoch)} (its
+    selection.json), and PID's median test risk on the test seeds of that restart, {patient:
+    risk}, where the job has them."""
+    selected: dict[str, tuple[int, int]] = {}
+    pid_risk: dict[str, float] = {}
+    pid = ctx.methods.get("pid")
+    for p in s.patients:
+        sel = JobFolder(ctx.out / s.name).selection(p)
+        if not sel.exists():
+            continue
+        chosen = json.loads(sel.read_text())
+        selected[p] = (int(chosen["restart"]), int(chosen["epoch"]))
+        if pid is not None:
+            risk = pid.cols["risk"][(pid.patient == p) & (pid.restart == selected[p][0])]
+            if len(risk):
+                pid_risk[p] = float(np.median(risk))
+    return selected, pid_risk
 
 
 def _section_analyses(rep: Report, numbers: dict[str, Any], ctx: _Context) -> None:
@@ -1288,11 +1339,12 @@ def _section_meal_predictability(rep: Report, numbers: dict[str, Any], ctx: _Con
 
 
 def _one_day(
-    out: Path, patients: Sequence[str], scale: ex.Scale, path: Path, table: patient_table.PatientTable
-) -> str | None:
-    """One test day of RL-Scratch, PID, BB and PID-MA on the same seed (adult#001 where it is
-    in the run, else the first patient) of ``table`` (the job's patients); returns the
-    caption, or None without RL-Scratch."""
+    out: Path, patients: Sequence[str], scale: ex.Scale, figs: Path, table: patient_table.PatientTable
+) -> list[tuple[Path, str]]:
+    """The first :data:`AGP_DAYS` test days of RL-Scratch, PID, BB and PID-MA on the same seeds
+    (adult#001 where it is in the run, else the first patient) of ``table`` (the job's
+    patients): the first day as ``figs/one_day.png``, all of them as the ambulatory glucose
+    profile ``figs/agp.png``; returns [(figure, caption)], [] without RL-Scratch."""
     from glucorl.agents import checkpoints
     from glucorl.agents.config import make_config
     from glucorl.agents.evaluate import StackedPolicyController, protocol_of
@@ -1301,17 +1353,18 @@ def _one_day(
     patient = "adult#001" if "adult#001" in patients else patients[0]
     sel = JobFolder(out / "train-rl-scratch").selection(patient)
     if not sel.exists():
-        return None
+        return []
     ckpt = json.loads(sel.read_text())
     cfg = make_config(scale.preset, "rl-scratch", **scale.train)
     restart = ckpt["restart"]
-    seed = ex.seed_pools.seed_for_test(restart, 0)
+    seeds = [ex.seed_pools.seed_for_test(restart, i) for i in range(AGP_DAYS)]
+    seed = seeds[0]
     w = checkpoints.stacked_weights([checkpoints.load(ckpt["checkpoint"])], cfg)
     traces = {
         "rl-scratch": run_rollouts(
             lambda sim: StackedPolicyController(sim, cfg, w),
-            [patient],
-            [seed],
+            [patient] * len(seeds),
+            seeds,
             protocol_of(cfg),
             1.0,
             table=table,
@@ -1319,13 +1372,27 @@ def _one_day(
     }
     for b in ("pid", "bb", "pidma"):
         traces[b] = run_rollouts(
-            baseline_factory(b, get_protocol("paper")), [patient], [seed], protocol_of(cfg), 1.0, table=table
+            baseline_factory(b, get_protocol("paper")),
+            [patient] * len(seeds),
+            seeds,
+            protocol_of(cfg),
+            1.0,
+            table=table,
         )
-    one_day_figure(traces, patient, seed, path, LABELS)
-    return (
+    one_day_figure(traces, patient, seed, figs / "one_day.png", LABELS)
+    days = agp_figure(
+        traces, figs / "agp.png", LABELS, f"Ambulatory glucose profile of {patient}: {len(seeds)} test days"
+    )
+    one = (
         f"The first test day of {patient} (seed {seed}, test seeds of restart {restart}): BG and insulin "
         f"of RL-Scratch (selected model), PID, BB and PID-MA on the same meals and sensor noise"
     )
+    agp = (
+        f"Ambulatory glucose profile of {patient}: median BG by hour of the test day and its 25-75 % "
+        f"and 5-95 % bands over {days} test days (the first {days} test seeds of restart {restart}), "
+        "RL-Scratch (selected model), PID, BB and PID-MA on the same meals and sensor noise"
+    )
+    return [(figs / "one_day.png", one), (figs / "agp.png", agp)]
 
 
 # ---------------------------------------------------------------------- browser check

@@ -676,6 +676,8 @@ class Job:
             pdir / "learning_curve.png",
             f"{cfg.method} {f.patient}{run} (restart {f.restart})",
             MIN_BG_SELECT,
+            selected_epoch=f.record["epoch"],
+            pid_risk=float(np.median(results["pid"][1]["risk"])) if "pid" in results else None,
         )
         chosen = {
             "restart": f.restart,
