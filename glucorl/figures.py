@@ -198,10 +198,14 @@ def risk_by_patient_figure(
     methods = list(data)
     first = methods[0]
 
-    def key(p: str) -> tuple[float, str]:
-        names, risk = data[first]
-        v = risk[names == p]
-        return (float(np.median(v)) if len(v) else np.inf, p)
+    def key(p: str) -> tuple[int, float, str]:
+        """The first method with rollouts of ``p``, and its median."""
+        for j, method in enumerate(methods):
+            names, risk = data[method]
+            v = risk[names == p]
+            if len(v):
+                return (j, float(np.median(v)), p)
+        raise AssertionError(p)  # every patient of ``seen`` has rollouts
 
     panels = {g: sorted((p for p in seen if groups[p] == g), key=key) for g in AGE_GROUPS}
     panels = {g: ps for g, ps in panels.items() if ps}

@@ -12,7 +12,9 @@ Layout of a job folder (``--out``), spelled only here:
                                    epochs.json, tensorboard/, learning_curve.png
     PATIENT/                       selection.json, summary.json, rollouts.csv, table.md,
                                    risk_by_patient.png, one_day.png, learning_curve.png (the selected run)
-    summary.json, report.md        every patient, the method beside PID and BB
+    summary.json, report.md        every patient, the method beside PID and BB; with two or more
+    risk_by_patient.png,           patients the Table-1 layout and its figures: risk per patient
+    time_in_range.png              by age group, the time-in-range bars
 
 PATIENT is the patient's name without ``#`` (``adult001``); rl-pop's one run is
 ``population/restart_R/``, its test patients ``PATIENT/``.

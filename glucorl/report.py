@@ -442,7 +442,9 @@ def write_job_report(out: Path) -> dict[str, Any]:
 def _table_one(out: Path, per_patient: dict[str, dict], lines: list[str]) -> dict[str, Any]:
     """The paper's Table-1 layout over the job's patients (rollouts pooled, each age group
     apart, Mood and binomial tests against PID and BB on the same seeds), the median over
-    patients of each patient's median risk, and the per-patient figure; appended to ``lines``."""
+    patients of each patient's median risk, the per-patient figure by age group
+    (``risk_by_patient.png``) and the time-in-range bars (``time_in_range.png``); appended to
+    ``lines``."""
     folder = JobFolder(out)
     cohort = (folder.saved().get("request") or {}).get("cohort", "") if folder.job.exists() else ""
     patients = patient_table.table(cohort, "the job's patients file")

@@ -177,6 +177,7 @@ def test_held_out_patients_never_reach_the_training_data(pop_job, capsys):
     report = (out / "report.md").read_text()
     assert "Table-1 layout" in report and "Median over patients" in report
     assert (out / "risk_by_patient.png").stat().st_size > 0
+    assert "Time in ranges per method" in report and (out / "time_in_range.png").stat().st_size > 10_000
     ckpt = checkpoints.load(sel["checkpoint"])
     assert ckpt["patient"] == POPULATION and ckpt["train_patients"] == TRAIN
 
