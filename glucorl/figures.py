@@ -24,13 +24,18 @@ def _plt():
     return plt
 
 
-def _plain_log(ax: Any, axis: str = "y") -> None:
-    """Log-scale ticks written as plain numbers (2, 5, 10 rather than 2x10^0)."""
+def _risk_scale(ax: Any) -> None:
+    """A log y axis with plain tick labels (2, 5, 10 rather than 2x10^0) where the data drawn span
+    a factor of 3 or more, else a linear one (a log axis within one decade may show no label)."""
     from matplotlib.ticker import FuncFormatter
 
-    a = ax.yaxis if axis == "y" else ax.xaxis
-    a.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
-    a.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if f"{v:g}"[0] in "25" else ""))
+    lo, hi = ax.dataLim.intervaly
+    if not (np.isfinite(lo) and np.isfinite(hi) and lo > 0 and hi / lo >= 3):
+        return
+    ax.set_yscale("log")
+
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.yaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if f"{v:g}"[0] in "25" else ""))
 
 
 def learning_curves_figure(
@@ -83,8 +88,7 @@ def learning_curves_figure(
         if p in pid_risk and np.isfinite(pid_risk[p]):
             handles["PID test risk (median)"] = ax.axhline(pid_risk[p], color="k", lw=1, ls="--")
         ax.set_title(p, fontsize=9)
-        ax.set_yscale("log")
-        _plain_log(ax)
+        _risk_scale(ax)
         ax.set_xlabel("epoch", fontsize=8)
     for ax in list(axes.flat)[n:]:
         ax.axis("off")
@@ -239,16 +243,16 @@ def risk_by_patient_figure(
         ax.set_xticks(ticks)
         ax.set_xticklabels([ps[i] for i in ticks], rotation=70, fontsize=7)
         ax.set_xlim(-0.6, len(ps) - 0.4)
-        ax.set_yscale("log")
-        _plain_log(ax)
+        _risk_scale(ax)
         ax.set_title(
-            f"{g}: {len(ps)} patients" + (f" (one in {step} named)" if step > 1 else ""),
+            f"{g}: {len(ps)} patient{'s' if len(ps) > 1 else ''}"
+            + (f" (one in {step} named)" if step > 1 else ""),
             fontsize=9,
             loc="left",
         )
         ax.grid(axis="y", lw=0.3, alpha=0.5)
     axes[0, 0].legend(fontsize=8, ncol=min(6, len(methods)), loc="upper left")
-    fig.supylabel("mean Magni risk per rollout (log)")
+    fig.supylabel("mean Magni risk per rollout")
     fig.suptitle(
         f"Risk per patient by age group: median (dot) and IQR (bar) of the test rollouts, "
         f"sorted by {labels.get(first, first)}'s median"
@@ -281,8 +285,6 @@ def learning_curve(
     risk = [r["val_risk"] for r in records]
     axes[1].plot(ep, risk, color="C1", label="validation risk")
     axes[1].set_ylabel("validation risk")
-    axes[1].set_yscale("log")
-    _plain_log(axes[1])
     axes[2].plot(ep, [r["val_min_bg"] for r in records], color="C2", label="min validation BG")
     axes[2].axhline(min_bg, color="k", lw=0.8, ls="--", label=f"selection floor {min_bg:g} mg/dL")
     axes[2].set_ylabel("min validation BG (mg/dL)")
@@ -303,6 +305,7 @@ def learning_curve(
                 mfc="gold",
                 label=f"selected epoch {selected_epoch}",
             )
+    _risk_scale(axes[1])
     for ax in axes:
         ax.legend(fontsize=7, loc="best")
     fig.suptitle(title)

@@ -335,7 +335,14 @@ def test_smoke_paper_job_every_stage_killed_between_stages_resumed_and_a_failed_
     assert "## The paper's claims" in (rep / "report.md").read_text()
     figures = sorted((rep / "figures").glob("*.png"))
     names = {f.name for f in figures}
-    assert {"risk_by_patient.png", "one_day.png", "transfer.png", "learning_train-rl-scratch.png"} <= names
+    assert {
+        "risk_by_patient.png",
+        "time_in_range.png",
+        "one_day.png",
+        "agp.png",
+        "transfer.png",
+        "learning_train-rl-scratch.png",
+    } <= names
     md = (rep / "report.md").read_text()
     html = (rep / "report.html").read_text()
     assert all(f"figures/{f.name}" in md for f in figures)
