@@ -164,3 +164,30 @@ def test_agp_figure(tmp_path):
     _png(tmp_path / "agp.png")
     with pytest.raises(ValueError, match="no method"):
         figures.agp_figure({}, tmp_path / "x.png", LABELS, "AGP")
+
+
+def test_the_paper_report_hands_the_selected_epoch_and_pid_on_that_restart(tmp_path):
+    """report._selected_and_pid: each patient's (restart, epoch) from the training stage's
+    selection.json, PID's median test risk on that restart's rows only; a patient without a
+    selection gets neither."""
+    import json
+
+    from glucorl import experiments as ex
+    from glucorl import report
+    from glucorl.jobs import JobFolder
+
+    stage = next(
+        s for s in ex.plan(ex.SCALES["smoke"], ["child#001", "adult#001"]) if s.name == "train-rl-scratch"
+    )
+    folder = JobFolder(tmp_path / stage.name)
+    folder.patient("adult#001").mkdir(parents=True)
+    folder.selection("adult#001").write_text(json.dumps({"restart": 1, "epoch": 7}))
+    pid = report.Rows(
+        np.array(["adult#001"] * 4 + ["child#001"] * 2),
+        np.array([0, 0, 1, 1, 0, 1]),
+        {"risk": np.array([1.0, 1.0, 3.0, 5.0, 2.0, 2.0])},
+    )
+    ctx = report._Context(
+        tmp_path, [stage], ex.SCALES["smoke"], {}, {}, {"pid": pid}, ["adult#001"], 2, tmp_path
+    )
+    assert report._selected_and_pid(ctx, stage) == ({"adult#001": (1, 7)}, {"adult#001": 4.0})
