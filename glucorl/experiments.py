@@ -1,5 +1,5 @@
 """The paper's experiments (protocol §6–§7) as a plan of stages, and what each evaluation stage
-computes. ``workers/paper.py`` runs the plan on Ray; ``glucorl/report.py`` writes the report.
+computes. ``workers/paper.py`` runs the plan on Ray; ``glucorl/report/`` writes the report.
 
 A plan is a list of :class:`Stage`, in order of dependency:
 
