@@ -417,9 +417,11 @@ def claim_results(ctx: _Context) -> list[dict[str, Any]]:
         o = sel[1].get(other) if sel else None
         out[key] = cl.compare_failures(rows(rule).cols["failure"], rows(o).cols["failure"])
     t2 = table2_methods(ctx).get("rl-scratch") if ctx.R > 1 else None
-    out["restarts"] = versus(t2, m.get("rl-scratch")) if t2 is not None else {"verdict": cl.NOT_TESTED}
-    if t2 is not None:  # Table 2 is a subset of Table 1's rollouts: the pooled test only
-        out["restarts"]["paired"] = None
+    if t2 is not None:  # the picked restart against every restart of the same patients (not pairs)
+        every = m["rl-scratch"]
+        out["restarts"] = cl.compare(t2.cols["risk"], t2.patient, every.cols["risk"], every.patient)
+    else:
+        out["restarts"] = {"verdict": cl.NOT_TESTED}
     no_pen, with_pen = variant("termination")
     out["termination"] = versus(no_pen, with_pen, lower=False)
     act, base = variant("action")
