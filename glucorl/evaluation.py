@@ -443,8 +443,9 @@ def risk_figure(results: dict[str, tuple[Rollouts, dict[str, np.ndarray]]], path
 
 #: the files of one result set (``write_results``)
 RESULT_FILES = ("rollouts.csv", "summary.json", "table.md", "risk_by_patient.png")
-#: what ``evaluate`` writes beside them (its first test day): still a result set's
-RESULT_EXTRAS = ("one_day.png",)
+#: what ``evaluate`` writes beside them (its first test day, the ambulatory glucose profile of
+#: its test days): still a result set's
+RESULT_EXTRAS = ("one_day.png", "agp.png")
 
 
 def check_results_folder(out: Path) -> None:

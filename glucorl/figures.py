@@ -435,13 +435,25 @@ def tir_bars_figure(
     return shares
 
 
+def agp_days(bg: np.ndarray, step_minutes: float) -> np.ndarray:
+    """BG traces [rows, steps] (mg/dL, ``step_minutes`` per step) cut into whole days: [rows x
+    days, steps per day]; rows shorter than a day are kept as they are (one partial day each)."""
+    bg = np.asarray(bg, dtype=float)
+    per_day = int(round(1440 / step_minutes))
+    d = bg.shape[1] // per_day
+    if d < 1:
+        return bg
+    return bg[:, : d * per_day].reshape(-1, per_day)
+
+
 def agp_figure(traces: Mapping[str, Any], path: Path, labels: Mapping[str, str], title: str) -> int:
     """Ambulatory glucose profile per method: the median BG (mg/dL) by hour of the test day and
-    its 25-75 % and 5-95 % bands over the days (rows) of its trace, one panel per method.
+    its 25-75 % and 5-95 % bands over the days of its trace, one panel per method.
 
     Args:
-        traces: {method: its ``glucorl.evaluation.Rollouts`` (one row per day, every row
-            starting at the same time of day)}.
+        traces: {method: anything with ``bg`` [rows, steps] (mg/dL) and ``step_minutes``, e.g.
+            its ``glucorl.evaluation.Rollouts``; every row starts at the same time of day and
+            is cut into whole days (a row shorter than a day is one partial day)}.
         path: the PNG to write.
         labels: the methods' names as shown.
         title: the figure's title.
@@ -450,17 +462,17 @@ def agp_figure(traces: Mapping[str, Any], path: Path, labels: Mapping[str, str],
         The number of days per method (the least over methods)."""
     if not traces:
         raise ValueError("agp_figure: no method's traces to draw")
-    days = min(r.bg.shape[0] for r in traces.values())
-    if days < 1 or min(r.bg.shape[1] for r in traces.values()) < 2:
+    by_day = {k: (agp_days(r.bg, r.step_minutes), r.step_minutes) for k, r in traces.items()}
+    days = min(bg.shape[0] for bg, _ in by_day.values())
+    if days < 1 or min(bg.shape[1] for bg, _ in by_day.values()) < 2:
         raise ValueError("agp_figure: a method has no day of BG")
     plt = _plt()
     n = len(traces)
     cols = 2 if n == 4 else min(3, n)
     rows = -(-n // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.4 * cols, 3.0 * rows + 0.5), squeeze=False, sharey=True)
-    for ax, (k, r) in zip(axes.flat, traces.items()):
-        bg = np.asarray(r.bg, dtype=float)
-        t = np.arange(bg.shape[1]) * r.step_minutes / 60
+    for ax, (k, (bg, step)) in zip(axes.flat, by_day.items()):
+        t = np.arange(bg.shape[1]) * step / 60
         q = np.nanpercentile(bg, [5, 25, 50, 75, 95], axis=0)
         ax.fill_between(t, q[0], q[4], color="C0", alpha=0.18, lw=0, label="5-95 %")
         ax.fill_between(t, q[1], q[3], color="C0", alpha=0.4, lw=0, label="25-75 %")

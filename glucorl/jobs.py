@@ -11,7 +11,8 @@ Layout of a job folder (``--out``), spelled only here:
     PATIENT/restart_R/             one folder per run: config.json, checkpoints/epoch_EEEE.pt,
                                    epochs.json, tensorboard/, learning_curve.png
     PATIENT/                       selection.json, summary.json, rollouts.csv, table.md,
-                                   risk_by_patient.png, one_day.png, learning_curve.png (the selected run)
+                                   risk_by_patient.png, one_day.png, agp.png (its test days by
+                                   time of day), learning_curve.png (the selected run)
     summary.json, report.md        every patient, the method beside PID and BB; with two or more
     risk_by_patient.png,           patients the Table-1 layout and its figures: risk per patient
     time_in_range.png              by age group, the time-in-range bars

@@ -404,6 +404,15 @@ def write_job_report(out: Path) -> dict[str, Any]:
             for m in names
         ]
         lines.append(f"| {patient}{' (UNSAFE)' if patient in unsafe else ''} | " + " | ".join(cells) + " |")
+    agps = [p for p, _ in rows if (folder.patient(p) / "agp.png").exists()]
+    if agps:
+        lines += [
+            "",
+            "Per patient (its folder): `one_day.png`, the first test day of every method on the same "
+            "seed; `agp.png`, the ambulatory glucose profile of every method over all its test days "
+            "(median BG by time of day, 25-75 % and 5-95 % bands)"
+            + ("." if len(agps) == len(rows) else f" ({len(agps)} of {len(rows)} patients)."),
+        ]
     if unsafe:
         lines += [
             "",

@@ -249,11 +249,11 @@ def evaluate_controller(
     ``NAME+LAYER``, on the same seeds; the other rows are as without it.
 
     With ``out``: the result files of ``launch.py evaluate`` (``rollouts.csv``,
-    ``summary.json``, ``table.md``, ``risk_by_patient.png``, ``one_day.png``), written as one set
-    (the folder replaced whole; one that holds other files is refused). Bad input raises
-    ``ValueError`` (:class:`ControllerError` for the controller) before any rollout; a
-    controller that gives NaN or negative insulin raises :class:`ControllerError` then, and
-    nothing is written."""
+    ``summary.json``, ``table.md``, ``risk_by_patient.png``, ``one_day.png``, ``agp.png``),
+    written as one set (the folder replaced whole; one that holds other files is refused).
+    Bad input raises ``ValueError`` (:class:`ControllerError` for the controller) before any
+    rollout; a controller that gives NaN or negative insulin raises :class:`ControllerError`
+    then, and nothing is written."""
     from glucorl.evaluation import (
         baseline_factory,
         check_results_folder,
@@ -317,12 +317,13 @@ def evaluate_controller(
         methods = {m: descriptions.get(m) or DESCRIPTIONS.get(m, m) for m in results}
         summary = summarize_methods(results) | {"settings": {"methods": methods, **meta}}
         return ControllerEvaluation(summary, markdown_table(summary, title), results)
-    from glucorl.agents.evaluate import first_test_day
+    from glucorl.agents.evaluate import agp_of_test_days, first_test_day
     from glucorl.io import folder_as_a_set
 
     with folder_as_a_set(out) as tmp:
         summary = write_results(tmp, results, meta, title=title, descriptions=descriptions)
         first_test_day(results, names[0], tmp / "one_day.png")
+        agp_of_test_days(results, names[0], tmp / "agp.png")
         table = (tmp / "table.md").read_text()
     return ControllerEvaluation(summary, table, results, out)
 

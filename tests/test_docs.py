@@ -78,6 +78,7 @@ def test_the_controller_example_runs_and_its_command_line_gives_the_same_table(t
     assert list(ev.summary["methods"]) == ["basal+correction", "pid", "bb"]
     assert "| basal+correction |" in out and "| PID |" in out
     assert sorted(p.name for p in (tmp_path / "runs/my-controller").iterdir()) == [
+        "agp.png",
         "one_day.png",
         "risk_by_patient.png",
         "rollouts.csv",

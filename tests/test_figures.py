@@ -191,3 +191,18 @@ def test_the_paper_report_hands_the_selected_epoch_and_pid_on_that_restart(tmp_p
         tmp_path, [stage], ex.SCALES["smoke"], {}, {}, {"pid": pid}, ["adult#001"], 2, tmp_path
     )
     assert report._selected_and_pid(ctx, stage) == ({"adult#001": (1, 7)}, {"adult#001": 4.0})
+
+
+def test_agp_cuts_multi_day_rollouts_into_days(tmp_path):
+    """A 3-day row at 5 min is three days of 288 steps, in order; a row shorter than a day is
+    one partial day; the figure counts the days of every row."""
+    bg = np.arange(2 * 3 * 288, dtype=float).reshape(2, 864)
+    days = figures.agp_days(bg, 5.0)
+    assert days.shape == (6, 288)
+    np.testing.assert_array_equal(days[1], bg[0, 288:576])
+    np.testing.assert_array_equal(days[3], bg[1, :288])
+    assert figures.agp_days(bg[:, :100], 5.0).shape == (2, 100)
+    z = np.zeros((2, 864), np.float32)
+    r = Rollouts(["adult#001"] * 2, [0, 1], (100 + bg % 200).astype(np.float32), z, z, z)
+    assert figures.agp_figure({"pid": r}, tmp_path / "agp.png", LABELS, "AGP") == 6
+    _png(tmp_path / "agp.png")

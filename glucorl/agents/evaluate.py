@@ -303,6 +303,7 @@ def write_test_results(
         }
     )
     first_test_day(results, patient, out / "one_day.png")
+    agp_of_test_days(results, patient, out / "agp.png")
     return write_results(
         out,
         results,
@@ -336,6 +337,31 @@ def first_test_day(results, patient: str, path: Path) -> None:
     seeds = {t.seed for t in traces.values()}
     if len(seeds) == 1:  # the same seed for every method, or no figure
         one_day_figure(traces, patient, seeds.pop(), path, LABELS)
+
+
+def agp_of_test_days(results, patient: str, path: Path) -> int:
+    """The ambulatory glucose profile of ``patient`` per method over every day of its test
+    rollouts (:func:`glucorl.figures.agp_figure`); returns the number of days drawn, 0 where a
+    method has no rollout of ``patient`` (no figure)."""
+    from types import SimpleNamespace
+
+    from glucorl.evaluation import LABELS
+    from glucorl.figures import agp_days, agp_figure
+
+    traces = {}
+    for method, (r, _) in results.items():
+        rows = [i for i, p in enumerate(r.patients) if p == patient]
+        if not rows:
+            return 0
+        traces[method] = SimpleNamespace(bg=r.bg[rows], step_minutes=r.step_minutes)
+    r0 = next(iter(traces.values()))
+    n = agp_days(r0.bg, r0.step_minutes).shape[0]
+    return agp_figure(
+        traces,
+        path,
+        LABELS,
+        f"Ambulatory glucose profile of {patient}: median BG and 25-75 % / 5-95 % bands over {n} test days",
+    )
 
 
 def evaluate_on_test_seeds(

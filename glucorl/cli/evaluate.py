@@ -135,7 +135,7 @@ def _evaluate_controller(args: argparse.Namespace) -> int:
             table=patients_table(),
         )
     _print_methods(ev.summary)
-    print(f"wrote {out}/rollouts.csv, summary.json, table.md, risk_by_patient.png, one_day.png")
+    print(f"wrote {out}/rollouts.csv, summary.json, table.md, risk_by_patient.png, one_day.png, agp.png")
     return 0
 
 

@@ -96,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
     selected = json.loads(folder.selection(first).read_text())["checkpoint"] if first else "CKPT"
     print(
         f"report: {folder.report} (risk per patient: {out / 'risk_by_patient.png'}; per "
-        f"patient: {out}/PATIENT/one_day.png (its first test day), risk_by_patient.png, "
+        f"patient: {out}/PATIENT/one_day.png (its first test day), agp.png, risk_by_patient.png, "
         f"learning_curve.png, rollouts.csv)"
     )
     print(
