@@ -40,13 +40,8 @@ def plan_hours(updates: int, restarts: int, rate: float | None) -> float:
     """Hours of the laptop-scale paper job on all 30 patients at ``updates`` per run
     (reference rates, or every learner at ``rate``), on 2 CPUs."""
     scale = ex.SCALES["laptop"].with_updates(updates)
-    total = 0.0
-    for s in ex.plan(scale, patient_table.table().all_names(), restarts):
-        r = ex.reference_rates(s, scale)
-        if rate and r.update_rate:
-            r = ex.StageRates(rate, r.sim)
-        total += ex.estimate(s, scale, 2, r)["seconds"]
-    return total / 3600
+    stages = ex.plan(scale, patient_table.table().all_names(), restarts)
+    return sum(ex.stage_seconds(stages, scale, 2, rate).values()) / 3600
 
 
 def affordable(hours: float, restarts: int, rate: float | None, step: int, top: int) -> int:

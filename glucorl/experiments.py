@@ -480,6 +480,21 @@ def estimate(stage: Stage, scale: Scale, cpus: float, rates: StageRates) -> dict
     }
 
 
+def stage_seconds(
+    stages: Sequence[Stage], scale: Scale, cpus: float, update_rate: float | None = None
+) -> dict[str, float]:
+    """Wall seconds of every stage (:func:`estimate`) at the reference rates, every learner at
+    ``update_rate`` agent-updates/s where given: what the paper job keeps at its start and a
+    budget's cost is read from."""
+    out = {}
+    for s in stages:
+        r = reference_rates(s, scale)
+        if update_rate and r.update_rate:
+            r = dataclasses.replace(r, update_rate=update_rate)
+        out[s.name] = estimate(s, scale, cpus, r)["seconds"]
+    return out
+
+
 # ------------------------------------------------------------------------ evaluation items
 @dataclass(frozen=True)
 class Item:

@@ -270,10 +270,7 @@ class PaperJob:
             self.state["estimate"] = {
                 "cpus": cpus,
                 "rates": "reference",
-                "seconds": {
-                    s.name: ex.estimate(s, self.scale, cpus, ex.reference_rates(s, self.scale))["seconds"]
-                    for s in self.stages
-                },
+                "seconds": ex.stage_seconds(self.stages, self.scale, cpus),
             }
         self._save()
         ran = False
